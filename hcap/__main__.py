@@ -1,0 +1,5 @@
+import sys
+
+from hcap.cli import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""Tools used by the scripts that rebuild the shipped default models from their sources."""

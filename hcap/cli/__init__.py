@@ -1,0 +1,62 @@
+"""The ``hcap`` command line: one program with subcommands.
+
+Exit status: 0 on success, 2 on usage errors (argparse), 1 on bad input, with one line on stderr
+naming the file and the problem.  Each subcommand lives in its own module under ``hcap.cli`` with a
+``register(subparsers)`` function; heavy imports happen inside the handlers so ``hcap --help`` is fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from hcap import __version__
+from hcap.errors import InputError
+
+# One module per command group; each registers its parsers and sets ``func`` to its handler.
+COMMAND_MODULES = [
+    "hcap.cli.sync",
+]
+
+log = logging.getLogger("hcap")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="hcap",
+        description="Markerless synchronized body and face capture with a depth camera and a long-focus colour camera.",
+    )
+    parser.add_argument("--version", action="version", version=f"hcap {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def setup_logging(verbose: int = 0, quiet: bool = False) -> None:
+    level = logging.WARNING if quiet else (logging.DEBUG if verbose > 1 else logging.INFO)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    setup_logging(args.verbose, args.quiet)
+    try:
+        rc = args.func(args)
+    except InputError as exc:
+        print(f"hcap {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"hcap {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return int(rc or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

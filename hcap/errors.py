@@ -1,0 +1,32 @@
+"""Errors that reach the user.
+
+Every problem with a user's input is raised as :class:`InputError`, which names the file (or
+argument) and the problem in one line; the CLI prints that line and exits with status 1.  Anything
+else is a bug in hcap and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import os
+
+
+class HcapError(Exception):
+    """Base class of hcap's own errors."""
+
+
+class InputError(HcapError):
+    """Bad input: a file that cannot be read, or data that cannot be right.
+
+    Args:
+        source: the file, folder or argument the problem is in (a path or a name such as ``--board``).
+        problem: what is wrong, as a short sentence fragment.
+
+    Example:
+        >>> str(InputError("rig.json", "missing key 'K'"))
+        "rig.json: missing key 'K'"
+    """
+
+    def __init__(self, source: str | os.PathLike, problem: str):
+        self.source = os.fspath(source)
+        self.problem = problem
+        super().__init__(f"{self.source}: {problem}")

@@ -1,0 +1,26 @@
+"""Reading recordings (videos, image folders, depth folders) and writing outputs atomically."""
+
+from hcap.io.atomic import atomic_path, write_bytes_atomic, write_text_atomic, save_npz_atomic
+from hcap.io.frames import (
+    DepthFolder,
+    FrameSource,
+    ImageFolder,
+    VideoFile,
+    open_depth,
+    open_frames,
+    read_timestamps_csv,
+)
+
+__all__ = [
+    "atomic_path",
+    "write_bytes_atomic",
+    "write_text_atomic",
+    "save_npz_atomic",
+    "FrameSource",
+    "VideoFile",
+    "ImageFolder",
+    "DepthFolder",
+    "open_frames",
+    "open_depth",
+    "read_timestamps_csv",
+]

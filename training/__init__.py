@@ -1,0 +1,1 @@
+"""Landmark-regressor training (LBF): readers, face boxes, the estimator and ``hcap-train``."""
