@@ -18,6 +18,10 @@ from hcap.errors import InputError
 # One module per command group; each registers its parsers and sets ``func`` to its handler.
 COMMAND_MODULES = [
     "hcap.cli.sync",
+    "hcap.cli.calibrate",
+    "hcap.cli.face",
+    "hcap.cli.landmarks",
+    "hcap.cli.body",
 ]
 
 log = logging.getLogger("hcap")
