@@ -1,0 +1,603 @@
+"""Depth frames: uint16 depth -> the person's points, normals, silhouette, contour and head centre.
+
+The pipeline for one frame (each step a plain function; :func:`segment_person` composes them):
+
+1. :func:`depth_to_metres` checks the raw frame (uint16 units, size of the intrinsics, not empty)
+   and scales it to metres;
+2. :func:`backproject_depth` lifts every pixel to camera space with the depth camera's intrinsics;
+3. :func:`fit_floor_plane` finds the floor by RANSAC among near-horizontal planes (the camera is
+   assumed roughly upright, within ``floor_max_tilt_deg``);
+4. foreground = readings in the depth range, off the floor, and (when a :class:`BackgroundModel`
+   of the empty scene is given) in front of the background;
+5. :func:`depth_components` splits the foreground at depth discontinuities into connected parts;
+   the person is the nearest (or the largest) part of plausible human size;
+6. :func:`depth_normals` from cross products of neighbouring points, :func:`silhouette_contour`,
+   and :func:`head_center` (the top of the person's segment), which gives the face fit's
+   translation prior through :func:`face_translation_prior` (``T_g = M⁻¹ · P_depth``).
+
+Conventions: camera space is OpenCV's (x right, y down, z forward, metres); pixels are (x, y), 0-based.
+
+Example:
+    >>> cam = Camera.from_focal(50.0, (64, 48))
+    >>> raw = np.zeros((48, 64), np.uint16); raw[:] = 4000      # a wall 4 m away
+    >>> raw[4:44, 28:36] = 2000                                  # a 1.6 m x 0.32 m "person" at 2 m
+    >>> seg = segment_person(raw, cam, DepthConfig(floor=False))
+    >>> int(seg.mask.sum()), round(seg.height_m, 2), round(float(seg.points[:, 2].mean()), 2)
+    (320, 1.56, 2.0)
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hcap.camera import Camera, Rig
+from hcap.errors import InputError
+
+log = logging.getLogger(__name__)
+
+# The camera's "up" in its own frame when it stands upright: OpenCV y points down.
+CAMERA_UP = np.array([0.0, -1.0, 0.0])
+
+
+@dataclass
+class DepthConfig:
+    """How a depth frame is cut down to the person (defaults with their reasons)."""
+
+    # Metres per depth unit: Kinect and RealSense PNGs store millimetres.
+    scale_m: float = 0.001
+    # Working range of Kinect-class sensors for body tracking: nearer readings are invalid or a
+    # hand over the lens, farther ones are too noisy (error grows with depth squared) and are the room.
+    min_depth_m: float = 0.4
+    max_depth_m: float = 4.5
+    # Remove the floor (RANSAC) so that the feet do not join the person to the ground.
+    floor: bool = True
+    # A floor point lies within this of the plane: about 3 sigma of Kinect noise at 3 m.
+    floor_inlier_m: float = 0.04
+    # Points this close above the floor are cut with it (feet's soles; noise at the contact).
+    floor_clearance_m: float = 0.05
+    # The floor normal must lie within this angle of the camera's up (-y): cameras stand roughly upright.
+    floor_max_tilt_deg: float = 35.0
+    # RANSAC: hypotheses and the points they are scored on (enough for a 99.9% hit when the floor
+    # holds >= 10% of the points; scoring on a subsample keeps it a few milliseconds).
+    floor_ransac_iters: int = 200
+    floor_ransac_points: int = 4000
+    # The floor must hold at least this share of the valid points to be believed, and it is the
+    # lowest surface: at most this share of the points may lie below it.
+    floor_min_fraction: float = 0.03
+    floor_max_below: float = 0.05
+    # Neighbouring pixels belong to one surface when their depths differ by less than this share
+    # of the depth: both a pixel's footprint and the sensor's depth step grow with distance.
+    jump_rel: float = 0.04
+    # Plausible size of a (possibly cut-off or crouching) person, metres; the tests check the
+    # real frames against a tighter human range.
+    min_height_m: float = 0.5
+    max_height_m: float = 2.4
+    # A T-pose spans about 1.8 m; wider parts are walls and furniture.
+    max_width_m: float = 2.2
+    # Smallest metric area (m^2) of a person seen from the front, about a crouching child.
+    min_area_m2: float = 0.08
+    # Which person when there are several: "nearest" (median depth) or "largest" (metric area).
+    select: str = "nearest"
+    # Gaps without readings up to this wide (px at 640 wide; scaled with the image) are bridged
+    # between surfaces at one depth: stereo cameras leave rings of holes around the head and arms.
+    bridge_px: int = 15
+    # ... when the readings around the gap differ by less than this share of the depth: across a
+    # gap the surface is unseen, and a chin stands ~8 cm in front of the chest at 1 m.
+    bridge_jump_rel: float = 0.10
+    # Background subtraction margin (when a background model is given): a pixel is foreground when
+    # it is this much (plus jump_rel of its depth) in front of the empty scene.
+    background_margin_m: float = 0.05
+    # Normals from neighbours this many pixels apart on a box-smoothed point image: at 320x240 and
+    # 3 m, adjacent pixels are 1 cm apart and noise of a few mm would swamp their cross product.
+    normal_step_px: int = 2
+    normal_smooth_px: int = 5
+    # Head: the person's points within this of the top (a head is ~23 cm tall; the shoulders start lower).
+    head_band_m: float = 0.20
+    # The visible points cover the front half of the head, whose centroid lies r/2 in front of the
+    # centre of a sphere of radius r ~ 9 cm: push the centroid back along the ray by this much.
+    head_depth_offset_m: float = 0.045
+
+
+@dataclass
+class FloorPlane:
+    """A plane ``normal · x + offset = 0`` in camera space; ``normal`` is unit and points up (to the camera's side)."""
+
+    normal: np.ndarray
+    offset: float
+    inlier_fraction: float = 0.0
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """Signed height (N,) of points (N, 3) above the plane, metres."""
+        return np.asarray(points, dtype=np.float64) @ self.normal + self.offset
+
+
+@dataclass
+class PersonSegment:
+    """One depth frame cut down to the person.
+
+    Attributes:
+        mask: (H, W) bool silhouette of the person.
+        points: (N, 3) float32 camera-space points of the mask's pixels, row-major order.
+        pixels: (N, 2) float32 pixel coordinates (x, y) of those points.
+        normals: (N, 3) float32 unit normals facing the camera; NaN where the neighbourhood is incomplete.
+        contour: (M, 2) int32 outer contour of the silhouette, pixels (x, y).
+        head_center: (3,) P_depth, the head region's centre in camera space (metres).
+        floor: the floor plane, or None when there was none (or it was not searched for).
+        up: (3,) unit up direction used for heights (the floor normal, else the camera's -y).
+        height_m: extent of the person along ``up``.
+        width_m: horizontal extent of the person (perpendicular to ``up``, along the camera's x).
+        depth_m: (H, W) float32 depth image in metres (0 = no reading).
+    """
+
+    mask: np.ndarray
+    points: np.ndarray
+    pixels: np.ndarray
+    normals: np.ndarray
+    contour: np.ndarray
+    head_center: np.ndarray
+    floor: FloorPlane | None
+    up: np.ndarray
+    height_m: float
+    width_m: float
+    depth_m: np.ndarray = field(repr=False)
+
+
+# -- step 1: checking and scaling ------------------------------------------------------------
+def depth_to_metres(raw: np.ndarray, camera: Camera | None = None, scale_m: float = 0.001,
+                    source: str | os.PathLike = "<depth>") -> np.ndarray:
+    """Check a raw depth frame and return it in metres, float32 (H, W), 0 = no reading.
+
+    Raises :class:`InputError` naming ``source`` for: float data (metres? NaN?), more than one
+    channel, a size that differs from the intrinsics', no readings at all, and integer values too
+    small to be millimetres.
+
+    Example:
+        >>> depth_to_metres(np.full((2, 3), 1500, np.uint16)).astype(float).round(3).tolist()[0]
+        [1.5, 1.5, 1.5]
+    """
+    a = np.asarray(raw)
+    if a.ndim != 2:
+        raise InputError(source, f"depth must be a single-channel (H, W) image, got shape {list(a.shape)}")
+    if np.issubdtype(a.dtype, np.floating):
+        if not np.all(np.isfinite(a)):
+            raise InputError(source, "depth contains NaN or infinite values; hcap reads uint16 depth units (0 = no reading)")
+        raise InputError(source, f"depth is {a.dtype} (metres?); hcap reads uint16 depth units, "
+                                 "convert with (depth_m * 1000).astype(np.uint16) and scale 0.001")
+    if a.dtype != np.uint16:
+        raise InputError(source, f"depth is {a.dtype}; expected uint16 depth units")
+    h, w = a.shape
+    if camera is not None and tuple(camera.size) != (w, h):
+        raise InputError(source, f"depth image is {w}x{h} but the intrinsics are for "
+                                 f"{camera.size[0]}x{camera.size[1]}; give the depth camera's intrinsics at this size")
+    valid = a > 0
+    if not valid.any():
+        raise InputError(source, "depth has no readings (all pixels are 0)")
+    depth = a.astype(np.float32) * np.float32(scale_m)
+    med = float(np.median(depth[valid]))
+    if med < 0.05:
+        raise InputError(source, f"median depth is {med * 1000:.1f} mm at scale {scale_m} m/unit: the values look "
+                                 "like metres stored as integers; store millimetres (or pass the right scale)")
+    return depth
+
+
+# -- step 2: points --------------------------------------------------------------------------
+def backproject_depth(depth_m: np.ndarray, camera: Camera) -> np.ndarray:
+    """Lift a depth image (H, W) in metres to an organised point image (H, W, 3), camera space.
+
+    Lens distortion is ignored (depth cameras deliver rectified images).
+
+    Example:
+        >>> cam = Camera.from_focal(100.0, (4, 2))
+        >>> backproject_depth(np.full((2, 4), 2.0, np.float32), cam)[0, 0].astype(float).round(3).tolist()
+        [-0.03, -0.01, 2.0]
+    """
+    d = np.asarray(depth_m, dtype=np.float32)
+    if d.ndim != 2:
+        raise ValueError(f"depth must be (H, W), got {d.shape}")
+    h, w = d.shape
+    xs = (np.arange(w, dtype=np.float32) - np.float32(camera.cx)) / np.float32(camera.fx)
+    ys = (np.arange(h, dtype=np.float32) - np.float32(camera.cy)) / np.float32(camera.fy)
+    pts = np.empty((h, w, 3), dtype=np.float32)
+    pts[..., 0] = xs[None, :] * d
+    pts[..., 1] = ys[:, None] * d
+    pts[..., 2] = d
+    return pts
+
+
+# -- step 3: floor -------------------------------------------------------------------------
+def fit_floor_plane(points: np.ndarray, inlier_m: float = 0.04, max_tilt_deg: float = 35.0,
+                    iters: int = 200, n_score: int = 4000, min_fraction: float = 0.03,
+                    max_below: float = 0.05, seed: int = 0) -> FloorPlane | None:
+    """RANSAC for the floor: the near-horizontal plane below the camera with the most inliers.
+
+    Args:
+        points: (N, 3) camera-space points (valid readings only).
+        inlier_m: distance of an inlier from the plane.
+        max_tilt_deg: largest angle between the plane's normal and the camera's up (-y).
+        iters: hypotheses; n_score: points each hypothesis is scored on.
+        min_fraction: the plane must hold at least this share of the points, else None.
+        max_below: at most this share of the points may lie below the plane (it is the lowest surface).
+
+    Returns:
+        The plane refined by least squares on its inliers (normal pointing up), or None.
+
+    Example:
+        >>> rng = np.random.default_rng(0)
+        >>> xz = rng.uniform([-1, 1], [1, 4], (500, 2))
+        >>> floor = np.stack([xz[:, 0], np.full(500, 1.2), xz[:, 1]], 1)      # 1.2 m below the camera
+        >>> plane = fit_floor_plane(floor)
+        >>> plane.normal.round(3).tolist(), round(plane.offset, 3)
+        ([0.0, -1.0, 0.0], 1.2)
+    """
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(P) < 3:
+        return None
+    rng = np.random.default_rng(seed)
+    score_pts = P[rng.choice(len(P), min(n_score, len(P)), replace=False)]
+    tri = P[rng.integers(0, len(P), size=(iters, 3))]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-9
+    n = n[ok] / norm[ok, None]
+    p0 = tri[ok, 0]
+    # Orient every normal up (towards -y) and keep the near-horizontal ones below the camera.
+    n *= np.where(n @ CAMERA_UP < 0, -1.0, 1.0)[:, None]
+    d = -np.einsum("ij,ij->i", n, p0)
+    keep = (n @ CAMERA_UP >= math.cos(math.radians(max_tilt_deg))) & (d > 0)
+    if not keep.any():
+        return None
+    n, d = n[keep], d[keep]
+    signed = score_pts @ n.T + d
+    counts = (np.abs(signed) < inlier_m).sum(axis=0)
+    # The floor is the lowest surface: a plane with much of the scene below it is a table, a seat
+    # or a crouching person's thighs.
+    below = (signed < -3 * inlier_m).sum(axis=0)
+    counts = np.where(below <= max_below * len(score_pts), counts, 0)
+    best = int(np.argmax(counts))
+    if counts[best] < min_fraction * len(score_pts):
+        return None
+    # Least-squares refinement (two rounds) on all inliers of the best hypothesis.
+    normal, offset = n[best], d[best]
+    for _ in range(2):
+        inl = P[np.abs(P @ normal + offset) < inlier_m]
+        if len(inl) < 3:
+            break
+        c = inl.mean(axis=0)
+        _, _, vt = np.linalg.svd(inl - c, full_matrices=False)
+        cand = vt[2] * (1.0 if vt[2] @ CAMERA_UP >= 0 else -1.0)
+        if cand @ CAMERA_UP < math.cos(math.radians(max_tilt_deg)):
+            break
+        normal, offset = cand, float(-cand @ c)
+    frac = float(np.mean(np.abs(P @ normal + offset) < inlier_m))
+    return FloorPlane(normal=normal.astype(np.float64), offset=float(offset), inlier_fraction=frac)
+
+
+# -- step 4: background --------------------------------------------------------------------
+class BackgroundModel:
+    """The empty scene's depth: the per-pixel median of frames recorded before the person entered.
+
+    Example:
+        >>> bg = BackgroundModel().fit([np.full((2, 2), 3.0, np.float32)] * 3)
+        >>> bg.foreground(np.array([[3.0, 2.0], [0.0, 3.1]], np.float32)).tolist()
+        [[False, True], [False, False]]
+    """
+
+    def __init__(self, margin_m: float = 0.05, jump_rel: float = 0.04):
+        self.margin_m = margin_m
+        self.jump_rel = jump_rel
+
+    def fit(self, depth_frames) -> "BackgroundModel":
+        stack = np.stack([np.asarray(f, dtype=np.float32) for f in depth_frames])
+        if stack.ndim != 3 or len(stack) == 0:
+            raise ValueError("background needs one or more (H, W) depth frames")
+        masked = np.where(stack > 0, stack, np.nan)
+        with np.errstate(all="ignore"):
+            import warnings
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                bg = np.nanmedian(masked, axis=0)
+        self.depth_m_ = np.nan_to_num(bg, nan=0.0).astype(np.float32)
+        return self
+
+    def foreground(self, depth_m: np.ndarray) -> np.ndarray:
+        """(H, W) bool: valid readings clearly in front of the background (or where it had none)."""
+        bg = self.depth_m_
+        if depth_m.shape != bg.shape:
+            raise ValueError(f"frame {depth_m.shape} and background {bg.shape} differ in size")
+        in_front = depth_m < bg - (self.margin_m + self.jump_rel * bg)
+        return (depth_m > 0) & ((bg == 0) | in_front)
+
+
+# -- step 5: connected parts ---------------------------------------------------------------
+def depth_components(depth_m: np.ndarray, mask: np.ndarray, jump_rel: float = 0.04,
+                     bridge_px: int = 0, bridge_jump_rel: float = 0.10) -> tuple[np.ndarray, int]:
+    """Label the 4-connected parts of ``mask`` whose neighbouring depths differ by < ``jump_rel`` · depth.
+
+    Gaps without readings up to ``bridge_px`` wide between surfaces within ``bridge_jump_rel`` are bridged
+    (a stereo camera leaves such rings of holes, e.g. between the head and the shoulders), so the
+    labels may cover pixels outside ``mask``; intersect with ``mask`` for the measured ones.
+
+    Returns (labels (H, W) int32 with 0 = none, number of labels).
+
+    Example:
+        >>> d = np.array([[1.0, 1.0, 2.0, 2.0]], np.float32)
+        >>> depth_components(d, d > 0)[0].tolist()
+        [[1, 1, 2, 2]]
+    """
+    import cv2
+
+    d = np.where(mask, depth_m, 0).astype(np.float32)
+    if bridge_px > 1:
+        d, mask = _bridge_holes(d, mask, bridge_px, bridge_jump_rel)
+        # The filled gap's edges then link with the looser tolerance too.
+        jump_rel = np.where(mask & ~(depth_m > 0), bridge_jump_rel, jump_rel)[:, :]
+        jump_rel = np.maximum(jump_rel, np.roll(jump_rel, 1, 0))
+        jump_rel = np.maximum(jump_rel, np.roll(jump_rel, 1, 1))
+    h, w = d.shape
+    # Links to the right and down neighbours that lie on the same surface.
+    tol = np.broadcast_to(np.asarray(jump_rel, np.float32), d.shape) * d
+    right = mask[:, :-1] & mask[:, 1:] & (np.abs(d[:, 1:] - d[:, :-1]) < np.maximum(tol[:, :-1], tol[:, 1:]))
+    down = mask[:-1, :] & mask[1:, :] & (np.abs(d[1:, :] - d[:-1, :]) < np.maximum(tol[:-1, :], tol[1:, :]))
+    # A pixel is interior when all of its links inside the mask hold; label the interiors, then give
+    # each border pixel the label of a neighbour it links to (so the silhouette keeps its edge pixels).
+    broken = np.zeros((h, w), bool)
+    broken[:, :-1] |= mask[:, 1:] & ~right
+    broken[:, 1:] |= mask[:, :-1] & ~right
+    broken[:-1, :] |= mask[1:, :] & ~down
+    broken[1:, :] |= mask[:-1, :] & ~down
+    interior = mask & ~broken
+    n, labels = cv2.connectedComponents(interior.astype(np.uint8), connectivity=4)
+    labels = labels.astype(np.int32)
+    for _ in range(2):  # two passes reach border pixels one step from an interior pixel
+        lab = labels
+        todo = mask & (lab == 0)
+        if not todo.any():
+            break
+        new = lab.copy()
+        new[:, :-1] = np.where(todo[:, :-1] & right & (lab[:, 1:] > 0), lab[:, 1:], new[:, :-1])
+        new[:, 1:] = np.where(todo[:, 1:] & right & (lab[:, :-1] > 0) & (new[:, 1:] == 0), lab[:, :-1], new[:, 1:])
+        new[:-1, :] = np.where(todo[:-1, :] & down & (lab[1:, :] > 0) & (new[:-1, :] == 0), lab[1:, :], new[:-1, :])
+        new[1:, :] = np.where(todo[1:, :] & down & (lab[:-1, :] > 0) & (new[1:, :] == 0), lab[:-1, :], new[1:, :])
+        labels = new
+    return labels, int(n - 1)
+
+
+def _bridge_holes(d: np.ndarray, mask: np.ndarray, k: int, jump_rel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Fill the unmasked pixels whose k x k neighbourhood holds readings of one surface (max - min
+    below ``jump_rel`` of the depth) with the nearest of them."""
+    import cv2
+
+    kernel = np.ones((k, k), np.uint8)
+    far = cv2.dilate(d, kernel)
+    near = cv2.erode(np.where(mask, d, np.float32(1e6)), kernel)
+    fill = ~mask & (near < 1e5) & (far - near < jump_rel * near)
+    d = d.copy()
+    d[fill] = near[fill]
+    return d, mask | fill
+
+
+# -- step 6: normals, contour, head ---------------------------------------------------------
+def depth_normals(points_img: np.ndarray, mask: np.ndarray, step: int = 2, smooth: int = 5,
+                  jump_rel: float = 0.04) -> np.ndarray:
+    """Unit normals (H, W, 3) from cross products of neighbouring points, facing the camera.
+
+    The point image is first box-averaged inside ``mask`` (``smooth`` px), then
+    ``n = (P[x+s] - P[x-s]) × (P[y+s] - P[y-s])``.  Pixels whose four neighbours are not all in the
+    mask on the same surface get NaN.
+
+    Example:
+        >>> cam = Camera.from_focal(100.0, (9, 9))
+        >>> P = backproject_depth(np.full((9, 9), 2.0, np.float32), cam)
+        >>> (depth_normals(P, np.ones((9, 9), bool))[4, 4].astype(float).round(3) + 0.0).tolist()
+        [0.0, 0.0, -1.0]
+    """
+    import cv2
+
+    P = np.asarray(points_img, dtype=np.float32)
+    m = mask.astype(np.float32)
+    if smooth > 1:
+        k = (smooth, smooth)
+        wsum = cv2.boxFilter(m, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        Ps = cv2.boxFilter(P * m[..., None], -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        Ps = Ps / np.maximum(wsum, 1e-6)[..., None]
+    else:
+        Ps = P
+    s = int(step)
+    h, w = mask.shape
+    out = np.full((h, w, 3), np.nan, np.float32)
+    if h <= 2 * s or w <= 2 * s:
+        return out
+    c = Ps[s:-s, s:-s]
+    dx = Ps[s:-s, 2 * s:] - Ps[s:-s, :-2 * s]
+    dy = Ps[2 * s:, s:-s] - Ps[:-2 * s, s:-s]
+    n = np.cross(dx, dy)
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    z = P[s:-s, s:-s, 2]
+    ok = (mask[s:-s, s:-s] & mask[s:-s, 2 * s:] & mask[s:-s, :-2 * s] & mask[2 * s:, s:-s] & mask[:-2 * s, s:-s]
+          & (norm[..., 0] > 1e-12))
+    for nb in (P[s:-s, 2 * s:, 2], P[s:-s, :-2 * s, 2], P[2 * s:, s:-s, 2], P[:-2 * s, s:-s, 2]):
+        ok &= np.abs(nb - z) < 2 * s * jump_rel * z
+    n = n / np.maximum(norm, 1e-12)
+    # Face the camera: the normal and the ray to the point point opposite ways.
+    flip = np.einsum("ijk,ijk->ij", n, c) > 0
+    n[flip] *= -1
+    n[~ok] = np.nan
+    out[s:-s, s:-s] = n
+    return out
+
+
+def silhouette_contour(mask: np.ndarray) -> np.ndarray:
+    """The outer contour (M, 2) int32 of the largest blob in ``mask``, pixels (x, y).
+
+    Example:
+        >>> m = np.zeros((5, 5), bool); m[1:4, 1:4] = True
+        >>> silhouette_contour(m).tolist()
+        [[1, 1], [1, 3], [3, 3], [3, 1]]
+    """
+    import cv2
+
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return np.zeros((0, 2), np.int32)
+    best = max(contours, key=cv2.contourArea)
+    return best.reshape(-1, 2).astype(np.int32)
+
+
+def head_center(points: np.ndarray, pixels: np.ndarray, up: np.ndarray, image_size: tuple[int, int],
+                band_m: float = 0.20, depth_offset_m: float = 0.045) -> np.ndarray:
+    """The head region's centre P_depth (3,): the top of the person's segment, pushed back along the ray.
+
+    The head band is the person's points within ``band_m`` of the highest point (along ``up``); of
+    its connected blobs in the image (a raised hand makes a second one) the largest is the head.
+
+    Example:
+        >>> pts = np.array([[0.0, -0.8, 2.0], [0.02, -0.75, 2.0], [0.0, 0.5, 2.0]])
+        >>> px = np.array([[10, 2], [11, 2], [10, 30]])
+        >>> head_center(pts, px, np.array([0.0, -1.0, 0.0]), (20, 40), depth_offset_m=0.0).round(3).tolist()
+        [0.01, -0.775, 2.0]
+    """
+    import cv2
+
+    P = np.asarray(points, dtype=np.float64)
+    heights = P @ up
+    top = np.percentile(heights, 99.5) if len(P) > 200 else heights.max()
+    band = heights > top - band_m
+    w, h = image_size
+    px = np.asarray(pixels).astype(np.int64)
+    img = np.zeros((h, w), np.uint8)
+    img[px[band, 1], px[band, 0]] = 1
+    # Close one-pixel gaps (noise holes) before splitting the band into blobs.
+    img = cv2.dilate(img, np.ones((3, 3), np.uint8))
+    n, lab = cv2.connectedComponents(img, connectivity=8)
+    sel = band
+    if n > 2:
+        band_lab = lab[px[:, 1], px[:, 0]] * band
+        counts = np.bincount(band_lab, minlength=n)
+        counts[0] = 0
+        sel = band_lab == int(np.argmax(counts))
+    c = P[sel].mean(axis=0)
+    ray = c / max(np.linalg.norm(c), 1e-9)
+    return c + depth_offset_m * ray
+
+
+def face_translation_prior(p_depth: np.ndarray, rig: Rig) -> np.ndarray:
+    """The face fit's translation prior T_g = M⁻¹ · P_depth: the head centre in colour-camera space (3,).
+
+    ``M = rig.depth_from_color``; the colour camera sees the face, so its fit starts from where the
+    depth camera found the head.
+
+    Example:
+        >>> M = np.eye(4); M[:3, 3] = [0.05, 0.0, 0.0]                  # colour camera 5 cm to the left
+        >>> rig = Rig(Camera.from_focal(1800, (1280, 720)), Camera.from_focal(525, (640, 480)), M)
+        >>> face_translation_prior(np.array([0.0, -0.5, 2.0]), rig).round(3).tolist()
+        [-0.05, -0.5, 2.0]
+    """
+    p = np.asarray(p_depth, dtype=np.float64).reshape(3)
+    return (rig.color_from_depth @ np.append(p, 1.0))[:3]
+
+
+# -- composition ---------------------------------------------------------------------------
+def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None = None,
+                   floor: FloorPlane | None = None, background: BackgroundModel | None = None,
+                   source: str | os.PathLike = "<depth>") -> PersonSegment:
+    """Cut one raw depth frame (H, W) uint16 down to the person; see the module docstring.
+
+    Args:
+        raw: (H, W) uint16 depth units (``config.scale_m`` metres each), 0 = no reading.
+        camera: the depth camera's intrinsics at this image size.
+        floor: a floor found earlier (a static camera); searched for when None and ``config.floor``.
+        background: the empty scene's depth, when recorded.
+        source: the file name for error messages.
+
+    Raises:
+        InputError: bad frame (see :func:`depth_to_metres`) or no person-sized part in it.
+    """
+    cfg = config or DepthConfig()
+    if cfg.select not in ("nearest", "largest"):
+        raise InputError("select", f"must be 'nearest' or 'largest', got {cfg.select!r}")
+    depth = depth_to_metres(raw, camera, cfg.scale_m, source)
+    P = backproject_depth(depth, camera)
+    valid = (depth >= cfg.min_depth_m) & (depth <= cfg.max_depth_m)
+    if floor is None and cfg.floor:
+        floor = fit_floor_plane(P[valid], cfg.floor_inlier_m, cfg.floor_max_tilt_deg, cfg.floor_ransac_iters,
+                                cfg.floor_ransac_points, cfg.floor_min_fraction, cfg.floor_max_below)
+    fg = valid.copy()
+    if floor is not None:
+        fg &= (P.reshape(-1, 3) @ floor.normal + floor.offset).reshape(depth.shape) > cfg.floor_clearance_m
+    if background is not None:
+        fg &= background.foreground(depth)
+    up = floor.normal if floor is not None else CAMERA_UP
+    bridge = max(1, int(round(cfg.bridge_px * camera.size[0] / 640)))
+    labels, n = depth_components(depth, fg, cfg.jump_rel, bridge, cfg.bridge_jump_rel)
+    labels[~fg] = 0
+    if n == 0:
+        raise InputError(source, "no person found: nothing in the depth range "
+                                 f"{cfg.min_depth_m}-{cfg.max_depth_m} m apart from the floor/background")
+    best, best_key, sizes = _pick_person(labels, n, P, depth, camera, up, cfg)
+    if best < 0:
+        raise InputError(source, f"no person found: no part of plausible human size (height {cfg.min_height_m}-"
+                                 f"{cfg.max_height_m} m, width <= {cfg.max_width_m} m, area >= {cfg.min_area_m2} m^2) "
+                                 f"in the depth range {cfg.min_depth_m}-{cfg.max_depth_m} m")
+    mask = labels == best
+    ys, xs = np.nonzero(mask)
+    points = P[ys, xs]
+    pixels = np.stack([xs, ys], axis=1).astype(np.float32)
+    normals = depth_normals(P, mask, cfg.normal_step_px, cfg.normal_smooth_px, cfg.jump_rel)[ys, xs]
+    height, width = sizes
+    head = head_center(points, pixels, up, camera.size, cfg.head_band_m, cfg.head_depth_offset_m)
+    log.debug("person: %d px, %.2f m tall, %.2f m wide, %s %.3f", len(points), height, width, cfg.select, best_key)
+    return PersonSegment(mask=mask, points=points, pixels=pixels, normals=normals, contour=silhouette_contour(mask),
+                         head_center=head, floor=floor, up=np.asarray(up, float), height_m=height, width_m=width,
+                         depth_m=depth)
+
+
+def _pick_person(labels, n, P, depth, camera, up, cfg):
+    """Index of the nearest/largest part of plausible human size, its key, and its (height, width)."""
+    flat = labels.ravel()
+    z = depth.ravel()
+    counts = np.bincount(flat, minlength=n + 1)
+    # Metric area of a pixel at depth z is z^2 / (fx fy).
+    area = np.bincount(flat, weights=z.astype(np.float64) ** 2, minlength=n + 1) / (camera.fx * camera.fy)
+    horiz = np.cross(up, [0.0, 0.0, 1.0])
+    horiz = horiz / max(np.linalg.norm(horiz), 1e-9)
+    best, best_key, best_size = -1, None, (0.0, 0.0)
+    min_px = 20
+    for lab in np.flatnonzero((counts >= min_px) & (area >= cfg.min_area_m2)):
+        if lab == 0:
+            continue
+        pts = P.reshape(-1, 3)[flat == lab]
+        hgt = pts @ up
+        wid = pts @ horiz
+        height = float(np.percentile(hgt, 99.5) - np.percentile(hgt, 0.5))
+        width = float(np.percentile(wid, 99.5) - np.percentile(wid, 0.5))
+        if not (cfg.min_height_m <= height <= cfg.max_height_m and width <= cfg.max_width_m):
+            continue
+        key = float(np.median(pts[:, 2])) if cfg.select == "nearest" else -float(area[lab])
+        if best_key is None or key < best_key:
+            best, best_key, best_size = int(lab), key, (height, width)
+    return best, (best_key if best_key is not None else 0.0), best_size
+
+
+def overlay_image(seg: PersonSegment, camera: Camera) -> np.ndarray:
+    """A BGR uint8 picture of the segmentation for eyeballing: depth in grey, person in colour,
+    the contour in green, the head centre as a red dot."""
+    import cv2
+
+    d = seg.depth_m
+    vis = np.zeros(d.shape + (3,), np.uint8)
+    if np.any(d > 0):
+        g = (255 * (1.0 - np.clip(d / max(float(d.max()), 1e-6), 0, 1))).astype(np.uint8)
+        g[d == 0] = 0
+        vis[:] = g[..., None]
+    vis[seg.mask] = (0.4 * vis[seg.mask] + 0.6 * np.array([255, 120, 0])).astype(np.uint8)
+    if len(seg.contour):
+        cv2.polylines(vis, [seg.contour.reshape(-1, 1, 2)], True, (0, 255, 0), 1)
+    u, v = camera.project(seg.head_center[None])[0]
+    cv2.circle(vis, (int(round(u)), int(round(v))), 4, (0, 0, 255), -1)
+    return vis
