@@ -60,8 +60,9 @@ class DepthConfig:
     floor_inlier_m: float = 0.04
     # Points this close above the floor are cut with it (feet's soles; noise at the contact).
     floor_clearance_m: float = 0.05
-    # The floor normal must lie within this angle of the camera's up (-y): cameras stand roughly upright.
-    floor_max_tilt_deg: float = 35.0
+    # The floor normal must lie within this angle of the camera's up (-y): cameras stand upright or
+    # look down at the floor (a camera on a shelf); walls are 90 degrees off.
+    floor_max_tilt_deg: float = 60.0
     # RANSAC: hypotheses and the points they are scored on (enough for a 99.9% hit when the floor
     # holds >= 10% of the points; scoring on a subsample keeps it a few milliseconds).
     floor_ransac_iters: int = 200
@@ -69,7 +70,7 @@ class DepthConfig:
     # The floor must hold at least this share of the valid points to be believed, and it is the
     # lowest surface: at most this share of the points may lie below it.
     floor_min_fraction: float = 0.03
-    floor_max_below: float = 0.05
+    floor_max_below: float = 0.02
     # Neighbouring pixels belong to one surface when their depths differ by less than this share
     # of the depth: both a pixel's footprint and the sensor's depth step grow with distance.
     jump_rel: float = 0.04
@@ -81,6 +82,9 @@ class DepthConfig:
     max_width_m: float = 2.2
     # Smallest metric area (m^2) of a person seen from the front, about a crouching child.
     min_area_m2: float = 0.08
+    # A part that is a flat horizontal sheet (thickness below this, metres, normal within 45 degrees
+    # of up) is floor or a table, not a person, whose front alone is ~10 cm deep.
+    min_thickness_m: float = 0.03
     # Which person when there are several: "nearest" (median depth) or "largest" (metric area).
     select: str = "nearest"
     # Gaps without readings up to this wide (px at 640 wide; scaled with the image) are bridged
@@ -121,8 +125,8 @@ class PersonSegment:
     """One depth frame cut down to the person.
 
     Attributes:
-        mask: (H, W) bool silhouette of the person.
-        points: (N, 3) float32 camera-space points of the mask's pixels, row-major order.
+        mask: (H, W) bool silhouette of the person (small holes between its surfaces bridged).
+        points: (N, 3) float32 camera-space points of the mask's pixels that have readings, row-major order.
         pixels: (N, 2) float32 pixel coordinates (x, y) of those points.
         normals: (N, 3) float32 unit normals facing the camera; NaN where the neighbourhood is incomplete.
         contour: (M, 2) int32 outer contour of the silhouette, pixels (x, y).
@@ -210,9 +214,9 @@ def backproject_depth(depth_m: np.ndarray, camera: Camera) -> np.ndarray:
 
 
 # -- step 3: floor -------------------------------------------------------------------------
-def fit_floor_plane(points: np.ndarray, inlier_m: float = 0.04, max_tilt_deg: float = 35.0,
+def fit_floor_plane(points: np.ndarray, inlier_m: float = 0.04, max_tilt_deg: float = 60.0,
                     iters: int = 200, n_score: int = 4000, min_fraction: float = 0.03,
-                    max_below: float = 0.05, seed: int = 0) -> FloorPlane | None:
+                    max_below: float = 0.02, min_height_m: float = 0.3, seed: int = 0) -> FloorPlane | None:
     """RANSAC for the floor: the near-horizontal plane below the camera with the most inliers.
 
     Args:
@@ -222,6 +226,8 @@ def fit_floor_plane(points: np.ndarray, inlier_m: float = 0.04, max_tilt_deg: fl
         iters: hypotheses; n_score: points each hypothesis is scored on.
         min_fraction: the plane must hold at least this share of the points, else None.
         max_below: at most this share of the points may lie below the plane (it is the lowest surface).
+        min_height_m: the camera stands at least this high above the floor (a plane closer under
+            it is a seat or a lap; body-tracking cameras stand at 0.5-2 m).
 
     Returns:
         The plane refined by least squares on its inliers (normal pointing up), or None.
@@ -239,7 +245,17 @@ def fit_floor_plane(points: np.ndarray, inlier_m: float = 0.04, max_tilt_deg: fl
         return None
     rng = np.random.default_rng(seed)
     score_pts = P[rng.choice(len(P), min(n_score, len(P)), replace=False)]
-    tri = P[rng.integers(0, len(P), size=(iters, 3))]
+    # Hypotheses from local triplets (a point and two of its 32 nearest neighbours): three points
+    # drawn from one neighbourhood lie on one surface far more often than three drawn anywhere, so a
+    # floor holding 10% of the scene is hit in ~10% of the hypotheses instead of 0.1%.
+    from scipy.spatial import cKDTree
+
+    k = min(32, len(score_pts))
+    seeds = rng.integers(0, len(score_pts), size=iters)
+    _, nbr = cKDTree(score_pts).query(score_pts[seeds], k=k)
+    nbr = np.asarray(nbr).reshape(iters, k)
+    pick = nbr[np.arange(iters)[:, None], rng.integers(1, max(k, 2), size=(iters, 2)) % k]
+    tri = np.concatenate([score_pts[seeds][:, None], score_pts[pick]], axis=1)
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     norm = np.linalg.norm(n, axis=1)
     ok = norm > 1e-9
@@ -248,7 +264,7 @@ def fit_floor_plane(points: np.ndarray, inlier_m: float = 0.04, max_tilt_deg: fl
     # Orient every normal up (towards -y) and keep the near-horizontal ones below the camera.
     n *= np.where(n @ CAMERA_UP < 0, -1.0, 1.0)[:, None]
     d = -np.einsum("ij,ij->i", n, p0)
-    keep = (n @ CAMERA_UP >= math.cos(math.radians(max_tilt_deg))) & (d > 0)
+    keep = (n @ CAMERA_UP >= math.cos(math.radians(max_tilt_deg))) & (d > min_height_m)
     if not keep.any():
         return None
     n, d = n[keep], d[keep]
@@ -535,20 +551,22 @@ def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None =
     up = floor.normal if floor is not None else CAMERA_UP
     bridge = max(1, int(round(cfg.bridge_px * camera.size[0] / 640)))
     labels, n = depth_components(depth, fg, cfg.jump_rel, bridge, cfg.bridge_jump_rel)
-    labels[~fg] = 0
+    # Bridged pixels (holes between surfaces of one part) count for the silhouette, not for points.
+    labels_measured = np.where(fg, labels, 0)
     if n == 0:
         raise InputError(source, "no person found: nothing in the depth range "
                                  f"{cfg.min_depth_m}-{cfg.max_depth_m} m apart from the floor/background")
-    best, best_key, sizes = _pick_person(labels, n, P, depth, camera, up, cfg)
+    best, best_key, sizes = _pick_person(labels_measured, n, P, depth, camera, up, cfg)
     if best < 0:
         raise InputError(source, f"no person found: no part of plausible human size (height {cfg.min_height_m}-"
                                  f"{cfg.max_height_m} m, width <= {cfg.max_width_m} m, area >= {cfg.min_area_m2} m^2) "
                                  f"in the depth range {cfg.min_depth_m}-{cfg.max_depth_m} m")
     mask = labels == best
-    ys, xs = np.nonzero(mask)
+    measured = mask & fg
+    ys, xs = np.nonzero(measured)
     points = P[ys, xs]
     pixels = np.stack([xs, ys], axis=1).astype(np.float32)
-    normals = depth_normals(P, mask, cfg.normal_step_px, cfg.normal_smooth_px, cfg.jump_rel)[ys, xs]
+    normals = depth_normals(P, measured, cfg.normal_step_px, cfg.normal_smooth_px, cfg.jump_rel)[ys, xs]
     height, width = sizes
     head = head_center(points, pixels, up, camera.size, cfg.head_band_m, cfg.head_depth_offset_m)
     log.debug("person: %d px, %.2f m tall, %.2f m wide, %s %.3f", len(points), height, width, cfg.select, best_key)
@@ -577,6 +595,10 @@ def _pick_person(labels, n, P, depth, camera, up, cfg):
         height = float(np.percentile(hgt, 99.5) - np.percentile(hgt, 0.5))
         width = float(np.percentile(wid, 99.5) - np.percentile(wid, 0.5))
         if not (cfg.min_height_m <= height <= cfg.max_height_m and width <= cfg.max_width_m):
+            continue
+        sub = pts[:: max(1, len(pts) // 2000)].astype(np.float64)
+        evals, evecs = np.linalg.eigh(np.cov((sub - sub.mean(0)).T))
+        if math.sqrt(max(evals[0], 0.0)) < cfg.min_thickness_m and abs(evecs[:, 0] @ up) > math.cos(math.radians(45)):
             continue
         key = float(np.median(pts[:, 2])) if cfg.select == "nearest" else -float(area[lab])
         if best_key is None or key < best_key:
