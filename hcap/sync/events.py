@@ -1,0 +1,289 @@
+"""Flash events: which frames a flash lit, and when (to a fraction of a frame) it began.
+
+Detection works on the bright-pixel fraction of :mod:`hcap.sync.brightness`: its running median
+(about a second) is the baseline, so slow changes (auto exposure, a lamp switched on long ago,
+someone in a white shirt walking in) cancel, and a flash is a short run of frames whose fraction
+rises above the baseline by at least ``min_rise_fraction`` of the frame and by many times the
+stream's robust noise level.  Drops (a black frame) are negative and never events; runs longer
+than a flash (a light switched on) are rejected with a warning.
+
+Sub-frame timing uses the physics of exposure: a frame exposed over ``[t_i, t_i + E]`` integrates
+the flash over its overlap with ``[t_0, t_0 + D]``, so the first partially lit frame holds the
+fraction ``o = (t_i + E - t_0) / E`` of the light a fully lit frame gets, and ``t_0 = t_i + E (1 - o)``.
+``o`` is measured per pixel as (frame - reference) / (fully lit frame - reference) over pixels the
+flash lit but did not saturate (saturated pixels would hide how much light arrived), after
+dividing out the camera's gain change measured on unlit pixels (auto exposure reacts to the
+flash); the median over those pixels ignores what moved.  When every lit pixel saturates (an
+injected white card), the ratio of clipped excesses, or of bright counts, stands in.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from scipy.ndimage import median_filter
+
+from hcap.sync.brightness import BrightnessTrace, brightness_image
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class EventConfig:
+    """Flash detection and sub-frame timing."""
+
+    # Running-median window (seconds) of the baseline.  Several times a flash (~0.1 s) so the
+    # flash does not lift its own baseline; short enough to follow auto exposure.
+    baseline_s: float = 1.0
+    # A flash brightens at least this fraction of the frame.  0.05 rejects thin streaks and
+    # glints (the one-line injections in Megamind_bugy.avi light 1.5 to 2.9 %) while any flash that
+    # lights a face or a room passes by far.
+    min_rise_fraction: float = 0.05
+    # ... and rises this many robust standard deviations (1.4826 MAD) above the baseline noise.
+    noise_sigmas: float = 8.0
+    # A bright run longer than this is a light switched on, not a flash.
+    max_duration_s: float = 0.5
+    # A pixel is lit by the flash when the fully lit frame exceeds the reference by this fraction
+    # of white (well above 8-bit sensor noise of a few levels).
+    lit_delta_fraction: float = 0.08
+    # Pixels at or above this fraction of white are treated as saturated (their value no longer
+    # says how much light arrived).
+    saturation_fraction: float = 0.97
+    # Fewest pixels for a per-pixel estimate (unsaturated lit pixels, or unlit pixels for the gain).
+    min_pixels: int = 50
+    # The per-pixel ("unsaturated") estimate needs at least this share of the lit pixels unsaturated.
+    min_unsaturated_share: float = 0.1
+    # A frame whose lit fraction is below this is unlit (noise floor of the estimate).
+    lit_min: float = 0.03
+    # Unlit frames before the flash whose median is the reference image.
+    reference_frames: int = 3
+    # Exposure time as a fraction of the frame period (1.0: the shutter is open all frame long,
+    # usual for video under indoor light).  Set it if the camera's shutter time is known.
+    exposure_fraction: float = 1.0
+
+    def __post_init__(self):
+        if not 0.0 < self.exposure_fraction <= 1.0:
+            raise ValueError(f"exposure_fraction must be in (0, 1], got {self.exposure_fraction}")
+        if not 0.0 < self.min_rise_fraction < 1.0:
+            raise ValueError(f"min_rise_fraction must be in (0, 1), got {self.min_rise_fraction}")
+
+
+@dataclass
+class FlashEvent:
+    """One flash seen by one camera (times in that camera's clock).
+
+    Attributes:
+        onset_s: estimated start of the flash.
+        end_s: estimated end of the flash.
+        first_frame, last_frame: the frames it lit (partially lit ones included).
+        peak_frame: the frame with the most bright pixels.
+        rise_fraction: bright fraction of the peak frame above the baseline.
+        snr: that rise over the stream's robust noise level.
+        timing: how the sub-frame onset was measured: "unsaturated" (per-pixel ratios of
+            unsaturated lit pixels), "clipped" (ratios of clipped excess) or "count" (bright counts).
+        lit_fractions: {frame index: fraction of a full frame's flash light} around the event.
+    """
+
+    onset_s: float
+    end_s: float
+    first_frame: int
+    last_frame: int
+    peak_frame: int
+    rise_fraction: float
+    snr: float
+    timing: str
+    lit_fractions: dict[int, float] = field(default_factory=dict)
+
+    @property
+    def duration_s(self) -> float:
+        return self.end_s - self.onset_s
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["lit_fractions"] = {str(k): round(v, 4) for k, v in self.lit_fractions.items()}
+        d["duration_s"] = self.duration_s
+        d["snr"] = float(min(self.snr, 1e6))
+        return d
+
+
+@dataclass
+class EventDetection:
+    """Detected events of one stream plus the signals behind the decision (for plots and errors)."""
+
+    events: list[FlashEvent]
+    baseline: np.ndarray
+    excess: np.ndarray
+    threshold: float
+    noise: float
+    rejected_long: list[tuple[int, int]]
+
+
+def detect_flash_runs(fraction: np.ndarray, fps: float, config: EventConfig | None = None):
+    """Runs of frames lit by flashes, from the bright fraction per frame.
+
+    Args:
+        fraction: (N,) bright-pixel fraction per frame.
+        fps: frame rate (sets the baseline window and the longest flash in frames).
+
+    Returns:
+        (runs, baseline, excess, threshold, noise, rejected): ``runs`` a list of inclusive
+        (first, last) frame indices, ``rejected`` the runs too long for a flash.
+
+    >>> f = np.full(60, 0.01); f[20:23] = 0.4; f[40] = 0.0   # a 3-frame flash and a black frame
+    >>> detect_flash_runs(f, 30.0)[0]
+    [(20, 22)]
+    """
+    cfg = config or EventConfig()
+    fraction = np.asarray(fraction, dtype=np.float64)
+    if fraction.ndim != 1:
+        raise ValueError(f"fraction must be (N,), got {fraction.shape}")
+    window = max(5, int(round(cfg.baseline_s * fps)))
+    window += 1 - window % 2
+    baseline = median_filter(fraction, size=window, mode="nearest")
+    excess = fraction - baseline
+    noise = 1.4826 * float(np.median(np.abs(excess - np.median(excess))))
+    threshold = max(cfg.min_rise_fraction, cfg.noise_sigmas * noise)
+    hot = excess > threshold
+    runs, rejected = [], []
+    max_len = max(1, int(np.ceil(cfg.max_duration_s * fps)) + 1)
+    i, n = 0, len(hot)
+    while i < n:
+        if not hot[i]:
+            i += 1
+            continue
+        j = i
+        while j + 1 < n and hot[j + 1]:
+            j += 1
+        (runs if j - i + 1 <= max_len else rejected).append((i, j))
+        i = j + 1
+    for a, b in rejected:
+        log.warning("frames %d-%d stay bright for %d frames: longer than a flash (%.2f s), not used", a, b, b - a + 1, cfg.max_duration_s)
+    return runs, baseline, excess, threshold, noise, rejected
+
+
+def onset_from_lit_fractions(times_s: np.ndarray, lit: np.ndarray, exposure_s, lit_min: float = 0.03) -> tuple[float, float]:
+    """Flash start and end from the lit fraction of consecutive frames.
+
+    Args:
+        times_s: (K,) exposure start of each frame.
+        lit: (K,) fraction of a fully lit frame's flash light each frame received.
+        exposure_s: exposure time, a scalar or (K,) per frame.
+        lit_min: fractions below this count as unlit.
+
+    Frame ``i`` exposed over ``[t_i, t_i + E]`` sees the part of the flash inside that window,
+    so the first lit frame gives the onset ``t_f + E (1 - o_f)`` and the last one the end
+    ``t_g + E o_g``.  A flash inside a single frame cannot be placed within it: the middle of the
+    possible placements is returned.
+
+    >>> t = np.arange(5) / 30.0
+    >>> on, end = onset_from_lit_fractions(t, np.array([0, 0.4, 1, 1, 0.3]), 1 / 30.0)
+    >>> round(on * 30, 3), round(end * 30, 3)
+    (1.6, 4.3)
+    """
+    times_s = np.asarray(times_s, dtype=np.float64)
+    lit = np.clip(np.asarray(lit, dtype=np.float64), 0.0, 1.0)
+    e = np.broadcast_to(np.asarray(exposure_s, dtype=np.float64), times_s.shape)
+    on = np.flatnonzero(lit > lit_min)
+    if on.size == 0:
+        raise ValueError("no lit frame")
+    f, g = int(on[0]), int(on[-1])
+    if f == g:
+        if lit[f] >= 1.0 - lit_min:
+            return float(times_s[f]), float(times_s[f] + e[f])
+        start = times_s[f] + e[f] * (1.0 - lit[f]) / 2.0
+        return float(start), float(start + e[f] * lit[f])
+    return float(times_s[f] + e[f] * (1.0 - lit[f])), float(times_s[g] + e[g] * lit[g])
+
+
+def lit_fractions(window: list[np.ndarray], reference: list[np.ndarray], peak: int, white: float,
+                  config: EventConfig | None = None, after: list[np.ndarray] | None = None) -> tuple[np.ndarray, str]:
+    """Fraction of a fully lit frame's flash light in each frame of ``window``.
+
+    Args:
+        window: K raw frames (H, W) or (H, W, C) around the flash, in time order.
+        reference: unlit frames just before the flash; their per-pixel median is the scene.
+        peak: position in ``window`` of a fully lit frame.
+        white: the frames' white value.
+        after: unlit frames just after the flash (optional): pixels that differ between the
+            scenes before and after (something moved, the shot changed) are left out.
+
+    Returns:
+        ((K,) lit fractions, method) with method "unsaturated" or "clipped" (see module doc), or
+        "none" when the flash lit fewer than ``min_pixels`` pixels by ``lit_delta_fraction``.
+    """
+    cfg = config or EventConfig()
+    step = max(1, window[0].shape[1] // 320)  # a 320-px-wide grid has thousands of lit pixels; keeps this cheap
+    ref = np.median(np.stack([brightness_image(r[::step, ::step]) for r in reference]), axis=0)
+    frames = [brightness_image(w[::step, ::step]) for w in window]
+    sat, delta = cfg.saturation_fraction * white, cfg.lit_delta_fraction * white
+    # Auto exposure: the camera's gain in each frame relative to the reference, from pixels the
+    # flash did not reach (well exposed in the reference, not brightened in the peak frame).
+    usable = (ref > 0.05 * white) & (ref < 0.85 * white)
+    unlit = usable & (frames[peak] - ref < delta / 2)
+    gains = np.ones(len(frames))
+    if np.count_nonzero(unlit) >= cfg.min_pixels:
+        r = ref[unlit]
+        gains = np.array([np.median(v[unlit] / r) for v in frames])
+    gains = np.clip(gains, 0.2, 5.0)
+    excess = [v / g - ref for v, g in zip(frames, gains)]
+    lit = (excess[peak] >= delta) & (ref < sat)
+    if after:
+        post = np.median(np.stack([brightness_image(r[::step, ::step]) for r in after]), axis=0)
+        g_post = float(np.median(post[unlit] / ref[unlit])) if np.count_nonzero(unlit) >= cfg.min_pixels else 1.0
+        lit &= np.abs(post / np.clip(g_post, 0.2, 5.0) - ref) < delta / 2
+    unsat = lit & (frames[peak] < sat)
+    # Unsaturated lit pixels must be a real share of the lit ones: a flash's fall-off gives many,
+    # while a hard-edged saturated card leaves only a few codec-ringing or moving pixels.
+    if np.count_nonzero(unsat) >= max(cfg.min_pixels, cfg.min_unsaturated_share * np.count_nonzero(lit)):
+        out = np.empty(len(frames))
+        for k, (v, x) in enumerate(zip(frames, excess)):
+            m = unsat & (v < sat)
+            out[k] = np.median(x[m] / excess[peak][m]) if np.count_nonzero(m) >= cfg.min_pixels else 1.0
+        return out, "unsaturated"
+    if np.count_nonzero(lit) >= cfg.min_pixels:
+        total = float(excess[peak][lit].sum())
+        return np.array([float(x[lit].sum()) / total for x in excess]), "clipped"
+    return np.zeros(len(frames)), "none"
+
+
+def find_events(trace: BrightnessTrace, config: EventConfig | None = None) -> EventDetection:
+    """Detect the flashes of one stream and time each to a fraction of a frame."""
+    cfg = config or EventConfig()
+    runs, baseline, excess, threshold, noise, rejected = detect_flash_runs(trace.fraction, trace.fps, cfg)
+    n = len(trace)
+    t = trace.time_s
+    periods = np.diff(t, append=t[-1] + trace.frame_period_s) if n > 1 else np.array([trace.frame_period_s])
+    events = []
+    for first, last in runs:
+        peak = first + int(np.argmax(excess[first:last + 1]))
+        lo, hi = max(0, first - 1), min(n - 1, last + 1)
+        idx = list(range(lo, hi + 1))
+        ref_idx = [j for j in range(lo - cfg.reference_frames, lo) if j >= 0 and j in trace.kept]
+        post_idx = [j for j in range(hi + 1, hi + 1 + cfg.reference_frames) if j < n and j in trace.kept]
+        lit, method = None, "count"
+        if ref_idx and all(j in trace.kept for j in idx):
+            args = ([trace.kept[j] for j in idx], [trace.kept[j] for j in ref_idx])
+            after = [trace.kept[j] for j in post_idx]
+            lit, method = lit_fractions(*args, idx.index(peak), trace.white, cfg, after=after)
+            if method != "none" and np.max(lit) > 1.0 + cfg.lit_min:
+                # The frame with the most bright pixels need not be the most lit one: auto exposure
+                # may already have lowered the gain of the fully lit frame after a partial one.
+                peak = idx[int(np.argmax(lit))]
+                lit, method = lit_fractions(*args, idx.index(peak), trace.white, cfg, after=after)
+            if method == "none":
+                lit = None
+        if lit is None:
+            method = "count"
+            lit = np.clip(excess[idx] / excess[peak], 0.0, 1.0)
+        lit = np.clip(lit, 0.0, 1.0)
+        lit[idx.index(peak)] = max(lit[idx.index(peak)], 1.0 - cfg.lit_min)  # the peak is lit by definition
+        onset, end = onset_from_lit_fractions(t[idx], lit, cfg.exposure_fraction * periods[idx], cfg.lit_min)
+        on = [j for j, o in zip(idx, lit) if o > cfg.lit_min]
+        events.append(FlashEvent(
+            onset_s=onset, end_s=end, first_frame=on[0], last_frame=on[-1], peak_frame=peak,
+            rise_fraction=float(excess[peak]), snr=float(excess[peak] / max(noise, 1.0 / trace.n_pixels)),
+            timing=method, lit_fractions={j: float(o) for j, o in zip(idx, lit)}))
+        log.debug("%s: flash frames %d-%d onset %.4f s (%s)", trace.path, on[0], on[-1], onset, method)
+    return EventDetection(events, baseline, excess, threshold, noise, rejected)
