@@ -34,9 +34,10 @@ log = logging.getLogger(__name__)
 class EventConfig:
     """Flash detection and sub-frame timing."""
 
-    # Running-median window (seconds) of the baseline.  Several times a flash (~0.1 s) so the
-    # flash does not lift its own baseline; short enough to follow auto exposure.
-    baseline_s: float = 1.0
+    # Running-median window (seconds) of the baseline.  Over twice the longest flash
+    # (max_duration_s) so no flash lifts its own baseline and longer bright runs are seen (and
+    # rejected) rather than absorbed; short enough to follow auto exposure and room light.
+    baseline_s: float = 2.0
     # A flash brightens at least this fraction of the frame.  0.05 rejects thin streaks and
     # glints (the one-line injections in Megamind_bugy.avi light 1.5 to 2.9 %) while any flash that
     # lights a face or a room passes by far.
