@@ -48,7 +48,7 @@ def test_merged_head_has_the_face_rotation_and_nothing_else_moves(body):
     G_after = after.transforms[:, h, :3, :3].double().numpy()
     # float32 FK: compare matrices (arccos near 1 would amplify float32 rounding to ~0.03 degrees).
     assert np.abs(G_after - G_true).max() < 2e-5
-    assert rotation_error_deg(res.head_global, G_true).max() < 1e-6
+    assert np.abs(res.head_global - G_true).max() < 1e-9
     # No joint moves (the head is placed by its parent chain; no head translation is taken).
     assert torch.allclose(before.joints, after.joints, atol=1e-5)
     # Only the head's channels of q changed.
