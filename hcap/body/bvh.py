@@ -32,7 +32,7 @@ Example:
     ... MOTION
     ... Frames: 1
     ... Frame Time: 0.1
-    ... 0 20 0 0 0 0 90 0 0
+    ... 0 20 0 90 0 0 0 0 0
     ... '''
     >>> bvh = parse_bvh(text)
     >>> bvh.names, bvh.parents.tolist()

@@ -4,12 +4,13 @@ Method (joint-name maps and rest-pose alignment):
 
 1. A joint map names, for each body joint, the source joint it follows (unmapped body joints keep the
    rest rotation relative to their parent).
-2. For each mapped joint ``j`` an alignment rotation ``C_j`` is fitted once, in the rest poses: it turns
-   the body's rest bone directions (to its nearest mapped descendants) onto the source's (Kabsch; the
-   minimal rotation for one bone).  This absorbs the difference between the source's rest pose (a
-   T-pose for the CMU files) and the body's (MakeHuman's A-pose).
+2. For each limb joint ``j`` (:data:`LIMB_ALIGN`) an alignment rotation ``C_j`` is fitted once, in the
+   rest poses: the minimal rotation turning the body's rest bone direction onto the source's.  This
+   absorbs the difference between the source's rest pose (a T-pose for the CMU files) and the body's
+   (MakeHuman's A-pose).  Other joints keep their parent's ``C`` (the torso, neck and head copy the
+   source's rotations; fingers and toes follow their hand or foot).
 3. Per frame, the body joint's global rotation is the source joint's global rotation times ``C_j``,
-   so every bone of the body points where the source's bone points; local rotations follow from the
+   so every limb bone of the body points where the source's bone points; local rotations follow from the
    parents' and become axis-angle, unwrapped over time (no jumps of 2π at half turns).
 4. The root follows the source root's position scaled by the ratio of leg lengths (rest hip heights
    over the lowest joint), so the feet stay near the floor whatever the file's units.
@@ -60,6 +61,18 @@ JOINT_MAPS: dict[str, dict[str, str]] = {
         "RightShoulder": "rCollar", "RightArm": "rShldr", "RightForeArm": "rForeArm", "RightHand": "rHand",
         "RFingers": "rIndex1", "RThumb": "rThumb1",
     },
+}
+
+
+#: Limb joints whose rest direction (towards the given child) is turned onto the source's: the rest poses
+#: differ there (MakeHuman's A-pose with bent elbows against the CMU T-pose).  Torso, neck and head
+#: copy the source's rotations instead: their bone directions are skeleton geometry (where a converter
+#: put the collar or neck joints), not pose, and aligning them would tilt the pelvis or shoulders.
+LIMB_ALIGN: dict[str, str] = {
+    "LeftUpLeg": "LeftLeg", "LeftLeg": "LeftFoot", "LeftFoot": "LeftToeBase",
+    "RightUpLeg": "RightLeg", "RightLeg": "RightFoot", "RightFoot": "RightToeBase",
+    "LeftArm": "LeftForeArm", "LeftForeArm": "LeftHand", "LeftHand": "LFingers",
+    "RightArm": "RightForeArm", "RightForeArm": "RightHand", "RightHand": "RFingers",
 }
 
 
@@ -156,23 +169,12 @@ class Retargeted:
     fps: float
 
 
-def _first_mapped_descendants(j: int, parents: np.ndarray, mapped: set[int]) -> list[int]:
-    out = []
-    kids = [c for c in range(len(parents)) if parents[c] == j]
-    for c in kids:
-        if c in mapped:
-            out.append(c)
-        else:
-            out += _first_mapped_descendants(c, parents, mapped)
-    return out
-
-
 def _rest_height(rest: np.ndarray, root: int) -> float:
     return float(rest[root, 1] - rest[:, 1].min())
 
 
 def retarget_bvh(bvh: Bvh, rest_joints: np.ndarray, parents: np.ndarray, names: list[str],
-                 joint_map: dict[str, str] | None = None) -> Retargeted:
+                 joint_map: dict[str, str] | None = None, align: dict[str, str] | None = None) -> Retargeted:
     """Retarget a BVH clip onto a skeleton (the body's rest joints, parents, names).
 
     Args:
@@ -180,6 +182,8 @@ def retarget_bvh(bvh: Bvh, rest_joints: np.ndarray, parents: np.ndarray, names: 
         rest_joints: (J, 3) body rest joints, metres, model frame.
         parents: (J,) body parents. names: J body joint names.
         joint_map: body joint -> source joint; guessed from the names when None.
+        align: body joint -> the body child whose bone direction is aligned to the source's; default
+            :data:`LIMB_ALIGN` for CMU-named bodies, else every mapped joint with one child.
 
     Returns:
         :class:`Retargeted` with ``q`` (F, 3 + 3J).
@@ -197,29 +201,27 @@ def retarget_bvh(bvh: Bvh, rest_joints: np.ndarray, parents: np.ndarray, names: 
     src_rest = bvh.rest_positions()
     src_parents = bvh.parents
 
-    # Rest-pose alignment of each mapped joint.
+    # Rest-pose alignment: limbs turn their rest direction onto the source's; the rest copy rotations.
+    if align is None:
+        align = dict(LIMB_ALIGN) if set(LIMB_ALIGN) | set(LIMB_ALIGN.values()) <= set(names) else {
+            names[j]: names[kids[0]] for j in range(J)
+            if len(kids := [c for c in range(J) if parents[c] == j]) == 1 and names[j] in joint_map}
     C = np.broadcast_to(np.eye(3), (J, 3, 3)).copy()
-    for j in range(J):
-        if j not in mapped:
-            C[j] = C[parents[j]] if parents[j] >= 0 else np.eye(3)
+    aligned = {names.index(t): names.index(c) for t, c in align.items()}
+    for j in range(1, J):
+        C[j] = C[parents[j]]  # joints not aligned keep their parent's alignment (fingers follow the hand)
+        if j not in aligned or j not in mapped:
             continue
-        desc = _first_mapped_descendants(j, parents, mapped)
-        a = [rest_joints[c] - rest_joints[j] for c in desc]
-        b = [src_rest[src_idx[c]] - src_rest[src_idx[j]] for c in desc]
-        keep = [k for k in range(len(a)) if np.linalg.norm(a[k]) > 1e-6 and np.linalg.norm(b[k]) > 1e-9]
-        a, b = [a[k] for k in keep], [b[k] for k in keep]
-        if not a:
-            # A leaf of the map: use the source's End Site (or only child) against the body's only child.
-            kids = [c for c in range(J) if parents[c] == j]
-            s = src_idx[j]
-            skids = [c for c in range(bvh.num_joints) if src_parents[c] == s]
-            sdir = bvh.end_sites.get(s) if s in bvh.end_sites else (bvh.offsets[skids[0]] if len(skids) == 1 else None)
-            if len(kids) == 1 and sdir is not None and np.linalg.norm(sdir) > 1e-9:
-                a, b = [rest_joints[kids[0]] - rest_joints[j]], [np.asarray(sdir)]
-        if a:
-            C[j] = rotation_aligning(np.asarray(a), np.asarray(b))
+        c = aligned[j]
+        s = src_idx[j]
+        if c in mapped:
+            sdir = src_rest[src_idx[c]] - src_rest[s]
         else:
-            C[j] = C[parents[j]] if parents[j] >= 0 else np.eye(3)
+            skids = [k for k in range(bvh.num_joints) if src_parents[k] == s]
+            sdir = bvh.end_sites.get(s, bvh.offsets[skids[0]] if len(skids) == 1 else None)
+        tdir = rest_joints[c] - rest_joints[j]
+        if sdir is not None and np.linalg.norm(sdir) > 1e-9 and np.linalg.norm(tdir) > 1e-9:
+            C[j] = rotation_aligning(tdir[None], np.asarray(sdir)[None])
 
     Rg_s, pg_s = bvh.global_transforms()
     F = bvh.num_frames
@@ -247,9 +249,11 @@ def retarget_bvh(bvh: Bvh, rest_joints: np.ndarray, parents: np.ndarray, names: 
     return Retargeted(q=q, scale=float(scale), joint_map=dict(joint_map), fps=bvh.fps)
 
 
-def retarget_to_body(bvh: Bvh, body, joint_map: dict[str, str] | None = None) -> Retargeted:
+def retarget_to_body(bvh: Bvh, body, joint_map: dict[str, str] | None = None,
+                     align: dict[str, str] | None = None) -> Retargeted:
     """:func:`retarget_bvh` onto a :class:`hcap.body.SkinnedBody`."""
-    return retarget_bvh(bvh, body.rest_joints.detach().cpu().numpy(), body.parents.cpu().numpy(), body.joint_names, joint_map)
+    return retarget_bvh(bvh, body.rest_joints.detach().cpu().numpy(), body.parents.cpu().numpy(), body.joint_names,
+                        joint_map, align)
 
 
 def pose_to_bvh(rest_joints: np.ndarray, parents: np.ndarray, names: list[str], q: np.ndarray,
