@@ -1,0 +1,166 @@
+"""Synthetic depth: the rasteriser against analytic geometry, the sensor model's statistics, whole clips."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from hcap.body.model import SkinnedBody
+from hcap.body.synth import (Room, SensorModel, apply_sensor_model, look_at, pixel_rays, pose_in_camera,
+                             rasterize_depth, render_depth)
+from hcap.camera import Camera
+from hcap.cli import main
+from hcap.errors import InputError
+
+
+@pytest.fixture(scope="module")
+def body():
+    return SkinnedBody.load("default")
+
+
+def test_rasterizer_matches_ray_sphere_intersection():
+    cam = Camera.from_focal(200.0, (160, 120))
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.5)
+    centre = np.array([0.1, -0.05, 2.0])
+    r = rasterize_depth(sphere.vertices + centre, sphere.faces, cam)
+    rays = pixel_rays(cam)
+    d = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+    b = (d * centre).sum(-1)
+    disc = b**2 - (centre @ centre - 0.25)
+    hit = disc > 0
+    t = b - np.sqrt(np.where(hit, disc, 0))
+    z_true = np.where(hit, t * d[..., 2], 0)
+    inner = hit & (disc > 0.02)  # away from the silhouette, where the facets cut the circle
+    err = np.abs(r.depth[inner] - z_true[inner])
+    assert err.max() < 0.004  # the polyhedron lies inside the sphere by at most its facet sag
+    # Coverage: the rendered disc and the true disc agree but for a rim one pixel wide.
+    assert np.logical_xor(r.depth > 0, hit).sum() < 0.05 * hit.sum()
+    assert set(np.unique(r.face_id[r.depth > 0])) <= set(range(len(sphere.faces)))
+
+
+def test_rasterizer_keeps_the_nearest_surface():
+    cam = Camera.from_focal(100.0, (64, 48))
+    quad = np.array([[-1, -1, 0.0], [1, -1, 0.0], [1, 1, 0.0], [-1, 1, 0.0]])
+    f = np.array([[0, 1, 2], [0, 2, 3]])
+    near, far = quad + [0, 0, 2.0], quad + [0, 0, 3.0]
+    r = rasterize_depth(np.concatenate([far, near]), np.concatenate([f, f + 4]), cam)
+    assert np.allclose(r.depth[r.depth > 0], 2.0) and set(np.unique(r.face_id[r.face_id >= 0])) == {2, 3}
+
+
+def test_sensor_noise_grows_with_depth_squared():
+    sensor = SensorModel(edge_drop=0.0)
+    cam = Camera.from_focal(262.5, (200, 200))
+    rays = pixel_rays(cam)
+    normals = np.broadcast_to([0.0, 0.0, -1.0], rays.shape)
+    rng = np.random.default_rng(0)
+    stds = {}
+    for z in (1.0, 3.0, 5.0):
+        out = apply_sensor_model(np.full((200, 200), z), normals, rays, sensor, rng)
+        v = out[out > 0]
+        assert np.allclose(v * 1000, np.round(v * 1000), atol=1e-6)  # whole millimetres
+        assert abs(v.mean() - z) < 3 * sensor.sigma(z) / np.sqrt(v.size) + 0.0006
+        stds[z] = v.std()
+    for z, s in stds.items():  # within 10 % of the model (quantisation adds 0.29 mm rms)
+        expect = np.hypot(sensor.sigma(z), 0.001 / np.sqrt(12))
+        assert abs(s - expect) < 0.1 * expect, (z, s, expect)
+    assert stds[5.0] > 8 * stds[1.0]
+
+
+def test_holes_at_grazing_angles_and_range():
+    sensor = SensorModel(edge_drop=0.0)
+    cam = Camera.from_focal(262.5, (100, 100))
+    rays = pixel_rays(cam)
+    rng = np.random.default_rng(1)
+    d = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+
+    def valid_fraction(deg):
+        # normals at a fixed angle to each pixel's ray
+        perp = np.cross(d, [0.0, 1.0, 0.0])
+        perp /= np.linalg.norm(perp, axis=-1, keepdims=True)
+        n = -np.cos(np.radians(deg)) * d + np.sin(np.radians(deg)) * perp
+        return (apply_sensor_model(np.full((100, 100), 2.0), n, rays, sensor, rng) > 0).mean()
+
+    assert valid_fraction(30) == 1.0
+    assert abs(valid_fraction(77.5) - 0.5) < 0.05  # halfway along the 70-85 degree ramp
+    assert valid_fraction(88) == 0.0
+    n = np.broadcast_to([0.0, 0.0, -1.0], rays.shape)
+    assert (apply_sensor_model(np.full((100, 100), 0.3), n, rays, sensor, rng) == 0).all()  # too near
+    assert (apply_sensor_model(np.full((100, 100), 7.0), n, rays, sensor, rng) == 0).all()  # too far
+
+
+def test_render_depth_person_room_and_camera_space(body):
+    cam = Camera.from_focal(262.5, (320, 240))
+    M = look_at(np.array([0.0, 1.0, 3.0]), np.array([0.0, 0.9, 0.0]))
+    q = body.zero_pose(1)
+    r = render_depth(body, q, cam, M, Room(wall_z=-1.5), SensorModel(), rng=0)
+    # The person: depth around 3 m (the body is 3 m from the camera), a body-sized silhouette.
+    zp = r.clean_m[r.person_mask]
+    assert 2.7 < np.median(zp) < 3.1
+    ys, xs = np.nonzero(r.person_mask)
+    height_px = ys.max() - ys.min()
+    assert abs(height_px - 262.5 * 1.666 / 3.0) < 15
+    # The wall 4.5 m away fills the top corners; the floor the bottom rows.
+    assert abs(r.clean_m[5, 5] - 4.5 / np.cos(np.arctan2(0.1, 3))) < 0.3 and not r.person_mask[5, 5]
+    n_floor = r.clean_m[-1, 160]
+    assert 0.5 < n_floor < 3.0 and not r.person_mask[-1, 160]
+    # Noise and holes: most person pixels valid, none far from the clean depth.
+    valid = r.depth_m > 0
+    assert (valid & r.person_mask).sum() > 0.8 * r.person_mask.sum()
+    diff = np.abs(r.depth_m - r.clean_m)[valid & r.person_mask]
+    assert diff.max() < 0.06 and 0.002 < diff.mean() < 0.02
+    # The same image from q re-expressed in camera space with an identity extrinsic.
+    qc = torch.from_numpy(pose_in_camera(q, body.rest_joints[0].double().numpy(), M)).float()
+    r2 = render_depth(body, qc, cam, np.eye(4), None, None)
+    assert (r2.person_mask == r.person_mask).mean() > 0.999
+    # Joints projected into the image fall on the person's silhouette (torso and head joints).
+    J = body(qc).joints[0].detach().numpy()
+    uv = np.round(cam.project(J)).astype(int)
+    for name in ("Hips", "Spine", "Spine1", "Neck", "Head", "LeftUpLeg", "LeftLeg"):
+        u, v = uv[body.joint_index(name)]
+        assert r.person_mask[v - 1:v + 2, u - 1:u + 2].any(), name
+
+
+def test_synth_cli_writes_a_consistent_clip(body, shared_data, tmp_path):
+    bvh = shared_data("mocap/cmu_mb/fairmotion_01_01.bvh")
+    out = tmp_path / "clip"
+    assert main(["body", "synth", "--motion", str(bvh), "--out", str(out), "--frames", "4", "--size", "160x120"]) == 0
+    cam = Camera.load(out / "intrinsics.json")
+    assert cam.size == (160, 120) and abs(cam.fx - 131.25) < 1e-9
+    files = sorted((out / "depth").glob("*.png"))
+    assert [f.name for f in files] == [f"{i:06d}.png" for i in range(4)]
+    d = cv2.imread(str(files[0]), cv2.IMREAD_UNCHANGED)
+    assert d.dtype == np.uint16 and d.shape == (120, 160) and 0 < d.max() < 6001
+    gt = np.load(out / "gt_joints.npy")
+    assert gt.shape == (4, body.num_joints, 3)
+    pose = np.load(out / "gt_pose.npz", allow_pickle=False)
+    # gt_joints are the body's joints posed by q_camera, and the model-frame q through the extrinsic.
+    Jc = body(torch.from_numpy(pose["q_camera"]).float()).joints.detach().numpy()
+    np.testing.assert_allclose(Jc, gt, atol=1e-4)
+    M = pose["camera_from_model"]
+    Jm = body(torch.from_numpy(pose["q"]).float()).joints.detach().numpy()
+    np.testing.assert_allclose(Jm @ M[:3, :3].T + M[:3, 3], gt, atol=1e-4)
+    # The person's pixels in the PNG agree with the ground-truth depth of the hips (within 15 cm).
+    mask = cv2.imread(str(out / "mask" / "000000.png"), cv2.IMREAD_UNCHANGED) > 0
+    zp = d[mask & (d > 0)] / 1000.0
+    assert abs(np.median(zp) - gt[0, 0, 2]) < 0.15
+    # 30 fps from the 120 fps clip.
+    assert abs(float(pose["fps"]) - 30) < 0.01 and pose["source_frames"].tolist() == [0, 4, 8, 12]
+
+
+def test_synth_bad_input(tmp_path, capsys):
+    assert main(["body", "synth", "--motion", str(tmp_path / "none.bvh"), "--out", str(tmp_path / "o")]) == 1
+    assert "none.bvh: BVH file not found" in capsys.readouterr().err
+    bad = tmp_path / "bad.bvh"
+    bad.write_text("HIERARCHY\nROOT a\n{\nOFFSET 0 0\n}\n")
+    assert main(["body", "synth", "--motion", str(bad), "--out", str(tmp_path / "o")]) == 1
+    assert "bad.bvh:4: OFFSET needs 3 numbers" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["body", "synth", "--motion", str(bad), "--out", str(tmp_path / "o"), "--size", "320"])
+    assert e.value.code == 2
+    with pytest.raises(SystemExit):
+        main(["body", "synth", "--motion", str(bad), "--out", str(tmp_path / "o"), "--frames", "0"])
