@@ -21,7 +21,8 @@ from hcap._shared import REPO_ROOT
 from hcap.config import load_config
 from hcap.errors import InputError
 from hcap.io import open_frames
-from hcap.sync import (EventConfig, MatchConfig, MatchError, SyncConfig, count_bright, detect, fit_clock,
+from hcap.io.frames import Frame, FrameSource
+from hcap.sync import (BrightnessConfig, EventConfig, MatchConfig, MatchError, SyncConfig, count_bright, detect, fit_clock,
                        match_events, onset_from_lit_fractions, synchronize)
 from hcap.sync.events import lit_fractions
 from hcap.sync.render import FlashScene, RenderedCamera, true_clock_map, write_image_folder
@@ -91,6 +92,29 @@ def test_long_bright_run_is_not_a_flash(duration_s, rejected):
     assert det.events == [] and len(det.rejected_long) == rejected
 
 
+class _TenBitGrey(FrameSource):
+    """A rendered camera as a 10-bit single-channel uint16 stream (like a depth camera's IR)."""
+
+    def __init__(self, cam):
+        self.cam, self.fps, self.timestamps, self.path = cam, cam.fps, None, cam.path
+
+    def __len__(self):
+        return len(self.cam)
+
+    def __iter__(self):
+        for f in self.cam:
+            yield Frame(f.index, f.time_s, f.image[..., 1].astype(np.uint16) * 4)
+
+
+def test_ten_bit_grey_stream_with_white_level():
+    cam = RenderedCamera(FlashScene((2.0 + 0.4 / 30,)), 30.0, duration_s=4.0, seed=9)
+    _, det = detect(_TenBitGrey(cam))
+    assert det.events == []          # 0.9 of 65535 is never reached by 10-bit data
+    _, det = detect(_TenBitGrey(cam), SyncConfig(brightness=BrightnessConfig(white=1020.0)))
+    assert len(det.events) == 1 and det.events[0].timing == "unsaturated"
+    assert abs(det.events[0].onset_s - cam.flash_onsets_stream_s()[0]) < 0.1 / 30
+
+
 # ---------------------------------------------------------------- matching
 
 
@@ -115,6 +139,15 @@ def test_match_events_ambiguous_and_empty():
         match_events([0.0, 2.0, 4.0], [10.0, 12.0, 14.0, 16.0])  # evenly spaced: offsets 10 and 12 both pair all three
     with pytest.raises(MatchError):
         match_events([], [1.0])
+
+
+def test_synchronize_ambiguous_single_flash_is_an_error():
+    # A saw one of two flashes: which one cannot be told, so no offset is guessed.
+    scene = FlashScene((2.0, 4.5))
+    a = RenderedCamera(scene, 30.0, 0.0, duration_s=6.0, missed=(1,), seed=1)
+    b = RenderedCamera(scene, 25.0, 0.5, duration_s=5.5, seed=2)
+    with pytest.raises(InputError, match="cannot be matched: ambiguous"):
+        synchronize(a, b)
 
 
 def test_fit_clock_against_polyfit():
@@ -156,6 +189,11 @@ def test_sync_rendered_offset_within_a_tenth_of_a_frame(fps_a, fps_b, start_a, s
     # Default (rate fitted): the map is right to 0.1 frame where the flashes are ...
     ta_true = np.array(a.flash_onsets_stream_s())
     assert np.max(np.abs(res.a_to_b(ta_true) - (true_rate * ta_true + true_off))) < 0.1 * frame
+    # ... and over all the time both cameras recorded (A's clock).  offset_s itself is the map at
+    # t_a = 0, minutes outside B's recording here, an extrapolation of the fitted rate.
+    lo, hi = max(0.0, -true_off / true_rate), min(len(a) / fps_a, (len(b) / fps_b - true_off) / true_rate)
+    t = np.linspace(lo, hi, 50)
+    assert np.max(np.abs(res.a_to_b(t) - (true_rate * t + true_off))) < 0.1 * frame
     assert abs(res.rate - true_rate) < 1e-3
     # ... and with the rate fixed (true rate 1 here) the offset itself is within 0.1 frame.
     fixed = synchronize(a, b, dataclasses.replace(SyncConfig(), matching=MatchConfig(fit_rate=False)))

@@ -36,6 +36,9 @@ class BrightnessConfig:
     # Fraction of white a channel must reach to count as bright.  0.9: well above what auto
     # exposure leaves in a normally exposed scene, reached by any flash that is seen at all.
     level_fraction: float = 0.9
+    # White of the frames; 0 takes the dtype's maximum (255 for 8-bit video).  Set it for
+    # sensors that fill only part of their container, e.g. 1023 for a 10-bit IR stream in uint16.
+    white: float = 0.0
     # Seconds of past frames that give the online baseline deciding which frames to keep.
     online_baseline_s: float = 1.0
     # Frames kept before and after a candidate: the reference (unlit) frames and the partially
@@ -49,6 +52,8 @@ class BrightnessConfig:
     def __post_init__(self):
         if not 0.0 < self.level_fraction <= 1.0:
             raise ValueError(f"level_fraction must be in (0, 1], got {self.level_fraction}")
+        if self.white < 0:
+            raise ValueError(f"white must be >= 0 (0: from the dtype), got {self.white}")
         if self.keep_before < 3 or self.keep_after < 2:
             raise ValueError("keep_before must be >= 3 and keep_after >= 2 (reference and partial frames)")
 
@@ -179,14 +184,14 @@ def measure_stream(source, config: BrightnessConfig | None = None, keep_rise_fra
                       disable=None if progress else True, leave=False):
         img = frame.image
         if shape is None:
-            shape, white = img.shape, white_level(img.dtype)
+            shape, white = img.shape, (cfg.white or white_level(img.dtype))
             level = cfg.level_fraction * white
             n_pixels = img.shape[0] * img.shape[1]
         elif img.shape != shape:
             raise InputError(path, f"frame {frame.index} is {img.shape}, earlier frames were {shape}")
         f = count_bright(img, level) / n_pixels
         t = frame.time_s if frame.time_s is not None else frame.index / fps
-        if history and f - float(np.median(history)) > keep_rise_fraction and len(kept) < cfg.max_kept_frames:
+        if history and f - sorted(history)[len(history) // 2] > keep_rise_fraction and len(kept) < cfg.max_kept_frames:
             for j, im in zip(recent_idx, recent):
                 kept.setdefault(j, im)
             keep_until = frame.index + cfg.keep_after

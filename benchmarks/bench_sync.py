@@ -1,0 +1,171 @@
+"""Benchmark of hcap sync: bright-pixel counting speed against video decoding, and accuracy on
+rendered flash recordings.
+
+    python benchmarks/bench_sync.py [--repeats 5] [--no-accuracy]
+
+Speed, on one core (OpenCV single-threaded), medians over repeats:
+  * decode: frames/s of OpenCV decoding the real ``vtest.avi`` (768x576 MPEG-4), the peer;
+  * count: frames/s of :func:`hcap.sync.count_bright` on 640x480 frames already in memory
+    (BGR, and grey), the operation the issue targets at >= 1000 frames/s;
+  * stream: frames/s of :func:`hcap.sync.measure_stream` (counting plus its per-frame
+    bookkeeping) over an in-memory 640x480 source.
+Accuracy: the rendered scenarios of tests/test_sync.py (30/25/23.976 fps, minutes apart, a missed
+flash), errors in frames.  Writes ``benchmarks/results/bench_sync.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from hcap._shared import REPO_ROOT, shared_data_dir
+from hcap.io.frames import Frame, FrameSource
+from hcap.sync import MatchConfig, SyncConfig, count_bright, measure_stream, synchronize
+from hcap.sync.render import FlashScene, RenderedCamera, true_clock_map
+
+
+class MemorySource(FrameSource):
+    def __init__(self, frames, fps=30.0):
+        self.frames, self.fps, self.timestamps, self.path = frames, fps, None, Path("<memory>")
+
+    def __len__(self):
+        return len(self.frames)
+
+    def __iter__(self):
+        for i, f in enumerate(self.frames):
+            yield Frame(i, i / self.fps, f)
+
+
+def _median_rate(fn, n_items, repeats):
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        rates.append(n_items / (time.perf_counter() - t0))
+    return statistics.median(rates), rates
+
+
+def bench_speed(repeats: int) -> dict:
+    cv2.setNumThreads(1)
+    video = shared_data_dir() / "video" / "vtest.avi"
+    if not video.exists():
+        raise SystemExit(f"{video} not found (real data in ../shared/data)")
+
+    decoded: list[np.ndarray] = []
+
+    def decode():
+        decoded.clear()
+        cap = cv2.VideoCapture(str(video))
+        while True:
+            ok, img = cap.read()
+            if not ok:
+                break
+            decoded.append(img)
+        cap.release()
+
+    decode()
+    n_video = len(decoded)
+    decode_fps, decode_all = _median_rate(decode, n_video, repeats)
+    frames = [cv2.resize(f, (640, 480), interpolation=cv2.INTER_AREA) for f in decoded[:400]]
+    grey = [cv2.cvtColor(f, cv2.COLOR_BGR2GRAY) for f in frames]
+    level = 0.9 * 255
+
+    def count(frs):
+        return lambda: [count_bright(f, level) for f in frs]
+
+    count_bgr, count_bgr_all = _median_rate(count(frames), len(frames), repeats)
+    count_grey, count_grey_all = _median_rate(count(grey), len(grey), repeats)
+    stream_fps, stream_all = _median_rate(lambda: measure_stream(MemorySource(frames)), len(frames), repeats)
+    return {
+        "decode_vtest_768x576_fps": decode_fps,
+        "count_bgr_640x480_fps": count_bgr,
+        "count_grey_640x480_fps": count_grey,
+        "measure_stream_bgr_640x480_fps": stream_fps,
+        "count_over_decode": count_bgr / decode_fps,
+        "all_runs": {"decode": decode_all, "count_bgr": count_bgr_all, "count_grey": count_grey_all,
+                     "measure_stream": stream_all},
+        "frames": {"decoded": n_video, "counted": len(frames)},
+    }
+
+
+FLASHES = (4.31, 6.137, 9.912, 11.05, 13.48)
+SCENARIOS = [  # (fps_a, fps_b, start_a, start_b, missed_a, missed_b), as in tests/test_sync.py
+    (30.0, 25.0, 0.0, 120.0, (), (2,)),
+    (25.0, 23.976, 95.5, 0.0, (1,), ()),
+    (23.976, 30.0, 0.0, 150.3, (), (4,)),
+]
+
+
+def bench_accuracy() -> list[dict]:
+    rows = []
+    for fps_a, fps_b, start_a, start_b, missed_a, missed_b in SCENARIOS:
+        late = max(start_a, start_b)
+        scene = FlashScene(tuple(late + t for t in FLASHES))
+        end = late + 16.0
+        a = RenderedCamera(scene, fps_a, start_a, duration_s=end - start_a, missed=missed_a, seed=11)
+        b = RenderedCamera(scene, fps_b, start_b, duration_s=end - start_b, missed=missed_b, seed=12)
+        t0 = time.perf_counter()
+        res = synchronize(a, b)
+        seconds = time.perf_counter() - t0
+        fixed = synchronize(a, b, dataclasses.replace(SyncConfig(), matching=MatchConfig(fit_rate=False)))
+        rate, off = true_clock_map(a, b)
+        frame = 1.0 / max(fps_a, fps_b)
+        ta = np.array(a.flash_onsets_stream_s())
+        onset_err = max(float(np.max(np.abs(np.array(res.events_a_s) - ta))) * fps_a,
+                        float(np.max(np.abs(np.array(res.events_b_s) - b.flash_onsets_stream_s()))) * fps_b)
+        # The map over the time both cameras recorded (A's clock), where it is used.
+        lo = max(0.0, (0.0 - off) / rate)
+        hi = min(len(a) / fps_a, (len(b) / fps_b - off) / rate)
+        t = np.linspace(lo, hi, 200)
+        overlap_err = float(np.max(np.abs(res.a_to_b(t) - (rate * t + off)))) / frame
+        rows.append({
+            "fps_a": fps_a, "fps_b": fps_b, "start_a_s": start_a, "start_b_s": start_b,
+            "frames_a": len(a), "frames_b": len(b), "matched": len(res.matched),
+            "max_onset_error_frames": onset_err,
+            "map_error_at_flashes_frames": float(np.max(np.abs(res.a_to_b(ta) - (rate * ta + off)))) / frame,
+            "map_error_over_overlap_frames": overlap_err,
+            "offset_error_fitted_rate_frames": (res.offset_s - off) / frame,
+            "offset_error_rate_fixed_frames": (fixed.offset_s - off) / frame,
+            "rate_error": res.rate - rate,
+            "sync_seconds_incl_rendering": seconds,
+        })
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--no-accuracy", action="store_true")
+    args = ap.parse_args()
+    result = {"machine": platform.processor() or platform.machine(), "opencv": cv2.__version__,
+              "speed": bench_speed(args.repeats)}
+    s = result["speed"]
+    print(f"decode vtest.avi (768x576): {s['decode_vtest_768x576_fps']:8.0f} frames/s (peer)")
+    print(f"count_bright BGR 640x480:   {s['count_bgr_640x480_fps']:8.0f} frames/s "
+          f"({s['count_over_decode']:.1f}x decode)")
+    print(f"count_bright grey 640x480:  {s['count_grey_640x480_fps']:8.0f} frames/s")
+    print(f"measure_stream BGR 640x480: {s['measure_stream_bgr_640x480_fps']:8.0f} frames/s")
+    if not args.no_accuracy:
+        result["accuracy"] = bench_accuracy()
+        for r in result["accuracy"]:
+            print(f"{r['fps_a']:g} -> {r['fps_b']:g} fps, starts {r['start_a_s']:g}/{r['start_b_s']:g} s: "
+                  f"onset err <= {r['max_onset_error_frames']:.3f} fr, map err at flashes {r['map_error_at_flashes_frames']:+.3f} fr, "
+                  f"over the overlap <= {r['map_error_over_overlap_frames']:.3f} fr, "
+                  f"offset err (rate fitted) {r['offset_error_fitted_rate_frames']:+.3f} fr, "
+                  f"(rate fixed) {r['offset_error_rate_fixed_frames']:+.3f} fr")
+    out = REPO_ROOT / "benchmarks" / "results" / "bench_sync.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"-> {out}")
+
+
+if __name__ == "__main__":
+    main()
