@@ -1,0 +1,560 @@
+"""Per-frame fit of the bilinear face model to 68 2D landmarks, with the depth translation prior.
+
+The energy (an ``nn.Module``, :class:`FaceFitEnergy`) is the method's
+
+    E = Σ_k ‖Π(R·X_k(w_id, w_exp) + T) − p_k‖²  +  λ_t ‖T − T_g‖²  +  λ_id ‖w_id − μ_id‖²_Σid⁻¹  +  λ_exp ‖w_exp − μ_exp‖²_Σexp⁻¹
+
+with Π the colour camera's pinhole (no skew, no distortion: the landmarks are undistorted first).
+
+Normalisation (the λ are relative to the pixel² residual, as in the method): reprojection residuals
+are in pixels, summed over the 68 points; the translation prior is measured in millimetres
+(``translation_prior_unit_m``), so λ_t = 1 makes 1 mm of depth disagreement cost as much as 1 px² of
+reprojection — the scale at which a depth camera's translation (a few mm of noise) should win over
+the nearly unobservable depth of a long-focus view; in metres λ_t = 1 would be 10⁶ times weaker and
+do nothing.  The Mahalanobis terms are in units of the training set's standard deviations.
+
+Solvers are small functions composed in one loop (eos style): :func:`levenberg_marquardt` runs any
+block given its residual and Jacobian; :func:`solve_pose`, :func:`solve_identity`,
+:func:`solve_expression` make those for the blocks; :func:`fit_frames` does block coordinate descent
+(R, T) | w_id | w_exp over ``rounds`` rounds (w_id jointly over all given frames).  Jacobians come
+from autograd (``torch.func.jacfwd``, the reference) or closed form (``jacobian="analytic"``, the
+default because it is ~10x faster; a test checks the two agree).
+
+Example:
+    >>> import numpy as np, torch
+    >>> from hcap.camera import Camera
+    >>> from hcap.face.model import BilinearFaceModel
+    >>> m = BilinearFaceModel.load("default")
+    >>> cam = Camera.from_focal(2000.0, (1280, 960))
+    >>> T = torch.tensor([0.01, -0.02, 1.0])
+    >>> pts = cam.project((m.landmarks(m.id_mean, m.exp_mean)[0] + T).double().numpy())
+    >>> res = fit(pts, m, cam, translation_prior=T.numpy())
+    >>> res.rmse_px < 0.05, bool(np.allclose(res.translation, T.numpy(), atol=1e-3))
+    (True, True)
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from hcap.camera import Camera
+from hcap.errors import InputError
+from hcap.face.model import N_LANDMARKS, BilinearFaceModel
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class FitConfig:
+    """Weights and solver settings of the face fit (``configs/face_fit.toml`` overrides them)."""
+
+    # The method's weights, relative to the pixel² reprojection sum (see the module docstring).
+    lambda_translation: float = 1.0
+    lambda_id: float = 1e-3
+    lambda_exp: float = 1e-3
+    # The translation prior's residual is (T - T_g) / this: millimetres, so λ_t has an effect.
+    translation_prior_unit_m: float = 1e-3
+    # Block coordinate descent rounds over (R, T) | w_id | w_exp when warm-started (tracking): the method's 3.
+    rounds: int = 3
+    # Rounds from a cold start (first frame, keyframes, single images).  From the mean face, BCD
+    # zig-zags along the size/depth valley (the pose block trades T_z for the wrong face size, the
+    # identity block then fits the size to that T_z): measured on the recovery test, 3 rounds leave
+    # 1-20 mm of z error with the depth prior, 10 rounds under 1.1 mm.
+    cold_start_rounds: int = 10
+    # LM iterations per block per round from a cold start: the blocks are small and nearly quadratic.
+    iterations: int = 5
+    # When tracking, the previous frame's solution is within a pixel or two: one LM step per block
+    # per round suffices.
+    tracking_iterations: int = 1
+    # Initial LM damping μ in (JᵀJ + μ·diag(JᵀJ)); adapted x10 / ÷10 on rejection / acceptance.
+    damping: float = 1e-3
+    # Keyframes for the identity in FaceTracker.fit (evenly spread over the sequence).
+    n_keyframes: int = 5
+    # "analytic" (closed-form Jacobians, fast) or "autograd" (torch.func.jacfwd, the reference).
+    jacobian: str = "analytic"
+
+    def __post_init__(self) -> None:
+        if self.jacobian not in ("analytic", "autograd"):
+            raise ValueError(f"jacobian must be 'analytic' or 'autograd', got {self.jacobian!r}")
+        if min(self.lambda_translation, self.lambda_id, self.lambda_exp) < 0:
+            raise ValueError("the λ weights must be non-negative")
+        if min(self.rounds, self.cold_start_rounds, self.iterations, self.tracking_iterations) < 1:
+            raise ValueError("rounds and iterations must be at least 1")
+
+
+@dataclass
+class FaceFit:
+    """One frame's fit: pose (axis-angle, metres), weights, blendshape weights and reprojection error."""
+
+    rotation: np.ndarray          # (3,) axis-angle, model -> colour camera
+    translation: np.ndarray       # (3,) metres, colour camera space
+    w_id: np.ndarray
+    w_exp: np.ndarray
+    blendshapes: dict[str, float] | None
+    rmse_px: float                # root mean square of the 68 point distances
+    landmarks_3d: np.ndarray      # (68, 3) fitted landmarks in camera space, metres
+    source: str = ""
+
+    def to_dict(self) -> dict:
+        d = {"source": self.source, "R": self.rotation.tolist(), "T": self.translation.tolist(),
+             "w_id": self.w_id.tolist(), "w_exp": self.w_exp.tolist(), "rmse_px": float(self.rmse_px)}
+        d["blendshapes"] = self.blendshapes
+        return d
+
+
+# -- geometry ----------------------------------------------------------------------------------
+def rodrigues(v: Tensor) -> Tensor:
+    """Rotation matrix (3, 3) of an axis-angle vector (3,); smooth at 0 (safe under autograd)."""
+    t2 = v @ v
+    small = t2 < 1e-8
+    t2s = torch.where(small, torch.ones_like(t2), t2)
+    t = t2s.sqrt()
+    a = torch.where(small, 1 - t2 / 6, torch.sin(t) / t)
+    b = torch.where(small, 0.5 - t2 / 24, (1 - torch.cos(t)) / t2s)
+    z = torch.zeros_like(v[0])
+    K = torch.stack([torch.stack([z, -v[2], v[1]]), torch.stack([v[2], z, -v[0]]), torch.stack([-v[1], v[0], z])])
+    return torch.eye(3, dtype=v.dtype) + a * K + b * (K @ K)
+
+
+def rotation_to_axis_angle(R: Tensor) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R.detach().double().numpy()).as_rotvec()
+
+
+def _skew_batch(p: Tensor) -> Tensor:
+    """(N, 3) -> (N, 3, 3) cross-product matrices."""
+    z = torch.zeros_like(p[:, 0])
+    return torch.stack([torch.stack([z, -p[:, 2], p[:, 1]], -1), torch.stack([p[:, 2], z, -p[:, 0]], -1),
+                        torch.stack([-p[:, 1], p[:, 0], z], -1)], 1)
+
+
+def project(points: Tensor, K: Tensor) -> Tensor:
+    """Pinhole projection (N, 3) -> (N, 2) with K (3, 3)."""
+    return points[:, :2] / points[:, 2:3] * K.diagonal()[:2] + K[:2, 2]
+
+
+def _projection_jacobian(C: Tensor, K: Tensor) -> Tensor:
+    """d project / d point: (N, 2, 3)."""
+    iz = 1.0 / C[:, 2]
+    fx, fy = K[0, 0], K[1, 1]
+    z = torch.zeros_like(iz)
+    row_u = torch.stack([fx * iz, z, -fx * C[:, 0] * iz * iz], -1)
+    row_v = torch.stack([z, fy * iz, -fy * C[:, 1] * iz * iz], -1)
+    return torch.stack([row_u, row_v], 1)
+
+
+# -- the energy --------------------------------------------------------------------------------
+class FaceFitEnergy(nn.Module):
+    """The fitting energy of one frame as a module; the model and camera are buffers, nothing is optimised here.
+
+    ``forward(R, T, w_id, w_exp, landmarks, translation_prior)`` returns the scalar energy (R a (3, 3)
+    matrix or a (3,) axis-angle); :meth:`residuals` the stacked residual vector whose squared norm it is.
+    """
+
+    def __init__(self, model: BilinearFaceModel, K: Tensor, config: FitConfig):
+        super().__init__()
+        self.model = model
+        self.register_buffer("K", torch.as_tensor(K, dtype=torch.float32).reshape(3, 3))
+        self.config = config
+        self.sqrt_lt = math.sqrt(config.lambda_translation) / config.translation_prior_unit_m
+        self.sqrt_lid = math.sqrt(config.lambda_id)
+        self.sqrt_lexp = math.sqrt(config.lambda_exp)
+
+    def reprojection(self, R: Tensor, T: Tensor, points: Tensor, landmarks: Tensor) -> Tensor:
+        """(136,) pixel residuals of model points (68, 3) seen with pose R, T."""
+        return (project(points @ R.T + T, self.K) - landmarks).reshape(-1)
+
+    def translation_prior(self, T: Tensor, translation_prior: Tensor | None) -> Tensor:
+        if translation_prior is None or self.config.lambda_translation == 0:
+            return T.new_zeros(0)
+        return self.sqrt_lt * (T - translation_prior)
+
+    def id_prior(self, w_id: Tensor) -> Tensor:
+        return self.sqrt_lid * ((w_id - self.model.id_mean) @ self.model.id_prior_sqrt)
+
+    def exp_prior(self, w_exp: Tensor) -> Tensor:
+        return self.sqrt_lexp * ((w_exp - self.model.exp_mean) @ self.model.exp_prior_sqrt)
+
+    def residuals(self, R: Tensor, T: Tensor, w_id: Tensor, w_exp: Tensor, landmarks: Tensor,
+                  translation_prior: Tensor | None = None) -> Tensor:
+        if R.shape == (3,):
+            R = rodrigues(R)
+        pts = self.model.landmarks(w_id, w_exp)[0]
+        return torch.cat([self.reprojection(R, T, pts, landmarks), self.translation_prior(T, translation_prior),
+                          self.id_prior(w_id), self.exp_prior(w_exp)])
+
+    def forward(self, R: Tensor, T: Tensor, w_id: Tensor, w_exp: Tensor, landmarks: Tensor,
+                translation_prior: Tensor | None = None) -> Tensor:
+        r = self.residuals(R, T, w_id, w_exp, landmarks, translation_prior)
+        return r @ r
+
+
+# -- the generic LM step -----------------------------------------------------------------------
+def levenberg_marquardt(residual: Callable, jacobian: Callable, x, retract: Callable, iterations: int,
+                        damping: float = 1e-3):
+    """Minimise ‖residual(x)‖² by Levenberg–Marquardt; returns (x, cost).
+
+    ``jacobian(x)`` is d residual(retract(x, s)) / d s at s = 0, (M, n); ``retract(x, s)`` applies an
+    increment s (n,) (plain addition for vectors, exp(s)·R for rotations).  A step that does not lower
+    the cost is rejected and the damping raised tenfold (at most 4 tries per iteration).
+    """
+    r = residual(x)
+    cost = r @ r
+    mu = damping
+    for _ in range(iterations):
+        J = jacobian(x)
+        A = J.T @ J
+        g = J.T @ r
+        d = A.diagonal()
+        for _try in range(4):
+            H = A + torch.diag(mu * d + 1e-9 * (d.max() + 1e-12))
+            step = torch.linalg.solve(H, -g)
+            x_new = retract(x, step)
+            r_new = residual(x_new)
+            c_new = r_new @ r_new
+            if c_new < cost:
+                x, r, cost = x_new, r_new, c_new
+                mu = max(mu * 0.1, 1e-7)
+                break
+            mu *= 10.0
+        else:
+            break
+    return x, cost
+
+
+def _autograd_jacobian(residual: Callable, retract: Callable, n: int) -> Callable:
+    def jac(x):
+        zero = torch.zeros(n, dtype=torch.float32)
+        return torch.func.jacfwd(lambda s: residual(retract(x, s)))(zero)
+    return jac
+
+
+def _add(x: Tensor, s: Tensor) -> Tensor:
+    return x + s
+
+
+# -- the three blocks --------------------------------------------------------------------------
+def solve_pose(energy: FaceFitEnergy, R: Tensor, T: Tensor, points: Tensor, landmarks: Tensor,
+               translation_prior: Tensor | None, iterations: int) -> tuple[Tensor, Tensor]:
+    """(R, T) with the model points (68, 3) held: 6 unknowns, rotation updated as exp(δ)·R."""
+    cfg = energy.config
+
+    def residual(x):
+        Rx, Tx = x
+        return torch.cat([energy.reprojection(Rx, Tx, points, landmarks), energy.translation_prior(Tx, translation_prior)])
+
+    def retract(x, s):
+        return rodrigues(s[:3]) @ x[0], x[1] + s[3:]
+
+    if cfg.jacobian == "autograd":
+        jac = _autograd_jacobian(residual, retract, 6)
+    else:
+        def jac(x):
+            Rx, Tx = x
+            rp = points @ Rx.T
+            Dp = _projection_jacobian(rp + Tx, energy.K)                       # (68, 2, 3)
+            J = torch.cat([Dp @ -_skew_batch(rp), Dp], dim=2).reshape(-1, 6)   # d C / d δ = -[R p]×
+            if translation_prior is not None and cfg.lambda_translation > 0:
+                Jt = torch.zeros(3, 6)
+                Jt[:, 3:] = torch.eye(3) * energy.sqrt_lt
+                J = torch.cat([J, Jt])
+            return J
+
+    (R, T), _ = levenberg_marquardt(residual, jac, (R, T), retract, iterations, cfg.damping)
+    return R, T
+
+
+def _solve_linear_block(energy: FaceFitEnergy, frames: list[tuple[Tensor, Tensor, Tensor, Tensor]], w: Tensor,
+                        prior: Callable, prior_jac: Tensor, iterations: int) -> Tensor:
+    """A weight block: landmarks linear in w in every frame, ``frames`` = [(basis (204, n), R, T, landmarks)]."""
+    cfg = energy.config
+
+    def residual(x):
+        parts = [energy.reprojection(R, T, (B @ x).reshape(N_LANDMARKS, 3), lm) for B, R, T, lm in frames]
+        return torch.cat(parts + [prior(x)])
+
+    if cfg.jacobian == "autograd":
+        jac = _autograd_jacobian(residual, _add, w.numel())
+    else:
+        n = w.numel()
+
+        def jac(x):
+            parts = []
+            for B, R, T, lm in frames:
+                B3 = B.reshape(N_LANDMARKS, 3, n)
+                C = (B @ x).reshape(N_LANDMARKS, 3) @ R.T + T
+                Dp = _projection_jacobian(C, energy.K)                         # (68, 2, 3)
+                parts.append(torch.bmm(Dp @ R, B3).reshape(-1, n))             # d C / d w = R · B
+            return torch.cat(parts + [prior_jac])
+
+    w, _ = levenberg_marquardt(residual, jac, w, _add, iterations, cfg.damping)
+    return w
+
+
+def solve_identity(energy: FaceFitEnergy, frames: Sequence[tuple[Tensor, Tensor, Tensor, Tensor]], w_id: Tensor,
+                   iterations: int) -> Tensor:
+    """w_id jointly over frames [(R, T, w_exp, landmarks)]: one identity, each frame's own pose and expression."""
+    m = energy.model
+    blocks = [(m.landmark_id_basis(we), R, T, lm) for R, T, we, lm in frames]
+    return _solve_linear_block(energy, blocks, w_id, energy.id_prior, energy.sqrt_lid * m.id_prior_sqrt.T, iterations)
+
+
+def solve_expression(energy: FaceFitEnergy, R: Tensor, T: Tensor, exp_basis: Tensor, w_exp: Tensor,
+                     landmarks: Tensor, iterations: int) -> Tensor:
+    """w_exp of one frame with the identity held (``exp_basis`` = model.landmark_exp_basis(w_id), (204, n_exp))."""
+    m = energy.model
+    return _solve_linear_block(energy, [(exp_basis, R, T, landmarks)], w_exp, energy.exp_prior,
+                               energy.sqrt_lexp * m.exp_prior_sqrt.T, iterations)
+
+
+def initial_translation(points: Tensor, landmarks: Tensor, K: Tensor) -> Tensor:
+    """Closed-form T with R = 0 and no depth: u·(Z + Tz) = fx·(X + Tx) + cx·(Z + Tz) is linear in T."""
+    P, uv = points.double(), landmarks.double()
+    Kd = K.double()
+    fx, fy, cx, cy = Kd[0, 0], Kd[1, 1], Kd[0, 2], Kd[1, 2]
+    du, dv = uv[:, 0] - cx, uv[:, 1] - cy
+    n = P.shape[0]
+    A = torch.zeros(2 * n, 3, dtype=torch.float64)
+    b = torch.zeros(2 * n, dtype=torch.float64)
+    A[:n, 0], A[:n, 2], b[:n] = fx, -du, du * P[:, 2] - fx * P[:, 0]
+    A[n:, 1], A[n:, 2], b[n:] = fy, -dv, dv * P[:, 2] - fy * P[:, 1]
+    T = torch.linalg.lstsq(A, b[:, None]).solution[:, 0]
+    return T.float()
+
+
+# -- inputs ------------------------------------------------------------------------------------
+def check_landmarks(points, source: str = "landmarks") -> np.ndarray:
+    """Validate a (68, 2) pixel array: finite and not collapsed; raises InputError naming ``source``."""
+    p = np.asarray(points, dtype=np.float64)
+    if p.shape != (N_LANDMARKS, 2):
+        raise InputError(source, f"need {N_LANDMARKS} landmarks of (x, y), got an array of shape {list(p.shape)}")
+    if not np.all(np.isfinite(p)):
+        raise InputError(source, f"{int((~np.isfinite(p)).any(1).sum())} landmark(s) are NaN or infinite")
+    extent = p.max(0) - p.min(0)
+    if extent.min() < 2.0:
+        raise InputError(source, f"landmarks are collapsed (extent {extent[0]:.2f} x {extent[1]:.2f} px)")
+    return p
+
+
+def _prepare(landmarks, camera: Camera | None, source: str) -> Tensor:
+    if camera is None:
+        raise InputError(source, "no camera: give the colour camera (a rig or --focal)")
+    p = check_landmarks(landmarks, source)
+    return torch.from_numpy(camera.undistort_pixels(p)).float()
+
+
+# -- the fit loop ------------------------------------------------------------------------------
+@dataclass
+class _FrameState:
+    R: Tensor
+    T: Tensor
+    w_exp: Tensor
+    landmarks: Tensor
+    prior: Tensor | None
+
+
+def fit_frames(model: BilinearFaceModel, landmarks: Sequence, camera: Camera | None,
+               translation_priors: Sequence | None = None, config: FitConfig | None = None,
+               sources: Sequence[str] | None = None) -> list[FaceFit]:
+    """Fit frames of one person jointly: one w_id, each frame its own (R, T) and w_exp.
+
+    Block coordinate descent, ``config.cold_start_rounds`` rounds of: (R, T) per frame | w_id over all frames |
+    w_exp per frame.  Starts at R = 0 (the face looking at the camera), T = T_g or the closed-form
+    estimate when a frame has no depth prior, and the weights at their prior means.
+
+    Args:
+        landmarks: N arrays (68, 2) of pixels (iBUG order, 0-based) in the colour image.
+        camera: the colour camera (its distortion is removed from the landmarks first).
+        translation_priors: N translations T_g (3,) in metres (or None entries / None) from depth.
+    """
+    cfg = config or FitConfig()
+    n = len(landmarks)
+    sources = list(sources) if sources is not None else [f"frame {i}" for i in range(n)]
+    priors = list(translation_priors) if translation_priors is not None else [None] * n
+    if len(priors) != n:
+        raise InputError("translation prior", f"{len(priors)} translation priors for {n} frames")
+    K = torch.as_tensor(camera.K if camera is not None else np.eye(3), dtype=torch.float32)
+    energy = FaceFitEnergy(model, K, cfg)
+    w_id = model.id_mean.clone()
+    mean_pts = model.landmarks(w_id, model.exp_mean)[0]
+    states = []
+    for lm_raw, Tg, src in zip(landmarks, priors, sources):
+        lm = _prepare(lm_raw, camera, src)
+        tg = None if Tg is None else _check_prior(Tg, src)
+        T0 = tg.clone() if tg is not None else initial_translation(mean_pts, lm, K)
+        if T0[2] <= 0:
+            raise InputError(src, f"the face would be behind the camera (T = {T0.tolist()})")
+        states.append(_FrameState(torch.eye(3), T0, model.exp_mean.clone(), lm, tg))
+    with torch.no_grad() if cfg.jacobian == "analytic" else _nullcontext():
+        for _ in range(cfg.cold_start_rounds):
+            for s in states:
+                pts = model.landmarks(w_id, s.w_exp)[0]
+                s.R, s.T = solve_pose(energy, s.R, s.T, pts, s.landmarks, s.prior, cfg.iterations)
+            w_id = solve_identity(energy, [(s.R, s.T, s.w_exp, s.landmarks) for s in states], w_id, cfg.iterations)
+            exp_basis = model.landmark_exp_basis(w_id)
+            for s in states:
+                s.w_exp = solve_expression(energy, s.R, s.T, exp_basis, s.w_exp, s.landmarks, cfg.iterations)
+        return [_result(model, energy, w_id, s, src) for s, src in zip(states, sources)]
+
+
+def fit(landmarks, model: BilinearFaceModel, camera: Camera | None, translation_prior=None,
+        config: FitConfig | None = None, source: str = "landmarks") -> FaceFit:
+    """Fit the model to one image's 68 landmarks (68, 2); see :func:`fit_frames`."""
+    return fit_frames(model, [landmarks], camera, [translation_prior], config, [source])[0]
+
+
+class FaceTracker:
+    """Tracks a face through a sequence: identity from a few keyframes, then held; each frame warm-starts.
+
+    scikit-learn style: configuration in the constructor, :meth:`fit` learns ``w_id_`` from keyframes,
+    :meth:`track` fits every frame (``rounds`` x ``tracking_iterations`` LM steps per block,
+    starting from the previous frame's R, T, w_exp).
+
+    Args:
+        model: the face model.
+        camera: the colour camera.
+        config: weights and solver settings.
+    """
+
+    def __init__(self, model: BilinearFaceModel, camera: Camera, config: FitConfig | None = None):
+        self.model = model
+        self.camera = camera
+        self.config = config or FitConfig()
+
+    def fit(self, landmarks: Sequence, translation_priors: Sequence | None = None) -> "FaceTracker":
+        """Learn the identity jointly over ``config.n_keyframes`` frames spread evenly over the sequence."""
+        n = len(landmarks)
+        if n == 0:
+            raise InputError("landmarks", "empty sequence")
+        k = min(self.config.n_keyframes, n)
+        keys = np.unique(np.linspace(0, n - 1, k).round().astype(int))
+        pri = [None] * n if translation_priors is None else list(translation_priors)
+        fits = fit_frames(self.model, [landmarks[i] for i in keys], self.camera, [pri[i] for i in keys], self.config,
+                          [f"frame {i}" for i in keys])
+        self.w_id_ = torch.from_numpy(fits[0].w_id).float()
+        self.keyframes_ = keys
+        K = torch.as_tensor(self.camera.K, dtype=torch.float32)
+        self._energy = FaceFitEnergy(self.model, K, self.config)
+        self._exp_basis = self.model.landmark_exp_basis(self.w_id_)
+        self._state: _FrameState | None = None
+        return self
+
+    def reset(self) -> None:
+        """Forget the previous frame (the next one starts cold, identity still held)."""
+        self._state = None
+
+    def track_frame(self, landmarks, translation_prior=None, source: str = "frame") -> FaceFit:
+        """Fit one frame with the identity held, warm-started from the previous frame."""
+        if not hasattr(self, "w_id_"):
+            raise RuntimeError("call fit() first (it learns the identity)")
+        lm = _prepare(landmarks, self.camera, source)
+        tg = None if translation_prior is None else _check_prior(translation_prior, source)
+        cfg, m, e = self.config, self.model, self._energy
+        with torch.no_grad() if cfg.jacobian == "analytic" else _nullcontext():
+            if self._state is None:
+                pts = (self._exp_basis @ m.exp_mean).reshape(N_LANDMARKS, 3)
+                T0 = tg.clone() if tg is not None else initial_translation(pts, lm, e.K)
+                s = _FrameState(torch.eye(3), T0, m.exp_mean.clone(), lm, tg)
+                rounds, iters = cfg.cold_start_rounds, cfg.iterations
+            else:
+                s = _FrameState(self._state.R, self._state.T, self._state.w_exp, lm, tg)
+                rounds, iters = cfg.rounds, cfg.tracking_iterations
+            for _ in range(rounds):
+                pts = (self._exp_basis @ s.w_exp).reshape(N_LANDMARKS, 3)
+                s.R, s.T = solve_pose(e, s.R, s.T, pts, lm, tg, iters)
+                s.w_exp = solve_expression(e, s.R, s.T, self._exp_basis, s.w_exp, lm, iters)
+            self._state = s
+            return _result(m, e, self.w_id_, s, source)
+
+    def track(self, landmarks: Sequence, translation_priors: Sequence | None = None) -> list[FaceFit]:
+        """Fit every frame in order (call :meth:`fit` first, or it is called on this sequence)."""
+        if not hasattr(self, "w_id_"):
+            self.fit(landmarks, translation_priors)
+        self.reset()
+        pri = [None] * len(landmarks) if translation_priors is None else list(translation_priors)
+        return [self.track_frame(lm, tg, f"frame {i}") for i, (lm, tg) in enumerate(zip(landmarks, pri))]
+
+
+def _check_prior(Tg, source: str) -> Tensor:
+    t = np.asarray(Tg, dtype=np.float64).reshape(-1)
+    if t.shape != (3,) or not np.all(np.isfinite(t)) or t[2] <= 0:
+        raise InputError(source, f"translation prior must be 3 finite numbers (metres) with z > 0, got {t.tolist()}")
+    return torch.from_numpy(t).float()
+
+
+class _nullcontext:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        return False
+
+
+def _result(model: BilinearFaceModel, energy: FaceFitEnergy, w_id: Tensor, s: _FrameState, source: str) -> FaceFit:
+    pts = model.landmarks(w_id, s.w_exp)[0]
+    cam_pts = pts @ s.R.T + s.T
+    err = (project(cam_pts, energy.K) - s.landmarks).norm(dim=1)
+    bs = model.blendshape_weights(s.w_exp)
+    names = model.expression_names
+    return FaceFit(
+        rotation=rotation_to_axis_angle(s.R), translation=s.T.detach().double().numpy(),
+        w_id=w_id.detach().double().numpy(), w_exp=s.w_exp.detach().double().numpy(),
+        blendshapes=None if bs is None else {n: float(v) for n, v in zip(names, bs[0].tolist())},
+        rmse_px=float(err.pow(2).mean().sqrt()), landmarks_3d=cam_pts.detach().double().numpy(), source=source)
+
+
+# -- landmark files ----------------------------------------------------------------------------
+def read_landmarks(path) -> np.ndarray:
+    """68 landmarks (68, 2), 0-based pixels, from a 300-W ``.pts`` (1-based, converted), ``.npy`` or ``.json``
+    (a list of 68 [x, y] or ``{"landmarks": [...]}``, 0-based)."""
+    import json
+    from pathlib import Path
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(p, "landmark file not found")
+    suffix = p.suffix.lower()
+    try:
+        if suffix == ".pts":
+            text = p.read_text()
+            body = text[text.index("{") + 1: text.index("}")] if "{" in text else text
+            pts = np.array([[float(v) for v in line.split()] for line in body.splitlines() if line.strip()]) - 1.0
+        elif suffix == ".npy":
+            pts = np.load(p, allow_pickle=False)
+        elif suffix == ".json":
+            d = json.loads(p.read_text())
+            pts = np.asarray(d["landmarks"] if isinstance(d, dict) else d, dtype=np.float64)
+        else:
+            raise InputError(p, f"unknown landmark file type '{suffix}' (use .pts, .npy or .json)")
+    except InputError:
+        raise
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
+        raise InputError(p, f"cannot read landmarks ({exc})") from None
+    return check_landmarks(pts, str(p))
+
+
+def crop_camera(image_path, focal_factor: float = 3.0) -> Camera:
+    """A plausible camera for a face crop of unknown focal length: f = ``focal_factor`` x the larger side,
+    principal point at the image centre.
+
+    300-W crops are 2.2x the face, so f = 3x the crop side is a face seen by a ~50 mm-equivalent
+    lens... at about 0.7 m; any f from 2x to 10x the side fits within 0.1 % of the IOD (the face is
+    nearly affine at such distances), see docs/face.md.
+    """
+    import cv2
+    from pathlib import Path
+
+    p = Path(image_path)
+    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED) if p.is_file() else None
+    if img is None:
+        raise InputError(p, "cannot read the image (needed for its size)")
+    h, w = img.shape[:2]
+    return Camera.from_focal(focal_factor * max(w, h), (w, h))
