@@ -196,8 +196,9 @@ def test_sync_rendered_offset_within_a_tenth_of_a_frame(fps_a, fps_b, start_a, s
     assert np.max(np.abs(res.a_to_b(t) - (true_rate * t + true_off))) < 0.1 * frame
     assert abs(res.rate - true_rate) < 1e-3
     # ... and with the rate fixed (true rate 1 here) the offset itself is within 0.1 frame.
-    fixed = synchronize(a, b, dataclasses.replace(SyncConfig(), matching=MatchConfig(fit_rate=False)))
-    assert fixed.rate == 1.0
+    # (The same events matched again with --no-fit-rate: no need to decode the streams twice.)
+    fixed = match_events(res.events_a_s, res.events_b_s, MatchConfig(fit_rate=False))
+    assert fixed.rate == 1.0 and fixed.pairs == res.matched
     assert abs(fixed.offset_s - true_off) < 0.1 * frame, (fixed.offset_s - true_off) / frame
 
 
@@ -210,7 +211,7 @@ def test_sync_rendered_clock_drift_fitted():
     true_rate, true_off = true_clock_map(a, b)
     assert res.rate_fitted and abs(res.rate - true_rate) < 1e-5
     assert abs(res.offset_s - true_off) < 0.1 / 30.0
-    fixed = synchronize(a, b, dataclasses.replace(SyncConfig(), matching=MatchConfig(fit_rate=False)))
+    fixed = match_events(res.events_a_s, res.events_b_s, MatchConfig(fit_rate=False))
     assert fixed.max_residual_s > 2e-3      # a rate of 1 cannot explain the drift
 
 

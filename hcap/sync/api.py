@@ -158,6 +158,7 @@ def synchronize(source_a, source_b, config: SyncConfig | None = None, progress: 
     detections = []
     for src in (source_a, source_b):
         trace, det = detect(src, cfg, progress)
+        trace.kept = {}  # the raw frames were only needed for the onsets; do not hold them in the result
         if not det.events:
             raise InputError(trace.path, _no_flash_message(trace, det, cfg))
         log.info("%s: %d flash(es) at %s s", trace.path, len(det.events), ", ".join(f"{e.onset_s:.3f}" for e in det.events))

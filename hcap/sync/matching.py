@@ -162,6 +162,8 @@ def match_events(ta, tb, config: MatchConfig | None = None) -> ClockFit:
         if new == pairs or len(new) < len(pairs):
             break
         pairs = new
+    else:
+        rate, offset = fit_clock(ta[[p[0] for p in pairs]], tb[[p[1] for p in pairs]], cfg.fit_rate)
     res = _residual(ta, tb, pairs, rate, offset)
     return ClockFit(rate, offset, pairs, float(np.sqrt(np.mean(res ** 2))), float(np.max(np.abs(res))),
                     bool(cfg.fit_rate and len(pairs) >= 2), runner)
