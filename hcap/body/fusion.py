@@ -1,0 +1,825 @@
+"""Body scan: fuse a depth sequence of a person turning (or a camera moving around them) into one mesh.
+
+KinectFusion (Newcombe et al. 2011) for a person, in plain torch:
+
+1. frame 0 is cut down to the person by :func:`hcap.body.depth.segment_person` (floor RANSAC, nearest
+   person-sized part); the floor and the person's extent place the *body frame* (metres, Y up, the floor
+   at ``y = 0``, +Z towards the first camera, so a person who starts facing the camera faces +Z as the
+   default body does) and a voxel box around the person in it (:func:`place_volume`);
+2. every later frame is cut by that box (readings that land in the box, above the floor, under the
+   predicted pose): the person turns *inside* the box while the room stays outside, and this costs a
+   few vector operations instead of a full segmentation;
+3. tracking: the volume is raycast from the previous camera pose (:func:`raycast_tsdf`: vertex and
+   normal maps of the zero crossing) and the frame is aligned to it by point-to-plane ICP with projective
+   data association, coarse to fine over point subsamplings (:func:`track_frame`; Gauss-Newton steps with
+   autograd Jacobians of :class:`PointToPlaneEnergy`), started from a constant-velocity prediction;
+4. fusion: projective TSDF integration of every voxel (:func:`integrate_tsdf`, vectorised); readings
+   that are not the person still carve free space in front of them;
+5. extraction: :func:`tsdf_to_field` closes what no camera saw (voxels that were only ever *behind* the
+   person are inside, the rest outside; below the floor is outside), scikit-image's marching cubes, the
+   largest connected part, the remaining holes filled (:func:`extract_mesh`).
+
+Why not Open3D: its ScalableTSDFVolume does steps 4-5 well, but its wheel is ~400 MB with a web-dashboard
+dependency tree (dash, flask, ipywidgets) -- larger than all of hcap's other dependencies together. The
+TSDF integration here is ~15 lines of vectorised torch, and the one part a library does much better,
+marching cubes (Lewiner's topology-correct tables), comes from scikit-image.
+
+Conventions: camera space is OpenCV's (x right, y down, z forward, metres).  Poses are 4x4
+``body_from_camera`` matrices (a camera-space point ``p`` is at ``R p + t`` in the body frame).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from hcap.body.depth import DepthConfig, FloorPlane
+from hcap.camera import Camera
+from hcap.errors import InputError
+
+log = logging.getLogger(__name__)
+
+
+class TrackingLostError(InputError):
+    """Camera tracking failed at a frame; ``frame`` is its index and the partial scan was kept."""
+
+    def __init__(self, source, problem: str, frame: int):
+        super().__init__(source, problem)
+        self.frame = frame
+
+
+@dataclass
+class ScanConfig:
+    """``hcap body scan`` settings (configs/body_scan.toml mirrors them); defaults and their reasons."""
+
+    # Voxel edge: a Kinect v1 pixel covers ~1 cm at 2.5 m (320x240) and marching cubes interpolates
+    # below a voxel, so 1 cm keeps the surface error a few mm while a body's box stays ~3 M voxels.
+    voxel_m: float = 0.01
+    # Truncation band: 3-4 sigma of Kinect v1 noise at 2.5-3 m (~1 cm), and >= 3 voxels.
+    truncation_m: float = 0.04
+    # Free space left around the person's extent in frame 0; the arms of a turning A-pose swing
+    # through a disc as wide as the person is wide, so the box is square in x-z.
+    margin_m: float = 0.12
+    # Smallest half-width of the box in x-z: a person seen from the side is narrow in frame 0.
+    min_half_width_m: float = 0.35
+    # Running-average cap: old observations fade after ~this many frames (KinectFusion's W_max).
+    max_weight: float = 64.0
+    # A turnaround needs frames from all sides; fewer than this is refused (a single frame fuses to
+    # a front shell extruded backwards, not a body).
+    min_frames: int = 10
+    # ICP: data points subsampled every 4th, 2nd, 1st pixel (coarse to fine), iterations per level.
+    icp_strides: tuple[int, ...] = (4, 2, 1)
+    icp_iterations: tuple[int, ...] = (6, 4, 3)
+    # Correspondences farther than this (after the prediction) or with normals more than this apart are outliers.
+    icp_max_distance_m: float = 0.06
+    # Huber scale of the point-to-plane residuals: ~2 sigma of the noise at 2.5 m.
+    icp_huber_m: float = 0.01
+    # The model is raycast at the image size divided by this: projective association does not need
+    # every pixel, and the raycast is the costliest part of tracking.
+    raycast_downsample: int = 2
+    # Tracking is lost when fewer than this share of the frame's points find a correspondence, or
+    # their RMS point-to-plane residual exceeds lost_rms_m, or a step jumps more than these bounds.
+    lost_inlier_fraction: float = 0.35
+    lost_rms_m: float = 0.02
+    max_step_rotation_deg: float = 20.0
+    max_step_translation_m: float = 0.15
+    # Predict each pose from the last two (a turning person turns steadily).
+    constant_velocity: bool = True
+    # Readings this close above the floor are the floor (Kinect noise at 3 m is ~1.5 cm).
+    floor_clearance_m: float = 0.03
+    # Which readings are the subject: "person" (segment_person on frame 0) or "scene" (everything in
+    # range above the floor: objects on a table, or a scene without anyone in it).
+    subject: str = "person"
+    # Frame 0's person cut (floor RANSAC, the depth range, person selection).
+    depth: DepthConfig = field(default_factory=DepthConfig)
+
+    def __post_init__(self):
+        if not (self.voxel_m > 0 and self.truncation_m >= 2 * self.voxel_m):
+            raise ValueError(f"need voxel_m > 0 and truncation_m >= 2 voxels, got {self.voxel_m}, {self.truncation_m}")
+        if len(self.icp_strides) != len(self.icp_iterations) or not self.icp_strides:
+            raise ValueError("icp_strides and icp_iterations must be equally long and not empty")
+        if self.subject not in ("person", "scene"):
+            raise ValueError(f"subject must be 'person' or 'scene', got {self.subject!r}")
+        if self.min_frames < 1:
+            raise ValueError(f"min_frames must be >= 1, got {self.min_frames}")
+
+
+# -- the volume --------------------------------------------------------------------------------
+@dataclass
+class TSDFVolume:
+    """A truncated signed distance volume, axis-aligned in the body frame.
+
+    Attributes:
+        tsdf: (X, Y, Z) float32 in [-1, 1], SDF / truncation; +1 where never observed.
+        weight: (X, Y, Z) float32 observation weights (0 = never observed).
+        behind: (X, Y, Z) int16 occlusion votes: frames in which the voxel lay behind the subject's
+            surface (beyond the band) minus frames in which it lay at or in front of another surface.
+        origin: (3,) body-frame position of voxel (0, 0, 0)'s centre.
+        voxel_m, truncation_m: voxel edge and truncation distance, metres.
+    """
+
+    tsdf: torch.Tensor
+    weight: torch.Tensor
+    behind: torch.Tensor
+    origin: np.ndarray
+    voxel_m: float
+    truncation_m: float
+
+    @classmethod
+    def empty(cls, origin, shape: tuple[int, int, int], voxel_m: float, truncation_m: float) -> "TSDFVolume":
+        """A volume of ``shape`` voxels, nothing observed.
+
+        Example:
+            >>> v = TSDFVolume.empty([0, 0, 0], (4, 5, 6), 0.01, 0.03)
+            >>> tuple(v.tsdf.shape), float(v.tsdf.max()), float(v.weight.sum())
+            ((4, 5, 6), 1.0, 0.0)
+        """
+        shape = tuple(int(s) for s in shape)
+        return cls(torch.ones(shape), torch.zeros(shape), torch.zeros(shape, dtype=torch.int16),
+                   np.asarray(origin, dtype=np.float64).reshape(3), float(voxel_m), float(truncation_m))
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(self.tsdf.shape)  # type: ignore[return-value]
+
+    def axes(self) -> list[np.ndarray]:
+        """Body-frame coordinates of the voxel centres along x, y and z."""
+        return [self.origin[a] + self.voxel_m * np.arange(n) for a, n in enumerate(self.shape)]
+
+    def save(self, path: str | os.PathLike, **extra: np.ndarray) -> None:
+        """Write the volume (and extra arrays such as the poses) to an .npz atomically."""
+        from hcap.io.atomic import save_npz_atomic
+
+        save_npz_atomic(path, tsdf=self.tsdf.numpy(), weight=self.weight.numpy(), behind=self.behind.numpy(),
+                        origin=self.origin, voxel_m=np.array(self.voxel_m), truncation_m=np.array(self.truncation_m),
+                        **extra)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "TSDFVolume":
+        with np.load(path, allow_pickle=False) as z:
+            return cls(torch.from_numpy(z["tsdf"]), torch.from_numpy(z["weight"]), torch.from_numpy(z["behind"]),
+                       z["origin"], float(z["voxel_m"]), float(z["truncation_m"]))
+
+
+def _rays_norm(camera: Camera) -> torch.Tensor:
+    """(H, W) length of the camera ray through each pixel with z = 1 (turns z-differences into distances)."""
+    W, H = camera.size
+    u = (torch.arange(W, dtype=torch.float32) - camera.cx) / camera.fx
+    v = (torch.arange(H, dtype=torch.float32) - camera.cy) / camera.fy
+    return torch.sqrt(1.0 + u[None, :] ** 2 + v[:, None] ** 2)
+
+
+def integrate_tsdf(volume: TSDFVolume, depth_m: torch.Tensor, subject: torch.Tensor, camera: Camera,
+                   body_from_camera: np.ndarray, max_weight: float = 64.0,
+                   ray_norm: torch.Tensor | None = None) -> None:
+    """Projective TSDF integration of one depth frame into ``volume`` (in place).
+
+    Every voxel is projected into the image (nearest pixel).  Where the pixel is the subject's, the
+    signed distance along the ray ``(d - z) · |ray|`` updates the running average if it is above
+    ``-truncation`` (voxels farther behind are only marked ``behind``); any other reading marks the
+    voxels more than a truncation in front of it as free (+1).
+
+    Args:
+        volume: the TSDF, updated in place.
+        depth_m: (H, W) float32 metres, 0 = no reading.
+        subject: (H, W) bool, pixels of the person (the others only carve free space).
+        camera: intrinsics at (W, H).
+        body_from_camera: (4, 4) pose of the camera in the body frame.
+
+    Example:
+        >>> cam = Camera.from_focal(20.0, (16, 16))
+        >>> vol = TSDFVolume.empty([-0.2, -0.2, 0.8], (21, 21, 21), 0.02, 0.06)
+        >>> d = torch.full((16, 16), 1.0); integrate_tsdf(vol, d, d > 0, cam, np.eye(4))
+        >>> [round(float(vol.tsdf[10, 10, k]), 2) for k in (7, 10, 12)]   # z = 0.94, 1.0, 1.04
+        [1.0, 0.0, -0.67]
+    """
+    H, W = depth_m.shape
+    if (W, H) != tuple(camera.size):
+        raise ValueError(f"depth is {W}x{H} but the camera is {camera.size[0]}x{camera.size[1]}")
+    T = np.linalg.inv(np.asarray(body_from_camera, dtype=np.float64))  # camera_from_body
+    K = np.array([[camera.fx, 0, camera.cx], [0, camera.fy, camera.cy], [0, 0, 1.0]])
+    P = K @ T[:3]  # (3, 4): voxel -> (u z, v z, z)
+    ax = volume.axes()
+    # The map is affine, so each of u z, v z, z is a sum of three per-axis terms (2 ops a voxel each).
+    def affine(row):
+        return (torch.from_numpy((P[row, 0] * ax[0] + P[row, 3]).astype(np.float32))[:, None, None]
+                + torch.from_numpy((P[row, 1] * ax[1]).astype(np.float32))[None, :, None]
+                + torch.from_numpy((P[row, 2] * ax[2]).astype(np.float32))[None, None, :])
+    z = affine(2)
+    inv_z = 1.0 / z.clamp_min(1e-3)
+    # Pixel lookup in a table padded by one "no reading" pixel all round: voxels outside the image
+    # (or behind the camera) land on the border and are left alone.
+    u = (affine(0) * inv_z).add_(1.5).clamp_(0, W + 1).to(torch.int32)
+    v = (affine(1) * inv_z).add_(1.5).clamp_(0, H + 1).to(torch.int32)
+    u.masked_fill_(z <= 1e-3, 0)
+    pix = v.mul_(W + 2).add_(u)
+    # One gather of (signed depth, ray length): + for the subject's readings, - for others, 0 none.
+    rn = ray_norm if ray_norm is not None else _rays_norm(camera)
+    signed = torch.where(subject, depth_m, -depth_m)
+    table = torch.zeros(H + 2, W + 2, 2)
+    table[1:-1, 1:-1, 0] = signed
+    table[1:-1, 1:-1, 1] = rn
+    g = table.reshape(-1, 2)[pix.reshape(-1)].reshape(z.shape + (2,))
+    val, rn_v = g[..., 0], g[..., 1]
+    sdf = (val.abs() - z).mul_(rn_v)  # signed distance along the ray
+    trunc = volume.truncation_m
+    subj = val > 0
+    other = val < 0
+    band = subj & (sdf >= -trunc)
+    upd = band | (other & (sdf > trunc))
+    obs = torch.where(band, sdf.div_(trunc).clamp_(max=1.0), 1.0)
+    w_new = volume.weight + upd
+    # Running average: tsdf += (obs - tsdf) / w_new where updated.
+    volume.tsdf.add_(obs.sub_(volume.tsdf).mul_(upd).div_(w_new.clamp_min(1.0)))
+    torch.clamp(w_new, max=max_weight, out=volume.weight)
+    # Occlusion votes for the voxels no band reaches: +1 behind the subject, -1 at or in front of
+    # another surface (the floor behind the feet is occluded in a few views only).
+    volume.behind += (subj & ~band).to(torch.int16) - (other & (sdf > -1.0)).to(torch.int16)
+
+
+def _sample(volume: TSDFVolume, grid_vol: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Trilinear TSDF values at body-frame points (N, 3); +1 outside the volume."""
+    n = torch.tensor(volume.shape, dtype=torch.float32)
+    idx = (points - torch.from_numpy(volume.origin.astype(np.float32))) / volume.voxel_m
+    g = 2.0 * idx / (n - 1) - 1.0  # align_corners=True coordinates, x y z
+    # grid_sample's grid is (x -> last dim, y -> middle, z -> first) of the (D, H, W) input = (X, Y, Z).
+    out = torch.nn.functional.grid_sample(grid_vol, g.flip(-1).reshape(1, 1, 1, -1, 3), mode="bilinear",
+                                          padding_mode="border", align_corners=True)
+    vals = out.reshape(-1)
+    outside = ((idx < 0) | (idx > n - 1)).any(-1)
+    return torch.where(outside, torch.ones_like(vals), vals)
+
+
+class RaycastMaps(NamedTuple):
+    vertices: torch.Tensor  # (h, w, 3) body-frame surface points, NaN where the ray missed
+    normals: torch.Tensor  # (h, w, 3) body-frame unit normals (outward), NaN where missed
+    camera: Camera  # the (downsampled) camera the maps are in
+
+
+def raycast_tsdf(volume: TSDFVolume, camera: Camera, body_from_camera: np.ndarray, max_steps: int = 200) -> RaycastMaps:
+    """Vertex and normal maps of the volume's first + to - zero crossing seen from a camera.
+
+    Rays march from where they enter the box, by 0.8 of the truncation times the TSDF value (never
+    less than a voxel): in free space (+1) that skips most of the band, near the surface it slows.
+
+    Example:
+        >>> cam = Camera.from_focal(20.0, (16, 16))
+        >>> vol = TSDFVolume.empty([-0.2, -0.2, 0.8], (21, 21, 21), 0.02, 0.06)
+        >>> integrate_tsdf(vol, torch.full((16, 16), 1.0), torch.ones(16, 16, dtype=torch.bool), cam, np.eye(4))
+        >>> m = raycast_tsdf(vol, cam, np.eye(4))
+        >>> round(float(m.vertices[8, 8, 2]), 3), [round(float(x), 2) for x in m.normals[8, 8]]
+        (1.0, [0.0, 0.0, -1.0])
+    """
+    W, H = camera.size
+    T = torch.from_numpy(np.asarray(body_from_camera, dtype=np.float32))
+    u = (torch.arange(W, dtype=torch.float32) - camera.cx) / camera.fx
+    v = (torch.arange(H, dtype=torch.float32) - camera.cy) / camera.fy
+    dirs_c = torch.stack([u[None, :].expand(H, W), v[:, None].expand(H, W), torch.ones(H, W)], -1).reshape(-1, 3)
+    dirs = dirs_c @ T[:3, :3].T
+    dirs = dirs / dirs.norm(dim=-1, keepdim=True)
+    o = T[:3, 3]
+    lo = torch.from_numpy(volume.origin.astype(np.float32))
+    hi = lo + volume.voxel_m * (torch.tensor(volume.shape, dtype=torch.float32) - 1)
+    with torch.no_grad():
+        inv = 1.0 / torch.where(dirs.abs() < 1e-9, torch.full_like(dirs, 1e-9), dirs)
+        t0 = (lo - o) * inv
+        t1 = (hi - o) * inv
+        t_near = torch.minimum(t0, t1).amax(-1).clamp_min(0.0)
+        t_far = torch.maximum(t0, t1).amin(-1)
+        grid_vol = volume.tsdf[None, None]
+        active = torch.nonzero(t_near < t_far).squeeze(-1)
+        t = t_near[active].clone()
+        f_prev = torch.ones_like(t)
+        t_prev = t.clone()
+        hit_t = torch.full((H * W,), float("nan"))
+        trunc, vox = volume.truncation_m, volume.voxel_m
+        for _ in range(max_steps):
+            if len(active) == 0:
+                break
+            p = o + t[:, None] * dirs[active]
+            f = _sample(volume, grid_vol, p)
+            cross = (f_prev > 0) & (f < 0)
+            if cross.any():
+                tc = t_prev[cross] + (t[cross] - t_prev[cross]) * f_prev[cross] / (f_prev[cross] - f[cross])
+                hit_t[active[cross]] = tc
+            # A ray leaving the box or crossing stops; a ray entering from behind (- to +) goes on.
+            go = ~cross & (t < t_far[active])
+            step = (0.8 * trunc * f.abs()).clamp_min(vox)
+            active, t_prev, f_prev, t = active[go], t[go], f[go], (t + step)[go]
+        hit = ~torch.isnan(hit_t)
+        verts = torch.full((H * W, 3), float("nan"))
+        normals = torch.full((H * W, 3), float("nan"))
+        if hit.any():
+            p = o + hit_t[hit][:, None] * dirs[hit]
+            g = torch.zeros_like(p)
+            e = vox
+            for a in range(3):
+                dp = torch.zeros(3)
+                dp[a] = e
+                g[:, a] = _sample(volume, grid_vol, p + dp) - _sample(volume, grid_vol, p - dp)
+            nn_ = g / g.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+            good = g.norm(dim=-1) > 1e-6
+            idx = torch.nonzero(hit).squeeze(-1)
+            verts[idx[good]] = p[good]
+            normals[idx[good]] = nn_[good]
+    return RaycastMaps(verts.reshape(H, W, 3), normals.reshape(H, W, 3), camera)
+
+
+# -- tracking ----------------------------------------------------------------------------------
+def se3_exp(xi: torch.Tensor) -> torch.Tensor:
+    """Rotation (3, 3) and translation of a twist ``xi`` (6,) = (omega, v), as one (3, 4) matrix.
+
+    The translation is applied after the rotation (``x -> R x + v``), which is all an ICP step needs.
+
+    Example:
+        >>> se3_exp(torch.zeros(6)).tolist()[0]
+        [1.0, 0.0, 0.0, 0.0]
+    """
+    from hcap.body.lbs import axis_angle_to_matrix
+
+    return torch.cat([axis_angle_to_matrix(xi[:3]), xi[3:, None]], -1)
+
+
+class PointToPlaneEnergy(nn.Module):
+    """Point-to-plane residuals ``n_i · ((I + [omega]x) p_i + v − q_i)`` of data points against model points.
+
+    Buffers: ``points`` (N, 3) data in the current estimate's frame, ``targets`` (N, 3) model points,
+    ``normals`` (N, 3) model normals, ``weights`` (N,) robust weights; the variable is the twist ``xi`` (6,).
+    """
+
+    def __init__(self, points: torch.Tensor, targets: torch.Tensor, normals: torch.Tensor, weights: torch.Tensor):
+        super().__init__()
+        for name, x in (("points", points), ("targets", targets), ("normals", normals)):
+            if x.ndim != 2 or x.shape[1] != 3 or x.shape[0] != points.shape[0]:
+                raise ValueError(f"{name} must be (N, 3) with N = {points.shape[0]}, got {tuple(x.shape)}")
+        self.register_buffer("points", points)
+        self.register_buffer("targets", targets)
+        self.register_buffer("normals", normals)
+        self.register_buffer("weights", weights)
+
+    def residuals(self, xi: torch.Tensor) -> torch.Tensor:
+        # Linearised about the current estimate (R = I + [omega]x): ICP steps are small, the exact
+        # exp(xi) is applied to the pose afterwards, and the Jacobian stays cheap.
+        moved = self.points + torch.linalg.cross(xi[:3].expand_as(self.points), self.points) + xi[3:]
+        return self.weights.sqrt() * ((moved - self.targets) * self.normals).sum(-1)
+
+    def forward(self, xi: torch.Tensor) -> torch.Tensor:
+        return (self.residuals(xi) ** 2).sum()
+
+
+def gauss_newton_step(energy: PointToPlaneEnergy, damping: float = 1e-6) -> torch.Tensor:
+    """One Gauss-Newton step (6,) of a residual module at ``xi = 0`` with an autograd (forward-mode) Jacobian."""
+    xi0 = torch.zeros(6, dtype=energy.points.dtype)
+    r = energy.residuals(xi0)
+    J = torch.func.jacfwd(energy.residuals)(xi0)  # (N, 6): six tangents, cheaper than N reverse passes
+    A = J.T @ J + damping * torch.eye(6, dtype=J.dtype)
+    return -torch.linalg.solve(A, J.T @ r)
+
+
+class TrackResult(NamedTuple):
+    body_from_camera: np.ndarray  # (4, 4)
+    inlier_fraction: float
+    rms_m: float
+
+
+def _associate(points_b: torch.Tensor, maps: RaycastMaps, camera_from_body_ref: torch.Tensor, max_dist: float):
+    """Projective association: data points (N, 3, body frame) -> model points and normals seen from the reference camera."""
+    cam = maps.camera
+    W, H = cam.size
+    pc = points_b @ camera_from_body_ref[:3, :3].T + camera_from_body_ref[:3, 3]
+    z = pc[:, 2].clamp_min(1e-6)
+    u = torch.round(pc[:, 0] / z * cam.fx + cam.cx).long()
+    v = torch.round(pc[:, 1] / z * cam.fy + cam.cy).long()
+    ok = (pc[:, 2] > 1e-6) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    idx = (v.clamp(0, H - 1) * W + u.clamp(0, W - 1))
+    q = maps.vertices.reshape(-1, 3)[idx]
+    n = maps.normals.reshape(-1, 3)[idx]
+    ok &= ~torch.isnan(q[:, 0])
+    ok &= ((points_b - torch.nan_to_num(q)).norm(dim=-1) < max_dist)
+    return q, n, ok
+
+
+def track_frame(points_c: torch.Tensor, pixels_index: torch.Tensor, image_size: tuple[int, int], maps: RaycastMaps,
+                reference_pose: np.ndarray, initial_pose: np.ndarray, config: ScanConfig) -> TrackResult:
+    """Align one frame's subject points to the raycast model by point-to-plane ICP, coarse to fine.
+
+    Args:
+        points_c: (N, 3) camera-space points of the frame (its subject's readings).
+        pixels_index: (N,) their pixel index ``y * W + x`` (for the strided subsampling).
+        image_size: (W, H) of the frame.
+        maps: raycast of the model from ``reference_pose``.
+        reference_pose, initial_pose: (4, 4) body_from_camera of the raycast and the prediction.
+
+    Returns:
+        :class:`TrackResult` with the refined pose and the inlier share and RMS residual at the finest level.
+    """
+    W = image_size[0]
+    Tref = torch.from_numpy(np.linalg.inv(reference_pose).astype(np.float32))
+    T = torch.from_numpy(np.asarray(initial_pose, dtype=np.float32)).clone()
+    xs, ys = pixels_index % W, pixels_index // W
+    frac, rms = 0.0, float("inf")
+    for stride, iters in zip(config.icp_strides, config.icp_iterations):
+        sel = (xs % stride == 0) & (ys % stride == 0)
+        P = points_c[sel]
+        if len(P) < 30:
+            P = points_c
+        for _ in range(iters):
+            Pb = P @ T[:3, :3].T + T[:3, 3]
+            q, n, ok = _associate(Pb, maps, Tref, config.icp_max_distance_m)
+            if int(ok.sum()) < 6:
+                return TrackResult(T.double().numpy(), 0.0, float("inf"))
+            r = ((Pb[ok] - q[ok]) * n[ok]).sum(-1)
+            w = torch.where(r.abs() <= config.icp_huber_m, torch.ones_like(r), config.icp_huber_m / r.abs())
+            energy = PointToPlaneEnergy(Pb[ok], q[ok], n[ok], w)
+            xi = gauss_newton_step(energy)
+            M = se3_exp(xi)
+            T = torch.cat([torch.cat([M[:, :3] @ T[:3, :3], (M[:, :3] @ T[:3, 3] + M[:, 3])[:, None]], 1), T[3:]], 0)
+            frac = float(ok.float().mean())
+            rms = float(r.pow(2).mean().sqrt())
+            if float(xi.norm()) < 1e-5:
+                break
+    return TrackResult(T.double().numpy(), frac, rms)
+
+
+# -- placing the volume --------------------------------------------------------------------------
+def body_frame(floor: FloorPlane | None, points_c: np.ndarray) -> np.ndarray:
+    """(4, 4) body_from_camera of frame 0: Y up (the floor normal), +Z towards the camera, floor at y = 0.
+
+    Without a floor the camera's up (-y) is used and the lowest subject point is the floor.
+
+    Example:
+        >>> pts = np.array([[0.0, 1.0, 3.0], [0.0, -0.6, 3.0]])           # a 1.6 m pole 3 m ahead
+        >>> M = body_frame(FloorPlane(np.array([0.0, -1.0, 0.0]), 1.0), pts)
+        >>> (M @ [0.0, 1.0, 3.0, 1.0]).round(6).tolist()                  # its foot on the floor
+        [0.0, 0.0, 0.0, 1.0]
+    """
+    P = np.asarray(points_c, dtype=np.float64).reshape(-1, 3)
+    if floor is not None:
+        up, off = np.asarray(floor.normal, float), float(floor.offset)
+    else:
+        up = np.array([0.0, -1.0, 0.0])
+        off = -float(np.min(P @ up))
+    fwd = -np.array([0.0, 0.0, 1.0])  # towards the camera
+    fwd = fwd - (fwd @ up) * up
+    fwd /= np.linalg.norm(fwd)
+    x = np.cross(up, fwd)
+    R = np.stack([x, up, fwd])  # rows: body axes in camera coordinates
+    # Origin on the floor below the subject's centre (x-z of its median point).
+    c = np.median(P, axis=0)
+    c_floor = c - (c @ up + off) * up
+    M = np.eye(4)
+    M[:3, :3] = R
+    M[:3, 3] = -R @ c_floor
+    return M
+
+
+def place_volume(points_b: np.ndarray, config: ScanConfig) -> TSDFVolume:
+    """An empty volume around frame 0's subject points (body frame): a square x-z box about their
+    vertical axis pushed back by half their visible thickness, from the floor to above their top.
+
+    Example:
+        >>> pts = np.array([[-0.2, 0.0, 0.0], [0.2, 1.7, 0.1]])
+        >>> v = place_volume(pts, ScanConfig())
+        >>> v.shape, [round(float(x), 2) for x in v.origin]
+        ((95, 188, 95), [-0.47, -0.05, -0.52])
+    """
+    P = np.asarray(points_b, dtype=np.float64)
+    lo, hi = np.percentile(P, 0.5, axis=0), np.percentile(P, 99.5, axis=0)
+    cx = 0.5 * (lo[0] + hi[0])
+    cz = float(np.median(P[:, 2]))  # the visible front; the body extends behind it
+    half = max(0.5 * (hi[0] - lo[0]), config.min_half_width_m) + config.margin_m
+    cz_axis = cz - 0.1  # a torso is ~0.2 m deep: its vertical axis lies ~0.1 m behind the visible front
+    vox = config.voxel_m
+    y0 = -0.05  # a little below the floor, so the soles close on the floor clip
+    y1 = hi[1] + config.margin_m
+    n_xz = int(math.ceil(2 * half / vox)) + 1
+    n_y = int(math.ceil((y1 - y0) / vox)) + 1
+    origin = np.array([cx - half, y0, cz_axis - half])
+    return TSDFVolume.empty(origin, (n_xz, n_y, n_xz), vox, config.truncation_m)
+
+
+# -- extraction --------------------------------------------------------------------------------
+def tsdf_to_field(volume: TSDFVolume) -> np.ndarray:
+    """(X, Y, Z) float32 field for marching cubes: the TSDF where observed; unobserved voxels inside (-1)
+    if seen behind the subject, outside (+1) otherwise; outside below the floor (y < 0)."""
+    f = torch.where(volume.weight > 0, volume.tsdf, torch.where(volume.behind > 0, -torch.ones(()), torch.ones(())))
+    y = torch.from_numpy(volume.axes()[1].astype(np.float32))
+    f = torch.where(y[None, :, None] < 0, torch.ones(()), f)
+    return f.numpy()
+
+
+def extract_mesh(volume: TSDFVolume, keep: str = "largest"):
+    """Marching cubes (scikit-image) on :func:`tsdf_to_field`, padded with +1 so the surface closes at
+    the box; the largest connected part kept (``keep="all"``: every part); holes filled.
+
+    Returns:
+        a ``trimesh.Trimesh`` in the body frame (metres), or None when the volume holds no surface.
+    """
+    import trimesh
+    from skimage.measure import marching_cubes
+
+    f = np.pad(tsdf_to_field(volume), 1, constant_values=1.0)
+    if not (f.min() < 0 < f.max()):
+        return None
+    verts, faces, _, _ = marching_cubes(f, level=0.0, spacing=(volume.voxel_m,) * 3, allow_degenerate=False)
+    verts = verts - volume.voxel_m + volume.origin  # undo the padding
+    mesh = trimesh.Trimesh(verts, faces, process=True)
+    if keep == "largest" and len(mesh.faces):
+        parts = mesh.split(only_watertight=False)
+        if len(parts) > 1:
+            mesh = max(parts, key=lambda m: len(m.faces))
+    trimesh.repair.fill_holes(mesh)
+    trimesh.repair.fix_normals(mesh)
+    return mesh
+
+
+# -- the pipeline --------------------------------------------------------------------------------
+class ScanResult(NamedTuple):
+    mesh: object  # trimesh.Trimesh in the body frame, or None
+    volume: TSDFVolume
+    poses: np.ndarray  # (F, 4, 4) body_from_camera of every fused frame; poses[0] places the body frame
+    floor: FloorPlane | None  # frame 0's floor, camera space
+    track: list  # per frame (inlier fraction, RMS residual m) of the ICP, (1, 0) for frame 0
+
+
+def list_depth_files(depth_dir: str | os.PathLike, pattern: str = "*") -> list[Path]:
+    """Depth images in a folder matching ``pattern``, in sorted name order.
+
+    Raises:
+        InputError: the folder is missing or holds no matching images.
+    """
+    from hcap.io.frames import IMAGE_SUFFIXES
+
+    d = Path(depth_dir)
+    if not d.is_dir():
+        raise InputError(d, "depth folder not found")
+    files = sorted(p for p in d.glob(pattern) if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    if not files:
+        raise InputError(d, f"no depth images matching {pattern!r} ({', '.join(IMAGE_SUFFIXES)})")
+    return files
+
+
+def read_raw_depth(path: str | os.PathLike) -> np.ndarray:
+    """One depth image as stored (uint16 units expected; checked by the scan)."""
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError(path, "could not be decoded as an image")
+    if img.ndim == 3:
+        raise InputError(path, f"has {img.shape[2]} channels; a depth image has one (is it the colour image? "
+                               "use --pattern to pick the depth files)")
+    return img
+
+
+def _subject_mask(depth: torch.Tensor, points_c: torch.Tensor, pose: np.ndarray, volume: TSDFVolume,
+                  config: ScanConfig) -> torch.Tensor:
+    """(H, W) readings that land inside the volume's box, above the floor, under ``pose``."""
+    T = torch.from_numpy(np.asarray(pose, dtype=np.float32))
+    Pb = points_c.reshape(-1, 3) @ T[:3, :3].T + T[:3, 3]
+    lo = torch.from_numpy(volume.origin.astype(np.float32))
+    hi = lo + volume.voxel_m * (torch.tensor(volume.shape, dtype=torch.float32) - 1)
+    inside = ((Pb >= lo) & (Pb <= hi)).all(-1) & (Pb[:, 1] > config.floor_clearance_m)
+    d = depth.reshape(-1)
+    inside &= (d >= config.depth.min_depth_m) & (d <= config.depth.max_depth_m)
+    return inside.reshape(depth.shape)
+
+
+def _backproject_t(depth: torch.Tensor, camera: Camera) -> torch.Tensor:
+    H, W = depth.shape
+    u = (torch.arange(W, dtype=torch.float32) - camera.cx) / camera.fx
+    v = (torch.arange(H, dtype=torch.float32) - camera.cy) / camera.fy
+    return torch.stack([u[None, :] * depth, v[:, None] * depth, depth], -1)
+
+
+def _motion(a: np.ndarray, b: np.ndarray, centre: np.ndarray) -> tuple[float, float]:
+    """Rotation (degrees) between two body_from_camera poses and how far the body-frame point ``centre``
+    moves in the camera (an orbit about the subject moves the camera far but the subject little)."""
+    D = np.linalg.inv(a) @ b
+    ang = math.degrees(math.acos(float(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1))))
+    c = np.append(centre, 1.0)
+    return ang, float(np.linalg.norm((np.linalg.inv(a) @ c - np.linalg.inv(b) @ c)[:3]))
+
+
+def _first_frame(raw: np.ndarray, camera: Camera, config: ScanConfig, source) -> tuple[np.ndarray, FloorPlane | None, np.ndarray]:
+    """Frame 0: the subject's mask, the floor and the subject's camera-space points."""
+    from hcap.body.depth import backproject_depth, depth_to_metres, fit_floor_plane, segment_person
+
+    dc = config.depth
+    if config.subject == "person":
+        seg = segment_person(raw, camera, dc, source=source)
+        return seg.mask & (seg.depth_m > 0), seg.floor, seg.points
+    depth = depth_to_metres(raw, camera, dc.scale_m, source)
+    P = backproject_depth(depth, camera)
+    valid = (depth >= dc.min_depth_m) & (depth <= dc.max_depth_m)
+    if not valid.any():
+        raise InputError(source, f"nothing in the depth range {dc.min_depth_m}-{dc.max_depth_m} m")
+    floor = fit_floor_plane(P[valid], dc.floor_inlier_m, dc.floor_max_tilt_deg, dc.floor_ransac_iters,
+                            dc.floor_ransac_points, dc.floor_min_fraction, dc.floor_max_below) if dc.floor else None
+    mask = valid
+    if floor is not None:
+        mask = mask & ((P.reshape(-1, 3) @ floor.normal + floor.offset).reshape(depth.shape) > config.floor_clearance_m)
+    if mask.sum() < 50:
+        raise InputError(source, "nothing in range above the floor to scan")
+    return mask, floor, P[mask]
+
+
+def fit_volume_budget(volume: TSDFVolume, config: ScanConfig, max_voxels: int = 8_000_000) -> TSDFVolume:
+    """Coarsen a box that would exceed ``max_voxels`` (a scene rather than a person) to fit, keeping its extent."""
+    n = int(np.prod(volume.shape))
+    if n <= max_voxels:
+        return volume
+    f = (n / max_voxels) ** (1 / 3)
+    vox = volume.voxel_m * f
+    shape = tuple(int(math.ceil(s / f)) for s in volume.shape)
+    log.warning("scan: the subject's box needs %d voxels; coarsened to %.1f mm voxels", n, vox * 1000)
+    return TSDFVolume.empty(volume.origin, shape, vox, max(volume.truncation_m, 2 * vox))
+
+
+def scan_frames(frames, camera: Camera, config: ScanConfig | None = None, progress: bool = True) -> ScanResult:
+    """Fuse raw depth frames into a scan (see the module doc).
+
+    Args:
+        frames: a sequence of ``(source, raw)`` pairs: a name for messages and the (H, W) uint16 frame.
+        camera: the depth camera's intrinsics at the frames' size.
+        config: the settings.
+
+    Raises:
+        InputError: too few frames, a bad frame, nothing in range / no person in frame 0.
+        TrackingLostError: tracking failed at a frame; its ``partial`` attribute is the
+            :class:`ScanResult` of the frames fused before it.
+    """
+    from tqdm import tqdm
+
+    from hcap.body.depth import depth_to_metres
+
+    cfg = config or ScanConfig()
+    frames = list(frames)
+    if len(frames) < cfg.min_frames:
+        src = frames[0][0] if frames else "<frames>"
+        raise InputError(Path(str(src)).parent if frames else src,
+                         f"too few frames: {len(frames)} (a scan needs at least {cfg.min_frames}: the person turning "
+                         "once in front of the camera; min_frames in the config lowers this)")
+    W, H = camera.size
+    ray_norm = _rays_norm(camera)
+    ds = max(1, int(cfg.raycast_downsample))
+    cam_rc = camera.scaled((W // ds, H // ds)) if ds > 1 else camera
+    poses: list[np.ndarray] = []
+    track: list[tuple[float, float]] = []
+    volume: TSDFVolume | None = None
+    floor = None
+    for k, (source, raw) in enumerate(tqdm(frames, desc="scan", unit="frame", disable=not progress or None)):
+        depth_np = depth_to_metres(raw, camera, cfg.depth.scale_m, source)
+        depth = torch.from_numpy(depth_np)
+        Pc = _backproject_t(depth, camera)
+        if k == 0:
+            mask0, floor, pts = _first_frame(raw, camera, cfg, source)
+            pose = body_frame(floor, pts)
+            pb = pts @ pose[:3, :3].T + pose[:3, 3]
+            volume = fit_volume_budget(place_volume(pb, cfg), cfg)
+            centre = volume.origin + 0.5 * volume.voxel_m * (np.array(volume.shape) - 1)
+            subject = torch.from_numpy(mask0) & _subject_mask(depth, Pc, pose, volume, cfg)
+            track.append((1.0, 0.0))
+        else:
+            assert volume is not None
+            prev = poses[-1]
+            pred = prev @ (np.linalg.inv(poses[-2]) @ prev) if (cfg.constant_velocity and len(poses) >= 2) else prev
+            subject = _subject_mask(depth, Pc, pred, volume, cfg)
+            n_sub = int(subject.sum())
+            partial = ScanResult(None, volume, np.stack(poses), floor, track)
+            if n_sub < 100:
+                raise _lost(source, k, f"tracking lost: {n_sub} readings in the scan box", partial)
+            maps = raycast_tsdf(volume, cam_rc, prev)
+            idx = torch.nonzero(subject.reshape(-1)).squeeze(-1)
+            res = track_frame(Pc.reshape(-1, 3)[idx], idx, camera.size, maps, prev, pred, cfg)
+            rot, trans = _motion(prev, res.body_from_camera, centre)
+            why = None
+            if res.inlier_fraction < cfg.lost_inlier_fraction:
+                why = f"{res.inlier_fraction:.0%} of the points matched the model (< {cfg.lost_inlier_fraction:.0%})"
+            elif res.rms_m > cfg.lost_rms_m:
+                why = f"RMS point-to-plane residual {res.rms_m * 1000:.1f} mm (> {cfg.lost_rms_m * 1000:.0f} mm)"
+            elif rot > cfg.max_step_rotation_deg or trans > cfg.max_step_translation_m:
+                why = f"a jump of {rot:.1f} deg / {trans * 100:.1f} cm from the previous frame"
+            if why:
+                raise _lost(source, k, f"tracking lost: {why}", partial)
+            pose = res.body_from_camera
+            track.append((res.inlier_fraction, res.rms_m))
+            subject = _subject_mask(depth, Pc, pose, volume, cfg)
+        integrate_tsdf(volume, depth, subject, camera, pose, cfg.max_weight, ray_norm)
+        poses.append(pose)
+    assert volume is not None
+    return ScanResult(extract_mesh(volume), volume, np.stack(poses), floor, track)
+
+
+def _lost(source, k: int, problem: str, partial: ScanResult) -> TrackingLostError:
+    err = TrackingLostError(source, f"frame {k}: {problem}", k)
+    err.partial = partial  # type: ignore[attr-defined]
+    return err
+
+
+def partial_paths(out: str | os.PathLike) -> tuple[Path, Path]:
+    """Where a scan that lost tracking keeps its partial mesh and volume: ``X.partial.ply``, ``X.partial.tsdf.npz``."""
+    out = Path(out)
+    return out.with_name(out.stem + ".partial.ply"), out.with_name(out.stem + ".partial.tsdf.npz")
+
+
+def write_scan(result: ScanResult, out: str | os.PathLike, extra: dict | None = None) -> dict:
+    """Write the mesh (PLY, atomically) and a JSON beside it (``X.json``: poses, volume, counts)."""
+    from hcap.camera import write_json
+    from hcap.io.atomic import atomic_path
+
+    out = Path(out)
+    if result.mesh is None or len(result.mesh.faces) == 0:
+        raise InputError(out, "the fused volume holds no surface (nothing of the subject was seen)")
+    with atomic_path(out, suffix=out.suffix or ".ply") as tmp:
+        result.mesh.export(tmp, file_type=(out.suffix.lstrip(".") or "ply").lower())
+    v = result.volume
+    info = {
+        "format": "hcap.body.scan", "version": 1, "frames": int(len(result.poses)),
+        "vertices": int(len(result.mesh.vertices)), "faces": int(len(result.mesh.faces)),
+        "watertight": bool(result.mesh.is_watertight),
+        "frame": "body: metres, Y up, floor at y=0, +Z towards the first camera",
+        "body_from_camera": np.asarray(result.poses).tolist(),
+        "volume": {"origin": v.origin.tolist(), "shape": list(v.shape), "voxel_m": v.voxel_m, "truncation_m": v.truncation_m},
+        "track_inlier_fraction": [float(a) for a, _ in result.track],
+        "track_rms_m": [float(b) for _, b in result.track],
+        **(extra or {}),
+    }
+    write_json(out.with_suffix(".json"), info)
+    return {"out": str(out), "frames": info["frames"], "vertices": info["vertices"], "faces": info["faces"],
+            "watertight": info["watertight"]}
+
+
+def scan_depth(depth_dir: str | os.PathLike, camera: Camera, out: str | os.PathLike, config: ScanConfig | None = None,
+               pattern: str = "*", progress: bool = True) -> dict:
+    """``hcap body scan``: fuse the depth images of a folder into ``out`` (PLY) and ``out.json``.
+
+    When tracking is lost the frames fused so far are kept in :func:`partial_paths` (written
+    atomically) and the :class:`TrackingLostError` is raised again, naming the frame.
+    """
+    files = list_depth_files(depth_dir, pattern)
+    cfg = config or ScanConfig()
+    if len(files) < cfg.min_frames:
+        raise InputError(depth_dir, f"too few frames: {len(files)} (a scan needs at least {cfg.min_frames}: the person "
+                                    "turning once in front of the camera; --min-frames lowers this)")
+    frames = ((str(f), read_raw_depth(f)) for f in files)
+    try:
+        result = scan_frames(_LazyFrames(frames, len(files)), camera, cfg, progress)
+    except TrackingLostError as err:
+        part: ScanResult = err.partial  # type: ignore[attr-defined]
+        mesh_path, vol_path = partial_paths(out)
+        part.volume.save(vol_path, body_from_camera=part.poses)
+        mesh = extract_mesh(part.volume)
+        kept = str(vol_path)
+        if mesh is not None and len(mesh.faces):
+            write_scan(part._replace(mesh=mesh), mesh_path)
+            kept = f"{mesh_path} and {vol_path}"
+        raise TrackingLostError(err.source, f"{err.problem}; the {len(part.poses)} frames before it are kept in {kept}",
+                                err.frame) from None
+    return write_scan(result, out)
+
+
+class _LazyFrames:
+    """A sized iterable over frames read one at a time (the scan never holds the whole recording)."""
+
+    def __init__(self, it, n: int):
+        self.it, self.n = it, n
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self):
+        return iter(self.it)
+
+
+# -- ground truth ------------------------------------------------------------------------------
+def render_turnaround(body, camera: Camera, frames: int = 60, turns: float = 1.0, distance_m: float = 2.6,
+                      camera_height_m: float = 1.0, seed: int = 0, sensor=None, room=None) -> tuple[list[np.ndarray], np.ndarray]:
+    """Kinect-like uint16 depth frames (mm) of ``body`` turning about its vertical axis in front of a static camera.
+
+    The body stands in its rest pose and turns by its root rotation (about the hips' vertical), so
+    the floor and the wall stay put; frame 0 faces the camera.  Returns the frames and the (4, 4)
+    camera_from_model of the camera.
+    """
+    from hcap.body.synth import Room, SensorModel, look_at, render_depth
+
+    sensor = SensorModel() if sensor is None else sensor
+    room = Room(floor_y=0.0, wall_z=-1.3) if room is None else room
+    hips = body.rest_joints[0].detach().double().numpy()
+    M = look_at(np.array([hips[0], camera_height_m, hips[2] + distance_m]), np.array([hips[0], 0.85, hips[2]]))
+    rng = np.random.default_rng(seed)
+    out = []
+    for f in range(frames):
+        q = body.zero_pose()[0].detach().numpy().astype(np.float64)
+        q[4] = 2 * math.pi * turns * f / frames
+        r = render_depth(body, q, camera, M, room, sensor, rng)
+        out.append(np.round(r.depth_m * 1000.0).clip(0, 65535).astype(np.uint16))
+    return out, M
