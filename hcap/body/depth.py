@@ -40,6 +40,10 @@ from hcap.errors import InputError
 
 log = logging.getLogger(__name__)
 
+class NoPersonError(InputError):
+    """A valid depth frame in which no person-sized part was found (a tracker may skip the frame)."""
+
+
 # The camera's "up" in its own frame when it stands upright: OpenCV y points down.
 CAMERA_UP = np.array([0.0, -1.0, 0.0])
 
@@ -350,7 +354,7 @@ def depth_components(depth_m: np.ndarray, mask: np.ndarray, jump_rel: float = 0.
 
     d = np.where(mask, depth_m, 0).astype(np.float32)
     if bridge_px > 1:
-        d, mask = _bridge_holes(d, mask, bridge_px, bridge_jump_rel)
+        d, mask = _bridge_holes(depth_m, mask, bridge_px, bridge_jump_rel)
         # The filled gap's edges then link with the looser tolerance too.
         jump_rel = np.where(mask & ~(depth_m > 0), bridge_jump_rel, jump_rel)[:, :]
         jump_rel = np.maximum(jump_rel, np.roll(jump_rel, 1, 0))
@@ -384,17 +388,21 @@ def depth_components(depth_m: np.ndarray, mask: np.ndarray, jump_rel: float = 0.
     return labels, int(n - 1)
 
 
-def _bridge_holes(d: np.ndarray, mask: np.ndarray, k: int, jump_rel: float) -> tuple[np.ndarray, np.ndarray]:
-    """Fill the unmasked pixels whose k x k neighbourhood holds readings of one surface (max - min
-    below ``jump_rel`` of the depth) with the nearest of them."""
+def _bridge_holes(depth_m: np.ndarray, mask: np.ndarray, k: int, jump_rel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Fill the pixels without a reading whose k x k neighbourhood holds readings of one surface only
+    (max - min below ``jump_rel`` of the depth, counting every reading, also those outside ``mask``)
+    and whose nearest reading is in ``mask``; they take that nearest depth."""
     import cv2
 
     kernel = np.ones((k, k), np.uint8)
-    far = cv2.dilate(d, kernel)
-    near = cv2.erode(np.where(mask, d, np.float32(1e6)), kernel)
-    fill = ~mask & (near < 1e5) & (far - near < jump_rel * near)
-    d = d.copy()
-    d[fill] = near[fill]
+    d_all = np.asarray(depth_m, np.float32)
+    big = np.float32(1e6)
+    far = cv2.dilate(d_all, kernel)
+    near_all = cv2.erode(np.where(d_all > 0, d_all, big), kernel)
+    near_fg = cv2.erode(np.where(mask, d_all, big), kernel)
+    fill = (d_all <= 0) & (near_fg < 1e5) & (near_fg <= near_all) & (far - near_all < jump_rel * near_all)
+    d = np.where(mask, d_all, 0).astype(np.float32)
+    d[fill] = near_fg[fill]
     return d, mask | fill
 
 
@@ -554,11 +562,11 @@ def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None =
     # Bridged pixels (holes between surfaces of one part) count for the silhouette, not for points.
     labels_measured = np.where(fg, labels, 0)
     if n == 0:
-        raise InputError(source, "no person found: nothing in the depth range "
+        raise NoPersonError(source, "no person found: nothing in the depth range "
                                  f"{cfg.min_depth_m}-{cfg.max_depth_m} m apart from the floor/background")
     best, best_key, sizes = _pick_person(labels_measured, n, P, depth, camera, up, cfg)
     if best < 0:
-        raise InputError(source, f"no person found: no part of plausible human size (height {cfg.min_height_m}-"
+        raise NoPersonError(source, f"no person found: no part of plausible human size (height {cfg.min_height_m}-"
                                  f"{cfg.max_height_m} m, width <= {cfg.max_width_m} m, area >= {cfg.min_area_m2} m^2) "
                                  f"in the depth range {cfg.min_depth_m}-{cfg.max_depth_m} m")
     mask = labels == best

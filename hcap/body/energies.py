@@ -1,0 +1,273 @@
+"""The tracking energy, one ``nn.Module`` per term (the method's E_icp, E_smooth, E_silhouette, E_bound, E_prior).
+
+Each term has ``residuals(...)`` returning the vector ``r`` whose squares it sums, and ``forward(...)``
+returning the weighted energy ``weight · Σ r²``; the Gauss–Newton solver in :mod:`hcap.body.tracking`
+stacks ``sqrt(weight) · r`` of all terms and differentiates that vector with ``torch.func``.
+
+Units are chosen so that the method's weights (1, 0.01, 3, 20, 1) balance:
+
+* the data terms (ICP and silhouette) are **means** over their samples of squared distances in
+  **centimetres**, so their weight does not change with the number of points sampled, and a 1 cm
+  misfit costs 1;
+* E_smooth and E_bound measure pose-vector entries in **centimetres** (translation) and **degrees**
+  (rotations): an acceleration of 10 degrees/frame² then costs 0.01 · 100 = 1, like a 1 cm misfit,
+  and a joint 1 degree past its limit costs 20;
+* E_prior is the squared Mahalanobis distance itself (unitless; about the number of angles at a
+  typical pose), so at weight 1 it resolves what the data leave open (occluded limbs, twists,
+  fingers) without overruling a centimetre of fit.
+
+Example:
+    >>> icp = PointToPlaneEnergy(weight=1.0)
+    >>> v = torch.tensor([[0.0, 0.0, 2.01]]); p = torch.tensor([[0.0, 0.0, 2.0]]); n = torch.tensor([[0.0, 0.0, -1.0]])
+    >>> round(float(icp(v, p, n)), 4)            # 1 cm along the normal
+    1.0
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+CM_PER_M = 100.0
+DEG_PER_RAD = 180.0 / math.pi
+
+
+@dataclass
+class EnergyWeights:
+    """Weights of the energy terms: the method's values (see the module doc for the units)."""
+
+    icp: float = 1.0
+    smooth: float = 0.01
+    silhouette: float = 3.0
+    bound: float = 20.0
+    prior: float = 1.0
+
+
+def _check(name: str, x: torch.Tensor, shape: tuple) -> None:
+    if x.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, x.shape)):
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name} must have shape {want}, got {tuple(x.shape)}")
+
+
+def pose_units(pose_dim: int, dtype=torch.float32) -> torch.Tensor:
+    """Scale (D,) taking a pose vector from (metres, radians) to (centimetres, degrees).
+
+    Example:
+        >>> [round(x, 5) for x in pose_units(6).tolist()[:4]]
+        [100.0, 100.0, 100.0, 57.29578]
+    """
+    s = torch.full((pose_dim,), DEG_PER_RAD, dtype=dtype)
+    s[:3] = CM_PER_M
+    return s
+
+
+class PointToPlaneEnergy(nn.Module):
+    """E_icp: mean squared point-to-plane distance (cm) of model points to their closest depth points.
+
+    ``r_i = sqrt(c_i / N) · n_i · (v_i − p_i) · 100`` with robust weights ``c_i`` (1 when not given);
+    without normals the whole offset ``v_i − p_i`` (point-to-point).
+    """
+
+    def __init__(self, weight: float = 1.0):
+        super().__init__()
+        self.weight = float(weight)
+
+    def residuals(self, model_points: torch.Tensor, target_points: torch.Tensor, target_normals: torch.Tensor | None,
+                  robust_weights: torch.Tensor | None = None) -> torch.Tensor:
+        """Residuals for model points (N, 3), depth points (N, 3) and unit normals (N, 3): (N,)
+        point-to-plane distances, or (3N,) point-to-point offsets when ``target_normals`` is None."""
+        _check("model_points", model_points, (None, 3))
+        n = model_points.shape[0]
+        _check("target_points", target_points, (n, 3))
+        d = (model_points - target_points) * CM_PER_M
+        if target_normals is None:
+            r = d
+        else:
+            _check("target_normals", target_normals, (n, 3))
+            r = (d * target_normals).sum(-1)
+        if robust_weights is not None:
+            r = r * (robust_weights.sqrt() if r.ndim == 1 else robust_weights.sqrt()[:, None])
+        return r.reshape(-1) / math.sqrt(max(n, 1))
+
+    def forward(self, *args, **kwargs) -> torch.Tensor:
+        return self.weight * self.residuals(*args, **kwargs).square().sum()
+
+
+class SmoothnessEnergy(nn.Module):
+    """E_smooth = ‖q_t − 2 q_{t−1} + q_{t−2}‖², pose entries in cm and degrees (:func:`pose_units`)."""
+
+    def __init__(self, pose_dim: int, weight: float = 0.01):
+        super().__init__()
+        self.weight = float(weight)
+        self.register_buffer("units", pose_units(pose_dim))
+
+    def residuals(self, q: torch.Tensor, q_prev: torch.Tensor, q_prev2: torch.Tensor) -> torch.Tensor:
+        """(D,) residuals for poses (D,) at t, t−1, t−2."""
+        _check("q", q, (self.units.shape[0],))
+        return (q - 2 * q_prev + q_prev2) * self.units
+
+    def forward(self, q, q_prev, q_prev2) -> torch.Tensor:
+        return self.weight * self.residuals(q, q_prev, q_prev2).square().sum()
+
+
+class SilhouetteEnergy(nn.Module):
+    """E_silhouette: model points that project outside the depth silhouette are pulled back in.
+
+    The distance transform of the silhouette's complement (0 inside, pixels to the silhouette
+    outside) is sampled at the projected model points and back-projected to centimetres at the
+    point's depth: ``r_j = DT(π(v_j)) · z_j / f · 100 / sqrt(M)``.  For the solver the distance
+    transform is linearised around the current projections ``uv0`` (value and gradient by bilinear
+    interpolation), which is exact at ``uv0`` and keeps the residual differentiable everywhere.
+
+    Args:
+        silhouette: (H, W) bool mask of the person.
+        K: (3, 3) intrinsics of the depth camera.
+    """
+
+    def __init__(self, silhouette: np.ndarray, K: np.ndarray, weight: float = 3.0):
+        super().__init__()
+        import cv2
+
+        self.weight = float(weight)
+        mask = np.asarray(silhouette, dtype=bool)
+        outside = (~mask).astype(np.uint8)
+        dt = cv2.distanceTransform(outside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE).astype(np.float32)
+        gy, gx = np.gradient(dt)
+        self.register_buffer("dt", torch.from_numpy(dt))
+        self.register_buffer("grad", torch.from_numpy(np.stack([gx, gy], -1).astype(np.float32)))
+        self.register_buffer("K", torch.as_tensor(np.asarray(K, dtype=np.float32)))
+
+    def project(self, points: torch.Tensor) -> torch.Tensor:
+        """Pixels (M, 2) of camera-space points (M, 3)."""
+        z = points[:, 2:3].clamp_min(1e-3)
+        return points[:, :2] / z * torch.stack([self.K[0, 0], self.K[1, 1]]) + torch.stack([self.K[0, 2], self.K[1, 2]])
+
+    def sample(self, uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Bilinear distance (M,) and gradient (M, 2) of the distance transform at pixels (M, 2);
+        pixels beyond the image take the border's value plus their distance from it."""
+        h, w = self.dt.shape
+        u = uv[:, 0].clamp(0, w - 1.001)
+        v = uv[:, 1].clamp(0, h - 1.001)
+        u0, v0 = u.floor().long(), v.floor().long()
+        fu, fv = (u - u0), (v - v0)
+        wts = [((1 - fu) * (1 - fv)), (fu * (1 - fv)), ((1 - fu) * fv), (fu * fv)]
+        idx = [(v0, u0), (v0, u0 + 1), (v0 + 1, u0), (v0 + 1, u0 + 1)]
+        d = sum(wt * self.dt[i, j] for wt, (i, j) in zip(wts, idx))
+        g = sum(wt[:, None] * self.grad[i, j] for wt, (i, j) in zip(wts, idx))
+        beyond = (uv - torch.stack([u, v], -1))
+        d = d + beyond.norm(dim=-1)
+        return d, g
+
+    def residuals(self, points: torch.Tensor, uv0: torch.Tensor | None = None, dist0: torch.Tensor | None = None,
+                  grad0: torch.Tensor | None = None, depth0: torch.Tensor | None = None) -> torch.Tensor:
+        """(M,) residuals for model points (M, 3).
+
+        With ``uv0, dist0, grad0, depth0`` (from :meth:`linearise`) the distance transform is the
+        first-order expansion around ``uv0`` at the fixed depths ``depth0``; without them it is sampled.
+        """
+        _check("points", points, (None, 3))
+        m = points.shape[0]
+        uv = self.project(points)
+        if uv0 is None:
+            d, _ = self.sample(uv)
+            z = points[:, 2]
+        else:
+            d = dist0 + ((uv - uv0) * grad0).sum(-1)
+            z = depth0
+        return d * z / self.K[0, 0] * CM_PER_M / math.sqrt(max(m, 1))
+
+    def linearise(self, points: torch.Tensor):
+        """The expansion point for :meth:`residuals`: (uv0, dist0, grad0, depth0) of points (M, 3)."""
+        with torch.no_grad():
+            uv0 = self.project(points)
+            d, g = self.sample(uv0)
+            # Inside the silhouette the distance is 0 and flat: nothing pulls a point that fits.
+            g = torch.where((d > 0)[:, None], g, torch.zeros_like(g))
+            return uv0, d, g, points[:, 2].clone()
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        return self.weight * self.residuals(points).square().sum()
+
+
+class JointLimitEnergy(nn.Module):
+    """E_bound: squared excess (degrees) of each joint's axis-angle over its box limits.
+
+    Args:
+        lower, upper: (D,) bounds of the pose vector (±inf where unbounded, e.g. the translation).
+    """
+
+    def __init__(self, lower: torch.Tensor, upper: torch.Tensor, weight: float = 20.0):
+        super().__init__()
+        self.weight = float(weight)
+        _check("lower", lower, (None,))
+        _check("upper", upper, (lower.shape[0],))
+        self.register_buffer("lower", lower.clone().float())
+        self.register_buffer("upper", upper.clone().float())
+        self.register_buffer("units", pose_units(lower.shape[0]))
+
+    def residuals(self, q: torch.Tensor) -> torch.Tensor:
+        """(D,) residuals: how far each entry of ``q`` (D,) lies outside [lower, upper], in degrees."""
+        _check("q", q, (self.lower.shape[0],))
+        over = torch.relu(q - self.upper.clamp(max=1e6)) - torch.relu(self.lower.clamp(min=-1e6) - q)
+        return over * self.units
+
+    def forward(self, q: torch.Tensor) -> torch.Tensor:
+        return self.weight * self.residuals(q).square().sum()
+
+
+class PosePriorEnergy(nn.Module):
+    """E_prior: squared Mahalanobis distance of (part of) the pose vector to a Gaussian prior.
+
+    Args:
+        mean: (K,) prior mean of the entries ``index`` of q (radians).
+        precision: (K, K) inverse covariance.
+        index: (K,) indices into the pose vector that the prior covers.
+
+    ``r = Lᵀ (q[index] − mean)`` with ``L Lᵀ = precision``, so ``Σ r² = (q − μ)ᵀ Σ⁻¹ (q − μ)``.
+
+    Example:
+        >>> prior = PosePriorEnergy(torch.zeros(2), torch.diag(torch.tensor([4.0, 1.0])), torch.tensor([3, 4]))
+        >>> float(prior(torch.tensor([0.0, 0.0, 0.0, 0.5, 1.0])))     # 4·0.25 + 1·1
+        2.0
+    """
+
+    def __init__(self, mean: torch.Tensor, precision: torch.Tensor, index: torch.Tensor, weight: float = 1.0):
+        super().__init__()
+        self.weight = float(weight)
+        _check("mean", mean, (None,))
+        k = mean.shape[0]
+        _check("precision", precision, (k, k))
+        _check("index", index, (k,))
+        P = precision.double()
+        P = 0.5 * (P + P.T)
+        L = torch.linalg.cholesky(P)
+        self._init_buffers(mean, L, index)
+
+    def _init_buffers(self, mean, L, index) -> None:
+        self.register_buffer("mean", mean.clone().float())
+        self.register_buffer("chol", L.float())
+        self.register_buffer("index", index.clone().long())
+
+    @classmethod
+    def from_pose_prior(cls, prior, weight: float = 1.0) -> "PosePriorEnergy":
+        """The energy of a :class:`hcap.body.prior.PosePrior` (the shipped CMU prior or a fitted one),
+        which covers the joint angles from its ``first_joint`` on."""
+        self = cls.__new__(cls)
+        nn.Module.__init__(self)
+        self.weight = float(weight)
+        start = 3 + 3 * int(prior.first_joint)
+        index = torch.arange(start, start + prior.dim)
+        self._init_buffers(prior.mean.detach(), prior.precision_cholesky.detach().double(), index)
+        return self
+
+    def residuals(self, q: torch.Tensor) -> torch.Tensor:
+        """(K,) whitened deviations of ``q`` (D,) from the prior mean."""
+        _check("q", q, (None,))
+        return (q[self.index] - self.mean) @ self.chol
+
+    def forward(self, q: torch.Tensor) -> torch.Tensor:
+        return self.weight * self.residuals(q).square().sum()

@@ -1,0 +1,440 @@
+"""Pose fitting: the skinned body posed to each depth frame by Gauss–Newton (Levenberg–Marquardt).
+
+One frame is fitted by a loop of small steps (each a plain function):
+
+1. pose the whole mesh at the current ``q`` (:class:`~hcap.body.model.SkinnedBody`), find its
+   camera-facing vertices (:func:`vertex_normals`);
+2. correspondences, found again every iteration, both ways (KD-trees): each sampled depth point's
+   closest visible model vertex, and each visible model vertex's closest depth point
+   (:func:`visible_vertices` by a coarse z-buffer), gated by distance and down-weighted beyond
+   ``huber_m`` (Huber);
+3. the residual vector of all terms of :mod:`hcap.body.energies` (ICP, silhouette, smoothness,
+   limits, prior) as a function of ``q`` only, and its Jacobian by ``torch.func.jacfwd``;
+4. a Levenberg–Marquardt step on the small normal equations (3 + 3J unknowns), accepted when
+   the energy drops (:func:`lm_step`).
+
+The first frame starts from the rest pose with the root at the centroid of the person's points,
+upright on the floor normal and facing the camera; every later frame starts from the previous
+poses (constant-velocity prediction, which is also where E_smooth is zero).
+
+Poses are in the depth camera's frame: the root rotation and translation carry the model frame
+(Y up) into camera space, so ``SkinnedBody.forward(q).joints`` are depth-camera points.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from hcap.body.depth import DepthConfig, PersonSegment
+from hcap.body.energies import (EnergyWeights, JointLimitEnergy, PointToPlaneEnergy, PosePriorEnergy,
+                                SilhouetteEnergy, SmoothnessEnergy)
+from hcap.body.lbs import axis_angle_to_matrix, forward_kinematics, matrix_to_axis_angle, skinning_transforms, split_pose
+from hcap.camera import Camera
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class TrackConfig:
+    """How frames are fitted (defaults with their reasons)."""
+
+    weights: EnergyWeights = field(default_factory=EnergyWeights)
+    depth: DepthConfig = field(default_factory=DepthConfig)
+    # Depth points per frame for the data->model half of E_icp: ~1k cover every limb at 320x240
+    # (a forearm at 3 m is ~150 px) while keeping the normal equations cheap.
+    n_points: int = 1000
+    # Model vertices the energy is evaluated on (a fixed, spread-out subset of the mesh): the
+    # Jacobian's cost grows with it; ~1000 of the default body's 3500 leave ~4 cm between samples.
+    n_model_vertices: int = 1000
+    # Gauss-Newton iterations on a warm-started frame, and on the first frame (from the rest pose).
+    iterations: int = 2
+    first_iterations: int = 40
+    # Joints held at the prior's mean instead of fitted: at 320x240 a hand is ~6x12 pixels, so finger
+    # and thumb angles are not observable, and the zero-length hip bones (LHipJoint/RHipJoint) and the
+    # second neck bone only duplicate the rotations of their neighbours.
+    held_joints: tuple[str, ...] = ("LHipJoint", "RHipJoint", "Neck1", "LeftFingerBase", "LFingers", "LThumb",
+                                    "RightFingerBase", "RFingers", "RThumb")
+    # Correspondences farther apart than this are not the same surface (after the first frame).
+    max_match_m: float = 0.15
+    # The first frame starts far from the person: accept far matches and tighten them as it converges.
+    first_max_match_m: float = 0.6
+    # Residuals beyond this are down-weighted (Huber): segmentation leftovers must not drag a limb.
+    huber_m: float = 0.03
+    # A model vertex is visible when no other vertex splats this much nearer into its z-buffer cell
+    # (cells of ~3 cm at the person's depth): about the thickness of an arm in front of the torso.
+    visibility_m: float = 0.05
+    # The data->model half compares whole offsets (point-to-point): seen from the front, a limb's
+    # normals face the camera, and point-to-plane alone would let it slide sideways off its data.
+    data_point_to_point: bool = True
+    # Levenberg-Marquardt: initial damping (relative to the diagonal).
+    damping: float = 1e-3
+    # Predict each frame from the last two (constant velocity) rather than repeating the last pose.
+    predict_velocity: bool = True
+    # Seed of the point subsampling (fixed: a run is reproducible).
+    seed: int = 0
+
+
+@dataclass
+class FrameFit:
+    """The result of fitting one frame."""
+
+    q: np.ndarray          # (D,) pose vector, depth-camera frame
+    energy: float          # total energy at q (with the last correspondences)
+    iterations: int
+    icp_rms_m: float       # RMS point-to-plane distance of the matched pairs (both directions)
+    tracked: bool = True   # False when the frame had no person and the pose was held
+
+
+def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Area-weighted unit vertex normals (V, 3) of a mesh (V, 3) with faces (F, 3).
+
+    Example:
+        >>> v = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]); f = torch.tensor([[0, 1, 2]])
+        >>> vertex_normals(v, f)[0].tolist()
+        [0.0, 0.0, 1.0]
+    """
+    tri = vertices[faces]
+    fn = torch.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=-1)
+    vn = torch.zeros_like(vertices).index_add_(0, faces.reshape(-1), fn.repeat_interleave(3, 0))
+    return vn / vn.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+
+def visible_vertices(points: np.ndarray, normals: np.ndarray, camera: Camera, tolerance_m: float = 0.05,
+                     cell_m: float = 0.03) -> np.ndarray:
+    """Bool (N,) of camera-space points (N, 3) with normals (N, 3) that the camera sees.
+
+    A point is seen when it faces the camera and no point splats more than ``tolerance_m`` nearer
+    into its z-buffer cell; cells are ``cell_m`` wide at the points' median depth, so the samples of
+    a surface fill them without gaps and a limb behind the torso is hidden.
+
+    Example:
+        >>> cam = Camera.from_focal(100.0, (64, 48))
+        >>> P = np.array([[0.0, 0, 2.0], [0.0, 0, 2.5], [0.5, 0, 2.5]]); N = np.tile([0.0, 0, -1], (3, 1))
+        >>> visible_vertices(P, N, cam).tolist()
+        [True, False, True]
+    """
+    P = np.asarray(points, dtype=np.float64)
+    facing = np.einsum("ij,ij->i", np.asarray(normals, np.float64), P) < 0
+    z = P[:, 2]
+    ok = z > 1e-3
+    zmed = float(np.median(z[ok])) if ok.any() else 1.0
+    cell_px = max(1.0, cell_m * camera.fx / zmed)
+    u = (P[:, 0] / np.where(ok, z, 1) * camera.fx + camera.cx) / cell_px
+    v = (P[:, 1] / np.where(ok, z, 1) * camera.fy + camera.cy) / cell_px
+    gw, gh = int(camera.size[0] / cell_px) + 2, int(camera.size[1] / cell_px) + 2
+    iu = np.clip(np.round(u).astype(np.int64), 0, gw - 1)
+    iv = np.clip(np.round(v).astype(np.int64), 0, gh - 1)
+    cell = iv * gw + iu
+    zbuf = np.full(gw * gh, np.inf)
+    np.minimum.at(zbuf, cell[ok], z[ok])
+    return ok & facing & (z <= zbuf[cell] + tolerance_m)
+
+
+def forward_kinematics_by_level(rotations: torch.Tensor, rest_joints: torch.Tensor, parents: torch.Tensor,
+                                root_translation: torch.Tensor) -> torch.Tensor:
+    """:func:`hcap.body.lbs.forward_kinematics` computed one tree level at a time.
+
+    The same transforms (B, J, 4, 4), but ~10 batched steps for a 31-joint body instead of 30
+    sequential ones: under ``torch.func.jacfwd`` every step costs a dispatch per tangent batch, and
+    that, not arithmetic, is what a small skeleton's Jacobian spends its time on.
+    """
+    B, J = rotations.shape[:2]
+    par = [int(p) for p in parents.tolist()]
+    levels = _levels(tuple(par))
+    rest = rest_joints.to(rotations.dtype)
+    offsets = rest.clone()
+    offsets[1:] = rest[1:] - rest[par[1:]]
+    glob_R = rotations[:, :1]
+    glob_t = (offsets[0].expand(B, 3) + root_translation)[:, None]
+    index_of = {0: 0}
+    for lev in levels[1:]:
+        pidx = torch.tensor([index_of[par[j]] for j in lev])
+        Rp = glob_R[:, pidx]
+        tp = glob_t[:, pidx]
+        R_new = Rp @ rotations[:, lev]
+        t_new = tp + (Rp @ offsets[lev][..., None]).squeeze(-1)
+        base = glob_R.shape[1]
+        glob_R = torch.cat([glob_R, R_new], 1)
+        glob_t = torch.cat([glob_t, t_new], 1)
+        for k, j in enumerate(lev):
+            index_of[j] = base + k
+    order = torch.tensor([index_of[j] for j in range(J)])
+    Rg = glob_R[:, order]
+    tg = glob_t[:, order]
+    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=rotations.dtype).expand(B, J, 1, 4)
+    return torch.cat([torch.cat([Rg, tg[..., None]], -1), bottom], -2)
+
+
+_LEVELS_CACHE: dict = {}
+
+
+def _levels(par: tuple) -> list[list[int]]:
+    if par not in _LEVELS_CACHE:
+        depth = [0] * len(par)
+        for j in range(1, len(par)):
+            depth[j] = depth[par[j]] + 1
+        _LEVELS_CACHE[par] = [[j for j in range(len(par)) if depth[j] == d] for d in range(max(depth) + 1)]
+    return _LEVELS_CACHE[par]
+
+
+def lm_step(J: torch.Tensor, r: torch.Tensor, damping: float) -> torch.Tensor:
+    """The Levenberg–Marquardt step ``δ = −(JᵀJ + λ diag(JᵀJ) + εI)⁻¹ Jᵀ r`` (D,) for J (R, D), r (R,).
+
+    Example:
+        >>> J = torch.eye(2); r = torch.tensor([1.0, -2.0])
+        >>> lm_step(J, r, 0.0).round(decimals=4).tolist()
+        [-1.0, 2.0]
+    """
+    H = J.T @ J
+    g = J.T @ r
+    diag = torch.diagonal(H)
+    # The epsilon keeps directions no term sees (an unseen finger) from blowing up.
+    A = H + torch.diag(damping * diag + 1e-6 * (1.0 + diag.mean()))
+    return -torch.linalg.solve(A.double(), g.double()).to(J.dtype)
+
+
+def facing_camera_rotation(up: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """Axis-angle (3,) turning the model (Y up, facing +Z) upright along ``up`` and facing the camera
+    from ``centre`` (camera-space points).
+
+    Example:
+        >>> facing_camera_rotation(np.array([0.0, -1, 0]), np.array([0.0, 0, 3])).round(4).tolist()
+        [3.1416, 0.0, 0.0]
+    """
+    y = np.asarray(up, float) / np.linalg.norm(up)
+    towards_camera = -np.asarray(centre, float)
+    z = towards_camera - (towards_camera @ y) * y
+    if np.linalg.norm(z) < 1e-9:
+        z = np.array([0.0, 0.0, -1.0])
+    z /= np.linalg.norm(z)
+    x = np.cross(y, z)
+    R = np.stack([x, y, z], axis=1)
+    return matrix_to_axis_angle(torch.from_numpy(R)).numpy()
+
+
+class BodyTracker:
+    """Track a skinned body through depth frames (an estimator: configure, then :meth:`fit`).
+
+    Args:
+        body: the :class:`~hcap.body.model.SkinnedBody` to pose.
+        camera: the depth camera.
+        prior: optional :class:`~hcap.body.energies.PosePriorEnergy` (its weight is the config's).
+        config: :class:`TrackConfig`.
+
+    After :meth:`fit`, ``poses_`` (F, D) and ``fits_`` (list of :class:`FrameFit`) hold the result.
+    :meth:`fit_frame` fits one frame given the previous poses, with no state of its own.
+    """
+
+    def __init__(self, body, camera: Camera, prior: PosePriorEnergy | None = None, config: TrackConfig | None = None):
+        self.body = body
+        self.camera = camera
+        self.prior = prior
+        self.config = config or TrackConfig()
+        w = self.config.weights
+        D = body.pose_dim
+        self.icp = PointToPlaneEnergy(w.icp)
+        self.smooth = SmoothnessEnergy(D, w.smooth)
+        lo, hi = body.pose_limits()
+        self.bound = JointLimitEnergy(lo, hi, w.bound)
+        if prior is not None:
+            prior.weight = w.prior
+        # The vertex subset, and its skinning design matrix: posed = Phi @ A_flat, where A_flat
+        # stacks the (4, 3) transposed skinning transforms of all joints.  One GEMM per evaluation,
+        # also under jacfwd (96 tangents), instead of a per-vertex blend of 4x4 matrices.
+        V, J = body.num_vertices, body.num_joints
+        step = max(1, V // max(1, self.config.n_model_vertices))
+        self._vidx = torch.arange(0, V, step)
+        wts = body.skin_weights[self._vidx].float()
+        vh = torch.cat([body.rest_vertices[self._vidx].float(), torch.ones(len(self._vidx), 1)], 1)
+        self._phi = (wts[:, :, None] * vh[:, None, :]).reshape(len(self._vidx), J * 4)
+        self._rng = np.random.default_rng(self.config.seed)
+        # Free entries of q: all but the rotations of the held joints.
+        held = [body.joint_index(n) for n in self.config.held_joints if n in body.joint_names]
+        free = np.ones(D, bool)
+        for j in held:
+            free[3 + 3 * j: 6 + 3 * j] = False
+        self._free = torch.from_numpy(np.flatnonzero(free))
+        # Held joints sit at the prior's mean (the most likely angle), else at rest.
+        self._held_value = torch.zeros(D)
+        if prior is not None:
+            self._held_value[prior.index] = prior.mean
+        self._held = torch.from_numpy(np.flatnonzero(~free))
+
+    # -- the residual vector -------------------------------------------------------------------
+    def posed_subset(self, q: torch.Tensor) -> torch.Tensor:
+        """Posed positions (K, 3) of the vertex subset at pose ``q`` (D,) (exact linear blend skinning)."""
+        b = self.body
+        J = b.num_joints
+        t, aa = split_pose(q[None], J)
+        G = forward_kinematics_by_level(axis_angle_to_matrix(aa), b.rest_joints, b.parents, t)
+        A = skinning_transforms(G, b.rest_joints)[0, :, :3, :]
+        return self._phi @ A.transpose(-1, -2).reshape(J * 4, 3)
+
+    def _residual_fn(self, d2m, m2d, sil_data, q_prev, q_prev2):
+        """The function q (D,) -> stacked weighted residuals (R,) with correspondences held fixed.
+
+        ``d2m``/``m2d``: (subset index (N,), depth points (N, 3), normals (N, 3), robust weights (N,))
+        for the data->model and model->data halves of E_icp.
+        """
+        sil, sil_idx, lin = sil_data
+        w = self.config.weights
+        sw = {k: math.sqrt(getattr(w, k)) for k in ("icp", "silhouette", "smooth", "bound", "prior")}
+
+        def residuals(q: torch.Tensor) -> torch.Tensor:
+            v = self.posed_subset(q)
+            parts = []
+            for pairs in (d2m, m2d):
+                if pairs is not None and len(pairs[0]):
+                    idx, p, n, c = pairs
+                    parts.append(sw["icp"] * self.icp.residuals(v[idx], p, n, c))
+            if sil is not None and len(sil_idx):
+                parts.append(sw["silhouette"] * sil.residuals(v[sil_idx], *lin))
+            if q_prev2 is not None and w.smooth > 0:
+                parts.append(sw["smooth"] * self.smooth.residuals(q, q_prev, q_prev2))
+            parts.append(sw["bound"] * self.bound.residuals(q))
+            if self.prior is not None and w.prior > 0:
+                parts.append(sw["prior"] * self.prior.residuals(q))
+            return torch.cat(parts)
+
+        return residuals
+
+    # -- one frame ----------------------------------------------------------------------------
+    def initial_pose(self, seg: PersonSegment) -> np.ndarray:
+        """Rest pose with the root at the points' centroid (pushed back ~10 cm, the body's half
+        depth behind its visible front), upright on ``seg.up`` and facing the camera."""
+        b = self.body
+        q = np.zeros(b.pose_dim)
+        c = seg.points.mean(axis=0).astype(np.float64)
+        ray = c / np.linalg.norm(c)
+        root = c + 0.10 * ray
+        q[:3] = root - b.rest_joints[0].numpy()
+        q[3:6] = facing_camera_rotation(seg.up, c)
+        return q
+
+    def _sample_points(self, seg: PersonSegment) -> np.ndarray:
+        n = len(seg.points)
+        if n > self.config.n_points:
+            return seg.points[np.sort(self._rng.choice(n, self.config.n_points, replace=False))]
+        return seg.points
+
+    def fit_frame(self, seg: PersonSegment, q_prev: np.ndarray | None = None, q_prev2: np.ndarray | None = None) -> FrameFit:
+        """Fit one frame; ``q_prev``/``q_prev2`` are the poses of the two frames before (None at the start)."""
+        from scipy.spatial import cKDTree
+
+        cfg = self.config
+        first = q_prev is None
+        if first:
+            q0 = self.initial_pose(seg)
+        elif q_prev2 is not None and cfg.predict_velocity:
+            q0 = 2 * q_prev - q_prev2
+        else:
+            q0 = q_prev.copy()
+        iters = cfg.first_iterations if first else cfg.iterations
+        pts_np = self._sample_points(seg).astype(np.float32)
+        pts = torch.from_numpy(pts_np)
+        all_pts = seg.points.astype(np.float32)
+        data_tree = cKDTree(all_pts)
+        sil = SilhouetteEnergy(seg.mask, self.camera.K, cfg.weights.silhouette) if cfg.weights.silhouette > 0 else None
+        qp = torch.from_numpy(np.asarray(q_prev, np.float32)) if q_prev is not None else None
+        qp2 = torch.from_numpy(np.asarray(q_prev2, np.float32)) if q_prev2 is not None else None
+        q = torch.from_numpy(np.asarray(q0, np.float32)).clone()
+        q[self._held] = self._held_value[self._held]
+        lam = cfg.damping
+        energy, icp_rms = float("nan"), float("nan")
+        b = self.body
+        vidx = self._vidx
+        all_sub = torch.arange(len(vidx))
+        for it in range(iters):
+            gate = cfg.max_match_m
+            if first:
+                # Tighten the gate geometrically from first_max_match_m to max_match_m over the first half.
+                frac = min(1.0, it / max(1, iters // 2))
+                gate = cfg.first_max_match_m * (cfg.max_match_m / cfg.first_max_match_m) ** frac
+            with torch.no_grad():
+                verts = b(q[None]).vertices[0]
+                vn = vertex_normals(verts, b.faces)[vidx]
+                vs = verts[vidx]
+            vs_np, vn_np = vs.numpy(), vn.numpy()
+            vis = visible_vertices(vs_np, vn_np, self.camera, cfg.visibility_m)
+            vis_idx = np.flatnonzero(vis)
+            # data -> model: each sampled depth point to its closest visible model vertex.
+            d2m = m2d = None
+            if len(vis_idx):
+                dist, k = cKDTree(vs_np[vis_idx]).query(pts_np, k=1)
+                keep = dist < gate
+                sub = torch.from_numpy(vis_idx[k[keep]])
+                c = torch.from_numpy(np.minimum(1.0, cfg.huber_m / np.maximum(dist[keep], 1e-9)).astype(np.float32))
+                # Point-to-plane along the model's normal: the mesh normal is exact, while normals of
+                # a Kinect's depth at 3 m (noise ~2 cm) are not; it is held fixed within the iteration.
+                d2m = (sub, pts[keep], None if cfg.data_point_to_point else vn[sub], c)
+                # model -> data: each visible model vertex to its closest depth point (the method's E_icp).
+                dist2, k2 = data_tree.query(vs_np[vis_idx], k=1)
+                keep2 = dist2 < gate
+                sub2 = torch.from_numpy(vis_idx[keep2])
+                c2 = torch.from_numpy(np.minimum(1.0, cfg.huber_m / np.maximum(dist2[keep2], 1e-9)).astype(np.float32))
+                m2d = (sub2, torch.from_numpy(all_pts[k2[keep2]]), vn[sub2], c2)
+            lin = sil.linearise(vs) if sil is not None else None
+            fn = self._residual_fn(d2m, m2d, (sil, all_sub, lin), qp, qp2)
+            r = fn(q)
+            # Differentiate with respect to the free entries of q only (the held joints stay put).
+            free = self._free
+            Jm = torch.func.jacfwd(lambda x: fn(torch.index_put(q, (free,), x)))(q[free])
+            e0 = float(r.square().sum())
+            for _ in range(4):
+                q_new = q.clone()
+                q_new[free] += lm_step(Jm, r, lam)
+                e1 = float(fn(q_new).square().sum())
+                if e1 <= e0:
+                    q = q_new
+                    lam = max(lam / 3, 1e-6)
+                    energy = e1
+                    break
+                lam = min(lam * 10, 1e4)
+            else:
+                energy = e0
+        with torch.no_grad():
+            v = self.posed_subset(q)
+            res = []
+            for pairs in (d2m, m2d):
+                if pairs is not None and len(pairs[0]):
+                    idx, p, n, _ = pairs
+                    res.append(((v[idx] - p) * n).sum(-1) if n is not None else (v[idx] - p).norm(dim=-1))
+            icp_rms = float(torch.cat(res).square().mean().sqrt()) if res else float("nan")
+        return FrameFit(q=q.double().numpy(), energy=energy, iterations=iters, icp_rms_m=icp_rms)
+
+    # -- a sequence ---------------------------------------------------------------------------
+    def fit(self, segments, q_start: np.ndarray | None = None) -> "BodyTracker":
+        """Track an iterable of :class:`PersonSegment` (None for a frame without a person).
+
+        ``q_start`` (K, D): poses of the frames just before (to resume a run), else None.
+        """
+        poses, fits = [], []
+        q1 = q2 = None
+        if q_start is not None and len(q_start):
+            q_start = np.asarray(q_start)
+            q1 = q_start[-1]
+            q2 = q_start[-2] if len(q_start) > 1 else None
+        for seg in segments:
+            if seg is None:
+                if q1 is None:
+                    raise ValueError("the first frame has no person")
+                fit = FrameFit(q=q1.copy(), energy=float("nan"), iterations=0, icp_rms_m=float("nan"), tracked=False)
+            else:
+                fit = self.fit_frame(seg, q1, q2)
+            poses.append(fit.q)
+            fits.append(fit)
+            q2, q1 = q1, fit.q
+        self.poses_ = np.stack(poses) if poses else np.zeros((0, self.body.pose_dim))
+        self.fits_ = fits
+        return self
+
+    def joints(self, poses: np.ndarray) -> np.ndarray:
+        """Joint positions (F, J, 3), depth-camera frame, of poses (F, D)."""
+        with torch.no_grad():
+            q = torch.from_numpy(np.asarray(poses, np.float32))
+            return self.body(q).joints.double().numpy()
