@@ -206,11 +206,24 @@ class DetectionConfig:
 
 
 def find_corners(image: np.ndarray, board: Chessboard, config: DetectionConfig | None = None) -> np.ndarray | None:
+    """Find the inner corners of ``board``; see :func:`detect_corners` (this returns only the corners)."""
+    return detect_corners(image, board, config)[0]
+
+
+# Why a board was not detected (second value of detect_corners).
+NOT_FOUND = "not found"
+LARGER_BOARD = "larger board"
+
+
+def detect_corners(
+    image: np.ndarray, board: Chessboard, config: DetectionConfig | None = None
+) -> tuple[np.ndarray | None, str | None]:
     """Find the inner corners of ``board`` in a grey (H, W) uint8 image, refined to sub-pixel.
 
     Returns:
-        (N, 2) float64 pixel coordinates in canonical order (see the module docstring), or None when
-        the whole board is not found.
+        ``(corners, None)`` with (N, 2) float64 pixel coordinates in canonical order (see the module
+        docstring), or ``(None, reason)``: :data:`NOT_FOUND`, or :data:`LARGER_BOARD` when the
+        pattern found is part of a larger checkerboard (OpenCV finds 8x6 inside a 9x6 board).
 
     Example:
         >>> from hcap.camera import Camera
@@ -218,8 +231,10 @@ def find_corners(image: np.ndarray, board: Chessboard, config: DetectionConfig |
         >>> cam = Camera.from_focal(400.0, (320, 240))
         >>> board = Chessboard(5, 4, 0.03)
         >>> img = render_chessboard(cam, board, board_facing_pose(board, 0.6))
-        >>> find_corners(img, board).shape
+        >>> detect_corners(img, board)[0].shape
         (20, 2)
+        >>> detect_corners(img, Chessboard(7, 7, 0.03))[1]
+        'not found'
     """
     import cv2
 
@@ -234,11 +249,16 @@ def find_corners(image: np.ndarray, board: Chessboard, config: DetectionConfig |
     flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
     found, corners = cv2.findChessboardCorners(small, board.pattern_size, None, flags)
     if not found or corners is None:
-        return None
+        return None, NOT_FOUND
     # OpenCV 5 returns (N, 2), OpenCV 4 (N, 1, 2): reshape explicitly.
     c = np.asarray(corners, dtype=np.float32).reshape(-1, 2)
     if c.shape[0] != board.n_corners:
-        return None
+        return None, NOT_FOUND
+    if continues_beyond(c, small, board):
+        # OpenCV also finds an 8x6 part of a 9x6 board; pairs of such parts disagree between
+        # cameras and calibrate to a wrong rig, so a part of a larger board is no detection.
+        log.debug("a %dx%d pattern was found but the checkerboard continues beyond it", board.cols, board.rows)
+        return None, LARGER_BOARD
     if scale != 1.0:
         c = (c + 0.5) / scale - 0.5
     win_px = cfg.subpix_window
@@ -249,7 +269,7 @@ def find_corners(image: np.ndarray, board: Chessboard, config: DetectionConfig |
         win = (win_px, win_px)
         c = cv2.cornerSubPix(gray, c.reshape(-1, 1, 2).copy(), win, (-1, -1), crit).reshape(-1, 2)
     c = c.astype(np.float64)
-    return canonical_order(c, gray, board)
+    return canonical_order(c, gray, board), None
 
 
 def min_corner_spacing(corners: np.ndarray, board: Chessboard) -> float:
@@ -258,6 +278,92 @@ def min_corner_spacing(corners: np.ndarray, board: Chessboard) -> float:
     along_rows = np.linalg.norm(np.diff(g, axis=1), axis=2).min()
     along_cols = np.linalg.norm(np.diff(g, axis=0), axis=2).min()
     return float(min(along_rows, along_cols))
+
+
+def continues_beyond(corners: np.ndarray, gray: np.ndarray, board: Chessboard) -> bool:
+    """Whether the checker pattern goes on past one side of the detected (N, 2) corners.
+
+    The squares of the outer ring (half a square outside the outermost corners) are part of the
+    board.  One square further out, a complete board has its white margin or the background; a
+    part of a larger board has more squares there, alternating in step with the checker parity.
+    Positions beyond the corners are extrapolated quadratically from the last three corners of each
+    grid line, which follows the foreshortening and lens distortion that a homography misses.
+    """
+    if board.cols < 3 or board.rows < 3:
+        return False
+    g = np.asarray(corners, dtype=np.float64).reshape(board.rows, board.cols, 2)
+    h, w = gray.shape
+
+    def sample(p: np.ndarray) -> np.ndarray:
+        out = np.full(len(p), np.nan)
+        ok = np.isfinite(p).all(axis=1) & (p[:, 0] >= 1) & (p[:, 0] < w - 2) & (p[:, 1] >= 1) & (p[:, 1] < h - 2)
+        xi, yi = np.round(p[ok, 0]).astype(int), np.round(p[ok, 1]).astype(int)
+        out[ok] = sum(gray[yi + dy, xi + dx].astype(np.float64) for dy in (-1, 0, 1) for dx in (-1, 0, 1)) / 9.0
+        return out
+
+    def beyond(lines: np.ndarray, s: float) -> np.ndarray:
+        # lines: (L, 3, 2) the last three corners of L grid lines, outermost last.  A homography
+        # fitted to these corners alone (local perspective; lens distortion is nearly constant over
+        # them) gives the points s squares past the outermost corner of each line.
+        import cv2
+
+        L = lines.shape[0]
+        src = np.stack(np.meshgrid(np.arange(3.0), np.arange(L), indexing="xy"), -1).reshape(-1, 2)
+        H, _ = cv2.findHomography(np.ascontiguousarray(src), np.ascontiguousarray(lines.reshape(-1, 2)))
+        if H is None:
+            return np.full((L, 2), np.nan)
+        q = np.stack([np.full(L, 2.0 + s), np.arange(L, dtype=np.float64)], 1)
+        return cv2.perspectiveTransform(q.reshape(-1, 1, 2), H).reshape(-1, 2)
+
+    # Grey levels of the inner squares; which parity is dark is read from the image (OpenCV's order
+    # may start on either colour).
+    centres = 0.25 * (g[:-1, :-1] + g[:-1, 1:] + g[1:, :-1] + g[1:, 1:])
+    level = sample(centres.reshape(-1, 2)).reshape(board.rows - 1, board.cols - 1)
+    jj, ii = np.mgrid[0 : board.rows - 1, 0 : board.cols - 1]
+    even = (ii + jj) % 2 == 0
+    a, b = np.nanmean(level[even]), np.nanmean(level[~even])
+    if not (np.isfinite(a) and np.isfinite(b)) or abs(a - b) < 10:
+        return False
+    mid, even_is_dark = 0.5 * (a + b), a < b
+    # For each side: the grid lines ending there (outermost corner last), and the square indices
+    # (i, j) of the squares one ring beyond the outer ring, beside line pairs k, k+1.
+    k_r, k_c = np.arange(board.rows - 1), np.arange(board.cols - 1)
+    sides = [
+        (g[:, -3:], board.cols + 0 * k_r, k_r),  # right: squares at i = cols
+        (g[:, 2::-1], -2 + 0 * k_r, k_r),  # left: i = -2
+        (g[-3:, :].transpose(1, 0, 2), k_c, board.rows + 0 * k_c),  # bottom: j = rows
+        (g[2::-1, :].transpose(1, 0, 2), k_c, -2 + 0 * k_c),  # top: j = -2
+    ]
+    contrast = abs(a - b)
+    for lines, si, sj in sides:
+        # The outer ring (half a square out) belongs to the board: if it does not read as a checker
+        # row here, the extrapolation is off (or the image ends) and this side tells nothing.
+        ring = sample(_midpoints(beyond(lines, 0.5)))
+        ring_dark = ((si + sj + 1) % 2 == 0) == even_is_dark
+        if not _alternates(ring, ring_dark, contrast):
+            continue
+        val = sample(_midpoints(beyond(lines, 1.5)))
+        if _alternates(val, ~ring_dark, contrast):
+            return True
+    return False
+
+
+def _alternates(values: np.ndarray, dark: np.ndarray, contrast: float) -> bool:
+    """Whether neighbouring samples step down and up as the predicted dark/light pattern says: at
+    least 3 neighbour pairs seen, 85 % of them darker on the predicted side by a quarter of the
+    board's contrast (a white margin or smooth background does not step; clutter steps at random).
+    """
+    ok = np.isfinite(values[:-1]) & np.isfinite(values[1:])
+    if ok.sum() < 3:
+        return False
+    step = (values[1:] - values[:-1])[ok]
+    # +1 where the second of the pair is predicted light (so it should be brighter).
+    sign = np.where(dark[:-1][ok] & ~dark[1:][ok], 1.0, -1.0)
+    return bool(np.mean(step * sign > 0.25 * contrast) >= 0.85)
+
+
+def _midpoints(p: np.ndarray) -> np.ndarray:
+    return 0.5 * (p[:-1] + p[1:])
 
 
 def canonical_order(corners: np.ndarray, gray: np.ndarray, board: Chessboard) -> np.ndarray:

@@ -22,7 +22,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from hcap.calib.board import Chessboard, DetectionConfig, find_corners, read_gray, to_gray8
+from hcap.calib.board import LARGER_BOARD, Chessboard, DetectionConfig, detect_corners, read_gray, to_gray8
 from hcap.calib.zhang import (
     CameraCalibration,
     PoseSpread,
@@ -163,11 +163,11 @@ def _common_size(names: list[str], grays: list[np.ndarray]) -> tuple[int, int]:
 
 def detect_all(
     grays: Sequence[np.ndarray], board: Chessboard, config: DetectionConfig, desc: str = "corners"
-) -> list[np.ndarray | None]:
-    """Corners (N, 2) or None for each grey image, with a progress bar on a terminal."""
+) -> list[tuple[np.ndarray | None, str | None]]:
+    """``(corners (N, 2), None)`` or ``(None, reason)`` for each grey image, with a progress bar on a terminal."""
     from tqdm import tqdm
 
-    return [find_corners(g, board, config) for g in tqdm(grays, desc=desc, unit="img", disable=None, leave=False)]
+    return [detect_corners(g, board, config) for g in tqdm(grays, desc=desc, unit="img", disable=None, leave=False)]
 
 
 def calibrate_rig(
@@ -222,9 +222,19 @@ def calibrate_rig(
             f"intrinsics are for {depth_camera.size[0]}x{depth_camera.size[1]} images but the depth images are {depth_size[0]}x{depth_size[1]}",
         )
 
-    found_c = detect_all(color_grays, board, cfg.detection, "colour corners")
-    found_d = detect_all(depth_grays, board, cfg.detection, "depth corners")
+    det_c = detect_all(color_grays, board, cfg.detection, "colour corners")
+    det_d = detect_all(depth_grays, board, cfg.detection, "depth corners")
     del color_grays, depth_grays
+    found_c = [c for c, _ in det_c]
+    found_d = [c for c, _ in det_d]
+    n_larger = sum(why == LARGER_BOARD for _, why in det_c + det_d)
+    n_found = sum(c is not None for c in found_c + found_d)
+    if n_larger and n_larger >= n_found:
+        raise InputError(
+            color_source,
+            f"the chessboard is larger than {board.cols}x{board.rows}: in {n_larger} of {len(det_c) + len(det_d)} images the "
+            f"pattern continues past the corners found; --board counts inner corners (a board of 10x7 squares is 9x6)",
+        )
     n_c = sum(c is not None for c in found_c)
     n_d = sum(c is not None for c in found_d)
     if n_c == 0 and n_d == 0:
