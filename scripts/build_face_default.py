@@ -25,6 +25,9 @@ vertices are hand-placed by its authors), a documented geometric procedure:
    vertices, pairs beyond 1 cm dropped), 30 iterations;
 3. each ICT landmark snaps to the nearest MakeHuman skin vertex.
 
+4. refined on 300-W *train* faces (:func:`refine_landmarks`: each landmark moves to the nearby vertex
+   that removes its mean residual), 3 iterations on 300 faces.
+
 It is then checked (``--check``) by fitting the ground-truth 68 landmarks of 300-W/LFPW test
 (``../shared/data/faces68/test``) and reporting per-landmark mean residuals normalised by the
 inter-ocular distance (written into the model card figures).
@@ -57,6 +60,8 @@ ID_TARGET_FOLDERS = ["head", "forehead", "eyebrows", "eyes", "nose", "cheek", "m
 FACEUNITS = "anny/data/faceunits01/targets/faceunits/"
 ICT_NPZ = "face_models/ict/ict_face_head_11248v_id100_expr53.npz"
 # Opposite ends of one MakeHuman slider: (negative, positive).
+# 300-W crops have no known focal length: f = 3x the crop side (a ~105 mm-equivalent portrait lens).
+FOCAL_FACTOR = 3.0
 PAIRS = [("decr", "incr"), ("down", "up"), ("in", "out"), ("backward", "forward"), ("concave", "convex"),
          ("compress", "uncompress")]
 
@@ -169,7 +174,8 @@ def transfer_landmarks(mh_head: np.ndarray, mh_eyes: np.ndarray, mh_mouth: np.nd
     return ids.astype(np.int64), info
 
 
-def build(n_identities: int, n_id: int, seed: int) -> tuple[BilinearFaceModel, dict]:
+def build(n_identities: int, n_id: int, seed: int, refine_iterations: int = 3,
+          refine_faces: int = 300) -> tuple[BilinearFaceModel, dict]:
     from hcap._shared import shared_data_dir
 
     verts, faces, groups = read_base_mesh()
@@ -202,11 +208,63 @@ def build(n_identities: int, n_id: int, seed: int) -> tuple[BilinearFaceModel, d
     ict = shared_data_dir() / ICT_NPZ
     lm_ids, info = transfer_landmarks(neutral, eyes, mouth, ict)
     info.update({"head_vertices": int(len(head)), "triangles": int(len(tris)), "identity_targets": len(names),
-                 "sliders": len(sliders), "n_identities_sampled": n_identities})
-    model = build_additive(neutral, id_d, ex_d, coeffs, tris, lm_ids, TuckerSizes(n_id=n_id, n_exp=None), expr_names,
-                           name=f"hcap default: MakeHuman/MPFB2 (CC0, anny {anny.ANNY_VERSION}) head, "
-                                f"{len(names)} shape targets, 52 ARKit face units")
-    return model, info
+                 "sliders": len(sliders), "n_identities_sampled": n_identities, "landmark_ids_transferred": lm_ids.tolist()})
+
+    def build_fn(ids):
+        return build_additive(neutral, id_d, ex_d, coeffs, tris, ids, TuckerSizes(n_id=n_id, n_exp=None), expr_names,
+                              name=f"hcap default: MakeHuman/MPFB2 (CC0, anny {anny.ANNY_VERSION}) head, "
+                                   f"{len(names)} shape targets, 52 ARKit face units")
+
+    if refine_iterations:
+        lm_ids, hist = refine_landmarks(build_fn, lm_ids, neutral, shared_data_dir() / "faces68" / "train",
+                                        refine_faces, refine_iterations, FOCAL_FACTOR)
+        info["refinement_train_error_iod_pct"] = hist
+        info["landmark_ids_refined"] = lm_ids.tolist()
+    return build_fn(lm_ids), info
+
+
+def refine_landmarks(build_fn, lm_ids: np.ndarray, neutral: np.ndarray, folder: Path, n_faces: int,
+                     iterations: int, focal_factor: float) -> tuple[np.ndarray, list[float]]:
+    """Data-driven correction of the transferred vertex map on 300-W *train* faces (never the test set).
+
+    Each iteration fits ``n_faces`` training faces, back-projects every landmark's mean image residual
+    into the model frame (Rᵀ · (Δu·z/f, Δv·z/f, 0): the lateral correction the face needed there),
+    and moves the landmark to the skin vertex within 2 cm of its current one whose (x, y) is closest
+    to the corrected position (front-facing vertices only, so a point cannot jump to the back of the
+    head).  Returns the new ids and the mean training error (% IOD) before each iteration.
+    """
+    from scipy.spatial import cKDTree
+
+    from hcap.face.fitting import crop_camera, fit, read_landmarks
+
+    files = sorted(folder.glob("*.pts"))
+    files = files[:: max(1, len(files) // n_faces)][:n_faces]
+    data = [(read_landmarks(f), crop_camera(f.with_suffix(".jpg"), focal_factor)) for f in files]
+    tree = cKDTree(neutral)
+    history = []
+    for it in range(iterations):
+        model = build_fn(lm_ids)
+        corr, errs = np.zeros((68, 3)), []
+        for p, cam in data:
+            f = fit(p, model, cam)
+            uv = cam.project(f.landmarks_3d)
+            iod = np.linalg.norm(p[36] - p[45])
+            errs.append(np.linalg.norm(uv - p, axis=1).mean() / iod)
+            z = f.landmarks_3d[:, 2:3]
+            d_cam = np.concatenate([(p - uv) * z / np.array([cam.fx, cam.fy]), np.zeros((68, 1))], axis=1)
+            from scipy.spatial.transform import Rotation
+            corr += d_cam @ Rotation.from_rotvec(f.rotation).as_matrix()   # rows: Rᵀ d
+        history.append(float(np.mean(errs) * 100))
+        log.info("landmark refinement %d: train mean error %.3f %% IOD", it, history[-1])
+        corr /= len(data)
+        new_ids = lm_ids.copy()
+        for k in range(68):
+            target = neutral[lm_ids[k]] + corr[k]
+            cand = np.array(tree.query_ball_point(neutral[lm_ids[k]], 0.02))
+            cand = cand[neutral[cand, 2] <= neutral[lm_ids[k], 2] + 0.01]
+            new_ids[k] = cand[np.argmin(np.linalg.norm(neutral[cand, :2] - target[:2], axis=1))]
+        lm_ids = new_ids
+    return lm_ids, history
 
 
 def check(model: BilinearFaceModel, folder: Path, focal_factor: float) -> dict:
@@ -237,17 +295,26 @@ def main() -> int:
     ap.add_argument("--n-identities", type=int, default=150)
     ap.add_argument("--n-id", type=int, default=40)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--refine-iterations", type=int, default=3, help="landmark-map refinements on 300-W train faces")
+    ap.add_argument("--refine-faces", type=int, default=300)
+    ap.add_argument("--info", help="write the build figures (JSON) here")
     ap.add_argument("--check", action="store_true", help="fit the 300-W test landmarks and print per-landmark residuals")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    model, info = build(args.n_identities, args.n_id, args.seed)
+    import torch
+
+    torch.set_num_threads(1)  # a build script on a shared machine; the fits are small
+    model, info = build(args.n_identities, args.n_id, args.seed, args.refine_iterations, args.refine_faces)
     model.save(args.out)
     info["size_bytes"] = Path(args.out).stat().st_size
-    print(json.dumps(info, indent=1))
     if args.check:
         from hcap._shared import shared_data_dir
 
-        print(json.dumps(check(model, shared_data_dir() / "faces68" / "test", 3.0)))
+        info["check_300w_test"] = check(model, shared_data_dir() / "faces68" / "test", FOCAL_FACTOR)
+        log.info("300-W test: mean error %.3f %% of the inter-ocular distance", info["check_300w_test"]["mean_error_iod_pct"])
+    if args.info:
+        Path(args.info).write_text(json.dumps(info, indent=1) + "\n")
+    print(json.dumps({k: v for k, v in info.items() if not k.startswith("landmark_ids")}))
     return 0
 
 

@@ -1,5 +1,144 @@
-"""Placeholder registration until this command group lands."""
+"""``hcap face fit``: fit the bilinear face model to 68 2D landmarks per image or frame.
+
+Example:
+    hcap face fit --landmarks faces/ --model default --focal 1300 --out fit.json
+    hcap face fit --landmarks frames/ --sequence --camera rig.json --translation-prior T.json --out fit.json
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+LANDMARK_SUFFIXES = (".pts", ".npy", ".json")
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
+FIT_FORMAT = "hcap.face.fit"
 
 
-def register(sub) -> None:  # replaced by the implementation
-    pass
+def register(sub) -> None:
+    p = sub.add_parser("face", help="face model fitting", description="Face model fitting.")
+    fsub = p.add_subparsers(dest="face_command", metavar="SUBCOMMAND")
+    fsub.required = True
+    f = fsub.add_parser(
+        "fit", help="fit the bilinear face model to 68 landmarks per image/frame",
+        description="Fit the bilinear face model to 68 iBUG landmarks (.pts 1-based, .npy/.json 0-based pixels) "
+                    "in the colour camera; writes R (axis-angle), T (metres), w_id, w_exp, blendshape weights "
+                    "and the reprojection RMSE per image or frame.")
+    f.add_argument("--landmarks", required=True, help="a landmark file or a folder of them")
+    f.add_argument("--model", default="default", help="default | ict:PATH | facewarehouse:PATH | model.npz")
+    cam = f.add_mutually_exclusive_group(required=True)
+    cam.add_argument("--camera", help="rig.json (its colour camera) or a camera JSON")
+    cam.add_argument("--focal", type=float, help="focal length in pixels (principal point at the image centre; "
+                                                 "the image beside each landmark file gives the size)")
+    f.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="image size for --focal when no image is beside the landmarks")
+    f.add_argument("--translation-prior", help='JSON: {"T": [x, y, z]} for all, {"T": [[x, y, z], ...]} one per file, '
+                                               'or {"<file stem>": [x, y, z], ...} (metres, colour camera)')
+    f.add_argument("--sequence", action="store_true",
+                   help="the files are frames of one person: identity from keyframes, then tracked with warm start")
+    f.add_argument("--config", help="TOML overriding the fit settings (see configs/face_fit.toml)")
+    f.add_argument("--out", required=True, help="output fit.json")
+    f.set_defaults(func=run_fit)
+
+
+def _landmark_files(path: Path) -> list[Path]:
+    from hcap.errors import InputError
+
+    if path.is_file():
+        return [path]
+    if path.is_dir():
+        files = sorted(p for p in path.iterdir() if p.suffix.lower() in LANDMARK_SUFFIXES)
+        if not files:
+            raise InputError(path, f"no landmark files ({', '.join(LANDMARK_SUFFIXES)}) in the folder")
+        return files
+    raise InputError(path, "landmark file or folder not found")
+
+
+def _read_camera(path: str):
+    from hcap.camera import RIG_FORMAT, Camera, Rig, read_json
+
+    d = read_json(path)
+    if d.get("format") == RIG_FORMAT or "color" in d:
+        return Rig.from_dict(d, path).color
+    return Camera.from_dict(d, path)
+
+
+def _focal_camera(focal: float, lm_file: Path, size):
+    from hcap.camera import Camera
+    from hcap.errors import InputError
+
+    if focal <= 0:
+        raise InputError("--focal", f"must be positive, got {focal}")
+    if size:
+        return Camera.from_focal(focal, tuple(size))
+    for suf in IMAGE_SUFFIXES:
+        img = lm_file.with_suffix(suf)
+        if img.is_file():
+            import cv2
+
+            im = cv2.imread(str(img), cv2.IMREAD_UNCHANGED)
+            if im is None:
+                raise InputError(img, "cannot read the image (needed for its size)")
+            return Camera.from_focal(focal, (im.shape[1], im.shape[0]))
+    raise InputError(lm_file, "no image beside it to give the image size: pass --size W H")
+
+
+def _translation_priors(path: str | None, files: list[Path]):
+    import numpy as np
+
+    from hcap.camera import read_json
+    from hcap.errors import InputError
+
+    if path is None:
+        return [None] * len(files)
+    d = read_json(path)
+    if "T" in d:
+        t = np.asarray(d["T"], dtype=np.float64)
+        if t.shape == (3,):
+            return [t] * len(files)
+        if t.shape == (len(files), 3):
+            return list(t)
+        raise InputError(path, f"'T' must be [x, y, z] or {len(files)} of them, got shape {list(t.shape)}")
+    missing = [f.stem for f in files if f.stem not in d]
+    if missing:
+        raise InputError(path, f"no translation for {missing[0]} (and {len(missing) - 1} more)" if len(missing) > 1
+                         else f"no translation for {missing[0]}")
+    return [np.asarray(d[f.stem], dtype=np.float64) for f in files]
+
+
+def run_fit(args) -> int:
+    from tqdm import tqdm
+
+    from hcap.camera import write_json
+    from hcap.config import load_config, to_dict
+    from hcap.face.fitting import FaceTracker, FitConfig, fit, read_landmarks
+    from hcap.face.model import BilinearFaceModel
+
+    cfg = load_config(FitConfig, args.config)
+    files = _landmark_files(Path(args.landmarks))
+    landmarks = [read_landmarks(f) for f in files]
+    priors = _translation_priors(args.translation_prior, files)
+    model = BilinearFaceModel.load(args.model)
+    if args.camera:
+        cameras = [_read_camera(args.camera)] * len(files)
+    else:
+        cameras = [_focal_camera(args.focal, f, args.size) for f in files]
+    results = []
+    if args.sequence:
+        tracker = FaceTracker(model, cameras[0], cfg).fit(landmarks, priors)
+        for f, lm, tg in tqdm(list(zip(files, landmarks, priors)), desc="face fit", unit="frame", disable=None):
+            results.append(tracker.track_frame(lm, tg, str(f)))
+    else:
+        for f, lm, tg, cam in tqdm(list(zip(files, landmarks, priors, cameras)), desc="face fit", unit="image", disable=None):
+            results.append(fit(lm, model, cam, tg, cfg, source=str(f)))
+    out = {
+        "format": FIT_FORMAT, "version": 1, "model": args.model, "model_name": model.name,
+        "blendshape_names": model.expression_names, "config": to_dict(cfg), "sequence": bool(args.sequence),
+        "frames": [dict(r.to_dict(), camera_K=c.K.tolist()) for r, c in zip(results, cameras)],
+    }
+    write_json(args.out, out)
+    rmse = [r.rmse_px for r in results]
+    log.info("fitted %d %s, reprojection RMSE median %.2f px (max %.2f) -> %s", len(results),
+             "frames" if args.sequence else "images", sorted(rmse)[len(rmse) // 2], max(rmse), args.out)
+    return 0

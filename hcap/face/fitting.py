@@ -37,8 +37,8 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from dataclasses import dataclass
+from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -123,17 +123,56 @@ def rodrigues(v: Tensor) -> Tensor:
     return torch.eye(3, dtype=v.dtype) + a * K + b * (K @ K)
 
 
-def rotation_to_axis_angle(R: Tensor) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
+# so(3) generators: skew(v) = einsum("ijk,k->ij", _GEN, v).
+_GEN = torch.zeros(3, 3, 3)
+_GEN[2, 1, 0], _GEN[1, 2, 0], _GEN[0, 2, 1], _GEN[2, 0, 1], _GEN[1, 0, 2], _GEN[0, 1, 2] = 1, -1, 1, -1, 1, -1
+_EYE3 = torch.eye(3)
 
-    return Rotation.from_matrix(R.detach().double().numpy()).as_rotvec()
+
+def _rodrigues_fast(v: Tensor) -> Tensor:
+    """:func:`rodrigues` in fewer tensor ops (the coefficients as Python floats): not for autograd."""
+    K = torch.matmul(_GEN, v)
+    t2 = float(v @ v)
+    if t2 < 1e-8:
+        a, b = 1 - t2 / 6, 0.5 - t2 / 24
+    else:
+        t = math.sqrt(t2)
+        a, b = math.sin(t) / t, (1 - math.cos(t)) / t2
+    return _EYE3 + a * K + b * (K @ K)
 
 
-def _skew_batch(p: Tensor) -> Tensor:
-    """(N, 3) -> (N, 3, 3) cross-product matrices."""
-    z = torch.zeros_like(p[:, 0])
-    return torch.stack([torch.stack([z, -p[:, 2], p[:, 1]], -1), torch.stack([p[:, 2], z, -p[:, 0]], -1),
-                        torch.stack([-p[:, 1], p[:, 0], z], -1)], 1)
+def rotation_to_axis_angle(R) -> np.ndarray:
+    """Axis-angle (3,) of a rotation matrix (3, 3): the log map via the unit quaternion (robust near 0 and π).
+
+    Plain Python on the nine numbers: this runs once per tracked frame and numpy's per-call
+    overhead would cost more than the arithmetic.
+
+    Example:
+        >>> v = torch.tensor([0.3, -0.2, 0.1])
+        >>> bool(np.allclose(rotation_to_axis_angle(rodrigues(v)), v.numpy(), atol=1e-6))
+        True
+    """
+    m = (R.detach() if isinstance(R, Tensor) else torch.as_tensor(np.asarray(R))).double().tolist()
+    tr = m[0][0] + m[1][1] + m[2][2]
+    # Shepperd: build the quaternion (w, x, y, z) from the largest of w², x², y², z² for accuracy.
+    diag = [tr, m[0][0], m[1][1], m[2][2]]
+    k = diag.index(max(diag))
+    if k == 0:
+        w = math.sqrt(max(1.0 + tr, 0.0)) / 2
+        q = [w, (m[2][1] - m[1][2]) / (4 * w), (m[0][2] - m[2][0]) / (4 * w), (m[1][0] - m[0][1]) / (4 * w)]
+    else:
+        i, j, l = k - 1, k % 3, (k + 1) % 3
+        x = math.sqrt(max(1.0 + m[i][i] - m[j][j] - m[l][l], 0.0)) / 2
+        q = [0.0] * 4
+        q[1 + i] = x
+        q[0] = (m[l][j] - m[j][l]) / (4 * x)
+        q[1 + j] = (m[j][i] + m[i][j]) / (4 * x)
+        q[1 + l] = (m[l][i] + m[i][l]) / (4 * x)
+    if q[0] < 0:
+        q = [-c for c in q]
+    s = math.sqrt(q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
+    scale = 2 * math.atan2(s, q[0]) / s if s > 1e-12 else 2.0
+    return np.array([q[1] * scale, q[2] * scale, q[3] * scale])
 
 
 def project(points: Tensor, K: Tensor) -> Tensor:
@@ -141,14 +180,11 @@ def project(points: Tensor, K: Tensor) -> Tensor:
     return points[:, :2] / points[:, 2:3] * K.diagonal()[:2] + K[:2, 2]
 
 
-def _projection_jacobian(C: Tensor, K: Tensor) -> Tensor:
-    """d project / d point: (N, 2, 3)."""
-    iz = 1.0 / C[:, 2]
-    fx, fy = K[0, 0], K[1, 1]
-    z = torch.zeros_like(iz)
-    row_u = torch.stack([fx * iz, z, -fx * C[:, 0] * iz * iz], -1)
-    row_v = torch.stack([z, fy * iz, -fy * C[:, 1] * iz * iz], -1)
-    return torch.stack([row_u, row_v], 1)
+def _projection_jacobian(C: Tensor, f2: Tensor) -> Tensor:
+    """d project / d point: (N, 2, 3) for camera points C (N, 3) and focal lengths f2 = (fx, fy)."""
+    iz = 1.0 / C[:, 2:3]
+    fi = f2 * iz                                                   # (N, 2)
+    return torch.cat([torch.diag_embed(fi), (-fi * C[:, :2] * iz)[:, :, None]], dim=2)
 
 
 # -- the energy --------------------------------------------------------------------------------
@@ -157,20 +193,27 @@ class FaceFitEnergy(nn.Module):
 
     ``forward(R, T, w_id, w_exp, landmarks, translation_prior)`` returns the scalar energy (R a (3, 3)
     matrix or a (3,) axis-angle); :meth:`residuals` the stacked residual vector whose squared norm it is.
+    The block solvers use the same terms (:meth:`reprojection` and the priors).
     """
 
     def __init__(self, model: BilinearFaceModel, K: Tensor, config: FitConfig):
         super().__init__()
         self.model = model
         self.register_buffer("K", torch.as_tensor(K, dtype=torch.float32).reshape(3, 3))
+        self.register_buffer("f2", self.K.diagonal()[:2].clone())
+        self.register_buffer("c2", self.K[:2, 2].clone())
         self.config = config
         self.sqrt_lt = math.sqrt(config.lambda_translation) / config.translation_prior_unit_m
         self.sqrt_lid = math.sqrt(config.lambda_id)
         self.sqrt_lexp = math.sqrt(config.lambda_exp)
+        # Normal-equation form of the Mahalanobis priors: λ Σ⁻¹ (their JᵀJ) for the analytic solvers.
+        self.register_buffer("id_precision", config.lambda_id * (model.id_prior_sqrt @ model.id_prior_sqrt.T))
+        self.register_buffer("exp_precision", config.lambda_exp * (model.exp_prior_sqrt @ model.exp_prior_sqrt.T))
 
     def reprojection(self, R: Tensor, T: Tensor, points: Tensor, landmarks: Tensor) -> Tensor:
         """(136,) pixel residuals of model points (68, 3) seen with pose R, T."""
-        return (project(points @ R.T + T, self.K) - landmarks).reshape(-1)
+        C = points @ R.T + T
+        return (C[:, :2] / C[:, 2:3] * self.f2 + self.c2 - landmarks).reshape(-1)
 
     def translation_prior(self, T: Tensor, translation_prior: Tensor | None) -> Tensor:
         if translation_prior is None or self.config.lambda_translation == 0:
@@ -198,121 +241,175 @@ class FaceFitEnergy(nn.Module):
 
 
 # -- the generic LM step -----------------------------------------------------------------------
-def levenberg_marquardt(residual: Callable, jacobian: Callable, x, retract: Callable, iterations: int,
-                        damping: float = 1e-3):
-    """Minimise ‖residual(x)‖² by Levenberg–Marquardt; returns (x, cost).
+class Linearization(NamedTuple):
+    """Normal equations of a block at a point: A = JᵀJ (n, n), g = Jᵀr (n,), and the cost ‖r‖²."""
 
-    ``jacobian(x)`` is d residual(retract(x, s)) / d s at s = 0, (M, n); ``retract(x, s)`` applies an
-    increment s (n,) (plain addition for vectors, exp(s)·R for rotations).  A step that does not lower
-    the cost is rejected and the damping raised tenfold (at most 4 tries per iteration).
+    A: Tensor
+    g: Tensor
+    cost: Tensor
+
+
+def levenberg_marquardt(linearize: Callable, cost: Callable, x, retract: Callable, iterations: int,
+                        damping: float = 1e-3):
+    """Minimise a sum of squares by Levenberg–Marquardt; returns (x, cost).
+
+    ``linearize(x)`` gives the normal equations (:class:`Linearization`) of the increment s at s = 0,
+    ``cost(x)`` the energy, ``retract(x, s)`` applies an increment (x + s for vectors, exp(s)·R for a
+    rotation).  A step that does not lower the cost is rejected and the damping μ raised tenfold (at
+    most 4 tries); an accepted one lowers μ tenfold.
     """
-    r = residual(x)
-    cost = r @ r
+    A, g, c = linearize(x)
     mu = damping
-    for _ in range(iterations):
-        J = jacobian(x)
-        A = J.T @ J
-        g = J.T @ r
-        d = A.diagonal()
+    for it in range(iterations):
+        accepted = False
         for _try in range(4):
-            H = A + torch.diag(mu * d + 1e-9 * (d.max() + 1e-12))
-            step = torch.linalg.solve(H, -g)
+            H = A.clone()
+            H.diagonal().mul_(1.0 + mu).add_(1e-12)
+            L, info = torch.linalg.cholesky_ex(H)
+            if int(info):   # not positive definite (should not happen with μ > 0): fall back to a general solve
+                step = torch.linalg.lstsq(H, -g[:, None]).solution[:, 0]
+            else:
+                step = torch.cholesky_solve(-g[:, None], L)[:, 0]
             x_new = retract(x, step)
-            r_new = residual(x_new)
-            c_new = r_new @ r_new
-            if c_new < cost:
-                x, r, cost = x_new, r_new, c_new
+            c_new = cost(x_new)
+            if c_new < c:
+                x, c, accepted = x_new, c_new, True
                 mu = max(mu * 0.1, 1e-7)
                 break
             mu *= 10.0
-        else:
+        if not accepted:
             break
-    return x, cost
+        if it + 1 < iterations:
+            A, g, c = linearize(x)
+    return x, c
 
 
-def _autograd_jacobian(residual: Callable, retract: Callable, n: int) -> Callable:
-    def jac(x):
-        zero = torch.zeros(n, dtype=torch.float32)
-        return torch.func.jacfwd(lambda s: residual(retract(x, s)))(zero)
-    return jac
+def autograd_linearization(residual: Callable, retract: Callable, x, n: int) -> Linearization:
+    """The reference: J = d residual(retract(x, s)) / d s at s = 0 by ``torch.func.jacfwd``."""
+    zero = torch.zeros(n, dtype=torch.float32)
+    J = torch.func.jacfwd(lambda s: residual(retract(x, s)))(zero)
+    r = residual(x)
+    return Linearization(J.T @ J, J.T @ r, r @ r)
 
 
 def _add(x: Tensor, s: Tensor) -> Tensor:
     return x + s
 
 
+def _retract_pose(x, s):
+    return rodrigues(s[:3]) @ x[0], x[1] + s[3:]
+
+
+def _retract_pose_fast(x, s):
+    return _rodrigues_fast(s[:3]) @ x[0], x[1] + s[3:]
+
+
 # -- the three blocks --------------------------------------------------------------------------
+def pose_block(energy: FaceFitEnergy, points: Tensor, landmarks: Tensor, translation_prior: Tensor | None):
+    """(linearize, cost, retract) of the (R, T) block with the model points (68, 3) held; x = (R, T)."""
+    use_prior = translation_prior is not None and energy.config.lambda_translation > 0
+    lt = energy.sqrt_lt ** 2
+
+    def residual(x):
+        return torch.cat([energy.reprojection(x[0], x[1], points, landmarks), energy.translation_prior(x[1], translation_prior)])
+
+    def cost(x):
+        r = energy.reprojection(x[0], x[1], points, landmarks)
+        c = r @ r
+        if use_prior:
+            d = x[1] - translation_prior
+            c = c + lt * (d @ d)
+        return c
+
+    if energy.config.jacobian == "autograd":
+        return (lambda x: autograd_linearization(residual, _retract_pose, x, 6)), cost, _retract_pose
+
+    lm_flat = landmarks.reshape(-1)
+    if use_prior:
+        J_prior = torch.cat([torch.zeros(3, 3), energy.sqrt_lt * _EYE3], dim=1)       # d prior / d (δ, t)
+
+    def linearize(x):
+        R, T = x
+        rp = points @ R.T
+        C = rp + T
+        iz = 1.0 / C[:, 2:3]
+        xy = C[:, :2] * iz
+        r = torch.addcmul(energy.c2, xy, energy.f2).view(-1) - lm_flat
+        fi = energy.f2 * iz
+        Dp = torch.cat([torch.diag_embed(fi), (-fi * xy)[:, :, None]], dim=2)      # d project / d C, (68, 2, 3)
+        # d C / d δ = -[R p]×, and a row a of Dp gives aᵀ(-[rp]×) = (rp × a)ᵀ.
+        J = torch.cat([torch.linalg.cross(rp[:, None, :].expand(-1, 2, -1), Dp), Dp], dim=2).view(-1, 6)
+        if use_prior:
+            J = torch.cat([J, J_prior])
+            r = torch.cat([r, energy.sqrt_lt * (T - translation_prior)])
+        Jt = J.T
+        return Linearization(Jt @ J, Jt @ r, r @ r)
+
+    return linearize, cost, _retract_pose_fast
+
+
+def weight_block(energy: FaceFitEnergy, frames: Sequence[tuple[Tensor, Tensor, Tensor, Tensor]], prior: str):
+    """(linearize, cost, retract) of a weight block: landmarks linear in w in every frame,
+    ``frames`` = [(basis (204, n), R, T, landmarks)], ``prior`` "id" or "exp"."""
+    m = energy.model
+    mean = m.id_mean if prior == "id" else m.exp_mean
+    precision = energy.id_precision if prior == "id" else energy.exp_precision
+    prior_res = energy.id_prior if prior == "id" else energy.exp_prior
+
+    def cost(x):
+        c = sum(((r := energy.reprojection(R, T, (B @ x).view(N_LANDMARKS, 3), lm)) @ r for B, R, T, lm in frames))
+        d = x - mean
+        return c + d @ (precision @ d)
+
+    if energy.config.jacobian == "autograd":
+        def residual(x):
+            return torch.cat([energy.reprojection(R, T, (B @ x).view(N_LANDMARKS, 3), lm) for B, R, T, lm in frames]
+                             + [prior_res(x)])
+        n = frames[0][0].shape[1]
+        return (lambda x: autograd_linearization(residual, _add, x, n)), cost, _add
+
+    B3s = [B.view(N_LANDMARKS, 3, -1) for B, _, _, _ in frames]
+
+    def linearize(x):
+        d = x - mean
+        Pd = precision @ d
+        A, g, c = precision, Pd, d @ Pd
+        for (B, R, T, lm), B3 in zip(frames, B3s):
+            C = (B @ x).view(N_LANDMARKS, 3) @ R.T + T
+            iz = 1.0 / C[:, 2:3]
+            xy = C[:, :2] * iz
+            r = (torch.addcmul(energy.c2, xy, energy.f2) - lm).view(-1)
+            fi = energy.f2 * iz
+            Dp = torch.cat([torch.diag_embed(fi), (-fi * xy)[:, :, None]], dim=2)   # d project / d C
+            J = torch.matmul(Dp @ R, B3).view(2 * N_LANDMARKS, -1)                   # d C / d w = R · B
+            Jt = J.T
+            A, g, c = A + Jt @ J, g + Jt @ r, c + r @ r
+        return Linearization(A, g, c)
+
+    return linearize, cost, _add
+
+
 def solve_pose(energy: FaceFitEnergy, R: Tensor, T: Tensor, points: Tensor, landmarks: Tensor,
                translation_prior: Tensor | None, iterations: int) -> tuple[Tensor, Tensor]:
     """(R, T) with the model points (68, 3) held: 6 unknowns, rotation updated as exp(δ)·R."""
-    cfg = energy.config
-
-    def residual(x):
-        Rx, Tx = x
-        return torch.cat([energy.reprojection(Rx, Tx, points, landmarks), energy.translation_prior(Tx, translation_prior)])
-
-    def retract(x, s):
-        return rodrigues(s[:3]) @ x[0], x[1] + s[3:]
-
-    if cfg.jacobian == "autograd":
-        jac = _autograd_jacobian(residual, retract, 6)
-    else:
-        def jac(x):
-            Rx, Tx = x
-            rp = points @ Rx.T
-            Dp = _projection_jacobian(rp + Tx, energy.K)                       # (68, 2, 3)
-            J = torch.cat([Dp @ -_skew_batch(rp), Dp], dim=2).reshape(-1, 6)   # d C / d δ = -[R p]×
-            if translation_prior is not None and cfg.lambda_translation > 0:
-                Jt = torch.zeros(3, 6)
-                Jt[:, 3:] = torch.eye(3) * energy.sqrt_lt
-                J = torch.cat([J, Jt])
-            return J
-
-    (R, T), _ = levenberg_marquardt(residual, jac, (R, T), retract, iterations, cfg.damping)
+    lin, cost, retract = pose_block(energy, points, landmarks, translation_prior)
+    (R, T), _ = levenberg_marquardt(lin, cost, (R, T), retract, iterations, energy.config.damping)
     return R, T
-
-
-def _solve_linear_block(energy: FaceFitEnergy, frames: list[tuple[Tensor, Tensor, Tensor, Tensor]], w: Tensor,
-                        prior: Callable, prior_jac: Tensor, iterations: int) -> Tensor:
-    """A weight block: landmarks linear in w in every frame, ``frames`` = [(basis (204, n), R, T, landmarks)]."""
-    cfg = energy.config
-
-    def residual(x):
-        parts = [energy.reprojection(R, T, (B @ x).reshape(N_LANDMARKS, 3), lm) for B, R, T, lm in frames]
-        return torch.cat(parts + [prior(x)])
-
-    if cfg.jacobian == "autograd":
-        jac = _autograd_jacobian(residual, _add, w.numel())
-    else:
-        n = w.numel()
-
-        def jac(x):
-            parts = []
-            for B, R, T, lm in frames:
-                B3 = B.reshape(N_LANDMARKS, 3, n)
-                C = (B @ x).reshape(N_LANDMARKS, 3) @ R.T + T
-                Dp = _projection_jacobian(C, energy.K)                         # (68, 2, 3)
-                parts.append(torch.bmm(Dp @ R, B3).reshape(-1, n))             # d C / d w = R · B
-            return torch.cat(parts + [prior_jac])
-
-    w, _ = levenberg_marquardt(residual, jac, w, _add, iterations, cfg.damping)
-    return w
 
 
 def solve_identity(energy: FaceFitEnergy, frames: Sequence[tuple[Tensor, Tensor, Tensor, Tensor]], w_id: Tensor,
                    iterations: int) -> Tensor:
-    """w_id jointly over frames [(R, T, w_exp, landmarks)]: one identity, each frame's own pose and expression."""
+    """w_id jointly over frames [(R, T, w_exp, landmarks)]: one identity, each frame its own pose and expression."""
     m = energy.model
-    blocks = [(m.landmark_id_basis(we), R, T, lm) for R, T, we, lm in frames]
-    return _solve_linear_block(energy, blocks, w_id, energy.id_prior, energy.sqrt_lid * m.id_prior_sqrt.T, iterations)
+    lin, cost, retract = weight_block(energy, [(m.landmark_id_basis(we), R, T, lm) for R, T, we, lm in frames], "id")
+    return levenberg_marquardt(lin, cost, w_id, retract, iterations, energy.config.damping)[0]
 
 
 def solve_expression(energy: FaceFitEnergy, R: Tensor, T: Tensor, exp_basis: Tensor, w_exp: Tensor,
                      landmarks: Tensor, iterations: int) -> Tensor:
     """w_exp of one frame with the identity held (``exp_basis`` = model.landmark_exp_basis(w_id), (204, n_exp))."""
-    m = energy.model
-    return _solve_linear_block(energy, [(exp_basis, R, T, landmarks)], w_exp, energy.exp_prior,
-                               energy.sqrt_lexp * m.exp_prior_sqrt.T, iterations)
+    lin, cost, retract = weight_block(energy, [(exp_basis, R, T, landmarks)], "exp")
+    return levenberg_marquardt(lin, cost, w_exp, retract, iterations, energy.config.damping)[0]
 
 
 def initial_translation(points: Tensor, landmarks: Tensor, K: Tensor) -> Tensor:
@@ -393,7 +490,7 @@ def fit_frames(model: BilinearFaceModel, landmarks: Sequence, camera: Camera | N
         if T0[2] <= 0:
             raise InputError(src, f"the face would be behind the camera (T = {T0.tolist()})")
         states.append(_FrameState(torch.eye(3), T0, model.exp_mean.clone(), lm, tg))
-    with torch.no_grad() if cfg.jacobian == "analytic" else _nullcontext():
+    with torch.no_grad():  # forward-mode autograd (jacfwd) still works inside
         for _ in range(cfg.cold_start_rounds):
             for s in states:
                 pts = model.landmarks(w_id, s.w_exp)[0]
@@ -458,7 +555,7 @@ class FaceTracker:
         lm = _prepare(landmarks, self.camera, source)
         tg = None if translation_prior is None else _check_prior(translation_prior, source)
         cfg, m, e = self.config, self.model, self._energy
-        with torch.no_grad() if cfg.jacobian == "analytic" else _nullcontext():
+        with torch.no_grad():  # forward-mode autograd (jacfwd) still works inside
             if self._state is None:
                 pts = (self._exp_basis @ m.exp_mean).reshape(N_LANDMARKS, 3)
                 T0 = tg.clone() if tg is not None else initial_translation(pts, lm, e.K)
@@ -472,7 +569,7 @@ class FaceTracker:
                 s.R, s.T = solve_pose(e, s.R, s.T, pts, lm, tg, iters)
                 s.w_exp = solve_expression(e, s.R, s.T, self._exp_basis, s.w_exp, lm, iters)
             self._state = s
-            return _result(m, e, self.w_id_, s, source)
+            return _result(m, e, self.w_id_, s, source, self._exp_basis)
 
     def track(self, landmarks: Sequence, translation_priors: Sequence | None = None) -> list[FaceFit]:
         """Fit every frame in order (call :meth:`fit` first, or it is called on this sequence)."""
@@ -490,16 +587,9 @@ def _check_prior(Tg, source: str) -> Tensor:
     return torch.from_numpy(t).float()
 
 
-class _nullcontext:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *a):
-        return False
-
-
-def _result(model: BilinearFaceModel, energy: FaceFitEnergy, w_id: Tensor, s: _FrameState, source: str) -> FaceFit:
-    pts = model.landmarks(w_id, s.w_exp)[0]
+def _result(model: BilinearFaceModel, energy: FaceFitEnergy, w_id: Tensor, s: _FrameState, source: str,
+            exp_basis: Tensor | None = None) -> FaceFit:
+    pts = model.landmarks(w_id, s.w_exp)[0] if exp_basis is None else (exp_basis @ s.w_exp).view(N_LANDMARKS, 3)
     cam_pts = pts @ s.R.T + s.T
     err = (project(cam_pts, energy.K) - s.landmarks).norm(dim=1)
     bs = model.blendshape_weights(s.w_exp)
@@ -545,9 +635,8 @@ def crop_camera(image_path, focal_factor: float = 3.0) -> Camera:
     """A plausible camera for a face crop of unknown focal length: f = ``focal_factor`` x the larger side,
     principal point at the image centre.
 
-    300-W crops are 2.2x the face, so f = 3x the crop side is a face seen by a ~50 mm-equivalent
-    lens... at about 0.7 m; any f from 2x to 10x the side fits within 0.1 % of the IOD (the face is
-    nearly affine at such distances), see docs/face.md.
+    300-W crops are 2.2x the face, so f = 3x the crop side (a 19° field of view, a ~105 mm-equivalent
+    portrait lens) puts an adult face at about 1 m: a plausible long-focus view.
     """
     import cv2
     from pathlib import Path

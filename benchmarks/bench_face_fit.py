@@ -1,0 +1,118 @@
+"""Benchmark of the face fit: tracking a frame (warm start, identity held) and the first-frame / keyframe cost.
+
+Synthetic sequence with known truth: a random identity from the model's prior, a head turning and
+nodding (±20°) with expressions changing smoothly, seen by a long-focus camera (f = 3000 px,
+1920x1080, face at 1.2 m), landmarks with 0.5 px noise, the depth prior T_g = true T + 2 mm noise.
+One core (torch.set_num_threads(1)).  Peer in the same run: the same tracker with autograd Jacobians
+(torch.func.jacfwd), quoted as a ratio.
+
+    python benchmarks/bench_face_fit.py [--model default] [--frames 200] [--repeats 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from hcap.camera import Camera  # noqa: E402
+from hcap.face.fitting import FaceTracker, FitConfig, fit, rodrigues  # noqa: E402
+from hcap.face.model import BilinearFaceModel  # noqa: E402
+
+
+def synthetic_sequence(model: BilinearFaceModel, cam: Camera, n: int, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    w_id = model.id_mean + torch.linalg.cholesky(model.id_cov.double()).float() @ torch.randn(model.n_id, generator=g)
+    nb = len(model.expression_names)
+    t = np.linspace(0, 2 * np.pi, n)
+    lms, priors, truth = [], [], []
+    for i in range(n):
+        r = torch.tensor([0.35 * np.sin(t[i] * 1.3), 0.35 * np.sin(t[i]), 0.1 * np.sin(2 * t[i])], dtype=torch.float32)
+        T = torch.tensor([0.02 * np.sin(t[i]), -0.01, 1.2 + 0.05 * np.cos(t[i])], dtype=torch.float32)
+        c = np.zeros(nb + 1)
+        for j, k in enumerate((model.expression_names.index(x) for x in ("jawOpen", "mouthSmileLeft", "mouthSmileRight", "eyeBlinkLeft")
+                               if x in model.expression_names)):
+            c[1 + k] = 0.5 * (1 + np.sin(t[i] * (j + 1) + j))
+        c[0] = 1 - c[1:].sum()
+        w_exp = model.expression_factor.T @ torch.tensor(c, dtype=torch.float32)
+        P = model.landmarks(w_id, w_exp)[0] @ rodrigues(r).T + T
+        lms.append(cam.project(P.double().numpy()) + rng.normal(0, 0.5, (68, 2)))
+        priors.append(T.double().numpy() + rng.normal(0, 0.002, 3))
+        truth.append(P.double().numpy())
+    return lms, priors, truth
+
+
+def time_tracking(model, cam, lms, priors, cfg, repeats):
+    tracker = FaceTracker(model, cam, cfg).fit(lms, priors)
+    per_frame, fits = [], None
+    for _ in range(repeats):
+        tracker.reset()
+        tracker.track_frame(lms[0], priors[0])             # cold first frame, not timed here
+        times, out = [], []
+        for lm, tg in zip(lms[1:], priors[1:]):
+            t0 = time.perf_counter()
+            out.append(tracker.track_frame(lm, tg))
+            times.append(time.perf_counter() - t0)
+        per_frame.append(statistics.median(times))
+        fits = out
+    return statistics.median(per_frame), fits
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--model", default="default")
+    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "face_fit.json"))
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    model = BilinearFaceModel.load(args.model)
+    cam = Camera.from_focal(3000.0, (1920, 1080))
+    lms, priors, truth = synthetic_sequence(model, cam, args.frames)
+    cfg = FitConfig()
+    results = {"model": args.model, "frames": args.frames, "repeats": args.repeats, "threads": 1,
+               "machine": platform.processor() or platform.machine(), "torch": torch.__version__}
+
+    # First frame: a cold single-image fit (identity, pose, expression from the mean face).
+    first = []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        fit(lms[0], model, cam, priors[0], cfg)
+        first.append(time.perf_counter() - t0)
+    results["first_frame_ms"] = statistics.median(first) * 1e3
+    t0 = time.perf_counter()
+    FaceTracker(model, cam, cfg).fit(lms, priors)
+    results["keyframe_identity_ms"] = (time.perf_counter() - t0) * 1e3
+
+    med, fits = time_tracking(model, cam, lms, priors, cfg, args.repeats)
+    err = [np.linalg.norm(f.landmarks_3d - P, axis=1).mean() * 1e3 for f, P in zip(fits, truth[1:])]
+    results["tracking_frame_ms"] = med * 1e3
+    results["tracking_rmse_px_median"] = statistics.median(f.rmse_px for f in fits)
+    results["tracking_3d_error_mm_median"] = statistics.median(err)
+
+    cfg_ad = FitConfig(jacobian="autograd")
+    med_ad, _ = time_tracking(model, cam, lms[:40], priors[:40], cfg_ad, max(1, args.repeats // 2))
+    results["tracking_frame_ms_autograd"] = med_ad * 1e3
+    results["speedup_analytic_vs_autograd"] = med_ad / med
+    results["target_tracking_frame_ms"] = 1.0
+    results["method_reference_ms"] = "20 ms a frame including landmarks (the method's figure)"
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(results, indent=1) + "\n")
+    for k, v in results.items():
+        print(f"{k}: {v:.3f}" if isinstance(v, float) else f"{k}: {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
