@@ -47,30 +47,34 @@ CMU_MB_ORDER = [
 RENAME = {"LeftHandFinger1": "LFingers", "RightHandFinger1": "RFingers"}
 
 # Box limits of each joint's axis-angle (x, y, z), radians, in the model axes (Y up, facing +Z,
-# +X the body's left).  Generous on purpose: they stop impossible bends (knee forwards, elbow-sized
-# twists of the spine), not motion capture's range; the A-pose rest means the shoulders need wide ranges
-# to reach a T-pose or arms overhead, so those stay near ±pi.  Root: unbounded (±2pi).
+# +X the body's left).  Generous on purpose: they stop impossible bends (the knee forwards, the spine
+# folding double), not real motion: every CMU clip in the shared data, retargeted, stays inside them in
+# at least 99 % of its frames for every joint, frames with a joint turned more than 150 degrees (capture
+# glitches: DAZ salsa_06 has the head turned backwards) left out (tests/test_bvh.py checks it).  The A-pose rest
+# means the shoulders need wide ranges to reach a T-pose or arms overhead, so those stay near ±pi.
+# Root: unbounded (±2pi).
 FULL = (-2 * np.pi, 2 * np.pi)
 LIMITS = {
     "Hips": [FULL, FULL, FULL],
     "LHipJoint": [(-0.3, 0.3)] * 3, "RHipJoint": [(-0.3, 0.3)] * 3,
     # hip flexion brings the foot forward (+Z), a negative x rotation; abduction of the left leg is +z
-    "LeftUpLeg": [(-2.6, 1.0), (-1.2, 1.2), (-0.6, 1.5)], "RightUpLeg": [(-2.6, 1.0), (-1.2, 1.2), (-1.5, 0.6)],
+    # (the CMU indian dances cross the legs: |z| up to 2.2)
+    "LeftUpLeg": [(-2.8, 1.3), (-1.8, 1.8), (-2.3, 2.3)], "RightUpLeg": [(-2.8, 1.3), (-1.8, 1.8), (-2.3, 2.3)],
     # the knee bends backwards only (positive x)
-    "LeftLeg": [(-0.15, 2.8), (-0.6, 0.6), (-0.4, 0.4)], "RightLeg": [(-0.15, 2.8), (-0.6, 0.6), (-0.4, 0.4)],
-    "LeftFoot": [(-1.2, 1.2), (-0.8, 0.8), (-0.8, 0.8)], "RightFoot": [(-1.2, 1.2), (-0.8, 0.8), (-0.8, 0.8)],
-    "LeftToeBase": [(-1.0, 1.0), (-0.4, 0.4), (-0.4, 0.4)], "RightToeBase": [(-1.0, 1.0), (-0.4, 0.4), (-0.4, 0.4)],
-    "LowerBack": [(-1.0, 1.0), (-0.8, 0.8), (-0.8, 0.8)], "Spine": [(-1.0, 1.0), (-0.8, 0.8), (-0.8, 0.8)],
-    "Spine1": [(-1.0, 1.0), (-0.8, 0.8), (-0.8, 0.8)],
-    "Neck": [(-1.0, 1.0), (-1.0, 1.0), (-0.8, 0.8)], "Neck1": [(-1.0, 1.0), (-1.0, 1.0), (-0.8, 0.8)],
-    "Head": [(-1.0, 1.0), (-1.2, 1.2), (-0.8, 0.8)],
+    "LeftLeg": [(-0.3, 2.9), (-1.0, 1.0), (-1.1, 1.1)], "RightLeg": [(-0.3, 2.9), (-1.0, 1.0), (-1.1, 1.1)],
+    "LeftFoot": [(-1.6, 1.6), (-1.3, 1.3), (-1.0, 1.0)], "RightFoot": [(-1.6, 1.6), (-1.3, 1.3), (-1.0, 1.0)],
+    "LeftToeBase": [(-1.2, 1.2), (-0.6, 0.6), (-0.6, 0.6)], "RightToeBase": [(-1.2, 1.2), (-0.6, 0.6), (-0.6, 0.6)],
+    "LowerBack": [(-1.5, 1.5), (-1.0, 1.0), (-1.4, 1.4)], "Spine": [(-1.5, 1.5), (-1.0, 1.0), (-1.4, 1.4)],
+    "Spine1": [(-1.5, 1.5), (-1.0, 1.0), (-1.4, 1.4)],
+    "Neck": [(-1.2, 1.2), (-1.2, 1.2), (-1.0, 1.0)], "Neck1": [(-1.2, 1.2), (-1.2, 1.2), (-1.0, 1.0)],
+    "Head": [(-1.6, 1.6), (-1.6, 1.6), (-1.2, 1.2)],
     "LeftShoulder": [(-0.8, 0.8)] * 3, "RightShoulder": [(-0.8, 0.8)] * 3,
     "LeftArm": [(-3.1, 3.1)] * 3, "RightArm": [(-3.1, 3.1)] * 3,
     "LeftForeArm": [(-2.8, 2.8)] * 3, "RightForeArm": [(-2.8, 2.8)] * 3,
-    "LeftHand": [(-1.7, 1.7)] * 3, "RightHand": [(-1.7, 1.7)] * 3,
-    "LeftFingerBase": [(-0.5, 0.5)] * 3, "RightFingerBase": [(-0.5, 0.5)] * 3,
-    "LFingers": [(-1.7, 1.7)] * 3, "RFingers": [(-1.7, 1.7)] * 3,
-    "LThumb": [(-1.3, 1.3)] * 3, "RThumb": [(-1.3, 1.3)] * 3,
+    "LeftHand": [(-2.0, 2.0)] * 3, "RightHand": [(-2.0, 2.0)] * 3,
+    "LeftFingerBase": [(-1.2, 1.2)] * 3, "RightFingerBase": [(-1.2, 1.2)] * 3,
+    "LFingers": [(-2.0, 2.0)] * 3, "RFingers": [(-2.0, 2.0)] * 3,
+    "LThumb": [(-2.0, 2.0)] * 3, "RThumb": [(-2.0, 2.0)] * 3,
 }
 
 

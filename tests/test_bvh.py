@@ -207,3 +207,37 @@ def test_unwrap_axis_angle_removes_2pi_jumps():
     folded = matrix_to_axis_angle(axis_angle_to_matrix(torch.from_numpy(aa))).numpy()
     assert np.abs(np.diff(folded, axis=0)).max() > 5.0
     np.testing.assert_allclose(unwrap_axis_angle(folded), aa, atol=1e-9)
+
+
+@pytest.mark.slow
+def test_joint_limits_contain_real_motion_all_clips(shared_data, body):
+    """Every CMU clip in the shared data: the limits hold >= 99 % of each joint's plausible frames."""
+    _check_limits(body, sorted(shared_data("mocap").glob("*/*.bvh")))
+
+
+def test_joint_limits_contain_real_motion(shared_data, body):
+    """The same on a clip of each kind (the dance with crossed legs among them)."""
+    _check_limits(body, [shared_data(MB), shared_data(MAX), shared_data("mocap/cmu_daz/indian_07.bvh")])
+
+
+# Clips whose capture turns a joint impossibly for a stretch: DAZ salsa_07's head rolls over backwards
+# through 100-170 degrees (from about 10 s to the end), after which the 150-degree glitch filter drops it.
+KNOWN_GLITCHES = {"salsa_07.bvh": ("Head",)}
+
+
+def _check_limits(body, paths):
+    from hcap.body.prior import clip_angles, glitch_frames
+
+    lo, hi = body.limits_lo.numpy()[1:], body.limits_hi.numpy()[1:]
+    for p in paths:
+        if p.name == "standard.bvh":
+            continue
+        X, _ = clip_angles(p, body, fps=10)
+        X = X[~glitch_frames(X)].reshape(-1, body.num_joints - 1, 3)  # capture glitches (> 150 deg) aside
+        outside = ((X < lo) | (X > hi)).any(2).mean(0)
+        for name in KNOWN_GLITCHES.get(p.name, ()):
+            outside[body.joint_index(name) - 1] = 0
+        assert outside.max() <= 0.01, (p.name, body.joint_names[1 + int(outside.argmax())], outside.max())
+    # And they do reject what no body does: the knee bent forwards, the spine folded double.
+    k = body.joint_index("LeftLeg")
+    assert body.limits_lo[k, 0] > -0.5 and body.limits_hi[body.joint_index("Spine"), 0] < 1.6

@@ -108,7 +108,7 @@ def test_shipped_prior(body, shared_data):
     rand = torch.zeros(200, body.pose_dim)
     rand[:, 6:] = lo + (hi - lo) * torch.rand(200, lo.numel(), generator=g)
     e_rand = prior(rand).numpy()
-    assert np.median(e_clip) / prior.dim < 5.0  # measured 2.5 (held-out MotionBuilder clip)
+    assert np.median(e_clip) / prior.dim < 5.0  # measured 3.4 at 30 fps (held-out MotionBuilder clip)
     assert np.median(e_rand) > 20 * np.median(e_clip)
     with pytest.raises(InputError, match="other joints"):
         prior.check_body(type("B", (), {"joint_names": ["x"] * 31})())

@@ -280,9 +280,20 @@ def clip_angles(bvh_path: str | os.PathLike, body, fps: float = 30.0, joint_map:
     return X, seen
 
 
+def glitch_frames(X: np.ndarray, max_angle_deg: float = 150.0) -> np.ndarray:
+    """(F,) True for frames of angle vectors (F, 3K) with a joint turned more than ``max_angle_deg``
+    from its rest relative to its parent: no joint bends that far, so it is a glitch of the capture
+    (the DAZ conversions turn a head backwards or flip a foot for stretches of frames)."""
+    ang = np.linalg.norm(np.asarray(X).reshape(len(X), -1, 3), axis=2)
+    return (ang > np.radians(max_angle_deg)).any(1)
+
+
 def fit_prior_from_bvh(paths: Sequence[str | os.PathLike], body="default", fps: float = 30.0,
-                       estimator: GaussianPosePrior | None = None) -> "PriorFit":
-    """Retarget clips onto the body and fit the prior (see :class:`PriorFit`)."""
+                       estimator: GaussianPosePrior | None = None, max_angle_deg: float = 150.0) -> "PriorFit":
+    """Retarget clips onto the body and fit the prior (see :class:`PriorFit`).
+
+    Frames with a joint turned more than ``max_angle_deg`` (:func:`glitch_frames`) are left out.
+    """
     from tqdm import tqdm
 
     from hcap.body.model import SkinnedBody
@@ -295,6 +306,10 @@ def fit_prior_from_bvh(paths: Sequence[str | os.PathLike], body="default", fps: 
         X, obs = clip_angles(p, body, fps)
         if len(X) == 0:
             raise InputError(p, "the BVH has no frames")
+        bad = glitch_frames(X, max_angle_deg)
+        if bad.any():
+            log.info("%s: %d of %d frames left out (a joint turned over %g degrees)", p, bad.sum(), len(X), max_angle_deg)
+        X = X[~bad]
         parts.append(X)
         seen.append(np.broadcast_to(obs, X.shape))
     X = np.concatenate(parts)

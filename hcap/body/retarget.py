@@ -11,7 +11,8 @@ Method (joint-name maps and rest-pose alignment):
    source's rotations; fingers and toes follow their hand or foot).
 3. Per frame, the body joint's global rotation is the source joint's global rotation times ``C_j``,
    so every limb bone of the body points where the source's bone points; local rotations follow from the
-   parents' and become axis-angle, unwrapped over time (no jumps of 2π at half turns).
+   parents' and become axis-angle (angle at most π; the root's unwrapped over time, so turning round
+   does not jump by 2π).
 4. The root follows the source root's position scaled by the ratio of leg lengths (rest hip heights
    over the lowest joint), so the feet stay near the floor whatever the file's units.
 
@@ -239,7 +240,9 @@ def retarget_bvh(bvh: Bvh, rest_joints: np.ndarray, parents: np.ndarray, names: 
     from hcap.body.lbs import matrix_to_axis_angle
 
     aa = matrix_to_axis_angle(torch.from_numpy(R_loc)).numpy()
-    aa = unwrap_axis_angle(aa)
+    # Only the root is unwrapped in time (a person may turn round and round); a joint's rotation
+    # relative to its parent beyond pi is no anatomy, only a glitch of the capture, and stays folded.
+    aa[:, :1] = unwrap_axis_angle(aa[:, :1])
     src_root = src_idx[0]
     h_src = _rest_height(src_rest, src_root)
     h_t = _rest_height(rest_joints, 0)
