@@ -258,7 +258,8 @@ def calibrate_rig(
         raise InputError(
             where,
             f"only {len(keep)} usable pairs (board {board.cols}x{board.rows} found in both images), need at least {cfg.min_pairs}; "
-            f"board found in {n_c} of {len(found_c)} colour and {n_d} of {len(found_d)} depth images",
+            f"board found in {n_c} of {len(found_c)} colour and {n_d} of {len(found_d)} depth images"
+            + ("; is --board right? it counts inner corners (a board of 10x7 squares is 9x6)" if n_c + n_d < len(found_c) else ""),
         )
 
     views = [(color_names[i], depth_names[i], found_c[i], found_d[i]) for i in keep]
