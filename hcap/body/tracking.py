@@ -71,6 +71,10 @@ class TrackConfig:
     # The data->model half compares whole offsets (point-to-point): seen from the front, a limb's
     # normals face the camera, and point-to-plane alone would let it slide sideways off its data.
     data_point_to_point: bool = True
+    # "chain": the skinning's Jacobian by the product rule over the tree (rotation derivatives by
+    # autograd) times the terms' autograd derivatives; "autograd": torch.func.jacfwd of the whole
+    # residual vector (the reference; ~10x slower).  Both give the same matrix (tested).
+    jacobian: str = "chain"
     # Levenberg-Marquardt: initial damping (relative to the diagonal).
     damping: float = 1e-3
     # Predict each frame from the last two (constant velocity) rather than repeating the last pose.
@@ -182,6 +186,92 @@ def _levels(par: tuple) -> list[list[int]]:
     return _LEVELS_CACHE[par]
 
 
+def rotation_derivatives(axis_angles: torch.Tensor) -> torch.Tensor:
+    """dR/dθ (J, 3, 3, 3) of :func:`hcap.body.lbs.axis_angle_to_matrix` at axis-angles (J, 3), by
+    forward-mode autograd: one pass with the three unit tangents batched (``[j, r, c, a]`` = ∂R_j[r, c]/∂θ_ja).
+
+    Example:
+        >>> d = rotation_derivatives(torch.zeros(1, 3))          # at rest: the generators of so(3)
+        >>> d[0, :, :, 2].tolist()
+        [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    """
+    import torch.autograd.forward_ad as fwAD
+
+    J = axis_angles.shape[0]
+    x = axis_angles.detach()[None].expand(3, J, 3).contiguous()
+    tangent = torch.eye(3, dtype=x.dtype)[:, None, :].expand(3, J, 3).contiguous()
+    with fwAD.dual_level():
+        out = axis_angle_to_matrix(fwAD.make_dual(x, tangent))
+        d = fwAD.unpack_dual(out).tangent
+    return d.permute(1, 2, 3, 0)
+
+
+class SkinningJacobian:
+    """Posed vertices of a subset of a body's mesh and their Jacobian with respect to the pose.
+
+    The Jacobian follows the product rule through the kinematic tree: turning joint ``j`` by
+    ``dθ_ja`` turns its whole subtree about the joint by the global generator
+    ``W_ja = R_p(j) (∂R_j/∂θ_ja R_jᵀ) R_p(j)ᵀ``, so a skinned vertex moves by
+    ``W_ja (Σ_{k ∈ subtree(j)} w_k A_k v̂ − m_j t_j)`` with ``m_j`` its weight in the subtree; the
+    rotation derivatives come from autograd (:func:`rotation_derivatives`).  Equal to
+    ``torch.func.jacfwd`` of the skinning to float precision (tested), at a fraction of its cost.
+
+    Args:
+        body: a :class:`~hcap.body.model.SkinnedBody`.
+        vertex_index: (K,) the vertices of the subset.
+    """
+
+    def __init__(self, body, vertex_index: torch.Tensor):
+        self.body = body
+        J = body.num_joints
+        par = body.parents.tolist()
+        self.parents = par
+        subtree = torch.zeros(J, J)
+        for k in range(J):
+            j = k
+            while j >= 0:
+                subtree[j, k] = 1.0
+                j = par[j]
+        w = body.skin_weights[vertex_index].float()
+        self.weights = w
+        # (K, J, J): the vertex's weights restricted to each joint's subtree.
+        self.subtree_weights = w[:, None, :] * subtree[None]
+        self.subtree_mass = self.subtree_weights.sum(-1)
+        vh = torch.cat([body.rest_vertices[vertex_index].float(), torch.ones(len(vertex_index), 1)], 1)
+        self.rest_h = vh
+        self.phi = (w[:, :, None] * vh[:, None, :]).reshape(len(vertex_index), J * 4)
+
+    def transforms(self, q: torch.Tensor):
+        b = self.body
+        t, aa = split_pose(q[None], b.num_joints)
+        R = axis_angle_to_matrix(aa)
+        G = forward_kinematics_by_level(R, b.rest_joints, b.parents, t)
+        A = skinning_transforms(G, b.rest_joints)[0, :, :3, :]
+        return aa[0], R[0], G[0], A
+
+    def posed(self, q: torch.Tensor) -> torch.Tensor:
+        """Posed positions (K, 3) at pose ``q`` (D,), differentiable."""
+        A = self.transforms(q)[3]
+        return self.phi @ A.transpose(-1, -2).reshape(-1, 3)
+
+    def __call__(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Posed positions (K, 3) and their Jacobian (K, 3, D) at pose ``q`` (D,)."""
+        with torch.no_grad():
+            aa, R, G, A = self.transforms(q)
+            K = self.rest_h.shape[0]
+            J = R.shape[0]
+            X = (self.rest_h @ A.reshape(J * 3, 4).T).reshape(K, J, 3)   # each bone's image of each vertex
+            v = (self.weights[..., None] * X).sum(1)
+            dR = rotation_derivatives(aa)                                 # (J, 3, 3, 3)
+            Rg, tg = G[:, :3, :3], G[:, :3, 3]
+            Rp = torch.cat([torch.eye(3)[None], Rg[self.parents[1:]]], 0)
+            gen = Rp[:, None] @ (dR.permute(0, 3, 1, 2) @ R.transpose(1, 2)[:, None]) @ Rp.transpose(1, 2)[:, None]
+            rel = torch.bmm(self.subtree_weights, X) - self.subtree_mass[..., None] * tg[None]   # (K, J, 3)
+            d_rot = torch.einsum("jarc,kjc->krja", gen, rel).reshape(K, 3, 3 * J)
+            d = torch.cat([torch.eye(3).expand(K, 3, 3), d_rot], 2)
+        return v, d
+
+
 def lm_step(J: torch.Tensor, r: torch.Tensor, damping: float) -> torch.Tensor:
     """The Levenberg–Marquardt step ``δ = −(JᵀJ + λ diag(JᵀJ) + εI)⁻¹ Jᵀ r`` (D,) for J (R, D), r (R,).
 
@@ -252,6 +342,8 @@ class BodyTracker:
         wts = body.skin_weights[self._vidx].float()
         vh = torch.cat([body.rest_vertices[self._vidx].float(), torch.ones(len(self._vidx), 1)], 1)
         self._phi = (wts[:, :, None] * vh[:, None, :]).reshape(len(self._vidx), J * 4)
+        self._skin_jac = SkinningJacobian(body, self._vidx)
+        self._const_jac: dict = {}
         self._rng = np.random.default_rng(self.config.seed)
         # Free entries of q: all but the rotations of the held joints.
         held = [body.joint_index(n) for n in self.config.held_joints if n in body.joint_names]
@@ -302,6 +394,50 @@ class BodyTracker:
             return torch.cat(parts)
 
         return residuals
+
+    def _linearise(self, q, d2m, m2d, sil_data, q_prev, q_prev2):
+        """Residuals (R,) and their Jacobian (R, F) over the free entries of q, by the chain rule:
+        the skinning's Jacobian (:class:`SkinningJacobian`) times each point term's derivative with
+        respect to its points (reverse-mode autograd: every residual row depends on one point), and
+        the pose terms' own (autograd; constant for the linear ones, cached)."""
+        sil, sil_idx, lin = sil_data
+        w = self.config.weights
+        free = self._free
+        v, dv = self._skin_jac(q)
+        dv = dv[..., free]
+        rows, jacs = [], []
+
+        def point_term(idx, fn):
+            P = v[idx].detach().requires_grad_(True)
+            r = fn(P)
+            k = r.numel() // max(P.shape[0], 1)
+            r2 = r.reshape(P.shape[0], k)
+            g = [torch.autograd.grad(r2[:, a].sum(), P, retain_graph=a < k - 1)[0] for a in range(k)]
+            Jt = torch.einsum("ank,nkd->nad", torch.stack(g), dv[idx]).reshape(-1, dv.shape[-1])
+            rows.append(r.detach())
+            jacs.append(Jt)
+
+        for pairs in (d2m, m2d):
+            if pairs is not None and len(pairs[0]):
+                idx, p, n, c = pairs
+                point_term(idx, lambda P: math.sqrt(w.icp) * self.icp.residuals(P, p, n, c))
+        if sil is not None and len(sil_idx):
+            point_term(sil_idx, lambda P: math.sqrt(w.silhouette) * sil.residuals(P, *lin))
+        qf = q.detach().requires_grad_(True)
+        if q_prev2 is not None and w.smooth > 0:
+            # Each row depends on one entry of q: the Jacobian is the diagonal, one backward pass.
+            r = math.sqrt(w.smooth) * self.smooth.residuals(qf, q_prev, q_prev2)
+            rows.append(r.detach())
+            jacs.append(torch.diag(torch.autograd.grad(r.sum(), qf)[0])[:, free])
+        r = math.sqrt(w.bound) * self.bound.residuals(qf)
+        rows.append(r.detach())
+        jacs.append(torch.diag(torch.autograd.grad(r.sum(), qf)[0])[:, free])
+        if self.prior is not None and w.prior > 0:
+            if "prior" not in self._const_jac:   # linear in q: its Jacobian is a constant
+                self._const_jac["prior"] = torch.func.jacfwd(self.prior.residuals)(q.detach())[:, free] * math.sqrt(w.prior)
+            rows.append(math.sqrt(w.prior) * self.prior.residuals(q.detach()))
+            jacs.append(self._const_jac["prior"])
+        return torch.cat(rows), torch.cat(jacs)
 
     # -- one frame ----------------------------------------------------------------------------
     def initial_pose(self, seg: PersonSegment) -> np.ndarray:
@@ -380,10 +516,13 @@ class BodyTracker:
                 m2d = (sub2, torch.from_numpy(all_pts[k2[keep2]]), vn[sub2], c2)
             lin = sil.linearise(vs) if sil is not None else None
             fn = self._residual_fn(d2m, m2d, (sil, all_sub, lin), qp, qp2)
-            r = fn(q)
             # Differentiate with respect to the free entries of q only (the held joints stay put).
             free = self._free
-            Jm = torch.func.jacfwd(lambda x: fn(torch.index_put(q, (free,), x)))(q[free])
+            if cfg.jacobian == "autograd":
+                r = fn(q)
+                Jm = torch.func.jacfwd(lambda x: fn(torch.index_put(q, (free,), x)))(q[free])
+            else:
+                r, Jm = self._linearise(q, d2m, m2d, (sil, all_sub, lin), qp, qp2)
             e0 = float(r.square().sum())
             for _ in range(4):
                 q_new = q.clone()
@@ -438,3 +577,187 @@ class BodyTracker:
         with torch.no_grad():
             q = torch.from_numpy(np.asarray(poses, np.float32))
             return self.body(q).joints.double().numpy()
+
+
+# -- whole recordings ------------------------------------------------------------------------------
+def world_from_camera(floor) -> np.ndarray:
+    """4x4 transform from depth-camera space to a Y-up world on the floor (for BVH output).
+
+    The world's origin is the floor point below the camera, Y its normal, Z points from the scene
+    back to the camera (a person facing the camera faces +Z, as a BVH rest pose does).  Without a
+    floor, the camera's frame turned upright (Y = −y_cam).
+
+    Example:
+        >>> from hcap.body.depth import FloorPlane
+        >>> M = world_from_camera(FloorPlane(np.array([0.0, -1.0, 0.0]), 1.2))
+        >>> (M @ [0.0, 0.0, 3.0, 1.0]).round(3).tolist()       # 3 m in front, at camera height
+        [0.0, 1.2, -3.0, 1.0]
+    """
+    if floor is not None:
+        y = np.asarray(floor.normal, float)
+        origin = -float(floor.offset) * y
+    else:
+        y = np.array([0.0, -1.0, 0.0])
+        origin = np.zeros(3)
+    back = np.array([0.0, 0.0, -1.0])
+    z = back - (back @ y) * y
+    z /= np.linalg.norm(z)
+    x = np.cross(y, z)
+    M = np.eye(4)
+    M[:3, :3] = np.stack([x, y, z])
+    M[:3, 3] = -M[:3, :3] @ origin
+    return M
+
+
+def _fingerprint(files, camera: Camera, config: TrackConfig, body_name: str, prior_name: str) -> str:
+    import dataclasses
+    import hashlib
+    import json
+
+    h = hashlib.sha256()
+    for f in files:
+        st = f.stat()
+        h.update(f"{f.name}:{st.st_size}:{int(st.st_mtime)};".encode())
+    h.update(json.dumps(camera.to_dict(), sort_keys=True).encode())
+    h.update(json.dumps(dataclasses.asdict(config), sort_keys=True, default=str).encode())
+    h.update(f"{body_name}|{prior_name}".encode())
+    return h.hexdigest()[:16]
+
+
+def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default", config_path=None,
+                 scale_m: float | None = None, select: str | None = None, fps: float = 30.0,
+                 max_frames: int | None = None, restart: bool = False, checkpoint_every: int = 25) -> dict:
+    """Track a folder of uint16 depth frames; write ``joints.npy``, ``pose.npz``, ``motion.bvh`` to ``out_dir``.
+
+    A checkpoint (``out_dir/track_checkpoint.npz``, written atomically every ``checkpoint_every``
+    frames) lets an interrupted run resume from its last finished frame, when the input, the
+    intrinsics, the body, the prior and the settings are the same.
+    """
+    import dataclasses
+    import json
+    from pathlib import Path
+
+    import cv2
+    from tqdm import tqdm
+
+    from hcap.body.depth import NoPersonError, segment_person
+    from hcap.body.model import SkinnedBody
+    from hcap.config import load_config
+    from hcap.errors import InputError
+    from hcap.io.atomic import atomic_path, save_npz_atomic
+    from hcap.io.frames import DepthFolder
+
+    out = Path(out_dir)
+    camera = Camera.load(intrinsics)
+    folder = DepthFolder(depth_dir)
+    files = list(folder.files)
+    if max_frames is not None:
+        if max_frames <= 0:
+            raise InputError("--frames", f"must be positive, got {max_frames}")
+        files = files[:max_frames]
+    cfg = load_config(TrackConfig, config_path)
+    if scale_m is not None:
+        if not scale_m > 0:
+            raise InputError("--scale-m", f"must be positive, got {scale_m}")
+        cfg.depth.scale_m = float(scale_m)
+    if select is not None:
+        cfg.depth.select = select
+    if not fps > 0:
+        raise InputError("--fps", f"must be positive, got {fps}")
+    skinned = SkinnedBody.load(body)
+    prior_energy = None
+    if str(prior) != "none":
+        from hcap.body.energies import PosePriorEnergy
+        from hcap.body.prior import PosePrior
+
+        pp = PosePrior.load(prior)
+        pp.check_body(skinned)
+        prior_energy = PosePriorEnergy.from_pose_prior(pp)
+    tracker = BodyTracker(skinned, camera, prior_energy, cfg)
+    D = skinned.pose_dim
+    fp = _fingerprint(files, camera, cfg, str(body), str(prior))
+    ckpt = out / "track_checkpoint.npz"
+    q_done = np.zeros((0, D))
+    meta = {"tracked": [], "energy": [], "icp_rms_m": [], "head": []}
+    floor = None
+    if ckpt.is_file() and not restart:
+        with np.load(ckpt, allow_pickle=False) as z:
+            if str(z["fingerprint"]) == fp:
+                q_done = z["q"]
+                for k in meta:
+                    meta[k] = list(z[k])
+                if "floor" in z.files and z["floor"].size == 4:
+                    from hcap.body.depth import FloorPlane
+
+                    floor = FloorPlane(z["floor"][:3].astype(float), float(z["floor"][3]))
+                log.info("resuming from frame %d of %d (%s)", len(q_done), len(files), ckpt)
+            else:
+                log.warning("%s is from another input or other settings; starting from frame 0", ckpt)
+    start = len(q_done)
+    poses = [q for q in q_done]
+    q1 = poses[-1] if poses else None
+    q2 = poses[-2] if len(poses) > 1 else None
+
+    def save_checkpoint():
+        save_npz_atomic(ckpt, fingerprint=np.array(fp), q=np.asarray(poses).reshape(-1, D),
+                        floor=np.array([] if floor is None else [*floor.normal, floor.offset]),
+                        **{k: np.asarray(v, dtype=np.float64) for k, v in meta.items()})
+
+    for i in tqdm(range(start, len(files)), desc="track", unit="frame", initial=start, total=len(files), disable=None):
+        f = files[i]
+        raw = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        if raw is None:
+            raise InputError(f, f"frame {i} could not be decoded")
+        try:
+            # The camera stands still: the floor found once serves every later frame.
+            seg = segment_person(raw, camera, cfg.depth, floor=floor, source=f)
+            floor = seg.floor if floor is None else floor
+        except NoPersonError as exc:
+            if q1 is None:
+                raise
+            log.warning("%s; holding the previous pose", exc)
+            seg = None
+        if seg is None:
+            fit = FrameFit(q=q1.copy(), energy=float("nan"), iterations=0, icp_rms_m=float("nan"), tracked=False)
+            head = np.full(3, np.nan)
+        else:
+            fit = tracker.fit_frame(seg, q1, q2)
+            head = seg.head_center
+        poses.append(fit.q)
+        meta["tracked"].append(float(fit.tracked))
+        meta["energy"].append(fit.energy)
+        meta["icp_rms_m"].append(fit.icp_rms_m)
+        meta["head"].append(head)
+        q2, q1 = q1, fit.q
+        if (i + 1) % checkpoint_every == 0:
+            save_checkpoint()
+    if not poses:
+        raise InputError(depth_dir, "no frames to track")
+    save_checkpoint()
+    Q = np.asarray(poses)
+    joints = tracker.joints(Q).astype(np.float32)
+    with atomic_path(out / "joints.npy", suffix=".npy") as tmp:
+        np.save(tmp, joints)
+    M = world_from_camera(floor)
+    save_npz_atomic(out / "pose.npz", q=Q, tracked=np.asarray(meta["tracked"]) > 0.5,
+                    energy=np.asarray(meta["energy"]), icp_rms_m=np.asarray(meta["icp_rms_m"]),
+                    head_center=np.asarray(meta["head"]).reshape(-1, 3), world_from_camera=M,
+                    joint_names=np.array(skinned.joint_names), frames=np.array([f.name for f in files]),
+                    K=camera.K, size=np.array(camera.size), fps=np.array(fps),
+                    config=np.array(json.dumps(dataclasses.asdict(cfg), default=str)))
+    _write_bvh(out / "motion.bvh", skinned, Q, M, fps)
+    ckpt.unlink(missing_ok=True)
+    n_tracked = int(sum(1 for t in meta["tracked"] if t > 0.5))
+    log.info("tracked %d frames (%d with a person) into %s", len(Q), n_tracked, out)
+    return {"frames": int(len(Q)), "tracked": n_tracked, "out": str(out)}
+
+
+def _write_bvh(path, body, Q: np.ndarray, world_from_cam: np.ndarray, fps: float) -> None:
+    """The motion in the Y-up floor frame as BVH, with the body model engineer's writer."""
+    from hcap.body.bvh import write_bvh
+    from hcap.body.retarget import body_motion_to_bvh
+    from hcap.body.synth import pose_in_camera
+
+    rest_root = body.rest_joints[0].double().numpy()
+    q_world = pose_in_camera(Q, rest_root, world_from_cam)
+    write_bvh(path, body_motion_to_bvh(body, q_world, fps))

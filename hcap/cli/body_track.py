@@ -1,5 +1,68 @@
-"""Placeholder registration until this command group lands."""
+"""``hcap body track`` (pose the body to each depth frame) and ``hcap body eval`` (MPJPE against ground truth)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+log = logging.getLogger("hcap.body.track")
 
 
-def register(sub) -> None:  # replaced by the implementation
-    pass
+def register(body_sub) -> None:
+    p = body_sub.add_parser(
+        "track", help="fit the skinned body to every frame of a depth recording",
+        description="Track the body through a folder of uint16 depth PNGs (millimetres). Writes OUT/joints.npy "
+                    "(F, J, 3 metres, depth-camera space), OUT/pose.npz and OUT/motion.bvh; an interrupted run "
+                    "resumes from its last finished frame.")
+    p.add_argument("depth_dir", metavar="DEPTH_DIR", help="folder of depth images (uint16, 0 = no reading)")
+    p.add_argument("--intrinsics", required=True, help="depth camera JSON (hcap camera, bare intrinsics, or a rig)")
+    p.add_argument("--body", default="default", help="'default' or a body .npz (default: default)")
+    p.add_argument("--prior", default="default", help="'default', 'none' or a prior .npz (default: default)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--config", help="TOML overriding the tracking settings (see configs/body_track.toml)")
+    p.add_argument("--scale-m", type=float, default=None, help="metres per depth unit (default 0.001: millimetres)")
+    p.add_argument("--select", choices=["nearest", "largest"], default=None, help="which person when there are several")
+    p.add_argument("--fps", type=float, default=30.0, help="frame rate of the recording, for motion.bvh (default 30)")
+    p.add_argument("--frames", type=int, default=None, help="track only the first N frames")
+    p.add_argument("--restart", action="store_true", help="ignore a checkpoint in OUT and start from frame 0")
+    p.set_defaults(func=run_track)
+
+    e = body_sub.add_parser("eval", help="MPJPE of tracked joints against ground truth",
+                            description="Print the mean per-joint position error (mm) of PRED (F, J, 3) against GT.")
+    e.add_argument("pred", metavar="PRED", help="tracked joints .npy (e.g. OUT/joints.npy)")
+    e.add_argument("gt", metavar="GT", help="ground-truth joints .npy (e.g. DIR/gt_joints.npy)")
+    e.add_argument("--out", help="also write the result (mean, per joint, per frame) as JSON")
+    e.add_argument("--per-joint", action="store_true", help="print the error of every joint")
+    e.set_defaults(func=run_eval)
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from hcap.body.evaluate import evaluate_files
+    from hcap.body.model import SkinnedBody
+    from hcap.camera import write_json
+
+    names = None
+    try:
+        body = SkinnedBody.load("default")
+        names = body.joint_names
+    except Exception:  # noqa: BLE001 - names are a nicety; a missing asset must not block the figure
+        pass
+    res = evaluate_files(args.pred, args.gt, names)
+    print(f"MPJPE {res.mean_mm:.1f} mm (median {res.median_mm:.1f} mm) over {len(res.per_frame_mm)} frames, "
+          f"{len(res.per_joint_mm)} joints")
+    if args.per_joint:
+        for n, v in zip(res.joint_names, res.per_joint_mm):
+            print(f"  {n:18s} {v:7.1f} mm")
+    if args.out:
+        write_json(args.out, res.to_dict())
+    return 0
+
+
+def run_track(args: argparse.Namespace) -> int:
+    from hcap.body.tracking import track_folder
+
+    summary = track_folder(args.depth_dir, args.intrinsics, args.out, body=args.body, prior=args.prior,
+                           config_path=args.config, scale_m=args.scale_m, select=args.select, fps=args.fps,
+                           max_frames=args.frames, restart=args.restart)
+    print(f"tracked {summary['frames']} frames ({summary['tracked']} with a person) -> {summary['out']}")
+    return 0
