@@ -164,3 +164,22 @@ def test_synth_bad_input(tmp_path, capsys):
     assert e.value.code == 2
     with pytest.raises(SystemExit):
         main(["body", "synth", "--motion", str(bad), "--out", str(tmp_path / "o"), "--frames", "0"])
+
+
+def test_synth_config_file(shared_data, tmp_path, capsys):
+    from pathlib import Path
+
+    from hcap.body.synth import SynthConfig
+    from hcap.config import load_config
+
+    shipped = Path(__file__).resolve().parents[1] / "configs" / "synth.toml"
+    assert load_config(SynthConfig, shipped, section="synth") == SynthConfig()  # the file states the defaults
+    cfg = tmp_path / "s.toml"
+    cfg.write_text("[synth]\nsize = [96, 72]\n[synth.sensor]\nsigma2_m = 0.0\nsigma0_m = 0.0\n")
+    bvh = shared_data("mocap/cmu_3dsmax/bvh11_131_03.bvh")
+    assert main(["body", "synth", "--motion", str(bvh), "--out", str(tmp_path / "o"), "--frames", "1", "--config", str(cfg)]) == 0
+    assert Camera.load(tmp_path / "o" / "intrinsics.json").size == (96, 72)
+    capsys.readouterr()
+    cfg.write_text("[synth]\nsizee = [96, 72]\n")
+    assert main(["body", "synth", "--motion", str(bvh), "--out", str(tmp_path / "o"), "--config", str(cfg)]) == 1
+    assert "unknown option 'sizee'" in capsys.readouterr().err

@@ -177,8 +177,9 @@ def linear_blend_skinning(rest_vertices: torch.Tensor, skin_weights: torch.Tenso
     _check("skin_weights", skin_weights, (V, J))
     A = skinning_transforms(transforms, rest_joints)  # (B, J, 4, 4)
     dtype = transforms.dtype
-    # Blend the 3x4 affine parts per vertex, then apply: (B, V, 3, 4).
-    M = torch.einsum("vj,bjrc->bvrc", skin_weights.to(dtype), A[..., :3, :])
+    B = A.shape[0]
+    # Blend the 3x4 affine parts per vertex with one matrix product (as smplx), then apply: (B, V, 3, 4).
+    M = (skin_weights.to(dtype) @ A[..., :3, :].reshape(B, J, 12)).reshape(B, V, 3, 4)
     v = rest_vertices.to(dtype)
     return (M[..., :3] @ v[None, :, :, None]).squeeze(-1) + M[..., 3]
 
