@@ -73,6 +73,19 @@ def test_lit_fractions_measured_from_noisy_frames():
     assert np.max(np.abs(est - truth)) < 0.05, (est, truth)
 
 
+def test_flash_lighting_the_whole_view_is_timed_within_half_a_frame():
+    # Known limit: when the flash lights (and mostly saturates) the whole view, auto exposure's
+    # gain change cannot be measured on unlit pixels; onsets stay sub-frame but not 0.1 frame
+    # (measured <= 0.31 frame over 30/25/23.976 fps; see docs/sync.md).
+    for fps, phase in ((30.0, 0.4), (25.0, 0.8), (23.976, 0.1)):
+        onsets = (2.0 + phase / fps, 4.1 + (1 - phase) / fps)
+        cam = RenderedCamera(FlashScene(onsets, flash_radius=2.0), fps, duration_s=6.0, seed=3)
+        _, det = detect(cam)
+        assert len(det.events) == 2
+        err = np.abs(np.array([e.onset_s for e in det.events]) - cam.flash_onsets_stream_s()) * fps
+        assert np.max(err) < 0.5, err
+
+
 # ---------------------------------------------------------------- detection
 
 

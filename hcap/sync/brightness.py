@@ -44,7 +44,7 @@ class BrightnessConfig:
     # Frames kept before and after a candidate: the reference (unlit) frames and the partially
     # lit ones either side of the flash.
     keep_before: int = 6
-    keep_after: int = 4
+    keep_after: int = 6
     # Upper bound on kept frames (memory): a scene that is "candidate" all the time is no flash
     # sequence; beyond this, events fall back to the count-based onset estimate.
     max_kept_frames: int = 3000

@@ -56,6 +56,10 @@ class EventConfig:
     min_pixels: int = 50
     # The per-pixel ("unsaturated") estimate needs at least this share of the lit pixels unsaturated.
     min_unsaturated_share: float = 0.1
+    # With no unlit pixels, auto exposure's gain is told from the flash only where the flash's
+    # strength varies over the view: (p90 - p10) / p50 of its light ratio at least this.  An even
+    # flash over the whole view leaves gain and flash inseparable; then gains are taken as 1.
+    min_flash_spread: float = 0.25
     # A frame whose lit fraction is below this is unlit (noise floor of the estimate).
     lit_min: float = 0.03
     # Unlit frames before the flash whose median is the reference image.
@@ -224,7 +228,9 @@ def lit_fractions(window: list[np.ndarray], reference: list[np.ndarray], peak: i
     usable = (ref > 0.05 * white) & (ref < 0.85 * white)
     unlit = usable & (frames[peak] - ref < delta / 2)
     gains = np.ones(len(frames))
-    if np.count_nonzero(unlit) >= cfg.min_pixels:
+    # Only where a real part of the view is unlit: if the flash lit nearly everything, the few
+    # "unlit" pixels are lit ones whose gain dropped, and a gain from them would be wrong.
+    if np.count_nonzero(unlit) >= max(cfg.min_pixels, 0.05 * np.count_nonzero(usable)):
         r = ref[unlit]
         gains = np.array([np.median(v[unlit] / r) for v in frames])
     gains = np.clip(gains, 0.2, 5.0)
@@ -232,21 +238,92 @@ def lit_fractions(window: list[np.ndarray], reference: list[np.ndarray], peak: i
     lit = (excess[peak] >= delta) & (ref < sat)
     if after:
         post = np.median(np.stack([brightness_image(r[::step, ::step]) for r in after]), axis=0)
-        g_post = float(np.median(post[unlit] / ref[unlit])) if np.count_nonzero(unlit) >= cfg.min_pixels else 1.0
-        lit &= np.abs(post / np.clip(g_post, 0.2, 5.0) - ref) < delta / 2
+        # The frames after the flash are unlit, so their gain change shows on every usable pixel.
+        g_post = float(np.median(post[usable] / ref[usable])) if np.count_nonzero(usable) >= cfg.min_pixels else 1.0
+        static = np.abs(post / np.clip(g_post, 0.2, 5.0) - ref) < delta / 2
+        if np.count_nonzero(static & usable) < 0.5 * np.count_nonzero(usable):
+            # The view before and after the flash differ (a cut, a camera move): no pixel-wise
+            # reference exists, and the caller falls back to the bright counts.
+            return np.zeros(len(frames)), "none"
+        lit &= static
     unsat = lit & (frames[peak] < sat)
     # Unsaturated lit pixels must be a real share of the lit ones: a flash's fall-off gives many,
     # while a hard-edged saturated card leaves only a few codec-ringing or moving pixels.
     if np.count_nonzero(unsat) >= max(cfg.min_pixels, cfg.min_unsaturated_share * np.count_nonzero(lit)):
+        have_unlit = bool(np.any(gains != 1.0))
+        m = unsat & (ref >= 0.1 * white)  # ratios need a reference well above the noise
+        if np.count_nonzero(m) < cfg.min_pixels:
+            m = unsat
+        ratios = [v[m] / ref[m] for v in frames]
+        q10, q50, q90 = np.percentile(ratios[peak] - 1.0, [10, 50, 90])
+        if not have_unlit and q50 > 0 and (q90 - q10) / q50 >= cfg.min_flash_spread:
+            return _lit_by_line_fits(frames, ratios, m, peak, sat, cfg), "unsaturated"
+        # Gains known from unlit pixels (or, with no unlit pixels and an even flash, taken as 1):
+        # the lit fraction is the median over pixels of excess / excess of the peak frame.
         out = np.empty(len(frames))
         for k, (v, x) in enumerate(zip(frames, excess)):
-            m = unsat & (v < sat)
-            out[k] = np.median(x[m] / excess[peak][m]) if np.count_nonzero(m) >= cfg.min_pixels else 1.0
+            mk = unsat & (v < sat)
+            out[k] = np.median(x[mk] / excess[peak][mk]) if np.count_nonzero(mk) >= cfg.min_pixels else 1.0
         return out, "unsaturated"
     if np.count_nonzero(lit) >= cfg.min_pixels:
         total = float(excess[peak][lit].sum())
         return np.array([float(x[lit].sum()) / total for x in excess]), "clipped"
     return np.zeros(len(frames)), "none"
+
+
+def _lit_by_line_fits(frames, ratios, m, peak, sat, cfg) -> np.ndarray:
+    """Lit fractions when no pixel is unlit, so auto exposure's gains must come from the flash.
+
+    Per pixel p, frame k sees r_k = V_k / ref = g_k (1 + o_k phi_p): gain g_k, lit fraction o_k,
+    and phi_p the flash-to-room light ratio there.  With phi_p from the fully lit frame, each
+    frame's (g_k, g_k o_k) is a straight-line fit over the pixels; the peak frame's own gain comes
+    from :func:`_causal_gain`.  Needs phi to vary over the view (a flash's fall-off).
+    """
+    g_peak = _causal_gain(ratios, peak)
+    phi = ratios[peak] / g_peak - 1.0
+    out = np.empty(len(frames))
+    for k, (v, r) in enumerate(zip(frames, ratios)):
+        ok = v[m] < sat
+        if np.count_nonzero(ok) < cfg.min_pixels:
+            out[k] = 1.0  # saturated where the peak frame is not: at least as lit
+            continue
+        c, d = _robust_line(phi[ok], r[ok])
+        out[k] = d / c if c > 0 else 0.0
+    return out
+
+
+def _robust_line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """Intercept and slope of ``y ~ c + d x``: least squares, then again without 3-sigma outliers
+    (pixels something moved across).
+
+    >>> x = np.linspace(0, 2, 200); y = 0.8 + 0.4 * x; y[::25] += 5.0
+    >>> [round(v, 6) for v in _robust_line(x, y)]
+    [0.8, 0.4]
+    """
+    a = np.c_[np.ones_like(x), x]
+    coef = np.linalg.lstsq(a, y, rcond=None)[0]
+    for _ in range(2):
+        res = y - a @ coef
+        keep = np.abs(res - np.median(res)) <= 3.0 * 1.4826 * np.median(np.abs(res - np.median(res))) + 1e-9
+        if keep.sum() < 3:
+            break
+        coef = np.linalg.lstsq(a[keep], y[keep], rcond=None)[0]
+    return float(coef[0]), float(coef[1])
+
+
+def _causal_gain(ratios: list[np.ndarray], peak: int) -> float:
+    """Gain of the peak frame relative to the reference when no pixel is unlit.
+
+    Auto exposure reacts to frames it has measured, so the first clearly lit frame f was still
+    exposed at the reference gain: r_f - 1 = o_f phi.  The peak frame, r_P = g_P (1 + phi), is then
+    the line r_P = g_P + (g_P / o_f) (r_f - 1) over the pixels, whose intercept is g_P.
+    """
+    rise = [float(np.median(r)) - 1.0 for r in ratios]
+    first = next((k for k in range(peak) if rise[k] > 0.15 * rise[peak]), peak)
+    if first == peak:
+        return 1.0
+    g, _ = _robust_line(ratios[first] - 1.0, ratios[peak])
+    return float(np.clip(g, 0.2, 5.0))
 
 
 def find_events(trace: BrightnessTrace, config: EventConfig | None = None) -> EventDetection:
@@ -258,8 +335,10 @@ def find_events(trace: BrightnessTrace, config: EventConfig | None = None) -> Ev
     periods = np.diff(t, append=t[-1] + trace.frame_period_s) if n > 1 else np.array([trace.frame_period_s])
     events = []
     for first, last in runs:
-        peak = first + int(np.argmax(excess[first:last + 1]))
-        lo, hi = max(0, first - 1), min(n - 1, last + 1)
+        peak = count_peak = first + int(np.argmax(excess[first:last + 1]))
+        # One frame before the bright run (a partly lit frame may not reach the count threshold)
+        # and two after (auto exposure may pull lit frames below it once the flash is seen).
+        lo, hi = max(0, first - 1), min(n - 1, last + 2)
         idx = list(range(lo, hi + 1))
         ref_idx = [j for j in range(lo - cfg.reference_frames, lo) if j >= 0 and j in trace.kept]
         post_idx = [j for j in range(hi + 1, hi + 1 + cfg.reference_frames) if j < n and j in trace.kept]
@@ -273,11 +352,19 @@ def find_events(trace: BrightnessTrace, config: EventConfig | None = None) -> Ev
                 # may already have lowered the gain of the fully lit frame after a partial one.
                 peak = idx[int(np.argmax(lit))]
                 lit, method = lit_fractions(*args, idx.index(peak), trace.white, cfg, after=after)
+            # Auto exposure is causal, so a frame before the bright run was exposed like the
+            # reference: if the pixels call it fully lit, its count would have been bright too.
+            # They saw something else (motion, a cut); the estimate is dropped.
+            before = np.array(idx) < first
+            if method != "none" and np.any(before & (lit > 0.9) & (excess[idx] < threshold)):
+                log.debug("%s: frames %s: pixel-wise lit fractions disagree with the counts", trace.path, idx)
+                method = "none"
             if method == "none":
                 lit = None
         if lit is None:
-            method = "count"
-            lit = np.clip(excess[idx] / excess[peak], 0.0, 1.0)
+            method, peak = "count", count_peak
+            lit = np.clip(excess[idx] / max(excess[peak], 1e-12), 0.0, 1.0)
+            lit[excess[idx] < 3.0 * noise] = 0.0  # count changes within the noise are no light
         lit = np.clip(lit, 0.0, 1.0)
         lit[idx.index(peak)] = max(lit[idx.index(peak)], 1.0 - cfg.lit_min)  # the peak is lit by definition
         onset, end = onset_from_lit_fractions(t[idx], lit, cfg.exposure_fraction * periods[idx], cfg.lit_min)
