@@ -241,3 +241,14 @@ def _check_limits(body, paths):
     # And they do reject what no body does: the knee bent forwards, the spine folded double.
     k = body.joint_index("LeftLeg")
     assert body.limits_lo[k, 0] > -0.5 and body.limits_hi[body.joint_index("Spine"), 0] < 1.6
+
+
+def test_units_scale_and_guess(shared_data):
+    mb = read_bvh(shared_data(MB)).frames(0, 50, 10)
+    daz = read_bvh(shared_data(DAZ)).frames(0, 50, 10)
+    # CMU units are 1/0.45 inch = 5.64 cm; DAZ's are centimetres: the height-based guess lands near both.
+    assert 0.045 < mb.scale_to_m < 0.07 and 0.008 < daz.scale_to_m < 0.013
+    m = mb.scaled(mb.scale_to_m)
+    np.testing.assert_allclose(m.global_positions(), mb.global_positions() * mb.scale_to_m, atol=1e-9)
+    np.testing.assert_allclose(m.local_rotations(), mb.local_rotations())
+    assert 1.4 < np.ptp(m.rest_positions()[:, 1]) < 1.8  # a person's joints span, metres
