@@ -1,0 +1,20 @@
+"""What a capture writes: ``expressions.csv`` (Live Link Face), ``capture.bvh``, ``params.npz``,
+``capture.glb`` and ``report.html`` (each module one format; all writes atomic)."""
+
+from hcap.outputs.gltf import FaceMorphs, face_morphs, posed_vertices_from_glb, write_glb
+from hcap.outputs.livelink import (HEADER, LIVE_LINK_BLENDSHAPES, live_link_timecode, read_expressions_csv,
+                                   write_expressions_csv)
+from hcap.outputs.report import ReportData, write_report
+
+__all__ = ["FaceMorphs", "face_morphs", "posed_vertices_from_glb", "write_glb", "HEADER", "LIVE_LINK_BLENDSHAPES",
+           "live_link_timecode", "read_expressions_csv", "write_expressions_csv", "ReportData", "write_report",
+           "write_capture_bvh"]
+
+
+def write_capture_bvh(path, body, q_world, fps: float) -> None:
+    """``capture.bvh``: the body's poses (Y-up world frame) on the body's own rig, centimetres,
+    through the body engineer's writer (:func:`hcap.body.retarget.body_motion_to_bvh`)."""
+    from hcap.body.bvh import write_bvh
+    from hcap.body.retarget import body_motion_to_bvh
+
+    write_bvh(path, body_motion_to_bvh(body, q_world, fps))

@@ -1,0 +1,689 @@
+"""``hcap simulate``: a complete synthetic capture session whose truth is known.
+
+A session rendered here has the layout of a real one (:mod:`hcap.session`)::
+
+    SESSION/
+      session.toml          what is where, frame rates, board, depth scale
+      face.avi              the long-focus colour camera (MJPG), the default face model's head
+      kinect_color.avi      the Kinect's colour stream (registered to depth, MJPG)
+      depth/000000.png ...  the Kinect's depth (uint16 millimetres)
+      calib/color/*.png     chessboard views of the colour camera ...
+      calib/kinect/*.png    ... and of the Kinect (its colour/IR image, full 640x480), paired by name
+      truth.npz             everything known (see :func:`simulate`)
+
+The world: the default body (:class:`hcap.body.SkinnedBody`) plays a BVH clip (retargeted by
+:mod:`hcap.body.retarget`), turned to face the Kinect, in a room with a floor and a wall; the head's own
+rotation is replaced by yaw and pitch sinusoids so that the head's rotation is something the depth
+camera alone barely sees.  The face camera sees the same head as the default face model
+(:class:`hcap.face.BilinearFaceModel`, the same MakeHuman head), rigidly attached to the body's head
+joint, with ARKit expressions varying over time, shaded (Lambert, a key light from above the
+camera) and textured (skin noise, brows, eyes with irises, lips, nostrils, hair) so that it reads as
+a face to the landmark detector.  Flashes of known world time light both colour streams (each frame
+integrates the flash over its exposure, so partially lit frames carry the sub-frame timing).
+
+Clocks: each stream's clock is its frame index over its rate.  The Kinect starts at world time 0;
+the face camera starts ``offset_s`` seconds earlier, so ``t_kinect = t_face - offset_s``
+(``truth["sync_rate"] = 1``, ``truth["sync_offset_s"] = -offset_s`` in ``t_b = rate t_a + offset``
+with A the face camera and B the Kinect).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hcap.camera import Camera, Rig, invert_rigid
+from hcap.errors import InputError
+
+log = logging.getLogger(__name__)
+
+DEFAULT_MOTION = Path(__file__).resolve().parent / "assets" / "motion_demo.bvh"
+FLASH_DURATION_S = 0.1  # a photographic flash or a switched lamp seen for ~0.1 s (issue 2)
+
+
+@dataclass
+class SimConfig:
+    """What to render (defaults with their reasons)."""
+
+    seconds: float = 3.0
+    # The face camera starts this much earlier than the Kinect (clocks apart by an unknown offset).
+    offset_s: float = 0.4
+    fps_face: float = 30.0
+    fps_kinect: float = 30.0
+    # Long-focus face camera: 640x480 at f = 2000 px (18 degrees across) puts a head at 3 m at
+    # ~150 px, the size the landmark regressor was trained on.
+    color_size: tuple[int, int] = (640, 480)
+    color_focal_px: float = 2000.0
+    # Mounted beside the Kinect (metres, Kinect camera axes: right, down, forward) and aimed at the head.
+    color_mount_m: tuple[float, float, float] = (0.10, -0.06, 0.02)
+    # Kinect v1: depth 320x240 (the 640x480 sensor binned), f = 525 px at 640.
+    depth_size: tuple[int, int] = (320, 240)
+    depth_focal_640: float = 525.0
+    kinect_height_m: float = 1.0
+    kinect_distance_m: float = 3.0
+    # Head motion added to the clip (local rotation of the head joint), degrees and seconds.
+    head_yaw_deg: float = 20.0
+    head_pitch_deg: float = 10.0
+    head_yaw_period_s: float = 2.3
+    head_pitch_period_s: float = 1.7
+    # Flashes in world time; empty = automatic (0.25 s after the Kinect starts, 0.45 s before the end).
+    flashes_s: tuple[float, ...] = ()
+    # Flash light at the spot centre in units of the scene light: a fully lit frame saturates the
+    # centre, a partially lit one does not (sub-frame timing needs unsaturated lit pixels).
+    flash_strength: float = 1.5
+    # Chessboard: 9x6 inner corners of 60 mm squares (0.6 m x 0.42 m): big enough to be found by the
+    # Kinect's 640x480 camera at 3 m (10 px squares) and inside the long-focus view.
+    board: tuple[int, int] = (9, 6)
+    square_m: float = 0.06
+    n_boards: int = 8
+    # Identity: the mean face moved this many standard deviations along a random direction.
+    identity_sigma: float = 0.7
+    noise_std: float = 2.0  # colour sensor noise (8-bit levels)
+    jpeg_quality: int = 95  # MJPG quality of both videos
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.seconds > 0:
+            raise ValueError(f"seconds must be positive, got {self.seconds}")
+        if self.offset_s < 0:
+            raise ValueError("offset_s must be >= 0 (the face camera starts first)")
+        if min(self.fps_face, self.fps_kinect) <= 0:
+            raise ValueError("frame rates must be positive")
+
+
+# -- the world --------------------------------------------------------------------------------
+@dataclass
+class World:
+    """The simulated world: body motion, cameras, face attachment, expressions, flashes."""
+
+    config: SimConfig
+    body: object
+    face: object
+    q_model: np.ndarray           # (N, D) clip poses in the model frame (room), at clip_times
+    clip_times: np.ndarray        # (N,) world seconds of the clip frames
+    kinect_from_model: np.ndarray  # (4, 4)
+    color_from_model: np.ndarray   # (4, 4)
+    depth_camera: Camera          # at depth_size
+    kinect_camera: Camera         # the Kinect at 640x480 (calibration views)
+    color_camera: Camera
+    w_id: np.ndarray              # (n_id,)
+    face_in_head: np.ndarray      # (4, 4): face-model coordinates -> head joint's local frame
+    flashes_s: tuple[float, ...]
+    expression_names: list[str] = field(default_factory=list)
+
+    @property
+    def depth_from_color(self) -> np.ndarray:
+        return self.kinect_from_model @ invert_rigid(self.color_from_model)
+
+    @property
+    def rig(self) -> Rig:
+        return Rig(self.color_camera, self.depth_camera, self.depth_from_color)
+
+    # -- motion at any world time ------------------------------------------------------------
+    def pose(self, t: np.ndarray) -> np.ndarray:
+        """Model-frame poses (T, D) at world times ``t`` (linear in the clip's unwrapped axis-angles),
+        with the added head motion."""
+        from scipy.spatial.transform import Rotation
+
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        tc = np.clip(t, self.clip_times[0], self.clip_times[-1])
+        q = np.stack([np.interp(tc, self.clip_times, self.q_model[:, d]) for d in range(self.q_model.shape[1])], 1)
+        c = self.config
+        h = self.body.joint_index("Head")
+        sl = slice(3 + 3 * h, 6 + 3 * h)
+        yaw = math.radians(c.head_yaw_deg) * np.sin(2 * np.pi * t / c.head_yaw_period_s)
+        pitch = math.radians(c.head_pitch_deg) * np.sin(2 * np.pi * t / c.head_pitch_period_s + 0.7)
+        extra = Rotation.from_rotvec(np.stack([np.zeros_like(yaw), yaw, np.zeros_like(yaw)], 1)) * \
+            Rotation.from_rotvec(np.stack([pitch, np.zeros_like(pitch), np.zeros_like(pitch)], 1))
+        # The clip's own head rotation is replaced (CMU subjects look around by up to 90 degrees, which
+        # no frontal landmark detector follows); the neck chain still moves the head with the body.
+        q[:, sl] = extra.as_rotvec()
+        return q
+
+    def head_transform(self, q_model: np.ndarray) -> np.ndarray:
+        """(T, 4, 4) global transform of the head joint (its local frame -> model frame)."""
+        from hcap.body.lbs import axis_angle_to_matrix, forward_kinematics, split_pose
+
+        b = self.body
+        qt = torch.from_numpy(np.asarray(q_model, dtype=np.float64))
+        t, aa = split_pose(qt, b.num_joints)
+        with torch.no_grad():
+            G = forward_kinematics(axis_angle_to_matrix(aa), b.rest_joints.double(), b.parents, t)
+        return G[:, b.joint_index("Head")].numpy()
+
+    def face_pose_color(self, q_model: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The face's (R (T, 3, 3), T (T, 3)) in colour-camera space: face model -> colour camera."""
+        M = self.color_from_model @ self.head_transform(q_model) @ self.face_in_head
+        return M[:, :3, :3], M[:, :3, 3]
+
+    def blendshapes(self, t: np.ndarray) -> np.ndarray:
+        """Blendshape weights (T, 52) in [0, 1] at world times ``t``: a few expressions in turn."""
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        names = self.expression_names
+        w = np.zeros((len(t), len(names)))
+
+        def put(name, value):
+            if name in names:
+                w[:, names.index(name)] = np.clip(value, 0, 1)
+
+        s = lambda period, phase=0.0: 0.5 - 0.5 * np.cos(2 * np.pi * t / period + phase)  # noqa: E731
+        put("jawOpen", 0.55 * s(1.9) ** 2)
+        put("mouthSmileLeft", 0.7 * s(2.7, 1.0))
+        put("mouthSmileRight", 0.7 * s(2.7, 1.0))
+        put("browInnerUp", 0.6 * s(3.1, 2.0))
+        blink = np.exp(-0.5 * ((np.mod(t, 1.6) - 0.8) / 0.05) ** 2)  # a blink every 1.6 s
+        put("eyeBlinkLeft", blink)
+        put("eyeBlinkRight", blink)
+        return w
+
+    def w_exp(self, blend: np.ndarray) -> np.ndarray:
+        """Expression weights (T, n_exp) of blendshape weights (T, 52): the face neutral + Σ b_j Δ_j."""
+        U = self.face.expression_factor.double().numpy()  # (1 + 52, n_exp), rows: neutral, each shape at 1
+        c = np.concatenate([1.0 - blend.sum(1, keepdims=True), blend], 1)
+        return c @ np.linalg.pinv(U).T
+
+
+def _heading_to_camera(body, q: np.ndarray) -> np.ndarray:
+    """Rotation about Y turning the first frame to face +Z (towards a camera in front)."""
+    from hcap.body.lbs import joint_positions
+
+    P = joint_positions(torch.from_numpy(q[:1]), body.rest_joints.double(), body.parents)[0].numpy()
+    left = P[body.joint_index("LeftUpLeg")] - P[body.joint_index("RightUpLeg")]
+    fwd = np.cross(left, [0.0, 1.0, 0.0])
+    ang = math.atan2(fwd[0], fwd[2])
+    c, s = math.cos(-ang), math.sin(-ang)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def face_head_centre(face) -> np.ndarray:
+    """The centre (3,) of the mean face's bounding box in face-model coordinates (metres)."""
+    with torch.no_grad():
+        v = face(face.id_mean[None], face.exp_mean[None])[0].double().numpy()
+    return (v.min(0) + v.max(0)) / 2
+
+
+def build_world(config: SimConfig, motion: str | os.PathLike | None = None, body=None, face=None) -> World:
+    """Set up the world of a session: motion, cameras, the face on the head, flashes."""
+    from hcap.body.bvh import read_bvh
+    from hcap.body.model import SkinnedBody
+    from hcap.body.retarget import retarget_to_body
+    from hcap.body.synth import look_at, rotate_motion
+    from hcap.face.model import BilinearFaceModel
+    from hcap.merge import FACE_TO_HEAD
+
+    c = config
+    body = SkinnedBody.load("default") if body is None else body
+    face = BilinearFaceModel.load("default") if face is None else face
+    if face.expression_names is None or face.expression_factor is None:
+        raise InputError("face model", "the simulated face needs a model with named blendshapes (ARKit)")
+    path = Path(motion) if motion else DEFAULT_MOTION
+    bvh = read_bvh(path)
+    if bvh.num_frames < 2:
+        raise InputError(path, "the motion needs at least 2 frames")
+    rt = retarget_to_body(bvh, body)
+    rest_root = body.rest_joints[0].double().numpy()
+    q = rotate_motion(rt.q, rest_root, _heading_to_camera(body, rt.q))
+    # Centre the motion over the model origin (on the floor), where the cameras look.
+    from hcap.body.lbs import joint_positions
+
+    P = joint_positions(torch.from_numpy(q), body.rest_joints.double(), body.parents).numpy()
+    q[:, 0] -= P[:, 0, 0].mean()
+    q[:, 2] -= P[:, 0, 2].mean()
+    clip_times = np.arange(len(q)) / bvh.fps
+    if clip_times[-1] < c.seconds:
+        log.warning("%s lasts %.2f s; holding its last pose up to %.2f s", path, clip_times[-1], c.seconds)
+    kinect_from_model = look_at(np.array([0.0, c.kinect_height_m, c.kinect_distance_m]),
+                                np.array([0.0, 0.9, 0.0]))
+    depth_camera = Camera.from_focal(c.depth_focal_640, (640, 480)).scaled(c.depth_size)
+    kinect_camera = Camera.from_focal(c.depth_focal_640, (640, 480))
+    # The face on the head: face coordinates -> head local by FACE_TO_HEAD, placed so that the face
+    # model's head centre sits at the centre of the body's head (both are the MakeHuman head).
+    h = body.joint_index("Head")
+    w = body.skin_weights[:, h].numpy()
+    hv = body.rest_vertices.numpy()[w > 0.5].astype(np.float64)
+    body_head_centre = (hv.min(0) + hv.max(0)) / 2
+    fc = face_head_centre(face)
+    face_in_head = np.eye(4)
+    face_in_head[:3, :3] = FACE_TO_HEAD
+    face_in_head[:3, 3] = body_head_centre - body.rest_joints[h].double().numpy() - FACE_TO_HEAD @ fc
+    rng = np.random.default_rng(c.seed)
+    L = np.linalg.cholesky(face.id_cov.double().numpy() + 1e-12 * np.eye(face.n_id))
+    d = rng.standard_normal(face.n_id)
+    w_id = face.id_mean.double().numpy() + c.identity_sigma * L @ (d / np.linalg.norm(d))
+    world = World(c, body, face, q, clip_times, kinect_from_model, np.eye(4), depth_camera, kinect_camera,
+                  Camera.from_focal(c.color_focal_px, c.color_size), w_id, face_in_head, (),
+                  list(face.expression_names))
+    # Aim the colour camera at the head's mean position over the session.
+    times = np.arange(0.0, c.seconds, 1.0 / c.fps_kinect)
+    centre_in_head = face_in_head @ np.append(fc, 1.0)
+    head_c = (world.head_transform(world.pose(times)) @ centre_in_head)[:, :3].mean(0)
+    eye_c = invert_rigid(kinect_from_model) @ np.append(np.asarray(c.color_mount_m), 1.0)
+    world.color_from_model = look_at(eye_c[:3], head_c)
+    flashes = tuple(c.flashes_s) or (0.25, max(0.5, c.seconds - 0.45))
+    world.flashes_s = tuple(float(f) for f in flashes)
+    return world
+
+
+# -- rendering --------------------------------------------------------------------------------
+def flash_light(frame_start_s: float, exposure_s: float, flashes_s, duration_s: float = FLASH_DURATION_S) -> float:
+    """Fraction of a full exposure's worth of flash light that a frame exposed over
+    ``[frame_start_s, frame_start_s + exposure_s]`` integrates.
+
+    Example:
+        >>> flash_light(1.0, 0.1, [1.05]), flash_light(1.0, 0.1, [2.0])
+        (0.5, 0.0)
+    """
+    t0, t1 = frame_start_s, frame_start_s + exposure_s
+    return float(sum(max(0.0, min(t1, f + duration_s) - max(t0, f)) for f in flashes_s) / exposure_s)
+
+
+def _value_noise(shape: tuple[int, int], scale: float, rng: np.random.Generator) -> np.ndarray:
+    """Smooth noise in [0, 1] of ``shape`` with features about ``scale`` pixels across."""
+    import cv2
+
+    h, w = shape
+    small = rng.random((max(2, int(h / scale)) + 1, max(2, int(w / scale)) + 1)).astype(np.float32)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC).clip(0, 1)
+
+
+class FaceTexture:
+    """A procedural albedo for the face model, painted in its neutral frontal (x, y) coordinates.
+
+    Texture coordinates of a vertex are its neutral-face (x, y) (face-model frame, metres), so the
+    paint moves with expressions.  Regions come from the model's 68 landmarks: brows (17-26), eyes
+    (36-47: sclera, iris, pupil, lids), nose (27-35: nostrils), lips (48-59 outer, 60-67 inner), plus
+    hair above the forehead and on the back of the head, and low-frequency skin noise.
+    """
+
+    def __init__(self, face, w_id: np.ndarray, res_px_per_m: float = 2500.0, seed: int = 0):
+        import cv2
+
+        with torch.no_grad():
+            wid = torch.from_numpy(np.asarray(w_id, np.float32))
+            neutral = face(wid[None], face.exp_mean[None])[0].double().numpy()
+            lm = face.landmarks(wid[None], face.exp_mean[None])[0].double().numpy()
+        self.neutral = neutral
+        lo, hi = neutral[:, :2].min(0) - 0.01, neutral[:, :2].max(0) + 0.01
+        self.lo, self.res = lo, res_px_per_m
+        W, H = (np.ceil((hi - lo) * res_px_per_m)).astype(int)
+        rng = np.random.default_rng(seed)
+        to_px = lambda p: ((np.asarray(p)[..., :2] - lo) * res_px_per_m).astype(np.int32)  # noqa: E731
+        skin = np.array([105, 140, 200], np.float32)  # BGR, a light skin tone
+        img = np.empty((H, W, 3), np.float32)
+        img[:] = skin
+        img *= (0.85 + 0.3 * _value_noise((H, W), 25, rng))[..., None]
+        # Hair: above the forehead (brows' top minus 4.5 cm; y points down) ...
+        brow_y = lm[17:27, 1].min()
+        ys = lo[1] + (np.arange(H) + 0.5) / res_px_per_m
+        hair_rows = ys < brow_y - 0.045
+        hair = np.array([30, 45, 70], np.float32)
+        img[hair_rows] = hair * (0.8 + 0.4 * _value_noise((int(hair_rows.sum()) or 1, W), 6, rng))[..., None][: hair_rows.sum()]
+        px = to_px(lm)
+        s = res_px_per_m / 1000.0  # px per mm
+        brow = (40, 50, 70)
+        for a, b in ((17, 22), (22, 27)):
+            cv2.polylines(img, [px[a:b]], False, brow, thickness=max(1, int(6 * s)), lineType=cv2.LINE_AA)
+        for a in (36, 42):
+            eye = px[a:a + 6]
+            cv2.fillPoly(img, [eye], (215, 220, 225), lineType=cv2.LINE_AA)
+            centre = eye.mean(0).astype(int)
+            r = max(2, int(0.42 * (eye[:, 1].max() - eye[:, 1].min() + 4 * s)))
+            cv2.circle(img, tuple(int(v) for v in centre), r, (60, 80, 90), -1, lineType=cv2.LINE_AA)
+            cv2.circle(img, tuple(int(v) for v in centre), max(1, r // 2), (15, 15, 20), -1, lineType=cv2.LINE_AA)
+            cv2.polylines(img, [eye], True, (50, 60, 90), thickness=max(1, int(1.5 * s)), lineType=cv2.LINE_AA)
+        cv2.fillPoly(img, [px[48:60]], (80, 80, 170), lineType=cv2.LINE_AA)
+        cv2.fillPoly(img, [px[60:68]], (40, 40, 90), lineType=cv2.LINE_AA)
+        for k in (32, 34):
+            cv2.ellipse(img, tuple(int(v) for v in px[k]), (max(1, int(3 * s)), max(1, int(2 * s))), 0, 0, 360,
+                        (50, 60, 100), -1, lineType=cv2.LINE_AA)
+        self.image = cv2.GaussianBlur(img, (0, 0), max(0.5, 0.6 * s)).clip(0, 255)
+        # Back of the head (behind the ears' plane) is hair whatever its (x, y).
+        self.back_z = float(lm[[0, 16], 2].mean())
+        self.hair = hair
+
+    def albedo(self, neutral_points: np.ndarray) -> np.ndarray:
+        """BGR albedo (N, 3) in [0, 255] at neutral-face points (N, 3)."""
+        import cv2
+
+        uv = ((neutral_points[:, :2] - self.lo) * self.res).astype(np.float32)
+        col = cv2.remap(self.image, uv[:, 0].reshape(-1, 1), uv[:, 1].reshape(-1, 1), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3)
+        back = neutral_points[:, 2] > self.back_z + 0.01
+        col[back] = self.hair
+        return col
+
+
+def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, f[:, k], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def render_face(world: World, texture: FaceTexture, R: np.ndarray, T: np.ndarray, w_exp: np.ndarray,
+                background: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Render the face (pose R, T in colour-camera space, expression w_exp) over ``background``.
+
+    Returns the BGR float32 image (H, W, 3) in [0, 255] (before flash and noise) and the
+    camera-space vertices (V, 3).
+    """
+    from hcap.body.synth import rasterize_depth
+
+    face, cam = world.face, world.color_camera
+    with torch.no_grad():
+        v = face(torch.from_numpy(world.w_id.astype(np.float32))[None],
+                 torch.from_numpy(np.asarray(w_exp, np.float32))[None])[0].double().numpy()
+    vc = v @ R.T + T
+    tri = face.triangles.numpy()
+    ras = rasterize_depth(vc, tri, cam)
+    img = background.copy()
+    ys, xs = np.nonzero(ras.face_id >= 0)
+    if len(ys) == 0:
+        return img, vc
+    fid = ras.face_id[ys, xs]
+    uv = np.empty((len(vc), 2))
+    uv[:, 0] = cam.fx * vc[:, 0] / vc[:, 2] + cam.cx
+    uv[:, 1] = cam.fy * vc[:, 1] / vc[:, 2] + cam.cy
+    a, b, c = (uv[tri[fid, k]] for k in range(3))
+    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    area = np.where(np.abs(area) > 1e-12, area, 1e-12)
+    w0 = ((b[:, 0] - xs) * (c[:, 1] - ys) - (b[:, 1] - ys) * (c[:, 0] - xs)) / area
+    w1 = ((c[:, 0] - xs) * (a[:, 1] - ys) - (c[:, 1] - ys) * (a[:, 0] - xs)) / area
+    bary = np.clip(np.stack([w0, w1, 1 - w0 - w1], 1), 0, 1)
+    bary /= bary.sum(1, keepdims=True)
+    nrm = _vertex_normals(vc, tri)
+    neutral = texture.neutral
+    n_px = sum(bary[:, k:k + 1] * nrm[tri[fid, k]] for k in range(3))
+    n_px /= np.maximum(np.linalg.norm(n_px, axis=1, keepdims=True), 1e-12)
+    p_neutral = sum(bary[:, k:k + 1] * neutral[tri[fid, k]] for k in range(3))
+    albedo = texture.albedo(p_neutral)
+    # Key light from above and slightly left of the camera, plus fill: faces read by their shading.
+    light = np.array([-0.3, -0.5, -1.0])
+    light /= np.linalg.norm(light)
+    lambert = np.clip(n_px @ light, 0, 1)  # outward normals (the model's triangles wind outwards)
+    shade = 0.35 + 0.75 * lambert
+    img[ys, xs] = albedo * shade[:, None]
+    return img, vc
+
+
+def render_kinect_color(clean_depth_m: np.ndarray, camera: Camera) -> np.ndarray:
+    """The Kinect's colour image (registered to depth): the scene shaded from its depth, BGR float32."""
+    z = clean_depth_m.astype(np.float64)
+    valid = z > 0
+    W, H = camera.size
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    P = np.stack([(u - camera.cx) / camera.fx * z, (v - camera.cy) / camera.fy * z, z], -1)
+    dx = np.gradient(P, axis=1)
+    dy = np.gradient(P, axis=0)
+    n = np.cross(dx, dy)
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    light = np.array([0.2, -0.4, -1.0])
+    light /= np.linalg.norm(light)
+    lam = np.abs(n @ light)
+    grey = np.where(valid, 0.25 + 0.55 * lam, 0.1)
+    return (grey[..., None] * np.array([180.0, 190.0, 200.0])).astype(np.float32)
+
+
+def _finish(img: np.ndarray, light: float, flash_map: np.ndarray, strength: float, noise: "_NoiseBank") -> np.ndarray:
+    """Add the flash (multiplying the scene's light), sensor noise, quantise to uint8."""
+    out = img * (1.0 + strength * light * flash_map)[..., None] if light > 0 else img.copy()
+    out += noise.take(out.shape)
+    out += 0.5
+    return np.clip(out, 0, 255).astype(np.uint8)
+
+
+class _NoiseBank:
+    """Gaussian sensor noise from windows at random offsets into one long buffer (drawing fresh
+    normals per frame would cost more than rendering it)."""
+
+    def __init__(self, std: float, size: int, rng: np.random.Generator):
+        self.rng = rng
+        self.bank = rng.standard_normal(4 * size + 4096, dtype=np.float32) * np.float32(std)
+
+    def take(self, shape: tuple[int, ...]) -> np.ndarray:
+        n = int(np.prod(shape))
+        start = int(self.rng.integers(0, self.bank.size - n))
+        return self.bank[start:start + n].reshape(shape)
+
+
+def _flash_map(size: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
+    W, H = size
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    cx, cy = W * rng.uniform(0.4, 0.6), H * rng.uniform(0.4, 0.6)
+    g = np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * (0.35 * W) ** 2))
+    return (np.clip(g - 0.1, 0, None) / 0.9).astype(np.float32)
+
+
+class _VideoOut:
+    """An MJPG AVI written to a temporary name and renamed when complete (H.264 is unavailable)."""
+
+    def __init__(self, path: Path, fps: float, size: tuple[int, int], quality: int):
+        import cv2
+
+        self.path = path
+        self.tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
+        self.writer = cv2.VideoWriter(str(self.tmp), cv2.VideoWriter_fourcc(*"MJPG"), fps, size)
+        if not self.writer.isOpened():
+            raise OSError(f"cannot open a video writer for {path}")
+        self.writer.set(cv2.VIDEOWRITER_PROP_QUALITY, quality)
+
+    def write(self, img: np.ndarray) -> None:
+        self.writer.write(img)
+
+    def close(self) -> None:
+        self.writer.release()
+        os.replace(self.tmp, self.path)
+
+
+# -- chessboards -------------------------------------------------------------------------------
+def board_image(camera: Camera, cols: int, rows: int, square_m: float, board_to_camera: np.ndarray,
+                supersample: int = 2) -> np.ndarray:
+    """A chessboard (``cols`` x ``rows`` inner corners; corner (i, j) at (i, j)·square on z = 0, the
+    square [0, s]² dark) seen by ``camera``: the printed texture warped by its homography
+    (``cv2.warpPerspective`` at ``supersample`` x the resolution, then area-averaged), grey uint8."""
+    import cv2
+
+    px = 40  # texture pixels per square
+    margin = 1  # white squares around the pattern (the detector needs a quiet zone)
+    nx, ny = cols + 1 + 2 * margin, rows + 1 + 2 * margin
+    tex = np.full((ny * px, nx * px), 235, np.uint8)
+    for j in range(rows + 1):
+        for i in range(cols + 1):
+            if (i + j) % 2 == 0:
+                y0, x0 = (j + margin) * px, (i + margin) * px
+                tex[y0:y0 + px, x0:x0 + px] = 25
+    # Texture pixel (x, y) -> board metres: corner (0, 0) is the top-left of square (margin+1, margin+1).
+    S = np.array([[square_m / px, 0, -(margin + 1) * square_m], [0, square_m / px, -(margin + 1) * square_m], [0, 0, 1]])
+    K = camera.K.copy()
+    K[:2] *= supersample
+    K[0, 2] = (camera.cx + 0.5) * supersample - 0.5
+    K[1, 2] = (camera.cy + 0.5) * supersample - 0.5
+    Rt = board_to_camera[:3][:, [0, 1, 3]]
+    H = K @ Rt @ S
+    W, Hh = camera.size
+    big = cv2.warpPerspective(tex, H, (W * supersample, Hh * supersample), flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=110)
+    return cv2.resize(big, (W, Hh), interpolation=cv2.INTER_AREA)
+
+
+def board_poses(world: World, n: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """``n`` board-to-colour-camera poses with the whole board inside both cameras' views."""
+    from scipy.spatial.transform import Rotation
+
+    c = world.config
+    cols, rows = c.board
+    sq = c.square_m
+    corners = np.array([[0, 0, 0], [cols - 1, 0, 0], [0, rows - 1, 0], [cols - 1, rows - 1, 0]], float) * sq
+    centre = np.array([(cols - 1) / 2 * sq, (rows - 1) / 2 * sq, 0.0])
+    M_dc = world.depth_from_color
+    out = []
+    for _ in range(2000):
+        if len(out) == n:
+            break
+        R = Rotation.from_euler("xyz", [rng.uniform(-25, 25), rng.uniform(-25, 25), rng.uniform(-10, 10)],
+                                degrees=True).as_matrix()
+        z = rng.uniform(2.2, 3.4)
+        t = np.array([rng.uniform(-0.08, 0.08) * z, rng.uniform(-0.06, 0.06) * z, z]) - R @ centre
+        B = np.eye(4)
+        B[:3, :3], B[:3, 3] = R, t
+        ok = True
+        for cam, M in ((world.color_camera, np.eye(4)), (world.kinect_camera, M_dc)):
+            P = (M @ B @ np.c_[corners, np.ones(4)].T).T[:, :3]
+            uv = cam.project(P)
+            m = 0.06 * min(cam.size)
+            ok &= bool(np.all(P[:, 2] > 0) and np.all(uv > m) and np.all(uv < np.array(cam.size) - m))
+        if ok:
+            out.append(B)
+    if len(out) < n:
+        raise RuntimeError(f"found only {len(out)} board poses visible in both cameras")
+    return out
+
+
+# -- the whole session -------------------------------------------------------------------------
+def simulate(out: str | os.PathLike, config: SimConfig | None = None, motion: str | os.PathLike | None = None,
+             body=None, face=None, progress: bool = True) -> dict:
+    """Render a complete synthetic session into ``out`` (see the module doc).
+
+    ``truth.npz`` holds: ``q_depth`` (F, D) body poses in depth-camera space and ``joints_depth``
+    (F, J, 3) per Kinect frame; ``head_global_depth`` (F, 3, 3); per face frame ``face_R``
+    (Ff, 3, 3), ``face_T`` (Ff, 3), ``w_exp`` (Ff, n_exp), ``blendshapes`` (Ff, 52), ``landmarks_2d``
+    (Ff, 68, 2), ``face_visible`` (Ff,); the same face quantities at the Kinect frames' times
+    (``*_at_kinect``); ``w_id``; ``depth_from_color``, ``K_color``, ``K_depth``, ``K_kinect640``;
+    ``sync_rate``, ``sync_offset_s`` (t_kinect = rate · t_face + offset), ``flashes_world_s``,
+    ``flashes_face_s``, ``flashes_kinect_s``; ``board_to_color`` (N, 4, 4); ``fps_face``,
+    ``fps_kinect``; ``face_in_head`` (4, 4).
+
+    Returns a summary dict (frame counts, paths).
+    """
+    import cv2
+    from tqdm import tqdm
+
+    from hcap.body.synth import Room, SensorModel, pose_in_camera, render_depth
+    from hcap.io.atomic import atomic_path, save_npz_atomic, write_text_atomic
+
+    cfg = config or SimConfig()
+    world = build_world(cfg, motion, body, face)
+    out = Path(out)
+    (out / "depth").mkdir(parents=True, exist_ok=True)
+    (out / "calib" / "color").mkdir(parents=True, exist_ok=True)
+    (out / "calib" / "kinect").mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(cfg.seed + 1)
+    b = world.body
+    rest_root = b.rest_joints[0].double().numpy()
+
+    # Kinect: depth + registered colour, starting at world time 0.
+    n_k = int(round(cfg.seconds * cfg.fps_kinect))
+    t_k = np.arange(n_k) / cfg.fps_kinect
+    q_k = world.pose(t_k)
+    room = Room(floor_y=0.0, wall_z=-1.5)
+    flash_k = _flash_map(world.depth_camera.size, rng)
+    noise_k = _NoiseBank(cfg.noise_std, 3 * int(np.prod(world.depth_camera.size)), rng)
+    vid_k = _VideoOut(out / "kinect_color.avi", cfg.fps_kinect, world.depth_camera.size, cfg.jpeg_quality)
+    for k in tqdm(range(n_k), desc="simulate kinect", unit="frame", disable=not progress):
+        r = render_depth(b, q_k[k], world.depth_camera, world.kinect_from_model, room, SensorModel(), rng)
+        mm = np.round(r.depth_m * 1000.0).clip(0, 65535).astype(np.uint16)
+        with atomic_path(out / "depth" / f"{k:06d}.png", suffix=".png") as tmp:
+            cv2.imwrite(str(tmp), mm)
+        col = render_kinect_color(r.clean_m, world.depth_camera)
+        light = flash_light(t_k[k], 1.0 / cfg.fps_kinect, world.flashes_s)
+        vid_k.write(_finish(col, light, flash_k, cfg.flash_strength, noise_k))
+    vid_k.close()
+
+    # Face camera: starts offset_s before the Kinect and runs to its end.
+    n_f = int(math.ceil((cfg.seconds + cfg.offset_s) * cfg.fps_face))
+    t_f = np.arange(n_f) / cfg.fps_face - cfg.offset_s
+    q_f = world.pose(t_f)
+    R_f, T_f = world.face_pose_color(q_f)
+    blend_f = world.blendshapes(t_f)
+    wexp_f = world.w_exp(blend_f)
+    texture = FaceTexture(world.face, world.w_id, seed=cfg.seed)
+    W, H = cfg.color_size
+    bg = np.empty((H, W, 3), np.float32)
+    bg[:] = np.array([105, 112, 118], np.float32)
+    bg *= (0.6 + 0.6 * _value_noise((H, W), 40, rng))[..., None]
+    flash_c = _flash_map(cfg.color_size, rng)
+    noise_c = _NoiseBank(cfg.noise_std, 3 * W * H, rng)
+    lm_f = np.zeros((n_f, 68, 2))
+    visible = np.zeros(n_f, bool)
+    vid_f = _VideoOut(out / "face.avi", cfg.fps_face, cfg.color_size, cfg.jpeg_quality)
+    wid_t = torch.from_numpy(world.w_id.astype(np.float32))[None]
+    for f in tqdm(range(n_f), desc="simulate face", unit="frame", disable=not progress):
+        img, _ = render_face(world, texture, R_f[f], T_f[f], wexp_f[f], bg)
+        with torch.no_grad():
+            L3 = world.face.landmarks(wid_t, torch.from_numpy(wexp_f[f].astype(np.float32))[None])[0].double().numpy()
+        lm_f[f] = world.color_camera.project(L3 @ R_f[f].T + T_f[f])
+        visible[f] = bool(np.all((lm_f[f] >= 0) & (lm_f[f] <= np.array(cfg.color_size) - 1)))
+        light = flash_light(t_f[f] + cfg.offset_s, 1.0 / cfg.fps_face, [x + cfg.offset_s for x in world.flashes_s])
+        vid_f.write(_finish(img, light, flash_c, cfg.flash_strength, noise_c))
+    vid_f.close()
+
+    # Chessboard pairs: the colour camera and the Kinect's 640x480 camera see the same board.
+    poses = board_poses(world, cfg.n_boards, rng)
+    cols, rows = cfg.board
+    for i, B in enumerate(poses):
+        for sub, cam, M in (("color", world.color_camera, np.eye(4)), ("kinect", world.kinect_camera, world.depth_from_color)):
+            img = board_image(cam, cols, rows, cfg.square_m, M @ B)
+            img = np.clip(img.astype(np.float32) + rng.normal(0, 1.5, img.shape), 0, 255).astype(np.uint8)
+            with atomic_path(out / "calib" / sub / f"view_{i:02d}.png", suffix=".png") as tmp:
+                cv2.imwrite(str(tmp), img)
+
+    # The truth.
+    q_depth = pose_in_camera(q_k, rest_root, world.kinect_from_model)
+    with torch.no_grad():
+        J_depth = b(torch.from_numpy(q_depth).float()).joints.double().numpy()
+    G_head = world.head_transform(q_depth)[:, :3, :3]
+    t_face_at_k = t_k  # world time of each Kinect frame, at which the face is evaluated
+    R_k, T_k = world.face_pose_color(q_k)
+    blend_k = world.blendshapes(t_face_at_k)
+    truth = dict(
+        q_depth=q_depth, q_model=q_k, joints_depth=J_depth, head_global_depth=G_head, joint_names=np.array(b.joint_names),
+        face_R=R_f, face_T=T_f, w_exp=wexp_f, blendshapes=blend_f, landmarks_2d=lm_f, face_visible=visible,
+        face_R_at_kinect=R_k, face_T_at_kinect=T_k, blendshapes_at_kinect=blend_k, w_exp_at_kinect=world.w_exp(blend_k),
+        w_id=world.w_id, expression_names=np.array(world.expression_names),
+        depth_from_color=world.depth_from_color, K_color=world.color_camera.K, K_depth=world.depth_camera.K,
+        K_kinect640=world.kinect_camera.K, color_size=np.array(cfg.color_size), depth_size=np.array(cfg.depth_size),
+        sync_rate=np.array(1.0), sync_offset_s=np.array(-cfg.offset_s),
+        flashes_world_s=np.array(world.flashes_s), flashes_face_s=np.array(world.flashes_s) + cfg.offset_s,
+        flashes_kinect_s=np.array(world.flashes_s), board_to_color=np.stack(poses),
+        fps_face=np.array(cfg.fps_face), fps_kinect=np.array(cfg.fps_kinect), face_in_head=world.face_in_head,
+        kinect_from_model=world.kinect_from_model, color_from_model=world.color_from_model,
+    )
+    save_npz_atomic(out / "truth.npz", **truth)
+    write_text_atomic(out / "session.toml", session_toml(cfg))
+    summary = {"out": str(out), "kinect_frames": n_k, "face_frames": n_f, "boards": len(poses),
+               "face_visible_frames": int(visible.sum()), "flashes_world_s": list(world.flashes_s),
+               "offset_s": cfg.offset_s, "motion": str(motion or DEFAULT_MOTION)}
+    log.info("simulate: %s", summary)
+    return summary
+
+
+def session_toml(cfg: SimConfig) -> str:
+    """The ``session.toml`` of a simulated session (see :mod:`hcap.session`)."""
+    return f"""# A synthetic hcap session written by `hcap simulate` (truth in truth.npz).
+[session]
+format = "hcap.session"
+version = 1
+
+[face]
+video = "face.avi"
+fps = {cfg.fps_face}
+
+[kinect]
+color = "kinect_color.avi"
+depth = "depth"
+fps = {cfg.fps_kinect}
+depth_scale_m = 0.001
+
+[calibration]
+color = "calib/color"
+depth = "calib/kinect"
+board = "{cfg.board[0]}x{cfg.board[1]}"
+square_m = {cfg.square_m}
+"""
