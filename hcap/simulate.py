@@ -276,7 +276,7 @@ def flash_light(frame_start_s: float, exposure_s: float, flashes_s, duration_s: 
     ``[frame_start_s, frame_start_s + exposure_s]`` integrates.
 
     Example:
-        >>> flash_light(1.0, 0.1, [1.05]), flash_light(1.0, 0.1, [2.0])
+        >>> round(flash_light(1.0, 0.1, [1.05]), 6), flash_light(1.0, 0.1, [2.0])
         (0.5, 0.0)
     """
     t0, t1 = frame_start_s, frame_start_s + exposure_s

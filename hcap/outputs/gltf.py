@@ -62,8 +62,8 @@ def top_influences(weights: np.ndarray, k: int = MAX_INFLUENCES) -> tuple[np.nda
 
     Example:
         >>> j, w = top_influences(np.array([[0.1, 0.2, 0.3, 0.4, 0.0]]), 2)
-        >>> j.tolist(), w.round(4).tolist()
-        ([[3, 2]], [[0.5714, 0.4286]])
+        >>> j.tolist(), [round(float(x), 4) for x in w[0]]
+        ([[3, 2]], [0.5714, 0.4286])
     """
     W = np.asarray(weights, dtype=np.float64)
     idx = np.argsort(-W, axis=1)[:, :k]
