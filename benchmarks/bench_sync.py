@@ -10,7 +10,8 @@ Speed, on one core (OpenCV single-threaded), medians over repeats:
   * stream: frames/s of :func:`hcap.sync.measure_stream` (counting plus its per-frame
     bookkeeping) over an in-memory 640x480 source.
 Accuracy: the rendered scenarios of tests/test_sync.py (30/25/23.976 fps, minutes apart, a missed
-flash), errors in frames.  Writes ``benchmarks/results/bench_sync.json``.
+flash), errors in frames; and onset errors of single rendered streams under harder conditions
+(noise, flash strength and spread, no auto exposure, shutter, flashes shorter than a frame).  Writes ``benchmarks/results/bench_sync.json``.
 """
 
 from __future__ import annotations
@@ -140,6 +141,44 @@ def bench_accuracy() -> list[dict]:
     return rows
 
 
+ROBUSTNESS = [  # (label, camera options, scene options, event options)
+    ("default scene", {}, {}, {}),
+    ("noise sigma 6 levels", {"noise_std": 6.0}, {}, {}),
+    ("strong flash (8x room light)", {}, {"flash_strength": 8.0}, {}),
+    ("weak flash (0.6x room light)", {}, {"flash_strength": 0.6}, {}),
+    ("flash lights the whole view", {}, {"flash_radius": 2.0}, {}),
+    ("no auto exposure", {"auto_exposure": False}, {}, {}),
+    ("640x480", {"size": (640, 480)}, {}, {}),
+    ("exposure half the frame (known)", {"exposure_fraction": 0.5}, {}, {"exposure_fraction": 0.5}),
+    ("flash 0.03 s (under a frame)", {}, {"flash_duration_s": 0.03}, {}),
+]
+
+
+def bench_robustness(seed: int = 0) -> list[dict]:
+    """Onset errors of single streams over conditions: 4 flashes at random sub-frame phases, at
+    each of 30, 25 and 23.976 fps."""
+    from hcap.sync import EventConfig, detect
+
+    rng = np.random.default_rng(seed)
+    rows = []
+    for label, cam_kw, scene_kw, ev_kw in ROBUSTNESS:
+        errs, wrong = [], 0
+        for fps in (30.0, 25.0, 23.976):
+            onsets = tuple(2.0 + k * 1.37 + rng.uniform(0, 1 / fps) for k in range(4))
+            cam = RenderedCamera(FlashScene(onsets, **scene_kw), fps, duration_s=8.5, seed=int(rng.integers(1000)), **cam_kw)
+            _, det = detect(cam, SyncConfig(events=EventConfig(**ev_kw)))
+            est, truth = np.array([e.onset_s for e in det.events]), np.array(cam.flash_onsets_stream_s())
+            if len(est) != len(truth):
+                wrong += 1
+                continue
+            errs += list((est - truth) * fps)
+        errs = np.abs(np.array(errs))
+        rows.append({"condition": label, "streams_with_wrong_event_count": wrong, "onsets": int(errs.size),
+                     "max_onset_error_frames": float(errs.max()) if errs.size else None,
+                     "median_onset_error_frames": float(np.median(errs)) if errs.size else None})
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
@@ -161,6 +200,11 @@ def main() -> None:
                   f"over the overlap <= {r['map_error_over_overlap_frames']:.3f} fr, "
                   f"offset err (rate fitted) {r['offset_error_fitted_rate_frames']:+.3f} fr, "
                   f"(rate fixed) {r['offset_error_rate_fixed_frames']:+.3f} fr")
+        result["robustness"] = bench_robustness()
+        for r in result["robustness"]:
+            err = "n/a" if r["max_onset_error_frames"] is None else f"{r['max_onset_error_frames']:.3f}"
+            print(f"{r['condition']:34s} onset error max {err} frames over {r['onsets']} onsets; "
+                  f"{r['streams_with_wrong_event_count']}/3 streams with missed/extra events")
     out = REPO_ROOT / "benchmarks" / "results" / "bench_sync.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
