@@ -22,6 +22,7 @@ COMMAND_MODULES = [
     "hcap.cli.face",
     "hcap.cli.landmarks",
     "hcap.cli.body",
+    "hcap.cli.capture",
 ]
 
 log = logging.getLogger("hcap")

@@ -1,0 +1,105 @@
+"""``hcap capture``, ``hcap simulate`` and ``hcap demo``: the end-to-end commands."""
+
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "capture", help="turn a recorded session into an animated avatar (BVH, Live Link CSV, glb, report)",
+        description="Sync the face video and the Kinect by flashes, calibrate (or load rig.json), find the person and "
+                    "head in each depth frame, track face landmarks in the region the depth head projects to, fit "
+                    "the face with the depth translation prior and the body to depth, merge the head rotation, and "
+                    "export capture.bvh, expressions.csv, params.npz, capture.glb and report.html. Lost frames are "
+                    "flagged (frames.csv, params.npz) and interpolated. A stopped run resumes from its last frame.")
+    p.add_argument("session", help="session folder (with session.toml) or the session.toml file")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--config", help="TOML overriding the defaults (see configs/capture.toml)")
+    p.add_argument("--face-video", help="face camera video or image folder (overrides session.toml)")
+    p.add_argument("--kinect-color", help="the Kinect's colour/IR stream for the flash sync")
+    p.add_argument("--depth", help="folder of uint16 depth images")
+    p.add_argument("--rig", help="a ready rig.json (skips the chessboard calibration)")
+    p.add_argument("--calib-color", nargs="+", help="colour-camera chessboard views")
+    p.add_argument("--calib-depth", nargs="+", help="Kinect chessboard views (paired by sorted name)")
+    p.add_argument("--face-fps", type=float, help="face camera frame rate")
+    p.add_argument("--kinect-fps", type=float, help="Kinect frame rate")
+    p.add_argument("--max-frames", type=int, help="only the first N depth frames")
+    p.add_argument("--no-resume", action="store_true", help="start again instead of resuming an earlier run in OUT")
+    p.add_argument("--no-overlays", action="store_true", help="skip the overlay videos")
+    p.set_defaults(func=run_capture)
+
+    s = sub.add_parser(
+        "simulate", help="render a synthetic session with known truth (same layout as a real one)",
+        description="The default body playing a BVH clip in Kinect-like depth with the Kinect colour stream, the "
+                    "default face model's head with expressions in the long-focus colour camera, flashes at known "
+                    "times, chessboard pairs seen by both cameras, and truth.npz with everything known.")
+    s.add_argument("--out", required=True, help="session folder to write")
+    s.add_argument("--motion", help="BVH clip (default: the bundled CMU 01_01 clip)")
+    s.add_argument("--seconds", type=float, default=3.0, help="length of the Kinect recording (default 3)")
+    s.add_argument("--offset-s", type=float, default=0.4, help="the face camera starts this much earlier (default 0.4)")
+    s.add_argument("--fps-face", type=float, default=30.0)
+    s.add_argument("--fps-kinect", type=float, default=30.0)
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(func=run_simulate)
+
+    d = sub.add_parser(
+        "demo", help="simulate a session, capture it and compare with the truth (summary.json)",
+        description="The whole method on a synthetic session whose truth is known: prints and saves summary.json "
+                    "with the sync, calibration, landmark, face, head-rotation (merged vs body only), face-depth "
+                    "(depth prior vs colour only) and body errors and the pipeline's frame rate.")
+    d.add_argument("--out", default="hcap_demo", help="output folder (default ./hcap_demo)")
+    d.add_argument("--seconds", type=float, default=3.0, help="length of the simulated session (default 3)")
+    d.add_argument("--motion", help="BVH clip (default: the bundled CMU clip)")
+    d.set_defaults(func=run_demo)
+
+
+def _positive(name: str, value):
+    from hcap.errors import InputError
+
+    if value is not None and not value > 0:
+        raise InputError(name, f"must be positive, got {value}")
+
+
+def run_capture(args) -> int:
+    import json
+
+    from hcap.capture import CaptureConfig, capture
+    from hcap.config import load_config
+    from hcap.session import load_session
+
+    _positive("--face-fps", args.face_fps)
+    _positive("--kinect-fps", args.kinect_fps)
+    _positive("--max-frames", args.max_frames)
+    sess = load_session(args.session, face_video=args.face_video, kinect_color=args.kinect_color, depth=args.depth,
+                        rig=args.rig, calib_color=args.calib_color, calib_depth=args.calib_depth,
+                        face_fps=args.face_fps, kinect_fps=args.kinect_fps)
+    cfg = load_config(CaptureConfig, args.config, overlays=False if args.no_overlays else None)
+    res = capture(sess, args.out, cfg, resume=not args.no_resume, max_frames=args.max_frames)
+    print(json.dumps({k: v for k, v in res.summary.items() if k != "stage_seconds"}, indent=2, default=float))
+    return 0
+
+
+def run_simulate(args) -> int:
+    import json
+
+    from hcap.errors import InputError
+    from hcap.simulate import SimConfig, simulate
+
+    for name in ("seconds", "fps_face", "fps_kinect"):
+        _positive("--" + name.replace("_", "-"), getattr(args, name))
+    if args.offset_s < 0:
+        raise InputError("--offset-s", f"must be >= 0 (the face camera starts first), got {args.offset_s}")
+    cfg = SimConfig(seconds=args.seconds, offset_s=args.offset_s, fps_face=args.fps_face, fps_kinect=args.fps_kinect,
+                    seed=args.seed)
+    print(json.dumps(simulate(args.out, cfg, motion=args.motion), indent=2))
+    return 0
+
+
+def run_demo(args) -> int:
+    import json
+
+    from hcap.demo import run_demo as demo
+
+    _positive("--seconds", args.seconds)
+    summary = demo(args.out, seconds=args.seconds, motion=args.motion)
+    print(json.dumps(summary, indent=2))
+    return 0
