@@ -184,3 +184,13 @@ def test_bad_body_files(body, tmp_path):
     np.savez(tmp_path / "range.npz", **bad)
     with pytest.raises(InputError, match="vertex indices"):
         SkinnedBody.load(tmp_path / "range.npz")
+
+
+def test_vertex_areas_match_trimesh(body):
+    import trimesh
+
+    m = trimesh.Trimesh(body.rest_vertices.double().numpy(), body.faces.numpy(), process=False)
+    ref = np.zeros(body.num_vertices)
+    np.add.at(ref, m.faces.ravel(), np.repeat(m.area_faces / 3, 3))
+    np.testing.assert_allclose(body.vertex_areas().numpy(), ref, rtol=1e-5, atol=1e-10)
+    assert abs(float(body.vertex_areas().sum()) - m.area) < 1e-4

@@ -188,6 +188,24 @@ class SkinnedBody(nn.Module):
         except ValueError:
             raise InputError(name, f"unknown joint (the body has {', '.join(self.joint_names)})") from None
 
+    def vertex_areas(self) -> torch.Tensor:
+        """(V,) rest-pose area around each vertex (a third of its triangles' areas), m².
+
+        The default body's decimation keeps detail where the surface curves, so vertices are dense on
+        the hands, feet and face and sparse on the legs and torso (hands: 16 % of the vertices for 4 %
+        of the area); energies summing over vertices can weight them by these areas.
+
+        Example:
+            >>> body = SkinnedBody.load("default")
+            >>> 1.4 < float(body.vertex_areas().sum()) < 2.2   # a person's skin, m²
+            True
+        """
+        v = self.rest_vertices.double()
+        f = self.faces
+        a = 0.5 * torch.linalg.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]).norm(dim=1)
+        out = torch.zeros(self.num_vertices, dtype=torch.float64).index_add_(0, f.reshape(-1), (a / 3).repeat_interleave(3))
+        return out.to(self.rest_vertices.dtype)
+
     def zero_pose(self, batch: int = 1) -> torch.Tensor:
         """Rest-pose vectors (B, 3 + 3J) of zeros."""
         return torch.zeros(batch, self.pose_dim, dtype=self.rest_vertices.dtype, device=self.rest_vertices.device)
