@@ -65,8 +65,6 @@ class CaptureConfig:
     landmark_max_offset: float = 0.5
     # A face fit whose reprojection RMSE exceeds this (pixels) is treated as lost.
     face_max_rmse_px: float = 6.0
-    # Frames before a lost face is re-detected in the depth ROI (every frame: re-detection is cheap).
-    roi_every: int = 1
     # Also fit every face without the depth prior (colour only), for the comparison of the method.
     compare_color_only: bool = False
     # Write the overlay videos (face landmarks + model on the face video, model on depth).
@@ -371,6 +369,7 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
                             "face": str(sess.face_video), "cfg": _cfg_dict(cfg),
                             "rig": np.round(rig.depth_from_color, 9).tolist(), "f_idx": f_idx.tolist()}, sort_keys=True)
     states = _read_states(out, n, signature) if resume else []
+    resumed_from = len(states)
     if states:
         log.info("resuming at frame %d of %d", len(states), n)
     else:
@@ -553,7 +552,7 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
     per_frame = sum(v for k2, v in timer.seconds.items() if k2 in ("depth: person + head", "body fit", "decode face",
                                                                   "landmarks", "face fit", "merge"))
     summary = {
-        "frames": F, "face_lost_frames": int(face_filled.sum()), "body_lost_frames": int(body_filled.sum()),
+        "frames": F, "resumed_from": resumed_from, "face_lost_frames": int(face_filled.sum()), "body_lost_frames": int(body_filled.sum()),
         "landmark_lost_frames": int((~lm_ok).sum()), "fps_kinect": fps_k,
         "sync_offset_s": float(getattr(clock, "offset_s", np.nan)), "sync_rate": float(getattr(clock, "rate", 1.0)),
         "calibration": calib_info, "face_rmse_px_median": float(np.nanmedian(np.where(face_ok, face_rmse, np.nan))),
