@@ -183,3 +183,24 @@ def test_synth_config_file(shared_data, tmp_path, capsys):
     cfg.write_text("[synth]\nsizee = [96, 72]\n")
     assert main(["body", "synth", "--motion", str(bvh), "--out", str(tmp_path / "o"), "--config", str(cfg)]) == 1
     assert "unknown option 'sizee'" in capsys.readouterr().err
+
+
+def test_projector_shadow_band_beside_the_person(body):
+    cam = Camera.from_focal(262.5, (320, 240))
+    M = look_at(np.array([0.0, 1.0, 3.0]), np.array([0.0, 0.9, 0.0]))
+    sensor = SensorModel(edge_drop=0.0, sigma0_m=0.0, sigma2_m=0.0, grazing_start_deg=89.0, grazing_end_deg=90.0)
+    r = render_depth(body, body.zero_pose(), cam, M, Room(wall_z=-1.5), sensor, rng=0)
+    row = int(np.nonzero(r.person_mask[:, 160])[0].mean())  # a row through the torso
+    cols = np.nonzero(r.person_mask[row])[0]
+    left, right = cols.min(), cols.max()
+    wall_lost = (r.depth_m[row] == 0) & ~r.person_mask[row]
+    # Band width on the wall = f * b * (1/z_body - 1/z_wall): about 2 pixels for a body at 2.9 m and
+    # the wall at 4.5 m; left of the person (the projector is at +x), none on the right.
+    z_body, z_wall = float(np.median(r.clean_m[row, cols])), float(r.clean_m[row, left - 8])
+    width = 262.5 * 0.075 * (1 / z_body - 1 / z_wall)
+    lost_left = wall_lost[left - 6:left].sum()
+    assert abs(lost_left - width) <= 1.0, (lost_left, width)
+    assert wall_lost[right + 1:right + 7].sum() == 0
+    no_proj = render_depth(body, body.zero_pose(), cam, M, Room(wall_z=-1.5),
+                           SensorModel(**{**sensor.__dict__, "projector_baseline_m": 0.0}), rng=0)
+    assert ((no_proj.depth_m[row] == 0) & ~r.person_mask[row]).sum() == 0

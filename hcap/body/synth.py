@@ -8,8 +8,10 @@ model of :class:`SensorModel`:
 * axial noise growing with depth squared, ``σ(z) = 1.2 mm + 1.9 mm · (z − 0.4 m)²`` (Nguyen, Izadi and
   Lovell 2012, measured on a Kinect v1 for surfaces below 60° incidence);
 * holes at grazing angles (a reading is lost with a probability rising from 0 at 70° to 1 at 85°
-  incidence, where the projected IR pattern spreads too thin to decode) and at silhouette edges
-  (pixels beside a depth jump of 5 cm are lost with probability 0.5, the Kinect's edge shadows);
+  incidence, where the projected IR pattern spreads too thin to decode), at silhouette edges
+  (pixels beside a depth jump of 5 cm are lost with probability 0.5) and in the projector's shadow
+  (the IR projector 7.5 cm to the camera's +x cannot light the band of wall or body just left of a
+  nearer surface, :func:`projector_shadow`);
 * the working range 0.5–6 m (nothing outside it) and quantisation to whole millimetres (uint16 PNGs).
 
 :func:`synthesize` renders a retargeted BVH clip into a folder with ``depth/*.png`` (uint16 mm),
@@ -49,6 +51,10 @@ class SensorModel:
     min_range_m: float = 0.5
     max_range_m: float = 6.0
     quantum_m: float = 0.001
+    # The IR projector sits 7.5 cm beside the IR camera (Kinect v1), on the camera's +x side: surfaces
+    # it cannot light behind a near object give no reading (the shadow band left of a person).
+    projector_baseline_m: float = 0.075
+    shadow_margin_m: float = 0.02
 
     def sigma(self, z: np.ndarray) -> np.ndarray:
         """Axial noise standard deviation (metres) at depth ``z`` (metres)."""
@@ -209,10 +215,15 @@ def _room_depth(camera: Camera, camera_from_model: np.ndarray, room: Room, rays:
 
 
 def apply_sensor_model(clean: np.ndarray, normals: np.ndarray, rays: np.ndarray, sensor: SensorModel,
-                       rng: np.random.Generator) -> np.ndarray:
-    """Noise, holes, range and quantisation applied to a clean depth image (metres, 0 = none)."""
+                       rng: np.random.Generator, shadow: np.ndarray | None = None) -> np.ndarray:
+    """Noise, holes, range and quantisation applied to a clean depth image (metres, 0 = none).
+
+    ``shadow`` (H, W) bool marks pixels the projector cannot light (:func:`projector_shadow`).
+    """
     z = clean.copy()
     valid = (z >= sensor.min_range_m) & (z <= sensor.max_range_m)
+    if shadow is not None:
+        valid &= ~shadow
     # Incidence angle between the surface normal and the viewing ray.
     ray_n = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
     cos = np.abs((normals * ray_n).sum(-1)).clip(0, 1)
@@ -233,6 +244,23 @@ def apply_sensor_model(clean: np.ndarray, normals: np.ndarray, rays: np.ndarray,
     noisy = z + rng.normal(size=z.shape) * sensor.sigma(z)
     noisy = np.round(noisy / sensor.quantum_m) * sensor.quantum_m
     return np.where(valid & (noisy > 0), noisy, 0.0)
+
+
+def projector_shadow(clean: np.ndarray, rays: np.ndarray, occluder_vertices: np.ndarray, occluder_faces: np.ndarray,
+                     camera: Camera, baseline_m: float, margin_m: float = 0.02) -> np.ndarray:
+    """(H, W) bool: pixels whose surface point the projector (at ``+baseline_m`` along the camera's x)
+    sees behind the occluder mesh (camera-space vertices), i.e. in its shadow."""
+    offset = np.array([baseline_m, 0.0, 0.0])
+    zp = rasterize_depth(occluder_vertices - offset, occluder_faces, camera).depth
+    P = rays * clean[..., None] - offset  # surface points in the projector's frame
+    W, H = camera.size
+    ok = (clean > 0) & (P[..., 2] > 0.05)
+    z = np.where(ok, P[..., 2], 1.0)
+    u = np.round(camera.fx * P[..., 0] / z + camera.cx).astype(np.int64)
+    v = np.round(camera.fy * P[..., 1] / z + camera.cy).astype(np.int64)
+    ok &= (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    blocker = np.where(ok, zp[v.clip(0, H - 1), u.clip(0, W - 1)], 0.0)
+    return ok & (blocker > 0) & (blocker < P[..., 2] - margin_m)
 
 
 def render_depth(body, q: torch.Tensor | np.ndarray, camera: Camera, camera_from_model: np.ndarray | None = None,
@@ -286,7 +314,11 @@ def render_depth(body, q: torch.Tensor | np.ndarray, camera: Camera, camera_from
         person &= ~use_room
     if sensor is not None:
         rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-        noisy = apply_sensor_model(clean, normals, rays, sensor, rng)
+        shadow = None
+        if sensor.projector_baseline_m:
+            shadow = projector_shadow(clean, rays, verts_c, faces, camera, sensor.projector_baseline_m,
+                                      sensor.shadow_margin_m)
+        noisy = apply_sensor_model(clean, normals, rays, sensor, rng, shadow)
         clean = np.where((clean >= sensor.min_range_m) & (clean <= sensor.max_range_m), clean, 0.0)
     else:
         noisy = clean.copy()
