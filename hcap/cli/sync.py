@@ -58,6 +58,10 @@ def run(args) -> int:
     result = synchronize(a, b, cfg, progress=log.isEnabledFor(logging.INFO))
     result.save(args.out)
     if args.plot:
+        try:
+            import matplotlib  # noqa: F401  (optional dependency: hcap[plot])
+        except ImportError:
+            raise InputError("--plot", "needs matplotlib (pip install 'hcap[plot]'); sync.json was written") from None
         from hcap.sync.plot import plot_sync
 
         plot_sync(result, args.plot)

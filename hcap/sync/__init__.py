@@ -11,10 +11,11 @@ from hcap.sync.api import SyncConfig, SyncResult, detect, synchronize
 from hcap.sync.brightness import BrightnessConfig, BrightnessTrace, count_bright, measure_stream
 from hcap.sync.events import EventConfig, FlashEvent, find_events, onset_from_lit_fractions
 from hcap.sync.matching import ClockFit, MatchConfig, MatchError, fit_clock, match_events
+from hcap.sync.plot import plot_sync  # imports matplotlib only when called
 
 __all__ = [
     "SyncConfig", "SyncResult", "detect", "synchronize",
     "BrightnessConfig", "BrightnessTrace", "count_bright", "measure_stream",
     "EventConfig", "FlashEvent", "find_events", "onset_from_lit_fractions",
-    "ClockFit", "MatchConfig", "MatchError", "fit_clock", "match_events",
+    "ClockFit", "MatchConfig", "MatchError", "fit_clock", "match_events", "plot_sync",
 ]
