@@ -44,6 +44,8 @@ from hcap.errors import InputError
 log = logging.getLogger(__name__)
 
 STATE_VERSION = 1
+#: The per-frame stages of pass 1, timed frame by frame (params.npz ``frame_seconds``).
+FRAME_STAGES = ("depth: person + head", "body fit", "decode face", "landmarks")
 
 
 @dataclass
@@ -198,9 +200,11 @@ class CaptureResult:
 class _Timer:
     def __init__(self):
         self.seconds: dict[str, float] = {}
+        self.last: dict[str, float] = {}
 
     def add(self, stage: str, dt: float) -> None:
         self.seconds[stage] = self.seconds.get(stage, 0.0) + dt
+        self.last[stage] = dt
 
     def __call__(self, stage: str):
         timer = self
@@ -445,6 +449,7 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
         st.update(landmarks=pts if pts is not None else np.full((68, 2), np.nan), lm_ok=np.array(lm_ok),
                   redetected=np.array(redetected), P_depth=P_depth, T_g=T_g, R_guess=R_guess,
                   floor=np.r_[floor.normal, floor.offset] if floor is not None else np.full(4, np.nan))
+        st["seconds"] = np.array([timer.last.get(name, 0.0) for name in FRAME_STAGES])
         save_npz_atomic(_state_path(out, k), compressed=False, **st)
         states.append(st)
     bar.close()
@@ -523,7 +528,8 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
         P_depth=np.stack([s["P_depth"] for s in states]), face_lost=face_filled, body_lost=body_filled,
         landmarks_lost=~lm_ok, face_rmse_px=face_rmse, body_icp_rms_m=np.array([float(s["icp_rms_m"]) for s in states]),
         depth_from_color=rig.depth_from_color, K_color=cam_c.K, K_depth=cam_d.K, joint_names=np.array(body.joint_names),
-        face_in_head=face_in_head,
+        face_in_head=face_in_head, frame_seconds=np.stack([s["seconds"] for s in states]),
+        frame_stages=np.array(FRAME_STAGES),
     )
     if color_only is not None:
         params["face_R_color_only"] = np.stack([f["R"] for f in color_only])

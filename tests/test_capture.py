@@ -1,0 +1,195 @@
+"""End to end: a simulated session captured, its outputs, lost frames, resume, bad input, the demo."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from hcap.capture import CaptureConfig, capture, face_frame_index, world_from_camera
+from hcap.cli import main
+from hcap.errors import InputError
+from hcap.session import load_session
+from hcap.simulate import SimConfig, simulate
+
+SMALL = SimConfig(seconds=1.5, offset_s=0.2, color_size=(320, 240), color_focal_px=1000.0, depth_size=(160, 120),
+                  n_boards=5)
+
+
+def _need_parts():
+    from hcap.face.landmarks import LandmarkDetector
+    from hcap.face.model import BilinearFaceModel
+
+    try:
+        BilinearFaceModel.load("default")
+        LandmarkDetector("default")
+    except InputError as exc:
+        pytest.skip(f"a shipped model is missing: {exc}")
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    _need_parts()
+    out = tmp_path_factory.mktemp("cap") / "session"
+    simulate(out, SMALL, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def captured(session, tmp_path_factory):
+    out = tmp_path_factory.mktemp("cap") / "out"
+    res = capture(session, out, CaptureConfig(compare_color_only=True), resume=False, progress=False)
+    return out, res
+
+
+def test_outputs_exist_and_agree(session, captured):
+    from hcap.body.bvh import read_bvh
+    from hcap.outputs import read_expressions_csv
+
+    out, res = captured
+    n = int(round(SMALL.seconds * SMALL.fps_kinect))
+    for name in ("capture.bvh", "expressions.csv", "params.npz", "capture.glb", "report.html", "frames.csv",
+                 "face_overlay.avi", "depth_overlay.avi", "sync.json", "rig.json", "summary.json"):
+        assert (out / name).is_file(), name
+    p = res.params
+    assert p["q_depth"].shape == (n, 3 + 3 * 31) and len(p["face_R"]) == n and p["blendshapes"].shape == (n, 52)
+    assert read_bvh(out / "capture.bvh").num_frames == n
+    tc, vals, cols = read_expressions_csv(out / "expressions.csv")
+    assert len(tc) == n and cols[-9:][0] == "HeadYaw"
+    html = (out / "report.html").read_text()
+    assert html.count("data:image/png;base64,") >= 4  # sync, residuals, timing, stills
+    # The exported blendshapes are the fitted ones.
+    jaw = cols.index("JawOpen")
+    names = list(p["expression_names"])
+    assert np.allclose(vals[:, jaw], p["blendshapes"][:, names.index("jawOpen")], atol=1e-6)
+    # Every frame has a row in frames.csv, flagged or not: none dropped.
+    rows = list(csv.DictReader(open(out / "frames.csv")))
+    assert len(rows) == n
+    assert [int(r["face_lost"]) for r in rows] == p["face_lost"].astype(int).tolist()
+
+
+def test_capture_recovers_the_truth(session, captured):
+    from hcap.demo import evaluate
+
+    out, res = captured
+    fig = evaluate(session, out)
+    assert fig["sync_error_frames"] < 0.5
+    assert fig["calib_baseline_error_mm"] < 5.0
+    assert fig["landmark_frames"] >= 0.5 * fig["frames"]
+    # The method's claims: the face camera's head rotation beats the body's own; the depth prior beats
+    # colour alone on the face's distance.
+    assert fig["head_rot_error_deg_merged"] < fig["head_rot_error_deg_body_only"]
+    assert fig["face_z_error_mm_depth_prior"] < fig["face_z_error_mm_color_only"]
+
+
+def test_lost_face_frames_are_flagged_and_interpolated(session, tmp_path):
+    # Cut the face video short: the last Kinect frames have no face frame at all.
+    sess = tmp_path / "session"
+    shutil.copytree(session, sess)
+    cap = cv2.VideoCapture(str(sess / "face.avi"))
+    frames = []
+    while True:
+        ok, img = cap.read()
+        if not ok:
+            break
+        frames.append(img)
+    keep = int(0.75 * len(frames))
+    w = cv2.VideoWriter(str(sess / "face.avi"), cv2.VideoWriter_fourcc(*"MJPG"), SMALL.fps_face, SMALL.color_size)
+    for img in frames[:keep]:
+        w.write(img)
+    w.release()
+    res = capture(sess, tmp_path / "out", CaptureConfig(overlays=False), resume=False, progress=False)
+    p = res.params
+    n = len(p["times_s"])
+    no_face = p["face_frame"] < 0
+    assert no_face.sum() >= 3 and n == int(round(SMALL.seconds * SMALL.fps_kinect))
+    assert p["face_lost"][no_face].all() and p["landmarks_lost"][no_face].all()
+    # Held at the last fitted frame (the end of the take), never NaN, flagged in frames.csv.
+    last = np.flatnonzero(~p["face_lost"])[-1]
+    assert np.allclose(p["face_R"][no_face], p["face_R"][last]) and np.all(np.isfinite(p["face_T"]))
+    rows = list(csv.DictReader(open(tmp_path / "out" / "frames.csv")))
+    assert all(rows[k]["interpolated"] == "1" for k in np.flatnonzero(no_face))
+
+
+def test_resume_continues_from_the_last_finished_frame(session, captured, tmp_path):
+    out = tmp_path / "out"
+    first = capture(session, out, CaptureConfig(overlays=False), resume=True, progress=False, max_frames=10)
+    assert first.summary["resumed_from"] == 0 and len(first.params["times_s"]) == 10
+    stamp = (out / ".state" / "frame_000005.npz").stat().st_mtime_ns
+    # A crash between frames leaves finished frames behind; the next run picks up after them.
+    res = capture(session, out, CaptureConfig(overlays=False), resume=True, progress=False, max_frames=10)
+    assert res.summary["resumed_from"] == 10
+    assert (out / ".state" / "frame_000005.npz").stat().st_mtime_ns == stamp
+    # Changing what is captured (more frames) starts again rather than mixing runs.
+    full = capture(session, out, CaptureConfig(overlays=False), resume=True, progress=False)
+    assert full.summary["resumed_from"] == 0
+    ref = captured[1].params
+    assert np.allclose(full.params["q_depth_body"], ref["q_depth_body"], atol=1e-5)
+
+
+def test_session_errors_name_the_file(tmp_path):
+    with pytest.raises(InputError, match="session file not found"):
+        load_session(tmp_path)
+    (tmp_path / "session.toml").write_text('[face]\nvideo = "f.avi"\n[kinect]\ndepth = "d"\nbogus = 1\n')
+    with pytest.raises(InputError, match="unknown key 'bogus'"):
+        load_session(tmp_path)
+    (tmp_path / "session.toml").write_text('[face]\nvideo = "f.avi"\n[kinect]\ndepth = "d"\n')
+    with pytest.raises(InputError, match="f.avi: face video not found"):
+        load_session(tmp_path)
+
+
+def test_cli_exit_codes(tmp_path, capsys):
+    assert main(["capture", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 1
+    assert "session file not found" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["simulate"])
+    assert e.value.code == 2
+    assert main(["simulate", "--out", str(tmp_path / "s"), "--seconds", "-1"]) == 1
+
+
+def test_world_frame_and_face_frame_mapping():
+    from hcap.body.depth import FloorPlane
+
+    up = np.array([0.0, -0.96, -0.28])
+    up /= np.linalg.norm(up)
+    M = world_from_camera(up, floor=FloorPlane(up, 1.2))
+    assert np.allclose(M[:3, :3] @ up, [0, 1, 0]) and np.isclose(np.linalg.det(M[:3, :3]), 1.0)
+    # A point on the floor has world height 0; the camera is 1.2 m above it.
+    on_floor = -1.2 * up + np.array([0.3, 0.0, 0.0]) - (np.array([0.3, 0.0, 0.0]) @ up) * up
+    assert abs((M @ np.append(on_floor, 1))[1]) < 1e-9 and np.isclose(M[1, 3], 1.2)
+
+    class Clock:
+        def b_to_a(self, t):
+            return t + 0.5
+
+    class Src:
+        fps, timestamps = 10.0, None
+
+        def __len__(self):
+            return 20
+
+    idx = face_frame_index(np.array([0.0, 0.04, 1.0, 1.44, 1.46]), Clock(), Src())
+    assert idx.tolist() == [5, 5, 15, 19, -1]
+
+
+@pytest.mark.slow
+def test_demo_reproduces_the_method(tmp_path):
+    import time
+
+    _need_parts()
+    from hcap.demo import SUMMARY_KEYS, run_demo
+
+    t = time.perf_counter()
+    summary = run_demo(tmp_path / "demo", progress=False)
+    wall = time.perf_counter() - t
+    assert set(SUMMARY_KEYS) <= set(summary)
+    saved = json.loads((tmp_path / "demo" / "summary.json").read_text())
+    assert saved["body_mpjpe_mm"] == summary["body_mpjpe_mm"]
+    assert summary["head_rot_error_deg_merged"] < summary["head_rot_error_deg_body_only"]
+    assert summary["face_z_error_mm_depth_prior"] < summary["face_z_error_mm_color_only"]
+    assert summary["sync_error_frames"] < 0.5 and summary["calib_baseline_error_mm"] < 5.0
+    assert wall < 180, f"the demo took {wall:.0f} s (limit 180 s on 2 cores)"
