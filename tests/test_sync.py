@@ -210,7 +210,7 @@ def test_sync_rendered_offset_within_a_tenth_of_a_frame(fps_a, fps_b, start_a, s
     assert abs(res.rate - true_rate) < 1e-3
     # ... and with the rate fixed (true rate 1 here) the offset itself is within 0.1 frame.
     # (The same events matched again with --no-fit-rate: no need to decode the streams twice.)
-    fixed = match_events(res.events_a_s, res.events_b_s, MatchConfig(fit_rate=False))
+    fixed = match_events(res.fit_times_a, res.fit_times_b, MatchConfig(fit_rate=False))
     assert fixed.rate == 1.0 and fixed.pairs == res.matched
     assert abs(fixed.offset_s - true_off) < 0.1 * frame, (fixed.offset_s - true_off) / frame
 
@@ -224,7 +224,7 @@ def test_sync_rendered_clock_drift_fitted():
     true_rate, true_off = true_clock_map(a, b)
     assert res.rate_fitted and abs(res.rate - true_rate) < 1e-5
     assert abs(res.offset_s - true_off) < 0.1 / 30.0
-    fixed = match_events(res.events_a_s, res.events_b_s, MatchConfig(fit_rate=False))
+    fixed = match_events(res.fit_times_a, res.fit_times_b, MatchConfig(fit_rate=False))
     assert fixed.max_residual_s > 2e-3      # a rate of 1 cannot explain the drift
 
 
@@ -299,6 +299,9 @@ def test_cli_writes_sync_json_and_plot(tmp_path):
     assert len(d["events_a_s"]) == 3 and len(d["events_b_s"]) == 2 and d["matched"] == [[0, 0], [2, 1]]
     assert d["unmatched_a"] == [1]
     assert d["events_a_frames"] == [int(np.floor(t * 30)) for t in (1.7, 3.05, 5.61)]
+    # The clock is fitted on flash midpoints by default; they are 0.05 s after the onsets here.
+    assert d["event_time"] == "midpoint"
+    assert np.allclose(np.array(d["matched_s"])[:, 0] - np.array(d["events_a_s"])[[0, 2]], 0.05, atol=0.1 / 30)
     img = cv2.imread(str(png))
     assert img is not None and img.shape[0] > 400 and img.shape[1] > 600
 

@@ -53,6 +53,7 @@ class SyncResult:
     residual_s: float
     max_residual_s: float
     runner_up_pairs: int
+    event_time: str = "onset"  # the event time the clock was fitted on ("midpoint" or "onset")
     traces: tuple = field(default=(), repr=False, compare=False)  # ((trace, detection) of A, of B) for plots
 
     @property
@@ -62,6 +63,15 @@ class SyncResult:
     @property
     def events_b_s(self) -> list[float]:
         return [e.onset_s for e in self.events_b]
+
+    @property
+    def fit_times_a(self) -> list[float]:
+        """A's event times the clock was fitted on (onsets or midpoints, see ``event_time``)."""
+        return event_times(self.events_a, MatchConfig(event_time=self.event_time)).tolist()
+
+    @property
+    def fit_times_b(self) -> list[float]:
+        return event_times(self.events_b, MatchConfig(event_time=self.event_time)).tolist()
 
     @property
     def events_centre_a_s(self) -> float:
@@ -110,7 +120,8 @@ class SyncResult:
             "events_a_frames": [e.first_frame for e in self.events_a],
             "events_b_frames": [e.first_frame for e in self.events_b],
             "matched": [list(p) for p in self.matched],
-            "matched_s": [[self.events_a[i].onset_s, self.events_b[j].onset_s] for i, j in self.matched],
+            "event_time": self.event_time,
+            "matched_s": [[self.fit_times_a[i], self.fit_times_b[j]] for i, j in self.matched],
             "unmatched_a": [i for i in range(len(self.events_a)) if i not in {p[0] for p in self.matched}],
             "unmatched_b": [j for j in range(len(self.events_b)) if j not in {p[1] for p in self.matched}],
             "residual_s": self.residual_s,
@@ -165,12 +176,20 @@ def synchronize(source_a, source_b, config: SyncConfig | None = None, progress: 
         detections.append((trace, det))
     (ta, da), (tb, db) = detections
     try:
-        fit = match_events([e.onset_s for e in da.events], [e.onset_s for e in db.events], cfg.matching)
+        fit = match_events(event_times(da.events, cfg.matching), event_times(db.events, cfg.matching), cfg.matching)
     except MatchError as exc:
         raise InputError(f"{ta.path} + {tb.path}", f"flashes cannot be matched: {exc}") from None
     return SyncResult(ta.path, tb.path, fit.offset_s, fit.rate, fit.rate_fitted, ta.fps, tb.fps, len(ta), len(tb),
                       da.events, db.events, fit.pairs, fit.residual_s, fit.max_residual_s, fit.runner_up_pairs,
-                      traces=((ta, da), (tb, db)))
+                      event_time=cfg.matching.event_time, traces=((ta, da), (tb, db)))
+
+
+def event_times(events: list[FlashEvent], config: MatchConfig | None = None) -> np.ndarray:
+    """The time of each event the clock is fitted on (``config.event_time``: midpoint or onset)."""
+    cfg = config or MatchConfig()
+    if cfg.event_time == "onset":
+        return np.array([e.onset_s for e in events])
+    return np.array([0.5 * (e.onset_s + e.end_s) for e in events])
 
 
 def _open(source):

@@ -42,6 +42,15 @@ class MatchConfig:
     # A second pairing whose residual is within this factor of the best one's (and at least as
     # many pairs) makes the match ambiguous.
     ambiguity_ratio: float = 3.0
+    # Which time of each flash the clock is fitted on: "midpoint" (of onset and end) or "onset".
+    # Both cameras see the same flash, so either gives the same map; the onset and end estimates
+    # err in opposite directions (measured on rendered streams: -0.013 and +0.015 frame mean),
+    # so the midpoint cancels the bias and halves the scatter (0.008 vs 0.015 frame std).
+    event_time: str = "midpoint"
+
+    def __post_init__(self):
+        if self.event_time not in ("midpoint", "onset"):
+            raise ValueError(f"event_time must be 'midpoint' or 'onset', got {self.event_time!r}")
 
 
 class ClockFit(NamedTuple):
