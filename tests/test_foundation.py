@@ -133,3 +133,18 @@ def test_cli_usage_and_version():
     assert r.returncode == 0 and "hcap" in r.stdout
     r = subprocess.run([sys.executable, "-m", "hcap", "no-such-command"], capture_output=True, text=True)
     assert r.returncode == 2
+
+
+def test_atomic_write_keeps_umask_permissions(tmp_path):
+    import os
+
+    from hcap.io import write_text_atomic
+
+    old = os.umask(0o022)
+    try:
+        write_text_atomic(tmp_path / "out.txt", "x")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "out.txt").read_text() == "x"
+    assert (tmp_path / "out.txt").stat().st_mode & 0o777 == 0o644
+    assert [p.name for p in tmp_path.iterdir()] == ["out.txt"]  # no temporary left behind
