@@ -98,6 +98,9 @@ class ScanConfig:
     # Which readings are the subject: "person" (segment_person on frame 0) or "scene" (everything in
     # range above the floor: objects on a table, or a scene without anyone in it).
     subject: str = "person"
+    # Largest volume: a box needing more voxels (a scene, not a person) is coarsened to fit; 4 M
+    # voxels of float32 TSDF + weight + int16 votes are ~40 MB and integrate in tens of ms.
+    max_voxels: int = 4_000_000
     # Frame 0's person cut (floor RANSAC, the depth range, person selection).
     depth: DepthConfig = field(default_factory=DepthConfig)
 
@@ -264,11 +267,14 @@ class RaycastMaps(NamedTuple):
     camera: Camera  # the (downsampled) camera the maps are in
 
 
-def raycast_tsdf(volume: TSDFVolume, camera: Camera, body_from_camera: np.ndarray, max_steps: int = 200) -> RaycastMaps:
+def raycast_tsdf(volume: TSDFVolume, camera: Camera, body_from_camera: np.ndarray, max_steps: int = 200,
+                 normal_step_m: float | None = None) -> RaycastMaps:
     """Vertex and normal maps of the volume's first + to - zero crossing seen from a camera.
 
     Rays march from where they enter the box, by 0.8 of the truncation times the TSDF value (never
     less than a voxel): in free space (+1) that skips most of the band, near the surface it slows.
+    Normals are central differences of the TSDF ``normal_step_m`` either side (default: half the
+    truncation): a one-voxel stencil sees the single-frame noise and the pixel footprints' steps.
 
     Example:
         >>> cam = Camera.from_focal(20.0, (16, 16))
@@ -320,7 +326,7 @@ def raycast_tsdf(volume: TSDFVolume, camera: Camera, body_from_camera: np.ndarra
         if hit.any():
             p = o + hit_t[hit][:, None] * dirs[hit]
             g = torch.zeros_like(p)
-            e = vox
+            e = 0.5 * trunc if normal_step_m is None else normal_step_m
             for a in range(3):
                 dp = torch.zeros(3)
                 dp[a] = e
@@ -684,7 +690,7 @@ def scan_frames(frames, camera: Camera, config: ScanConfig | None = None, progre
             mask0, floor, pts = _first_frame(raw, camera, cfg, source)
             pose = body_frame(floor, pts)
             pb = pts @ pose[:3, :3].T + pose[:3, 3]
-            volume = fit_volume_budget(place_volume(pb, cfg), cfg)
+            volume = fit_volume_budget(place_volume(pb, cfg), cfg, cfg.max_voxels)
             centre = volume.origin + 0.5 * volume.voxel_m * (np.array(volume.shape) - 1)
             subject = torch.from_numpy(mask0) & _subject_mask(depth, Pc, pose, volume, cfg)
             track.append((1.0, 0.0))

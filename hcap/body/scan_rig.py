@@ -44,8 +44,10 @@ class RigConfig:
 
     # Points of the scan and of the model used per iteration: a few thousand pin a body to ~mm.
     scan_points: int = 4000
-    # LM iterations per start (the fit converges in ~15 from the height-ratio start) and the starts' headings.
-    iterations: int = 25
+    # LM iterations: the fit converges in ~15 from the height-ratio start.  Each start heading gets
+    # heading_iterations first, the best one goes on (facing the camera is the rule, the back the slip).
+    iterations: int = 15
+    heading_iterations: int = 6
     headings_deg: tuple[float, ...] = (0.0, 180.0)
     # Correspondences farther than this are outliers (a scan's stray parts, the model's unseen soles).
     max_distance_m: float = 0.10
@@ -276,7 +278,7 @@ class RigFit(NamedTuple):
 
 
 def fit_body_to_scan(scan_vertices: np.ndarray, scan_normals: np.ndarray, body=None, config: RigConfig | None = None,
-                     seed: int = 0) -> RigFit:
+                     seed: int = 0, source: str | os.PathLike = "<scan>") -> RigFit:
     """Fit the default body's shape and pose to a scan's points (see the module doc).
 
     Args:
@@ -307,22 +309,14 @@ def fit_body_to_scan(scan_vertices: np.ndarray, scan_normals: np.ndarray, body=N
     height_model = float(body.rest_vertices[:, 1].max() - body.rest_vertices[:, 1].min())
     ratio = height_scan / height_model
     if not 0.3 < ratio < 2.0:
-        raise InputError("<scan>", f"the scan is {height_scan:.2f} m tall against the default body's {height_model:.2f} m: "
+        raise InputError(source, f"the scan is {height_scan:.2f} m tall against the default body's {height_model:.2f} m: "
                                    "not a standing person in the body frame (Y up, floor at y=0)")
-    best = None
-    for heading in cfg.headings_deg:
-        theta = torch.zeros(energy.dim, dtype=torch.float64)
-        nq = 3 + 3 * energy.num_joints
-        theta[nq:] = math.log(ratio)
-        theta[4] = math.radians(heading)
-        with torch.no_grad():
-            V0 = energy.posed(theta)[0].numpy()
-        theta[0] = P[:, 0].mean() - V0[:, 0].mean()
-        theta[1] = P[:, 1].min() - V0[:, 1].min()
-        theta[2] = P[:, 2].mean() - V0[:, 2].mean()
-        lam, dist = 1e-3, float("inf")
-        for it in range(cfg.iterations):
-            dist = energy.associate(theta, P, N, tree, faces, P_s)
+    nq = 3 + 3 * energy.num_joints
+
+    def run(theta: torch.Tensor, iterations: int) -> tuple[torch.Tensor, float]:
+        lam = 1e-3
+        for it in range(iterations):
+            energy.associate(theta, P, N, tree, faces, P_s)
             new, c0, c1 = lm_step(energy, theta, lam)
             if c1 < c0:
                 theta, lam = new, max(lam / 3, 1e-6)
@@ -330,10 +324,25 @@ def fit_body_to_scan(scan_vertices: np.ndarray, scan_normals: np.ndarray, body=N
                 lam = min(lam * 4, 1e4)
             if abs(c0 - c1) < 1e-7 * max(c0, 1e-12) and it > 5:
                 break
-        dist = energy.associate(theta, P, N, tree, faces, P_s)
+        return theta, energy.associate(theta, P, N, tree, faces, P_s)
+
+    best = None
+    for heading in cfg.headings_deg:
+        theta = torch.zeros(energy.dim, dtype=torch.float64)
+        theta[nq:] = math.log(ratio)
+        theta[4] = math.radians(heading)
+        with torch.no_grad():
+            V0 = energy.posed(theta)[0].numpy()
+        theta[0] = P[:, 0].mean() - V0[:, 0].mean()
+        theta[1] = P[:, 1].min() - V0[:, 1].min()
+        theta[2] = P[:, 2].mean() - V0[:, 2].mean()
+        n_it = cfg.heading_iterations if len(cfg.headings_deg) > 1 else cfg.iterations
+        theta, dist = run(theta, min(n_it, cfg.iterations))
         log.info("rig: heading %.0f deg -> mean distance %.1f mm", heading, dist * 1000)
         if best is None or dist < best[1]:
             best = (theta.clone(), dist)
+    if len(cfg.headings_deg) > 1 and cfg.iterations > cfg.heading_iterations:
+        best = run(best[0], cfg.iterations - cfg.heading_iterations)
     theta, dist = best
     with torch.no_grad():
         V, Jp, Jr, _ = energy.posed(theta)
@@ -422,7 +431,8 @@ class RiggedScan(NamedTuple):
     report: dict
 
 
-def rig_scan(mesh_vertices: np.ndarray, mesh_faces: np.ndarray, body=None, config: RigConfig | None = None) -> RiggedScan:
+def rig_scan(mesh_vertices: np.ndarray, mesh_faces: np.ndarray, body=None, config: RigConfig | None = None,
+             source: str | os.PathLike = "<scan>") -> RiggedScan:
     """Fit the template to a scan mesh and build the scan's :class:`hcap.body.SkinnedBody` (module doc, step 3)."""
     import trimesh
 
@@ -432,8 +442,8 @@ def rig_scan(mesh_vertices: np.ndarray, mesh_faces: np.ndarray, body=None, confi
     body = SkinnedBody.load("default") if body is None else body
     mesh = trimesh.Trimesh(np.asarray(mesh_vertices, np.float64), np.asarray(mesh_faces), process=False)
     if len(mesh.faces) < 100:
-        raise InputError("<scan>", f"the scan has {len(mesh.faces)} faces; too few to fit a body to")
-    fit = fit_body_to_scan(mesh.vertices, mesh.vertex_normals, body, cfg)
+        raise InputError(source, f"the scan has {len(mesh.faces)} faces; too few to fit a body to")
+    fit = fit_body_to_scan(mesh.vertices, mesh.vertex_normals, body, cfg, source=source)
     if cfg.weights == "heat":
         from hcap.body.skinning import heat_weights
 
