@@ -4,7 +4,7 @@ from __future__ import annotations
 
 
 def register(sub) -> None:
-    from hcap.cli import body_model, body_track
+    from hcap.cli import body_model, body_scan, body_track
 
     p = sub.add_parser("body", help="body model, motion data, pose prior and depth tracking",
                        description="Body capture from depth: skinned body model, BVH, pose prior, tracking.")
@@ -12,3 +12,4 @@ def register(sub) -> None:
     body_sub.required = True
     body_model.register(body_sub)
     body_track.register(body_sub)
+    body_scan.register(body_sub)
