@@ -9,6 +9,7 @@ A session rendered here has the layout of a real one (:mod:`hcap.session`)::
       depth/000000.png ...  the Kinect's depth (uint16 millimetres)
       calib/color/*.png     chessboard views of the colour camera ...
       calib/kinect/*.png    ... and of the Kinect (its colour/IR image, full 640x480), paired by name
+      kinect_intrinsics.json  the Kinect's factory intrinsics at 640x480 (given to the calibration)
       truth.npz             everything known (see :func:`simulate`)
 
 The world: the default body (:class:`hcap.body.SkinnedBody`) plays a BVH clip (retargeted by
@@ -81,7 +82,11 @@ class SimConfig:
     # Kinect's 640x480 camera at 3 m (10 px squares) and inside the long-focus view.
     board: tuple[int, int] = (9, 6)
     square_m: float = 0.06
-    n_boards: int = 8
+    n_boards: int = 10
+    # Give the calibration the Kinect's factory intrinsics (OpenNI's 525 px at 640x480), as Kinect
+    # rigs do: from 10 px squares at 3 m its own Zhang fit is off by ~1 % in focal length, which
+    # costs centimetres of baseline.  False: calibrate both cameras.
+    known_depth_intrinsics: bool = True
     # Identity: the mean face moved this many standard deviations along a random direction.
     identity_sigma: float = 0.7
     noise_std: float = 2.0  # colour sensor noise (8-bit levels)
@@ -656,6 +661,8 @@ def simulate(out: str | os.PathLike, config: SimConfig | None = None, motion: st
         kinect_from_model=world.kinect_from_model, color_from_model=world.color_from_model,
     )
     save_npz_atomic(out / "truth.npz", **truth)
+    if cfg.known_depth_intrinsics:
+        world.kinect_camera.save(out / "kinect_intrinsics.json")
     write_text_atomic(out / "session.toml", session_toml(cfg))
     summary = {"out": str(out), "kinect_frames": n_k, "face_frames": n_f, "boards": len(poses),
                "face_visible_frames": int(visible.sum()), "flashes_world_s": list(world.flashes_s),
@@ -686,4 +693,5 @@ color = "calib/color"
 depth = "calib/kinect"
 board = "{cfg.board[0]}x{cfg.board[1]}"
 square_m = {cfg.square_m}
+{'depth_intrinsics = "kinect_intrinsics.json"' if cfg.known_depth_intrinsics else ''}
 """
