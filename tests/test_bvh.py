@@ -196,6 +196,10 @@ def test_bad_joint_maps(body, shared_data):
         check_joint_map({"Hips": "Hips", "Spine": "Hips"}, body.joint_names, bvh.names)
     with pytest.raises(InputError, match="match none"):
         guess_joint_map(["a", "b"])
+    with pytest.raises(InputError, match="unknown body joint 'Knee'"):
+        retarget_to_body(bvh, body, align={"Knee": "LeftFoot"})
+    with pytest.raises(InputError, match="not a child"):
+        retarget_to_body(bvh, body, align={"LeftUpLeg": "LeftFoot"})
 
 
 def test_unwrap_axis_angle_removes_2pi_jumps():

@@ -202,8 +202,15 @@ def retarget_bvh(bvh: Bvh, rest_joints: np.ndarray, parents: np.ndarray, names: 
     src_rest = bvh.rest_positions()
     src_parents = bvh.parents
 
-    # Rest-pose alignment: limbs turn their rest direction onto the source's; the rest copy rotations.
-    if align is None:
+    # Rest-pose alignment: limbs turn their rest direction onto the source's; other joints copy rotations.
+    if align is not None:
+        bad = [n for pair in align.items() for n in pair if n not in names]
+        if bad:
+            raise InputError("align", f"unknown body joint {bad[0]!r} in the alignment map")
+        wrong = [t for t, c in align.items() if parents[names.index(c)] != names.index(t)]
+        if wrong:
+            raise InputError("align", f"{align[wrong[0]]!r} is not a child of {wrong[0]!r}")
+    else:
         align = dict(LIMB_ALIGN) if set(LIMB_ALIGN) | set(LIMB_ALIGN.values()) <= set(names) else {
             names[j]: names[kids[0]] for j in range(J)
             if len(kids := [c for c in range(J) if parents[c] == j]) == 1 and names[j] in joint_map}
