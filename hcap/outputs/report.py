@@ -99,8 +99,13 @@ def write_report(path: str | os.PathLike, d: ReportData) -> None:
         b64 = base64.b64encode(Path(d.sync_png).read_bytes()).decode("ascii")
         parts.append("<h2>Synchronisation</h2><p>Bright-pixel fraction of both colour streams with the flash events.</p>"
                      + _img_tag(b64, "sync curves"))
-    parts.append("<h2>Per-frame residuals</h2>" + _img_tag(_residual_plot(d), "residuals"))
-    parts.append("<h2>Time per stage</h2>" + _img_tag(_timing_plot(d), "timing"))
+    try:
+        parts.append("<h2>Per-frame residuals</h2>" + _img_tag(_residual_plot(d), "residuals"))
+        parts.append("<h2>Time per stage</h2>" + _img_tag(_timing_plot(d), "timing"))
+    except ImportError:  # matplotlib is an optional extra (hcap[plot])
+        parts.append("<p>Plots need matplotlib: <code>pip install hcap[plot]</code>.</p>")
+        parts.append("<h2>Time per stage</h2><table>" + "".join(
+            f"<tr><td>{html.escape(k)}</td><td>{v:.3f} s</td></tr>" for k, v in d.stage_seconds.items()) + "</table>")
     if d.videos or d.stills:
         parts.append("<h2>Overlays</h2><ul>")
         for label, p in d.videos.items():
