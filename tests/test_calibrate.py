@@ -110,6 +110,21 @@ def test_corner_order_is_canonical_under_rotation(shared_data):
     assert np.abs(back - c).max() < 0.2
 
 
+def test_partial_board_is_not_a_detection(shared_data):
+    """OpenCV finds an 8x6 pattern inside the 9x6 board in 25 of 26 images; hcap rejects it as part
+    of a larger board in most of them, and never rejects the whole 9x6 board."""
+    from hcap.calib.board import LARGER_BOARD, detect_corners
+
+    files = sorted(shared_data("calib/opencv_stereo").glob("*.jpg"))
+    grays = [read_gray(f) for f in files]
+    assert all(detect_corners(g, BOARD)[0] is not None for g in grays)
+    small = Chessboard(8, 6, 0.025)
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    opencv_found = sum(cv2.findChessboardCorners(g, small.pattern_size, None, flags)[0] for g in grays)
+    rejected = sum(detect_corners(g, small)[1] == LARGER_BOARD for g in grays)
+    assert opencv_found >= 20 and rejected >= 0.8 * opencv_found
+
+
 # -- rendered rig with known truth ---------------------------------------------------------------
 
 COLOR = Camera(np.array([[1000.0, 0, 481.2], [0, 999.5, 268.9], [0, 0, 1]]), [-0.12, 0.09, 0.0007, -0.0004, 0.0], (960, 540))

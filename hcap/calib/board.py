@@ -350,7 +350,7 @@ def continues_beyond(corners: np.ndarray, gray: np.ndarray, board: Chessboard) -
 
 def _alternates(values: np.ndarray, dark: np.ndarray, contrast: float) -> bool:
     """Whether neighbouring samples step down and up as the predicted dark/light pattern says: at
-    least 3 neighbour pairs seen, 85 % of them darker on the predicted side by a quarter of the
+    least 3 neighbour pairs seen, 90 % of them darker on the predicted side by 15 % of the
     board's contrast (a white margin or smooth background does not step; clutter steps at random).
     """
     ok = np.isfinite(values[:-1]) & np.isfinite(values[1:])
@@ -359,7 +359,7 @@ def _alternates(values: np.ndarray, dark: np.ndarray, contrast: float) -> bool:
     step = (values[1:] - values[:-1])[ok]
     # +1 where the second of the pair is predicted light (so it should be brighter).
     sign = np.where(dark[:-1][ok] & ~dark[1:][ok], 1.0, -1.0)
-    return bool(np.mean(step * sign > 0.25 * contrast) >= 0.85)
+    return bool(np.mean(step * sign > 0.15 * contrast) >= 0.9)
 
 
 def _midpoints(p: np.ndarray) -> np.ndarray:

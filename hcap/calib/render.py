@@ -105,18 +105,46 @@ def _render_region(
     camera: Camera, board: Chessboard, M: np.ndarray, ss: int, margin_squares: float,
     dark: float, light: float, background: float, x0: int, y0: int, x1: int, y1: int,
 ) -> np.ndarray:
-    """The supersampled, averaged grey levels of pixels ``[y0:y1, x0:x1]``."""
-    # Sub-pixel sample positions (pixel centres at integers, 0-based).
-    offs = (np.arange(ss) + 0.5) / ss - 0.5
-    xs = (np.arange(x0, x1)[:, None] + offs[None, :]).reshape(-1)
-    ys = (np.arange(y0, y1)[:, None] + offs[None, :]).reshape(-1)
-    # Normalised ray directions (rx, ry, 1) of the samples, undistorted.
-    if camera.dist.size and np.any(camera.dist):
-        rx, ry = _undistorted_rays(camera, xs, ys)
-    else:
-        rx, ry = np.meshgrid((xs - camera.cx) / camera.fx, (ys - camera.cy) / camera.fy)
-    # Intersect each ray with the board plane n . (lambda d - t) = 0, then board coordinates
-    # R^T (lambda d - t) in squares.
+    """The anti-aliased grey levels of pixels ``[y0:y1, x0:x1]``.
+
+    A pixel whose four corners land on the same square (or margin, or background) is taken as
+    uniform; only the pixels an edge crosses are supersampled (a small fraction of them), which
+    makes fine supersampling affordable.
+    """
+    levels = np.array([background, light, dark])
+    rays = _RayMap(camera, x0, y0, x1, y1)
+    # Classes at the pixel corners (x - 0.5, y - 0.5).
+    xs, ys = np.arange(x0, x1 + 1) - 0.5, np.arange(y0, y1 + 1) - 0.5
+    grx, gry = rays.grid(xs, ys)
+    cls = _classify((grx, gry), board, M, margin_squares).reshape(len(ys), len(xs))
+    key = cls[:-1, :-1]
+    uniform = (key == cls[:-1, 1:]) & (key == cls[1:, :-1]) & (key == cls[1:, 1:])
+    out = levels[np.minimum(key, 2)].astype(np.float64)
+    ey, ex = np.nonzero(~uniform)
+    if ey.size:
+        # Sub-sample rays by bilinear interpolation of the pixel's corner rays: over one pixel the
+        # distortion map is linear to ~1e-7 px.
+        f = (np.arange(ss) + 0.5) / ss
+        fx, fy = (a.ravel()[None, :] for a in np.meshgrid(f, f))
+        def interp(g: np.ndarray) -> np.ndarray:
+            g00, g01 = g[ey, ex][:, None], g[ey, ex + 1][:, None]
+            g10, g11 = g[ey + 1, ex][:, None], g[ey + 1, ex + 1][:, None]
+            return ((1 - fy) * ((1 - fx) * g00 + fx * g01) + fy * ((1 - fx) * g10 + fx * g11)).ravel()
+
+        sub = levels[np.minimum(_classify((interp(grx), interp(gry)), board, M, margin_squares), 2)]
+        out[ey, ex] = sub.reshape(ey.size, ss * ss).mean(axis=1)
+    return out
+
+
+def _classify(rays: tuple[np.ndarray, np.ndarray], board: Chessboard, M: np.ndarray, margin: float) -> np.ndarray:
+    """What each ray (flat normalised ``(rx, ry)``) sees: 0 background, 1 paper, 2 + k the k-th dark square.
+
+    Dark squares are told apart by index so that a pixel over the point where two dark squares
+    touch is not taken as uniform.
+    """
+    rx, ry = (np.asarray(r, dtype=np.float64).reshape(-1) for r in rays)
+    # Intersect each ray (rx, ry, 1) with the board plane n . (lambda d - t) = 0, then board
+    # coordinates R^T (lambda d - t), in squares.
     R, t = M[:3, :3], M[:3, 3]
     n = R[:, 2]
     denom = n[0] * rx + n[1] * ry + n[2]
@@ -129,36 +157,51 @@ def _render_region(
     v = (lam * (R[0, 1] * rx + R[1, 1] * ry + R[2, 1]) - R[:, 1] @ t) / s
     # Squares span [-1, cols] x [-1, rows] in units of squares; the white margin lies around them.
     on_squares = hit & (u >= -1) & (u < board.cols) & (v >= -1) & (v < board.rows)
-    m = margin_squares
-    on_paper = hit & (u >= -1 - m) & (u < board.cols + m) & (v >= -1 - m) & (v < board.rows + m)
-    is_dark = on_squares & ((np.floor(u) + np.floor(v)) % 2 == 0)
-    sub = np.full(u.shape, background, dtype=np.float64)
-    sub[on_paper] = light
-    sub[is_dark] = dark
-    return sub.reshape(y1 - y0, ss, x1 - x0, ss).mean(axis=(1, 3))
+    on_paper = hit & (u >= -1 - margin) & (u < board.cols + margin) & (v >= -1 - margin) & (v < board.rows + margin)
+    fu, fv = np.floor(u), np.floor(v)
+    is_dark = on_squares & ((fu + fv) % 2 == 0)
+    cls = on_paper.astype(np.int64)
+    cls[is_dark] = (2 + (fu[is_dark] + 1) * (board.rows + 2) + (fv[is_dark] + 1)).astype(np.int64)
+    return cls
 
 
-def _undistorted_rays(camera: Camera, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Normalised undistorted ray coordinates on the grid ``xs`` x ``ys`` (pixels), each (len(ys), len(xs)).
+class _RayMap:
+    """Normalised undistorted ray coordinates ``(rx, ry)`` of pixel positions in a region.
 
-    Undistorting millions of sub-pixel samples one by one is slow; the distortion map is smooth, so
-    it is undistorted exactly on a 4-pixel grid and interpolated with bicubic splines (error below
-    1e-6 px for lens distortions of real cameras).
+    With distortion, rays are undistorted exactly on a 4-pixel grid and interpolated with bicubic
+    splines: the distortion map is smooth (round-trip error below 1e-6 px), and undistorting
+    millions of sub-pixel samples one by one would be slow.
     """
-    import cv2
-    from scipy.interpolate import RectBivariateSpline
 
-    step = 4.0
-    xc = np.arange(xs.min() - 2 * step, xs.max() + 3 * step, step)
-    yc = np.arange(ys.min() - 2 * step, ys.max() + 3 * step, step)
-    gx, gy = np.meshgrid(xc, yc)
-    pts = np.stack([gx.reshape(-1), gy.reshape(-1)], axis=1).reshape(-1, 1, 2)
-    # Many iterations: OpenCV's default 5 leaves ~0.01 px of error at the image corners.
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
-    und = cv2.undistortPoints(pts, camera.K, camera.dist, R=np.eye(3), P=np.eye(3), criteria=crit).reshape(gx.shape + (2,))
-    rx = RectBivariateSpline(yc, xc, und[..., 0], kx=3, ky=3)(ys, xs)
-    ry = RectBivariateSpline(yc, xc, und[..., 1], kx=3, ky=3)(ys, xs)
-    return rx, ry
+    def __init__(self, camera: Camera, x0: int, y0: int, x1: int, y1: int):
+        self.camera = camera
+        self.splines = None
+        if camera.dist.size and np.any(camera.dist):
+            import cv2
+            from scipy.interpolate import RectBivariateSpline
+
+            step = 4.0
+            xc = np.arange(x0 - 2 * step, x1 + 3 * step, step)
+            yc = np.arange(y0 - 2 * step, y1 + 3 * step, step)
+            gx, gy = np.meshgrid(xc, yc)
+            pts = np.stack([gx.reshape(-1), gy.reshape(-1)], axis=1).reshape(-1, 1, 2)
+            # Many iterations: OpenCV's default 5 leaves ~0.01 px of error at the image corners.
+            crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+            und = cv2.undistortPoints(pts, camera.K, camera.dist, R=np.eye(3), P=np.eye(3), criteria=crit)
+            und = und.reshape(gx.shape + (2,))
+            self.splines = (RectBivariateSpline(yc, xc, und[..., 0]), RectBivariateSpline(yc, xc, und[..., 1]))
+
+    def grid(self, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rays on the grid ``xs`` x ``ys``, each (len(ys), len(xs))."""
+        if self.splines is None:
+            return np.meshgrid((xs - self.camera.cx) / self.camera.fx, (ys - self.camera.cy) / self.camera.fy)
+        return self.splines[0](ys, xs), self.splines[1](ys, xs)
+
+    def __call__(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rays of scattered positions (flat arrays)."""
+        if self.splines is None:
+            return (x - self.camera.cx) / self.camera.fx, (y - self.camera.cy) / self.camera.fy
+        return self.splines[0].ev(y, x), self.splines[1].ev(y, x)
 
 
 def project_corners(camera: Camera, board: Chessboard, board_to_camera: np.ndarray) -> np.ndarray:
