@@ -54,10 +54,10 @@ class DepthConfig:
 
     # Metres per depth unit: Kinect and RealSense PNGs store millimetres.
     scale_m: float = 0.001
-    # Working range of Kinect-class sensors for body tracking: nearer readings are invalid or a
-    # hand over the lens, farther ones are too noisy (error grows with depth squared) and are the room.
+    # Working range of Kinect-class sensors (0.4-6 m): nearer readings are invalid or a hand over the
+    # lens; the room beyond is rejected by size (walls are wider than any person), not by range.
     min_depth_m: float = 0.4
-    max_depth_m: float = 4.5
+    max_depth_m: float = 6.0
     # Remove the floor (RANSAC) so that the feet do not join the person to the ground.
     floor: bool = True
     # A floor point lies within this of the plane: about 3 sigma of Kinect noise at 3 m.
@@ -406,6 +406,46 @@ def _bridge_holes(depth_m: np.ndarray, mask: np.ndarray, k: int, jump_rel: float
     return d, mask | fill
 
 
+def attach_fragments(labels: np.ndarray, person: int, depth_m: np.ndarray, reach_px: int,
+                     jump_rel: float = 0.10, max_share: float = 0.3) -> np.ndarray:
+    """The person's mask (H, W) with the small parts that lie within ``reach_px`` of it at its depth.
+
+    Edge holes cut thin limbs at a distance (a hand at 4 m is two pixels wide, and the sensor drops
+    pixels beside depth jumps), leaving a hand or a foot as a fragment of its own.  A part joins
+    when it is smaller than ``max_share`` of the person and its median depth is within
+    ``jump_rel`` of the person's pixels next to it.
+
+    Example:
+        >>> lab = np.zeros((1, 12), np.int32); lab[0, :6] = 1; lab[0, 8] = 2; lab[0, 7] = 3
+        >>> d = np.full((1, 12), 2.0, np.float32); d[0, 7] = 3.0       # part 3 is a metre behind
+        >>> attach_fragments(lab, 1, d, 3).astype(int).tolist()
+        [[1, 1, 1, 1, 1, 1, 0, 0, 1, 0, 0, 0]]
+    """
+    import cv2
+
+    mask = labels == person
+    if reach_px < 1:
+        return mask
+    k = np.ones((2 * reach_px + 1, 2 * reach_px + 1), np.uint8)
+    near = cv2.dilate(mask.astype(np.uint8), k).astype(bool)
+    cand = np.unique(labels[near & ~mask & (labels > 0)])
+    n_person = int(mask.sum())
+    out = mask.copy()
+    for lab in cand:
+        part = labels == lab
+        n = int(part.sum())
+        if n > max_share * n_person:
+            continue
+        z_part = float(np.median(depth_m[part]))
+        touch = cv2.dilate(part.astype(np.uint8), k).astype(bool) & mask
+        if not touch.any():
+            continue
+        z_person = float(np.median(depth_m[touch]))
+        if abs(z_part - z_person) < jump_rel * z_person:
+            out |= part
+    return out
+
+
 # -- step 6: normals, contour, head ---------------------------------------------------------
 def depth_normals(points_img: np.ndarray, mask: np.ndarray, step: int = 2, smooth: int = 5,
                   jump_rel: float = 0.04) -> np.ndarray:
@@ -569,7 +609,7 @@ def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None =
         raise NoPersonError(source, f"no person found: no part of plausible human size (height {cfg.min_height_m}-"
                                  f"{cfg.max_height_m} m, width <= {cfg.max_width_m} m, area >= {cfg.min_area_m2} m^2) "
                                  f"in the depth range {cfg.min_depth_m}-{cfg.max_depth_m} m")
-    mask = labels == best
+    mask = attach_fragments(labels, best, depth, bridge, cfg.bridge_jump_rel)
     measured = mask & fg
     ys, xs = np.nonzero(measured)
     points = P[ys, xs]

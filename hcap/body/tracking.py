@@ -51,8 +51,12 @@ class TrackConfig:
     # Model vertices the energy is evaluated on (a fixed, spread-out subset of the mesh): the
     # Jacobian's cost grows with it; ~1000 of the default body's 3500 leave ~4 cm between samples.
     n_model_vertices: int = 1000
-    # Gauss-Newton iterations on a warm-started frame, and on the first frame (from the rest pose).
+    # Gauss-Newton iterations on a warm-started frame, and on the first frame (from the rest pose);
+    # a frame keeps iterating (up to max_iterations) while an iteration still lowers the energy by
+    # more than min_decrease of it: slow motion costs two iterations, a kick gets what it needs.
     iterations: int = 2
+    max_iterations: int = 6
+    min_decrease: float = 0.03
     first_iterations: int = 40
     # Joints held at the prior's mean instead of fitted: at 320x240 a hand is ~6x12 pixels, so finger
     # and thumb angles are not observable, and the zero-length hip bones (LHipJoint/RHipJoint) and the
@@ -60,7 +64,7 @@ class TrackConfig:
     held_joints: tuple[str, ...] = ("LHipJoint", "RHipJoint", "Neck1", "LeftFingerBase", "LFingers", "LThumb",
                                     "RightFingerBase", "RFingers", "RThumb")
     # Correspondences farther apart than this are not the same surface (after the first frame).
-    max_match_m: float = 0.15
+    max_match_m: float = 0.25
     # The first frame starts far from the person: accept far matches and tighten them as it converges.
     first_max_match_m: float = 0.6
     # Residuals beyond this are down-weighted (Huber): segmentation leftovers must not drag a limb.
@@ -109,12 +113,13 @@ def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
 
 
 def visible_vertices(points: np.ndarray, normals: np.ndarray, camera: Camera, tolerance_m: float = 0.05,
-                     cell_m: float = 0.03) -> np.ndarray:
+                     cell_m: float = 0.04, occluders: np.ndarray | None = None) -> np.ndarray:
     """Bool (N,) of camera-space points (N, 3) with normals (N, 3) that the camera sees.
 
-    A point is seen when it faces the camera and no point splats more than ``tolerance_m`` nearer
-    into its z-buffer cell; cells are ``cell_m`` wide at the points' median depth, so the samples of
-    a surface fill them without gaps and a limb behind the torso is hidden.
+    A point is seen when it faces the camera and no occluder (default: the points themselves; give
+    all of a mesh's vertices to test a subset) splats more than ``tolerance_m`` nearer into its
+    z-buffer cell; cells are ``cell_m`` wide at the median depth, wider than the mesh's vertex
+    spacing so a surface fills them without gaps and hides what is behind it.
 
     Example:
         >>> cam = Camera.from_focal(100.0, (64, 48))
@@ -123,20 +128,22 @@ def visible_vertices(points: np.ndarray, normals: np.ndarray, camera: Camera, to
         [True, False, True]
     """
     P = np.asarray(points, dtype=np.float64)
+    O = P if occluders is None else np.asarray(occluders, dtype=np.float64)
     facing = np.einsum("ij,ij->i", np.asarray(normals, np.float64), P) < 0
-    z = P[:, 2]
-    ok = z > 1e-3
-    zmed = float(np.median(z[ok])) if ok.any() else 1.0
+    ok_o = O[:, 2] > 1e-3
+    zmed = float(np.median(O[ok_o, 2])) if ok_o.any() else 1.0
     cell_px = max(1.0, cell_m * camera.fx / zmed)
-    u = (P[:, 0] / np.where(ok, z, 1) * camera.fx + camera.cx) / cell_px
-    v = (P[:, 1] / np.where(ok, z, 1) * camera.fy + camera.cy) / cell_px
     gw, gh = int(camera.size[0] / cell_px) + 2, int(camera.size[1] / cell_px) + 2
-    iu = np.clip(np.round(u).astype(np.int64), 0, gw - 1)
-    iv = np.clip(np.round(v).astype(np.int64), 0, gh - 1)
-    cell = iv * gw + iu
+
+    def cells(X):
+        z = np.where(X[:, 2] > 1e-3, X[:, 2], 1.0)
+        iu = np.clip(np.round((X[:, 0] / z * camera.fx + camera.cx) / cell_px).astype(np.int64), 0, gw - 1)
+        iv = np.clip(np.round((X[:, 1] / z * camera.fy + camera.cy) / cell_px).astype(np.int64), 0, gh - 1)
+        return iv * gw + iu
+
     zbuf = np.full(gw * gh, np.inf)
-    np.minimum.at(zbuf, cell[ok], z[ok])
-    return ok & facing & (z <= zbuf[cell] + tolerance_m)
+    np.minimum.at(zbuf, cells(O)[ok_o], O[ok_o, 2])
+    return (P[:, 2] > 1e-3) & facing & (P[:, 2] <= zbuf[cells(P)] + tolerance_m)
 
 
 def forward_kinematics_by_level(rotations: torch.Tensor, rest_joints: torch.Tensor, parents: torch.Tensor,
@@ -485,18 +492,25 @@ class BodyTracker:
         b = self.body
         vidx = self._vidx
         all_sub = torch.arange(len(vidx))
-        for it in range(iters):
+        it, e_before = 0, float("inf")
+        while True:
+            if it >= (iters if first else cfg.max_iterations):
+                break
+            if not first and it >= iters and not (energy < e_before * (1.0 - cfg.min_decrease)):
+                break
+            e_before = energy if it > 0 else float("inf")
+            it += 1
             gate = cfg.max_match_m
             if first:
                 # Tighten the gate geometrically from first_max_match_m to max_match_m over the first half.
-                frac = min(1.0, it / max(1, iters // 2))
+                frac = min(1.0, (it - 1) / max(1, iters // 2))
                 gate = cfg.first_max_match_m * (cfg.max_match_m / cfg.first_max_match_m) ** frac
             with torch.no_grad():
                 verts = b(q[None]).vertices[0]
                 vn = vertex_normals(verts, b.faces)[vidx]
                 vs = verts[vidx]
             vs_np, vn_np = vs.numpy(), vn.numpy()
-            vis = visible_vertices(vs_np, vn_np, self.camera, cfg.visibility_m)
+            vis = visible_vertices(vs_np, vn_np, self.camera, cfg.visibility_m, occluders=verts.numpy())
             vis_idx = np.flatnonzero(vis)
             # data -> model: each sampled depth point to its closest visible model vertex.
             d2m = m2d = None
@@ -544,7 +558,7 @@ class BodyTracker:
                     idx, p, n, _ = pairs
                     res.append(((v[idx] - p) * n).sum(-1) if n is not None else (v[idx] - p).norm(dim=-1))
             icp_rms = float(torch.cat(res).square().mean().sqrt()) if res else float("nan")
-        return FrameFit(q=q.double().numpy(), energy=energy, iterations=iters, icp_rms_m=icp_rms)
+        return FrameFit(q=q.double().numpy(), energy=energy, iterations=it, icp_rms_m=icp_rms)
 
     # -- a sequence ---------------------------------------------------------------------------
     def fit(self, segments, q_start: np.ndarray | None = None) -> "BodyTracker":
