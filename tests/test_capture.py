@@ -193,3 +193,14 @@ def test_demo_reproduces_the_method(tmp_path):
     assert summary["face_z_error_mm_depth_prior"] < summary["face_z_error_mm_color_only"]
     assert summary["sync_error_frames"] < 0.5 and summary["calib_baseline_error_mm"] < 5.0
     assert wall < 180, f"the demo took {wall:.0f} s (limit 180 s on 2 cores)"
+
+
+def test_config_file_mirrors_the_defaults():
+    from pathlib import Path
+
+    from hcap.config import load_config
+
+    path = Path(__file__).resolve().parents[1] / "configs" / "capture.toml"
+    assert load_config(CaptureConfig, path) == CaptureConfig()
+    with pytest.raises(InputError, match="unknown option"):
+        load_config(CaptureConfig, None, not_an_option=1)
