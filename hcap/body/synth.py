@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 KINECT_V1_FOCAL_640 = 525.0  # Kinect v1 depth focal length at 640x480 (the PCL/OpenNI default)
 
 
-@dataclass
+@dataclass(frozen=True)
 class SensorModel:
     """Kinect v1-like depth errors (defaults and reasons in the module doc)."""
 
@@ -61,7 +61,7 @@ class SensorModel:
         return self.sigma0_m + self.sigma2_m * (z - self.z0_m) ** 2
 
 
-@dataclass
+@dataclass(frozen=True)
 class Room:
     """A floor (model ``y = floor_y``) and a wall facing the camera (model ``z = wall_z``)."""
 
