@@ -3,6 +3,8 @@ rendered flash recordings.
 
     python benchmarks/bench_sync.py [--repeats 5] [--no-accuracy]
 
+(Run it with OMP_NUM_THREADS=1; OpenCV is set to one thread inside.)
+
 Speed, on one core (OpenCV single-threaded), medians over repeats:
   * decode: frames/s of OpenCV decoding the real ``vtest.avi`` (768x576 MPEG-4), the peer;
   * count: frames/s of :func:`hcap.sync.count_bright` on 640x480 frames already in memory
@@ -46,12 +48,19 @@ class MemorySource(FrameSource):
 
 
 def _median_rate(fn, n_items, repeats):
-    rates = []
+    """Median items/s over repeats, by wall clock; also by this process's CPU time, which on a
+    shared machine leaves out the time other jobs held the core (recorded in ``CPU_RATES``)."""
+    rates, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         rates.append(n_items / (time.perf_counter() - t0))
+        cpu.append(n_items / max(time.process_time() - c0, 1e-9))
+    CPU_RATES.append(statistics.median(cpu))
     return statistics.median(rates), rates
+
+
+CPU_RATES: list[float] = []
 
 
 def bench_speed(repeats: int) -> dict:
@@ -85,7 +94,9 @@ def bench_speed(repeats: int) -> dict:
     count_bgr, count_bgr_all = _median_rate(count(frames), len(frames), repeats)
     count_grey, count_grey_all = _median_rate(count(grey), len(grey), repeats)
     stream_fps, stream_all = _median_rate(lambda: measure_stream(MemorySource(frames)), len(frames), repeats)
+    cpu = dict(zip(["decode", "count_bgr", "count_grey", "measure_stream"], CPU_RATES[-4:]))
     return {
+        "per_cpu_second": cpu,
         "decode_vtest_768x576_fps": decode_fps,
         "count_bgr_640x480_fps": count_bgr,
         "count_grey_640x480_fps": count_grey,
@@ -192,6 +203,9 @@ def main() -> None:
           f"({s['count_over_decode']:.1f}x decode)")
     print(f"count_bright grey 640x480:  {s['count_grey_640x480_fps']:8.0f} frames/s")
     print(f"measure_stream BGR 640x480: {s['measure_stream_bgr_640x480_fps']:8.0f} frames/s")
+    c = s["per_cpu_second"]
+    print(f"per CPU-second (excludes time other jobs held the core): decode {c['decode']:.0f}, count BGR "
+          f"{c['count_bgr']:.0f}, count grey {c['count_grey']:.0f}, measure_stream {c['measure_stream']:.0f} frames/s")
     if not args.no_accuracy:
         result["accuracy"] = bench_accuracy()
         for r in result["accuracy"]:
