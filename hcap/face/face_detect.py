@@ -1,0 +1,168 @@
+"""Face boxes for the landmark regressor: OpenCV's Haar cascade, and the box convention.
+
+A landmark regressor only works with the boxes it was trained on: it starts from the mean shape
+placed in the box, so a detector that puts its box 10 % lower or larger than the training
+detector's shifts every estimate.  Training and runtime therefore use the same detector, with the
+same parameters, and the model stores the convention (:class:`BoxConvention`): which detector, its
+parameters, and where its box lies relative to the landmarks (measured on the training set), so a
+box can also be derived from landmarks (training faces the detector missed; tracking).
+
+Boxes are ``(x, y, w, h)`` in 0-based pixels, float.
+
+Example:
+    >>> import numpy as np
+    >>> conv = BoxConvention(offset=(0.0, 0.1), scale=1.2)
+    >>> pts = np.array([[10.0, 10.0], [30.0, 10.0], [20.0, 30.0]])
+    >>> box_from_landmarks(pts, conv).round(2).tolist()
+    [-2.0, -0.0, 24.0, 24.0]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import threading
+from pathlib import Path
+
+import numpy as np
+
+# Haar parameters.  scale_factor 1.1 and min_neighbors 5 are OpenCV's documented defaults for the
+# frontal-face cascade: fewer neighbours gives more false boxes, a larger factor misses scales.
+# min_size 40 px: below that the 68 points are less than 2 px apart and the regressor cannot work.
+HAAR_CASCADE = "haarcascade_frontalface_default.xml"
+
+
+@dataclasses.dataclass(frozen=True)
+class BoxConvention:
+    """Where a detector puts its square box relative to the landmarks.
+
+    The box side is ``scale`` times the landmark size (the square root of the area of the
+    landmarks' bounding box), and the box centre is the centre of the landmarks' bounding box plus
+    ``offset`` times the box side.  Measured on the training faces (medians), stored in the model.
+    """
+
+    detector: str = "opencv-haar:" + HAAR_CASCADE
+    scale_factor: float = 1.1
+    min_neighbors: int = 5
+    min_size: int = 40
+    offset: tuple[float, float] = (0.0, 0.0)
+    scale: float = 1.0
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "BoxConvention":
+        d = dict(d)
+        d["offset"] = tuple(float(v) for v in d.get("offset", (0.0, 0.0)))
+        return cls(**d)
+
+
+def landmark_extent(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centre of the bounding box of ``points`` (L, 2) and its size (sqrt of the area)."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    w, h = np.maximum(hi - lo, 1e-6)
+    return (lo + hi) / 2.0, float(np.sqrt(w * h))
+
+
+def box_from_landmarks(points: np.ndarray, conv: BoxConvention) -> np.ndarray:
+    """The box ``conv``'s detector would have put around a face with landmarks ``points`` (L, 2)."""
+    centre, size = landmark_extent(np.asarray(points, dtype=np.float64))
+    side = conv.scale * size
+    cx, cy = centre + np.asarray(conv.offset) * side
+    return np.array([cx - side / 2, cy - side / 2, side, side])
+
+
+def box_relative_to_landmarks(box: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, float]:
+    """(offset, scale) of ``box`` relative to ``points``, as in :class:`BoxConvention`."""
+    centre, size = landmark_extent(points)
+    x, y, w, h = box
+    side = float(np.sqrt(w * h))
+    offset = (np.array([x + w / 2, y + h / 2]) - centre) / side
+    return offset, side / size
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two ``(x, y, w, h)`` boxes.
+
+    >>> iou(np.array([0, 0, 10, 10]), np.array([5, 0, 10, 10]))
+    0.3333333333333333
+    """
+    x0, y0 = max(a[0], b[0]), max(a[1], b[1])
+    x1, y1 = min(a[0] + a[2], b[0] + b[2]), min(a[1] + a[3], b[1] + b[3])
+    inter = max(0.0, x1 - x0) * max(0.0, y1 - y0)
+    union = a[2] * a[3] + b[2] * b[3] - inter
+    return float(inter / union) if union > 0 else 0.0
+
+
+def match_detection(boxes: np.ndarray, points: np.ndarray, conv: BoxConvention | None = None) -> int | None:
+    """Index of the detection in ``boxes`` (K, 4) that belongs to the face with landmarks ``points``.
+
+    A detection belongs to the face when it contains the landmarks' centre and its side is within a
+    factor 2 of the landmark size; among those the best IoU with the box the convention predicts
+    wins (with no convention yet: with the landmarks' bounding box).  None when nothing fits.
+    """
+    if len(boxes) == 0:
+        return None
+    centre, size = landmark_extent(points)
+    ref = box_from_landmarks(points, conv) if conv is not None else np.array(
+        [centre[0] - size / 2, centre[1] - size / 2, size, size])
+    best, best_iou = None, 0.0
+    for k, (x, y, w, h) in enumerate(boxes):
+        if not (x <= centre[0] <= x + w and y <= centre[1] <= y + h):
+            continue
+        side = np.sqrt(w * h)
+        if not (0.5 * size <= side <= 2.0 * size * (conv.scale if conv else 1.0)):
+            continue
+        v = iou(np.asarray(boxes[k], float), ref)
+        if v > best_iou:
+            best, best_iou = k, v
+    return best
+
+
+_local = threading.local()
+
+
+def _cascade(name: str):
+    # One classifier per thread: a CascadeClassifier must not run detectMultiScale from two threads.
+    cache = _local.__dict__.setdefault("cascades", {})
+    if name not in cache:
+        cache[name] = _load_cascade(name)
+    return cache[name]
+
+
+def _load_cascade(name: str):
+    import cv2
+
+    path = Path(cv2.data.haarcascades) / name
+    clf = cv2.CascadeClassifier(os.fspath(path))
+    if clf.empty():  # pragma: no cover - the cascade ships inside opencv-python
+        raise RuntimeError(f"{path}: OpenCV could not load the Haar cascade")
+    return clf
+
+
+class HaarFaceDetector:
+    """OpenCV's frontal-face Haar cascade with the parameters of a :class:`BoxConvention`.
+
+    ``detect(gray)`` returns boxes (K, 4) ``(x, y, w, h)`` float64, largest first.
+    """
+
+    def __init__(self, conv: BoxConvention | None = None):
+        self.conv = conv or BoxConvention()
+        name = self.conv.detector.split(":", 1)[-1]
+        self._name = name
+        _cascade(name)  # fail early if the cascade cannot be loaded
+
+    def detect(self, gray: np.ndarray) -> np.ndarray:
+        import cv2
+
+        if gray.ndim != 2 or gray.dtype != np.uint8:
+            raise ValueError(f"expected a (H, W) uint8 image, got {gray.shape} {gray.dtype}")
+        # Histogram equalisation as in OpenCV's face-detection sample: the cascade was trained on
+        # equalised crops, and it makes detection less sensitive to exposure.
+        eq = cv2.equalizeHist(gray)
+        found = _cascade(self._name).detectMultiScale(eq, scaleFactor=self.conv.scale_factor, minNeighbors=self.conv.min_neighbors,
+                                           minSize=(self.conv.min_size, self.conv.min_size))
+        boxes = np.asarray(found, dtype=np.float64).reshape(-1, 4)
+        order = np.argsort(-(boxes[:, 2] * boxes[:, 3]), kind="stable")
+        return boxes[order]

@@ -1,0 +1,382 @@
+"""2D facial landmarks: the exported LBF cascade run by onnxruntime, with face detection and tracking.
+
+:class:`LandmarkDetector` loads an ONNX cascade (``"default"`` is the shipped 68-point iBUG model,
+``hcap/assets/landmarks68.onnx``), detects faces with the detector the model was trained with
+(its box convention is in the model's metadata) and returns 0-based pixel landmarks.
+:class:`LandmarkTracker` follows one face through a video, starting each frame from the previous
+shape and re-detecting when the fit degrades.  The metric functions (:func:`nme`, :func:`ced`,
+:func:`auc`) follow the 300-W protocol.
+
+Example:
+    >>> import numpy as np
+    >>> gt = np.zeros((1, 68, 2)); gt[0, 36:42, 0] = 0.0; gt[0, 42:48, 0] = 100.0
+    >>> pred = gt + np.array([3.0, 4.0])        # every point 5 px off
+    >>> float(nme(pred, gt, "interpupil")[0])   # 5 / 100
+    0.05
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from hcap.errors import InputError
+from hcap.face.face_detect import BoxConvention, HaarFaceDetector, box_from_landmarks
+
+log = logging.getLogger(__name__)
+
+DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "assets" / "landmarks68.onnx"
+
+# Smallest face box the cascade is run on: below ~16 px the pool points of neighbouring landmarks
+# fall on the same pixels and the result is noise, not landmarks.
+MIN_BOX_PX = 16.0
+
+
+# --------------------------------------------------------------------------- metrics
+
+def normaliser(gt: np.ndarray, kind: str = "interpupil") -> np.ndarray:
+    """Per-face normalising distance (N,) for 68-point shapes ``gt`` (N, 68, 2).
+
+    ``interpupil``: distance of the eye centres (means of points 37-42 and 43-48, 1-based);
+    ``interocular``: distance of the outer eye corners (points 37 and 46, 1-based).
+    """
+    gt = np.asarray(gt, dtype=np.float64)
+    if gt.ndim != 3 or gt.shape[1:] != (68, 2):
+        raise ValueError(f"expected (N, 68, 2) shapes, got {gt.shape}")
+    if kind == "interpupil":
+        return np.linalg.norm(gt[:, 36:42].mean(axis=1) - gt[:, 42:48].mean(axis=1), axis=-1)
+    if kind == "interocular":
+        return np.linalg.norm(gt[:, 36] - gt[:, 45], axis=-1)
+    raise ValueError(f"unknown normalisation {kind!r} (interpupil or interocular)")
+
+
+def nme(pred: np.ndarray, gt: np.ndarray, kind: str = "interpupil") -> np.ndarray:
+    """Normalised mean error per face (N,): mean point distance / :func:`normaliser` (a fraction)."""
+    pred, gt = np.asarray(pred, np.float64), np.asarray(gt, np.float64)
+    if pred.shape != gt.shape:
+        raise ValueError(f"pred {pred.shape} and gt {gt.shape} differ")
+    return np.linalg.norm(pred - gt, axis=-1).mean(axis=1) / normaliser(gt, kind)
+
+
+def ced(errors: np.ndarray, max_error: float = 0.08, n: int = 801) -> tuple[np.ndarray, np.ndarray]:
+    """Cumulative error distribution: thresholds (n,) in [0, max_error] and the share of faces below each.
+
+    Faces without a result count as failures: pass their error as ``inf``.
+    """
+    thresholds = np.linspace(0.0, max_error, n)
+    e = np.sort(np.asarray(errors, np.float64))
+    return thresholds, np.searchsorted(e, thresholds, side="right") / max(len(e), 1)
+
+
+def auc(errors: np.ndarray, max_error: float = 0.08) -> float:
+    """Area under the CED curve up to ``max_error``, divided by ``max_error`` (1 = perfect).
+
+    >>> round(auc(np.array([0.0, 0.04, np.inf])), 3)
+    0.5
+    """
+    t, c = ced(errors, max_error)
+    return float(np.trapezoid(c, t) / max_error)
+
+
+# --------------------------------------------------------------------------- images and boxes
+
+def to_gray_u8(image, source: str = "image") -> np.ndarray:
+    """A (H, W) uint8 grayscale image from a path or array.
+
+    Arrays may be (H, W), (H, W, 1), (H, W, 3) BGR or (H, W, 4) BGRA (OpenCV order), uint8,
+    uint16 (scaled by 1/257), or float in [0, 1].  Anything else is an :class:`InputError`.
+    """
+    import cv2
+
+    if isinstance(image, (str, os.PathLike)):
+        path = Path(image)
+        if not path.is_file():
+            raise InputError(path, "image not found")
+        arr = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
+        if arr is None:
+            raise InputError(path, "cannot decode the image (not an image file, or corrupt)")
+        source, image = os.fspath(path), arr
+    arr = np.asarray(image)
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[:, :, 0]
+    if arr.ndim not in (2, 3) or (arr.ndim == 3 and arr.shape[2] not in (3, 4)) or arr.size == 0:
+        raise InputError(source, f"expected a (H, W), (H, W, 3) or (H, W, 4) image, got shape {arr.shape}")
+    if arr.dtype == np.uint16:
+        arr = (arr.astype(np.uint32) * 255 + 32767) // 65535
+        arr = arr.astype(np.uint8)
+    elif arr.dtype.kind == "f":
+        if not np.isfinite(arr).all():
+            raise InputError(source, "image has NaN or infinite values")
+        scale = 255.0 if arr.max() <= 1.0 else 1.0
+        arr = np.clip(np.rint(arr * scale), 0, 255).astype(np.uint8)
+    elif arr.dtype != np.uint8:
+        raise InputError(source, f"unsupported pixel type {arr.dtype} (uint8, uint16 or float)")
+    if arr.ndim == 3:
+        arr = cv2.cvtColor(np.ascontiguousarray(arr), cv2.COLOR_BGR2GRAY if arr.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+    return np.ascontiguousarray(arr)
+
+
+def check_boxes(boxes, image_shape: tuple[int, int], source: str = "boxes") -> np.ndarray:
+    """Boxes (B, 4) float32 ``(x, y, w, h)``, checked: finite, at least MIN_BOX_PX, overlapping the image."""
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4) if np.size(boxes) else np.zeros((0, 4))
+    if not np.isfinite(b).all():
+        raise InputError(source, "box coordinates must be finite numbers")
+    h, w = image_shape
+    for k, (x, y, bw, bh) in enumerate(b):
+        if bw < MIN_BOX_PX or bh < MIN_BOX_PX:
+            raise InputError(source, f"face box {k} is {bw:.0f}x{bh:.0f} px: smaller than the {MIN_BOX_PX:.0f} px the regressor needs")
+        if x >= w or y >= h or x + bw <= 0 or y + bh <= 0:
+            raise InputError(source, f"face box {k} ({x:.0f}, {y:.0f}, {bw:.0f}, {bh:.0f}) lies outside the {w}x{h} image")
+    return b.astype(np.float32)
+
+
+@dataclasses.dataclass
+class Faces:
+    """Landmarks of the faces in one image: boxes (B, 4) and points (B, L, 2), 0-based pixels."""
+
+    boxes: np.ndarray
+    points: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.boxes)
+
+
+# --------------------------------------------------------------------------- the detector
+
+def read_model_metadata(path: str | os.PathLike) -> dict:
+    """The ``hcap_lbf`` metadata of an exported cascade (mean shape, box convention, figures)."""
+    import onnx
+
+    p = Path(path)
+    try:
+        m = onnx.load(os.fspath(p), load_external_data=False)
+    except Exception as exc:  # onnx raises DecodeError, OSError, ...
+        raise InputError(p, f"cannot read ONNX model ({exc.__class__.__name__})") from None
+    props = {q.key: q.value for q in m.metadata_props}
+    if "hcap_lbf" not in props:
+        raise InputError(p, "not an hcap landmark model (no 'hcap_lbf' metadata)")
+    return json.loads(props["hcap_lbf"])
+
+
+class LandmarkDetector:
+    """Face detection + 2D landmarks with an exported LBF cascade in onnxruntime.
+
+    Args:
+        model: ``"default"`` (the shipped 68-point model) or the path of an exported ``.onnx``.
+        threads: onnxruntime intra-op threads (1 is fastest per face on a loaded machine; batches
+            gain from more).
+        detector: face detector with ``detect(gray) -> (K, 4)``; default: the model's own
+            (the Haar cascade with the parameters in the model's box convention).
+
+    Example:
+        >>> import numpy as np
+        >>> det = LandmarkDetector("default")                 # doctest: +SKIP
+        >>> faces = det.detect(np.zeros((240, 320), np.uint8))  # doctest: +SKIP
+        >>> len(faces)                                          # doctest: +SKIP
+        0
+    """
+
+    def __init__(self, model: str | os.PathLike = "default", threads: int = 1, detector=None):
+        import onnxruntime as ort
+
+        path = DEFAULT_MODEL if str(model) == "default" else Path(model)
+        if not Path(path).is_file():
+            raise InputError(path, "landmark model not found" + (
+                " (the default model is built by scripts/build_landmarks_default.py)" if str(model) == "default" else ""))
+        self.path = Path(path)
+        self.metadata = read_model_metadata(path)
+        self.mean_shape = np.asarray(self.metadata["mean_shape"], dtype=np.float32)
+        self.n_points = self.mean_shape.shape[0]
+        self.convention = BoxConvention.from_dict(self.metadata.get("box_convention", {}))
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = int(threads)
+        opts.inter_op_num_threads = 1
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        try:
+            self.session = ort.InferenceSession(os.fspath(path), opts, providers=["CPUExecutionProvider"])
+        except Exception as exc:
+            raise InputError(path, f"onnxruntime cannot load the model ({exc.__class__.__name__})") from None
+        self.detector = detector if detector is not None else HaarFaceDetector(self.convention)
+
+    # ----------------------------------------------------------------------------------------
+    def detect_faces(self, image) -> np.ndarray:
+        """Face boxes (K, 4) found by the model's detector, largest first."""
+        return self.detector.detect(to_gray_u8(image))
+
+    def run(self, images: np.ndarray, boxes: np.ndarray, image_index: np.ndarray, init: np.ndarray | None = None) -> np.ndarray:
+        """The raw cascade: images (N, H, W) uint8, boxes (B, 4), image_index (B,), init (B, L, 2) -> (B, L, 2).
+
+        Inputs must already be checked (:meth:`fit` does that); an empty batch returns (0, L, 2).
+        """
+        b = len(boxes)
+        if b == 0:
+            return np.zeros((0, self.n_points, 2), np.float32)
+        if init is None:
+            init = np.broadcast_to(self.mean_shape, (b, self.n_points, 2))
+        feeds = {"image": np.ascontiguousarray(images, dtype=np.uint8),
+                 "boxes": np.ascontiguousarray(boxes, dtype=np.float32),
+                 "image_index": np.ascontiguousarray(image_index, dtype=np.int64),
+                 "init_shape": np.ascontiguousarray(init, dtype=np.float32)}
+        return self.session.run(["points"], feeds)[0]
+
+    def fit(self, image, boxes, init: np.ndarray | None = None) -> np.ndarray:
+        """Landmarks (B, L, 2) for the faces in ``boxes`` (B, 4) of one image.
+
+        ``init`` (B, L, 2): start shapes in pixels (tracking); default: the mean shape in each box.
+        """
+        gray = to_gray_u8(image)
+        b = check_boxes(boxes, gray.shape)
+        init_n = None
+        if init is not None:
+            init = np.asarray(init, np.float64).reshape(len(b), self.n_points, 2)
+            init_n = (init - b[:, None, :2]) / b[:, None, 2:4]
+        return self.run(gray[None], b, np.zeros(len(b), np.int64), init_n)
+
+    def detect(self, image) -> Faces:
+        """Detect the faces of one image and fit their landmarks."""
+        gray = to_gray_u8(image)
+        boxes = self.detector.detect(gray).astype(np.float32)
+        return Faces(boxes, self.run(gray[None], boxes, np.zeros(len(boxes), np.int64)))
+
+    def fit_batch(self, images: Sequence, boxes: Sequence) -> list[np.ndarray]:
+        """Landmarks for many images at once (one onnxruntime call): per image (B_i, L, 2).
+
+        Images of different sizes are padded by edge replication to a common size, which reads
+        the same pixels as the per-image border clamp, so results equal :meth:`fit`'s.
+        """
+        grays = [to_gray_u8(im, f"image {k}") for k, im in enumerate(images)]
+        if len(boxes) != len(grays):
+            raise InputError("boxes", f"{len(boxes)} box lists for {len(grays)} images")
+        checked = [check_boxes(bx, g.shape, f"boxes of image {k}") for k, (g, bx) in enumerate(zip(grays, boxes))]
+        if not grays:
+            return []
+        stack = pad_stack(grays)
+        idx = np.concatenate([np.full(len(c), k, np.int64) for k, c in enumerate(checked)])
+        allb = np.concatenate(checked) if idx.size else np.zeros((0, 4), np.float32)
+        pts = self.run(stack, allb, idx)
+        splits = np.cumsum([len(c) for c in checked])[:-1]
+        return np.split(pts, splits)
+
+    def detect_batch(self, images: Sequence) -> list[Faces]:
+        """Detect faces in each image, then fit all faces in one batched call."""
+        grays = [to_gray_u8(im, f"image {k}") for k, im in enumerate(images)]
+        boxes = [self.detector.detect(g).astype(np.float32) for g in grays]
+        pts = self.fit_batch(grays, boxes) if grays else []
+        return [Faces(b, p) for b, p in zip(boxes, pts)]
+
+    def box_from_points(self, points: np.ndarray) -> np.ndarray:
+        """The box this model's detector would give the face with landmarks ``points`` (L, 2)."""
+        return box_from_landmarks(points, self.convention)
+
+    def shape_residual(self, points: np.ndarray) -> np.ndarray:
+        """:func:`shape_residual` of shapes (B, L, 2) against this model's mean shape."""
+        return shape_residual(points, self.mean_shape)
+
+
+def shape_residual(points: np.ndarray, mean_shape: np.ndarray) -> np.ndarray:
+    """RMS distance of shapes (B, L, 2) to the best similarity-aligned ``mean_shape`` (L, 2), relative to their spread (B,).
+
+    Plausible faces score below ~0.15; a cascade that lost the face drifts into implausible shapes.
+
+    >>> m = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    >>> float(shape_residual(3 * m[None] + 5, m)[0]) < 1e-12
+    True
+    """
+    pts = np.asarray(points, np.float64)
+    mc = mean_shape - mean_shape.mean(axis=0)
+    sc = pts - pts.mean(axis=1, keepdims=True)
+    norm = (mc * mc).sum()
+    a = (sc[..., 0] * mc[:, 0] + sc[..., 1] * mc[:, 1]).sum(axis=1) / norm
+    b = (sc[..., 1] * mc[:, 0] - sc[..., 0] * mc[:, 1]).sum(axis=1) / norm
+    fit = np.stack([a[:, None] * mc[:, 0] - b[:, None] * mc[:, 1], b[:, None] * mc[:, 0] + a[:, None] * mc[:, 1]], axis=-1)
+    spread = np.sqrt((sc * sc).sum(axis=(1, 2)) / pts.shape[1])
+    return np.sqrt(((sc - fit) ** 2).sum(axis=(1, 2)) / pts.shape[1]) / np.maximum(spread, 1e-9)
+
+
+def pad_stack(grays: Sequence[np.ndarray]) -> np.ndarray:
+    """Stack (H_i, W_i) uint8 images into (N, H, W), padding right/bottom by edge replication."""
+    import cv2
+
+    h = max(g.shape[0] for g in grays)
+    w = max(g.shape[1] for g in grays)
+    out = np.empty((len(grays), h, w), np.uint8)
+    for k, g in enumerate(grays):
+        out[k] = g if g.shape == (h, w) else cv2.copyMakeBorder(g, 0, h - g.shape[0], 0, w - g.shape[1], cv2.BORDER_REPLICATE)
+    return out
+
+
+@dataclasses.dataclass
+class TrackState:
+    """Result of one tracked frame: points (L, 2) or None when no face, and whether it was re-detected."""
+
+    points: np.ndarray | None
+    box: np.ndarray | None
+    redetected: bool
+    residual: float
+
+
+class LandmarkTracker:
+    """Follows one face through frames: each frame starts from the previous frame's shape.
+
+    The box of a frame is the one the detector would give the previous shape (the model's box
+    convention), and the cascade starts from the previous shape in it, so small motions converge in
+    one pass without running the detector.  It re-detects when the fit degrades: the shape is
+    implausible (:func:`shape_residual` above ``max_residual``), has left the image, or shrank below
+    the smallest box; and every ``redetect_every`` frames (0: only on failure).
+
+    Args:
+        detector: a :class:`LandmarkDetector`.
+        max_residual: shape-plausibility limit (relative RMS); 0.15 is ~3x the typical residual of
+            correct fits on the 300-W test faces.
+        redetect_every: also re-detect periodically, picking up a face that re-entered the view.
+    """
+
+    def __init__(self, detector: LandmarkDetector, max_residual: float = 0.15, redetect_every: int = 0):
+        self.detector = detector
+        self.max_residual = max_residual
+        self.redetect_every = redetect_every
+        self.reset()
+
+    def reset(self) -> None:
+        self._points: np.ndarray | None = None
+        self._frames_since_detect = 0
+
+    def _ok(self, pts: np.ndarray, shape: tuple[int, int]) -> tuple[bool, float]:
+        res = float(self.detector.shape_residual(pts[None])[0])
+        box = self.detector.box_from_points(pts)
+        h, w = shape
+        inside = box[0] < w and box[1] < h and box[0] + box[2] > 0 and box[1] + box[3] > 0
+        return (res <= self.max_residual and inside and box[2] >= MIN_BOX_PX), res
+
+    def update(self, image) -> TrackState:
+        gray = to_gray_u8(image)
+        periodic = self.redetect_every > 0 and self._frames_since_detect >= self.redetect_every
+        if self._points is not None and not periodic:
+            box = self.detector.box_from_points(self._points).astype(np.float32)
+            pts = self.detector.fit(gray, box[None], init=self._points[None])[0]
+            ok, res = self._ok(pts, gray.shape)
+            if ok:
+                self._points = pts
+                self._frames_since_detect += 1
+                return TrackState(pts, box, False, res)
+        # (re-)detect: the face nearest the last known position, else the largest
+        boxes = self.detector.detector.detect(gray)
+        self._frames_since_detect = 0
+        if len(boxes) == 0:
+            self._points = None
+            return TrackState(None, None, True, float("nan"))
+        k = 0
+        if self._points is not None:
+            c = self._points.mean(axis=0)
+            k = int(np.argmin(np.linalg.norm(boxes[:, :2] + boxes[:, 2:] / 2 - c, axis=1)))
+        box = boxes[k].astype(np.float32)
+        pts = self.detector.fit(gray, box[None])[0]
+        ok, res = self._ok(pts, gray.shape)
+        self._points = pts if ok else None
+        return TrackState(pts if ok else None, box, True, res)

@@ -1,0 +1,288 @@
+"""Landmark regressor: readers, boxes, LBF training on a small real subset, ONNX parity, runtime input handling, eval.
+
+The small-subset fit (60 real 300-W faces, 2 stages) keeps the default run fast; the shipped model
+is evaluated on the whole real test set in the slow run.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from hcap.errors import InputError
+from hcap.face.face_detect import BoxConvention, HaarFaceDetector, box_from_landmarks, box_relative_to_landmarks, match_detection
+from training.data import read_dataset, read_pts
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_MODEL = ROOT / "hcap" / "assets" / "landmarks68.onnx"
+
+
+# --------------------------------------------------------------------------- readers
+
+def test_pts_is_one_based(shared_data):
+    folder = shared_data("faces68/test")
+    pts_file = sorted(folder.glob("*.pts"))[0]
+    raw = [ln.split() for ln in pts_file.read_text().splitlines()[3:71]]
+    first = np.array([float(v) for v in raw[0]])
+    pts = read_pts(pts_file)
+    assert pts.shape == (68, 2)
+    np.testing.assert_allclose(pts[0], first - 1.0)
+
+
+def test_readers_agree_across_formats(tmp_path, shared_data):
+    folder = shared_data("faces68/test")
+    anns = read_dataset(folder)[:3]
+    # the same faces as dlib imglab XML, JSON and CSV (all 0-based)
+    xml = ["<dataset><images>"]
+    for a in anns:
+        parts = "".join(f"<part name='{k:02d}' x='{x}' y='{y}'/>" for k, (x, y) in enumerate(a.points))
+        xml.append(f"<image file='{a.image}'><box top='0' left='0' width='10' height='10'>{parts}</box></image>")
+    xml.append("</images></dataset>")
+    (tmp_path / "x" ).mkdir()
+    (tmp_path / "x" / "faces.xml").write_text("".join(xml))
+    (tmp_path / "j").mkdir()
+    (tmp_path / "j" / "faces.json").write_text(json.dumps([{"image": str(a.image), "points": a.points.tolist()} for a in anns]))
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "faces.csv").write_text("image," + ",".join(f"x{k},y{k}" for k in range(68)) + "\n" + "\n".join(
+        str(a.image) + "," + ",".join(repr(float(v)) for v in a.points.reshape(-1)) for a in anns))
+    for sub in ("x", "j", "c"):
+        got = read_dataset(tmp_path / sub)
+        assert [g.image for g in got] == [a.image for a in anns]
+        for g, a in zip(got, anns):
+            np.testing.assert_allclose(g.points, a.points)
+
+
+def test_reader_errors_name_the_file(tmp_path):
+    bad = tmp_path / "a.pts"
+    bad.write_text("version: 1\nn_points: 3\n{\n1 2\n3 4\n}\n")
+    (tmp_path / "a.jpg").write_bytes(b"")
+    with pytest.raises(InputError, match="a.pts: n_points says 3"):
+        read_dataset(tmp_path)
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "c.pts").write_text("version: 1\nn_points: 1\n{\n1 2\n}\n")
+    with pytest.raises(InputError, match="no image"):
+        read_dataset(tmp_path / "b")
+    with pytest.raises(InputError, match="no such file"):
+        read_dataset(tmp_path / "missing")
+
+
+# --------------------------------------------------------------------------- boxes
+
+def test_box_convention_round_trip():
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(50, 150, size=(68, 2))
+    conv = BoxConvention(offset=(0.02, -0.15), scale=1.19)
+    box = box_from_landmarks(pts, conv)
+    off, sc = box_relative_to_landmarks(box, pts)
+    np.testing.assert_allclose(off, conv.offset, atol=1e-12)
+    assert sc == pytest.approx(conv.scale)
+
+
+def test_haar_detector_finds_real_faces_and_matches_annotations(shared_data):
+    anns = read_dataset(shared_data("faces68/test"))[:12]
+    det = HaarFaceDetector()
+    matched = 0
+    for a in anns:
+        boxes = det.detect(cv2.imread(str(a.image), cv2.IMREAD_GRAYSCALE))
+        k = match_detection(boxes, a.points)
+        if k is not None:
+            matched += 1
+            centre = boxes[k, :2] + boxes[k, 2:] / 2
+            # the box centre lies within a quarter of the face size of the landmarks' centre
+            assert np.linalg.norm(centre - a.points.mean(axis=0)) < 0.25 * boxes[k, 2]
+    assert matched >= 10
+
+
+# --------------------------------------------------------------------------- training + export
+
+@pytest.fixture(scope="module")
+def small_model(tmp_path_factory):
+    """An LBF cascade fitted on 60 real training faces (2 small stages): fast, but it must learn."""
+    from hcap._shared import shared_data_dir
+    from training.cli import load_training_set
+    from training.lbf import LBFRegressor
+
+    data = shared_data_dir() / "faces68"
+    if not data.exists():
+        pytest.skip("real data faces68 not found")
+    ts = load_training_set(data / "train", n_jobs=2, limit=60, progress=False)
+    model = LBFRegressor(n_stages=2, n_trees=3, tree_depth=4, n_pool=24, n_candidates=120, radii=(0.3, 0.15),
+                         n_init=3, ridge_alpha=16.0, n_components=24, n_jobs=2, progress=False, seed=3)
+    model.fit(ts.images, ts.boxes, ts.shapes)
+    model.metadata_ = {"box_convention": ts.convention.to_dict(), "training_set": {"name": "60 faces of faces68/train"}}
+    path = tmp_path_factory.mktemp("lbf") / "small.npz"
+    model.save(path, **model.metadata_)
+    return model, ts, path
+
+
+def test_lbf_improves_on_the_mean_shape_on_unseen_faces(small_model):
+    from hcap.face.landmarks import nme
+    from training.cli import load_training_set
+    from training.lbf import denormalise_shapes
+    from hcap._shared import shared_data_dir
+
+    model, _, _ = small_model
+    test = load_training_set(shared_data_dir() / "faces68" / "test", limit=40, progress=False)
+    pred = model.predict(test.images, test.boxes)
+    start = denormalise_shapes(np.broadcast_to(model.mean_shape_, pred.shape), test.boxes)
+    e_pred = nme(pred, test.shapes).mean()
+    e_start = nme(start, test.shapes).mean()
+    assert e_pred < 0.8 * e_start, (e_pred, e_start)
+
+
+def test_fit_is_reproducible_and_npz_round_trips(small_model):
+    from training.lbf import LBFRegressor
+
+    model, ts, path = small_model
+    with np.load(path, allow_pickle=False) as z:  # no pickle needed to read it
+        assert "meta_json" in z
+    loaded = LBFRegressor.load(path)
+    imgs, boxes = ts.images[:5], ts.boxes[:5]
+    np.testing.assert_array_equal(loaded.predict(imgs, boxes), model.predict(imgs, boxes))
+    again = LBFRegressor(**{**model.get_params(), "n_jobs": 1}).fit(ts.images, ts.boxes, ts.shapes)
+    np.testing.assert_array_equal(again.predict(imgs, boxes), model.predict(imgs, boxes))
+
+
+def test_onnx_matches_native_predictor(small_model, tmp_path):
+    from export.onnx_lbf import export_onnx
+    from hcap.face.landmarks import LandmarkDetector
+
+    model, ts, _ = small_model
+    onnx_path = tmp_path / "small.onnx"
+    export_onnx(model, onnx_path)
+    det = LandmarkDetector(onnx_path)
+    # single calls, and one batched call over images of different sizes
+    native = model.predict(ts.images[:20], ts.boxes[:20].astype(np.float32).astype(np.float64))
+    single = np.stack([det.fit(ts.images[k], ts.boxes[k:k + 1])[0] for k in range(20)])
+    np.testing.assert_allclose(single, native, atol=1e-3)
+    batched = np.concatenate(det.fit_batch(ts.images[:20], [ts.boxes[k:k + 1] for k in range(20)]))
+    np.testing.assert_allclose(batched, native, atol=1e-3)
+    assert det.metadata["box_convention"]["scale"] == pytest.approx(ts.convention.scale)
+
+
+def test_hcap_train_cli_writes_a_model(tmp_path, shared_data):
+    folder = shared_data("faces68/train")
+    cfg = tmp_path / "lbf.toml"
+    cfg.write_text("[lbf]\nn_stages = 1\nn_trees = 2\ntree_depth = 3\nn_pool = 12\nn_candidates = 30\nradii = [0.3]\n"
+                   "n_init = 2\nn_components = 8\n")
+    out = tmp_path / "m.npz"
+    r = subprocess.run([sys.executable, "-m", "training.cli", "-q", "landmarks", str(folder), "--config", str(cfg),
+                        "--out", str(out), "--limit", "12", "--onnx", str(tmp_path / "m.onnx")],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert out.is_file() and (tmp_path / "m.onnx").is_file()
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[lbf]\nn_stagez = 1\n")
+    r = subprocess.run([sys.executable, "-m", "training.cli", "-q", "landmarks", str(folder), "--config", str(bad),
+                        "--out", str(out)], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 1 and "unknown option 'n_stagez'" in r.stderr
+
+
+# --------------------------------------------------------------------------- runtime input handling
+
+@pytest.fixture(scope="module")
+def detector(small_model, tmp_path_factory):
+    from export.onnx_lbf import export_onnx
+    from hcap.face.landmarks import LandmarkDetector
+
+    path = tmp_path_factory.mktemp("onnx") / "m.onnx"
+    export_onnx(small_model[0], path)
+    return LandmarkDetector(path)
+
+
+def test_runtime_image_kinds_give_the_same_points(detector, shared_data):
+    path = sorted(shared_data("faces68/test").glob("*.jpg"))[0]
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+    box = detector.detect_faces(gray)[:1]
+    assert len(box) == 1
+    ref = detector.fit(gray, box)
+    np.testing.assert_array_equal(detector.fit(path, box), ref)                     # from the file
+    np.testing.assert_array_equal(detector.fit(bgr, box), ref)                      # BGR
+    bgra = cv2.cvtColor(bgr, cv2.COLOR_BGR2BGRA)
+    np.testing.assert_array_equal(detector.fit(bgra, box), ref)                     # BGRA
+    np.testing.assert_array_equal(detector.fit(gray.astype(np.uint16) * 257, box), ref)  # 16-bit
+    np.testing.assert_array_equal(detector.fit(gray[..., None], box), ref)          # (H, W, 1)
+
+
+def test_runtime_bad_inputs_are_input_errors(detector, tmp_path):
+    from hcap.face.landmarks import to_gray_u8
+
+    broken = tmp_path / "broken.jpg"
+    broken.write_bytes(b"not a jpeg")
+    with pytest.raises(InputError, match="broken.jpg: cannot decode"):
+        detector.detect(broken)
+    with pytest.raises(InputError, match="not found"):
+        detector.detect(tmp_path / "none.png")
+    img = np.zeros((100, 120), np.uint8)
+    with pytest.raises(InputError, match="outside the 120x100 image"):
+        detector.fit(img, [[500, 500, 50, 50]])
+    with pytest.raises(InputError, match="smaller than"):
+        detector.fit(img, [[10, 10, 8, 8]])
+    with pytest.raises(InputError, match="finite"):
+        detector.fit(img, [[np.nan, 10, 50, 50]])
+    with pytest.raises(InputError, match="shape"):
+        to_gray_u8(np.zeros((4, 4, 2), np.uint8))
+    with pytest.raises(InputError, match="unsupported pixel type"):
+        to_gray_u8(np.zeros((4, 4), np.int32))
+    # a box half outside the image is fine (border pixels are clamped) and gives finite points
+    pts = detector.fit(img, [[-40, -40, 80, 80]])
+    assert np.isfinite(pts).all()
+    # no face: empty results, not an error
+    faces = detector.detect(img)
+    assert len(faces) == 0 and faces.points.shape == (0, detector.n_points, 2)
+
+
+def test_tracker_follows_a_shifted_face_without_redetecting(detector, shared_data):
+    from hcap.face.landmarks import LandmarkTracker
+
+    path = sorted(shared_data("faces68/test").glob("*.jpg"))[1]
+    gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    tracker = LandmarkTracker(detector)
+    first = tracker.update(gray)
+    assert first.redetected and first.points is not None
+    shifted = np.roll(gray, 4, axis=1)
+    second = tracker.update(shifted)
+    assert not second.redetected
+    # the face moved 4 px right: the tracked shape moves with it
+    assert 2.0 < float(np.mean(second.points[:, 0] - first.points[:, 0])) < 6.0
+    # a blank frame: the fit degrades or the face is lost -> re-detection finds nothing
+    lost = tracker.update(np.zeros_like(gray))
+    assert lost.points is None or lost.redetected
+
+
+# --------------------------------------------------------------------------- shipped model
+
+@pytest.mark.slow
+def test_shipped_model_on_real_test_set(shared_data, tmp_path):
+    if not DEFAULT_MODEL.is_file():
+        pytest.fail(f"{DEFAULT_MODEL} missing: run scripts/build_landmarks_default.py")
+    out = tmp_path / "eval.json"
+    r = subprocess.run([sys.executable, "-m", "hcap", "landmarks", "eval", str(shared_data("faces68/test")),
+                        "--model", "default", "--out", str(out), "--plot", str(tmp_path / "ced.png")],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(out.read_text())
+    assert res["faces"] == 224
+    assert res["detected"] >= 210
+    for key in ("nme_interpupil", "nme_interocular", "auc_08", "failure_08", "failure_10", "ms_per_face"):
+        assert key in res
+    # the figure in the model's own metadata is what the shipped model measures
+    from hcap.face.landmarks import read_model_metadata
+
+    meta = read_model_metadata(DEFAULT_MODEL)
+    assert res["nme_interpupil"] == pytest.approx(meta["test_set"]["nme_interpupil"], abs=1e-6)
+    assert res["nme_interpupil"] < 6.0   # far better than the mean shape (~12 %); target is 3.5 (see docs)
+    assert (tmp_path / "ced.png").stat().st_size > 1000
+
+
+def test_shipped_model_exists_and_is_small():
+    if not DEFAULT_MODEL.is_file():
+        pytest.skip("default model not built yet")
+    assert DEFAULT_MODEL.stat().st_size < 30e6

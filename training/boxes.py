@@ -1,0 +1,81 @@
+"""Face boxes for training: the runtime's detector, matched to each annotated face.
+
+The regressor learns to move the mean shape placed in a box to the true shape, so training boxes
+must come from the detector the runtime uses (:class:`hcap.face.face_detect.HaarFaceDetector`).
+Faces it misses get a box derived from their landmarks with the detector's convention as measured
+on the faces it found (median offset and scale), so they still teach the cascade with boxes of the
+right kind.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from typing import Sequence
+
+import numpy as np
+
+from hcap.face.face_detect import BoxConvention, HaarFaceDetector, box_from_landmarks, box_relative_to_landmarks, match_detection
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class TrainingBoxes:
+    """Boxes (N, 4) for N faces, which came from the detector (N,) bool, and the measured convention."""
+
+    boxes: np.ndarray
+    detected: np.ndarray
+    convention: BoxConvention
+
+
+def _detect_one(path: str, conv: BoxConvention) -> np.ndarray:
+    import cv2
+
+    gray = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
+    if gray is None:
+        return np.zeros((0, 4))
+    return HaarFaceDetector(conv).detect(gray)
+
+
+def detect_all(paths: Sequence[str], conv: BoxConvention, n_jobs: int = 2, progress: bool = True) -> list[np.ndarray]:
+    """Detector boxes (K, 4) for each image path (threads: OpenCV releases the GIL)."""
+    from joblib import Parallel, delayed
+    from tqdm.auto import tqdm
+
+    gen = Parallel(n_jobs=n_jobs, prefer="threads", return_as="generator")(delayed(_detect_one)(str(p), conv) for p in paths)
+    return list(tqdm(gen, total=len(paths), desc="face detection", disable=not progress, leave=False))
+
+
+def match_boxes(detections: Sequence[np.ndarray], shapes: np.ndarray, conv: BoxConvention | None = None) -> TrainingBoxes:
+    """Match detections to faces; measure the convention; derive boxes for the faces missed.
+
+    Args:
+        detections: per face, the detector's boxes (K, 4) in its image.
+        shapes: (N, L, 2) annotated landmarks, pixels.
+        conv: detector parameters (offset/scale are measured here and replaced).
+    """
+    conv = conv or BoxConvention()
+    n = len(shapes)
+    boxes = np.zeros((n, 4))
+    detected = np.zeros(n, bool)
+    rel_offset, rel_scale = [], []
+    for k in range(n):
+        j = match_detection(detections[k], shapes[k])
+        if j is not None:
+            boxes[k] = detections[k][j]
+            detected[k] = True
+            o, s = box_relative_to_landmarks(boxes[k], shapes[k])
+            rel_offset.append(o)
+            rel_scale.append(s)
+    if rel_scale:
+        # Medians: a few wrong matches (a neighbour's face, a half-face box) must not move the convention.
+        conv = dataclasses.replace(conv, offset=tuple(float(v) for v in np.median(rel_offset, axis=0)),
+                                   scale=float(np.median(rel_scale)))
+    else:
+        log.warning("the detector found none of the %d faces: boxes derived from landmarks with scale 1", n)
+    for k in np.flatnonzero(~detected):
+        boxes[k] = box_from_landmarks(shapes[k], conv)
+    log.info("face boxes: detector found %d of %d faces (%.1f %%); convention offset (%.3f, %.3f), scale %.3f",
+             detected.sum(), n, 100 * detected.mean(), *conv.offset, conv.scale)
+    return TrainingBoxes(boxes, detected, conv)

@@ -1,0 +1,146 @@
+"""``hcap-train``: train models from annotated data.
+
+    hcap-train landmarks DATA_DIR --config configs/lbf.toml --out model.npz [--onnx model.onnx]
+
+DATA_DIR holds 300-W ``.pts`` files beside images, or one dlib imglab XML / JSON / CSV list
+(:mod:`training.data`).  Faces are boxed by the runtime's detector (:mod:`training.boxes`), the
+LBF cascade (:class:`training.lbf.LBFRegressor`) is fitted and saved as npz; ``--onnx`` also
+exports the graph the runtime loads (:func:`export.onnx_lbf.export_onnx`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hcap.errors import InputError
+
+log = logging.getLogger("hcap.train")
+
+
+@dataclasses.dataclass
+class LBFConfig:
+    """The ``[lbf]`` table of ``configs/lbf.toml``: LBFRegressor parameters (see its docstring)."""
+
+    n_stages: int = 6
+    n_trees: int = 5
+    tree_depth: int = 5
+    n_pool: int = 48
+    n_candidates: int = 400
+    radii: tuple = (0.30, 0.20, 0.14, 0.10, 0.07, 0.05)
+    n_init: int = 4
+    flip: bool = True
+    jitter_scale: float = 0.08
+    jitter_shift: float = 0.05
+    jitter_rotation_deg: float = 10.0
+    subsample: float = 0.25
+    max_features: float = 0.15
+    min_samples_leaf: int = 5
+    ridge_alpha: float = 8.0
+    n_components: int = 48
+    cg_iterations: int = 30
+    seed: int = 0
+
+
+@dataclasses.dataclass
+class TrainingSet:
+    images: list
+    shapes: np.ndarray
+    boxes: np.ndarray
+    detected: np.ndarray
+    convention: object
+    paths: list
+
+
+def load_training_set(data_dir, n_jobs: int = 2, limit: int | None = None, progress: bool = True) -> TrainingSet:
+    """Annotations, grayscale images and detector boxes of a dataset folder or list file."""
+    import cv2
+
+    from hcap.face.face_detect import BoxConvention
+    from training.boxes import detect_all, match_boxes
+    from training.data import read_dataset
+
+    anns = read_dataset(data_dir)
+    if limit:
+        anns = anns[:limit]
+    images = []
+    for a in anns:
+        g = cv2.imread(str(a.image), cv2.IMREAD_GRAYSCALE)
+        if g is None:
+            raise InputError(a.image, "cannot decode the image")
+        images.append(g)
+    shapes = np.stack([a.points for a in anns])
+    dets = detect_all([a.image for a in anns], BoxConvention(), n_jobs=n_jobs, progress=progress)
+    tb = match_boxes(dets, shapes)
+    return TrainingSet(images, shapes, tb.boxes, tb.detected, tb.convention, [str(a.image) for a in anns])
+
+
+def train_landmarks(args) -> int:
+    from hcap.config import load_config, to_dict
+    from training.lbf import LBFRegressor
+
+    cfg = load_config(LBFConfig, args.config, section="lbf", seed=args.seed)
+    t0 = time.perf_counter()
+    ts = load_training_set(args.data_dir, n_jobs=args.jobs, limit=args.limit, progress=not args.quiet)
+    params = to_dict(cfg)
+    params["radii"] = tuple(params["radii"])
+    model = LBFRegressor(**params, n_jobs=args.jobs, progress=not args.quiet)
+    try:
+        model.fit(ts.images, ts.boxes, ts.shapes)
+    except ValueError as exc:
+        raise InputError(args.config or "config", str(exc)) from None
+    total = time.perf_counter() - t0
+    meta = {"box_convention": ts.convention.to_dict(),
+            "training_set": {"path": str(Path(args.data_dir).resolve()), "faces": len(ts.images),
+                             "detected": int(ts.detected.sum()), "name": args.name or Path(args.data_dir).name},
+            "train_seconds_total": total}
+    model.save(args.out, **meta)
+    log.info("saved %s (%d faces, %.0f s total, %.0f s fitting)", args.out, len(ts.images), total, model.fit_seconds_)
+    if args.onnx:
+        from export.onnx_lbf import export_onnx
+
+        model.metadata_ = meta
+        export_onnx(model, args.onnx)
+        log.info("exported %s", args.onnx)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="hcap-train", description="Train hcap models from annotated data.")
+    parser.add_argument("-v", "--verbose", action="count", default=0)
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars, only warnings")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    p = sub.add_parser("landmarks", help="train the LBF landmark regressor")
+    p.add_argument("data_dir", metavar="DATA_DIR", help="folder of images + .pts, or an imglab XML / JSON / CSV list")
+    p.add_argument("--config", default=None, help="TOML with an [lbf] table (default: built-in defaults)")
+    p.add_argument("--out", required=True, help="output model (.npz)")
+    p.add_argument("--onnx", default=None, help="also export the ONNX graph the runtime loads")
+    p.add_argument("--jobs", type=int, default=2, help="parallel landmarks / detection threads")
+    p.add_argument("--limit", type=int, default=None, help="use only the first N faces (quick experiments)")
+    p.add_argument("--seed", type=int, default=None, help="override the config's seed")
+    p.add_argument("--name", default=None, help="training-set name stored in the model (default: folder name)")
+    p.set_defaults(func=train_landmarks)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING if args.quiet else (logging.DEBUG if args.verbose > 1 else logging.INFO)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    try:
+        return int(args.func(args) or 0)
+    except InputError as exc:
+        print(f"hcap-train {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
