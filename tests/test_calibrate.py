@@ -177,8 +177,10 @@ def test_rendered_rig_recovers_relative_pose(rendered):
 
 
 def test_rendered_rig_with_given_depth_intrinsics(rendered):
+    from hcap.calib import RigCalibrator
+
     _, color, depth = rendered
-    r = calibrate_rig(color, depth, BOARD, depth_camera=DEPTH)
+    r = RigCalibrator(board=(9, 6), square_m=0.025, depth_camera=DEPTH).fit(color, depth).result_
     assert not r.depth.calibrated and np.array_equal(r.rig.depth.K, DEPTH.K)
     dt_mm, dr_deg = _pose_error(r.rig.depth_from_color)
     assert dt_mm < 1.0 and dr_deg < 0.1, (dt_mm, dr_deg)

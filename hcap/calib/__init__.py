@@ -14,12 +14,13 @@ Example:
 from hcap.calib.board import (
     Chessboard,
     DetectionConfig,
+    detect_corners,
     find_corners,
     parse_board,
     read_gray,
     resolve_image_paths,
 )
-from hcap.calib.rig import CalibrationConfig, CalibrationResult, ViewResult, calibrate_rig
+from hcap.calib.rig import CalibrationConfig, CalibrationResult, RigCalibrator, ViewResult, calibrate_rig
 from hcap.calib.zhang import (
     CameraCalibration,
     PoseSpread,
@@ -36,12 +37,14 @@ from hcap.calib.zhang import (
 __all__ = [
     "Chessboard",
     "DetectionConfig",
+    "detect_corners",
     "find_corners",
     "parse_board",
     "read_gray",
     "resolve_image_paths",
     "CalibrationConfig",
     "CalibrationResult",
+    "RigCalibrator",
     "ViewResult",
     "calibrate_rig",
     "CameraCalibration",

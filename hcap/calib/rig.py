@@ -335,3 +335,25 @@ def _calibrate_views(
     res = CalibrationResult(rig, board, color, depth, stereo, spread, results, list(dropped), cc, dc)
     rig.extra = res.report()
     return res
+
+
+class RigCalibrator:
+    """Estimator-style wrapper of :func:`calibrate_rig`: options in the constructor, ``fit`` on views.
+
+    Example:
+        >>> calib = RigCalibrator(board=(9, 6), square_m=0.025)
+        >>> calib.board
+        Chessboard(cols=9, rows=6, square_m=0.025)
+    """
+
+    def __init__(self, board: Chessboard | tuple[int, int] = (9, 6), square_m: float = 0.025,
+                 depth_camera: Camera | None = None, config: CalibrationConfig | None = None):
+        self.board = board if isinstance(board, Chessboard) else Chessboard(int(board[0]), int(board[1]), float(square_m))
+        self.depth_camera = depth_camera
+        self.config = config or CalibrationConfig()
+
+    def fit(self, color_images: Sequence[ImageLike], depth_images: Sequence[ImageLike]) -> "RigCalibrator":
+        """Calibrate from paired views; sets ``result_`` (:class:`CalibrationResult`) and ``rig_``."""
+        self.result_ = calibrate_rig(color_images, depth_images, self.board, depth_camera=self.depth_camera, config=self.config)
+        self.rig_ = self.result_.rig
+        return self
