@@ -145,10 +145,12 @@ def heat_weights(vertices: np.ndarray, faces: np.ndarray, rest_joints: np.ndarra
     rest_joints = np.asarray(rest_joints, dtype=np.float64)
     parents = np.asarray(parents)
     segs, owner, _ = bone_segments(rest_joints, parents, leaf_tails(V, rest_joints, parents))
-    dist_seg = point_segment_distance(V, segs)  # (V, S)
     dist = np.full((len(V), J), np.inf)
-    for s, j in enumerate(owner):
-        dist[:, j] = np.minimum(dist[:, j], dist_seg[:, s])
+    chunk = 20000  # vertices at a time: the (N, S, 3) intermediates of a large scan stay ~50 MB
+    for start in range(0, len(V), chunk):
+        dist_seg = point_segment_distance(V[start:start + chunk], segs)  # (N, S)
+        for s, j in enumerate(owner):
+            dist[start:start + chunk, j] = np.minimum(dist[start:start + chunk, j], dist_seg[:, s])
     nearest = dist.argmin(1)
     d_near = np.maximum(dist[np.arange(len(V)), nearest], 1e-3)
     L, M = cotangent_laplacian(V, F)
