@@ -228,6 +228,28 @@ def test_sync_rendered_clock_drift_fitted():
     assert fixed.max_residual_s > 2e-3      # a rate of 1 cannot explain the drift
 
 
+def test_sync_with_jittered_frame_times_from_timestamps(tmp_path):
+    # Frames start up to 8 ms (a quarter frame) early or late; the stream's timestamps say when.
+    # Going through a timestamps CSV, as `--timestamps-b` does, the onsets stay within 0.1 frame.
+    scene = FlashScene((2.3, 3.71, 5.05))
+    a = RenderedCamera(scene, 30.0, 0.0, duration_s=7.0, seed=31)
+    b = RenderedCamera(scene, 30.0, 0.61, duration_s=6.0, seed=32, jitter_s=0.008)
+    csv = tmp_path / "b.csv"
+    csv.write_text("t_s\n" + "".join(f"{t:.9f}\n" for t in b.timestamps))
+    from hcap.io import read_timestamps_csv
+
+    b.timestamps = read_timestamps_csv(csv)
+    res = synchronize(a, b)
+    rate, off = true_clock_map(a, b)
+    assert np.max(np.abs(np.array(res.events_b_s) - b.flash_onsets_stream_s())) < 0.1 / 30
+    t = np.array(a.flash_onsets_stream_s())
+    assert np.max(np.abs(res.a_to_b(t) - (rate * t + off))) < 0.1 / 30
+    # Ignoring the timestamps (index / fps) costs up to the jitter.
+    b.timestamps = None
+    res_plain = synchronize(a, b)
+    assert np.max(np.abs(np.array(res_plain.events_b_s) - b.flash_onsets_stream_s())) > 0.1 / 30
+
+
 def test_single_flash_rate_is_one():
     scene = FlashScene((3.21,))
     a = RenderedCamera(scene, 30.0, 0.0, duration_s=6.0, seed=7)

@@ -332,7 +332,9 @@ def find_events(trace: BrightnessTrace, config: EventConfig | None = None) -> Ev
     runs, baseline, excess, threshold, noise, rejected = detect_flash_runs(trace.fraction, trace.fps, cfg)
     n = len(trace)
     t = trace.time_s
-    periods = np.diff(t, append=t[-1] + trace.frame_period_s) if n > 1 else np.array([trace.frame_period_s])
+    # The exposure time is a camera setting, the same for every frame even when frame starts
+    # jitter (timestamps): the nominal (median) period, not each frame's interval.
+    exposure = cfg.exposure_fraction * trace.frame_period_s
     events = []
     for first, last in runs:
         peak = count_peak = first + int(np.argmax(excess[first:last + 1]))
@@ -367,7 +369,7 @@ def find_events(trace: BrightnessTrace, config: EventConfig | None = None) -> Ev
             lit[excess[idx] < 3.0 * noise] = 0.0  # count changes within the noise are no light
         lit = np.clip(lit, 0.0, 1.0)
         lit[idx.index(peak)] = max(lit[idx.index(peak)], 1.0 - cfg.lit_min)  # the peak is lit by definition
-        onset, end = onset_from_lit_fractions(t[idx], lit, cfg.exposure_fraction * periods[idx], cfg.lit_min)
+        onset, end = onset_from_lit_fractions(t[idx], lit, exposure, cfg.lit_min)
         on = [j for j, o in zip(idx, lit) if o > cfg.lit_min]
         events.append(FlashEvent(
             onset_s=onset, end_s=end, first_frame=on[0], last_frame=on[-1], peak_frame=peak,

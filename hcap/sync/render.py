@@ -73,12 +73,15 @@ class RenderedCamera(FrameSource):
         motion: a bright disc moves across the view.
         missed: indices of scene flashes this camera does not see (occluded, pointing away).
         seed: texture and noise seed.
+        jitter_s: frames start up to this much early or late (uniform); the stream then carries
+            per-frame ``timestamps`` (its clock), as a camera with measured frame times does.
     """
 
     def __init__(self, scene: FlashScene, fps: float, start_s: float = 0.0, duration_s: float | None = None,
                  n_frames: int | None = None, size: tuple[int, int] = (160, 120), clock_rate: float = 1.0,
                  exposure_fraction: float = 1.0, noise_std: float = 2.0, auto_exposure: bool = True,
-                 motion: bool = True, missed: tuple[int, ...] = (), seed: int = 0, name: str | None = None):
+                 motion: bool = True, missed: tuple[int, ...] = (), seed: int = 0, name: str | None = None,
+                 jitter_s: float = 0.0):
         from scipy.ndimage import gaussian_filter
 
         if n_frames is None:
@@ -89,10 +92,16 @@ class RenderedCamera(FrameSource):
         self.size, self.clock_rate, self.exposure_fraction = tuple(size), float(clock_rate), float(exposure_fraction)
         self.noise_std, self.auto_exposure, self.motion = float(noise_std), auto_exposure, motion
         self.missed, self.seed = tuple(missed), seed
-        self.timestamps = None
         self.path = Path(name or f"rendered-{fps:g}fps-seed{seed}")
         w, h = self.size
         rng = np.random.default_rng(seed)
+        # Frame timing jitter (a USB camera's irregular frame starts): frame i starts jitter_i
+        # late, and the camera's timestamps (``self.timestamps``, its clock) record it exactly.
+        if not 0.0 <= jitter_s < 0.5 / fps:
+            raise ValueError(f"jitter_s must be in [0, half a frame), got {jitter_s}")
+        self.jitter_s = float(jitter_s)
+        self._jitter = np.random.default_rng((seed, 7)).uniform(-jitter_s, jitter_s, self.n_frames) if jitter_s else None
+        self.timestamps = np.arange(self.n_frames) / self.fps + self._jitter if jitter_s else None
         tex = gaussian_filter(rng.standard_normal((h, w)), sigma=max(1.0, w / 40))
         tex = (tex - tex.min()) / (np.ptp(tex) + 1e-12)
         self.albedo = (0.15 + 0.6 * tex).astype(np.float32)
@@ -114,7 +123,8 @@ class RenderedCamera(FrameSource):
 
     def world_time(self, index: int) -> float:
         """World time at which frame ``index``'s exposure starts."""
-        return self.start_s + index * self.frame_world_period_s
+        jitter = float(self._jitter[index]) / self.clock_rate if self._jitter is not None and index < self.n_frames else 0.0
+        return self.start_s + index * self.frame_world_period_s + jitter
 
     def stream_time(self, world_s):
         """The camera's clock reading at world time ``world_s``."""
@@ -172,7 +182,7 @@ class RenderedCamera(FrameSource):
             start = int(rng.integers(0, bank.size - n))
             img = lin[..., None] * scale + bank[start:start + n].reshape(shape)
             img += np.float32(0.5)
-            yield Frame(i, i / self.fps, np.clip(img, 0, 255).astype(np.uint8))
+            yield Frame(i, self.time_of(i), np.clip(img, 0, 255).astype(np.uint8))
 
 
 def true_clock_map(a: RenderedCamera, b: RenderedCamera) -> tuple[float, float]:
