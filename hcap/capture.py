@@ -65,6 +65,9 @@ class CaptureConfig:
     # ... and while its centre stays within this many face sizes of where the depth head projects:
     # a shape that drifted off the head is lost even when it looks like a face.
     landmark_max_offset: float = 0.5
+    # Re-detection runs the landmark model's own face detector in the ROI grown this many times
+    # (the head's projection is known to a few centimetres; 0 disables it).
+    roi_search: float = 2.0
     # A face fit whose reprojection RMSE exceeds this (pixels) is treated as lost.
     face_max_rmse_px: float = 6.0
     # Also fit every face without the depth prior (colour only), for the comparison of the method.
@@ -440,9 +443,15 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
                     pts = cand if lm_ok else None
                 if not lm_ok and roi_centre is not None:
                     guess = project_face_landmarks(lm_mean3, R_guess, T_face_g, cam_c)
-                    box = detector.box_from_points(guess).astype(np.float32)
-                    cand = _fit_landmarks(detector, gray, box, None)
-                    lm_ok = _landmarks_ok(detector, cand, gray.shape, roi_centre, cfg)
+                    roi = detector.box_from_points(guess).astype(np.float32)
+                    # The model's own face detector inside the ROI gives boxes of its training
+                    # convention; the ROI box itself (the convention applied to the projected mean
+                    # face) is the fallback when it finds nothing there.
+                    for box in _boxes_in_roi(detector, gray, roi, cfg) + [roi]:
+                        cand = _fit_landmarks(detector, gray, box, None)
+                        lm_ok = _landmarks_ok(detector, cand, gray.shape, roi_centre, cfg)
+                        if lm_ok:
+                            break
                     pts = cand if lm_ok else None
                     redetected = True
         pts_prev = pts
@@ -614,6 +623,27 @@ def _fit_landmarks(detector, gray: np.ndarray, box: np.ndarray, init) -> np.ndar
         return detector.fit(gray, box[None], init=None if init is None else np.asarray(init)[None])[0]
     except _IE:
         return None  # the box left the image or became too small: the face is lost
+
+
+def _boxes_in_roi(detector, gray: np.ndarray, roi: np.ndarray, cfg: CaptureConfig) -> list[np.ndarray]:
+    """Face boxes (at most one) the detector's own face detector finds in the ROI grown by
+    ``cfg.roi_search``, nearest the ROI's centre first; [] when it has none or finds none."""
+    find = getattr(detector, "detect_faces", None)
+    if find is None or cfg.roi_search <= 0:
+        return []
+    h, w = gray.shape
+    c = roi[:2] + roi[2:] / 2
+    half = roi[2:] * cfg.roi_search / 2
+    x0, y0 = np.maximum(0, np.floor(c - half)).astype(int)
+    x1, y1 = np.minimum([w, h], np.ceil(c + half)).astype(int)
+    if x1 - x0 < 24 or y1 - y0 < 24:
+        return []
+    boxes = np.asarray(find(np.ascontiguousarray(gray[y0:y1, x0:x1])), dtype=np.float32).reshape(-1, 4)
+    if len(boxes) == 0:
+        return []
+    boxes[:, :2] += [x0, y0]
+    d = np.linalg.norm(boxes[:, :2] + boxes[:, 2:] / 2 - c, axis=1)
+    return [boxes[int(np.argmin(d))]]
 
 
 def _landmarks_ok(detector, pts, shape, roi_centre, cfg: CaptureConfig) -> bool:
