@@ -201,6 +201,17 @@ def test_swapped_pair_is_flagged_and_dropped(rendered):
     assert {"color[3]", "color[4]"} <= set(unused)
 
 
+def test_large_image_detected_downscaled_refined_at_full_size():
+    cam = Camera.from_focal(2600.0, (2560, 1440))
+    from hcap.calib.render import board_facing_pose
+
+    P = board_facing_pose(BOARD, 0.9, (20, -15, 10))
+    img = render_chessboard(cam, BOARD, P, supersample=4, blur_sigma_px=0.8, noise_std=1.0)
+    c = find_corners(img, BOARD, DetectionConfig(detect_max_side=1280))
+    err = np.linalg.norm(c - project_corners(cam, BOARD, P), axis=1)
+    assert err.max() < 0.15, err.max()
+
+
 def test_fixed_11px_window_fails_on_small_squares_where_adaptive_does_not():
     """Why the window shrinks by default: rendered depth views with ~12-20 px squares."""
     rng = np.random.default_rng(7)
