@@ -11,7 +11,6 @@ import json
 import subprocess
 import sys
 import tomllib
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -20,7 +19,6 @@ import pytest
 from hcap._shared import REPO_ROOT
 from hcap.config import load_config
 from hcap.errors import InputError
-from hcap.io import open_frames
 from hcap.io.frames import Frame, FrameSource
 from hcap.sync import (BrightnessConfig, EventConfig, MatchConfig, MatchError, SyncConfig, count_bright, detect, fit_clock,
                        match_events, onset_from_lit_fractions, synchronize)
