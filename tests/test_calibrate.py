@@ -81,6 +81,7 @@ def test_readme_flags0_left_alone_is_the_5px_window(shared_data):
 
 def test_reference_matches_direct_opencv(shared_data, reference_result):
     """Independent reference: plain cv2 calls on the same corners give the same camera."""
+    shared_data("calib/opencv_stereo")
     r = reference_result
     obj = [BOARD.object_points().astype(np.float32)] * len(r.color_corners)
     rms, K, dist, _, _ = cv2.calibrateCamera(obj, [c.astype(np.float32) for c in r.color_corners], (640, 480), None, None)
