@@ -12,8 +12,9 @@ the flash over its overlap with ``[t_0, t_0 + D]``, so the first partially lit f
 fraction ``o = (t_i + E - t_0) / E`` of the light a fully lit frame gets, and ``t_0 = t_i + E (1 - o)``.
 ``o`` is measured per pixel as (frame - reference) / (fully lit frame - reference) over pixels the
 flash lit but did not saturate (saturated pixels would hide how much light arrived), after
-dividing out the camera's gain change measured on unlit pixels (auto exposure reacts to the
-flash); the median over those pixels ignores what moved.  When every lit pixel saturates (an
+dividing out the camera's gain change (auto exposure reacts to the flash) measured on unlit
+pixels, or, when the flash lit nearly the whole view, from line fits over its fall-off
+(:func:`_lit_by_line_fits`); the median over those pixels ignores what moved.  When every lit pixel saturates (an
 injected white card), the ratio of clipped excesses, or of bright counts, stands in.
 """
 
@@ -230,7 +231,8 @@ def lit_fractions(window: list[np.ndarray], reference: list[np.ndarray], peak: i
     gains = np.ones(len(frames))
     # Only where a real part of the view is unlit: if the flash lit nearly everything, the few
     # "unlit" pixels are lit ones whose gain dropped, and a gain from them would be wrong.
-    if np.count_nonzero(unlit) >= max(cfg.min_pixels, 0.05 * np.count_nonzero(usable)):
+    have_unlit = np.count_nonzero(unlit) >= max(cfg.min_pixels, 0.05 * np.count_nonzero(usable))
+    if have_unlit:
         r = ref[unlit]
         gains = np.array([np.median(v[unlit] / r) for v in frames])
     gains = np.clip(gains, 0.2, 5.0)
@@ -250,7 +252,6 @@ def lit_fractions(window: list[np.ndarray], reference: list[np.ndarray], peak: i
     # Unsaturated lit pixels must be a real share of the lit ones: a flash's fall-off gives many,
     # while a hard-edged saturated card leaves only a few codec-ringing or moving pixels.
     if np.count_nonzero(unsat) >= max(cfg.min_pixels, cfg.min_unsaturated_share * np.count_nonzero(lit)):
-        have_unlit = bool(np.any(gains != 1.0))
         m = unsat & (ref >= 0.1 * white)  # ratios need a reference well above the noise
         if np.count_nonzero(m) < cfg.min_pixels:
             m = unsat
