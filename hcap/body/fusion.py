@@ -217,35 +217,36 @@ def integrate_tsdf(volume: TSDFVolume, depth_m: torch.Tensor, subject: torch.Ten
                 + torch.from_numpy((P[row, 1] * ax[1]).astype(np.float32))[None, :, None]
                 + torch.from_numpy((P[row, 2] * ax[2]).astype(np.float32))[None, None, :])
     z = affine(2)
-    inv_z = 1.0 / z.clamp_min(1e-3)
-    # Pixel lookup in a table padded by one "no reading" pixel all round: voxels outside the image
+    inv_z = torch.reciprocal(z.clamp_min(1e-3))
+    # Pixel lookup in tables padded by one "no reading" pixel all round: voxels outside the image
     # (or behind the camera) land on the border and are left alone.
     u = (affine(0) * inv_z).add_(1.5).clamp_(0, W + 1).to(torch.int32)
     v = (affine(1) * inv_z).add_(1.5).clamp_(0, H + 1).to(torch.int32)
-    u.masked_fill_(z <= 1e-3, 0)
-    pix = v.mul_(W + 2).add_(u)
-    # One gather of (signed depth, ray length): + for the subject's readings, - for others, 0 none.
+    corners = np.array(np.meshgrid(*[[a[0], a[-1]] for a in ax], indexing="ij")).reshape(3, -1)
+    if (P[2, :3] @ corners + P[2, 3]).min() <= 1e-3:  # part of the box behind the camera
+        u.masked_fill_(z <= 1e-3, 0)
+    pix = v.mul_(W + 2).add_(u).long()
+    # Signed depth (+ the subject's readings, - others, 0 none) and ray length per pixel.
     rn = ray_norm if ray_norm is not None else _rays_norm(camera)
-    signed = torch.where(subject, depth_m, -depth_m)
-    table = torch.zeros(H + 2, W + 2, 2)
-    table[1:-1, 1:-1, 0] = signed
-    table[1:-1, 1:-1, 1] = rn
-    g = table.reshape(-1, 2)[pix.reshape(-1)].reshape(z.shape + (2,))
-    val, rn_v = g[..., 0], g[..., 1]
-    sdf = (val.abs() - z).mul_(rn_v)  # signed distance along the ray
+    pad = torch.nn.functional.pad
+    val = torch.take(pad(torch.where(subject, depth_m, -depth_m), (1, 1, 1, 1)), pix)
+    rn_v = torch.take(pad(rn, (1, 1, 1, 1)), pix)
     trunc = volume.truncation_m
     subj = val > 0
     other = val < 0
-    band = subj & (sdf >= -trunc)
-    upd = band | (other & (sdf > trunc))
-    obs = torch.where(band, sdf.div_(trunc).clamp_(max=1.0), 1.0)
-    w_new = volume.weight + upd
+    sdf_t = val.abs_().sub_(z).mul_(rn_v.mul_(1.0 / trunc))  # signed distance along the ray / truncation
+    band = subj & (sdf_t >= -1.0)
+    upd = band | (other & (sdf_t > 1.0))
+    obs = torch.where(band, sdf_t.clamp(max=1.0), 1.0)
+    updf = upd.float()
+    w_new = volume.weight + updf
     # Running average: tsdf += (obs - tsdf) / w_new where updated.
-    volume.tsdf.add_(obs.sub_(volume.tsdf).mul_(upd).div_(w_new.clamp_min(1.0)))
+    volume.tsdf.add_(obs.sub_(volume.tsdf).mul_(updf).div_(w_new.clamp_min(1.0)))
     torch.clamp(w_new, max=max_weight, out=volume.weight)
     # Occlusion votes for the voxels no band reaches: +1 behind the subject, -1 at or in front of
     # another surface (the floor behind the feet is occluded in a few views only).
-    volume.behind += (subj & ~band).to(torch.int16) - (other & (sdf > -1.0)).to(torch.int16)
+    vote = torch.where(other & (sdf_t > -1.0), -1, (subj & ~band).to(torch.int16))
+    volume.behind += vote.to(torch.int16)
 
 
 def _sample(volume: TSDFVolume, grid_vol: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
@@ -268,13 +269,18 @@ class RaycastMaps(NamedTuple):
 
 
 def raycast_tsdf(volume: TSDFVolume, camera: Camera, body_from_camera: np.ndarray, max_steps: int = 200,
-                 normal_step_m: float | None = None) -> RaycastMaps:
+                 normal_step_m: float | None = None, pixel_mask: torch.Tensor | None = None,
+                 start_z: torch.Tensor | None = None) -> RaycastMaps:
     """Vertex and normal maps of the volume's first + to - zero crossing seen from a camera.
 
     Rays march from where they enter the box, by 0.8 of the truncation times the TSDF value (never
     less than a voxel): in free space (+1) that skips most of the band, near the surface it slows.
     Normals are central differences of the TSDF ``normal_step_m`` either side (default: half the
     truncation): a one-voxel stencil sees the single-frame noise and the pixel footprints' steps.
+
+    ``pixel_mask`` (h, w) limits the rays cast (the tracker casts only around the last frame's
+    subject) and ``start_z`` (h, w, 0 = none) starts rays at that depth instead of the box: both
+    are the previous frame's, which is where the model's surface was just fused.
 
     Example:
         >>> cam = Camera.from_focal(20.0, (16, 16))
@@ -300,8 +306,18 @@ def raycast_tsdf(volume: TSDFVolume, camera: Camera, body_from_camera: np.ndarra
         t1 = (hi - o) * inv
         t_near = torch.minimum(t0, t1).amax(-1).clamp_min(0.0)
         t_far = torch.maximum(t0, t1).amin(-1)
+        if start_z is not None:
+            # z along a pixel's ray -> distance along the unit ray: z * |(x, y, 1)|.  A hinted ray
+            # looks for the surface within 12 truncations (~0.5 m) of its start, not through the box.
+            t_start = start_z.reshape(-1) * dirs_c.norm(dim=-1)
+            hinted = start_z.reshape(-1) > 0
+            t_near = torch.where(hinted, torch.maximum(t_near, t_start), t_near)
+            t_far = torch.where(hinted, torch.minimum(t_far, t_near + 12 * volume.truncation_m), t_far)
         grid_vol = volume.tsdf[None, None]
-        active = torch.nonzero(t_near < t_far).squeeze(-1)
+        go_ray = t_near < t_far
+        if pixel_mask is not None:
+            go_ray &= pixel_mask.reshape(-1)
+        active = torch.nonzero(go_ray).squeeze(-1)
         t = t_near[active].clone()
         f_prev = torch.ones_like(t)
         t_prev = t.clone()
@@ -357,6 +373,11 @@ def se3_exp(xi: torch.Tensor) -> torch.Tensor:
 class PointToPlaneEnergy(nn.Module):
     """Point-to-plane residuals ``n_i · ((I + [omega]x) p_i + v − q_i)`` of data points against model points.
 
+    Linearised about the current estimate (``R = I + [omega]x``): ICP steps are small and the exact
+    ``exp(xi)`` is applied to the pose afterwards.  Then ``r_i = n_i · (p_i − q_i) + (p_i × n_i) · omega
+    + n_i · v``, so the module keeps ``(p_i × n_i, n_i)`` as one (N, 6) buffer and a residual costs one
+    matrix-vector product (its autograd Jacobian is that buffer).
+
     Buffers: ``points`` (N, 3) data in the current estimate's frame, ``targets`` (N, 3) model points,
     ``normals`` (N, 3) model normals, ``weights`` (N,) robust weights; the variable is the twist ``xi`` (6,).
     """
@@ -370,12 +391,12 @@ class PointToPlaneEnergy(nn.Module):
         self.register_buffer("targets", targets)
         self.register_buffer("normals", normals)
         self.register_buffer("weights", weights)
+        sw = weights.sqrt()[:, None]
+        self.register_buffer("lever", sw * torch.cat([torch.linalg.cross(points, normals), normals], 1))  # (N, 6)
+        self.register_buffer("offset", sw[:, 0] * ((points - targets) * normals).sum(-1))  # (N,)
 
     def residuals(self, xi: torch.Tensor) -> torch.Tensor:
-        # Linearised about the current estimate (R = I + [omega]x): ICP steps are small, the exact
-        # exp(xi) is applied to the pose afterwards, and the Jacobian stays cheap.
-        moved = self.points + torch.linalg.cross(xi[:3].expand_as(self.points), self.points) + xi[3:]
-        return self.weights.sqrt() * ((moved - self.targets) * self.normals).sum(-1)
+        return self.lever @ xi + self.offset
 
     def forward(self, xi: torch.Tensor) -> torch.Tensor:
         return (self.residuals(xi) ** 2).sum()
@@ -703,7 +724,7 @@ def scan_frames(frames, camera: Camera, config: ScanConfig | None = None, progre
             partial = ScanResult(None, volume, np.stack(poses), floor, track)
             if n_sub < 100:
                 raise _lost(source, k, f"tracking lost: {n_sub} readings in the scan box", partial)
-            maps = raycast_tsdf(volume, cam_rc, prev)
+            maps = raycast_tsdf(volume, cam_rc, prev, pixel_mask=prev_mask, start_z=prev_start)
             idx = torch.nonzero(subject.reshape(-1)).squeeze(-1)
             res = track_frame(Pc.reshape(-1, 3)[idx], idx, camera.size, maps, prev, pred, cfg)
             rot, trans = _motion(prev, res.body_from_camera, centre)
@@ -721,8 +742,30 @@ def scan_frames(frames, camera: Camera, config: ScanConfig | None = None, progre
             subject = _subject_mask(depth, Pc, pose, volume, cfg)
         integrate_tsdf(volume, depth, subject, camera, pose, cfg.max_weight, ray_norm)
         poses.append(pose)
+        prev_mask, prev_start = _raycast_hints(depth, subject, ds, cfg.truncation_m)
     assert volume is not None
     return ScanResult(extract_mesh(volume), volume, np.stack(poses), floor, track)
+
+
+def _raycast_hints(depth: torch.Tensor, subject: torch.Tensor, ds: int, truncation_m: float,
+                   dilate_px: int = 4) -> tuple[torch.Tensor, torch.Tensor]:
+    """The next raycast's pixel mask (this frame's subject, downsampled by ``ds`` and dilated by
+    ``dilate_px`` so newly seen parts are cast too) and start depths (3 truncations before the
+    nearest reading of each block)."""
+    import torch.nn.functional as F
+
+    H, W = depth.shape
+    h, w = H // ds, W // ds
+    m = subject[: h * ds, : w * ds].float()[None, None]
+    z = torch.where(subject, depth, torch.full_like(depth, float("inf")))[: h * ds, : w * ds][None, None]
+    mask = F.max_pool2d(m, ds) if ds > 1 else m
+    zmin = -F.max_pool2d(-z, ds) if ds > 1 else z
+    k = 2 * dilate_px + 1
+    mask = F.max_pool2d(mask, k, stride=1, padding=dilate_px)[0, 0] > 0
+    # Pixels of the dilated rim start from their neighbourhood's nearest reading.
+    zmin = torch.where(torch.isfinite(zmin), zmin, -F.max_pool2d(-zmin, k, stride=1, padding=dilate_px))[0, 0]
+    start = torch.where(torch.isfinite(zmin), (zmin - 3 * truncation_m).clamp_min(0.0), torch.zeros(()))
+    return mask, start
 
 
 def _lost(source, k: int, problem: str, partial: ScanResult) -> TrackingLostError:
