@@ -97,6 +97,9 @@ class DepthConfig:
     # ... when the readings around the gap differ by less than this share of the depth: across a
     # gap the surface is unseen, and a chin stands ~8 cm in front of the chest at 1 m.
     bridge_jump_rel: float = 0.10
+    # Parts smaller than this share of the person, within bridge_px of it at its depth, join it:
+    # edge holes cut thin limbs off at a distance (both shins of a person 4 m away, at 320x240).
+    fragment_max_share: float = 0.6
     # Background subtraction margin (when a background model is given): a pixel is foreground when
     # it is this much (plus jump_rel of its depth) in front of the empty scene.
     background_margin_m: float = 0.05
@@ -407,13 +410,13 @@ def _bridge_holes(depth_m: np.ndarray, mask: np.ndarray, k: int, jump_rel: float
 
 
 def attach_fragments(labels: np.ndarray, person: int, depth_m: np.ndarray, reach_px: int,
-                     jump_rel: float = 0.10, max_share: float = 0.3) -> np.ndarray:
+                     jump_rel: float = 0.10, max_share: float = 0.6, passes: int = 2) -> np.ndarray:
     """The person's mask (H, W) with the small parts that lie within ``reach_px`` of it at its depth.
 
     Edge holes cut thin limbs at a distance (a hand at 4 m is two pixels wide, and the sensor drops
-    pixels beside depth jumps), leaving a hand or a foot as a fragment of its own.  A part joins
-    when it is smaller than ``max_share`` of the person and its median depth is within
-    ``jump_rel`` of the person's pixels next to it.
+    pixels beside depth jumps), leaving a hand, a foot or both shins as fragments of their own.  A
+    part joins when it is smaller than ``max_share`` of the person and some of the person's pixels
+    next to it lie within ``jump_rel`` of its median depth; ``passes`` rounds reach fragments of fragments.
 
     Example:
         >>> lab = np.zeros((1, 12), np.int32); lab[0, :6] = 1; lab[0, 8] = 2; lab[0, 7] = 3
@@ -427,22 +430,31 @@ def attach_fragments(labels: np.ndarray, person: int, depth_m: np.ndarray, reach
     if reach_px < 1:
         return mask
     k = np.ones((2 * reach_px + 1, 2 * reach_px + 1), np.uint8)
-    near = cv2.dilate(mask.astype(np.uint8), k).astype(bool)
-    cand = np.unique(labels[near & ~mask & (labels > 0)])
     n_person = int(mask.sum())
     out = mask.copy()
-    for lab in cand:
-        part = labels == lab
-        n = int(part.sum())
-        if n > max_share * n_person:
-            continue
-        z_part = float(np.median(depth_m[part]))
-        touch = cv2.dilate(part.astype(np.uint8), k).astype(bool) & mask
-        if not touch.any():
-            continue
-        z_person = float(np.median(depth_m[touch]))
-        if abs(z_part - z_person) < jump_rel * z_person:
-            out |= part
+    done = {int(person)}
+    for _ in range(passes):
+        near = cv2.dilate(out.astype(np.uint8), k).astype(bool)
+        cand = [int(c) for c in np.unique(labels[near & ~out & (labels > 0)]) if int(c) not in done]
+        grown = False
+        for lab in cand:
+            part = labels == lab
+            if int(part.sum()) > max_share * n_person:
+                continue
+            done.add(lab)
+            touch = cv2.dilate(part.astype(np.uint8), k).astype(bool) & out & (depth_m > 0)
+            part_z = part & (depth_m > 0)
+            if not touch.any() or not part_z.any():
+                continue
+            # Joined when some of the person's pixels next to it lie at its depth (a raised knee
+            # beside a standing shin is nearer; the thigh the shin belongs to is not).
+            z_part = float(np.median(depth_m[part_z]))
+            same = np.abs(depth_m[touch] - z_part) < jump_rel * z_part
+            if int(same.sum()) >= min(3, int(touch.sum())):
+                out |= part
+                grown = True
+        if not grown:
+            break
     return out
 
 
@@ -609,13 +621,18 @@ def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None =
         raise NoPersonError(source, f"no person found: no part of plausible human size (height {cfg.min_height_m}-"
                                  f"{cfg.max_height_m} m, width <= {cfg.max_width_m} m, area >= {cfg.min_area_m2} m^2) "
                                  f"in the depth range {cfg.min_depth_m}-{cfg.max_depth_m} m")
-    mask = attach_fragments(labels, best, depth, bridge, cfg.bridge_jump_rel)
+    mask = attach_fragments(labels, best, depth, bridge, cfg.bridge_jump_rel, cfg.fragment_max_share)
     measured = mask & fg
     ys, xs = np.nonzero(measured)
     points = P[ys, xs]
     pixels = np.stack([xs, ys], axis=1).astype(np.float32)
     normals = depth_normals(P, measured, cfg.normal_step_px, cfg.normal_smooth_px, cfg.jump_rel)[ys, xs]
-    height, width = sizes
+    # Size of the final silhouette (fragments attached), as _pick_person measures it.
+    horiz = np.cross(up, [0.0, 0.0, 1.0])
+    horiz = horiz / max(np.linalg.norm(horiz), 1e-9)
+    hgt, wid = points @ up, points @ horiz
+    height = float(np.percentile(hgt, 99.5) - np.percentile(hgt, 0.5))
+    width = float(np.percentile(wid, 99.5) - np.percentile(wid, 0.5))
     head = head_center(points, pixels, up, camera.size, cfg.head_band_m, cfg.head_depth_offset_m)
     log.debug("person: %d px, %.2f m tall, %.2f m wide, %s %.3f", len(points), height, width, cfg.select, best_key)
     return PersonSegment(mask=mask, points=points, pixels=pixels, normals=normals, contour=silhouette_contour(mask),

@@ -1,0 +1,105 @@
+"""Speed (and accuracy) of ``hcap body track`` at 320x240: frames per second, medians over frames.
+
+Renders a held-out CMU clip with the synth (Kinect-like noise, holes, floor and wall), then times, per
+frame, the depth preprocessing (``segment_person`` with the floor found once) and the pose fit
+(``BodyTracker.fit_frame``, warm-started), with torch on 2 threads (the target: >= 30 frames/s on 2
+cores; the method ran at 3 frames/s).  The peer in the same run is the same tracker with the
+Jacobian by ``torch.func.jacfwd`` of the whole residual vector (``jacobian = "autograd"``); the ratio
+is quoted.  MPJPE against the render's ground truth is reported beside the speed.
+
+Run: ``python benchmarks/bench_body_track.py [--frames 60] [--clip mocap/cmu_daz/salsa_27.bvh]``
+Writes ``benchmarks/results/bench_body_track.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def run(tracker, segs_raw, camera, depth_cfg, gt):
+    from hcap.body.depth import segment_person
+
+    t_seg, t_fit, poses, iters = [], [], [], []
+    floor = None
+    q1 = q2 = None
+    for raw in segs_raw:
+        t0 = time.perf_counter()
+        seg = segment_person(raw, camera, depth_cfg, floor=floor)
+        floor = seg.floor if floor is None else floor
+        t1 = time.perf_counter()
+        fit = tracker.fit_frame(seg, q1, q2)
+        t2 = time.perf_counter()
+        t_seg.append(t1 - t0)
+        t_fit.append(t2 - t1)
+        iters.append(fit.iterations)
+        poses.append(fit.q)
+        q2, q1 = q1, fit.q
+    J = tracker.joints(np.stack(poses))
+    err = np.linalg.norm(J - gt[: len(J)], axis=-1) * 1000
+    # The first frame starts from the rest pose (tens of iterations): speed is measured on the rest.
+    seg_ms = float(np.median(t_seg[1:]) * 1000)
+    fit_ms = float(np.median(t_fit[1:]) * 1000)
+    return {"segment_ms": seg_ms, "fit_ms": fit_ms, "frame_ms": seg_ms + fit_ms, "fps": 1000.0 / (seg_ms + fit_ms),
+            "first_frame_s": float(t_fit[0]), "mean_iterations": float(np.mean(iters[1:])),
+            "mpjpe_mm": float(err.mean())}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--clip", default="mocap/cmu_3dsmax/bvh11_131_03.bvh", help="held out from the prior")
+    ap.add_argument("--start", type=int, default=120, help="first source frame (skips the T-pose frames)")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--peer-frames", type=int, default=15, help="frames for the slow autograd peer")
+    args = ap.parse_args()
+
+    import cv2
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from hcap._shared import REPO_ROOT, shared_data_dir
+    from hcap.body.energies import PosePriorEnergy
+    from hcap.body.model import SkinnedBody
+    from hcap.body.prior import PosePrior
+    from hcap.body.synth import SynthConfig, synthesize
+    from hcap.body.tracking import BodyTracker, TrackConfig
+    from hcap.camera import Camera
+
+    bvh = shared_data_dir() / args.clip
+    with tempfile.TemporaryDirectory() as tmp:
+        synthesize(bvh, tmp, frames=args.frames, config=SynthConfig(size=(320, 240), start=args.start))
+        camera = Camera.load(Path(tmp) / "intrinsics.json")
+        raws = [cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in sorted((Path(tmp) / "depth").glob("*.png"))]
+        gt = np.load(Path(tmp) / "gt_joints.npy")
+    body = SkinnedBody.load("default")
+    prior = PosePrior.load("default")
+    results = {}
+    for name, cfg, n in (("chain", TrackConfig(), len(raws)), ("autograd", TrackConfig(jacobian="autograd"), args.peer_frames)):
+        tracker = BodyTracker(body, camera, PosePriorEnergy.from_pose_prior(prior), cfg)
+        results[name] = run(tracker, raws[:n], camera, cfg.depth, gt)
+        results[name]["frames"] = n
+        r = results[name]
+        print(f"{name:9s} {n:3d} frames: segment {r['segment_ms']:.1f} ms + fit {r['fit_ms']:.1f} ms = "
+              f"{r['frame_ms']:.1f} ms/frame -> {r['fps']:.1f} frames/s (median; {r['mean_iterations']:.1f} iterations), "
+              f"MPJPE {r['mpjpe_mm']:.1f} mm")
+    ratio = results["autograd"]["fit_ms"] / results["chain"]["fit_ms"]
+    print(f"fit speed-up of the chain-rule Jacobian over jacfwd: {ratio:.1f}x; target 30 frames/s, method 3 frames/s")
+    out = {"clip": args.clip, "start": args.start, "size": [320, 240], "threads": args.threads,
+           "load_average": os.getloadavg(), "machine": platform.platform(), "results": results,
+           "speedup_chain_over_autograd": ratio, "target_fps": 30.0, "method_fps": 3.0}
+    path = REPO_ROOT / "benchmarks" / "results" / "bench_body_track.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=2) + "\n")
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
