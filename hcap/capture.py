@@ -65,6 +65,9 @@ class CaptureConfig:
     # ... and while its centre stays within this many face sizes of where the depth head projects:
     # a shape that drifted off the head is lost even when it looks like a face.
     landmark_max_offset: float = 0.5
+    # Grey-level standard deviation a face's landmark region must show (8-bit levels): a blank wall
+    # has ~2 (sensor noise), a face well over 15.
+    min_face_contrast: float = 8.0
     # Re-detection runs the landmark model's own face detector in the ROI grown this many times
     # (the head's projection is known to a few centimetres; 0 disables it).
     roi_search: float = 2.0
@@ -439,7 +442,7 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
                 if pts_prev is not None:
                     box = detector.box_from_points(pts_prev).astype(np.float32)
                     cand = _fit_landmarks(detector, gray, box, pts_prev)
-                    lm_ok = _landmarks_ok(detector, cand, gray.shape, roi_centre, cfg)
+                    lm_ok = _landmarks_ok(detector, cand, gray, roi_centre, cfg)
                     pts = cand if lm_ok else None
                 if not lm_ok and roi_centre is not None:
                     guess = project_face_landmarks(lm_mean3, R_guess, T_face_g, cam_c)
@@ -449,7 +452,7 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
                     # face) is the fallback when it finds nothing there.
                     for box in _boxes_in_roi(detector, gray, roi, cfg) + [roi]:
                         cand = _fit_landmarks(detector, gray, box, None)
-                        lm_ok = _landmarks_ok(detector, cand, gray.shape, roi_centre, cfg)
+                        lm_ok = _landmarks_ok(detector, cand, gray, roi_centre, cfg)
                         if lm_ok:
                             break
                     pts = cand if lm_ok else None
@@ -646,9 +649,10 @@ def _boxes_in_roi(detector, gray: np.ndarray, roi: np.ndarray, cfg: CaptureConfi
     return [boxes[int(np.argmin(d))]]
 
 
-def _landmarks_ok(detector, pts, shape, roi_centre, cfg: CaptureConfig) -> bool:
+def _landmarks_ok(detector, pts, gray: np.ndarray, roi_centre, cfg: CaptureConfig) -> bool:
     from hcap.face.landmarks import MIN_BOX_PX
 
+    shape = gray.shape
     if pts is None or not np.all(np.isfinite(pts)):
         return False
     res = float(detector.shape_residual(np.asarray(pts)[None])[0])
@@ -656,6 +660,12 @@ def _landmarks_ok(detector, pts, shape, roi_centre, cfg: CaptureConfig) -> bool:
     h, w = shape
     inside = bool(np.all(pts >= 0) and np.all(pts[:, 0] < w) and np.all(pts[:, 1] < h))
     ok = res <= cfg.landmark_max_residual and inside and box[2] >= MIN_BOX_PX
+    if ok:
+        # A cascade started from the previous shape keeps a plausible shape even on an empty
+        # image (it barely moves): the face's region must show some contrast.
+        x0, y0 = np.floor(pts.min(0)).astype(int)
+        x1, y1 = np.ceil(pts.max(0)).astype(int) + 1
+        ok = float(gray[y0:y1, x0:x1].std()) >= cfg.min_face_contrast
     if ok and roi_centre is not None:
         size = max(float(np.ptp(pts[:, 0])), float(np.ptp(pts[:, 1])), 1.0)
         ok = float(np.linalg.norm(pts.mean(0) - roi_centre)) <= (cfg.landmark_max_offset + 0.5) * size

@@ -87,7 +87,9 @@ def test_capture_recovers_the_truth(session, captured):
 
 
 def test_lost_face_frames_are_flagged_and_interpolated(session, tmp_path):
-    # Cut the face video short: the last Kinect frames have no face frame at all.
+    from scipy.spatial.transform import Rotation, Slerp
+
+    # The face leaves the view between the two flashes: those face frames show an empty grey scene.
     sess = tmp_path / "session"
     shutil.copytree(session, sess)
     cap = cv2.VideoCapture(str(sess / "face.avi"))
@@ -97,22 +99,26 @@ def test_lost_face_frames_are_flagged_and_interpolated(session, tmp_path):
         if not ok:
             break
         frames.append(img)
-    keep = int(0.75 * len(frames))
+    gone = range(22, 30)
     w = cv2.VideoWriter(str(sess / "face.avi"), cv2.VideoWriter_fourcc(*"MJPG"), SMALL.fps_face, SMALL.color_size)
-    for img in frames[:keep]:
-        w.write(img)
+    for i, img in enumerate(frames):
+        w.write(np.full_like(img, 100) if i in gone else img)
     w.release()
     res = capture(sess, tmp_path / "out", CaptureConfig(overlays=False), resume=False, progress=False)
     p = res.params
     n = len(p["times_s"])
-    no_face = p["face_frame"] < 0
-    assert no_face.sum() >= 3 and n == int(round(SMALL.seconds * SMALL.fps_kinect))
-    assert p["face_lost"][no_face].all() and p["landmarks_lost"][no_face].all()
-    # Held at the last fitted frame (the end of the take), never NaN, flagged in frames.csv.
-    last = np.flatnonzero(~p["face_lost"])[-1]
-    assert np.allclose(p["face_R"][no_face], p["face_R"][last]) and np.all(np.isfinite(p["face_T"]))
+    no_face = np.isin(p["face_frame"], list(gone))
+    assert no_face.sum() >= 6 and n == int(round(SMALL.seconds * SMALL.fps_kinect))
+    assert p["landmarks_lost"][no_face].all() and p["face_lost"][no_face].all()
+    # Interpolated across the gap (slerp between the fitted frames either side), flagged, never NaN.
+    ok = np.flatnonzero(~p["face_lost"])
+    k = np.flatnonzero(no_face)
+    a, b = ok[ok < k[0]][-1], ok[ok > k[-1]][0]
+    R = Rotation.from_rotvec(p["face_R"][[a, b]])
+    want = Slerp([a, b], R)(k).as_rotvec()
+    assert np.allclose(p["face_R"][k], want, atol=1e-6) and np.all(np.isfinite(p["face_T"]))
     rows = list(csv.DictReader(open(tmp_path / "out" / "frames.csv")))
-    assert all(rows[k]["interpolated"] == "1" for k in np.flatnonzero(no_face))
+    assert len(rows) == n and all(rows[j]["interpolated"] == "1" for j in k)
 
 
 def test_resume_continues_from_the_last_finished_frame(session, captured, tmp_path):
