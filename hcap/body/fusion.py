@@ -671,13 +671,15 @@ def fit_volume_budget(volume: TSDFVolume, config: ScanConfig, max_voxels: int = 
     return TSDFVolume.empty(volume.origin, shape, vox, max(volume.truncation_m, 2 * vox))
 
 
-def scan_frames(frames, camera: Camera, config: ScanConfig | None = None, progress: bool = True) -> ScanResult:
+def scan_frames(frames, camera: Camera, config: ScanConfig | None = None, progress: bool = True,
+                extract: bool = True) -> ScanResult:
     """Fuse raw depth frames into a scan (see the module doc).
 
     Args:
         frames: a sequence of ``(source, raw)`` pairs: a name for messages and the (H, W) uint16 frame.
         camera: the depth camera's intrinsics at the frames' size.
         config: the settings.
+        extract: run marching cubes at the end (False: ``mesh`` is None, the volume is fused only).
 
     Raises:
         InputError: too few frames, a bad frame, nothing in range / no person in frame 0.
@@ -744,7 +746,7 @@ def scan_frames(frames, camera: Camera, config: ScanConfig | None = None, progre
         poses.append(pose)
         prev_mask, prev_start = _raycast_hints(depth, subject, ds, cfg.truncation_m)
     assert volume is not None
-    return ScanResult(extract_mesh(volume), volume, np.stack(poses), floor, track)
+    return ScanResult(extract_mesh(volume) if extract else None, volume, np.stack(poses), floor, track)
 
 
 def _raycast_hints(depth: torch.Tensor, subject: torch.Tensor, ds: int, truncation_m: float,
