@@ -67,6 +67,8 @@ class TrackConfig:
     max_match_m: float = 0.25
     # The first frame starts far from the person: accept far matches and tighten them as it converges.
     first_max_match_m: float = 0.6
+    # Gate of the data->model half (wider: unexplained depth must reach the model).
+    data_match_m: float = 0.6
     # Residuals beyond this are down-weighted (Huber): segmentation leftovers must not drag a limb.
     huber_m: float = 0.03
     # A model vertex is visible when no other vertex splats this much nearer into its z-buffer cell
@@ -79,6 +81,9 @@ class TrackConfig:
     # autograd) times the terms' autograd derivatives; "autograd": torch.func.jacfwd of the whole
     # residual vector (the reference; ~10x slower).  Both give the same matrix (tested).
     jacobian: str = "chain"
+    # Model vertices lower than the floor clearance plus this are left out of the model->data and
+    # silhouette terms: the floor cut took their data with it, and they would pull the feet up.
+    floor_margin_m: float = 0.03
     # Levenberg-Marquardt: initial damping (relative to the diagonal).
     damping: float = 1e-3
     # Predict each frame from the last two (constant velocity) rather than repeating the last pose.
@@ -512,31 +517,41 @@ class BodyTracker:
             vs_np, vn_np = vs.numpy(), vn.numpy()
             vis = visible_vertices(vs_np, vn_np, self.camera, cfg.visibility_m, occluders=verts.numpy())
             vis_idx = np.flatnonzero(vis)
+            # Model vertices the preprocessing could not have kept: those within the floor's clearance.
+            if seg.floor is not None and cfg.depth.floor:
+                observable = seg.floor.distance(vs_np) > cfg.depth.floor_clearance_m + cfg.floor_margin_m
+            else:
+                observable = np.ones(len(vs_np), bool)
             # data -> model: each sampled depth point to its closest visible model vertex.
             d2m = m2d = None
             if len(vis_idx):
                 dist, k = cKDTree(vs_np[vis_idx]).query(pts_np, k=1)
-                keep = dist < gate
+                # Depth no part of the model explains must still pull the nearest part over (a lost
+                # leg comes back this way), so this half's gate is wide; Huber weights keep it gentle.
+                keep = dist < max(gate, cfg.data_match_m)
                 sub = torch.from_numpy(vis_idx[k[keep]])
                 c = torch.from_numpy(np.minimum(1.0, cfg.huber_m / np.maximum(dist[keep], 1e-9)).astype(np.float32))
                 # Point-to-plane along the model's normal: the mesh normal is exact, while normals of
                 # a Kinect's depth at 3 m (noise ~2 cm) are not; it is held fixed within the iteration.
                 d2m = (sub, pts[keep], None if cfg.data_point_to_point else vn[sub], c)
                 # model -> data: each visible model vertex to its closest depth point (the method's E_icp).
-                dist2, k2 = data_tree.query(vs_np[vis_idx], k=1)
+                # Only where the depth could show it: the soles near the floor were cut away with it.
+                seen_idx = vis_idx[observable[vis_idx]]
+                dist2, k2 = data_tree.query(vs_np[seen_idx], k=1)
                 keep2 = dist2 < gate
-                sub2 = torch.from_numpy(vis_idx[keep2])
+                sub2 = torch.from_numpy(seen_idx[keep2])
                 c2 = torch.from_numpy(np.minimum(1.0, cfg.huber_m / np.maximum(dist2[keep2], 1e-9)).astype(np.float32))
                 m2d = (sub2, torch.from_numpy(all_pts[k2[keep2]]), vn[sub2], c2)
-            lin = sil.linearise(vs) if sil is not None else None
-            fn = self._residual_fn(d2m, m2d, (sil, all_sub, lin), qp, qp2)
+            sil_sub = torch.from_numpy(np.flatnonzero(observable))
+            lin = sil.linearise(vs[sil_sub]) if sil is not None else None
+            fn = self._residual_fn(d2m, m2d, (sil, sil_sub, lin), qp, qp2)
             # Differentiate with respect to the free entries of q only (the held joints stay put).
             free = self._free
             if cfg.jacobian == "autograd":
                 r = fn(q)
                 Jm = torch.func.jacfwd(lambda x: fn(torch.index_put(q, (free,), x)))(q[free])
             else:
-                r, Jm = self._linearise(q, d2m, m2d, (sil, all_sub, lin), qp, qp2)
+                r, Jm = self._linearise(q, d2m, m2d, (sil, sil_sub, lin), qp, qp2)
             e0 = float(r.square().sum())
             for _ in range(4):
                 q_new = q.clone()
@@ -628,10 +643,11 @@ def _fingerprint(files, camera: Camera, config: TrackConfig, body_name: str, pri
     import hashlib
     import json
 
+    # The frames' names (not their times: a run stopped by a broken frame resumes once it is
+    # replaced), the camera, the settings, the body and the prior.
     h = hashlib.sha256()
     for f in files:
-        st = f.stat()
-        h.update(f"{f.name}:{st.st_size}:{int(st.st_mtime)};".encode())
+        h.update(f"{f.name};".encode())
     h.update(json.dumps(camera.to_dict(), sort_keys=True).encode())
     h.update(json.dumps(dataclasses.asdict(config), sort_keys=True, default=str).encode())
     h.update(f"{body_name}|{prior_name}".encode())

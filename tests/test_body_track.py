@@ -1,0 +1,388 @@
+"""Pose fitting: energies against independent formulas, the Jacobian against torch.func, tracking rendered
+clips of held-out CMU motion against their ground truth, the CLI (outputs, resume, eval) and bad input."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import shutil
+import tomllib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from hcap._shared import REPO_ROOT
+from hcap.body.depth import segment_person
+from hcap.body.energies import (EnergyWeights, JointLimitEnergy, PointToPlaneEnergy, PosePriorEnergy,
+                                SilhouetteEnergy, SmoothnessEnergy)
+from hcap.body.evaluate import evaluate_files, mpjpe
+from hcap.body.lbs import axis_angle_to_matrix
+from hcap.body.model import SkinnedBody
+from hcap.body.prior import PosePrior
+from hcap.body.synth import SynthConfig, render_depth, synthesize
+from hcap.body.tracking import (BodyTracker, SkinningJacobian, TrackConfig, facing_camera_rotation,
+                                forward_kinematics_by_level, rotation_derivatives, track_folder,
+                                visible_vertices, world_from_camera)
+from hcap.camera import Camera
+from hcap.cli import main
+from hcap.config import load_config
+from hcap.errors import InputError
+
+# Held out from the shipped prior (scripts/build_pose_prior.py: HELD_OUT).
+HELD_OUT_3DSMAX = "mocap/cmu_3dsmax/bvh11_131_03.bvh"
+
+
+@pytest.fixture(scope="module")
+def body():
+    return SkinnedBody.load("default")
+
+
+@pytest.fixture(scope="module")
+def prior():
+    return PosePrior.load("default")
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    """12 frames of a held-out CMU clip rendered at 320x240 by the synth (noise, holes, floor, wall)."""
+    from hcap._shared import shared_data_dir
+
+    bvh = shared_data_dir() / HELD_OUT_3DSMAX
+    if not bvh.is_file():
+        pytest.skip(f"{bvh} not found")
+    out = tmp_path_factory.mktemp("clip")
+    synthesize(bvh, out, frames=12, config=SynthConfig(size=(320, 240)))
+    return out
+
+
+# -- configuration ----------------------------------------------------------------------------------
+def test_shipped_config_matches_the_defaults():
+    path = REPO_ROOT / "configs" / "body_track.toml"
+    data = tomllib.loads(path.read_text())
+    default = TrackConfig()
+    loaded = load_config(TrackConfig, path)
+    assert dataclasses.asdict(loaded) == dataclasses.asdict(default)
+    # Every key of the file is a real option with the default's value (the method's weights among them).
+    flat = dataclasses.asdict(default)
+    for k, v in data.items():
+        if isinstance(v, dict):
+            for kk, vv in v.items():
+                assert flat[k][kk] == vv, (k, kk)
+        else:
+            assert flat[k] == (list(v) if isinstance(v, list) else v) or tuple(v) == flat[k], k
+    assert dataclasses.astuple(default.weights) == (1.0, 0.01, 3.0, 20.0, 1.0)
+    assert data["weights"] == {"icp": 1.0, "smooth": 0.01, "silhouette": 3.0, "bound": 20.0, "prior": 1.0}
+
+
+def test_unknown_config_key_is_an_input_error(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text("[weights]\nicpp = 2.0\n")
+    with pytest.raises(InputError, match="unknown option 'weights.icpp'"):
+        load_config(TrackConfig, p)
+
+
+# -- energies -------------------------------------------------------------------------------------
+def test_point_to_plane_and_point_to_point_residuals():
+    rng = np.random.default_rng(0)
+    v, p = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
+    n = rng.normal(size=(50, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    e = PointToPlaneEnergy(weight=2.0)
+    T = lambda a: torch.tensor(a, dtype=torch.float64)
+    plane = np.einsum("ij,ij->i", v - p, n) * 100 / math.sqrt(50)
+    assert np.allclose(e.residuals(T(v), T(p), T(n)).numpy(), plane)
+    assert math.isclose(float(e(T(v), T(p), T(n))), 2.0 * float((plane ** 2).sum()), rel_tol=1e-9)
+    point = ((v - p) * 100 / math.sqrt(50)).reshape(-1)
+    assert np.allclose(e.residuals(T(v), T(p), None).numpy(), point)
+    c = rng.uniform(0.1, 1, 50)
+    assert np.allclose(e.residuals(T(v), T(p), T(n), T(c)).numpy(), plane * np.sqrt(c))
+
+
+def test_smoothness_is_zero_at_constant_velocity_and_counts_degrees():
+    D = 9
+    sm = SmoothnessEnergy(D, weight=0.01)
+    q0 = torch.randn(D)
+    dq = torch.randn(D)
+    assert float(sm(q0 + 2 * dq, q0 + dq, q0)) < 1e-9
+    acc = torch.zeros(D)
+    acc[5] = math.radians(10.0)             # 10 degrees/frame^2 on one angle
+    assert math.isclose(float(sm(q0 + acc, q0, q0)), 0.01 * 100.0, rel_tol=1e-4)
+    acc = torch.zeros(D)
+    acc[1] = 0.02                            # 2 cm/frame^2 of the root
+    assert math.isclose(float(sm(q0 + acc, q0, q0)), 0.01 * 4.0, rel_tol=1e-4)
+
+
+def test_silhouette_distance_matches_the_geometry():
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    mask = np.zeros((120, 160), bool)
+    mask[20:100, 60:100] = True              # columns 60..99
+    sil = SilhouetteEnergy(mask, K, weight=3.0)
+    z = 2.0
+    inside = torch.tensor([[(80 - 79.5) * z / 200, 0.0, z]])
+    assert float(sil.residuals(inside)[0]) == 0.0
+    # A point 10 px right of the last column: 10 px at 2 m and f = 200 is 10 cm.
+    outside = torch.tensor([[(109 - 79.5) * z / 200, (60 - 59.5) * z / 200, z]], requires_grad=True)
+    r = sil.residuals(outside)
+    assert abs(float(r.detach()[0]) - 10.0) < 0.3
+    # Its gradient pulls the point left, back towards the silhouette.
+    r.sum().backward()
+    assert outside.grad[0, 0] > 0 and abs(float(outside.grad[0, 1])) < 1e-3 * float(outside.grad[0, 0])
+    # The linearisation agrees with the sampled value at its own point.
+    lin = sil.linearise(outside.detach())
+    assert torch.allclose(sil.residuals(outside.detach(), *lin), r.detach(), atol=1e-4)
+
+
+def test_joint_limits_in_degrees(body):
+    lo, hi = body.pose_limits()
+    e = JointLimitEnergy(lo, hi, weight=20.0)
+    q = body.zero_pose()[0]
+    assert float(e(q)) == 0.0
+    k = 3 + 3 * body.joint_index("LeftLeg")   # knee: -0.15 rad lower bound on x
+    q[k] = float(lo[k]) - math.radians(2.0)
+    assert math.isclose(float(e(q)), 20.0 * 4.0, rel_tol=1e-3)
+    q[:3] = 50.0                               # the translation is unbounded
+    assert math.isclose(float(e(q)), 20.0 * 4.0, rel_tol=1e-3)
+
+
+def test_prior_energy_equals_the_priors_own_mahalanobis(body, prior):
+    e = PosePriorEnergy.from_pose_prior(prior)
+    q = torch.randn(body.pose_dim) * 0.3
+    theirs = float(prior(q[None])[0])
+    # An independent computation from the covariance stored in the asset.
+    with np.load(REPO_ROOT / "hcap" / "assets" / "pose_prior_cmu.npz", allow_pickle=False) as z:
+        cov, mean, first = z["covariance"], z["mean"], int(z["first_joint"])
+    x = q.double().numpy()[3 + 3 * first:] - mean
+    maha = float(x @ np.linalg.solve(cov, x))
+    assert math.isclose(float(e(q)), maha, rel_tol=2e-3)
+    assert math.isclose(theirs, maha, rel_tol=2e-3)
+
+
+# -- kinematics and Jacobians ---------------------------------------------------------------------
+def test_level_fk_equals_the_body_fk(body):
+    from hcap.body.lbs import forward_kinematics
+
+    q = torch.randn(3, body.pose_dim) * 0.4
+    R = axis_angle_to_matrix(q[:, 3:].reshape(3, -1, 3))
+    a = forward_kinematics(R, body.rest_joints, body.parents, q[:, :3])
+    b = forward_kinematics_by_level(R, body.rest_joints, body.parents, q[:, :3])
+    assert torch.allclose(a, b, atol=1e-6)
+
+
+def test_rotation_derivatives_match_finite_differences():
+    aa = torch.tensor([[0.3, -0.7, 1.1], [1e-6, 0.0, 0.0], [2.9, 0.5, -0.4]], dtype=torch.float64)
+    d = rotation_derivatives(aa)
+    h = 1e-6
+    for a in range(3):
+        e = torch.zeros(3, dtype=torch.float64)
+        e[a] = h
+        fd = (axis_angle_to_matrix(aa + e) - axis_angle_to_matrix(aa - e)) / (2 * h)
+        assert torch.allclose(d[..., a], fd, atol=1e-6)
+
+
+def test_skinning_jacobian_equals_jacfwd(body):
+    torch.manual_seed(0)
+    vidx = torch.arange(0, body.num_vertices, 7)
+    sj = SkinningJacobian(body, vidx)
+    q = torch.randn(body.pose_dim) * 0.4
+    q[3:6] = torch.tensor([3.0, 0.2, -0.1])
+    v, d = sj(q)
+    ref_v = body(q[None]).vertices[0, vidx]
+    ref_d = torch.func.jacfwd(lambda x: body(x[None]).vertices[0, vidx])(q)
+    assert torch.allclose(v, ref_v, atol=1e-5)
+    assert torch.allclose(d, ref_d, atol=2e-5)
+
+
+def test_chain_and_autograd_jacobians_give_the_same_step(body, prior, clip):
+    cam = Camera.load(clip / "intrinsics.json")
+    q_gt = np.load(clip / "gt_pose.npz")["q_camera"]
+    seg = segment_person(cv2.imread(str(clip / "depth" / "000005.png"), cv2.IMREAD_UNCHANGED), cam)
+    out = []
+    for jac in ("chain", "autograd"):
+        tr = BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior), TrackConfig(jacobian=jac, iterations=1, max_iterations=1))
+        out.append(tr.fit_frame(seg, q_gt[4] + 0.02, q_gt[3]).q)
+    assert np.allclose(out[0], out[1], atol=2e-4)
+
+
+def test_visibility_hides_an_arm_behind_the_torso():
+    cam = Camera.from_focal(262.5, (320, 240))
+    xs, ys = np.meshgrid(np.linspace(-0.2, 0.2, 15), np.linspace(-0.3, 0.3, 20))
+    torso = np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, 3.0)], 1)
+    arm_behind = torso[::7] + [0.0, 0.0, 0.15]
+    arm_side = torso[::7] + [0.5, 0.0, 0.0]
+    P = np.vstack([torso, arm_behind, arm_side])
+    N = np.tile([0.0, 0.0, -1.0], (len(P), 1))
+    vis = visible_vertices(P, N, cam)
+    n_t, n_b = len(torso), len(arm_behind)
+    assert vis[:n_t].all() and not vis[n_t:n_t + n_b].any() and vis[n_t + n_b:].all()
+    N[:n_t] *= -1                                # back-facing points are never visible
+    assert not visible_vertices(P, N, cam)[:n_t].any()
+
+
+def test_facing_rotation_and_world_frame():
+    from hcap.body.depth import FloorPlane
+
+    R = axis_angle_to_matrix(torch.tensor(facing_camera_rotation(np.array([0.0, -1, 0]), np.array([0.5, 0.2, 3.0])))).numpy()
+    assert np.allclose(R @ [0, 1, 0], [0, -1, 0], atol=1e-9)     # model up -> camera up
+    front = R @ [0, 0, 1]
+    assert front[2] < -0.98                                        # faces back at the camera
+    floor = FloorPlane(np.array([0.0, -np.cos(0.2), -np.sin(0.2)]), 1.1)
+    M = world_from_camera(floor)
+    on_floor = -1.1 * floor.normal + np.array([0.3, 0.0, 0.0])
+    assert abs((M @ np.append(on_floor, 1))[1]) < 1e-9             # the floor is y = 0
+    assert np.allclose(M[:3, :3] @ M[:3, :3].T, np.eye(3))
+
+
+# -- tracking against ground truth ----------------------------------------------------------------
+def test_first_frame_from_rest_pose_finds_the_person(body, prior, clip):
+    cam = Camera.load(clip / "intrinsics.json")
+    gt = np.load(clip / "gt_joints.npy")
+    seg = segment_person(cv2.imread(str(clip / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED), cam)
+    tr = BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior))
+    q0 = tr.initial_pose(seg)
+    start = mpjpe(tr.joints(q0[None]), gt[:1]).mean_mm
+    fit = tr.fit_frame(seg)
+    got = mpjpe(tr.joints(fit.q[None]), gt[:1])
+    assert got.mean_mm < 45.0 and got.mean_mm < start / 2
+    # The torso and legs, which the camera sees well, are within a few centimetres.
+    core = [body.joint_index(n) for n in ("Hips", "Spine1", "Neck", "LeftUpLeg", "RightUpLeg", "LeftLeg", "RightLeg")]
+    assert got.per_joint_mm[core].max() < 60.0
+
+
+def test_short_clip_tracks_to_ground_truth(body, prior, clip):
+    cam = Camera.load(clip / "intrinsics.json")
+    gt = np.load(clip / "gt_joints.npy")
+    files = sorted((clip / "depth").glob("*.png"))
+    segs, floor = [], None
+    for f in files:
+        s = segment_person(cv2.imread(str(f), cv2.IMREAD_UNCHANGED), cam, floor=floor)
+        floor = s.floor
+        segs.append(s)
+    tr = BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior)).fit(segs)
+    res = mpjpe(tr.joints(tr.poses_), gt, body.joint_names)
+    assert res.mean_mm < 40.0, res.mean_mm
+    assert res.per_frame_mm[1:].max() < 60.0           # it does not lose the person on the way
+    assert all(f.iterations >= TrackConfig().iterations for f in tr.fits_[1:])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("rel", ["mocap/cmu_3dsmax/bvh11_131_03.bvh", "mocap/cmu_daz/salsa_27.bvh",
+                                 "mocap/cmu_daz/martial_08.bvh", "mocap/cmu_daz/indian_14.bvh",
+                                 "mocap/cmu_mb/fairmotion_01_01.bvh"])
+def test_held_out_clips_meet_the_accuracy_target(rel, shared_data, tmp_path):
+    """The issue's target: MPJPE <= 30 mm on 320x240 renders of CMU clips not used for the prior."""
+    bvh = shared_data(rel)
+    synthesize(bvh, tmp_path, frames=90, config=SynthConfig(size=(320, 240)))
+    track_folder(tmp_path / "depth", tmp_path / "intrinsics.json", tmp_path / "out")
+    res = evaluate_files(tmp_path / "out" / "joints.npy", tmp_path / "gt_joints.npy")
+    logging.getLogger(__name__).info("%s: MPJPE %.1f mm", rel, res.mean_mm)
+    assert res.mean_mm <= 30.0, f"{rel}: MPJPE {res.mean_mm:.1f} mm"
+
+
+# -- CLI ------------------------------------------------------------------------------------------
+def _small_clip(tmp_path, shared_data, frames=6):
+    bvh = shared_data(HELD_OUT_3DSMAX)
+    d = tmp_path / "clip"
+    synthesize(bvh, d, frames=frames, config=SynthConfig(size=(160, 120)))
+    cfg = tmp_path / "fast.toml"
+    cfg.write_text("first_iterations = 12\n")
+    return d, cfg
+
+
+def test_cli_track_writes_outputs_and_eval_reads_them(tmp_path, shared_data, capsys, body):
+    from hcap.body.bvh import read_bvh
+
+    d, cfg = _small_clip(tmp_path, shared_data)
+    out = tmp_path / "out"
+    rc = main(["body", "track", str(d / "depth"), "--intrinsics", str(d / "intrinsics.json"), "--out", str(out),
+               "--config", str(cfg)])
+    assert rc == 0
+    joints = np.load(out / "joints.npy")
+    assert joints.shape == (6, body.num_joints, 3) and joints.dtype == np.float32
+    with np.load(out / "pose.npz", allow_pickle=False) as z:
+        assert z["q"].shape == (6, body.pose_dim)
+        assert z["tracked"].all() and z["head_center"].shape == (6, 3)
+        assert list(z["joint_names"]) == body.joint_names
+        q = z["q"]
+        M = z["world_from_camera"]
+    # joints.npy is the body posed by pose.npz, in depth-camera space.
+    assert np.allclose(body(torch.from_numpy(q).float()).joints.numpy(), joints, atol=1e-5)
+    # The head centre P_depth lies near the tracked head joint.
+    with np.load(out / "pose.npz", allow_pickle=False) as z:
+        assert np.median(np.linalg.norm(z["head_center"] - joints[:, body.joint_index("Head")], axis=1)) < 0.15
+    # motion.bvh reads back with every frame and joint, and its hips follow the tracked root in the floor frame.
+    bvh = read_bvh(out / "motion.bvh")
+    assert bvh.num_frames == 6 and bvh.names == body.joint_names
+    hips_world = (joints[:, 0] @ M[:3, :3].T + M[:3, 3]) * 100.0
+    assert np.allclose(bvh.global_positions()[:, 0], hips_world, atol=0.5)
+    assert not (out / "track_checkpoint.npz").exists()
+    capsys.readouterr()
+    rc = main(["body", "eval", str(out / "joints.npy"), str(d / "gt_joints.npy"), "--out", str(tmp_path / "e.json")])
+    printed = capsys.readouterr().out
+    assert rc == 0 and printed.startswith("MPJPE ")
+    res = json.loads((tmp_path / "e.json").read_text())
+    direct = mpjpe(joints, np.load(d / "gt_joints.npy"))
+    assert math.isclose(res["mpjpe_mm"], direct.mean_mm, rel_tol=1e-6)
+    assert f"{direct.mean_mm:.1f}" in printed and len(res["per_joint_mm"]) == body.num_joints
+
+
+def test_cli_track_resumes_after_an_interruption(tmp_path, shared_data, caplog):
+    d, cfg = _small_clip(tmp_path, shared_data, frames=6)
+    frames = sorted((d / "depth").glob("*.png"))
+    good = frames[4].read_bytes()
+    frames[4].write_bytes(b"not a png")           # the run stops here with a clear error ...
+    out = tmp_path / "out"
+    with pytest.raises(InputError, match="frame 4 could not be decoded"):
+        track_folder(d / "depth", d / "intrinsics.json", out, config_path=cfg, checkpoint_every=2)
+    assert (out / "track_checkpoint.npz").exists() and not (out / "joints.npy").exists()
+    frames[4].write_bytes(good)                   # ... and, repaired, resumes from its last finished frame
+    with caplog.at_level(logging.INFO, logger="hcap.body.tracking"):
+        track_folder(d / "depth", d / "intrinsics.json", out, config_path=cfg, checkpoint_every=2)
+    assert any("resuming from frame 4 of 6" in r.getMessage() for r in caplog.records)
+    resumed = np.load(out / "joints.npy")
+    track_folder(d / "depth", d / "intrinsics.json", tmp_path / "fresh", config_path=cfg)
+    fresh = np.load(tmp_path / "fresh" / "joints.npy")
+    assert np.allclose(resumed, fresh, atol=2e-3)   # the same result as an uninterrupted run
+
+
+def test_cli_bad_input(tmp_path, shared_data, capsys):
+    d, cfg = _small_clip(tmp_path, shared_data, frames=2)
+    wrong = tmp_path / "wrong.json"
+    Camera.from_focal(525.0, (640, 480)).save(wrong)
+    rc = main(["body", "track", str(d / "depth"), "--intrinsics", str(wrong), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 1 and "depth image is 160x120 but the intrinsics are for 640x480" in err
+    # Depth saved as float metres (a 32-bit float TIFF) is refused with the fix named.
+    fdir = tmp_path / "float"
+    fdir.mkdir()
+    cv2.imwrite(str(fdir / "0.tiff"), np.full((120, 160), 2.5, np.float32))
+    rc = main(["body", "track", str(fdir), "--intrinsics", str(d / "intrinsics.json"), "--out", str(tmp_path / "o2")])
+    assert rc == 1 and "metres" in capsys.readouterr().err
+    # All-zero frames and frames with no person.
+    for name, img in (("zero", np.zeros((120, 160), np.uint16)), ("empty", np.full((120, 160), 3000, np.uint16))):
+        zd = tmp_path / name
+        zd.mkdir()
+        cv2.imwrite(str(zd / "0.png"), img)
+        rc = main(["body", "track", str(zd), "--intrinsics", str(d / "intrinsics.json"), "--out", str(tmp_path / name / "o")])
+        msg = capsys.readouterr().err
+        assert rc == 1 and ("all pixels are 0" in msg if name == "zero" else "no person found" in msg)
+
+
+def test_eval_bad_input(tmp_path, capsys):
+    a = tmp_path / "a.npy"
+    b = tmp_path / "b.npy"
+    np.save(a, np.zeros((5, 31, 3), np.float32))
+    np.save(b, np.zeros((4, 31, 3), np.float32))
+    assert main(["body", "eval", str(a), str(b)]) == 1
+    assert "same frames and joints" in capsys.readouterr().err
+    bad = np.zeros((5, 31, 3), np.float32)
+    bad[1, 2, 0] = np.nan
+    np.save(b, bad)
+    assert main(["body", "eval", str(a), str(b)]) == 1
+    assert "NaN" in capsys.readouterr().err
+    assert main(["body", "eval", str(a), str(tmp_path / "missing.npy")]) == 1
+    assert "file not found" in capsys.readouterr().err
