@@ -29,6 +29,7 @@ import torch
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=3.0)
+    ap.add_argument("--landmark-model", default="default", help="landmark cascade (.onnx) to run")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "bench_capture.json"))
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -41,7 +42,7 @@ def main() -> None:
         cfg = SimConfig(seconds=args.seconds)
         simulate(tmp / "session", cfg, progress=False)
         t0 = time.perf_counter()
-        res = capture(tmp / "session", tmp / "out", CaptureConfig(overlays=False), resume=False, progress=False)
+        res = capture(tmp / "session", tmp / "out", CaptureConfig(overlays=False, landmark_model=args.landmark_model), resume=False, progress=False)
         wall = time.perf_counter() - t0
         p = res.params
         secs = p["frame_seconds"][1:]

@@ -704,9 +704,12 @@ def _fit_faces(fitting, model, cam, landmarks, lm_ok, T_g, R_guess, c_face, cfg,
             fit = tracker.track_frame(landmarks[k], prior_of(k, R0), f"frame {k}")
             if recentre and use_prior:
                 # The prior's point depends on R (the model's origin is not its head centre): refit
-                # once with the prior placed by this frame's own rotation.
+                # once with the prior placed by this frame's own rotation when it moved noticeably
+                # (0.5 degrees moves a point 0.7 m from the origin by 6 mm).
                 R1 = Rotation.from_rotvec(fit.rotation).as_matrix()
-                fit = tracker.track_frame(landmarks[k], prior_of(k, R1), f"frame {k}")
+                moved = np.degrees(np.arccos(np.clip((np.trace(R0.T @ R1) - 1) / 2, -1, 1)))
+                if moved > 0.5:
+                    fit = tracker.track_frame(landmarks[k], prior_of(k, R1), f"frame {k}")
             ok = bool(np.isfinite(fit.rmse_px) and fit.rmse_px <= cfg.face_max_rmse_px)
             if not ok:
                 tracker.reset()
