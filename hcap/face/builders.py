@@ -113,15 +113,15 @@ def build_additive(neutral: np.ndarray, id_deltas: np.ndarray, expr_deltas: np.n
     """
     V = neutral.shape[0]
     K, E = id_deltas.shape[0], expr_deltas.shape[0]
-    # An identity must not move the face: the fit's T would then not be the face's position and the
-    # depth prior could not hold it.  Each identity delta is shifted so the landmarks' centroid stays.
-    lm = np.asarray(landmark_ids)
-    id_deltas = id_deltas - id_deltas[:, lm].mean(axis=1, keepdims=True)
+    # An identity must not move or turn the face: T would stop being the face's position (and the depth
+    # prior could not hold it), and R would trade against shape.  Each identity delta loses its rigid
+    # part (least-squares small rotation ω and translation t of its landmarks, D ≈ ω × (x − c) + t).
+    id_deltas = remove_rigid_part(id_deltas, neutral, np.asarray(landmark_ids))
     if id_deltas.shape[1:] != (V, 3) or expr_deltas.shape[1:] != (V, 3) or id_coeffs.shape[1] != K:
         raise ValueError("neutral (V,3), id_deltas (K,V,3), expr_deltas (E,V,3), id_coeffs (S,K) disagree: "
                          f"{neutral.shape}, {id_deltas.shape}, {expr_deltas.shape}, {id_coeffs.shape}")
     basis = np.concatenate([neutral.reshape(1, -1), id_deltas.reshape(K, -1), expr_deltas.reshape(E, -1)]).T
-    q, rb = np.linalg.qr(basis)                                    # (3V, m), (m, 1+K+E)
+    q, rb = (a.numpy() for a in torch.linalg.qr(torch.from_numpy(basis)))   # (3V, m), (m, 1+K+E)
     S = id_coeffs.shape[0]
     D = np.zeros((1 + K + E, S, 1 + E))
     D[0] = 1.0                                                     # every face has the neutral
@@ -134,13 +134,35 @@ def build_additive(neutral: np.ndarray, id_deltas: np.ndarray, expr_deltas: np.n
     id_mean, id_cov, exp_mean, exp_cov = _priors(u_id, u_exp, 0)
     # Truncating the identities leaves the core spanning fewer vertex directions than Q has: keep
     # only those (numerical rank of the core's vertex mode; exact, and the asset shrinks 3x).
-    s = torch.linalg.svdvals(t.core.reshape(t.core.shape[0], -1))
-    r_v = int((s > s[0] * 1e-7).sum())
+    unf = t.core.reshape(t.core.shape[0], -1)
+    s = torch.linalg.eigvalsh(unf @ unf.T).flip(0).clamp_min(0).sqrt()      # singular values, from the small Gram
+    r_v = int((s > s[0] * 1e-6).sum())
     tv = hosvd(t.core, (r_v, None, None))
     vertex_basis = torch.from_numpy(q) @ tv.factors[0]
     return BilinearFaceModel(tv.core.float(), id_mean, id_cov, exp_mean, exp_cov, triangles, landmark_ids,
                              list(expression_names) if expression_names is not None else None,
                              u_exp, vertex_basis.float(), name=name)
+
+
+def remove_rigid_part(deltas: np.ndarray, neutral: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """Deltas (K, V, 3) minus their best infinitesimal rigid motion on the vertices ``ids`` of ``neutral`` (V, 3).
+
+    Example:
+        >>> x = np.random.default_rng(0).normal(size=(10, 3))
+        >>> rigid = np.cross([0.0, 0.01, 0.0], x - x.mean(0)) + [0.1, 0.0, 0.0]
+        >>> float(np.abs(remove_rigid_part(rigid[None], x, np.arange(10))).max()) < 1e-12
+        True
+    """
+    c = neutral[ids].mean(0)
+    X = neutral[ids] - c
+    # D = ω × X + t = -[X]× ω + t: the (3n, 6) design matrix, the same for every delta.
+    z = np.zeros(len(X))
+    skew = np.stack([np.stack([z, X[:, 2], -X[:, 1]], 1), np.stack([-X[:, 2], z, X[:, 0]], 1),
+                     np.stack([X[:, 1], -X[:, 0], z], 1)], 1)              # (n, 3, 3) = -[X]×
+    A = np.concatenate([skew, np.broadcast_to(np.eye(3), (len(X), 3, 3))], axis=2).reshape(-1, 6)
+    sol = np.linalg.lstsq(A, deltas[:, ids].reshape(len(deltas), -1).T, rcond=None)[0]   # (6, K)
+    omega, t = sol[:3].T, sol[3:].T
+    return deltas - (np.cross(omega[:, None, :], (neutral - c)[None]) + t[:, None, :])
 
 
 def _rank(r: int | None, n: int) -> int:
@@ -226,7 +248,10 @@ def build_facewarehouse(folder: str | os.PathLike, sizes: TuckerSizes = TuckerSi
         if not f.is_file():
             raise InputError(root, "needs landmarks68.txt: 68 vertex ids (0-based, iBUG order) of the mesh")
         landmark_ids = _read_landmark_ids(f)
-    return build_from_tensor(data, tris, landmark_ids, sizes, name=f"FaceWarehouse layout {root.name}")
+    # FaceWarehouse's expressions are a blendshape rig (shape_0 the neutral): keep them as named
+    # blendshapes so fits report their weights.
+    names = [f"shape_{k}" for k in range(1, data.shape[2])]
+    return build_from_tensor(data, tris, landmark_ids, sizes, names, name=f"FaceWarehouse layout {root.name}")
 
 
 # -- ICT-FaceKit -------------------------------------------------------------------------------

@@ -61,6 +61,12 @@ class FitConfig:
     lambda_exp: float = 1e-3
     # The translation prior's residual is (T - T_g) / this: millimetres, so λ_t has an effect.
     translation_prior_unit_m: float = 1e-3
+    # The reprojection term is the mean over the 68 landmarks of the squared pixel error ("mean"), or
+    # the method's plain sum ("sum").  With the sum, λ_id = λ_exp = 0.001 are ~250x weaker than the
+    # Bayes weight for 0.5 px noise (σ² = 0.25 per Mahalanobis unit) and the shape's depth drifts
+    # freely (recovery test: 3-5 mm of 3D error, BCD still not converged after 100 rounds); the mean
+    # makes the same λ's 68x stronger relative to the data and independent of the point count.
+    reprojection: str = "mean"
     # Block coordinate descent rounds over (R, T) | w_id | w_exp when warm-started (tracking): the method's 3.
     rounds: int = 3
     # Rounds from a cold start (first frame, keyframes, single images).  From the mean face, BCD
@@ -81,6 +87,8 @@ class FitConfig:
     jacobian: str = "analytic"
 
     def __post_init__(self) -> None:
+        if self.reprojection not in ("mean", "sum"):
+            raise ValueError(f"reprojection must be 'mean' or 'sum', got {self.reprojection!r}")
         if self.jacobian not in ("analytic", "autograd"):
             raise ValueError(f"jacobian must be 'analytic' or 'autograd', got {self.jacobian!r}")
         if min(self.lambda_translation, self.lambda_id, self.lambda_exp) < 0:
@@ -203,6 +211,9 @@ class FaceFitEnergy(nn.Module):
         self.register_buffer("f2", self.K.diagonal()[:2].clone())
         self.register_buffer("c2", self.K[:2, 2].clone())
         self.config = config
+        # Weight of each pixel residual: 1/sqrt(68) makes ‖r‖² the mean squared error over the points.
+        self.rw = 1.0 / math.sqrt(N_LANDMARKS) if config.reprojection == "mean" else 1.0
+        self.register_buffer("f2w", self.f2 * self.rw)
         self.sqrt_lt = math.sqrt(config.lambda_translation) / config.translation_prior_unit_m
         self.sqrt_lid = math.sqrt(config.lambda_id)
         self.sqrt_lexp = math.sqrt(config.lambda_exp)
@@ -211,9 +222,9 @@ class FaceFitEnergy(nn.Module):
         self.register_buffer("exp_precision", config.lambda_exp * (model.exp_prior_sqrt @ model.exp_prior_sqrt.T))
 
     def reprojection(self, R: Tensor, T: Tensor, points: Tensor, landmarks: Tensor) -> Tensor:
-        """(136,) pixel residuals of model points (68, 3) seen with pose R, T."""
+        """(136,) weighted pixel residuals (x ``rw``) of model points (68, 3) seen with pose R, T."""
         C = points @ R.T + T
-        return (C[:, :2] / C[:, 2:3] * self.f2 + self.c2 - landmarks).reshape(-1)
+        return ((C[:, :2] / C[:, 2:3] * self.f2 + self.c2 - landmarks) * self.rw).reshape(-1)
 
     def translation_prior(self, T: Tensor, translation_prior: Tensor | None) -> Tensor:
         if translation_prior is None or self.config.lambda_translation == 0:
@@ -325,6 +336,7 @@ def pose_block(energy: FaceFitEnergy, points: Tensor, landmarks: Tensor, transla
         return (lambda x: autograd_linearization(residual, _retract_pose, x, 6)), cost, _retract_pose
 
     lm_flat = landmarks.reshape(-1)
+    rw = energy.rw
     if use_prior:
         J_prior = torch.cat([torch.zeros(3, 3), energy.sqrt_lt * _EYE3], dim=1)       # d prior / d (δ, t)
 
@@ -334,9 +346,9 @@ def pose_block(energy: FaceFitEnergy, points: Tensor, landmarks: Tensor, transla
         C = rp + T
         iz = 1.0 / C[:, 2:3]
         xy = C[:, :2] * iz
-        r = torch.addcmul(energy.c2, xy, energy.f2).view(-1) - lm_flat
-        fi = energy.f2 * iz
-        Dp = torch.cat([torch.diag_embed(fi), (-fi * xy)[:, :, None]], dim=2)      # d project / d C, (68, 2, 3)
+        r = (torch.addcmul(energy.c2, xy, energy.f2).view(-1) - lm_flat) * rw
+        fi = energy.f2w * iz
+        Dp = torch.cat([torch.diag_embed(fi), (-fi * xy)[:, :, None]], dim=2)      # rw · d project / d C, (68, 2, 3)
         # d C / d δ = -[R p]×, and a row a of Dp gives aᵀ(-[rp]×) = (rp × a)ᵀ.
         J = torch.cat([torch.linalg.cross(rp[:, None, :].expand(-1, 2, -1), Dp), Dp], dim=2).view(-1, 6)
         if use_prior:
@@ -378,9 +390,9 @@ def weight_block(energy: FaceFitEnergy, frames: Sequence[tuple[Tensor, Tensor, T
             C = (B @ x).view(N_LANDMARKS, 3) @ R.T + T
             iz = 1.0 / C[:, 2:3]
             xy = C[:, :2] * iz
-            r = (torch.addcmul(energy.c2, xy, energy.f2) - lm).view(-1)
-            fi = energy.f2 * iz
-            Dp = torch.cat([torch.diag_embed(fi), (-fi * xy)[:, :, None]], dim=2)   # d project / d C
+            r = (torch.addcmul(energy.c2, xy, energy.f2) - lm).view(-1) * energy.rw
+            fi = energy.f2w * iz
+            Dp = torch.cat([torch.diag_embed(fi), (-fi * xy)[:, :, None]], dim=2)   # rw · d project / d C
             J = torch.matmul(Dp @ R, B3).view(2 * N_LANDMARKS, -1)                   # d C / d w = R · B
             Jt = J.T
             A, g, c = A + Jt @ J, g + Jt @ r, c + r @ r
