@@ -68,7 +68,14 @@ def _tree_ensemble_attrs(pairs_used: np.ndarray, thr: np.ndarray, depth: int, fe
 
 
 def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
-    """The ONNX model of fitted LBF ``model`` (a :class:`training.lbf.LBFRegressor`)."""
+    """The ONNX model of fitted LBF ``model`` (a :class:`training.lbf.LBFRegressor`).
+
+    The graph is written for few operators per stage (onnxruntime's per-node cost dominates at
+    batch 1): the similarity is one MatMul (the mean shape is centred, so the current shape needs
+    no centring), pool points are one (B, 2, 2) x (2, L*P) MatMul in the planar layout, the
+    regression is Gather + integer ReduceSum + one MatMul with the scaled basis, and the rotation
+    of the increment is one batched MatMul.
+    """
     if not hasattr(model, "weights_"):
         raise ValueError("the LBF model is not fitted")
     mean = np.asarray(model.mean_shape_, np.float64)  # (L, 2)
@@ -78,47 +85,69 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
     inits: list = []
     N = helper.make_node
 
-    # Image geometry: flattened pixels, H and W as int64 and float64.
+    def c(name, value):
+        return _const(nodes, inits, name, value)
+
+    mc = mean - mean.mean(axis=0)
+    norm = float((mc * mc).sum())
+    # planar state (B, 2L) = [x_0..x_L-1, y_0..y_L-1];  [a, b] = state @ sim
+    sim = np.zeros((2 * n_points, 2))
+    sim[:n_points, 0], sim[n_points:, 0] = mc[:, 0] / norm, mc[:, 1] / norm
+    sim[:n_points, 1], sim[n_points:, 1] = -mc[:, 1] / norm, mc[:, 0] / norm
+    # [a, b] @ rot = [a, -b, b, a] -> R (B, 2, 2)
+    rot = np.array([[1.0, 0.0, 0.0, 1.0], [0.0, -1.0, 1.0, 0.0]])
     nodes += [
         N("Shape", ["image"], ["img_shape"]),
-        N("Gather", ["img_shape", _const(nodes, inits, "i1", np.array(1, np.int64))], ["H"]),
-        N("Gather", ["img_shape", _const(nodes, inits, "i2", np.array(2, np.int64))], ["W"]),
-        N("Mul", ["H", "W"], ["HW"]),
-        N("Reshape", ["image", _const(nodes, inits, "flat", np.array([-1], np.int64))], ["pixels"]),
-        N("Cast", ["H"], ["Hd"], to=TensorProto.DOUBLE),
-        N("Cast", ["W"], ["Wd"], to=TensorProto.DOUBLE),
-        N("Sub", ["Hd", _const(nodes, inits, "one_d", np.array(1.0))], ["Hmax"]),
-        N("Sub", ["Wd", "one_d"], ["Wmax"]),
-        # image_index (B,) -> (B, 1, 1) base offset into the flat pixels
-        N("Mul", ["image_index", "HW"], ["img_base0"]),
-        N("Unsqueeze", ["img_base0", _const(nodes, inits, "ax12", np.array([1, 2], np.int64))], ["img_base"]),
-        # boxes (B, 4) -> x, y, w, h each (B, 1, 1) float64
+        N("Slice", ["img_shape", c("s1", np.array([1], np.int64)), c("s3", np.array([3], np.int64))], ["HW2"]),  # [H, W]
+        N("ReduceProd", ["HW2"], ["HW"], keepdims=1),
+        N("Reshape", ["image", c("flat", np.array([-1], np.int64))], ["pixels"]),
+        N("Cast", ["HW2"], ["HW2d"], to=TensorProto.DOUBLE),
+        # per-axis clamp max (2, 1, 1) = [W - 1, H - 1] and index strides [1, W]
+        N("Sub", ["HW2d", c("one_d", np.array(1.0))], ["HWmax"]),
+        N("Gather", ["HWmax", c("rev", np.array([1, 0], np.int64))], ["WHmax0"], axis=0),
+        N("Reshape", ["WHmax0", c("s211", np.array([2, 1, 1], np.int64))], ["WHmax"]),
+        N("Gather", ["HW2d", c("i1", np.array([1], np.int64))], ["Wd"], axis=0),
+        N("Concat", ["one_d1", "Wd"], ["stride0"], axis=0),
+        N("Reshape", ["stride0", "s211"], ["stride"]),
+        # image_index (B,) -> (B, 1, 1) offset into the flat pixels (double: exact below 2^53)
+        N("Cast", ["HW"], ["HWd"], to=TensorProto.DOUBLE),
+        N("Cast", ["image_index"], ["img_idx_d"], to=TensorProto.DOUBLE),
+        N("Mul", ["img_idx_d", "HWd"], ["img_base0"]),
+        N("Reshape", ["img_base0", c("sb11", np.array([-1, 1, 1], np.int64))], ["img_base"]),
+        # boxes (B, 4) -> origin + 0.5 (for rounding) and size, each (B, 2, 1, 1)
         N("Cast", ["boxes"], ["boxes_d"], to=TensorProto.DOUBLE),
-        N("Unsqueeze", ["boxes_d", _const(nodes, inits, "ax2", np.array([2], np.int64))], ["boxes_d3"]),
-        N("Split", ["boxes_d3"], ["bx", "by", "bw", "bh"], axis=1, num_outputs=4),  # (B, 1, 1)
-        # state: (B, 2, L) planar, float64
+        N("Reshape", ["boxes_d", c("sb2211", np.array([-1, 2, 2, 1, 1], np.int64))], ["boxes5"]),
+        N("Split", ["boxes5"], ["bxy5", "bwh5"], axis=1, num_outputs=2),
+        N("Squeeze", ["bxy5", c("ax1", np.array([1], np.int64))], ["bxy"]),      # (B, 2, 1, 1)
+        N("Squeeze", ["bwh5", "ax1"], ["bwh"]),
+        N("Add", ["bxy", c("half", np.array(0.5))], ["bxy_r"]),
+        N("Reshape", ["bwh", c("sb21", np.array([-1, 2, 1], np.int64))], ["bwh3"]),  # (B, 2, 1)
+        N("Reshape", ["bxy", "sb21"], ["bxy3"]),
+        # state (B, 2, L) planar float64
         N("Cast", ["init_shape"], ["init_d"], to=TensorProto.DOUBLE),
         N("Transpose", ["init_d"], ["cur_0"], perm=[0, 2, 1]),
     ]
-    mc = mean - mean.mean(axis=0)
-    norm = float((mc * mc).sum())
-    # a = sum(c . mc) / |mc|^2, b = sum(c . perp(mc)) / |mc|^2, constants planar (2, L)
-    _const(nodes, inits, "mc_a", np.stack([mc[:, 0], mc[:, 1]]) / norm)
-    _const(nodes, inits, "mc_b", np.stack([-mc[:, 1], mc[:, 0]]) / norm)
-    _const(nodes, inits, "ax12_r", np.array([1, 2], np.int64))
-    _const(nodes, inits, "ax2_r", np.array([2], np.int64))
-    _const(nodes, inits, "ax1_r", np.array([1], np.int64))
-    _const(nodes, inits, "half", np.array(0.5))
-    _const(nodes, inits, "zero_d", np.array(0.0))
-    _const(nodes, inits, "shape_bl2", np.array([0, 2, n_points], np.int64))
+    c("one_d1", np.array([1.0]))
+    c("sim", sim)
+    c("rot", rot)
+    c("s22", np.array([-1, 2, 2], np.int64))
+    c("s2l", np.array([-1, 2 * n_points], np.int64))
+    c("s2lp", np.array([-1, 2, n_points, p], np.int64))
+    c("s2l1", np.array([-1, 2, n_points, 1], np.int64))
+    c("s2l_planar", np.array([-1, 2, n_points], np.int64))
+    c("slp", np.array([-1, n_points * p], np.int64))
+    c("zero_d", np.array(0.0))
+    c("ax1_r", np.array([1], np.int64))
 
     cur = "cur_0"
     for s in range(model.n_stages):
         t = f"s{s}_"
-        offsets = np.asarray(model.offsets_[s], np.float64)   # (2, L, P)
+        offsets = np.asarray(model.offsets_[s], np.float64).reshape(2, -1)   # (2, L*P)
         pairs = np.asarray(model.pairs_[s], np.int64)        # (L, T, I, 2) pool indices
         thr = np.asarray(model.thresholds_[s], np.float32)    # (L, T, I)
-        w_q, w_scale, basis = model.quantized_weights(s)      # (D, C) int16, float, (C, 2L)
+        w_q, w_scale, basis = model.quantized_weights(s)      # (D, C) int16, float, (C, 2L) interleaved
+        # basis columns in planar order, scale folded in: step = sum_int @ (scale * basis)
+        planar_basis = w_scale * np.concatenate([basis[:, 0::2], basis[:, 1::2]], axis=1)
         n_trees = pairs.shape[1]
         base = (np.arange(n_points) * p)[:, None, None]
         flat_pairs = (pairs + base[..., None]).reshape(-1, 2)   # into the (L*P) value vector
@@ -126,80 +155,48 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
         feature_of_node = inverse.reshape(n_points * n_trees, -1)
         attrs = _tree_ensemble_attrs(uniq, thr.reshape(n_points * n_trees, -1), depth, feature_of_node)
         nodes += [
-            # similarity (a, b): (B, 1, 1)
-            N("ReduceMean", [cur, "ax2_r"], [t + "ctr"], keepdims=1),
-            N("Sub", [cur, t + "ctr"], [t + "cc"]),
-            N("Mul", [t + "cc", "mc_a"], [t + "pa"]),
-            N("ReduceSum", [t + "pa", "ax12_r"], [t + "a"], keepdims=1),
-            N("Mul", [t + "cc", "mc_b"], [t + "pb"]),
-            N("ReduceSum", [t + "pb", "ax12_r"], [t + "b"], keepdims=1),
-            # current shape per landmark as (B, L, 1)
-            N("Split", [cur], [t + "cx0", t + "cy0"], axis=1, num_outputs=2),   # (B, 1, L)
-            N("Transpose", [t + "cx0"], [t + "cx"], perm=[0, 2, 1]),
-            N("Transpose", [t + "cy0"], [t + "cy"], perm=[0, 2, 1]),
-            # rotated offsets: (B, L, P)
-            N("Mul", [t + "a", _const(nodes, inits, t + "ox", offsets[0])], [t + "a_ox"]),
-            N("Mul", [t + "b", _const(nodes, inits, t + "oy", offsets[1])], [t + "b_oy"]),
-            N("Sub", [t + "a_ox", t + "b_oy"], [t + "rx"]),
-            N("Mul", [t + "b", t + "ox"], [t + "b_ox"]),
-            N("Mul", [t + "a", t + "oy"], [t + "a_oy"]),
-            N("Add", [t + "b_ox", t + "a_oy"], [t + "ry"]),
-            N("Add", [t + "cx", t + "rx"], [t + "u"]),
-            N("Add", [t + "cy", t + "ry"], [t + "v"]),
-            N("Mul", [t + "u", "bw"], [t + "uw"]),
-            N("Add", ["bx", t + "uw"], [t + "px"]),
-            N("Mul", [t + "v", "bh"], [t + "vh"]),
-            N("Add", ["by", t + "vh"], [t + "py"]),
-            # nearest pixel, clamped
-            N("Add", [t + "px", "half"], [t + "px5"]),
-            N("Floor", [t + "px5"], [t + "pxf"]),
-            N("Max", [t + "pxf", "zero_d"], [t + "pxc0"]),
-            N("Min", [t + "pxc0", "Wmax"], [t + "pxc"]),
-            N("Add", [t + "py", "half"], [t + "py5"]),
-            N("Floor", [t + "py5"], [t + "pyf"]),
-            N("Max", [t + "pyf", "zero_d"], [t + "pyc0"]),
-            N("Min", [t + "pyc0", "Hmax"], [t + "pyc"]),
-            N("Cast", [t + "pxc"], [t + "xi"], to=TensorProto.INT64),
-            N("Cast", [t + "pyc"], [t + "yi"], to=TensorProto.INT64),
-            N("Mul", [t + "yi", "W"], [t + "yw"]),
-            N("Add", [t + "yw", t + "xi"], [t + "idx0"]),
-            N("Add", [t + "idx0", "img_base"], [t + "idx"]),
-            N("Gather", ["pixels", t + "idx"], [t + "val8"], axis=0),                 # (B, L, P) uint8
+            # similarity R = [[a, -b], [b, a]]  (B, 2, 2)
+            N("Reshape", [cur, "s2l"], [t + "flat"]),
+            N("MatMul", [t + "flat", "sim"], [t + "ab"]),
+            N("MatMul", [t + "ab", "rot"], [t + "r4"]),
+            N("Reshape", [t + "r4", "s22"], [t + "R"]),
+            # pool points (B, 2, L, P): box origin + size * (shape + R offsets), then nearest pixel
+            N("MatMul", [t + "R", c(t + "off", offsets)], [t + "ro"]),
+            N("Reshape", [t + "ro", "s2lp"], [t + "ro4"]),
+            N("Reshape", [cur, "s2l1"], [t + "cur4"]),
+            N("Add", [t + "cur4", t + "ro4"], [t + "uv"]),
+            N("Mul", [t + "uv", "bwh"], [t + "uvs"]),
+            N("Add", ["bxy_r", t + "uvs"], [t + "pxy"]),
+            N("Floor", [t + "pxy"], [t + "pf"]),
+            N("Max", [t + "pf", "zero_d"], [t + "pc0"]),
+            N("Min", [t + "pc0", "WHmax"], [t + "pc"]),
+            N("Mul", [t + "pc", "stride"], [t + "ps"]),
+            N("ReduceSum", [t + "ps", "ax1_r"], [t + "lin"], keepdims=0),   # (B, L, P) = y * W + x
+            N("Add", [t + "lin", "img_base"], [t + "lin_b"]),
+            N("Cast", [t + "lin_b"], [t + "idx"], to=TensorProto.INT64),
+            N("Gather", ["pixels", t + "idx"], [t + "val8"], axis=0),       # (B, L, P) uint8
             N("Cast", [t + "val8"], [t + "valf"], to=TensorProto.FLOAT),
-            N("Reshape", [t + "valf", _const(nodes, inits, t + "flatlp", np.array([0, -1], np.int64))], [t + "vals"]),
-            # pixel differences of the used pairs (B, F)
-            N("Gather", [t + "vals", _const(nodes, inits, t + "pi", uniq[:, 0])], [t + "vi"], axis=1),
-            N("Gather", [t + "vals", _const(nodes, inits, t + "pj", uniq[:, 1])], [t + "vj"], axis=1),
+            N("Reshape", [t + "valf", "slp"], [t + "vals"]),
+            # pixel differences of the pairs the trees use (B, F), then the trees: global leaf ids
+            N("Gather", [t + "vals", c(t + "pi", uniq[:, 0])], [t + "vi"], axis=1),
+            N("Gather", [t + "vals", c(t + "pj", uniq[:, 1])], [t + "vj"], axis=1),
             N("Sub", [t + "vi", t + "vj"], [t + "feat"]),
             N("TreeEnsembleRegressor", [t + "feat"], [t + "leaf_f"], domain="ai.onnx.ml", **attrs),
             N("Cast", [t + "leaf_f"], [t + "leaf"], to=TensorProto.INT64),
-            # global regression: exact integer sum of the quantised weights
-            N("Gather", [_const(nodes, inits, t + "W", w_q), t + "leaf"], [t + "wg"], axis=0),   # (B, K, C) int16
-            N("Cast", [t + "wg"], [t + "wg32"], to=TensorProto.INT32),
-            N("ReduceSum", [t + "wg32", "ax1_r"], [t + "wsum"], keepdims=0),                    # (B, C)
+            # global regression: exact integer sum of the quantised weights, then the basis
+            N("Gather", [c(t + "W", w_q.astype(np.int32)), t + "leaf"], [t + "wg"], axis=0),   # (B, K, C)
+            N("ReduceSum", [t + "wg", "ax1_r"], [t + "wsum"], keepdims=0),                    # (B, C)
             N("Cast", [t + "wsum"], [t + "wsum_d"], to=TensorProto.DOUBLE),
-            N("Mul", [t + "wsum_d", _const(nodes, inits, t + "wscale", np.array(w_scale))], [t + "coef"]),
-            N("MatMul", [t + "coef", _const(nodes, inits, t + "basis", np.asarray(basis, np.float64))], [t + "step0"]),
-            N("Reshape", [t + "step0", _const(nodes, inits, t + "lx2", np.array([0, n_points, 2], np.int64))], [t + "step1"]),
-            N("Transpose", [t + "step1"], [t + "step"], perm=[0, 2, 1]),                         # (B, 2, L)
-            N("Split", [t + "step"], [t + "dx", t + "dy"], axis=1, num_outputs=2),             # (B, 1, L)
-            # rotate the increment by (a, b) into the box frame and add
-            N("Mul", [t + "a", t + "dx"], [t + "a_dx"]),
-            N("Mul", [t + "b", t + "dy"], [t + "b_dy"]),
-            N("Sub", [t + "a_dx", t + "b_dy"], [t + "ux"]),
-            N("Mul", [t + "b", t + "dx"], [t + "b_dx"]),
-            N("Mul", [t + "a", t + "dy"], [t + "a_dy"]),
-            N("Add", [t + "b_dx", t + "a_dy"], [t + "uy"]),
-            N("Concat", [t + "ux", t + "uy"], [t + "upd"], axis=1),
+            N("MatMul", [t + "wsum_d", c(t + "basis", planar_basis)], [t + "step0"]),         # (B, 2L)
+            N("Reshape", [t + "step0", "s2l_planar"], [t + "step"]),                           # (B, 2, L)
+            # rotate the increment into the box frame and add
+            N("MatMul", [t + "R", t + "step"], [t + "upd"]),
             N("Add", [cur, t + "upd"], [t + "next"]),
         ]
         cur = t + "next"
-    # back to pixels: (B, 2, L) -> (B, L, 2)
     nodes += [
-        N("Split", [cur], ["fx", "fy"], axis=1, num_outputs=2),
-        N("Mul", ["fx", "bw"], ["fxw"]), N("Add", ["bx", "fxw"], ["ox_"]),
-        N("Mul", ["fy", "bh"], ["fyh"]), N("Add", ["by", "fyh"], ["oy_"]),
-        N("Concat", ["ox_", "oy_"], ["out_planar"], axis=1),
+        N("Mul", [cur, "bwh3"], ["outs"]),
+        N("Add", ["bxy3", "outs"], ["out_planar"]),
         N("Transpose", ["out_planar"], ["out_d"], perm=[0, 2, 1]),
         N("Cast", ["out_d"], ["points"], to=TensorProto.FLOAT),
     ]
@@ -216,7 +213,6 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
     onnx_model.ir_version = 9
     meta = {"format": "hcap-lbf-onnx", "version": 1, "n_points": n_points, "n_stages": model.n_stages,
             "mean_shape": mean.tolist(), **(getattr(model, "metadata_", {}) or {}), **(metadata or {})}
-    meta.pop("params", None)
     meta["params"] = {k: v for k, v in model.get_params().items() if k not in ("n_jobs", "progress")}
     helper.set_model_props(onnx_model, {"hcap_lbf": json.dumps(meta)})
     onnx.checker.check_model(onnx_model)

@@ -50,7 +50,7 @@ def main() -> int:
 
     t0 = time.perf_counter()
     cfg = load_config(LBFConfig, args.config, section="lbf")
-    ts = load_training_set(data / "train", n_jobs=args.jobs)
+    ts = load_training_set(data / "train", n_jobs=args.jobs, detection_cache=work / "detections.json")
     params = to_dict(cfg)
     params["radii"] = tuple(params["radii"])
     model = LBFRegressor(**params, n_jobs=args.jobs)

@@ -239,8 +239,19 @@ def test_runtime_bad_inputs_are_input_errors(detector, tmp_path):
     assert len(faces) == 0 and faces.points.shape == (0, detector.n_points, 2)
 
 
-def test_tracker_follows_a_shifted_face_without_redetecting(detector, shared_data):
+@pytest.fixture(scope="module")
+def default_detector():
+    from hcap.face.landmarks import LandmarkDetector
+
+    if not DEFAULT_MODEL.is_file():
+        pytest.skip("default model not built yet (scripts/build_landmarks_default.py)")
+    return LandmarkDetector("default")
+
+
+def test_tracker_follows_a_shifted_face_without_redetecting(default_detector, shared_data):
     from hcap.face.landmarks import LandmarkTracker
+
+    detector = default_detector
 
     path = sorted(shared_data("faces68/test").glob("*.jpg"))[1]
     gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
@@ -250,11 +261,23 @@ def test_tracker_follows_a_shifted_face_without_redetecting(detector, shared_dat
     shifted = np.roll(gray, 4, axis=1)
     second = tracker.update(shifted)
     assert not second.redetected
-    # the face moved 4 px right: the tracked shape moves with it
-    assert 2.0 < float(np.mean(second.points[:, 0] - first.points[:, 0])) < 6.0
-    # a blank frame: the fit degrades or the face is lost -> re-detection finds nothing
+    # the face moved 4 px right: the tracked shape moves with it (mean over the 68 points)
+    shift = (second.points - first.points).mean(axis=0)
+    assert abs(shift[0] - 4.0) < 1.5 and abs(shift[1]) < 1.5, shift
+    # periodic re-detection on a blank frame finds no face and drops the track
+    tracker.redetect_every = 1
     lost = tracker.update(np.zeros_like(gray))
-    assert lost.points is None or lost.redetected
+    assert lost.redetected and lost.points is None
+
+
+def test_shape_residual_separates_faces_from_noise(shared_data):
+    from hcap.face.landmarks import shape_residual
+
+    shapes = np.stack([a.points for a in read_dataset(shared_data("faces68/test"))])
+    mean = shapes.mean(axis=0)
+    real = shape_residual(shapes, mean)
+    noise = shape_residual(np.random.default_rng(0).uniform(0, 200, size=(200, 68, 2)), mean)
+    assert real.max() < 0.45 < noise.min()
 
 
 # --------------------------------------------------------------------------- shipped model

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import logging
 import sys
 import time
@@ -43,6 +44,8 @@ class LBFConfig:
     max_features: float = 0.15
     min_samples_leaf: int = 5
     ridge_alpha: float = 8.0
+    alpha_grid: tuple = ()
+    validation_fraction: float = 0.1
     n_components: int = 48
     cg_iterations: int = 30
     seed: int = 0
@@ -58,8 +61,13 @@ class TrainingSet:
     paths: list
 
 
-def load_training_set(data_dir, n_jobs: int = 2, limit: int | None = None, progress: bool = True) -> TrainingSet:
-    """Annotations, grayscale images and detector boxes of a dataset folder or list file."""
+def load_training_set(data_dir, n_jobs: int = 2, limit: int | None = None, progress: bool = True,
+                      detection_cache=None) -> TrainingSet:
+    """Annotations, grayscale images and detector boxes of a dataset folder or list file.
+
+    ``detection_cache``: a JSON file keeping the detector's boxes per image (keyed by path and
+    detector parameters), so rebuilding with other LBF parameters skips the detection.
+    """
     import cv2
 
     from hcap.face.face_detect import BoxConvention
@@ -76,7 +84,20 @@ def load_training_set(data_dir, n_jobs: int = 2, limit: int | None = None, progr
             raise InputError(a.image, "cannot decode the image")
         images.append(g)
     shapes = np.stack([a.points for a in anns])
-    dets = detect_all([a.image for a in anns], BoxConvention(), n_jobs=n_jobs, progress=progress)
+    conv = BoxConvention()
+    key = json.dumps({k: v for k, v in conv.to_dict().items() if k not in ("offset", "scale")}, sort_keys=True)
+    cache = {}
+    if detection_cache and Path(detection_cache).is_file():
+        cache = json.loads(Path(detection_cache).read_text()).get(key, {})
+    todo = [a.image for a in anns if str(a.image) not in cache]
+    if todo:
+        for path, boxes in zip(todo, detect_all(todo, conv, n_jobs=n_jobs, progress=progress)):
+            cache[str(path)] = boxes.tolist()
+        if detection_cache:
+            from hcap.io import write_text_atomic
+
+            write_text_atomic(detection_cache, json.dumps({key: cache}))
+    dets = [np.asarray(cache[str(a.image)], dtype=np.float64).reshape(-1, 4) for a in anns]
     tb = match_boxes(dets, shapes)
     return TrainingSet(images, shapes, tb.boxes, tb.detected, tb.convention, [str(a.image) for a in anns])
 

@@ -145,7 +145,7 @@ def sklearn_tree_to_complete(tree, depth: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def ridge_pcg(leaves: np.ndarray, targets: np.ndarray, n_features: int, alpha: float,
-              tol: float = 1e-3, max_iter: int = 30) -> tuple[np.ndarray, int]:
+              tol: float = 1e-3, max_iter: int = 30, w0: np.ndarray | None = None) -> tuple[np.ndarray, int]:
     """Ridge regression from one-hot leaves to targets, by Jacobi-preconditioned conjugate gradients.
 
     Solves ``(Phi^T Phi + alpha I) W = Phi^T Y`` where row i of the binary matrix Phi has ones at
@@ -154,6 +154,8 @@ def ridge_pcg(leaves: np.ndarray, targets: np.ndarray, n_features: int, alpha: f
     tree are disjoint, so the diagonal of ``Phi^T Phi`` is the leaf counts: the preconditioner.
     CG stopped early (``max_iter``) regularises like a stronger ridge: the first iterations fit
     the directions the data determine best.
+
+    ``w0`` warm-starts the iteration (e.g. from the solution for a neighbouring ``alpha``).
 
     Returns:
         W (n_features, M) float64 and the number of iterations.
@@ -171,7 +173,7 @@ def ridge_pcg(leaves: np.ndarray, targets: np.ndarray, n_features: int, alpha: f
         return (phi_t @ (phi @ w32)).astype(np.float64) + alpha * w
 
     rhs = (phi_t @ targets.astype(np.float32)).astype(np.float64)
-    w = precond * rhs
+    w = precond * rhs if w0 is None else w0.copy()
     r = rhs - apply_a(w)
     z = precond * r
     p = z.copy()
@@ -223,7 +225,8 @@ class PackedImages:
 # --------------------------------------------------------------------------- the estimator
 
 def _fit_landmark_forest(rng_seed: int, values: np.ndarray, candidates: np.ndarray, targets: np.ndarray,
-                         n_trees: int, depth: int, subsample: float, max_features: float, min_samples_leaf: int):
+                         n_trees: int, depth: int, subsample: float, max_features: float, min_samples_leaf: int,
+                         train_rows: np.ndarray):
     """Forest of one landmark: returns (pairs (T, I, 2), thresholds (T, I), leaves (N, T))."""
     from sklearn.tree import DecisionTreeRegressor
 
@@ -232,7 +235,7 @@ def _fit_landmark_forest(rng_seed: int, values: np.ndarray, candidates: np.ndarr
     n = len(x)
     feats, thrs = [], []
     for t in range(n_trees):
-        rows = rng.choice(n, size=max(2, int(subsample * n)), replace=False)
+        rows = rng.choice(train_rows, size=max(2, int(subsample * len(train_rows))), replace=False)
         tree = DecisionTreeRegressor(max_depth=depth, max_features=max_features, min_samples_leaf=min_samples_leaf,
                                      random_state=int(rng.integers(2**31)))
         tree.fit(x[rows], targets[rows])
@@ -263,6 +266,8 @@ class LBFRegressor:
         max_features: fraction of candidate pairs tried at each split.
         min_samples_leaf: smallest leaf while growing the trees.
         ridge_alpha: ridge penalty of the global regression, as a fraction of the mean leaf count.
+        alpha_grid: if given, each stage picks its penalty from these by the error on
+            ``validation_fraction`` held-out faces (the trees never see them), then refits on all.
         n_components: principal directions of the shape increments regressed (0: all 2L).
         cg_iterations: conjugate-gradient iterations of the global regression (early stopping).
         seed: makes the whole fit reproducible.
@@ -275,7 +280,8 @@ class LBFRegressor:
                  n_init: int = 4, flip: bool = True, flip_permutation: Sequence[int] | None = None,
                  jitter_scale: float = 0.08, jitter_shift: float = 0.05, jitter_rotation_deg: float = 10.0,
                  subsample: float = 0.25, max_features: float = 0.15, min_samples_leaf: int = 5,
-                 ridge_alpha: float = 8.0, n_components: int = 48, cg_iterations: int = 30, seed: int = 0, n_jobs: int = 2, progress: bool = True):
+                 ridge_alpha: float = 8.0, alpha_grid: Sequence[float] = (), validation_fraction: float = 0.1,
+                 n_components: int = 48, cg_iterations: int = 30, seed: int = 0, n_jobs: int = 2, progress: bool = True):
         self.n_stages = n_stages
         self.n_trees = n_trees
         self.tree_depth = tree_depth
@@ -292,6 +298,8 @@ class LBFRegressor:
         self.max_features = max_features
         self.min_samples_leaf = min_samples_leaf
         self.ridge_alpha = ridge_alpha
+        self.alpha_grid = tuple(float(v) for v in alpha_grid)
+        self.validation_fraction = validation_fraction
         self.n_components = n_components
         self.cg_iterations = cg_iterations
         self.seed = seed
@@ -301,7 +309,7 @@ class LBFRegressor:
     # parameters -----------------------------------------------------------------------------
     _PARAMS = ("n_stages", "n_trees", "tree_depth", "n_pool", "n_candidates", "radii", "n_init", "flip",
                "flip_permutation", "jitter_scale", "jitter_shift", "jitter_rotation_deg", "subsample",
-               "max_features", "min_samples_leaf", "ridge_alpha", "n_components", "cg_iterations", "seed", "n_jobs", "progress")
+               "max_features", "min_samples_leaf", "ridge_alpha", "alpha_grid", "validation_fraction", "n_components", "cg_iterations", "seed", "n_jobs", "progress")
 
     def get_params(self, deep: bool = True) -> dict:
         return {k: getattr(self, k) for k in self._PARAMS}
@@ -373,6 +381,14 @@ class LBFRegressor:
 
         n_leaves = 2 ** self.tree_depth
         n_feat = n_points * self.n_trees * n_leaves
+        # Held-out faces (with their mirror images) choose each stage's ridge penalty; the trees
+        # never see them, and the final regression of the stage uses all faces.
+        val_rows = np.zeros(0, np.int64)
+        if len(self.alpha_grid) > 1 and self.validation_fraction > 0:
+            val_faces = rng.permutation(n)[:max(1, int(round(self.validation_fraction * n)))]
+            val_rows = np.flatnonzero(np.isin(s_face, val_faces))
+        train_rows = np.setdiff1d(np.arange(n_samples), val_rows)
+        self.alphas_ = []
         self.offsets_, self.pairs_, self.thresholds_, self.weights_, self.weight_scales_, self.bases_ = [], [], [], [], [], []
         self.train_nme_ = []
         for stage in range(self.n_stages):
@@ -392,7 +408,7 @@ class LBFRegressor:
                 values = packed.sample(s_face, s_flip, x[:, l], y[:, l])
                 return _fit_landmark_forest(int(seeds[l]), values, cands[l], np.stack([tx[:, l], ty[:, l]], axis=1),
                                             self.n_trees, self.tree_depth, self.subsample, self.max_features,
-                                            self.min_samples_leaf)
+                                            self.min_samples_leaf, train_rows)
 
             results = Parallel(n_jobs=self.n_jobs, prefer="threads", return_as="generator")(
                 delayed(job)(l) for l in range(n_points))
@@ -408,8 +424,10 @@ class LBFRegressor:
             # strongly correlated across points, so n_components << 2L keep almost all of them, and
             # both the CG and the runtime regression get 2L / n_components times cheaper.
             basis = self._increment_basis(target)
-            alpha = self.ridge_alpha * n_samples / n_leaves
-            w, iters = ridge_pcg(glob, target @ basis.T, n_feat, alpha, max_iter=self.cg_iterations)
+            coef = target @ basis.T
+            alpha_rel, w = self._select_alpha(glob, coef, basis, cur, s_gt, a, b, n_feat, n_leaves, train_rows, val_rows)
+            self.alphas_.append(alpha_rel)
+            w, iters = ridge_pcg(glob, coef, n_feat, alpha_rel * n_samples / n_leaves, max_iter=self.cg_iterations, w0=w)
             # Stored as int16 with one scale per stage: half the size of float32, and integer sums
             # are exact in any order, so numpy and onnxruntime agree bit for bit.  The training
             # update below uses the stored weights, exactly as the predictor will.
@@ -501,6 +519,25 @@ class LBFRegressor:
             cur = cur + self._rotate(step, a, b)
         return denormalise_shapes(cur, boxes)
 
+    def _select_alpha(self, glob, coef, basis, cur, s_gt, a, b, n_feat, n_leaves, train_rows, val_rows):
+        """The ridge penalty of ``alpha_grid`` with the lowest held-out error, and its solution (warm start)."""
+        if len(val_rows) == 0:
+            return float(self.ridge_alpha), None
+        best, best_err, best_w, w = None, np.inf, None, None
+        n_train = len(train_rows)
+        for alpha_rel in sorted(self.alpha_grid, reverse=True):  # strong to weak: each warm-starts the next
+            w, _ = ridge_pcg(glob[train_rows], coef[train_rows], n_feat, alpha_rel * n_train / n_leaves,
+                             max_iter=self.cg_iterations, w0=w)
+            step = (np.zeros((len(val_rows), w.shape[1])) + w[glob[val_rows]].sum(axis=1)) @ basis
+            moved = cur[val_rows] + self._rotate(step.reshape(len(val_rows), -1, 2), a[val_rows], b[val_rows])
+            err = float(np.mean(np.linalg.norm(moved - s_gt[val_rows], axis=-1).mean(axis=1) / self._eye_distance(s_gt[val_rows])))
+            log.debug("ridge alpha %.3g: held-out NME %.3f %%", alpha_rel, 100 * err)
+            if err < best_err:
+                best, best_err, best_w = alpha_rel, err, w.copy()
+        log.info("ridge alpha %.3g chosen on %d held-out samples (held-out NME after the stage %.2f %%)",
+                 best, len(val_rows), 100 * best_err)
+        return float(best), best_w
+
     def _increment_basis(self, target: np.ndarray) -> np.ndarray:
         """(C, 2L) orthonormal rows: leading eigenvectors of the increments' second moment."""
         dim = target.shape[1]
@@ -549,7 +586,7 @@ class LBFRegressor:
 
         self._fitted()
         params = {k: v for k, v in self.get_params().items() if k not in ("n_jobs", "progress")}
-        meta = {"format": "hcap-lbf", "version": 1, "params": params, "train_nme_interocular": self.train_nme_,
+        meta = {"format": "hcap-lbf", "version": 1, "params": params, "train_nme_interocular": self.train_nme_, "ridge_alphas": getattr(self, "alphas_", []),
                 "fit_seconds": getattr(self, "fit_seconds_", None), **metadata}
         arrays = {"mean_shape": self.mean_shape_, "meta_json": np.array(json.dumps(meta))}
         for s in range(self.n_stages):

@@ -282,7 +282,7 @@ class LandmarkDetector:
 def shape_residual(points: np.ndarray, mean_shape: np.ndarray) -> np.ndarray:
     """RMS distance of shapes (B, L, 2) to the best similarity-aligned ``mean_shape`` (L, 2), relative to their spread (B,).
 
-    Plausible faces score below ~0.15; a cascade that lost the face drifts into implausible shapes.
+    Annotated faces score below ~0.35 (median 0.14 on 300-W); random point sets ~1.
 
     >>> m = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
     >>> float(shape_residual(3 * m[None] + 5, m)[0]) < 1e-12
@@ -332,12 +332,13 @@ class LandmarkTracker:
 
     Args:
         detector: a :class:`LandmarkDetector`.
-        max_residual: shape-plausibility limit (relative RMS); 0.15 is ~3x the typical residual of
-            correct fits on the 300-W test faces.
+        max_residual: shape-plausibility limit (relative RMS to the similarity-aligned mean
+            shape).  Annotated 300-W training faces measure median 0.14, 99.9th percentile 0.35
+            (pose and expression); random point sets ~1.  0.45 flags only shapes no face has.
         redetect_every: also re-detect periodically, picking up a face that re-entered the view.
     """
 
-    def __init__(self, detector: LandmarkDetector, max_residual: float = 0.15, redetect_every: int = 0):
+    def __init__(self, detector: LandmarkDetector, max_residual: float = 0.45, redetect_every: int = 0):
         self.detector = detector
         self.max_residual = max_residual
         self.redetect_every = redetect_every
