@@ -57,10 +57,11 @@ class SimConfig:
     offset_s: float = 0.4
     fps_face: float = 30.0
     fps_kinect: float = 30.0
-    # Long-focus face camera: 640x480 at f = 2000 px (18 degrees across) puts a head at 3 m at
-    # ~150 px, the size the landmark regressor was trained on.
+    # Long-focus face camera: 640x480 at f = 1800 px (20 x 15 degrees) puts a head at 3 m at
+    # ~140 px (eye corners ~55 px apart), inside the face sizes the landmark regressor was trained on,
+    # while the view (0.8 m high at 3 m) still holds the clip's crouch and jump (0.5 m of head travel).
     color_size: tuple[int, int] = (640, 480)
-    color_focal_px: float = 2000.0
+    color_focal_px: float = 1800.0
     # Mounted beside the Kinect (metres, Kinect camera axes: right, down, forward) and aimed at the head.
     color_mount_m: tuple[float, float, float] = (0.10, -0.06, 0.02)
     # Kinect v1: depth 320x240 (the 640x480 sensor binned), f = 525 px at 640.
@@ -238,8 +239,10 @@ def build_world(config: SimConfig, motion: str | os.PathLike | None = None, body
     from hcap.body.lbs import joint_positions
 
     P = joint_positions(torch.from_numpy(q), body.rest_joints.double(), body.parents).numpy()
-    q[:, 0] -= P[:, 0, 0].mean()
-    q[:, 2] -= P[:, 0, 2].mean()
+    # Keep the root over the origin horizontally (the clip's steps become steps in place): the
+    # long-focus camera sees ~1 m across at 3 m, and a walking subject would leave it.
+    q[:, 0] -= P[:, 0, 0]
+    q[:, 2] -= P[:, 0, 2]
     clip_times = np.arange(len(q)) / bvh.fps
     if clip_times[-1] < c.seconds:
         log.warning("%s lasts %.2f s; holding its last pose up to %.2f s", path, clip_times[-1], c.seconds)
@@ -267,7 +270,8 @@ def build_world(config: SimConfig, motion: str | os.PathLike | None = None, body
     # Aim the colour camera at the head's mean position over the session.
     times = np.arange(0.0, c.seconds, 1.0 / c.fps_kinect)
     centre_in_head = face_in_head @ np.append(fc, 1.0)
-    head_c = (world.head_transform(world.pose(times)) @ centre_in_head)[:, :3].mean(0)
+    head_path = (world.head_transform(world.pose(times)) @ centre_in_head)[:, :3]
+    head_c = (head_path.min(0) + head_path.max(0)) / 2  # the middle of the head's range of motion
     eye_c = invert_rigid(kinect_from_model) @ np.append(np.asarray(c.color_mount_m), 1.0)
     world.color_from_model = look_at(eye_c[:3], head_c)
     flashes = tuple(c.flashes_s) or (0.25, max(0.5, c.seconds - 0.45))
