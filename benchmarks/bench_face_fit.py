@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import sys
@@ -55,18 +56,21 @@ def synthetic_sequence(model: BilinearFaceModel, cam: Camera, n: int, seed: int 
 
 def time_tracking(model, cam, lms, priors, cfg, repeats):
     tracker = FaceTracker(model, cam, cfg).fit(lms, priors)
-    per_frame, fits = [], None
+    per_frame, per_frame_cpu, fits = [], [], None
     for _ in range(repeats):
         tracker.reset()
         tracker.track_frame(lms[0], priors[0])             # cold first frame, not timed here
-        times, out = [], []
+        times, cpu, out = [], [], []
         for lm, tg in zip(lms[1:], priors[1:]):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             out.append(tracker.track_frame(lm, tg))
             times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
         per_frame.append(statistics.median(times))
+        per_frame_cpu.append(statistics.median(cpu))
         fits = out
-    return statistics.median(per_frame), fits
+    # Wall time is what a user sees; CPU time (this process only) is less disturbed by other load.
+    return statistics.median(per_frame), statistics.median(per_frame_cpu), fits
 
 
 def main() -> int:
@@ -91,18 +95,20 @@ def main() -> int:
         fit(lms[0], model, cam, priors[0], cfg)
         first.append(time.perf_counter() - t0)
     results["first_frame_ms"] = statistics.median(first) * 1e3
+    results["load_average_1min"] = os.getloadavg()[0]      # the machine's load while measuring
     t0 = time.perf_counter()
     FaceTracker(model, cam, cfg).fit(lms, priors)
     results["keyframe_identity_ms"] = (time.perf_counter() - t0) * 1e3
 
-    med, fits = time_tracking(model, cam, lms, priors, cfg, args.repeats)
+    med, med_cpu, fits = time_tracking(model, cam, lms, priors, cfg, args.repeats)
     err = [np.linalg.norm(f.landmarks_3d - P, axis=1).mean() * 1e3 for f, P in zip(fits, truth[1:])]
     results["tracking_frame_ms"] = med * 1e3
+    results["tracking_frame_cpu_ms"] = med_cpu * 1e3
     results["tracking_rmse_px_median"] = statistics.median(f.rmse_px for f in fits)
     results["tracking_3d_error_mm_median"] = statistics.median(err)
 
     cfg_ad = FitConfig(jacobian="autograd")
-    med_ad, _ = time_tracking(model, cam, lms[:40], priors[:40], cfg_ad, max(1, args.repeats // 2))
+    med_ad, _, _ = time_tracking(model, cam, lms[:40], priors[:40], cfg_ad, max(1, args.repeats // 2))
     results["tracking_frame_ms_autograd"] = med_ad * 1e3
     results["speedup_analytic_vs_autograd"] = med_ad / med
     results["target_tracking_frame_ms"] = 1.0

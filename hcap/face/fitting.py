@@ -281,6 +281,10 @@ def levenberg_marquardt(linearize: Callable, cost: Callable, x, retract: Callabl
                 step = torch.linalg.lstsq(H, -g[:, None]).solution[:, 0]
             else:
                 step = torch.cholesky_solve(-g[:, None], L)[:, 0]
+            # Predicted decrease of the linearised cost, -2gᵀs - sᵀAs = -gᵀs (1 + ...) ≥ -gᵀs: when even that
+            # is below float32 resolution of the cost we are converged; trying would only be rejected.
+            if float(-(g @ step)) <= 1e-6 * float(c) + 1e-12:
+                break
             x_new = retract(x, step)
             c_new = cost(x_new)
             if c_new < c:
@@ -289,7 +293,7 @@ def levenberg_marquardt(linearize: Callable, cost: Callable, x, retract: Callabl
                 break
             mu *= 10.0
         if not accepted:
-            break
+            break  # converged (or no descent within 4 damping increases)
         if it + 1 < iterations:
             A, g, c = linearize(x)
     return x, c
