@@ -78,7 +78,7 @@ def main() -> int:
     ap.add_argument("--model", default="default")
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "face_fit.json"))
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_face_fit.json"))
     args = ap.parse_args()
     torch.set_num_threads(1)
     model = BilinearFaceModel.load(args.model)
