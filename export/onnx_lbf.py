@@ -108,7 +108,7 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
         N("Reshape", ["WHmax0", c("s211", np.array([2, 1, 1], np.int64))], ["WHmax"]),
         N("Gather", ["HW2d", c("i1", np.array([1], np.int64))], ["Wd"], axis=0),
         N("Concat", ["one_d1", "Wd"], ["stride0"], axis=0),
-        N("Reshape", ["stride0", "s211"], ["stride"]),
+        N("Reshape", ["stride0", c("s12", np.array([1, 2], np.int64))], ["stride_row"]),   # [1, W]
         # image_index (B,) -> (B, 1, 1) offset into the flat pixels (double: exact below 2^53)
         N("Cast", ["HW"], ["HWd"], to=TensorProto.DOUBLE),
         N("Cast", ["image_index"], ["img_idx_d"], to=TensorProto.DOUBLE),
@@ -123,6 +123,7 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
         N("Add", ["bxy", c("half", np.array(0.5))], ["bxy_r"]),
         N("Reshape", ["bwh", c("sb21", np.array([-1, 2, 1], np.int64))], ["bwh3"]),  # (B, 2, 1)
         N("Reshape", ["bxy", "sb21"], ["bxy3"]),
+        N("Reshape", ["bxy_r", "sb21"], ["bxy3_r"]),
         # state (B, 2, L) planar float64
         N("Cast", ["init_shape"], ["init_d"], to=TensorProto.DOUBLE),
         N("Transpose", ["init_d"], ["cur_0"], perm=[0, 2, 1]),
@@ -134,6 +135,7 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
     c("s2l", np.array([-1, 2 * n_points], np.int64))
     c("s2lp", np.array([-1, 2, n_points, p], np.int64))
     c("s2l1", np.array([-1, 2, n_points, 1], np.int64))
+    c("s2lpf", np.array([-1, 2, n_points * p], np.int64))
     c("s2l_planar", np.array([-1, 2, n_points], np.int64))
     c("slp", np.array([-1, n_points * p], np.int64))
     c("zero_d", np.array(0.0))
@@ -160,27 +162,33 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
             N("MatMul", [t + "flat", "sim"], [t + "ab"]),
             N("MatMul", [t + "ab", "rot"], [t + "r4"]),
             N("Reshape", [t + "r4", "s22"], [t + "R"]),
-            # pool points (B, 2, L, P): box origin + size * (shape + R offsets), then nearest pixel
-            N("MatMul", [t + "R", c(t + "off", offsets)], [t + "ro"]),
+            # pool points (B, 2, L, P) in pixels: (box origin + 0.5 + size * shape) + (size * R) offsets,
+            # then the nearest pixel, clamped, as a linear index y * W + x + image * H * W
+            N("Mul", ["bwh3", t + "R"], [t + "Rs"]),                                   # rows scaled by w, h
+            N("MatMul", [t + "Rs", c(t + "off", offsets)], [t + "ro"]),                # (B, 2, L*P)
             N("Reshape", [t + "ro", "s2lp"], [t + "ro4"]),
-            N("Reshape", [cur, "s2l1"], [t + "cur4"]),
-            N("Add", [t + "cur4", t + "ro4"], [t + "uv"]),
-            N("Mul", [t + "uv", "bwh"], [t + "uvs"]),
-            N("Add", ["bxy_r", t + "uvs"], [t + "pxy"]),
+            N("Mul", [cur, "bwh3"], [t + "cs"]),
+            N("Add", [t + "cs", "bxy3_r"], [t + "cpx"]),                               # (B, 2, L)
+            N("Reshape", [t + "cpx", "s2l1"], [t + "cpx4"]),
+            N("Add", [t + "cpx4", t + "ro4"], [t + "pxy"]),
             N("Floor", [t + "pxy"], [t + "pf"]),
             N("Max", [t + "pf", "zero_d"], [t + "pc0"]),
             N("Min", [t + "pc0", "WHmax"], [t + "pc"]),
-            N("Mul", [t + "pc", "stride"], [t + "ps"]),
-            N("ReduceSum", [t + "ps", "ax1_r"], [t + "lin"], keepdims=0),   # (B, L, P) = y * W + x
+            N("Reshape", [t + "pc", "s2lpf"], [t + "pc3"]),                            # (B, 2, L*P)
+            N("MatMul", ["stride_row", t + "pc3"], [t + "lin"]),                       # (B, 1, L*P)
             N("Add", [t + "lin", "img_base"], [t + "lin_b"]),
             N("Cast", [t + "lin_b"], [t + "idx"], to=TensorProto.INT64),
             N("Gather", ["pixels", t + "idx"], [t + "val8"], axis=0),       # (B, L, P) uint8
             N("Cast", [t + "val8"], [t + "valf"], to=TensorProto.FLOAT),
             N("Reshape", [t + "valf", "slp"], [t + "vals"]),
-            # pixel differences of the pairs the trees use (B, F), then the trees: global leaf ids
-            N("Gather", [t + "vals", c(t + "pi", uniq[:, 0])], [t + "vi"], axis=1),
-            N("Gather", [t + "vals", c(t + "pj", uniq[:, 1])], [t + "vj"], axis=1),
-            N("Sub", [t + "vi", t + "vj"], [t + "feat"]),
+            # pixel differences of the pairs the trees use (B, F), then the trees: global leaf ids.
+            # Gathered along axis 0 of the transposed values: onnxruntime then copies a row of B
+            # values per index instead of one value per (face, index).
+            N("Transpose", [t + "vals"], [t + "vals_t"], perm=[1, 0]),
+            N("Gather", [t + "vals_t", c(t + "pi", uniq[:, 0])], [t + "vi"], axis=0),
+            N("Gather", [t + "vals_t", c(t + "pj", uniq[:, 1])], [t + "vj"], axis=0),
+            N("Sub", [t + "vi", t + "vj"], [t + "feat_t"]),
+            N("Transpose", [t + "feat_t"], [t + "feat"], perm=[1, 0]),
             N("TreeEnsembleRegressor", [t + "feat"], [t + "leaf_f"], domain="ai.onnx.ml", **attrs),
             N("Cast", [t + "leaf_f"], [t + "leaf"], to=TensorProto.INT64),
             # global regression: exact integer sum of the quantised weights, then the basis

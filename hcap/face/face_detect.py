@@ -14,7 +14,7 @@ Example:
     >>> conv = BoxConvention(offset=(0.0, 0.1), scale=1.2)
     >>> pts = np.array([[10.0, 10.0], [30.0, 10.0], [20.0, 30.0]])
     >>> box_from_landmarks(pts, conv).round(2).tolist()
-    [-2.0, -0.0, 24.0, 24.0]
+    [8.0, 10.4, 24.0, 24.0]
 """
 
 from __future__ import annotations

@@ -36,6 +36,7 @@ DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "assets" / "landmarks68.on
 # Smallest face box the cascade is run on: below ~16 px the pool points of neighbouring landmarks
 # fall on the same pixels and the result is noise, not landmarks.
 MIN_BOX_PX = 16.0
+BATCH_CHUNK = 64
 
 
 # --------------------------------------------------------------------------- metrics
@@ -219,11 +220,19 @@ class LandmarkDetector:
             return np.zeros((0, self.n_points, 2), np.float32)
         if init is None:
             init = np.broadcast_to(self.mean_shape, (b, self.n_points, 2))
-        feeds = {"image": np.ascontiguousarray(images, dtype=np.uint8),
-                 "boxes": np.ascontiguousarray(boxes, dtype=np.float32),
-                 "image_index": np.ascontiguousarray(image_index, dtype=np.int64),
-                 "init_shape": np.ascontiguousarray(init, dtype=np.float32)}
-        return self.session.run(["points"], feeds)[0]
+        images = np.ascontiguousarray(images, dtype=np.uint8)
+        boxes = np.ascontiguousarray(boxes, dtype=np.float32)
+        image_index = np.ascontiguousarray(image_index, dtype=np.int64)
+        init = np.ascontiguousarray(init, dtype=np.float32)
+        out = []
+        # Chunks of BATCH_CHUNK faces: the (B, 2, L, P) float64 pool coordinates of larger batches
+        # fall out of the CPU caches, and throughput drops (measured: 64 faces/call faster per face
+        # than 256).
+        for k in range(0, b, BATCH_CHUNK):
+            sl = slice(k, k + BATCH_CHUNK)
+            out.append(self.session.run(["points"], {"image": images, "boxes": boxes[sl], "image_index": image_index[sl],
+                                                     "init_shape": init[sl]})[0])
+        return out[0] if len(out) == 1 else np.concatenate(out)
 
     def fit(self, image, boxes, init: np.ndarray | None = None) -> np.ndarray:
         """Landmarks (B, L, 2) for the faces in ``boxes`` (B, 4) of one image.
