@@ -62,9 +62,12 @@ class CaptureConfig:
     # 300-W); a correct shape of a head turned 30 degrees scores up to ~0.25 (measured on simulated
     # sessions), and the ROI and fit-RMSE checks catch what this lets through.
     landmark_max_residual: float = 0.25
-    # ... and while its centre stays within this many face sizes of where the depth head projects:
-    # a shape that drifted off the head is lost even when it looks like a face.
-    landmark_max_offset: float = 0.5
+    # ... and while its centre stays within this many face sizes of where the mean face placed at
+    # the depth head centre projects, at a size within this factor of that face's: a shape that
+    # drifted off the head (or collapsed) is lost even when it looks like a face.  The depth head
+    # centre is good to a few cm (a fifth of a face) and the body's head rotation to ~25 degrees.
+    landmark_max_offset: float = 0.35
+    landmark_max_scale: float = 1.4
     # Grey-level standard deviation a face's landmark region must show (8-bit levels): a blank wall
     # has ~2 (sensor noise), a face well over 15.
     min_face_contrast: float = 8.0
@@ -396,7 +399,9 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
     floor = None
     q_prev = q_prev2 = None
     pts_prev = None
+    track_conv = np.full(3, np.nan)  # (offset x, offset y, scale) of the detector's box on this face
     for s in states:
+        track_conv = s["track_conv"]
         if bool(s["body_ok"]):
             q_prev2, q_prev = q_prev, s["q"]
         pts_prev = s["landmarks"] if bool(s["lm_ok"]) else None
@@ -441,27 +446,38 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
         with timer("landmarks"):
             if img is not None:
                 gray = lmk.to_gray_u8(img)
-                roi_centre = cam_c.project(T_g[None])[0] if np.all(np.isfinite(T_g)) and T_g[2] > 0 else None
+                expected = None
+                if np.all(np.isfinite(T_g)) and T_g[2] > 0:
+                    expected = project_face_landmarks(lm_mean3, R_guess, T_face_g, cam_c)
                 if pts_prev is not None:
-                    box = detector.box_from_points(pts_prev).astype(np.float32)
+                    box = _tracking_box(detector, pts_prev, track_conv)
                     cand = _fit_landmarks(detector, gray, box, pts_prev)
-                    lm_ok = _landmarks_ok(detector, cand, gray, roi_centre, cfg)
+                    lm_ok = _landmarks_ok(detector, cand, gray, expected, cfg)
                     pts = cand if lm_ok else None
-                if not lm_ok and roi_centre is not None:
-                    guess = project_face_landmarks(lm_mean3, R_guess, T_face_g, cam_c)
-                    roi = detector.box_from_points(guess).astype(np.float32)
+                if not lm_ok and expected is not None:
+                    roi = detector.box_from_points(expected).astype(np.float32)
                     # The model's own face detector inside the ROI gives boxes of its training
                     # convention; the ROI box itself (the convention applied to the projected mean
                     # face) is the fallback when it finds nothing there.
-                    for box in _boxes_in_roi(detector, gray, roi, cfg) + [roi]:
+                    found = _boxes_in_roi(detector, gray, roi, cfg)
+                    for box in found + [roi]:
                         cand = _fit_landmarks(detector, gray, box, None)
-                        lm_ok = _landmarks_ok(detector, cand, gray, roi_centre, cfg)
+                        lm_ok = _landmarks_ok(detector, cand, gray, expected, cfg)
                         if lm_ok:
                             break
                     pts = cand if lm_ok else None
                     redetected = True
+                    # Track with boxes placed as the detector placed this one (the convention
+                    # measured on this face), or the model's stored convention after a fallback.
+                    track_conv = np.full(3, np.nan)
+                    if lm_ok and found and box is found[0]:
+                        from hcap.face.face_detect import box_relative_to_landmarks
+
+                        off, sc = box_relative_to_landmarks(box, pts)
+                        track_conv = np.array([off[0], off[1], sc])
         pts_prev = pts
         st.update(landmarks=pts if pts is not None else np.full((68, 2), np.nan), lm_ok=np.array(lm_ok),
+                  track_conv=track_conv,
                   redetected=np.array(redetected), P_depth=P_depth, T_g=T_g, R_guess=R_guess,
                   floor=np.r_[floor.normal, floor.offset] if floor is not None else np.full(4, np.nan))
         st["seconds"] = np.array([timer.last.get(name, 0.0) for name in FRAME_STAGES])
@@ -631,6 +647,16 @@ def _fit_landmarks(detector, gray: np.ndarray, box: np.ndarray, init) -> np.ndar
         return None  # the box left the image or became too small: the face is lost
 
 
+def _tracking_box(detector, pts: np.ndarray, conv: np.ndarray) -> np.ndarray:
+    """The box (4,) to track ``pts`` with: by the convention measured at the last detection, else
+    the model's own."""
+    if np.all(np.isfinite(conv)):
+        from hcap.face.face_detect import BoxConvention, box_from_landmarks
+
+        return box_from_landmarks(pts, BoxConvention(offset=(float(conv[0]), float(conv[1])), scale=float(conv[2]))).astype(np.float32)
+    return detector.box_from_points(pts).astype(np.float32)
+
+
 def _boxes_in_roi(detector, gray: np.ndarray, roi: np.ndarray, cfg: CaptureConfig) -> list[np.ndarray]:
     """Face boxes (at most one) the detector's own face detector finds in the ROI grown by
     ``cfg.roi_search``, nearest the ROI's centre first; [] when it has none or finds none."""
@@ -652,7 +678,7 @@ def _boxes_in_roi(detector, gray: np.ndarray, roi: np.ndarray, cfg: CaptureConfi
     return [boxes[int(np.argmin(d))]]
 
 
-def _landmarks_ok(detector, pts, gray: np.ndarray, roi_centre, cfg: CaptureConfig) -> bool:
+def _landmarks_ok(detector, pts, gray: np.ndarray, expected, cfg: CaptureConfig) -> bool:
     from hcap.face.landmarks import MIN_BOX_PX
 
     shape = gray.shape
@@ -669,9 +695,12 @@ def _landmarks_ok(detector, pts, gray: np.ndarray, roi_centre, cfg: CaptureConfi
         x0, y0 = np.floor(pts.min(0)).astype(int)
         x1, y1 = np.ceil(pts.max(0)).astype(int) + 1
         ok = float(gray[y0:y1, x0:x1].std()) >= cfg.min_face_contrast
-    if ok and roi_centre is not None:
+    if ok and expected is not None:
+        # Where and how big the face should be: the mean face placed by the depth head centre.
         size = max(float(np.ptp(pts[:, 0])), float(np.ptp(pts[:, 1])), 1.0)
-        ok = float(np.linalg.norm(pts.mean(0) - roi_centre)) <= (cfg.landmark_max_offset + 0.5) * size
+        want = max(float(np.ptp(expected[:, 0])), float(np.ptp(expected[:, 1])), 1.0)
+        ok = (float(np.linalg.norm(pts.mean(0) - expected.mean(0))) <= cfg.landmark_max_offset * want
+              and 1.0 / cfg.landmark_max_scale <= size / want <= cfg.landmark_max_scale)
     return ok
 
 
