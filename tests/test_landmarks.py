@@ -239,6 +239,28 @@ def test_runtime_bad_inputs_are_input_errors(detector, tmp_path):
     assert len(faces) == 0 and faces.points.shape == (0, detector.n_points, 2)
 
 
+def test_flip_average_is_mirror_symmetric(small_model, tmp_path, shared_data):
+    """Averaging with the mirrored run makes the result exactly equivariant under mirroring."""
+    from export.onnx_lbf import export_onnx
+    from hcap.face.landmarks import FLIP_68, LandmarkDetector
+
+    path = tmp_path / "m.onnx"
+    export_onnx(small_model[0], path)
+    det = LandmarkDetector(path, flip_average=True)
+    gray = cv2.imread(str(sorted(shared_data("faces68/test").glob("*.jpg"))[2]), cv2.IMREAD_GRAYSCALE)
+    w = gray.shape[1]
+    box = np.array([[90.0, 70.0, 200.0, 200.0]])
+    pts = det.fit(gray, box)[0]
+    mbox = box.copy()
+    mbox[0, 0] = (w - 1) - (box[0, 0] + box[0, 2])
+    mpts = det.fit(np.ascontiguousarray(gray[:, ::-1]), mbox)[0]
+    back = mpts[FLIP_68].copy()
+    back[:, 0] = (w - 1) - back[:, 0]
+    np.testing.assert_allclose(back, pts, atol=1e-3)
+    plain = LandmarkDetector(path).fit(gray, box)[0]
+    assert np.abs(plain - pts).max() > 0.01  # the averaging did something
+
+
 @pytest.fixture(scope="module")
 def default_detector():
     from hcap.face.landmarks import LandmarkDetector

@@ -42,15 +42,9 @@ from typing import Sequence
 import numpy as np
 
 from hcap.errors import InputError
+from hcap.face.landmarks import FLIP_68  # noqa: F401  (re-exported: the trainer's default permutation)
 
 log = logging.getLogger(__name__)
-
-# 0-based mirror permutation of the iBUG 68-point markup: point k of a flipped face is point
-# FLIP_68[k] of the original (jaw, brows, nose, eyes, outer and inner lips swap left/right).
-FLIP_68 = np.array(
-    list(range(16, -1, -1)) + list(range(26, 16, -1)) + [27, 28, 29, 30] + [35, 34, 33, 32, 31]
-    + [45, 44, 43, 42, 47, 46, 39, 38, 37, 36, 41, 40]
-    + [54, 53, 52, 51, 50, 49, 48, 59, 58, 57, 56, 55] + [64, 63, 62, 61, 60, 67, 66, 65])
 
 # Threshold for padded (unused) nodes: every value goes left, as in a tree that stopped early.
 PAD_THRESHOLD = np.float32(1e30)

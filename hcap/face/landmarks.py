@@ -36,6 +36,13 @@ DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "assets" / "landmarks68.on
 # Smallest face box the cascade is run on: below ~16 px the pool points of neighbouring landmarks
 # fall on the same pixels and the result is noise, not landmarks.
 MIN_BOX_PX = 16.0
+
+# 0-based mirror permutation of the iBUG 68-point markup: point k of a mirrored face is point
+# FLIP_68[k] of the original (jaw, brows, nose, eyes, outer and inner lips swap left/right).
+FLIP_68 = np.array(
+    list(range(16, -1, -1)) + list(range(26, 16, -1)) + [27, 28, 29, 30] + [35, 34, 33, 32, 31]
+    + [45, 44, 43, 42, 47, 46, 39, 38, 37, 36, 41, 40]
+    + [54, 53, 52, 51, 50, 49, 48, 59, 58, 57, 56, 55] + [64, 63, 62, 61, 60, 67, 66, 65])
 BATCH_CHUNK = 64
 
 
@@ -174,6 +181,8 @@ class LandmarkDetector:
             gain from more).
         detector: face detector with ``detect(gray) -> (K, 4)``; default: the model's own
             (the Haar cascade with the parameters in the model's box convention).
+        flip_average: also run the cascade on the mirrored face and average the two (68-point
+            models): twice the cost, lower error (the model was trained on mirrored faces too).
 
     Example:
         >>> import numpy as np
@@ -183,7 +192,7 @@ class LandmarkDetector:
         0
     """
 
-    def __init__(self, model: str | os.PathLike = "default", threads: int = 1, detector=None):
+    def __init__(self, model: str | os.PathLike = "default", threads: int = 1, detector=None, flip_average: bool = False):
         import onnxruntime as ort
 
         path = DEFAULT_MODEL if str(model) == "default" else Path(model)
@@ -204,6 +213,9 @@ class LandmarkDetector:
         except Exception as exc:
             raise InputError(path, f"onnxruntime cannot load the model ({exc.__class__.__name__})") from None
         self.detector = detector if detector is not None else HaarFaceDetector(self.convention)
+        if flip_average and self.n_points != 68:
+            raise InputError(path, "flip_average needs a 68-point model (the iBUG mirror permutation)")
+        self.flip_average = flip_average
 
     # ----------------------------------------------------------------------------------------
     def detect_faces(self, image) -> np.ndarray:
@@ -224,6 +236,22 @@ class LandmarkDetector:
         boxes = np.ascontiguousarray(boxes, dtype=np.float32)
         image_index = np.ascontiguousarray(image_index, dtype=np.int64)
         init = np.ascontiguousarray(init, dtype=np.float32)
+        pts = self._run_chunks(images, boxes, image_index, init)
+        if not self.flip_average:
+            return pts
+        # mirrored: x -> W - 1 - x maps the box [x, x + w] to [W - 1 - x - w, W - 1 - x]
+        w_img = images.shape[2]
+        m_boxes = boxes.copy()
+        m_boxes[:, 0] = (w_img - 1) - (boxes[:, 0] + boxes[:, 2])
+        m_init = init[:, FLIP_68].copy()
+        m_init[..., 0] = 1.0 - m_init[..., 0]
+        m_pts = self._run_chunks(np.ascontiguousarray(images[:, :, ::-1]), m_boxes, image_index, m_init)
+        back = m_pts[:, FLIP_68].copy()
+        back[..., 0] = (w_img - 1) - back[..., 0]
+        return (pts + back) / 2
+
+    def _run_chunks(self, images, boxes, image_index, init) -> np.ndarray:
+        b = len(boxes)
         out = []
         # Chunks of BATCH_CHUNK faces: the (B, 2, L, P) float64 pool coordinates of larger batches
         # fall out of the CPU caches, and throughput drops (measured: 64 faces/call faster per face
