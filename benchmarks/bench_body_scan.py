@@ -9,13 +9,14 @@
 * Peer in the same run: the textbook vectorised numpy projective TSDF update (meshgrid of voxel
   centres, 4x4 transform, projection, masked running average -- what most Python KinectFusion ports do),
   on the same volume and frame, quoted as a ratio.
-* The same at 1.5 cm voxels (a third of the voxels) for the speed/detail trade-off.
+* The same at 1.5 cm voxels (a third of the voxels) for the speed/detail trade-off, and each with
+  one and two torch threads (the small ICP and raycast operations gain nothing from a second thread).
 
 * ``--accuracy``: also the issue's accuracy run -- 60 frames of the reshaped body (known per-bone
   length and girth changes) turning once at 320x240, scanned with the defaults and rigged: the mean
   distance of the scan's vertices to the true surface and of the fitted joints to the true joints.
 
-    python benchmarks/bench_body_scan.py [--frames 30] [--repeats 3] [--threads 2] [--accuracy]
+    python benchmarks/bench_body_scan.py [--frames 30] [--repeats 3] [--threads 1,2] [--accuracy]
 """
 
 from __future__ import annotations
@@ -109,18 +110,21 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=30)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", default="1,2", help="torch thread counts to run with, comma-separated (default 1,2)")
     ap.add_argument("--accuracy", action="store_true", help="also run the 60-frame accuracy check")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+    threads = [int(t) for t in str(args.threads).split(",")]
     cam = Camera.from_focal(262.5, (320, 240))
     body = reshaped_body(SkinnedBody.load("default"), {"LeftLeg": 1.06, "RightLeg": 1.06}, {"Spine": 1.1})
     frames, _ = render_turnaround(body, cam, frames=args.frames, seed=0)
     seq = [(f"{i}", f) for i, f in enumerate(frames)]
     results = {"machine": platform.platform(), "python": platform.python_version(), "torch": torch.__version__,
-               "threads": args.threads, "frames": args.frames, "size": [320, 240], "repeats": args.repeats}
+               "threads": threads, "frames": args.frames, "size": [320, 240], "repeats": args.repeats}
 
-    for label, vox, trunc in (("voxel_10mm", 0.01, 0.04), ("voxel_15mm", 0.015, 0.045)):
+    for n_threads, (label, vox, trunc) in [(t, c) for t in threads for c in (("voxel_10mm", 0.01, 0.04),
+                                                                          ("voxel_15mm", 0.015, 0.045))]:
+        torch.set_num_threads(n_threads)
+        label = f"{label}_threads{n_threads}"
         cfg = ScanConfig(min_frames=1, voxel_m=vox, truncation_m=trunc)
         walls, cpus = [], []
         res = None
@@ -168,6 +172,7 @@ def main() -> int:
               f"(numpy peer {r['numpy_peer_integrate_ms']:.1f} ms, {r['peer_ratio']:.1f}x), raycast {r['raycast_ms']:.1f} ms, "
               f"ICP {r['icp_ms']:.1f} ms; marching cubes once {r['marching_cubes_ms']:.0f} ms")
     if args.accuracy:
+        torch.set_num_threads(threads[0])
         results["accuracy"] = accuracy(cam)
     out = ROOT / "benchmarks" / "results" / "bench_body_scan.json"
     out.parent.mkdir(parents=True, exist_ok=True)

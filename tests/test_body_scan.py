@@ -95,6 +95,28 @@ def test_integrate_and_raycast_tilted_plane():
     assert np.median(ang) < 3.0 and np.percentile(ang, 95) < 6.0
 
 
+def test_integrating_a_voxel_subset_matches_the_full_update(turnaround):
+    """The near-surface pass (flat voxel indices) updates those voxels exactly as the full pass does."""
+    cam = turnaround["camera"]
+    res = scan_frames([("f0", turnaround["frames"][0])], cam, ScanConfig(min_frames=1, **SMALL), progress=False,
+                      extract=False)
+    depth = torch.from_numpy(turnaround["frames"][1].astype(np.float32) / 1000)
+    subject = depth > 0
+    full = TSDFVolume(res.volume.tsdf.clone(), res.volume.weight.clone(), res.volume.behind.clone(),
+                      res.volume.origin, res.volume.voxel_m, res.volume.truncation_m)
+    part = TSDFVolume(res.volume.tsdf.clone(), res.volume.weight.clone(), res.volume.behind.clone(),
+                      res.volume.origin, res.volume.voxel_m, res.volume.truncation_m)
+    integrate_tsdf(full, depth, subject, cam, res.poses[0])
+    sel = torch.nonzero((res.volume.tsdf.abs() < 1).view(-1)).squeeze(-1)
+    integrate_tsdf(part, depth, subject, cam, res.poses[0], voxels=sel)
+    assert len(sel) > 1000
+    for a, b, ref in ((part.tsdf, full.tsdf, res.volume.tsdf), (part.behind, full.behind, res.volume.behind)):
+        assert torch.allclose(a.view(-1)[sel].float(), b.view(-1)[sel].float(), atol=1e-6)
+        rest = torch.ones(a.numel(), dtype=torch.bool)
+        rest[sel] = False
+        assert torch.equal(a.view(-1)[rest], ref.view(-1)[rest])  # the others untouched
+
+
 def test_gauss_newton_step_recovers_small_rigid_motion():
     """Points on three orthogonal planes moved by a known small twist: one autograd GN step undoes it."""
     rng = np.random.default_rng(0)
@@ -232,8 +254,12 @@ def test_too_few_frames_is_a_clear_error(turnaround, tmp_path, capsys):
 
 def test_nothing_in_range_is_a_clear_error(turnaround):
     cam = turnaround["camera"]
-    far = np.full((120, 160), 6000, np.uint16)  # a wall 6 m away: beyond the 4.5 m range
-    with pytest.raises(InputError, match=r"far0.png: no person found: nothing in the depth range 0.4-4.5 m"):
+    from hcap.body.depth import DepthConfig
+
+    dc = DepthConfig()
+    far = np.full((120, 160), int(1000 * (dc.max_depth_m + 1.0)), np.uint16)  # a wall 1 m beyond the range
+    with pytest.raises(InputError, match=rf"far0.png: no person found: nothing in the depth range "
+                                         rf"{dc.min_depth_m}-{dc.max_depth_m} m"):
         scan_frames([("far0.png", far)] * 2, cam, ScanConfig(min_frames=1, **SMALL), progress=False)
     with pytest.raises(InputError, match=r"zero.png: depth has no readings"):
         scan_frames([("zero.png", np.zeros((120, 160), np.uint16))], cam, ScanConfig(min_frames=1), progress=False)

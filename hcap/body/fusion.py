@@ -91,6 +91,10 @@ class ScanConfig:
     lost_rms_m: float = 0.02
     max_step_rotation_deg: float = 20.0
     max_step_translation_m: float = 0.15
+    # Every voxel is integrated on every full_every-th frame; in between only the voxels near the
+    # fused surface (|tsdf| < 1), ~10% of the box: the body is static in its frame, so the band stays
+    # where it was, and a newly seen part is fused at the next full frame (this halves the cost).
+    full_every: int = 3
     # Predict each pose from the last two (a turning person turns steadily).
     constant_velocity: bool = True
     # Readings this close above the floor are the floor (Kinect noise at 3 m is ~1.5 cm).
@@ -111,6 +115,8 @@ class ScanConfig:
             raise ValueError("icp_strides and icp_iterations must be equally long and not empty")
         if self.subject not in ("person", "scene"):
             raise ValueError(f"subject must be 'person' or 'scene', got {self.subject!r}")
+        if self.full_every < 1:
+            raise ValueError(f"full_every must be >= 1, got {self.full_every}")
         if self.min_frames < 1:
             raise ValueError(f"min_frames must be >= 1, got {self.min_frames}")
 
@@ -182,7 +188,7 @@ def _rays_norm(camera: Camera) -> torch.Tensor:
 
 def integrate_tsdf(volume: TSDFVolume, depth_m: torch.Tensor, subject: torch.Tensor, camera: Camera,
                    body_from_camera: np.ndarray, max_weight: float = 64.0,
-                   ray_norm: torch.Tensor | None = None) -> None:
+                   ray_norm: torch.Tensor | None = None, voxels: torch.Tensor | None = None) -> None:
     """Projective TSDF integration of one depth frame into ``volume`` (in place).
 
     Every voxel is projected into the image (nearest pixel).  Where the pixel is the subject's, the
@@ -196,6 +202,8 @@ def integrate_tsdf(volume: TSDFVolume, depth_m: torch.Tensor, subject: torch.Ten
         subject: (H, W) bool, pixels of the person (the others only carve free space).
         camera: intrinsics at (W, H).
         body_from_camera: (4, 4) pose of the camera in the body frame.
+        voxels: (M,) flat indices of the voxels to update (all when None): the scan updates every
+            voxel on some frames and only the voxels near the fused surface on the others.
 
     Example:
         >>> cam = Camera.from_focal(20.0, (16, 16))
@@ -212,10 +220,23 @@ def integrate_tsdf(volume: TSDFVolume, depth_m: torch.Tensor, subject: torch.Ten
     P = K @ T[:3]  # (3, 4): voxel -> (u z, v z, z)
     ax = volume.axes()
     # The map is affine, so each of u z, v z, z is a sum of three per-axis terms (2 ops a voxel each).
-    def affine(row):
-        return (torch.from_numpy((P[row, 0] * ax[0] + P[row, 3]).astype(np.float32))[:, None, None]
-                + torch.from_numpy((P[row, 1] * ax[1]).astype(np.float32))[None, :, None]
-                + torch.from_numpy((P[row, 2] * ax[2]).astype(np.float32))[None, None, :])
+    if voxels is None:
+        def affine(row):
+            return (torch.from_numpy((P[row, 0] * ax[0] + P[row, 3]).astype(np.float32))[:, None, None]
+                    + torch.from_numpy((P[row, 1] * ax[1]).astype(np.float32))[None, :, None]
+                    + torch.from_numpy((P[row, 2] * ax[2]).astype(np.float32))[None, None, :])
+        tsdf, weight, behind = volume.tsdf, volume.weight, volume.behind
+    else:
+        X, Y, Z = volume.shape
+        vi, vj, vk = voxels // (Y * Z), (voxels // Z) % Y, voxels % Z
+
+        def affine(row):
+            return (torch.from_numpy((P[row, 0] * ax[0] + P[row, 3]).astype(np.float32))[vi]
+                    + torch.from_numpy((P[row, 1] * ax[1]).astype(np.float32))[vj]
+                    + torch.from_numpy((P[row, 2] * ax[2]).astype(np.float32))[vk])
+        tsdf = volume.tsdf.view(-1)[voxels]
+        weight = volume.weight.view(-1)[voxels]
+        behind = volume.behind.view(-1)[voxels]
     z = affine(2)
     inv_z = torch.reciprocal(z.clamp_min(1e-3))
     # Pixel lookup in tables padded by one "no reading" pixel all round: voxels outside the image
@@ -239,14 +260,18 @@ def integrate_tsdf(volume: TSDFVolume, depth_m: torch.Tensor, subject: torch.Ten
     upd = band | (other & (sdf_t > 1.0))
     obs = torch.where(band, sdf_t.clamp(max=1.0), 1.0)
     updf = upd.float()
-    w_new = volume.weight + updf
+    w_new = weight + updf
     # Running average: tsdf += (obs - tsdf) / w_new where updated.
-    volume.tsdf.add_(obs.sub_(volume.tsdf).mul_(updf).div_(w_new.clamp_min(1.0)))
-    torch.clamp(w_new, max=max_weight, out=volume.weight)
+    tsdf.add_(obs.sub_(tsdf).mul_(updf).div_(w_new.clamp_min(1.0)))
+    torch.clamp(w_new, max=max_weight, out=weight)
     # Occlusion votes for the voxels no band reaches: +1 behind the subject, -1 at or in front of
     # another surface (the floor behind the feet is occluded in a few views only).
     vote = torch.where(other & (sdf_t > -1.0), -1, (subj & ~band).to(torch.int16))
-    volume.behind += vote.to(torch.int16)
+    behind += vote.to(torch.int16)
+    if voxels is not None:
+        volume.tsdf.view(-1)[voxels] = tsdf
+        volume.weight.view(-1)[voxels] = weight
+        volume.behind.view(-1)[voxels] = behind
 
 
 def _sample(volume: TSDFVolume, grid_vol: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
@@ -742,7 +767,11 @@ def scan_frames(frames, camera: Camera, config: ScanConfig | None = None, progre
             pose = res.body_from_camera
             track.append((res.inlier_fraction, res.rms_m))
             subject = _subject_mask(depth, Pc, pose, volume, cfg)
-        integrate_tsdf(volume, depth, subject, camera, pose, cfg.max_weight, ray_norm)
+        if k % cfg.full_every == 0:
+            integrate_tsdf(volume, depth, subject, camera, pose, cfg.max_weight, ray_norm)
+            near = torch.nonzero(((volume.weight > 0) & (volume.tsdf.abs() < 1.0)).view(-1)).squeeze(-1)
+        else:
+            integrate_tsdf(volume, depth, subject, camera, pose, cfg.max_weight, ray_norm, voxels=near)
         poses.append(pose)
         prev_mask, prev_start = _raycast_hints(depth, subject, ds, cfg.truncation_m)
     assert volume is not None
