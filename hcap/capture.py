@@ -71,9 +71,11 @@ class CaptureConfig:
     # Grey-level standard deviation a face's landmark region must show (8-bit levels): a blank wall
     # has ~2 (sensor noise), a face well over 15.
     min_face_contrast: float = 8.0
+    # Also re-detect every this many frames (0: only when the tracked shape is lost).
+    redetect_every: int = 0
     # Re-detection runs the landmark model's own face detector in the ROI grown this many times
     # (the head's projection is known to a few centimetres; 0 disables it).
-    roi_search: float = 2.0
+    roi_search: float = 3.0
     # A face fit whose reprojection RMSE exceeds this (pixels) is treated as lost.
     face_max_rmse_px: float = 6.0
     # Refits of a frame with the translation prior re-placed by its fitted rotation (needed when
@@ -449,7 +451,8 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
                 expected = None
                 if np.all(np.isfinite(T_g)) and T_g[2] > 0:
                     expected = project_face_landmarks(lm_mean3, R_guess, T_face_g, cam_c)
-                if pts_prev is not None:
+                periodic = cfg.redetect_every > 0 and k % cfg.redetect_every == 0
+                if pts_prev is not None and not periodic:
                     box = _tracking_box(detector, pts_prev, track_conv)
                     cand = _fit_landmarks(detector, gray, box, pts_prev)
                     lm_ok = _landmarks_ok(detector, cand, gray, expected, cfg)
