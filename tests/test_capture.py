@@ -16,7 +16,7 @@ from hcap.errors import InputError
 from hcap.session import load_session
 from hcap.simulate import SimConfig, simulate
 
-SMALL = SimConfig(seconds=1.5, offset_s=0.2, color_size=(320, 240), color_focal_px=900.0, depth_size=(160, 120),
+SMALL = SimConfig(seconds=1.5, offset_s=0.2, color_size=(640, 480), color_focal_px=1800.0, depth_size=(160, 120),
                   n_boards=8)
 
 
