@@ -508,8 +508,10 @@ def board_image(camera: Camera, cols: int, rows: int, square_m: float, board_to_
             if (i + j) % 2 == 0:
                 y0, x0 = (j + margin) * px, (i + margin) * px
                 tex[y0:y0 + px, x0:x0 + px] = 25
-    # Texture pixel (x, y) -> board metres: corner (0, 0) is the top-left of square (margin+1, margin+1).
-    S = np.array([[square_m / px, 0, -(margin + 1) * square_m], [0, square_m / px, -(margin + 1) * square_m], [0, 0, 1]])
+    # Texture pixel (x, y) -> board metres: corner (0, 0) is the top-left of square (margin+1, margin+1),
+    # i.e. texture coordinate (margin+1)·px − 0.5 (pixel centres are integers, pixel edges at ±0.5).
+    o = -(margin + 1) * square_m + 0.5 * square_m / px
+    S = np.array([[square_m / px, 0, o], [0, square_m / px, o], [0, 0, 1]])
     K = camera.K.copy()
     K[:2] *= supersample
     K[0, 2] = (camera.cx + 0.5) * supersample - 0.5
