@@ -276,7 +276,8 @@ def test_short_clip_tracks_to_ground_truth(body, prior, clip):
 def test_held_out_clips_meet_the_accuracy_target(rel, shared_data, tmp_path):
     """The issue's target: MPJPE <= 30 mm on 320x240 renders of CMU clips not used for the prior."""
     bvh = shared_data(rel)
-    synthesize(bvh, tmp_path, frames=90, config=SynthConfig(size=(320, 240)))
+    # One second in: the DAZ and MotionBuilder files open with a T-pose frame that jumps to the motion.
+    synthesize(bvh, tmp_path, frames=90, config=SynthConfig(size=(320, 240), start=120))
     track_folder(tmp_path / "depth", tmp_path / "intrinsics.json", tmp_path / "out")
     res = evaluate_files(tmp_path / "out" / "joints.npy", tmp_path / "gt_joints.npy")
     logging.getLogger(__name__).info("%s: MPJPE %.1f mm", rel, res.mean_mm)

@@ -103,6 +103,8 @@ class DepthConfig:
     # Background subtraction margin (when a background model is given): a pixel is foreground when
     # it is this much (plus jump_rel of its depth) in front of the empty scene.
     background_margin_m: float = 0.05
+    # Compute the normals at all (a tracker that uses its model's normals can skip them).
+    normals: bool = True
     # Normals from neighbours this many pixels apart on a box-smoothed point image: at 320x240 and
     # 3 m, adjacent pixels are 1 cm apart and noise of a few mm would swamp their cross product.
     normal_step_px: int = 2
@@ -626,7 +628,10 @@ def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None =
     ys, xs = np.nonzero(measured)
     points = P[ys, xs]
     pixels = np.stack([xs, ys], axis=1).astype(np.float32)
-    normals = depth_normals(P, measured, cfg.normal_step_px, cfg.normal_smooth_px, cfg.jump_rel)[ys, xs]
+    if cfg.normals:
+        normals = depth_normals(P, measured, cfg.normal_step_px, cfg.normal_smooth_px, cfg.jump_rel)[ys, xs]
+    else:
+        normals = np.full((len(ys), 3), np.nan, np.float32)
     # Size of the final silhouette (fragments attached), as _pick_person measures it.
     horiz = np.cross(up, [0.0, 0.0, 1.0])
     horiz = horiz / max(np.linalg.norm(horiz), 1e-9)

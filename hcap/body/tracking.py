@@ -44,7 +44,8 @@ class TrackConfig:
     """How frames are fitted (defaults with their reasons)."""
 
     weights: EnergyWeights = field(default_factory=EnergyWeights)
-    depth: DepthConfig = field(default_factory=DepthConfig)
+    # The depth preprocessing; its normals are not computed, the energy uses the model's.
+    depth: DepthConfig = field(default_factory=lambda: DepthConfig(normals=False))
     # Depth points per frame for the data->model half of E_icp: ~1k cover every limb at 320x240
     # (a forearm at 3 m is ~150 px) while keeping the normal equations cheap.
     n_points: int = 1000
@@ -69,8 +70,9 @@ class TrackConfig:
     first_max_match_m: float = 0.6
     # Gate of the data->model half (wider: unexplained depth must reach the model).
     data_match_m: float = 0.6
-    # Residuals beyond this are down-weighted (Huber): segmentation leftovers must not drag a limb.
-    huber_m: float = 0.03
+    # Residuals beyond this are down-weighted (Huber): segmentation leftovers must not drag a limb,
+    # but a Kinect's noise at 4 m (sigma ~2.7 cm) must not count as an outlier (3 cm cost 15 mm MPJPE).
+    huber_m: float = 0.10
     # A model vertex is visible when no other vertex splats this much nearer into its z-buffer cell
     # (cells of ~3 cm at the person's depth): about the thickness of an arm in front of the torso.
     visibility_m: float = 0.05
