@@ -395,9 +395,9 @@ def weight_block(energy: FaceFitEnergy, frames: Sequence[tuple[Tensor, Tensor, T
             iz = 1.0 / C[:, 2:3]
             xy = C[:, :2] * iz
             r = (torch.addcmul(energy.c2, xy, energy.f2) - lm).view(-1) * energy.rw
-            fi = energy.f2w * iz
-            Dp = torch.cat([torch.diag_embed(fi), (-fi * xy)[:, :, None]], dim=2)   # rw · d project / d C
-            J = torch.matmul(Dp @ R, B3).view(2 * N_LANDMARKS, -1)                   # d C / d w = R · B
+            # rw · d project / d C · R in one go: row i is rw·f_i/z · (R_i − xy_i · R_2), (68, 2, 3).
+            DpR = (R[:2] - xy[:, :, None] * R[2]) * (energy.f2w * iz)[:, :, None]
+            J = torch.matmul(DpR, B3).view(2 * N_LANDMARKS, -1)                      # d C / d w = R · B
             Jt = J.T
             A, g, c = A + Jt @ J, g + Jt @ r, c + r @ r
         return Linearization(A, g, c)
@@ -607,14 +607,15 @@ def _result(model: BilinearFaceModel, energy: FaceFitEnergy, w_id: Tensor, s: _F
             exp_basis: Tensor | None = None) -> FaceFit:
     pts = model.landmarks(w_id, s.w_exp)[0] if exp_basis is None else (exp_basis @ s.w_exp).view(N_LANDMARKS, 3)
     cam_pts = pts @ s.R.T + s.T
-    err = (project(cam_pts, energy.K) - s.landmarks).norm(dim=1)
-    bs = model.blendshape_weights(s.w_exp)
+    d = project(cam_pts, energy.K) - s.landmarks
     names = model.expression_names
+    bs = None
+    if names is not None and model.expression_factor is not None:
+        bs = dict(zip(names, (model.expression_factor[1:] @ s.w_exp).clamp_(0.0, 1.0).tolist()))
     return FaceFit(
-        rotation=rotation_to_axis_angle(s.R), translation=s.T.detach().double().numpy(),
-        w_id=w_id.detach().double().numpy(), w_exp=s.w_exp.detach().double().numpy(),
-        blendshapes=None if bs is None else {n: float(v) for n, v in zip(names, bs[0].tolist())},
-        rmse_px=float(err.pow(2).mean().sqrt()), landmarks_3d=cam_pts.detach().double().numpy(), source=source)
+        rotation=rotation_to_axis_angle(s.R), translation=s.T.double().numpy(),
+        w_id=w_id.double().numpy(), w_exp=s.w_exp.double().numpy(), blendshapes=bs,
+        rmse_px=math.sqrt(float((d * d).sum()) / N_LANDMARKS), landmarks_3d=cam_pts.double().numpy(), source=source)
 
 
 # -- landmark files ----------------------------------------------------------------------------
