@@ -41,7 +41,6 @@ import argparse
 import gzip
 import json
 import logging
-import re
 import sys
 from pathlib import Path
 
@@ -235,6 +234,8 @@ def refine_landmarks(build_fn, lm_ids: np.ndarray, neutral: np.ndarray, folder: 
     """
     from scipy.spatial import cKDTree
 
+    from scipy.spatial.transform import Rotation
+
     from hcap.face.fitting import crop_camera, fit, read_landmarks
 
     files = sorted(folder.glob("*.pts"))
@@ -252,7 +253,6 @@ def refine_landmarks(build_fn, lm_ids: np.ndarray, neutral: np.ndarray, folder: 
             errs.append(np.linalg.norm(uv - p, axis=1).mean() / iod)
             z = f.landmarks_3d[:, 2:3]
             d_cam = np.concatenate([(p - uv) * z / np.array([cam.fx, cam.fy]), np.zeros((68, 1))], axis=1)
-            from scipy.spatial.transform import Rotation
             corr += d_cam @ Rotation.from_rotvec(f.rotation).as_matrix()   # rows: Rᵀ d
         history.append(float(np.mean(errs) * 100))
         log.info("landmark refinement %d: train mean error %.3f %% IOD", it, history[-1])
@@ -269,7 +269,6 @@ def refine_landmarks(build_fn, lm_ids: np.ndarray, neutral: np.ndarray, folder: 
 
 def check(model: BilinearFaceModel, folder: Path, focal_factor: float) -> dict:
     """Fit the 300-W test landmarks; per-landmark mean residual in % of the inter-ocular distance."""
-    from hcap.camera import Camera
     from hcap.face.fitting import fit
     from hcap.face.fitting import read_landmarks, crop_camera
 

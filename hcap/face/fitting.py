@@ -188,13 +188,6 @@ def project(points: Tensor, K: Tensor) -> Tensor:
     return points[:, :2] / points[:, 2:3] * K.diagonal()[:2] + K[:2, 2]
 
 
-def _projection_jacobian(C: Tensor, f2: Tensor) -> Tensor:
-    """d project / d point: (N, 2, 3) for camera points C (N, 3) and focal lengths f2 = (fx, fy)."""
-    iz = 1.0 / C[:, 2:3]
-    fi = f2 * iz                                                   # (N, 2)
-    return torch.cat([torch.diag_embed(fi), (-fi * C[:, :2] * iz)[:, :, None]], dim=2)
-
-
 # -- the energy --------------------------------------------------------------------------------
 class FaceFitEnergy(nn.Module):
     """The fitting energy of one frame as a module; the model and camera are buffers, nothing is optimised here.
