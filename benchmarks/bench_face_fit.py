@@ -107,6 +107,13 @@ def main() -> int:
     results["tracking_rmse_px_median"] = statistics.median(f.rmse_px for f in fits)
     results["tracking_3d_error_mm_median"] = statistics.median(err)
 
+    # The speed / accuracy trade-off of the method's 3 tracking rounds: 1 round.
+    med1, med1_cpu, fits1 = time_tracking(model, cam, lms, priors, FitConfig(rounds=1), args.repeats)
+    results["tracking_frame_ms_1_round"] = med1 * 1e3
+    results["tracking_frame_cpu_ms_1_round"] = med1_cpu * 1e3
+    results["tracking_3d_error_mm_median_1_round"] = statistics.median(
+        np.linalg.norm(f.landmarks_3d - P, axis=1).mean() * 1e3 for f, P in zip(fits1, truth[1:]))
+
     cfg_ad = FitConfig(jacobian="autograd")
     med_ad, _, _ = time_tracking(model, cam, lms[:40], priors[:40], cfg_ad, max(1, args.repeats // 2))
     results["tracking_frame_ms_autograd"] = med_ad * 1e3
