@@ -496,7 +496,7 @@ def track_frame(points_c: torch.Tensor, pixels_index: torch.Tensor, image_size: 
             T = torch.cat([torch.cat([M[:, :3] @ T[:3, :3], (M[:, :3] @ T[:3, 3] + M[:, 3])[:, None]], 1), T[3:]], 0)
             frac = float(ok.float().mean())
             rms = float(r.pow(2).mean().sqrt())
-            if float(xi.norm()) < 1e-5:
+            if float(xi.norm()) < 1e-4:  # 0.1 mm and 0.006 degrees: converged
                 break
     return TrackResult(T.double().numpy(), frac, rms)
 
