@@ -13,8 +13,9 @@ KinectFusion (Newcombe et al. 2011) for a person, in plain torch:
    normal maps of the zero crossing) and the frame is aligned to it by point-to-plane ICP with projective
    data association, coarse to fine over point subsamplings (:func:`track_frame`; Gauss-Newton steps with
    autograd Jacobians of :class:`PointToPlaneEnergy`), started from a constant-velocity prediction;
-4. fusion: projective TSDF integration of every voxel (:func:`integrate_tsdf`, vectorised); readings
-   that are not the person still carve free space in front of them;
+4. fusion: projective TSDF integration (:func:`integrate_tsdf`, vectorised) of every voxel on every
+   third frame and of the voxels near the fused surface in between; readings that are not the person
+   still carve free space in front of them;
 5. extraction: :func:`tsdf_to_field` closes what no camera saw (voxels that were only ever *behind* the
    person are inside, the rest outside; below the floor is outside), scikit-image's marching cubes, the
    largest connected part, the remaining holes filled (:func:`extract_mesh`).
