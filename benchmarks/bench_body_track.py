@@ -2,8 +2,8 @@
 
 Renders a held-out CMU clip with the synth (Kinect-like noise, holes, floor and wall), then times, per
 frame, the depth preprocessing (``segment_person`` with the floor found once) and the pose fit
-(``BodyTracker.fit_frame``, warm-started), with torch on 2 threads (the target: >= 30 frames/s on 2
-cores; the method ran at 3 frames/s).  The peer in the same run is the same tracker with the
+(``BodyTracker.track_frame``, warm-started), with torch on one thread by default (the target: >= 30
+frames/s on 2 cores; the method ran at 3 frames/s).  The peer in the same run is the same tracker with the
 Jacobian by ``torch.func.jacfwd`` of the whole residual vector (``jacobian = "autograd"``); the ratio
 is quoted.  MPJPE against the render's ground truth is reported beside the speed.
 
@@ -27,7 +27,9 @@ import numpy as np
 def run(tracker, segs_raw, camera, depth_cfg, gt):
     from hcap.body.depth import segment_person
 
-    t_seg, t_fit, poses, iters = [], [], [], []
+    from hcap.body.tracking import _reference_rms
+
+    t_seg, t_fit, poses, iters, rms = [], [], [], [], []
     floor = None
     q1 = q2 = None
     for raw in segs_raw:
@@ -35,8 +37,9 @@ def run(tracker, segs_raw, camera, depth_cfg, gt):
         seg = segment_person(raw, camera, depth_cfg, floor=floor)
         floor = seg.floor if floor is None else floor
         t1 = time.perf_counter()
-        fit = tracker.fit_frame(seg, q1, q2)
+        fit = tracker.track_frame(seg, q1, q2, _reference_rms(None, [r for r in rms]))
         t2 = time.perf_counter()
+        rms.append(fit.icp_rms_m)
         t_seg.append(t1 - t0)
         t_fit.append(t2 - t1)
         iters.append(fit.iterations)
@@ -57,7 +60,10 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--clip", default="mocap/cmu_3dsmax/bvh11_131_03.bvh", help="held out from the prior")
     ap.add_argument("--start", type=int, default=120, help="first source frame (skips the T-pose frames)")
-    ap.add_argument("--threads", type=int, default=2)
+    # One thread: the per-frame work is many small tensor operations, and a second thread only adds
+    # synchronisation (measured: 2 threads were ~7x slower on the shared machine); the second core
+    # stays free for the camera and the rest of the pipeline.
+    ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--peer-frames", type=int, default=15, help="frames for the slow autograd peer")
     args = ap.parse_args()
 

@@ -387,3 +387,19 @@ def test_eval_bad_input(tmp_path, capsys):
     assert "NaN" in capsys.readouterr().err
     assert main(["body", "eval", str(a), str(tmp_path / "missing.npy")]) == 1
     assert "file not found" in capsys.readouterr().err
+
+
+def test_recovery_refit_keeps_the_better_fit(body, prior, clip):
+    cam = Camera.load(clip / "intrinsics.json")
+    q_gt = np.load(clip / "gt_pose.npz")["q_camera"]
+    seg = segment_person(cv2.imread(str(clip / "depth" / "000006.png"), cv2.IMREAD_UNCHANGED), cam)
+    tr = BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior), TrackConfig(recover_factor=1.0, recover_iterations=6))
+    # A bad warm start: both arms swung far off.
+    q_bad = q_gt[5].copy()
+    for name in ("LeftArm", "RightArm"):
+        j = body.joint_index(name)
+        q_bad[3 + 3 * j: 6 + 3 * j] += [0.0, 0.0, 1.2]
+    plain = tr.fit_frame(seg, q_bad, q_bad)
+    kept = tr.track_frame(seg, q_bad, q_bad, reference_rms_m=1e-3)      # forces the refit
+    assert kept.icp_rms_m <= plain.icp_rms_m + 1e-9
+    assert tr.track_frame(seg, q_gt[5], q_gt[4], reference_rms_m=None).iterations >= 2   # no reference: no refit

@@ -90,6 +90,11 @@ class TrackConfig:
     damping: float = 1e-3
     # Predict each frame from the last two (constant velocity) rather than repeating the last pose.
     predict_velocity: bool = True
+    # A frame whose ICP RMS exceeds this many times the recent median is fitted again from a fresh
+    # start (see BodyTracker.track_frame); 0 (the default) turns that off: on the held-out clips it
+    # changed MPJPE by 1 mm (lost arms barely raise the ICP RMS).
+    recover_factor: float = 0.0
+    recover_iterations: int = 15
     # Seed of the point subsampling (fixed: a run is reproducible).
     seed: int = 0
 
@@ -472,19 +477,38 @@ class BodyTracker:
             return seg.points[np.sort(self._rng.choice(n, self.config.n_points, replace=False))]
         return seg.points
 
-    def fit_frame(self, seg: PersonSegment, q_prev: np.ndarray | None = None, q_prev2: np.ndarray | None = None) -> FrameFit:
-        """Fit one frame; ``q_prev``/``q_prev2`` are the poses of the two frames before (None at the start)."""
+    def track_frame(self, seg: PersonSegment, q_prev: np.ndarray | None = None, q_prev2: np.ndarray | None = None,
+                    reference_rms_m: float | None = None) -> FrameFit:
+        """:meth:`fit_frame`, and when the fit is much worse than usual (its ICP RMS above
+        ``recover_factor`` times ``reference_rms_m``, the recent median) a second fit from a fresh
+        start — the fitted root with the limbs at the prior's mean, as on a first frame — keeping
+        whichever explains the depth better: a limb lost in a fast move comes back."""
+        cfg = self.config
+        fit = self.fit_frame(seg, q_prev, q_prev2)
+        if (q_prev is None or reference_rms_m is None or not cfg.recover_factor > 0
+                or not fit.icp_rms_m > cfg.recover_factor * reference_rms_m):
+            return fit
+        q_reset = self._held_value.double().numpy().copy()
+        q_reset[:6] = fit.q[:6]
+        retry = self.fit_frame(seg, q_init=q_reset)
+        log.debug("recovery fit: ICP RMS %.3f -> %.3f m", fit.icp_rms_m, retry.icp_rms_m)
+        return retry if retry.icp_rms_m < fit.icp_rms_m else fit
+
+    def fit_frame(self, seg: PersonSegment, q_prev: np.ndarray | None = None, q_prev2: np.ndarray | None = None,
+                  q_init: np.ndarray | None = None) -> FrameFit:
+        """Fit one frame; ``q_prev``/``q_prev2`` are the poses of the two frames before (None at the
+        start, which starts from :meth:`initial_pose` or ``q_init`` with the first frame's schedule)."""
         from scipy.spatial import cKDTree
 
         cfg = self.config
         first = q_prev is None
         if first:
-            q0 = self.initial_pose(seg)
+            q0 = self.initial_pose(seg) if q_init is None else np.asarray(q_init, float)
         elif q_prev2 is not None and cfg.predict_velocity:
             q0 = 2 * q_prev - q_prev2
         else:
             q0 = q_prev.copy()
-        iters = cfg.first_iterations if first else cfg.iterations
+        iters = (cfg.first_iterations if q_init is None else cfg.recover_iterations) if first else cfg.iterations
         pts_np = self._sample_points(seg).astype(np.float32)
         pts = torch.from_numpy(pts_np)
         all_pts = seg.points.astype(np.float32)
@@ -595,7 +619,7 @@ class BodyTracker:
                     raise ValueError("the first frame has no person")
                 fit = FrameFit(q=q1.copy(), energy=float("nan"), iterations=0, icp_rms_m=float("nan"), tracked=False)
             else:
-                fit = self.fit_frame(seg, q1, q2)
+                fit = self.track_frame(seg, q1, q2, _reference_rms(fits))
             poses.append(fit.q)
             fits.append(fit)
             q2, q1 = q1, fit.q
@@ -608,6 +632,13 @@ class BodyTracker:
         with torch.no_grad():
             q = torch.from_numpy(np.asarray(poses, np.float32))
             return self.body(q).joints.double().numpy()
+
+
+def _reference_rms(fits, rms_values=None, window: int = 30, min_frames: int = 5) -> float | None:
+    """Median ICP RMS of the last ``window`` tracked frames (None before ``min_frames`` of them)."""
+    vals = [f.icp_rms_m for f in fits if f.tracked] if rms_values is None else list(rms_values)
+    vals = [v for v in vals[-window:] if v is not None and np.isfinite(v)]
+    return float(np.median(vals)) if len(vals) >= min_frames else None
 
 
 # -- whole recordings ------------------------------------------------------------------------------
@@ -753,7 +784,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
             fit = FrameFit(q=q1.copy(), energy=float("nan"), iterations=0, icp_rms_m=float("nan"), tracked=False)
             head = np.full(3, np.nan)
         else:
-            fit = tracker.fit_frame(seg, q1, q2)
+            fit = tracker.track_frame(seg, q1, q2, _reference_rms(None, meta["icp_rms_m"]))
             head = seg.head_center
         poses.append(fit.q)
         meta["tracked"].append(float(fit.tracked))
