@@ -252,10 +252,11 @@ def test_flip_average_is_mirror_symmetric(small_model, tmp_path, shared_data):
     box = np.array([[90.0, 70.0, 200.0, 200.0]])
     pts = det.fit(gray, box)[0]
     mbox = box.copy()
-    mbox[0, 0] = (w - 1) - (box[0, 0] + box[0, 2])
+    mbox[0, 0] = w - (box[0, 0] + box[0, 2]) + 2 * det.convention.offset[0] * box[0, 2]
     mpts = det.fit(np.ascontiguousarray(gray[:, ::-1]), mbox)[0]
     back = mpts[FLIP_68].copy()
     back[:, 0] = (w - 1) - back[:, 0]
+    # equivariant up to the detector's own asymmetry (a shift of the mirrored box by 2 offsets)
     np.testing.assert_allclose(back, pts, atol=1e-3)
     plain = LandmarkDetector(path).fit(gray, box)[0]
     assert np.abs(plain - pts).max() > 0.01  # the averaging did something

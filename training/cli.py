@@ -113,7 +113,7 @@ def train_landmarks(args) -> int:
     params["radii"] = tuple(params["radii"])
     model = LBFRegressor(**params, n_jobs=args.jobs, progress=not args.quiet)
     try:
-        model.fit(ts.images, ts.boxes, ts.shapes)
+        model.fit(ts.images, ts.boxes, ts.shapes, box_offset_x=ts.convention.offset[0])
     except ValueError as exc:
         raise InputError(args.config or "config", str(exc)) from None
     total = time.perf_counter() - t0

@@ -329,8 +329,18 @@ class LBFRegressor:
             raise ValueError(f"flip=True needs a permutation of {n_points} points (flip_permutation)")
         return perm
 
-    def fit(self, images: Sequence[np.ndarray], boxes: np.ndarray, shapes: np.ndarray) -> "LBFRegressor":
-        """Train on grayscale images (list of (H, W) uint8), boxes (N, 4) and pixel shapes (N, L, 2)."""
+    def fit(self, images: Sequence[np.ndarray], boxes: np.ndarray, shapes: np.ndarray,
+            box_offset_x: float = 0.0) -> "LBFRegressor":
+        """Train on grayscale images (list of (H, W) uint8), boxes (N, 4) and pixel shapes (N, L, 2).
+
+        ``box_offset_x``: the detector's systematic horizontal offset (box centre minus landmark
+        centre, in box widths; :class:`hcap.face.face_detect.BoxConvention`).  A detector is not
+        mirror-symmetric: on a mirrored image it would put its box at the same offset, not at the
+        mirrored one.  Mirrored samples get their box moved by ``2 * box_offset_x`` widths so
+        they see boxes of the detector's kind; without it the mean shape sits between the two
+        and the cascade (which cannot tell a face from its mirror) keeps a horizontal bias
+        (measured: -1.4 % of the inter-pupil distance on the test faces).
+        """
         from joblib import Parallel, delayed
         from tqdm.auto import tqdm
 
@@ -354,7 +364,9 @@ class LBFRegressor:
             mshape = shapes[:, perm].copy()
             mshape[..., 0] = (w[:, None] - 1) - mshape[..., 0]
             mbox = boxes.copy()
-            mbox[:, 0] = (w - 1) - (boxes[:, 0] + boxes[:, 2])  # x -> W - 1 - x maps [x, x + w] to this
+            # A box (x, y, w, h) covers pixels x .. x + w - 1, i.e. [x - 0.5, x + w - 0.5] in pixel-centre
+            # coordinates; x -> W - 1 - x maps that to [W - x - w - 0.5, W - x - 0.5]: the box at W - x - w.
+            mbox[:, 0] = w - (boxes[:, 0] + boxes[:, 2]) + 2.0 * box_offset_x * boxes[:, 2]
             face, flip = np.concatenate([face, face]), np.concatenate([flip, ~flip])
             gt_px, bx = np.concatenate([shapes, mshape]), np.concatenate([boxes, mbox])
         gt = normalise_shapes(gt_px, bx)

@@ -29,6 +29,7 @@ def register(sub) -> None:
     d.add_argument("--model", default="default", help="'default' or an exported .onnx")
     d.add_argument("--threads", type=int, default=1, help="onnxruntime threads")
     d.add_argument("--skip-bad", action="store_true", help="warn and skip unreadable images instead of stopping")
+    d.add_argument("--flip-average", action="store_true", help="average with the mirrored face (2x time, lower error)")
     d.set_defaults(func=_detect)
 
     e = lsub.add_parser("eval", help="NME / CED / AUC of a model on annotated faces, with the runtime's own boxes")
@@ -37,6 +38,7 @@ def register(sub) -> None:
     e.add_argument("--out", required=True, help="output eval.json")
     e.add_argument("--plot", default=None, help="also plot the CED curve (PNG)")
     e.add_argument("--threads", type=int, default=1, help="onnxruntime threads")
+    e.add_argument("--flip-average", action="store_true", help="average with the mirrored face (2x time, lower error)")
     e.set_defaults(func=_eval)
 
 
@@ -66,7 +68,7 @@ def _detect(args) -> int:
     from hcap.face.landmarks import LandmarkDetector, to_gray_u8
     from hcap.io import atomic_path, write_text_atomic
 
-    det = LandmarkDetector(args.model, threads=args.threads)
+    det = LandmarkDetector(args.model, threads=args.threads, flip_average=args.flip_average)
     paths = _collect_images(args.images)
     results = []
     for path in tqdm(paths, desc="landmarks", disable=args.quiet or len(paths) < 5, leave=False):
@@ -101,7 +103,7 @@ def _detect(args) -> int:
     return 0
 
 
-def evaluate(data_dir, model="default", threads: int = 1, progress: bool = True) -> dict:
+def evaluate(data_dir, model="default", threads: int = 1, progress: bool = True, flip_average: bool = False) -> dict:
     """Evaluate ``model`` on the annotated faces of ``data_dir`` with the runtime's own face boxes.
 
     Each annotated face is matched to a detection (:func:`hcap.face.face_detect.match_detection`);
@@ -117,7 +119,7 @@ def evaluate(data_dir, model="default", threads: int = 1, progress: bool = True)
     from hcap.face.landmarks import LandmarkDetector, auc, ced, nme, to_gray_u8
     from training.data import read_dataset
 
-    det = LandmarkDetector(model, threads=threads)
+    det = LandmarkDetector(model, threads=threads, flip_average=flip_average)
     anns = read_dataset(data_dir)
     if det.n_points != 68 or len(anns[0].points) != 68:
         from hcap.errors import InputError
@@ -148,7 +150,8 @@ def evaluate(data_dir, model="default", threads: int = 1, progress: bool = True)
         e_io[found] = nme(pred[found], gt[found], "interocular")
     d = found
     res = {
-        "model": str(det.path), "data": str(data_dir), "faces": int(len(gt)), "detected": int(d.sum()),
+        "model": str(det.path), "data": str(data_dir), "flip_average": flip_average, "faces": int(len(gt)),
+        "detected": int(d.sum()),
         "detection_rate": float(d.mean()),
         "nme_interpupil": float(100 * e_ip[d].mean()) if d.any() else None,
         "nme_interocular": float(100 * e_io[d].mean()) if d.any() else None,
@@ -173,7 +176,7 @@ def evaluate(data_dir, model="default", threads: int = 1, progress: bool = True)
 def _eval(args) -> int:
     from hcap.io import write_text_atomic
 
-    res = evaluate(args.data_dir, args.model, threads=args.threads, progress=not args.quiet)
+    res = evaluate(args.data_dir, args.model, threads=args.threads, progress=not args.quiet, flip_average=args.flip_average)
     write_text_atomic(args.out, json.dumps(res, indent=1))
     if args.plot:
         plot_ced(res, args.plot)

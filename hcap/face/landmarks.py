@@ -239,10 +239,12 @@ class LandmarkDetector:
         pts = self._run_chunks(images, boxes, image_index, init)
         if not self.flip_average:
             return pts
-        # mirrored: x -> W - 1 - x maps the box [x, x + w] to [W - 1 - x - w, W - 1 - x]
+        # mirrored: x -> W - 1 - x maps pixel centres; a box covering pixels x .. x + w - 1 then
+        # covers W - x - w .. W - x - 1; moved by twice the detector's horizontal offset, as the
+        # detector would box the mirrored face (as in training, training.lbf.LBFRegressor.fit)
         w_img = images.shape[2]
         m_boxes = boxes.copy()
-        m_boxes[:, 0] = (w_img - 1) - (boxes[:, 0] + boxes[:, 2])
+        m_boxes[:, 0] = w_img - (boxes[:, 0] + boxes[:, 2]) + 2.0 * self.convention.offset[0] * boxes[:, 2]
         m_init = init[:, FLIP_68].copy()
         m_init[..., 0] = 1.0 - m_init[..., 0]
         m_pts = self._run_chunks(np.ascontiguousarray(images[:, :, ::-1]), m_boxes, image_index, m_init)
