@@ -8,7 +8,7 @@ Jacobian by ``torch.func.jacfwd`` of the whole residual vector (``jacobian = "au
 is quoted.  MPJPE against the render's ground truth is reported beside the speed.
 
 Run: ``python benchmarks/bench_body_track.py [--frames 60] [--clip mocap/cmu_daz/salsa_27.bvh]``
-Writes ``benchmarks/results/bench_body_track.json``.
+Writes ``benchmarks/results/bench_body_track.json`` (``bench_body_track_threads<N>.json`` for other --threads).
 """
 
 from __future__ import annotations
@@ -101,7 +101,8 @@ def main() -> None:
     out = {"clip": args.clip, "start": args.start, "size": [320, 240], "threads": args.threads,
            "load_average": os.getloadavg(), "machine": platform.platform(), "results": results,
            "speedup_chain_over_autograd": ratio, "target_fps": 30.0, "method_fps": 3.0}
-    path = REPO_ROOT / "benchmarks" / "results" / "bench_body_track.json"
+    name = "bench_body_track.json" if args.threads == 1 else f"bench_body_track_threads{args.threads}.json"
+    path = REPO_ROOT / "benchmarks" / "results" / name
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=2) + "\n")
     print(f"wrote {path}")
