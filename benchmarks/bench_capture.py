@@ -4,7 +4,9 @@ Renders a synthetic session (``hcap.simulate``, default sizes), captures it, and
 time per frame of each per-frame stage (over all frames but the first, which starts the body fit from
 the rest pose), the face fit per frame, the one-time stages, and the frame rates:
 
-* ``fps_per_frame``: 1 / (sum of the per-frame stage medians), the steady-state rate;
+* ``fps_per_frame``: frames / (pass 1's wall time + face fit + merge): the per-frame work, with
+  the depth segmentation of the next frame overlapping the body fit of this one (capture's
+  ``prefetch_depth``), so it is more than 1 / the sum of the stage medians;
 * ``fps_total``: frames over the whole run's wall time (sync, calibration and exports included).
 
 Peer in the same run: the body tracker alone on the same depth frames (``BodyTracker.fit_frame``;
@@ -50,7 +52,8 @@ def main() -> None:
         F = len(p["times_s"])
         face_per_frame = res.summary["stage_seconds"].get("face fit", 0.0) / F
         med["face fit"] = face_per_frame
-        per_frame = sum(med.values())
+        per_frame = 1.0 / res.summary["fps_per_frame_stages"]
+        serial = sum(med.values())
 
         # Peer: the body tracker alone on the same frames.
         import cv2
@@ -83,6 +86,7 @@ def main() -> None:
     result = {
         "what": "hcap capture per-frame pipeline, 640x480 colour + 320x240 depth, synthetic session",
         "frames": F, "median_seconds_per_frame": med, "fps_per_frame": 1.0 / per_frame,
+        "fps_if_serial": 1.0 / serial,
         "fps_total": F / wall, "wall_seconds": wall, "one_time_seconds": {k: v for k, v in res.summary["stage_seconds"].items()
                                                                           if k in ("sync", "calibration", "exports")},
         "peer_body_tracker_fps": body_fps, "ratio_pipeline_to_body_alone": (1.0 / per_frame) / body_fps,

@@ -83,6 +83,10 @@ class CaptureConfig:
     prior_refits: int = 3
     # Also fit every face without the depth prior (colour only), for the comparison of the method.
     compare_color_only: bool = False
+    # Segment the next depth frame in a second thread while the body of this one is fitted.  Off:
+    # on the shared 2-core machine (load ~6) it was slower (pass 1: 10.6 s vs 7.8 s for 90 frames);
+    # worth trying on a quiet machine, where the second core is free.
+    prefetch_depth: bool = False
     # Write the overlay videos (face landmarks + model on the face video, model on depth).
     overlays: bool = True
     # onnxruntime threads of the landmark detector.
@@ -412,17 +416,36 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
 
         fl = states[-1]["floor"]
         floor = FloorPlane(fl[:3], float(fl[3]))
+    def segment(k: int, floor):
+        t0 = time.perf_counter()
+        raw = _read_raw_depth(depth_src, k)
+        try:
+            seg = segment_person(raw, cam_d, floor=floor, source=depth_src.files[k])
+        except NoPersonError as exc:
+            log.info("frame %d: %s", k, exc)
+            seg = None
+        return seg, time.perf_counter() - t0
+
+    # The next frame's depth is segmented on the second core while this frame's body is fitted
+    # (numpy, OpenCV and torch release the GIL); once a floor is known it is held fixed, so the
+    # result is the same as in order.
+    from concurrent.futures import ThreadPoolExecutor
+
+    pool = ThreadPoolExecutor(max_workers=1) if cfg.prefetch_depth else None
+    pending = None
+    t_pass1 = time.perf_counter()
     bar = tqdm(range(len(states), n), desc="capture", unit="frame", disable=not progress, initial=len(states), total=n)
     for k in bar:
         st: dict[str, np.ndarray] = {}
-        with timer("depth: person + head"):
-            raw = _read_raw_depth(depth_src, k)
-            try:
-                seg = segment_person(raw, cam_d, floor=floor, source=depth_src.files[k])
-                floor = seg.floor if seg.floor is not None else floor
-            except NoPersonError as exc:
-                log.info("frame %d: %s", k, exc)
-                seg = None
+        if pending is not None and pending[0] == k:
+            seg, dt = pending[1].result()
+        else:
+            seg, dt = segment(k, floor)
+        pending = None
+        floor = seg.floor if seg is not None and seg.floor is not None else floor
+        timer.add("depth: person + head", dt)
+        if pool is not None and floor is not None and k + 1 < n:
+            pending = (k + 1, pool.submit(segment, k + 1, floor))
         with timer("body fit"):
             if seg is not None:
                 fit = tracker.fit_frame(seg, q_prev, q_prev2)
@@ -487,6 +510,9 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
         save_npz_atomic(_state_path(out, k), compressed=False, **st)
         states.append(st)
     bar.close()
+    if pool is not None:
+        pool.shutdown(wait=True)
+    timer.add("pass 1 (wall)", time.perf_counter() - t_pass1)
     if not states:
         raise InputError(sess.depth, "no depth frames")
 
@@ -589,8 +615,8 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
         with timer("overlays"):
             videos, stills = _write_overlays(out, body, face_model, params, faces, face_src, depth_src, cam_c, cam_d, fps_k)
     total = time.perf_counter() - t_start
-    per_frame = sum(v for k2, v in timer.seconds.items() if k2 in ("depth: person + head", "body fit", "decode face",
-                                                                  "landmarks", "face fit", "merge"))
+    # The per-frame work: pass 1's wall time (its stages overlap) plus the face fit and the merge.
+    per_frame = sum(v for k2, v in timer.seconds.items() if k2 in ("pass 1 (wall)", "face fit", "merge"))
     summary = {
         "frames": F, "resumed_from": resumed_from, "face_lost_frames": int(face_filled.sum()), "body_lost_frames": int(body_filled.sum()),
         "landmark_lost_frames": int((~lm_ok).sum()), "fps_kinect": fps_k,
