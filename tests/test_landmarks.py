@@ -103,7 +103,7 @@ def test_haar_detector_finds_real_faces_and_matches_annotations(shared_data):
 
 @pytest.fixture(scope="module")
 def small_model(tmp_path_factory):
-    """An LBF cascade fitted on 60 real training faces (2 small stages): fast, but it must learn."""
+    """An LBF cascade fitted on 150 real training faces (3 small stages): fast, but it must learn."""
     from hcap._shared import shared_data_dir
     from training.cli import load_training_set
     from training.lbf import LBFRegressor
@@ -111,11 +111,11 @@ def small_model(tmp_path_factory):
     data = shared_data_dir() / "faces68"
     if not data.exists():
         pytest.skip("real data faces68 not found")
-    ts = load_training_set(data / "train", n_jobs=2, limit=60, progress=False)
-    model = LBFRegressor(n_stages=2, n_trees=3, tree_depth=4, n_pool=24, n_candidates=120, radii=(0.3, 0.15),
-                         n_init=3, ridge_alpha=16.0, n_components=24, n_jobs=2, progress=False, seed=3)
-    model.fit(ts.images, ts.boxes, ts.shapes)
-    model.metadata_ = {"box_convention": ts.convention.to_dict(), "training_set": {"name": "60 faces of faces68/train"}}
+    ts = load_training_set(data / "train", n_jobs=2, limit=150, progress=False)
+    model = LBFRegressor(n_stages=3, n_trees=3, tree_depth=4, n_pool=24, n_candidates=120, radii=(0.3, 0.2, 0.12),
+                         n_init=3, ridge_alpha=2.0, n_components=24, n_jobs=2, progress=False, seed=3)
+    model.fit(ts.images, ts.boxes, ts.shapes, box_offset_x=ts.convention.offset[0])
+    model.metadata_ = {"box_convention": ts.convention.to_dict(), "training_set": {"name": "150 faces of faces68/train"}}
     path = tmp_path_factory.mktemp("lbf") / "small.npz"
     model.save(path, **model.metadata_)
     return model, ts, path
@@ -145,7 +145,8 @@ def test_fit_is_reproducible_and_npz_round_trips(small_model):
     loaded = LBFRegressor.load(path)
     imgs, boxes = ts.images[:5], ts.boxes[:5]
     np.testing.assert_array_equal(loaded.predict(imgs, boxes), model.predict(imgs, boxes))
-    again = LBFRegressor(**{**model.get_params(), "n_jobs": 1}).fit(ts.images, ts.boxes, ts.shapes)
+    again = LBFRegressor(**{**model.get_params(), "n_jobs": 1}).fit(ts.images, ts.boxes, ts.shapes,
+                                                                    box_offset_x=ts.convention.offset[0])
     np.testing.assert_array_equal(again.predict(imgs, boxes), model.predict(imgs, boxes))
 
 

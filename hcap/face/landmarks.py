@@ -230,6 +230,7 @@ class LandmarkDetector:
         b = len(boxes)
         if b == 0:
             return np.zeros((0, self.n_points, 2), np.float32)
+        start_mean = init is None
         if init is None:
             init = np.broadcast_to(self.mean_shape, (b, self.n_points, 2))
         images = np.ascontiguousarray(images, dtype=np.uint8)
@@ -245,8 +246,11 @@ class LandmarkDetector:
         w_img = images.shape[2]
         m_boxes = boxes.copy()
         m_boxes[:, 0] = w_img - (boxes[:, 0] + boxes[:, 2]) + 2.0 * self.convention.offset[0] * boxes[:, 2]
-        m_init = init[:, FLIP_68].copy()
-        m_init[..., 0] = 1.0 - m_init[..., 0]
+        if start_mean:  # detection: the mirrored face starts from the mean shape, as any face would
+            m_init = init
+        else:  # tracking: the given start shape, mirrored exactly into the mirrored box
+            m_init = init[:, FLIP_68].astype(np.float64)
+            m_init[..., 0] = (1.0 - 2.0 * self.convention.offset[0]) - (m_init[..., 0] + 1.0 / boxes[:, None, 2])
         m_pts = self._run_chunks(np.ascontiguousarray(images[:, :, ::-1]), m_boxes, image_index, m_init)
         back = m_pts[:, FLIP_68].copy()
         back[..., 0] = (w_img - 1) - back[..., 0]
