@@ -103,18 +103,15 @@ def test_point_to_plane_and_point_to_point_residuals():
     assert np.allclose(e.residuals(T(v), T(p), T(n), T(c)).numpy(), plane * np.sqrt(c))
 
 
-def test_smoothness_is_zero_at_constant_velocity_and_counts_degrees():
+def test_smoothness_is_zero_at_constant_velocity_and_is_the_plain_formula():
     D = 9
     sm = SmoothnessEnergy(D, weight=0.01)
-    q0 = torch.randn(D)
-    dq = torch.randn(D)
+    q0 = torch.randn(D, dtype=torch.float64)
+    dq = torch.randn(D, dtype=torch.float64)
     assert float(sm(q0 + 2 * dq, q0 + dq, q0)) < 1e-9
-    acc = torch.zeros(D)
-    acc[5] = math.radians(10.0)             # 10 degrees/frame^2 on one angle
-    assert math.isclose(float(sm(q0 + acc, q0, q0)), 0.01 * 100.0, rel_tol=1e-4)
-    acc = torch.zeros(D)
-    acc[1] = 0.02                            # 2 cm/frame^2 of the root
-    assert math.isclose(float(sm(q0 + acc, q0, q0)), 0.01 * 4.0, rel_tol=1e-4)
+    q1, q2 = torch.randn(D, dtype=torch.float64), torch.randn(D, dtype=torch.float64)
+    expected = 0.01 * float(((q0 - 2 * q1 + q2) ** 2).sum())
+    assert math.isclose(float(sm(q0, q1, q2)), expected, rel_tol=1e-6)
 
 
 def test_silhouette_distance_matches_the_geometry():
