@@ -181,6 +181,15 @@ def test_world_frame_and_face_frame_mapping():
     idx = face_frame_index(np.array([0.0, 0.04, 1.0, 1.44, 1.46]), Clock(), Src())
     assert idx.tolist() == [5, 5, 15, 19, -1]
 
+    class Stamped(Src):
+        timestamps = np.array([0.0, 0.1, 0.25, 0.3, 0.5])  # irregular times from a CSV
+
+        def __len__(self):
+            return 5
+
+    idx = face_frame_index(np.array([-0.6, -0.45, -0.3, -0.22, -0.05, 0.2]), Clock(), Stamped())
+    assert idx.tolist() == [-1, 0, 2, 3, 4, -1]
+
 
 @pytest.mark.slow
 def test_demo_reproduces_the_method(tmp_path):
