@@ -82,7 +82,9 @@ def evaluate(session_dir: str | os.PathLike, capture_dir: str | os.PathLike, fac
     gt = t["landmarks_2d"][fidx[have]]
     det = p["landmarks"][have]
     iod = np.linalg.norm(gt[:, 36] - gt[:, 45], axis=1)
-    out["landmark_nme"] = float(np.mean(np.linalg.norm(det - gt, axis=2).mean(1) / iod)) if have.any() else float("nan")
+    nme = np.linalg.norm(det - gt, axis=2).mean(1) / iod
+    out["landmark_nme"] = float(np.mean(nme)) if have.any() else float("nan")
+    out["landmark_nme_median"] = float(np.median(nme)) if have.any() else float("nan")
     out["landmark_frames"] = int(have.sum())
 
     # Face fit: mesh and head-centre depth against the truth at the same face frame.
@@ -113,7 +115,9 @@ def evaluate(session_dir: str | os.PathLike, capture_dir: str | os.PathLike, fac
 
     # Head rotation and body joints against the truth of the Kinect frame.
     G_t = t["head_global_depth"][:F]
-    out["head_rot_error_deg_merged"] = float(rotation_error_deg(p["head_global_depth"], G_t).mean())
+    err_merged = rotation_error_deg(p["head_global_depth"], G_t)
+    out["head_rot_error_deg_merged"] = float(err_merged.mean())
+    out["head_rot_error_deg_merged_median"] = float(np.median(err_merged))
     out["head_rot_error_deg_body_only"] = float(rotation_error_deg(p["head_global_depth_body"], G_t).mean())
     from hcap.body.model import SkinnedBody
 
