@@ -204,7 +204,8 @@ def test_runtime_image_kinds_give_the_same_points(detector, shared_data):
     box = detector.detect_faces(gray)[:1]
     assert len(box) == 1
     ref = detector.fit(gray, box)
-    np.testing.assert_array_equal(detector.fit(path, box), ref)                     # from the file
+    from_file = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)  # files are decoded to grey directly
+    np.testing.assert_array_equal(detector.fit(path, box), detector.fit(from_file, box))
     np.testing.assert_array_equal(detector.fit(bgr, box), ref)                      # BGR
     bgra = cv2.cvtColor(bgr, cv2.COLOR_BGR2BGRA)
     np.testing.assert_array_equal(detector.fit(bgra, box), ref)                     # BGRA

@@ -106,7 +106,10 @@ def to_gray_u8(image, source: str = "image") -> np.ndarray:
         path = Path(image)
         if not path.is_file():
             raise InputError(path, "image not found")
-        arr = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
+        # Grey decoding straight from the file (JPEG: its luma channel), as the training images
+        # were read (training.cli.load_training_set); decoding to BGR and converting differs by
+        # +-1 grey level, which costs the cascade 0.07 % NME.  ANYDEPTH keeps 16-bit files 16-bit.
+        arr = cv2.imread(os.fspath(path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_ANYDEPTH)
         if arr is None:
             raise InputError(path, "cannot decode the image (not an image file, or corrupt)")
         source, image = os.fspath(path), arr
