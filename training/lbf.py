@@ -337,9 +337,9 @@ class LBFRegressor:
         centre, in box widths; :class:`hcap.face.face_detect.BoxConvention`).  A detector is not
         mirror-symmetric: on a mirrored image it would put its box at the same offset, not at the
         mirrored one.  Mirrored samples get their box moved by ``2 * box_offset_x`` widths so
-        they see boxes of the detector's kind; without it the mean shape sits between the two
-        and the cascade (which cannot tell a face from its mirror) keeps a horizontal bias
-        (measured: -1.4 % of the inter-pupil distance on the test faces).
+        they see boxes of the detector's kind (the mean shape then fits both).  (The default
+        model's remaining horizontal bias of ~1.5 % inter-pupil is not this: it stayed when
+        this was added; see docs/landmarks.md.)
         """
         from joblib import Parallel, delayed
         from tqdm.auto import tqdm
