@@ -54,7 +54,7 @@ def main() -> int:
     params = to_dict(cfg)
     params["radii"] = tuple(params["radii"])
     model = LBFRegressor(**params, n_jobs=args.jobs)
-    model.fit(ts.images, ts.boxes, ts.shapes)
+    model.fit(ts.images, ts.boxes, ts.shapes, box_offset_x=ts.convention.offset[0])
     train_s = time.perf_counter() - t0
     meta = {"box_convention": ts.convention.to_dict(),
             "training_set": {"name": "faces68/train (300-W: LFPW train, HELEN train partial, AFW)", "faces": len(ts.images),
