@@ -208,10 +208,9 @@ def _heading_to_camera(body, q: np.ndarray) -> np.ndarray:
 
 
 def face_head_centre(face) -> np.ndarray:
-    """The centre (3,) of the mean face's bounding box in face-model coordinates (metres)."""
-    with torch.no_grad():
-        v = face(face.id_mean[None], face.exp_mean[None])[0].double().numpy()
-    return (v.min(0) + v.max(0)) / 2
+    """The head centre (3,) of the mean face in face-model coordinates (metres): the point the depth
+    camera's head centre refers to (:meth:`hcap.face.model.BilinearFaceModel.head_centre`)."""
+    return face.head_centre()
 
 
 def build_world(config: SimConfig, motion: str | os.PathLike | None = None, body=None, face=None) -> World:

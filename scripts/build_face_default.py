@@ -51,7 +51,7 @@ sys.path.insert(0, str(ROOT))
 
 from hcap._build import anny  # noqa: E402
 from hcap.face.builders import TuckerSizes, build_additive, to_camera  # noqa: E402
-from hcap.face.model import DEFAULT_ASSET, BilinearFaceModel  # noqa: E402
+from hcap.face.model import DEFAULT_ASSET, BilinearFaceModel, head_centre_of  # noqa: E402
 
 log = logging.getLogger("build_face_default")
 DM_TO_M = 0.1
@@ -192,6 +192,12 @@ def build(n_identities: int, n_id: int, seed: int, refine_iterations: int = 3,
             tris += [[r[0], r[k], r[k + 1]] for k in range(1, len(r) - 1)]
     tris = np.asarray(tris)
     neutral = to_camera(verts[head], DM_TO_M)
+    # The model's origin is the head's centre, as the depth camera measures it (hcap.body.depth:
+    # the top 20 cm of the person, centred in the head's volume): R turns the face about that point
+    # and T is directly comparable with the prior T_g.  MakeHuman's own origin lies 0.7 m below the
+    # head, which would couple R and T.
+    head_centre = head_centre_of(neutral)
+    neutral = neutral - head_centre
     names, sliders = identity_targets()
     log.info("%d identity targets in %d sliders, %d head vertices", len(names), len(sliders), len(head))
     id_d = np.stack([to_camera(read_target(n, nv)[head], DM_TO_M) for n in names])
@@ -202,6 +208,7 @@ def build(n_identities: int, n_id: int, seed: int, refine_iterations: int = 3,
     coeffs = sample_identities(len(names), sliders, n_identities, rng)
     eyes = to_camera(np.stack([verts[group_ids(groups, "joint-l-eye")].mean(0),
                                verts[group_ids(groups, "joint-r-eye")].mean(0)]), DM_TO_M)
+    eyes = eyes - head_centre
     mouth_verts = np.nonzero(np.abs(ex_d[expr_names.index("mouthFunnel")]).sum(1) > 0.003)[0]   # lips move most
     mouth = neutral[mouth_verts].mean(0)
     ict = shared_data_dir() / ICT_NPZ

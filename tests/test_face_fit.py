@@ -186,6 +186,7 @@ def test_tracker_holds_identity_and_follows_a_sequence(ict_model):
 def test_distorted_landmarks_are_undistorted_first(default_model):
     m = default_model
     w_id, w_exp, r, T = sample_face(m, 2)
+    T = T + torch.tensor([0.22, 0.12, 0.0])                 # off-centre, where the lens distorts most
     P, uv = observe(m, w_id, w_exp, r, T, LONG_FOCUS, 0.0, 2)
     dist = np.array([-0.2, 0.1, 0.001, -0.001, 0.0])
     cam_d = Camera(K=LONG_FOCUS.K, dist=dist, size=LONG_FOCUS.size)

@@ -154,6 +154,16 @@ class BilinearFaceModel(nn.Module):
         return c[:, 1:].clamp(0.0, 1.0)
 
     # -- files --------------------------------------------------------------------------------
+    def head_centre(self) -> np.ndarray:
+        """The head centre (3,) of the mean face in model coordinates (metres): the point the depth
+        camera's head centre P_depth, and so the translation prior T_g, refers to.
+
+        See :func:`head_centre_of`; the default model is built with its origin there (so this is ~0).
+        """
+        with torch.no_grad():
+            v = self(self.id_mean[None], self.exp_mean[None])[0].double().numpy()
+        return head_centre_of(v)
+
     def save(self, path: str | os.PathLike) -> None:
         """Save as npz (no pickle); reload with :meth:`load`."""
         from hcap.io import save_npz_atomic
@@ -221,6 +231,30 @@ class BilinearFaceModel(nn.Module):
     def extra_repr(self) -> str:
         return (f"name={self.name!r}, vertices={self.n_vertices}, n_id={self.n_id}, n_exp={self.n_exp}, "
                 f"blendshapes={len(self.expression_names) if self.expression_names else 0}")
+
+
+# The depth camera finds the head as the person's top 20 cm (hcap.body.depth.DepthConfig.head_band_m).
+HEAD_BAND_M = 0.20
+
+
+def head_centre_of(vertices: np.ndarray, band_m: float = HEAD_BAND_M) -> np.ndarray:
+    """Centre of the head in camera-convention vertices (V, 3), metres: the middle of the bounding box
+    of the vertices within ``band_m`` of the top of the head (y points down, so the top is min y).
+
+    This is the point the depth camera measures as the head centre (the top ``band_m`` of the person,
+    centred in the head's volume).  A bounding box, not a vertex mean: faces are meshed more densely
+    than the backs of heads.
+
+    Example:
+        >>> v = np.array([[-0.1, -0.1, -0.1], [0.1, 0.05, 0.1], [0.0, 0.5, 0.0]])  # the last one is low (neck)
+        >>> head_centre_of(v).round(3).tolist()
+        [0.0, -0.025, 0.0]
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vertices must be (V, 3), got {v.shape}")
+    band = v[v[:, 1] < v[:, 1].min() + band_m]
+    return (band.min(0) + band.max(0)) / 2.0
 
 
 def _precision_sqrt(cov: Tensor) -> Tensor:
