@@ -254,11 +254,6 @@ class LBFRegressor:
             converges (coarse-to-fine, as in the paper); its length must be ``n_stages``.
         n_init: initial shapes per training face: the mean shape plus other faces' shapes.
         flip: also train on mirrored faces (needs ``flip_permutation``; the 68-point one is built in).
-        annotation_offset_x: horizontal offset (px) of the annotations from the image content.
-            A model trained on mirrored faces cannot tell a face from its mirror, so an offset
-            that mirroring turns into its opposite cannot be learnt and averages out to a bias;
-            mirrored faces keep the offset instead.  The default model trained with 0 predicted
-            ~1 px left of the 300-W annotations (training and test faces alike), hence 1.0 there.
         jitter_scale, jitter_shift, jitter_rotation_deg: random similarity applied to the extra
             initial shapes, so the cascade learns to recover from detector box noise.
         subsample: fraction of the training samples each tree sees (forest diversity).
@@ -277,7 +272,6 @@ class LBFRegressor:
     def __init__(self, n_stages: int = 6, n_trees: int = 5, tree_depth: int = 5, n_pool: int = 48,
                  n_candidates: int = 400, radii: Sequence[float] = (0.30, 0.20, 0.14, 0.10, 0.07, 0.05),
                  n_init: int = 4, flip: bool = True, flip_permutation: Sequence[int] | None = None,
-                 annotation_offset_x: float = 0.0,
                  jitter_scale: float = 0.08, jitter_shift: float = 0.05, jitter_rotation_deg: float = 10.0,
                  subsample: float = 0.25, max_features: float = 0.15, min_samples_leaf: int = 5,
                  ridge_alpha: float = 8.0, alpha_grid: Sequence[float] = (), validation_fraction: float = 0.1,
@@ -291,7 +285,6 @@ class LBFRegressor:
         self.n_init = n_init
         self.flip = flip
         self.flip_permutation = None if flip_permutation is None else list(flip_permutation)
-        self.annotation_offset_x = float(annotation_offset_x)
         self.jitter_scale = jitter_scale
         self.jitter_shift = jitter_shift
         self.jitter_rotation_deg = jitter_rotation_deg
@@ -309,7 +302,7 @@ class LBFRegressor:
 
     # parameters -----------------------------------------------------------------------------
     _PARAMS = ("n_stages", "n_trees", "tree_depth", "n_pool", "n_candidates", "radii", "n_init", "flip",
-               "flip_permutation", "annotation_offset_x", "jitter_scale", "jitter_shift", "jitter_rotation_deg", "subsample",
+               "flip_permutation", "jitter_scale", "jitter_shift", "jitter_rotation_deg", "subsample",
                "max_features", "min_samples_leaf", "ridge_alpha", "alpha_grid", "validation_fraction", "n_components", "cg_iterations", "seed", "n_jobs", "progress")
 
     def get_params(self, deep: bool = True) -> dict:
@@ -369,9 +362,7 @@ class LBFRegressor:
         if perm is not None:
             w = packed.width.astype(np.float64)
             mshape = shapes[:, perm].copy()
-            # + 2 * annotation_offset_x: the annotations' own horizontal offset from the image
-            # content is kept in the mirrored faces instead of being mirrored into its opposite.
-            mshape[..., 0] = (w[:, None] - 1) - mshape[..., 0] + 2.0 * self.annotation_offset_x
+            mshape[..., 0] = (w[:, None] - 1) - mshape[..., 0]
             mbox = boxes.copy()
             # A box (x, y, w, h) covers pixels x .. x + w - 1, i.e. [x - 0.5, x + w - 0.5] in pixel-centre
             # coordinates; x -> W - 1 - x maps that to [W - x - w - 0.5, W - x - 0.5]: the box at W - x - w.
