@@ -6,6 +6,8 @@ import argparse
 import json
 import logging
 
+from hcap.cli._types import positive_int
+
 log = logging.getLogger("hcap.body")
 
 
@@ -19,14 +21,6 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return v
 
 
 def _joint_map(path):
@@ -49,7 +43,7 @@ def register(sub) -> None:
                                    "gt_pose.npz.")
     p.add_argument("--motion", required=True, help="BVH clip (CMU MotionBuilder, DAZ or 3dsMax joint names, or --joint-map)")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--frames", type=_positive_int, default=None, help="number of frames (default: the whole clip)")
+    p.add_argument("--frames", type=positive_int, default=None, help="number of frames (default: the whole clip)")
     p.add_argument("--size", type=_size, default=None, help="image size WIDTHxHEIGHT (default 320x240)")
     p.add_argument("--fps", type=float, default=None, help="frame rate of the renders (default 30; the clip is subsampled)")
     p.add_argument("--start", type=int, default=None, help="first frame of the clip (default 0)")

@@ -6,27 +6,9 @@ import argparse
 import json
 import logging
 
+from hcap.cli._types import positive_float, positive_int
+
 log = logging.getLogger("hcap.body")
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return v
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return v
 
 
 def register(sub) -> None:
@@ -43,9 +25,9 @@ def register(sub) -> None:
     p.add_argument("--pattern", default="*", help="glob of the depth files in DEPTH_DIR (e.g. '*_depth.tiff'; default all images)")
     p.add_argument("--subject", choices=("person", "scene"), default=None,
                    help="person: the nearest person in frame 0 (default); scene: everything in range above the floor")
-    p.add_argument("--min-frames", type=_positive_int, default=None, help="fewest frames accepted (default 10)")
-    p.add_argument("--voxel", type=_positive_float, default=None, help="voxel edge in metres (default 0.01)")
-    p.add_argument("--scale", type=_positive_float, default=None, help="metres per depth unit (default 0.001)")
+    p.add_argument("--min-frames", type=positive_int, default=None, help="fewest frames accepted (default 10)")
+    p.add_argument("--voxel", type=positive_float, default=None, help="voxel edge in metres (default 0.01)")
+    p.add_argument("--scale", type=positive_float, default=None, help="metres per depth unit (default 0.001)")
     p.add_argument("--config", default=None, help="TOML overriding the settings (table [scan], see configs/body_scan.toml)")
     p.set_defaults(func=_scan)
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import logging
 
+from hcap.cli._types import positive_float
+
 log = logging.getLogger(__name__)
 
 
@@ -17,14 +19,6 @@ def _board_arg(text: str) -> tuple[int, int]:
     return int(m.group(1)), int(m.group(2))
 
 
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {text!r}")
-    return v
 
 
 def register(sub) -> None:
@@ -45,7 +39,7 @@ def register(sub) -> None:
                    help="depth-camera views (its infrared or colour stream): a folder, a glob or files")
     p.add_argument("--board", type=_board_arg, default=(9, 6), metavar="COLSxROWS",
                    help="inner corners of the chessboard (default 9x6: a board of 10x7 squares)")
-    p.add_argument("--square", type=_positive, default=0.025, metavar="METRES", help="square side in metres (default 0.025)")
+    p.add_argument("--square", type=positive_float, default=0.025, metavar="METRES", help="square side in metres (default 0.025)")
     p.add_argument("--out", required=True, metavar="rig.json", help="where to write the rig")
     p.add_argument("--report", metavar="calib.png", help="also draw per-view errors and detected corners to this PNG")
     p.add_argument("--depth-intrinsics", metavar="FILE.json",
