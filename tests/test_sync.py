@@ -206,6 +206,10 @@ def test_sync_rendered_offset_within_a_tenth_of_a_frame(fps_a, fps_b, start_a, s
     t = np.linspace(lo, hi, 50)
     assert np.max(np.abs(res.a_to_b(t) - (true_rate * t + true_off))) < 0.1 * frame
     assert abs(res.rate - true_rate) < 1e-3
+    # The clocks run at the same rate here: the F-test keeps rate 1, so offset_s itself (the map at
+    # t_a = 0, minutes from the flashes) is right too, not an extrapolation of timing noise.
+    assert not res.rate_fitted and res.rate == 1.0
+    assert abs(res.offset_s - true_off) < 0.1 * frame, (res.offset_s - true_off) / frame
     # ... and with the rate fixed (true rate 1 here) the offset itself is within 0.1 frame.
     # (The same events matched again with --no-fit-rate: no need to decode the streams twice.)
     fixed = match_events(res.fit_times_a, res.fit_times_b, MatchConfig(fit_rate=False))

@@ -39,6 +39,12 @@ class MatchConfig:
     max_rate_deviation: float = 0.02
     # Fit the rate when two or more flashes match (else rate 1).
     fit_rate: bool = True
+    # With three or more pairs, keep the fitted rate only where the data need it: an F-test of the
+    # fitted line against rate 1 at this significance level.  Flashes a few seconds apart pin the
+    # rate only to ~1e-5..1e-4 (sub-millisecond timing noise), and offset_s extrapolates that noise
+    # to t_a = 0, minutes away when the cameras were started apart (measured: 0.17 frame at 150 s);
+    # a real drift (100 ppm over a minute) is thousands of times significant.  0 always keeps the fit.
+    rate_significance: float = 0.01
     # A second pairing whose residual is within this factor of the best one's (and at least as
     # many pairs) makes the match ambiguous.
     ambiguity_ratio: float = 3.0
@@ -173,6 +179,33 @@ def match_events(ta, tb, config: MatchConfig | None = None) -> ClockFit:
         pairs = new
     else:
         rate, offset = fit_clock(ta[[p[0] for p in pairs]], tb[[p[1] for p in pairs]], cfg.fit_rate)
+    fitted = bool(cfg.fit_rate and len(pairs) >= 2)
+    if fitted and len(pairs) >= 3 and cfg.rate_significance > 0:
+        ia, ib = [p[0] for p in pairs], [p[1] for p in pairs]
+        one_offset = fit_clock(ta[ia], tb[ib], fit_rate=False)[1]
+        if not rate_is_significant(_residual(ta, tb, pairs, rate, offset), _residual(ta, tb, pairs, 1.0, one_offset),
+                                   cfg.rate_significance):
+            rate, offset, fitted = 1.0, one_offset, False
     res = _residual(ta, tb, pairs, rate, offset)
     return ClockFit(rate, offset, pairs, float(np.sqrt(np.mean(res ** 2))), float(np.max(np.abs(res))),
-                    bool(cfg.fit_rate and len(pairs) >= 2), runner)
+                    fitted, runner)
+
+
+def rate_is_significant(res_fitted: np.ndarray, res_rate1: np.ndarray, alpha: float) -> bool:
+    """F-test of the fitted line (2 parameters) against rate 1 (1 parameter) on the same n >= 3 pairs.
+
+    >>> rate_is_significant(np.array([1e-4, -2e-4, 1e-4]), np.array([2e-4, -1e-4, 0.0]), 0.01)
+    False
+    >>> rate_is_significant(np.zeros(4), np.array([-3e-3, -1e-3, 1e-3, 3e-3]), 0.01)
+    True
+    """
+    from scipy.stats import f as f_dist
+
+    n = len(res_fitted)
+    ss2, ss1 = float(res_fitted @ res_fitted), float(res_rate1 @ res_rate1)
+    if n < 3 or ss1 <= ss2:
+        return n < 3
+    if ss2 <= 1e-18 * max(ss1, 1e-30):   # an exact line: any departure from rate 1 is real
+        return True
+    F = (ss1 - ss2) / (ss2 / (n - 2))
+    return bool(F > f_dist.ppf(1.0 - alpha, 1, n - 2))
