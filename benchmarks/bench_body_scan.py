@@ -100,7 +100,7 @@ def accuracy(cam: Camera) -> dict:
          "truth_to_scan_mean_mm": float(d_truth.mean() * 1000), "joints_mean_mm": float(err.mean() * 1000),
          "joints_max_mm": float(err.max() * 1000), "joints_max_name": truth.joint_names[int(err.argmax())],
          "watertight": bool(res.mesh.is_watertight), "scan_s": wall, "rig_s": rig_wall}
-    print(f"accuracy (60 frames, 320x240, 1 cm voxels): scan -> truth {r['scan_to_truth_mean_mm']:.1f} mm mean "
+    print(f"accuracy (60 frames, 320x240, default {ScanConfig().voxel_m * 100:g} cm voxels): scan -> truth {r['scan_to_truth_mean_mm']:.1f} mm mean "
           f"(p90 {r['scan_to_truth_p90_mm']:.1f}), truth -> scan {r['truth_to_scan_mean_mm']:.1f} mm (targets: 10 mm); "
           f"joints {r['joints_mean_mm']:.1f} mm mean, max {r['joints_max_mm']:.1f} ({r['joints_max_name']}) (target 20 mm)")
     return r
@@ -122,7 +122,7 @@ def main() -> int:
                "threads": threads, "frames": args.frames, "size": [320, 240], "repeats": args.repeats}
 
     for n_threads, (label, vox, trunc) in [(t, c) for t in threads for c in (("voxel_10mm", 0.01, 0.04),
-                                                                          ("voxel_15mm", 0.015, 0.045))]:
+                                                                          ("voxel_15mm", 0.015, 0.04))]:
         torch.set_num_threads(n_threads)
         label = f"{label}_threads{n_threads}"
         cfg = ScanConfig(min_frames=1, voxel_m=vox, truncation_m=trunc)

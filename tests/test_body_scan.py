@@ -369,7 +369,7 @@ def test_real_kinect_objects_scene(shared_data, tmp_path):
 # -- the full accuracy run ---------------------------------------------------------------------
 @pytest.mark.slow
 def test_full_accuracy_turnaround_320x240():
-    """60 frames at 320x240, 1 cm voxels: surface within 10 mm (mean) and joints within 20 mm of the truth."""
+    """60 frames at 320x240, default voxels: surface within 10 mm (mean) and joints within 20 mm of the truth."""
     truth = _truth_body()
     cam = Camera.from_focal(262.5, (320, 240))
     frames, M = render_turnaround(truth, cam, frames=60, seed=2)

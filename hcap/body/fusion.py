@@ -62,8 +62,10 @@ class ScanConfig:
     """``hcap body scan`` settings (configs/body_scan.toml mirrors them); defaults and their reasons."""
 
     # Voxel edge: a Kinect v1 pixel covers ~1 cm at 2.5 m (320x240) and marching cubes interpolates
-    # below a voxel, so 1 cm keeps the surface error a few mm while a body's box stays ~3 M voxels.
-    voxel_m: float = 0.01
+    # below a voxel.  Measured on the synthetic turn-around (benchmarks/bench_body_scan.py): 1.5 cm
+    # gives the same accuracy as 1 cm (surface 2.0 vs 2.0-2.4 mm, joints 3.5 vs 3.1-4.2 mm) with a
+    # third of the voxels, 16.9 instead of 7.5 frames/s; 1 cm remains a config choice for detail.
+    voxel_m: float = 0.015
     # Truncation band: 3-4 sigma of Kinect v1 noise at 2.5-3 m (~1 cm), and >= 3 voxels.
     truncation_m: float = 0.04
     # Free space left around the person's extent in frame 0; the arms of a turning A-pose swing

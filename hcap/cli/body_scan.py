@@ -26,7 +26,7 @@ def register(sub) -> None:
     p.add_argument("--subject", choices=("person", "scene"), default=None,
                    help="person: the nearest person in frame 0 (default); scene: everything in range above the floor")
     p.add_argument("--min-frames", type=positive_int, default=None, help="fewest frames accepted (default 10)")
-    p.add_argument("--voxel", type=positive_float, default=None, help="voxel edge in metres (default 0.01)")
+    p.add_argument("--voxel", type=positive_float, default=None, help="voxel edge in metres (default 0.015)")
     p.add_argument("--scale", type=positive_float, default=None, help="metres per depth unit (default 0.001)")
     p.add_argument("--config", default=None, help="TOML overriding the settings (table [scan], see configs/body_scan.toml)")
     p.set_defaults(func=_scan)
