@@ -542,7 +542,7 @@ def place_volume(points_b: np.ndarray, config: ScanConfig) -> TSDFVolume:
 
     Example:
         >>> pts = np.array([[-0.2, 0.0, 0.0], [0.2, 1.7, 0.1]])
-        >>> v = place_volume(pts, ScanConfig())
+        >>> v = place_volume(pts, ScanConfig(voxel_m=0.01))
         >>> v.shape, [round(float(x), 2) for x in v.origin]
         ((95, 188, 95), [-0.47, -0.05, -0.52])
     """
