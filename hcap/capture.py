@@ -418,7 +418,7 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
         floor = FloorPlane(fl[:3], float(fl[3]))
     def segment(k: int, floor):
         t0 = time.perf_counter()
-        raw = _read_raw_depth(depth_src, k)
+        raw = depth_src.read_raw(k)
         try:
             seg = segment_person(raw, cam_d, floor=floor, source=depth_src.files[k])
         except NoPersonError as exc:
@@ -656,15 +656,6 @@ def _source_size(src) -> tuple[int, int]:
     return (img.shape[1], img.shape[0])
 
 
-def _read_raw_depth(depth_src, k: int) -> np.ndarray:
-    """The raw uint16 frame ``k`` (segment_person wants depth units, and checks them)."""
-    import cv2
-
-    f = depth_src.files[k]
-    raw = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise InputError(f, f"depth frame {k} could not be decoded")
-    return raw
 
 
 def _fit_landmarks(detector, gray: np.ndarray, box: np.ndarray, init) -> np.ndarray | None:
@@ -837,7 +828,7 @@ def _write_overlays(out: Path, body, face_model, params: dict, faces: FaceFrames
     with torch.no_grad():
         Vb = body(torch.from_numpy(params["q_depth"]).float()).vertices.double().numpy()
     for k in range(F):
-        raw = _read_raw_depth(depth_src, k).astype(np.float32) * depth_src.scale_m
+        raw = depth_src.read(k)
         g = np.where(raw > 0, 255 * (1 - np.clip(raw / max(float(raw.max()), 1e-6), 0, 1)), 0).astype(np.uint8)
         img = cv2.cvtColor(g, cv2.COLOR_GRAY2BGR)
         uv = cam_d.project(Vb[k][Vb[k][:, 2] > 0])

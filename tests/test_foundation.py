@@ -108,6 +108,12 @@ def test_depth_folder(tmp_path):
     src = open_depth(tmp_path)
     frame = next(iter(src))
     assert frame.image.dtype == np.float32 and frame.image[1, 2] == pytest.approx(1.5)
+    assert src.read_raw(0).dtype == np.uint16 and src.read_raw(0)[1, 2] == 1500   # as stored, not metres
+    colour = tmp_path / "colour"
+    colour.mkdir()
+    cv2.imwrite(str(colour / "0000.png"), np.zeros((4, 5, 3), np.uint8))
+    with pytest.raises(InputError, match=r"0000.png: depth frame 0 has 3 channels"):
+        open_depth(colour).read_raw(0)
     cv2.imwrite(str(tmp_path / "0001.tiff"), np.ones((4, 5), np.float32))
     with pytest.raises(InputError, match="0001.tiff: depth frame 1 is float32"):
         list(open_depth(tmp_path))

@@ -45,6 +45,7 @@ from torch import nn
 from hcap.body.depth import DepthConfig, FloorPlane
 from hcap.camera import Camera
 from hcap.errors import InputError
+from hcap.io.frames import read_raw_depth
 
 log = logging.getLogger(__name__)
 
@@ -622,17 +623,6 @@ def list_depth_files(depth_dir: str | os.PathLike, pattern: str = "*") -> list[P
     return files
 
 
-def read_raw_depth(path: str | os.PathLike) -> np.ndarray:
-    """One depth image as stored (uint16 units expected; checked by the scan)."""
-    import cv2
-
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise InputError(path, "could not be decoded as an image")
-    if img.ndim == 3:
-        raise InputError(path, f"has {img.shape[2]} channels; a depth image has one (is it the colour image? "
-                               "use --pattern to pick the depth files)")
-    return img
 
 
 def _subject_mask(depth: torch.Tensor, points_c: torch.Tensor, pose: np.ndarray, volume: TSDFVolume,

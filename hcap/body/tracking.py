@@ -700,7 +700,6 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     import json
     from pathlib import Path
 
-    import cv2
     from tqdm import tqdm
 
     from hcap.body.depth import NoPersonError, segment_person
@@ -708,7 +707,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     from hcap.config import load_config
     from hcap.errors import InputError
     from hcap.io.atomic import atomic_path, save_npz_atomic
-    from hcap.io.frames import DepthFolder
+    from hcap.io.frames import DepthFolder, read_raw_depth
 
     out = Path(out_dir)
     camera = Camera.load(intrinsics)
@@ -768,9 +767,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
 
     for i in tqdm(range(start, len(files)), desc="track", unit="frame", initial=start, total=len(files), disable=None):
         f = files[i]
-        raw = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
-        if raw is None:
-            raise InputError(f, f"frame {i} could not be decoded")
+        raw = read_raw_depth(f, i)
         try:
             # The camera stands still: the floor found once serves every later frame.
             seg = segment_person(raw, camera, cfg.depth, floor=floor, source=f)

@@ -8,6 +8,7 @@ from hcap.io.frames import (
     VideoFile,
     open_depth,
     open_frames,
+    read_raw_depth,
     read_timestamps_csv,
 )
 
@@ -22,5 +23,6 @@ __all__ = [
     "DepthFolder",
     "open_frames",
     "open_depth",
+    "read_raw_depth",
     "read_timestamps_csv",
 ]

@@ -202,6 +202,24 @@ class ImageFolder(FrameSource):
             yield Frame(i, self.time_of(i), self.read(i))
 
 
+def read_raw_depth(path: str | os.PathLike, index: int | None = None) -> np.ndarray:
+    """One depth image as stored: single channel, in the sensor's own units (no conversion).
+
+    Raises InputError naming the file (and the frame ``index``, if given) when it cannot be decoded
+    or has several channels (a colour image among the depth files).
+    """
+    import cv2
+
+    what = "depth image" if index is None else f"depth frame {index}"
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError(path, f"{what} could not be decoded")
+    if img.ndim == 3:
+        raise InputError(path, f"{what} has {img.shape[2]} channels; a depth image has one "
+                               "(is it a colour image among the depth files?)")
+    return img
+
+
 class DepthFolder(ImageFolder):
     """A folder of single-channel uint16 depth images; frames come out as float32 metres.
 
@@ -218,11 +236,13 @@ class DepthFolder(ImageFolder):
             raise InputError(str(self.path), f"depth scale must be positive, got {scale_m}")
         self.scale_m = float(scale_m)
 
+    def read_raw(self, index: int) -> np.ndarray:
+        """Frame ``index`` as stored (depth units, not metres): what :func:`hcap.body.depth.segment_person` takes."""
+        return read_raw_depth(self.files[index], index)
+
     def read(self, index: int) -> np.ndarray:
-        raw = super().read(index)
+        raw = self.read_raw(index)
         f = self.files[index]
-        if raw.ndim != 2:
-            raise InputError(f, f"depth frame {index} has {raw.shape[2]} channels; expected one channel of uint16 depth")
         if raw.dtype != np.uint16:
             if np.issubdtype(raw.dtype, np.floating):
                 raise InputError(f, f"depth frame {index} is {raw.dtype} (metres?); hcap reads uint16 depth units, "
