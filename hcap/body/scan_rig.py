@@ -485,24 +485,12 @@ def save_rigged(path: str | os.PathLike, rigged: RiggedScan) -> None:
 
 
 def read_scan_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices and faces of a scan mesh file (PLY/OBJ/STL/...), with clear errors."""
-    import trimesh
+    """Vertices and faces of a scan mesh file (PLY/OBJ/STL/...), with clear errors
+    (:func:`hcap.body.skinning.read_mesh`, the one mesh reader)."""
+    from hcap.body.skinning import read_mesh
 
-    from pathlib import Path
+    return read_mesh(path)
 
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(p, "scan mesh not found")
-    try:
-        m = trimesh.load(p, force="mesh", process=False)
-    except Exception as exc:  # trimesh raises many types for bad files
-        raise InputError(p, f"not a readable mesh ({exc})") from None
-    if not hasattr(m, "faces") or len(m.faces) == 0:
-        raise InputError(p, "the mesh has no faces")
-    v = np.asarray(m.vertices, np.float64)
-    if not np.all(np.isfinite(v)):
-        raise InputError(p, "the mesh has NaN or infinite vertices")
-    return v, np.asarray(m.faces, np.int64)
 
 
 def reshaped_body(body, length: dict[str, float] | None = None, girth: dict[str, float] | None = None):
