@@ -7,9 +7,7 @@ import dataclasses
 import json
 import logging
 import math
-import shutil
 import tomllib
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -18,13 +16,13 @@ import torch
 
 from hcap._shared import REPO_ROOT
 from hcap.body.depth import segment_person
-from hcap.body.energies import (EnergyWeights, JointLimitEnergy, PointToPlaneEnergy, PosePriorEnergy,
+from hcap.body.energies import (JointLimitEnergy, PointToPlaneEnergy, PosePriorEnergy,
                                 SilhouetteEnergy, SmoothnessEnergy)
 from hcap.body.evaluate import evaluate_files, mpjpe
 from hcap.body.lbs import axis_angle_to_matrix
 from hcap.body.model import SkinnedBody
 from hcap.body.prior import PosePrior
-from hcap.body.synth import SynthConfig, render_depth, synthesize
+from hcap.body.synth import SynthConfig, synthesize
 from hcap.body.tracking import (BodyTracker, SkinningJacobian, TrackConfig, facing_camera_rotation,
                                 forward_kinematics_by_level, rotation_derivatives, track_folder,
                                 visible_vertices, world_from_camera)

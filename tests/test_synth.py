@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 
 import cv2
 import numpy as np
@@ -15,7 +14,6 @@ from hcap.body.synth import (Room, SensorModel, apply_sensor_model, look_at, pix
                              rasterize_depth, render_depth)
 from hcap.camera import Camera
 from hcap.cli import main
-from hcap.errors import InputError
 
 
 @pytest.fixture(scope="module")

@@ -226,7 +226,6 @@ def _fit_landmark_forest(rng_seed: int, values: np.ndarray, candidates: np.ndarr
 
     rng = np.random.default_rng(rng_seed)
     x = (values[:, candidates[:, 0]] - values[:, candidates[:, 1]]).astype(np.float32)
-    n = len(x)
     feats, thrs = [], []
     for t in range(n_trees):
         rows = rng.choice(train_rows, size=max(2, int(subsample * len(train_rows))), replace=False)

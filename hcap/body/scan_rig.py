@@ -297,11 +297,8 @@ def fit_body_to_scan(scan_vertices: np.ndarray, scan_normals: np.ndarray, body=N
     P = np.asarray(scan_vertices, dtype=np.float64)
     N = np.asarray(scan_normals, dtype=np.float64)
     rng = np.random.default_rng(seed)
-    if len(P) > cfg.scan_points:
-        sel = rng.choice(len(P), cfg.scan_points, replace=False)
-        P_s, N_s = P[sel], N[sel]
-    else:
-        P_s, N_s = P, N
+    # The scan -> model term uses the model's normals: only the points are subsampled.
+    P_s = P[rng.choice(len(P), cfg.scan_points, replace=False)] if len(P) > cfg.scan_points else P
     tree = cKDTree(P)
     energy = ScanFitEnergy(body, cfg)
     faces = body.faces.numpy()

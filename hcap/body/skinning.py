@@ -27,7 +27,6 @@ other units).  ``limits`` (radians per axis-angle component) are optional: ±π 
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 from pathlib import Path

@@ -33,7 +33,7 @@ import torch
 from hcap.body.depth import DepthConfig, PersonSegment
 from hcap.body.energies import (EnergyWeights, JointLimitEnergy, PointToPlaneEnergy, PosePriorEnergy,
                                 SilhouetteEnergy, SmoothnessEnergy)
-from hcap.body.lbs import axis_angle_to_matrix, forward_kinematics, matrix_to_axis_angle, skinning_transforms, split_pose
+from hcap.body.lbs import axis_angle_to_matrix, matrix_to_axis_angle, skinning_transforms, split_pose
 from hcap.camera import Camera
 
 log = logging.getLogger(__name__)
@@ -522,7 +522,6 @@ class BodyTracker:
         energy, icp_rms = float("nan"), float("nan")
         b = self.body
         vidx = self._vidx
-        all_sub = torch.arange(len(vidx))
         it, e_before = 0, float("inf")
         while True:
             if it >= (iters if first else cfg.max_iterations):

@@ -324,7 +324,7 @@ def continues_beyond(corners: np.ndarray, gray: np.ndarray, board: Chessboard) -
     a, b = np.nanmean(level[even]), np.nanmean(level[~even])
     if not (np.isfinite(a) and np.isfinite(b)) or abs(a - b) < 10:
         return False
-    mid, even_is_dark = 0.5 * (a + b), a < b
+    even_is_dark = a < b
     # For each side: the grid lines ending there (outermost corner last), and the square indices
     # (i, j) of the squares one ring beyond the outer ring, beside line pairs k, k+1.
     k_r, k_c = np.arange(board.rows - 1), np.arange(board.cols - 1)
