@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from hcap._build.anny import ANNY_VERSION, read_member
+from hcap.body.retarget import CMU_MB_NAMES
 
 log = logging.getLogger("build_body_default")
 
@@ -36,14 +37,8 @@ RIG = "anny/data/mpfb2/rigs/standard/rig.cmu_mb.json"
 WEIGHTS = "anny/data/mpfb2/rigs/standard/weights.cmu_mb.json"
 DM_TO_M = 0.1  # MakeHuman units are decimetres
 
-# The CMU MotionBuilder BVH joint order (depth first, as in fairmotion_01_01.bvh).
-CMU_MB_ORDER = [
-    "Hips", "LHipJoint", "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase",
-    "RHipJoint", "RightUpLeg", "RightLeg", "RightFoot", "RightToeBase",
-    "LowerBack", "Spine", "Spine1", "Neck", "Neck1", "Head",
-    "LeftShoulder", "LeftArm", "LeftForeArm", "LeftHand", "LeftFingerBase", "LFingers", "LThumb",
-    "RightShoulder", "RightArm", "RightForeArm", "RightHand", "RightFingerBase", "RFingers", "RThumb",
-]
+# The CMU MotionBuilder BVH joint order (depth first, as in fairmotion_01_01.bvh): one list, the retargeter's.
+CMU_MB_ORDER = CMU_MB_NAMES
 RENAME = {"LeftHandFinger1": "LFingers", "RightHandFinger1": "RFingers"}
 
 # Box limits of each joint's axis-angle (x, y, z), radians, in the model axes (Y up, facing +Z,
