@@ -29,6 +29,17 @@ def shared_data():
     return _need
 
 
+ICT_NPZ = "face_models/ict/ict_face_head_11248v_id100_expr53.npz"
+
+
+@pytest.fixture(scope="session")
+def ict_model():
+    """The ICT-FaceKit bilinear model built from the compact npz in shared (once per run: ~6 s)."""
+    from hcap.face.builders import build_ict
+
+    return build_ict(_need(ICT_NPZ))
+
+
 @pytest.fixture(autouse=True)
 def _torch_threads():
     # Tests run on 2 cores; keep torch from oversubscribing when pytest-xdist or BLAS also thread.

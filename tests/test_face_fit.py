@@ -21,7 +21,6 @@ from hcap.face.fitting import (FaceFitEnergy, FaceTracker, FitConfig, crop_camer
 from hcap.face.model import BilinearFaceModel
 
 ROOT = Path(__file__).resolve().parents[1]
-ICT_NPZ = "face_models/ict/ict_face_head_11248v_id100_expr53.npz"
 LONG_FOCUS = Camera.from_focal(3000.0, (1920, 1080))     # a long-focus colour camera, face at ~1.2 m
 
 
@@ -29,16 +28,6 @@ LONG_FOCUS = Camera.from_focal(3000.0, (1920, 1080))     # a long-focus colour c
 def default_model():
     return BilinearFaceModel.load("default")
 
-
-@pytest.fixture(scope="module")
-def ict_model():
-    from hcap._shared import shared_data_dir
-    from hcap.face.builders import build_ict
-
-    p = shared_data_dir() / ICT_NPZ
-    if not p.is_file():
-        pytest.skip(f"{p} not found")
-    return build_ict(p)
 
 
 def sample_face(m: BilinearFaceModel, seed: int, n_active: int = 3, rot_sd: float = 0.15):

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from hcap.errors import InputError
-from hcap.face.builders import (TuckerSizes, build_additive, build_facewarehouse, build_ict, read_ict,
+from hcap.face.builders import (TuckerSizes, build_additive, build_facewarehouse, read_ict,
                                 read_shape_bs, remove_rigid_part)
 from hcap.face.model import DEFAULT_ASSET, BilinearFaceModel
 from hcap.face.tucker import hosvd, unfold
@@ -160,15 +160,6 @@ def test_facewarehouse_layout_is_read_and_the_full_rank_model_reproduces_it(tmp_
 
 
 # -- ICT-FaceKit -----------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def ict_model():
-    from hcap._shared import shared_data_dir
-
-    p = shared_data_dir() / ICT_NPZ
-    if not p.is_file():
-        pytest.skip(f"{p} not found")
-    return build_ict(p)
-
 
 def test_ict_model_is_in_camera_convention_and_metres(ict_model):
     m = ict_model
