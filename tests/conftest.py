@@ -23,7 +23,7 @@ def _need(rel: str) -> Path:
     return p
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def shared_data():
     """``shared_data("video/vtest.avi")`` -> Path, failing under CI and skipping elsewhere if absent."""
     return _need

@@ -46,13 +46,9 @@ def prior():
 
 
 @pytest.fixture(scope="module")
-def clip(tmp_path_factory):
+def clip(tmp_path_factory, shared_data):
     """12 frames of a held-out CMU clip rendered at 320x240 by the synth (noise, holes, floor, wall)."""
-    from hcap._shared import shared_data_dir
-
-    bvh = shared_data_dir() / HELD_OUT_3DSMAX
-    if not bvh.is_file():
-        pytest.skip(f"{bvh} not found")
+    bvh = shared_data(HELD_OUT_3DSMAX)
     out = tmp_path_factory.mktemp("clip")
     synthesize(bvh, out, frames=12, config=SynthConfig(size=(320, 240)))
     return out

@@ -24,11 +24,8 @@ def _need_parts():
     from hcap.face.landmarks import LandmarkDetector
     from hcap.face.model import BilinearFaceModel
 
-    try:
-        BilinearFaceModel.load("default")
-        LandmarkDetector("default")
-    except InputError as exc:
-        pytest.skip(f"a shipped model is missing: {exc}")
+    BilinearFaceModel.load("default")   # shipped assets: missing is a failure, not a skip
+    LandmarkDetector("default")
 
 
 @pytest.fixture(scope="module")

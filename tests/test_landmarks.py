@@ -102,15 +102,12 @@ def test_haar_detector_finds_real_faces_and_matches_annotations(shared_data):
 # --------------------------------------------------------------------------- training + export
 
 @pytest.fixture(scope="module")
-def small_model(tmp_path_factory):
+def small_model(tmp_path_factory, shared_data):
     """An LBF cascade fitted on 150 real training faces (3 small stages): fast, but it must learn."""
-    from hcap._shared import shared_data_dir
     from training.cli import load_training_set
     from training.lbf import LBFRegressor
 
-    data = shared_data_dir() / "faces68"
-    if not data.exists():
-        pytest.skip("real data faces68 not found")
+    data = shared_data("faces68")
     ts = load_training_set(data / "train", n_jobs=2, limit=150, progress=False)
     model = LBFRegressor(n_stages=3, n_trees=3, tree_depth=4, n_pool=24, n_candidates=120, radii=(0.3, 0.2, 0.12),
                          n_init=3, ridge_alpha=2.0, n_components=24, n_jobs=2, progress=False, seed=3)
@@ -268,9 +265,7 @@ def test_flip_average_is_mirror_symmetric(small_model, tmp_path, shared_data):
 def default_detector():
     from hcap.face.landmarks import LandmarkDetector
 
-    if not DEFAULT_MODEL.is_file():
-        pytest.skip("default model not built yet (scripts/build_landmarks_default.py)")
-    return LandmarkDetector("default")
+    return LandmarkDetector("default")   # a shipped asset: missing is a failure, not a skip
 
 
 def test_tracker_follows_a_shifted_face_without_redetecting(default_detector, shared_data):
@@ -331,6 +326,4 @@ def test_shipped_model_on_real_test_set(shared_data, tmp_path):
 
 
 def test_shipped_model_exists_and_is_small():
-    if not DEFAULT_MODEL.is_file():
-        pytest.skip("default model not built yet")
-    assert DEFAULT_MODEL.stat().st_size < 30e6
+    assert DEFAULT_MODEL.is_file() and DEFAULT_MODEL.stat().st_size < 30e6

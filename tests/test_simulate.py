@@ -14,13 +14,9 @@ SMALL = SimConfig(seconds=1.5, offset_s=0.2, color_size=(640, 480), color_focal_
 
 
 def face_model_or_skip():
-    from hcap.errors import InputError
     from hcap.face.model import BilinearFaceModel
 
-    try:
-        return BilinearFaceModel.load("default")
-    except InputError as exc:
-        pytest.skip(f"default face model asset missing: {exc}")
+    return BilinearFaceModel.load("default")   # a shipped asset: missing is a failure, not a skip
 
 
 @pytest.fixture(scope="module")
@@ -145,14 +141,10 @@ def test_board_image_is_the_calibration_renderer(tmp_path):
 
 
 def test_shipped_landmark_detector_finds_the_simulated_face(session):
-    from hcap.errors import InputError
     from hcap.face.landmarks import LandmarkDetector
 
     out, _, truth, _ = session
-    try:
-        det = LandmarkDetector("default")
-    except InputError as exc:
-        pytest.skip(f"landmark model asset missing: {exc}")
+    det = LandmarkDetector("default")
     frames = _frames(out / "face.avi")
     errs = []
     for f in range(0, len(frames), 5):
