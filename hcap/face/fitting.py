@@ -35,6 +35,7 @@ Example:
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import dataclass
@@ -267,16 +268,17 @@ def levenberg_marquardt(linearize: Callable, cost: Callable, x, retract: Callabl
     for it in range(iterations):
         accepted = False
         for _try in range(4):
-            H = A.clone()
-            H.diagonal().mul_(1.0 + mu).add_(1e-12)
+            # H = A + μ·diag(A) + 1e-12·I in one op (A ∘ (1 + μI) + 1e-12·I); this loop runs ~6 times a
+            # tracked frame, where each extra tensor op is a measurable part of the 1 ms budget.
+            H = torch.addcmul(_eps_eye(A.shape[0], A.dtype), A, _damping_mask(A.shape[0], mu, A.dtype))
             L, info = torch.linalg.cholesky_ex(H)
             if int(info):   # not positive definite (should not happen with μ > 0): fall back to a general solve
                 step = torch.linalg.lstsq(H, -g[:, None]).solution[:, 0]
             else:
-                step = torch.cholesky_solve(-g[:, None], L)[:, 0]
+                step = torch.cholesky_solve(g[:, None], L).view(-1).neg_()
             # Predicted decrease of the linearised cost, -2gᵀs - sᵀAs = -gᵀs (1 + ...) ≥ -gᵀs: when even that
             # is below float32 resolution of the cost we are converged; trying would only be rejected.
-            if float(-(g @ step)) <= 1e-6 * float(c) + 1e-12:
+            if -float(g @ step) <= 1e-6 * float(c) + 1e-12:
                 break
             x_new = retract(x, step)
             c_new = cost(x_new)
@@ -290,6 +292,18 @@ def levenberg_marquardt(linearize: Callable, cost: Callable, x, retract: Callabl
         if it + 1 < iterations:
             A, g, c = linearize(x)
     return x, c
+
+
+@functools.lru_cache(maxsize=64)
+def _damping_mask(n: int, mu: float, dtype: torch.dtype) -> Tensor:
+    """(n, n) ones with 1 + μ on the diagonal: A ∘ mask = A + μ·diag(A) (cached: μ takes few values)."""
+    return torch.ones(n, n, dtype=dtype) + mu * torch.eye(n, dtype=dtype)
+
+
+@functools.lru_cache(maxsize=16)
+def _eps_eye(n: int, dtype: torch.dtype) -> Tensor:
+    """1e-12·I (n, n): keeps H positive definite when a diagonal entry of A is exactly 0."""
+    return 1e-12 * torch.eye(n, dtype=dtype)
 
 
 def autograd_linearization(residual: Callable, retract: Callable, x, n: int) -> Linearization:
@@ -421,6 +435,170 @@ def solve_expression(energy: FaceFitEnergy, R: Tensor, T: Tensor, exp_basis: Ten
     return levenberg_marquardt(lin, cost, w_exp, retract, iterations, energy.config.damping)[0]
 
 
+# -- tracking with the identity held: the same blocks, fewer tensor ops -----------------------------
+class HeldIdentityPoint:
+    """One point (R, T, w_exp) of a frame's fit with w_id held, and everything its block linearisations
+    and the next block reuse (the accepted step's residual is the next block's linearisation point).
+
+    Channel-major layouts: ``RP`` (3, 68) rotated model points R·X, ``C`` (3, 68) camera points R·X + T,
+    ``xy`` (2, 68) = C[:2] / C[2], ``iz`` (68,) = 1 / C[2], ``r`` (136,) weighted pixel residuals (u of
+    the 68 points, then v), ``reproj`` = ‖r‖², ``d`` = w − μ_exp, ``Pd`` = λ_exp Σ⁻¹ d, and the two prior
+    costs ``c_t`` (translation) and ``c_exp`` (expression) as Python floats.
+    """
+
+    __slots__ = ("R", "T", "w", "RP", "C", "iz", "xy", "r", "reproj", "d", "Pd", "c_t", "c_exp", "RB")
+
+    def pose_cost(self) -> float:
+        return self.reproj + self.c_t
+
+    def exp_cost(self) -> float:
+        return self.reproj + self.c_exp
+
+
+class HeldIdentityProblem:
+    """The (R, T) and w_exp blocks of :class:`FaceFitEnergy` for frames of one identity, in closed form
+    with few tensor ops (a tracked frame is ~200 of them; torch's per-op dispatch, not arithmetic,
+    is what costs).  Same energy, same Levenberg–Marquardt rule (:func:`levenberg_marquardt`) as
+    :func:`solve_pose` / :func:`solve_expression`; a test checks its normal equations against autograd
+    and a tracked sequence against those solvers.
+
+    With w_id held the landmarks are linear in w_exp: X = B w, B = ``model.landmark_exp_basis(w_id)``,
+    kept here channel-major (3, 68, n_exp) so that R·B is one (3, 3) @ (3, 68·n_exp) product.
+    """
+
+    def __init__(self, energy: FaceFitEnergy, exp_basis: Tensor):
+        m, n = energy.model, energy.model.n_exp
+        self.energy, self.n = energy, n
+        self.B = exp_basis.reshape(N_LANDMARKS, 3, n).transpose(0, 1).contiguous()      # (3, 68, n)
+        self.B_flat = self.B.view(3, N_LANDMARKS * n)
+        self.mean = m.exp_mean
+        self.P = energy.exp_precision                                                   # λ_exp Σ⁻¹ (n, n)
+        self.f2w = energy.f2w[:, None]                                                  # (2, 1) rw·(fx, fy)
+        self.lt = energy.sqrt_lt ** 2
+        # d C / d (δ, t) at each point, (6, 3, 68) = E (18, 3) @ RP (3, 68) + G0: the rotation columns
+        # are e_k × RP (the update is exp(δ)·R), the translation columns e_k.
+        E = torch.zeros(6, 3, 3)
+        E[:3] = -_GEN.permute(1, 0, 2)            # (e_k × q)_c = -Σ_d GEN[c, k, d] q_d
+        self.E = E.reshape(18, 3)
+        G0 = torch.zeros(6, 3, 1)
+        G0[3:, :, 0] = _EYE3
+        self.G0 = G0.reshape(18, 1)
+        self.blend = None if m.expression_factor is None else m.expression_factor[1:].contiguous()
+
+    # -- frames and points ------------------------------------------------------------------------
+    def frame(self, landmarks: Tensor, translation_prior: Tensor | None) -> tuple[Tensor, Tensor | None]:
+        """A frame's data: -(landmarks - c)·rw as (2, 68) (so r = xy·f·rw + that) and T_g (or None: no prior term)."""
+        e = self.energy
+        neg_lmw = ((e.c2 - landmarks) * e.rw).T.contiguous()
+        use_prior = translation_prior is not None and e.config.lambda_translation > 0
+        return neg_lmw, (translation_prior if use_prior else None)
+
+    def point(self, R: Tensor, T: Tensor, w: Tensor, frame) -> HeldIdentityPoint:
+        """Evaluate (R (3, 3), T (3,), w_exp (n,)) on a frame from scratch."""
+        x = HeldIdentityPoint()
+        x.R, x.T, x.w = R, T, w
+        x.RP = R @ torch.matmul(self.B, w)
+        x.d = w - self.mean
+        x.Pd = self.P @ x.d
+        x.c_exp = float(x.d @ x.Pd)
+        return self._finish(x, x.RP + T[:, None], frame)
+
+    def moved_to(self, x: HeldIdentityPoint, frame) -> HeldIdentityPoint:
+        """The same (R, T, w_exp) on another frame (a warm start): only the residual and T_g's term change."""
+        y = HeldIdentityPoint()
+        for k in ("R", "T", "w", "RP", "d", "Pd", "c_exp", "C", "iz", "xy"):
+            setattr(y, k, getattr(x, k))
+        return self._residual(y, frame)
+
+    def _finish(self, x: HeldIdentityPoint, C: Tensor, frame) -> HeldIdentityPoint:
+        x.C = C
+        x.iz = C[2].reciprocal()
+        x.xy = C[:2] * x.iz
+        return self._residual(x, frame)
+
+    def _residual(self, x: HeldIdentityPoint, frame) -> HeldIdentityPoint:
+        neg_lmw, tg = frame
+        x.r = torch.addcmul(neg_lmw, x.xy, self.f2w).view(-1)
+        x.reproj = float(x.r @ x.r)
+        if tg is None:
+            x.c_t = 0.0
+        else:
+            dt = x.T - tg
+            x.c_t = self.lt * float(dt @ dt)
+        return x
+
+    # rw · d project / d C applied to D = d C / d params: the row u of a point is rw·f_u / z · (D_u − xy_u·D_z).
+    # -- the (R, T) block -------------------------------------------------------------------------
+    def pose_block(self, frame):
+        """(linearize, cost, retract) for :func:`levenberg_marquardt` over x = :class:`HeldIdentityPoint`."""
+        tg = frame[1]
+        lt = self.lt
+        if tg is not None:
+            A_prior = torch.diag(torch.tensor([0.0, 0.0, 0.0, lt, lt, lt]))
+
+        def linearize(x: HeldIdentityPoint) -> Linearization:
+            G = torch.addmm(self.G0, self.E, x.RP).view(6, 3, N_LANDMARKS)
+            J = ((self.f2w * x.iz) * torch.addcmul(G[:, :2], x.xy, G[:, 2:3], value=-1.0)).view(6, -1)  # Jᵀ (6, 136)
+            if tg is None:
+                return Linearization(J @ J.T, J @ x.r, x.reproj)
+            g = torch.mv(J, x.r)
+            g[3:] += lt * (x.T - tg)
+            return Linearization(torch.addmm(A_prior, J, J.T), g, x.pose_cost())
+
+        def retract(x: HeldIdentityPoint, s: Tensor) -> HeldIdentityPoint:
+            dR = _rodrigues_fast(s[:3])
+            y = HeldIdentityPoint()
+            y.R, y.T, y.w, y.d, y.Pd, y.c_exp = dR @ x.R, x.T + s[3:], x.w, x.d, x.Pd, x.c_exp
+            y.RP = dR @ x.RP
+            return self._finish(y, y.RP + y.T[:, None], frame)
+
+        return linearize, HeldIdentityPoint.pose_cost, retract
+
+    # -- the w_exp block --------------------------------------------------------------------------
+    def exp_block(self, frame):
+        """(linearize, cost, retract) of the expression block over x = :class:`HeldIdentityPoint`."""
+
+        def linearize(x: HeldIdentityPoint) -> Linearization:
+            x.RB = torch.mm(x.R, self.B_flat).view(3, N_LANDMARKS, self.n)              # d C / d w_exp
+            RB = x.RB
+            J = (((self.f2w * x.iz)[:, :, None]) * torch.addcmul(RB[:2], x.xy[:, :, None], RB[2:3], value=-1.0)
+                 ).view(2 * N_LANDMARKS, self.n)                                            # (136, n)
+            return Linearization(torch.addmm(self.P, J.T, J), torch.addmv(x.Pd, J.T, x.r), x.exp_cost())
+
+        def retract(x: HeldIdentityPoint, s: Tensor) -> HeldIdentityPoint:
+            y = HeldIdentityPoint()
+            y.R, y.T, y.w, y.c_t = x.R, x.T, x.w + s, x.c_t
+            y.d = x.d + s
+            y.Pd = torch.addmv(x.Pd, self.P, s)
+            y.c_exp = float(y.d @ y.Pd)
+            # Linear in w: the points move by R·B·s.
+            y.RP = torch.addmv(x.RP.view(-1), x.RB.view(3 * N_LANDMARKS, self.n), s).view(3, N_LANDMARKS)
+            return self._finish(y, y.RP + y.T[:, None], frame)
+
+        return linearize, HeldIdentityPoint.exp_cost, retract
+
+    # -- the rounds -------------------------------------------------------------------------------
+    def solve(self, x: HeldIdentityPoint, frame, rounds: int, iterations: int) -> HeldIdentityPoint:
+        """``rounds`` of block coordinate descent (R, T) | w_exp from x, ``iterations`` LM steps per block."""
+        damping = self.energy.config.damping
+        pose, exp = self.pose_block(frame), self.exp_block(frame)
+        for _ in range(rounds):
+            x = levenberg_marquardt(pose[0], pose[1], x, pose[2], iterations, damping)[0]
+            x = levenberg_marquardt(exp[0], exp[1], x, exp[2], iterations, damping)[0]
+        return x
+
+    def result(self, x: HeldIdentityPoint, w_id: np.ndarray, source: str) -> FaceFit:
+        """The :class:`FaceFit` of a solved point (``w_id`` as the float64 array the fit reports)."""
+        bs = None
+        if self.energy.model.expression_names is not None and self.blend is not None:
+            bs = dict(zip(self.energy.model.expression_names, torch.mv(self.blend, x.w).clamp_(0.0, 1.0).tolist()))
+        # ‖r‖² is rw² x the sum of squared pixel distances.
+        rmse = math.sqrt(x.reproj / (self.energy.rw ** 2 * N_LANDMARKS))
+        return FaceFit(rotation=rotation_to_axis_angle(x.R), translation=x.T.double().numpy(), w_id=w_id,
+                       w_exp=x.w.double().numpy(), blendshapes=bs, rmse_px=rmse,
+                       landmarks_3d=x.C.T.double().numpy(), source=source)
+
+
 def initial_translation(points: Tensor, landmarks: Tensor, K: Tensor) -> Tensor:
     """Closed-form T with R = 0 and no depth: u·(Z + Tz) = fx·(X + Tx) + cx·(Z + Tz) is linear in T."""
     P, uv = points.double(), landmarks.double()
@@ -545,12 +723,21 @@ class FaceTracker:
         pri = [None] * n if translation_priors is None else list(translation_priors)
         fits = fit_frames(self.model, [landmarks[i] for i in keys], self.camera, [pri[i] for i in keys], self.config,
                           [f"frame {i}" for i in keys])
-        self.w_id_ = torch.from_numpy(fits[0].w_id).float()
         self.keyframes_ = keys
+        return self.hold_identity(fits[0].w_id)
+
+    def hold_identity(self, w_id) -> "FaceTracker":
+        """Track with a known identity w_id (n_id,) (e.g. from an earlier session) instead of learning it."""
+        w = torch.as_tensor(np.asarray(w_id, dtype=np.float32)).reshape(-1)
+        if w.numel() != self.model.n_id or not bool(torch.isfinite(w).all()):
+            raise InputError("w_id", f"need {self.model.n_id} finite identity weights, got {w.numel()}")
+        self.w_id_ = w
         K = torch.as_tensor(self.camera.K, dtype=torch.float32)
         self._energy = FaceFitEnergy(self.model, K, self.config)
         self._exp_basis = self.model.landmark_exp_basis(self.w_id_)
-        self._state: _FrameState | None = None
+        self._problem = HeldIdentityProblem(self._energy, self._exp_basis)
+        self._w_id_np = self.w_id_.double().numpy()
+        self._state: _FrameState | HeldIdentityPoint | None = None
         return self
 
     def reset(self) -> None:
@@ -564,6 +751,8 @@ class FaceTracker:
         lm = _prepare(landmarks, self.camera, source)
         tg = None if translation_prior is None else _check_prior(translation_prior, source)
         cfg, m, e = self.config, self.model, self._energy
+        if cfg.jacobian == "analytic":
+            return self._track_frame_analytic(lm, tg, source)
         with torch.no_grad():  # forward-mode autograd (jacfwd) still works inside
             if self._state is None:
                 pts = (self._exp_basis @ m.exp_mean).reshape(N_LANDMARKS, 3)
@@ -579,6 +768,24 @@ class FaceTracker:
                 s.w_exp = solve_expression(e, s.R, s.T, self._exp_basis, s.w_exp, lm, iters)
             self._state = s
             return _result(m, e, self.w_id_, s, source, self._exp_basis)
+
+    def _track_frame_analytic(self, lm: Tensor, tg: Tensor | None, source: str) -> FaceFit:
+        """:meth:`track_frame` through :class:`HeldIdentityProblem` (same blocks and LM rule, fewer ops)."""
+        cfg, prob = self.config, self._problem
+        with torch.inference_mode():
+            frame = prob.frame(lm, tg)
+            prev = self._state
+            if prev is None:
+                pts = (self._exp_basis @ self.model.exp_mean).reshape(N_LANDMARKS, 3)
+                T0 = tg.clone() if tg is not None else initial_translation(pts, lm, self._energy.K)
+                x = prob.point(torch.eye(3), T0, self.model.exp_mean.clone(), frame)
+                rounds, iters = cfg.cold_start_rounds, cfg.iterations
+            else:
+                x = prob.moved_to(prev, frame)
+                rounds, iters = cfg.rounds, cfg.tracking_iterations
+            x = prob.solve(x, frame, rounds, iters)
+            self._state = x
+            return prob.result(x, self._w_id_np.copy(), source)
 
     def track(self, landmarks: Sequence, translation_priors: Sequence | None = None) -> list[FaceFit]:
         """Fit every frame in order (call :meth:`fit` first, or it is called on this sequence)."""
