@@ -9,12 +9,19 @@ Graph (opset 18 + ai.onnx.ml 3):
 - output: ``points`` (B, L, 2) float32, 0-based pixels.
 
 Per stage: similarity from the mean shape (float64), pool coordinates in the planar (2, L, P)
-layout, nearest-pixel Gather from the flattened images, pixel differences of the pairs the trees
-use, one ``TreeEnsembleRegressor`` whose output for tree ``k`` is the global id of the leaf the
-sample reaches, then a Gather of the int16 regression weights (in the principal directions of the
-increments), an exact integer ReduceSum, a MatMul back to the 2L coordinates, and the increment
-rotated back into the image.  The integer sums and the float64 geometry make the graph
-agree with the numpy predictor to ~1e-9 px (tested to 1e-3 px).
+layout, nearest-pixel GatherElements from the flattened images, pixel differences of the pairs
+the trees use, one ``TreeEnsembleRegressor`` whose output for tree ``k`` is the global id of the
+leaf the sample reaches, then a Gather of the int16 regression weights (in the principal
+directions of the increments), an exact integer-valued ReduceSum, a MatMul back to the 2L
+coordinates, and the increment rotated back into the image.  The exact sums and the float64
+geometry make the graph agree with the numpy predictor to ~1e-9 px before the float32 output
+(tested to 1e-3 px).
+
+Why not fold the regression into the trees (a ``TreeEnsembleRegressor`` with ``n_targets`` = C
+whose leaf weights are the rows of W, summed by the ensemble)?  Measured on the default model
+(one stage, onnxruntime 1.32, one thread): 51 us a face against 22 us for leaf ids + Gather +
+ReduceSum, and the file would grow by ~11 bytes per leaf and component (unpacked repeated
+``ints`` attributes: ~40 MB for 7 stages), over the 30 MB budget.
 
 Metadata (``metadata_props``): ``hcap_lbf`` JSON with the mean shape, box convention, training set,
 number of points, and the measured NME.
@@ -31,6 +38,50 @@ from onnx import TensorProto, helper, numpy_helper
 
 OPSET = 18
 ML_OPSET = 3
+
+
+def _pool_index_nodes(t: str) -> list:
+    """Pool coordinates ``t+pxy`` (B, 2, L, P) float64 (+0.5 already added) -> flat pixel indices ``t+idx_f`` (B*L*P,).
+
+    Cast truncates towards zero: it differs from floor only below 0, which clamps to 0 either way,
+    so Cast + clamp equals the predictor's clamp(floor(v + 0.5)) with one pass less over the
+    coordinates; the index arithmetic then stays in int64 (exact).
+    """
+    N = helper.make_node
+    return [
+        N("Cast", [t + "pxy"], [t + "pt"], to=TensorProto.INT64),
+        N("Max", [t + "pt", "zero_i"], [t + "pc0"]),
+        N("Min", [t + "pc0", "WHmax"], [t + "pc"]),
+        N("Reshape", [t + "pc", "s2lpf"], [t + "pc3"]),                # (B, 2, L*P)
+        N("MatMul", ["stride_row", t + "pc3"], [t + "lin"]),           # (B, 1, L*P): x + W y
+        N("Add", [t + "lin", "img_base"], [t + "lin_b"]),              # + image * H * W
+        N("Reshape", [t + "lin_b", "flat"], [t + "idx_f"])]
+
+
+def _pair_difference_nodes(t: str, c, uniq: np.ndarray) -> list:
+    """Pool values ``t+vals`` (B, L*P) -> differences of the pairs ``uniq`` (F, 2) the trees test, ``t+feat`` (B, F).
+
+    Two ways, chosen at run time by an ``If`` on the batch size, because onnxruntime's kernels
+    favour different layouts (measured on this model, one thread): for one face, GatherElements
+    (a plain loop, ~1 ns an element) beats Gather (one block copy per index, ~6 ns) 3-4x; for
+    batches, Gather of whole rows of the transposed (L*P, B) values copies B values per index
+    and wins instead (GatherElements would need the indices expanded to (B, 2F)).
+    """
+    N = helper.make_node
+    n_feat = len(uniq)
+    single = [
+        N("GatherElements", [t + "vals", c(t + "pij", np.concatenate([uniq[:, 0], uniq[:, 1]])[None])], [t + "v2"], axis=1),
+        N("Split", [t + "v2", c(t + "split", np.array([n_feat, n_feat], np.int64))], [t + "vi1", t + "vj1"], axis=1),
+        N("Sub", [t + "vi1", t + "vj1"], [t + "feat1"])]
+    batch = [
+        N("Transpose", [t + "vals"], [t + "vals_t"], perm=[1, 0]),
+        N("Gather", [t + "vals_t", c(t + "pi", uniq[:, 0])], [t + "vi"], axis=0),
+        N("Gather", [t + "vals_t", c(t + "pj", uniq[:, 1])], [t + "vj"], axis=0),
+        N("Sub", [t + "vi", t + "vj"], [t + "feat_t"]),
+        N("Transpose", [t + "feat_t"], [t + "featB"], perm=[1, 0])]
+    g1 = helper.make_graph(single, t + "single", [], [helper.make_tensor_value_info(t + "feat1", TensorProto.FLOAT, None)])
+    g2 = helper.make_graph(batch, t + "batch", [], [helper.make_tensor_value_info(t + "featB", TensorProto.FLOAT, None)])
+    return [N("If", ["is_single"], [t + "feat"], then_branch=g1, else_branch=g2)]
 
 
 def _const(nodes: list, inits: list, name: str, value: np.ndarray) -> str:
@@ -96,49 +147,53 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
     sim[:n_points, 1], sim[n_points:, 1] = -mc[:, 1] / norm, mc[:, 0] / norm
     # [a, b] @ rot = [a, -b, b, a] -> R (B, 2, 2)
     rot = np.array([[1.0, 0.0, 0.0, 1.0], [0.0, -1.0, 1.0, 0.0]])
+    # boxes (x, y, w, h) @ sel -> [w, w, h, h], planar [w]*L + [h]*L, and planar [x]*L + [y]*L
+    sel_wh4 = np.zeros((4, 4))
+    sel_wh4[2, :2], sel_wh4[3, 2:] = 1.0, 1.0
+    sel_scale = np.zeros((4, 2 * n_points))
+    sel_scale[2, :n_points], sel_scale[3, n_points:] = 1.0, 1.0
+    sel_origin = np.zeros((4, 2 * n_points))
+    sel_origin[0, :n_points], sel_origin[1, n_points:] = 1.0, 1.0
     nodes += [
         N("Shape", ["image"], ["img_shape"]),
         N("Slice", ["img_shape", c("s1", np.array([1], np.int64)), c("s3", np.array([3], np.int64))], ["HW2"]),  # [H, W]
         N("ReduceProd", ["HW2"], ["HW"], keepdims=1),
         N("Reshape", ["image", c("flat", np.array([-1], np.int64))], ["pixels"]),
-        N("Cast", ["HW2"], ["HW2d"], to=TensorProto.DOUBLE),
-        # per-axis clamp max (2, 1, 1) = [W - 1, H - 1] and index strides [1, W]
-        N("Sub", ["HW2d", c("one_d", np.array(1.0))], ["HWmax"]),
+        # per-axis clamp max (2, 1, 1) = [W - 1, H - 1] and index strides [1, W] (int64)
+        N("Sub", ["HW2", c("one_i", np.array([1], np.int64))], ["HWmax"]),
         N("Gather", ["HWmax", c("rev", np.array([1, 0], np.int64))], ["WHmax0"], axis=0),
         N("Reshape", ["WHmax0", c("s211", np.array([2, 1, 1], np.int64))], ["WHmax"]),
-        N("Gather", ["HW2d", c("i1", np.array([1], np.int64))], ["Wd"], axis=0),
-        N("Concat", ["one_d1", "Wd"], ["stride0"], axis=0),
+        N("Gather", ["HW2", "s1"], ["Wi"], axis=0),
+        N("Concat", ["one_i", "Wi"], ["stride0"], axis=0),
         N("Reshape", ["stride0", c("s12", np.array([1, 2], np.int64))], ["stride_row"]),   # [1, W]
-        # image_index (B,) -> (B, 1, 1) offset into the flat pixels (double: exact below 2^53)
-        N("Cast", ["HW"], ["HWd"], to=TensorProto.DOUBLE),
-        N("Cast", ["image_index"], ["img_idx_d"], to=TensorProto.DOUBLE),
-        N("Mul", ["img_idx_d", "HWd"], ["img_base0"]),
+        # image_index (B,) -> (B, 1, 1) offset into the flat pixels
+        N("Mul", ["image_index", "HW"], ["img_base0"]),
         N("Reshape", ["img_base0", c("sb11", np.array([-1, 1, 1], np.int64))], ["img_base"]),
-        # boxes (B, 4) -> origin + 0.5 (for rounding) and size, each (B, 2, 1, 1)
+        # boxes (B, 4) -> [w, w, h, h] (scales the rotation rows), and the planar (B, 2L) scale
+        # [w]*L + [h]*L and origin (+ 0.5 for rounding) of the box
         N("Cast", ["boxes"], ["boxes_d"], to=TensorProto.DOUBLE),
-        N("Reshape", ["boxes_d", c("sb2211", np.array([-1, 2, 2, 1, 1], np.int64))], ["boxes5"]),
-        N("Split", ["boxes5"], ["bxy5", "bwh5"], axis=1, num_outputs=2),
-        N("Squeeze", ["bxy5", c("ax1", np.array([1], np.int64))], ["bxy"]),      # (B, 2, 1, 1)
-        N("Squeeze", ["bwh5", "ax1"], ["bwh"]),
-        N("Add", ["bxy", c("half", np.array(0.5))], ["bxy_r"]),
-        N("Reshape", ["bwh", c("sb21", np.array([-1, 2, 1], np.int64))], ["bwh3"]),  # (B, 2, 1)
-        N("Reshape", ["bxy", "sb21"], ["bxy3"]),
-        N("Reshape", ["bxy_r", "sb21"], ["bxy3_r"]),
-        # state (B, 2, L) planar float64
+        N("MatMul", ["boxes_d", c("sel_wh4", sel_wh4)], ["bwh4"]),
+        N("MatMul", ["boxes_d", c("sel_scale", sel_scale)], ["bscale"]),
+        N("MatMul", ["boxes_d", c("sel_origin", sel_origin)], ["borigin"]),
+        N("Add", ["borigin", c("half", np.array(0.5))], ["borigin_r"]),
+        # one face or a batch: picks the faster pair-difference kernels (_pair_difference_nodes)
+        N("Shape", ["boxes"], ["boxes_shape"]),
+        N("Slice", ["boxes_shape", c("s0", np.array([0], np.int64)), "s1"], ["B1"]),
+        N("Equal", ["B1", "one_i"], ["is_single"]),
+        # state (B, 2L) planar float64: [x_0 .. x_L-1, y_0 .. y_L-1]
         N("Cast", ["init_shape"], ["init_d"], to=TensorProto.DOUBLE),
-        N("Transpose", ["init_d"], ["cur_0"], perm=[0, 2, 1]),
+        N("Transpose", ["init_d"], ["init_planar"], perm=[0, 2, 1]),
+        N("Reshape", ["init_planar", c("s2l", np.array([-1, 2 * n_points], np.int64))], ["cur_0"]),
     ]
-    c("one_d1", np.array([1.0]))
     c("sim", sim)
     c("rot", rot)
     c("s22", np.array([-1, 2, 2], np.int64))
-    c("s2l", np.array([-1, 2 * n_points], np.int64))
     c("s2lp", np.array([-1, 2, n_points, p], np.int64))
     c("s2l1", np.array([-1, 2, n_points, 1], np.int64))
     c("s2lpf", np.array([-1, 2, n_points * p], np.int64))
     c("s2l_planar", np.array([-1, 2, n_points], np.int64))
     c("slp", np.array([-1, n_points * p], np.int64))
-    c("zero_d", np.array(0.0))
+    c("zero_i", np.array(0, np.int64))
     c("ax1_r", np.array([1], np.int64))
 
     cur = "cur_0"
@@ -155,56 +210,52 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
         flat_pairs = (pairs + base[..., None]).reshape(-1, 2)   # into the (L*P) value vector
         uniq, inverse = np.unique(flat_pairs, axis=0, return_inverse=True)
         feature_of_node = inverse.reshape(n_points * n_trees, -1)
+        # float32 holding the int16 weights: a sum of K of them stays below 2^24 for K <= 512
+        # trees, so it is exact in any order (the float ReduceSum is also 2-3x faster than int32's)
+        w_dtype = np.float32 if n_points * n_trees * 32768 <= 2 ** 24 else np.int32
         attrs = _tree_ensemble_attrs(uniq, thr.reshape(n_points * n_trees, -1), depth, feature_of_node)
         nodes += [
-            # similarity R = [[a, -b], [b, a]]  (B, 2, 2)
-            N("Reshape", [cur, "s2l"], [t + "flat"]),
-            N("MatMul", [t + "flat", "sim"], [t + "ab"]),
+            # similarity [a, b] and R = [[a, -b], [b, a]] as [a, -b, b, a]  (B, 4)
+            N("MatMul", [cur, "sim"], [t + "ab"]),
             N("MatMul", [t + "ab", "rot"], [t + "r4"]),
-            N("Reshape", [t + "r4", "s22"], [t + "R"]),
             # pool points (B, 2, L, P) in pixels: (box origin + 0.5 + size * shape) + (size * R) offsets,
             # then the nearest pixel, clamped, as a linear index y * W + x + image * H * W
-            N("Mul", ["bwh3", t + "R"], [t + "Rs"]),                                   # rows scaled by w, h
+            N("Mul", [t + "r4", "bwh4"], [t + "rs4"]),                                  # rows scaled by w, h
+            N("Reshape", [t + "rs4", "s22"], [t + "Rs"]),
             N("MatMul", [t + "Rs", c(t + "off", offsets)], [t + "ro"]),                # (B, 2, L*P)
             N("Reshape", [t + "ro", "s2lp"], [t + "ro4"]),
-            N("Mul", [cur, "bwh3"], [t + "cs"]),
-            N("Add", [t + "cs", "bxy3_r"], [t + "cpx"]),                               # (B, 2, L)
+            N("Mul", [cur, "bscale"], [t + "cs"]),
+            N("Add", [t + "cs", "borigin_r"], [t + "cpx"]),                             # (B, 2L)
             N("Reshape", [t + "cpx", "s2l1"], [t + "cpx4"]),
             N("Add", [t + "cpx4", t + "ro4"], [t + "pxy"]),
-            N("Floor", [t + "pxy"], [t + "pf"]),
-            N("Max", [t + "pf", "zero_d"], [t + "pc0"]),
-            N("Min", [t + "pc0", "WHmax"], [t + "pc"]),
-            N("Reshape", [t + "pc", "s2lpf"], [t + "pc3"]),                            # (B, 2, L*P)
-            N("MatMul", ["stride_row", t + "pc3"], [t + "lin"]),                       # (B, 1, L*P)
-            N("Add", [t + "lin", "img_base"], [t + "lin_b"]),
-            N("Cast", [t + "lin_b"], [t + "idx"], to=TensorProto.INT64),
-            N("Gather", ["pixels", t + "idx"], [t + "val8"], axis=0),       # (B, L, P) uint8
+        ] + _pool_index_nodes(t) + [
+            # GatherElements, not Gather: onnxruntime's Gather copies one block per index (~6 ns
+            # each), GatherElements runs a plain loop (measured 2-4x faster here)
+            N("GatherElements", ["pixels", t + "idx_f"], [t + "val8"], axis=0),       # (B*L*P,) uint8
             N("Cast", [t + "val8"], [t + "valf"], to=TensorProto.FLOAT),
-            N("Reshape", [t + "valf", "slp"], [t + "vals"]),
-            # pixel differences of the pairs the trees use (B, F), then the trees: global leaf ids.
-            # Gathered along axis 0 of the transposed values: onnxruntime then copies a row of B
-            # values per index instead of one value per (face, index).
-            N("Transpose", [t + "vals"], [t + "vals_t"], perm=[1, 0]),
-            N("Gather", [t + "vals_t", c(t + "pi", uniq[:, 0])], [t + "vi"], axis=0),
-            N("Gather", [t + "vals_t", c(t + "pj", uniq[:, 1])], [t + "vj"], axis=0),
-            N("Sub", [t + "vi", t + "vj"], [t + "feat_t"]),
-            N("Transpose", [t + "feat_t"], [t + "feat"], perm=[1, 0]),
+            N("Reshape", [t + "valf", "slp"], [t + "vals"]),                           # (B, L*P)
+        ] + _pair_difference_nodes(t, c, uniq) + [
+            # the trees: the global id of the leaf each reaches (B, K)
             N("TreeEnsembleRegressor", [t + "feat"], [t + "leaf_f"], domain="ai.onnx.ml", **attrs),
             N("Cast", [t + "leaf_f"], [t + "leaf"], to=TensorProto.INT64),
             # global regression: exact integer sum of the quantised weights, then the basis
-            N("Gather", [c(t + "W", w_q.astype(np.int32)), t + "leaf"], [t + "wg"], axis=0),   # (B, K, C)
+            N("Gather", [c(t + "W", w_q.astype(w_dtype)), t + "leaf"], [t + "wg"], axis=0),   # (B, K, C)
             N("ReduceSum", [t + "wg", "ax1_r"], [t + "wsum"], keepdims=0),                    # (B, C)
             N("Cast", [t + "wsum"], [t + "wsum_d"], to=TensorProto.DOUBLE),
             N("MatMul", [t + "wsum_d", c(t + "basis", planar_basis)], [t + "step0"]),         # (B, 2L)
             N("Reshape", [t + "step0", "s2l_planar"], [t + "step"]),                           # (B, 2, L)
             # rotate the increment into the box frame and add
+            N("Reshape", [t + "r4", "s22"], [t + "R"]),
             N("MatMul", [t + "R", t + "step"], [t + "upd"]),
-            N("Add", [cur, t + "upd"], [t + "next"]),
+            N("Reshape", [t + "upd", "s2l"], [t + "upd2"]),
+            N("Add", [cur, t + "upd2"], [t + "next"]),
         ]
         cur = t + "next"
     nodes += [
-        N("Mul", [cur, "bwh3"], ["outs"]),
-        N("Add", ["bxy3", "outs"], ["out_planar"]),
+        N("Mul", [cur, "bscale"], ["outs"]),
+        N("MatMul", ["boxes_d", c("sel_origin_out", sel_origin)], ["borigin_o"]),
+        N("Add", ["borigin_o", "outs"], ["out_flat"]),
+        N("Reshape", ["out_flat", "s2l_planar"], ["out_planar"]),
         N("Transpose", ["out_planar"], ["out_d"], perm=[0, 2, 1]),
         N("Cast", ["out_d"], ["points"], to=TensorProto.FLOAT),
     ]

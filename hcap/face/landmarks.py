@@ -43,7 +43,7 @@ FLIP_68 = np.array(
     list(range(16, -1, -1)) + list(range(26, 16, -1)) + [27, 28, 29, 30] + [35, 34, 33, 32, 31]
     + [45, 44, 43, 42, 47, 46, 39, 38, 37, 36, 41, 40]
     + [54, 53, 52, 51, 50, 49, 48, 59, 58, 57, 56, 55] + [64, 63, 62, 61, 60, 67, 66, 65])
-BATCH_CHUNK = 64
+BATCH_CHUNK = 32
 
 
 # --------------------------------------------------------------------------- metrics
@@ -263,8 +263,8 @@ class LandmarkDetector:
         b = len(boxes)
         out = []
         # Chunks of BATCH_CHUNK faces: the (B, 2, L, P) float64 pool coordinates of larger batches
-        # fall out of the CPU caches, and throughput drops (measured: 64 faces/call faster per face
-        # than 256).
+        # fall out of the CPU caches, and throughput drops (measured on the 218 test faces, one
+        # thread: 16-32 faces a call 1680-1740 faces/s, 64 1590, all 218 at once 1230).
         for k in range(0, b, BATCH_CHUNK):
             sl = slice(k, k + BATCH_CHUNK)
             out.append(self.session.run(["points"], {"image": images, "boxes": boxes[sl], "image_index": image_index[sl],
