@@ -135,19 +135,20 @@ def rodrigues(v: Tensor) -> Tensor:
 # so(3) generators: skew(v) = einsum("ijk,k->ij", _GEN, v).
 _GEN = torch.zeros(3, 3, 3)
 _GEN[2, 1, 0], _GEN[1, 2, 0], _GEN[0, 2, 1], _GEN[2, 0, 1], _GEN[1, 0, 2], _GEN[0, 1, 2] = 1, -1, 1, -1, 1, -1
+_GEN9 = _GEN.reshape(9, 3)
 _EYE3 = torch.eye(3)
 
 
 def _rodrigues_fast(v: Tensor) -> Tensor:
     """:func:`rodrigues` in fewer tensor ops (the coefficients as Python floats): not for autograd."""
-    K = torch.matmul(_GEN, v)
+    K = torch.mv(_GEN9, v).view(3, 3)
     t2 = float(v @ v)
     if t2 < 1e-8:
         a, b = 1 - t2 / 6, 0.5 - t2 / 24
     else:
         t = math.sqrt(t2)
         a, b = math.sin(t) / t, (1 - math.cos(t)) / t2
-    return _EYE3 + a * K + b * (K @ K)
+    return torch.addmm(torch.add(_EYE3, K, alpha=a), K, K, alpha=b)      # I + a·K + b·K²
 
 
 def rotation_to_axis_angle(R) -> np.ndarray:
@@ -161,7 +162,7 @@ def rotation_to_axis_angle(R) -> np.ndarray:
         >>> bool(np.allclose(rotation_to_axis_angle(rodrigues(v)), v.numpy(), atol=1e-6))
         True
     """
-    m = (R.detach() if isinstance(R, Tensor) else torch.as_tensor(np.asarray(R))).double().tolist()
+    m = R.tolist() if isinstance(R, Tensor) else np.asarray(R, dtype=np.float64).tolist()   # exact float32 -> float
     tr = m[0][0] + m[1][1] + m[2][2]
     # Shepperd: build the quaternion (w, x, y, z) from the largest of w², x², y², z² for accuracy.
     diag = [tr, m[0][0], m[1][1], m[2][2]]
@@ -274,8 +275,9 @@ def levenberg_marquardt(linearize: Callable, cost: Callable, x, retract: Callabl
             L, info = torch.linalg.cholesky_ex(H)
             if int(info):   # not positive definite (should not happen with μ > 0): fall back to a general solve
                 step = torch.linalg.lstsq(H, -g[:, None]).solution[:, 0]
-            else:
-                step = torch.cholesky_solve(g[:, None], L).view(-1).neg_()
+            else:   # two triangular solves: cholesky_solve's own error check costs as much as they do
+                y = torch.linalg.solve_triangular(L, g[:, None], upper=False)
+                step = torch.linalg.solve_triangular(L.mT, y, upper=True).view(-1).neg_()
             # Predicted decrease of the linearised cost, -2gᵀs - sᵀAs = -gᵀs (1 + ...) ≥ -gᵀs: when even that
             # is below float32 resolution of the cost we are converged; trying would only be rejected.
             if -float(g @ step) <= 1e-6 * float(c) + 1e-12:
@@ -440,13 +442,15 @@ class HeldIdentityPoint:
     """One point (R, T, w_exp) of a frame's fit with w_id held, and everything its block linearisations
     and the next block reuse (the accepted step's residual is the next block's linearisation point).
 
-    Channel-major layouts: ``RP`` (3, 68) rotated model points R·X, ``C`` (3, 68) camera points R·X + T,
-    ``xy`` (2, 68) = C[:2] / C[2], ``iz`` (68,) = 1 / C[2], ``r`` (136,) weighted pixel residuals (u of
-    the 68 points, then v), ``reproj`` = ‖r‖², ``d`` = w − μ_exp, ``Pd`` = λ_exp Σ⁻¹ d, and the two prior
-    costs ``c_t`` (translation) and ``c_exp`` (expression) as Python floats.
+    ``R`` (3, 3), ``T`` (3,), ``d`` (n_exp,) = w_exp − μ_exp (w_exp itself is only needed for the result);
+    channel-major ``RP`` (3, 68) rotated model points R·X, ``C`` (3, 68) camera points R·X + T, ``iz``
+    (68,) = 1 / C_z, ``xy`` (2, 68) = C_xy / C_z; ``r`` (136,) the weighted pixel residuals (u of the 68
+    points, then v) and ``reproj`` = ‖r‖²; ``Pd`` = λ_exp Σ⁻¹ d; the prior costs ``c_t`` (translation)
+    and ``c_exp`` (expression); costs are Python floats.  ``RB`` (3, 68, n_exp) = R·B is set by the
+    expression block's linearisation for its retraction.
     """
 
-    __slots__ = ("R", "T", "w", "RP", "C", "iz", "xy", "r", "reproj", "d", "Pd", "c_t", "c_exp", "RB")
+    __slots__ = ("R", "T", "d", "RP", "C", "iz", "xy", "r", "reproj", "Pd", "c_t", "c_exp", "RB")
 
     def pose_cost(self) -> float:
         return self.reproj + self.c_t
@@ -457,13 +461,17 @@ class HeldIdentityPoint:
 
 class HeldIdentityProblem:
     """The (R, T) and w_exp blocks of :class:`FaceFitEnergy` for frames of one identity, in closed form
-    with few tensor ops (a tracked frame is ~200 of them; torch's per-op dispatch, not arithmetic,
-    is what costs).  Same energy, same Levenberg–Marquardt rule (:func:`levenberg_marquardt`) as
-    :func:`solve_pose` / :func:`solve_expression`; a test checks its normal equations against autograd
-    and a tracked sequence against those solvers.
+    with few tensor ops: a tracked frame is ~300 of them, and torch's per-op dispatch (~1-2 µs), not
+    the arithmetic, is what costs.  Same energy, same Levenberg–Marquardt rule
+    (:func:`levenberg_marquardt`) as :func:`solve_pose` / :func:`solve_expression`; tests check its
+    normal equations against autograd and a tracked sequence against the autograd tracker.
 
     With w_id held the landmarks are linear in w_exp: X = B w, B = ``model.landmark_exp_basis(w_id)``,
-    kept here channel-major (3, 68, n_exp) so that R·B is one (3, 3) @ (3, 68·n_exp) product.
+    kept channel-major (3, 68, n_exp) so that R·B is one (3, 3) @ (3, 68·n_exp) product.
+
+    Args:
+        energy: the fit's energy (model, camera, weights).
+        exp_basis: (68·3, n_exp) the identity-contracted landmark basis.
     """
 
     def __init__(self, energy: FaceFitEnergy, exp_basis: Tensor):
@@ -475,6 +483,11 @@ class HeldIdentityProblem:
         self.P = energy.exp_precision                                                   # λ_exp Σ⁻¹ (n, n)
         self.f2w = energy.f2w[:, None]                                                  # (2, 1) rw·(fx, fy)
         self.lt = energy.sqrt_lt ** 2
+        # The translation prior's rows: A += λ_t S̄ S̄ᵀ, g += λ_t S̄ (T − T_g), S̄ = [0; I] (6, 3).
+        self.S = torch.zeros(6, 3)
+        self.S[3:] = self.lt * _EYE3
+        self.A_prior = torch.zeros(6, 6)
+        self.A_prior[3:, 3:] = self.lt * _EYE3
         # d C / d (δ, t) at each point, (6, 3, 68) = E (18, 3) @ RP (3, 68) + G0: the rotation columns
         # are e_k × RP (the update is exp(δ)·R), the translation columns e_k.
         E = torch.zeros(6, 3, 3)
@@ -486,28 +499,28 @@ class HeldIdentityProblem:
         self.blend = None if m.expression_factor is None else m.expression_factor[1:].contiguous()
 
     # -- frames and points ------------------------------------------------------------------------
-    def frame(self, landmarks: Tensor, translation_prior: Tensor | None) -> tuple[Tensor, Tensor | None]:
-        """A frame's data: -(landmarks - c)·rw as (2, 68) (so r = xy·f·rw + that) and T_g (or None: no prior term)."""
+    def frame(self, landmarks: Tensor, translation_prior: Tensor | None) -> tuple:
+        """A frame's data: -(landmarks − c)·rw as (2, 68) (so r = xy·f·rw + that), T_g (None: no prior
+        term) and the prior's constant gradient part −λ_t S̄ T_g."""
         e = self.energy
         neg_lmw = ((e.c2 - landmarks) * e.rw).T.contiguous()
-        use_prior = translation_prior is not None and e.config.lambda_translation > 0
-        return neg_lmw, (translation_prior if use_prior else None)
+        if translation_prior is None or e.config.lambda_translation == 0:
+            return neg_lmw, None, None
+        return neg_lmw, translation_prior, torch.mv(self.S, translation_prior).neg_()
 
     def point(self, R: Tensor, T: Tensor, w: Tensor, frame) -> HeldIdentityPoint:
         """Evaluate (R (3, 3), T (3,), w_exp (n,)) on a frame from scratch."""
         x = HeldIdentityPoint()
-        x.R, x.T, x.w = R, T, w
+        x.R, x.T, x.d = R, T, w - self.mean
         x.RP = R @ torch.matmul(self.B, w)
-        x.d = w - self.mean
-        x.Pd = self.P @ x.d
+        x.Pd = torch.mv(self.P, x.d)
         x.c_exp = float(x.d @ x.Pd)
         return self._finish(x, x.RP + T[:, None], frame)
 
     def moved_to(self, x: HeldIdentityPoint, frame) -> HeldIdentityPoint:
         """The same (R, T, w_exp) on another frame (a warm start): only the residual and T_g's term change."""
         y = HeldIdentityPoint()
-        for k in ("R", "T", "w", "RP", "d", "Pd", "c_exp", "C", "iz", "xy"):
-            setattr(y, k, getattr(x, k))
+        y.R, y.T, y.d, y.RP, y.C, y.iz, y.xy, y.Pd, y.c_exp = x.R, x.T, x.d, x.RP, x.C, x.iz, x.xy, x.Pd, x.c_exp
         return self._residual(y, frame)
 
     def _finish(self, x: HeldIdentityPoint, C: Tensor, frame) -> HeldIdentityPoint:
@@ -517,7 +530,7 @@ class HeldIdentityProblem:
         return self._residual(x, frame)
 
     def _residual(self, x: HeldIdentityPoint, frame) -> HeldIdentityPoint:
-        neg_lmw, tg = frame
+        neg_lmw, tg, _ = frame
         x.r = torch.addcmul(neg_lmw, x.xy, self.f2w).view(-1)
         x.reproj = float(x.r @ x.r)
         if tg is None:
@@ -527,28 +540,27 @@ class HeldIdentityProblem:
             x.c_t = self.lt * float(dt @ dt)
         return x
 
-    # rw · d project / d C applied to D = d C / d params: the row u of a point is rw·f_u / z · (D_u − xy_u·D_z).
+    # Both blocks' Jacobians are rw · d project / d C applied to D = d C / d params: the row u of a
+    # point is rw·f_u / z · (D_u − xy_u·D_z).
+
     # -- the (R, T) block -------------------------------------------------------------------------
     def pose_block(self, frame):
         """(linearize, cost, retract) for :func:`levenberg_marquardt` over x = :class:`HeldIdentityPoint`."""
-        tg = frame[1]
-        lt = self.lt
-        if tg is not None:
-            A_prior = torch.diag(torch.tensor([0.0, 0.0, 0.0, lt, lt, lt]))
+        _, tg, g_prior = frame
 
         def linearize(x: HeldIdentityPoint) -> Linearization:
             G = torch.addmm(self.G0, self.E, x.RP).view(6, 3, N_LANDMARKS)
             J = ((self.f2w * x.iz) * torch.addcmul(G[:, :2], x.xy, G[:, 2:3], value=-1.0)).view(6, -1)  # Jᵀ (6, 136)
+            Jt = J.T
             if tg is None:
-                return Linearization(J @ J.T, J @ x.r, x.reproj)
-            g = torch.mv(J, x.r)
-            g[3:] += lt * (x.T - tg)
-            return Linearization(torch.addmm(A_prior, J, J.T), g, x.pose_cost())
+                return Linearization(J @ Jt, torch.mv(J, x.r), x.reproj)
+            g = torch.addmv(torch.addmv(g_prior, self.S, x.T), J, x.r)
+            return Linearization(torch.addmm(self.A_prior, J, Jt), g, x.pose_cost())
 
         def retract(x: HeldIdentityPoint, s: Tensor) -> HeldIdentityPoint:
             dR = _rodrigues_fast(s[:3])
             y = HeldIdentityPoint()
-            y.R, y.T, y.w, y.d, y.Pd, y.c_exp = dR @ x.R, x.T + s[3:], x.w, x.d, x.Pd, x.c_exp
+            y.R, y.T, y.d, y.Pd, y.c_exp = dR @ x.R, x.T + s[3:], x.d, x.Pd, x.c_exp
             y.RP = dR @ x.RP
             return self._finish(y, y.RP + y.T[:, None], frame)
 
@@ -559,20 +571,19 @@ class HeldIdentityProblem:
         """(linearize, cost, retract) of the expression block over x = :class:`HeldIdentityPoint`."""
 
         def linearize(x: HeldIdentityPoint) -> Linearization:
-            x.RB = torch.mm(x.R, self.B_flat).view(3, N_LANDMARKS, self.n)              # d C / d w_exp
-            RB = x.RB
-            J = (((self.f2w * x.iz)[:, :, None]) * torch.addcmul(RB[:2], x.xy[:, :, None], RB[2:3], value=-1.0)
-                 ).view(2 * N_LANDMARKS, self.n)                                            # (136, n)
-            return Linearization(torch.addmm(self.P, J.T, J), torch.addmv(x.Pd, J.T, x.r), x.exp_cost())
+            RB = x.RB = torch.mm(x.R, self.B_flat).view(3, N_LANDMARKS, self.n)          # d C / d w_exp
+            fi = (self.f2w * x.iz).unsqueeze(-1)
+            Jt = (fi * torch.addcmul(RB[:2], x.xy.unsqueeze(-1), RB[2:3], value=-1.0)).view(2 * N_LANDMARKS, -1).T
+            return Linearization(torch.addmm(self.P, Jt, Jt.T), torch.addmv(x.Pd, Jt, x.r), x.exp_cost())
 
         def retract(x: HeldIdentityPoint, s: Tensor) -> HeldIdentityPoint:
             y = HeldIdentityPoint()
-            y.R, y.T, y.w, y.c_t = x.R, x.T, x.w + s, x.c_t
+            y.R, y.T, y.c_t = x.R, x.T, x.c_t
             y.d = x.d + s
             y.Pd = torch.addmv(x.Pd, self.P, s)
             y.c_exp = float(y.d @ y.Pd)
             # Linear in w: the points move by R·B·s.
-            y.RP = torch.addmv(x.RP.view(-1), x.RB.view(3 * N_LANDMARKS, self.n), s).view(3, N_LANDMARKS)
+            y.RP = torch.addmv(x.RP.view(-1), x.RB.view(3 * N_LANDMARKS, -1), s).view(3, N_LANDMARKS)
             return self._finish(y, y.RP + y.T[:, None], frame)
 
         return linearize, HeldIdentityPoint.exp_cost, retract
@@ -589,14 +600,17 @@ class HeldIdentityProblem:
 
     def result(self, x: HeldIdentityPoint, w_id: np.ndarray, source: str) -> FaceFit:
         """The :class:`FaceFit` of a solved point (``w_id`` as the float64 array the fit reports)."""
+        w = x.d + self.mean
         bs = None
         if self.energy.model.expression_names is not None and self.blend is not None:
-            bs = dict(zip(self.energy.model.expression_names, torch.mv(self.blend, x.w).clamp_(0.0, 1.0).tolist()))
+            bs = dict(zip(self.energy.model.expression_names, torch.mv(self.blend, w).clamp_(0.0, 1.0).tolist()))
+        n = self.n
+        # One conversion to float64 numpy for T, w_exp and the landmarks (each is a tensor op otherwise).
+        out = torch.cat([x.T, w, x.C.T.reshape(-1)]).double().numpy()
         # ‖r‖² is rw² x the sum of squared pixel distances.
         rmse = math.sqrt(x.reproj / (self.energy.rw ** 2 * N_LANDMARKS))
-        return FaceFit(rotation=rotation_to_axis_angle(x.R), translation=x.T.double().numpy(), w_id=w_id,
-                       w_exp=x.w.double().numpy(), blendshapes=bs, rmse_px=rmse,
-                       landmarks_3d=x.C.T.double().numpy(), source=source)
+        return FaceFit(rotation=rotation_to_axis_angle(x.R), translation=out[:3], w_id=w_id, w_exp=out[3:3 + n],
+                       blendshapes=bs, rmse_px=rmse, landmarks_3d=out[3 + n:].reshape(N_LANDMARKS, 3), source=source)
 
 
 def initial_translation(points: Tensor, landmarks: Tensor, K: Tensor) -> Tensor:
