@@ -26,6 +26,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -97,6 +98,17 @@ class TrackConfig:
     recover_iterations: int = 15
     # Seed of the point subsampling (fixed: a run is reproducible).
     seed: int = 0
+
+
+class FrameData(NamedTuple):
+    """One frame's data as the fit reads it (:meth:`BodyTracker.frame_data`)."""
+
+    seg: PersonSegment
+    points_np: np.ndarray       # (N, 3) float32 sampled depth points (data -> model half)
+    points: torch.Tensor        # the same as a tensor
+    all_points: np.ndarray      # (M, 3) float32 every person point (model -> data half)
+    tree: object                # scipy cKDTree of all_points
+    silhouette: object          # SilhouetteEnergy or None
 
 
 @dataclass
@@ -494,12 +506,75 @@ class BodyTracker:
         log.debug("recovery fit: ICP RMS %.3f -> %.3f m", fit.icp_rms_m, retry.icp_rms_m)
         return retry if retry.icp_rms_m < fit.icp_rms_m else fit
 
+    def frame_data(self, seg: PersonSegment) -> "FrameData":
+        """What every iteration of a frame's fit reads: sampled points, a KD-tree of all points, the silhouette term."""
+        from scipy.spatial import cKDTree
+
+        cfg = self.config
+        pts_np = self._sample_points(seg).astype(np.float32)
+        all_pts = seg.points.astype(np.float32)
+        sil = SilhouetteEnergy(seg.mask, self.camera.K, cfg.weights.silhouette) if cfg.weights.silhouette > 0 else None
+        return FrameData(seg, pts_np, torch.from_numpy(pts_np), all_pts, cKDTree(all_pts), sil)
+
+    def _matches(self, q: torch.Tensor, frame: "FrameData", gate: float):
+        """Correspondences at pose ``q`` (D,): (d2m, m2d, silhouette vertex subset, its linearisation)."""
+        from scipy.spatial import cKDTree
+
+        cfg = self.config
+        b = self.body
+        seg = frame.seg
+        vidx = self._vidx
+        pts_np, pts, all_pts, data_tree, sil = frame.points_np, frame.points, frame.all_points, frame.tree, frame.silhouette
+        with torch.no_grad():
+            verts = b(q[None]).vertices[0]
+            vn = vertex_normals(verts, b.faces)[vidx]
+            vs = verts[vidx]
+        vs_np, vn_np = vs.numpy(), vn.numpy()
+        vis = visible_vertices(vs_np, vn_np, self.camera, cfg.visibility_m, occluders=verts.numpy())
+        vis_idx = np.flatnonzero(vis)
+        # Model vertices the preprocessing could not have kept: those within the floor's clearance.
+        if seg.floor is not None and cfg.depth.floor:
+            observable = seg.floor.distance(vs_np) > cfg.depth.floor_clearance_m + cfg.floor_margin_m
+        else:
+            observable = np.ones(len(vs_np), bool)
+        # data -> model: each sampled depth point to its closest visible model vertex.
+        d2m = m2d = None
+        if len(vis_idx):
+            dist, k = cKDTree(vs_np[vis_idx]).query(pts_np, k=1)
+            # Depth no part of the model explains must still pull the nearest part over (a lost
+            # leg comes back this way), so this half's gate is wide; Huber weights keep it gentle.
+            keep = dist < max(gate, cfg.data_match_m)
+            sub = torch.from_numpy(vis_idx[k[keep]])
+            c = torch.from_numpy(np.minimum(1.0, cfg.huber_m / np.maximum(dist[keep], 1e-9)).astype(np.float32))
+            # Point-to-plane along the model's normal: the mesh normal is exact, while normals of
+            # a Kinect's depth at 3 m (noise ~2 cm) are not; it is held fixed within the iteration.
+            d2m = (sub, pts[keep], None if cfg.data_point_to_point else vn[sub], c)
+            # model -> data: each visible model vertex to its closest depth point (the method's E_icp).
+            # Only where the depth could show it: the soles near the floor were cut away with it.
+            seen_idx = vis_idx[observable[vis_idx]]
+            dist2, k2 = data_tree.query(vs_np[seen_idx], k=1)
+            keep2 = dist2 < gate
+            sub2 = torch.from_numpy(seen_idx[keep2])
+            c2 = torch.from_numpy(np.minimum(1.0, cfg.huber_m / np.maximum(dist2[keep2], 1e-9)).astype(np.float32))
+            m2d = (sub2, torch.from_numpy(all_pts[k2[keep2]]), vn[sub2], c2)
+        sil_sub = torch.from_numpy(np.flatnonzero(observable))
+        lin = sil.linearise(vs[sil_sub]) if sil is not None else None
+        return d2m, m2d, sil_sub, lin
+
+    def frame_energy(self, frame: FrameData, q: np.ndarray, q_prev: np.ndarray | None = None,
+                     q_prev2: np.ndarray | None = None) -> float:
+        """The energy at pose ``q`` (D,) with correspondences found at ``q`` (compares poses of one frame)."""
+        qt = torch.from_numpy(np.asarray(q, np.float32))
+        d2m, m2d, sil_sub, lin = self._matches(qt, frame, self.config.max_match_m)
+        qp = torch.from_numpy(np.asarray(q_prev, np.float32)) if q_prev is not None else None
+        qp2 = torch.from_numpy(np.asarray(q_prev2, np.float32)) if q_prev2 is not None else None
+        with torch.no_grad():
+            return float(self._residual_fn(d2m, m2d, (frame.silhouette, sil_sub, lin), qp, qp2)(qt).square().sum())
+
     def fit_frame(self, seg: PersonSegment, q_prev: np.ndarray | None = None, q_prev2: np.ndarray | None = None,
                   q_init: np.ndarray | None = None) -> FrameFit:
         """Fit one frame; ``q_prev``/``q_prev2`` are the poses of the two frames before (None at the
         start, which starts from :meth:`initial_pose` or ``q_init`` with the first frame's schedule)."""
-        from scipy.spatial import cKDTree
-
         cfg = self.config
         first = q_prev is None
         if first:
@@ -509,19 +584,14 @@ class BodyTracker:
         else:
             q0 = q_prev.copy()
         iters = (cfg.first_iterations if q_init is None else cfg.recover_iterations) if first else cfg.iterations
-        pts_np = self._sample_points(seg).astype(np.float32)
-        pts = torch.from_numpy(pts_np)
-        all_pts = seg.points.astype(np.float32)
-        data_tree = cKDTree(all_pts)
-        sil = SilhouetteEnergy(seg.mask, self.camera.K, cfg.weights.silhouette) if cfg.weights.silhouette > 0 else None
+        frame = self.frame_data(seg)
+        sil = frame.silhouette
         qp = torch.from_numpy(np.asarray(q_prev, np.float32)) if q_prev is not None else None
         qp2 = torch.from_numpy(np.asarray(q_prev2, np.float32)) if q_prev2 is not None else None
         q = torch.from_numpy(np.asarray(q0, np.float32)).clone()
         q[self._held] = self._held_value[self._held]
         lam = cfg.damping
         energy, icp_rms = float("nan"), float("nan")
-        b = self.body
-        vidx = self._vidx
         it, e_before = 0, float("inf")
         while True:
             if it >= (iters if first else cfg.max_iterations):
@@ -535,40 +605,7 @@ class BodyTracker:
                 # Tighten the gate geometrically from first_max_match_m to max_match_m over the first half.
                 frac = min(1.0, (it - 1) / max(1, iters // 2))
                 gate = cfg.first_max_match_m * (cfg.max_match_m / cfg.first_max_match_m) ** frac
-            with torch.no_grad():
-                verts = b(q[None]).vertices[0]
-                vn = vertex_normals(verts, b.faces)[vidx]
-                vs = verts[vidx]
-            vs_np, vn_np = vs.numpy(), vn.numpy()
-            vis = visible_vertices(vs_np, vn_np, self.camera, cfg.visibility_m, occluders=verts.numpy())
-            vis_idx = np.flatnonzero(vis)
-            # Model vertices the preprocessing could not have kept: those within the floor's clearance.
-            if seg.floor is not None and cfg.depth.floor:
-                observable = seg.floor.distance(vs_np) > cfg.depth.floor_clearance_m + cfg.floor_margin_m
-            else:
-                observable = np.ones(len(vs_np), bool)
-            # data -> model: each sampled depth point to its closest visible model vertex.
-            d2m = m2d = None
-            if len(vis_idx):
-                dist, k = cKDTree(vs_np[vis_idx]).query(pts_np, k=1)
-                # Depth no part of the model explains must still pull the nearest part over (a lost
-                # leg comes back this way), so this half's gate is wide; Huber weights keep it gentle.
-                keep = dist < max(gate, cfg.data_match_m)
-                sub = torch.from_numpy(vis_idx[k[keep]])
-                c = torch.from_numpy(np.minimum(1.0, cfg.huber_m / np.maximum(dist[keep], 1e-9)).astype(np.float32))
-                # Point-to-plane along the model's normal: the mesh normal is exact, while normals of
-                # a Kinect's depth at 3 m (noise ~2 cm) are not; it is held fixed within the iteration.
-                d2m = (sub, pts[keep], None if cfg.data_point_to_point else vn[sub], c)
-                # model -> data: each visible model vertex to its closest depth point (the method's E_icp).
-                # Only where the depth could show it: the soles near the floor were cut away with it.
-                seen_idx = vis_idx[observable[vis_idx]]
-                dist2, k2 = data_tree.query(vs_np[seen_idx], k=1)
-                keep2 = dist2 < gate
-                sub2 = torch.from_numpy(seen_idx[keep2])
-                c2 = torch.from_numpy(np.minimum(1.0, cfg.huber_m / np.maximum(dist2[keep2], 1e-9)).astype(np.float32))
-                m2d = (sub2, torch.from_numpy(all_pts[k2[keep2]]), vn[sub2], c2)
-            sil_sub = torch.from_numpy(np.flatnonzero(observable))
-            lin = sil.linearise(vs[sil_sub]) if sil is not None else None
+            d2m, m2d, sil_sub, lin = self._matches(q, frame, gate)
             fn = self._residual_fn(d2m, m2d, (sil, sil_sub, lin), qp, qp2)
             # Differentiate with respect to the free entries of q only (the held joints stay put).
             free = self._free
