@@ -37,6 +37,7 @@ class LBFConfig:
     radii: tuple = (0.30, 0.20, 0.14, 0.10, 0.07, 0.05)
     n_init: int = 4
     flip: bool = True
+    annotation_offset_x: float = 0.0
     jitter_scale: float = 0.08
     jitter_shift: float = 0.05
     jitter_rotation_deg: float = 10.0

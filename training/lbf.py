@@ -253,6 +253,15 @@ class LBFRegressor:
             converges (coarse-to-fine, as in the paper); its length must be ``n_stages``.
         n_init: initial shapes per training face: the mean shape plus other faces' shapes.
         flip: also train on mirrored faces (needs ``flip_permutation``; the 68-point one is built in).
+        annotation_offset_x: horizontal offset (px) of the annotations from the image content
+            that mirroring must keep.  A model trained on mirrored faces cannot tell a face from
+            its mirror, so an annotation convention offset ``c`` (points drawn ``c`` px right of
+            the feature) turns into ``-c`` on mirrored faces and averages out: the model then
+            predicts ``c`` px left of the annotations, on training and test faces alike.  With
+            it, mirrored points are placed at ``W - 1 - x + 2c`` (the annotators' convention
+            applied to the mirrored image).  Measure it as minus the mean horizontal residual
+            that a fit with 0 leaves on its training faces (``horizontal_bias_px_`` after
+            ``fit``; the 300-W crops here: +1.06 px, see configs/lbf.toml).
         jitter_scale, jitter_shift, jitter_rotation_deg: random similarity applied to the extra
             initial shapes, so the cascade learns to recover from detector box noise.
         subsample: fraction of the training samples each tree sees (forest diversity).
@@ -271,6 +280,7 @@ class LBFRegressor:
     def __init__(self, n_stages: int = 6, n_trees: int = 5, tree_depth: int = 5, n_pool: int = 48,
                  n_candidates: int = 400, radii: Sequence[float] = (0.30, 0.20, 0.14, 0.10, 0.07, 0.05),
                  n_init: int = 4, flip: bool = True, flip_permutation: Sequence[int] | None = None,
+                 annotation_offset_x: float = 0.0,
                  jitter_scale: float = 0.08, jitter_shift: float = 0.05, jitter_rotation_deg: float = 10.0,
                  subsample: float = 0.25, max_features: float = 0.15, min_samples_leaf: int = 5,
                  ridge_alpha: float = 8.0, alpha_grid: Sequence[float] = (), validation_fraction: float = 0.1,
@@ -284,6 +294,7 @@ class LBFRegressor:
         self.n_init = n_init
         self.flip = flip
         self.flip_permutation = None if flip_permutation is None else list(flip_permutation)
+        self.annotation_offset_x = float(annotation_offset_x)
         self.jitter_scale = jitter_scale
         self.jitter_shift = jitter_shift
         self.jitter_rotation_deg = jitter_rotation_deg
@@ -301,7 +312,7 @@ class LBFRegressor:
 
     # parameters -----------------------------------------------------------------------------
     _PARAMS = ("n_stages", "n_trees", "tree_depth", "n_pool", "n_candidates", "radii", "n_init", "flip",
-               "flip_permutation", "jitter_scale", "jitter_shift", "jitter_rotation_deg", "subsample",
+               "flip_permutation", "annotation_offset_x", "jitter_scale", "jitter_shift", "jitter_rotation_deg", "subsample",
                "max_features", "min_samples_leaf", "ridge_alpha", "alpha_grid", "validation_fraction", "n_components", "cg_iterations", "seed", "n_jobs", "progress")
 
     def get_params(self, deep: bool = True) -> dict:
@@ -361,7 +372,8 @@ class LBFRegressor:
         if perm is not None:
             w = packed.width.astype(np.float64)
             mshape = shapes[:, perm].copy()
-            mshape[..., 0] = (w[:, None] - 1) - mshape[..., 0]
+            # + 2 c: the annotators' horizontal offset, kept (not mirrored into its opposite)
+            mshape[..., 0] = (w[:, None] - 1) - mshape[..., 0] + 2.0 * self.annotation_offset_x
             mbox = boxes.copy()
             # A box (x, y, w, h) covers pixels x .. x + w - 1, i.e. [x - 0.5, x + w - 0.5] in pixel-centre
             # coordinates; x -> W - 1 - x maps that to [W - x - w - 0.5, W - x - 0.5]: the box at W - x - w.
@@ -450,6 +462,12 @@ class LBFRegressor:
             self.train_nme_.append(float(np.mean(err) * 100))
             log.info("LBF stage %d/%d: radius %.3f, ridge %d CG iterations, train NME (inter-ocular) %.2f %%, %.1f s",
                      stage + 1, self.n_stages, self.radii[stage], iters, self.train_nme_[-1], time.perf_counter() - ts)
+        # Horizontal bias left on the (unmirrored) training faces, px: with flip, minus the
+        # annotation offset the mirroring could not represent (see ``annotation_offset_x``).
+        plain = ~s_flip
+        self.horizontal_bias_px_ = float(((cur[plain, :, 0] - s_gt[plain, :, 0]) * s_box[plain, 2:3]).mean())
+        log.info("horizontal bias on the training faces: %+.2f px (annotation_offset_x %.2f)",
+                 self.horizontal_bias_px_, self.annotation_offset_x)
         self.n_points_ = n_points
         self.fit_seconds_ = time.perf_counter() - t0
         return self
@@ -591,7 +609,7 @@ class LBFRegressor:
 
         self._fitted()
         params = {k: v for k, v in self.get_params().items() if k not in ("n_jobs", "progress")}
-        meta = {"format": "hcap-lbf", "version": 1, "params": params, "train_nme_interocular": self.train_nme_, "ridge_alphas": getattr(self, "alphas_", []),
+        meta = {"format": "hcap-lbf", "version": 1, "params": params, "train_nme_interocular": self.train_nme_, "horizontal_bias_px": getattr(self, "horizontal_bias_px_", None), "ridge_alphas": getattr(self, "alphas_", []),
                 "fit_seconds": getattr(self, "fit_seconds_", None), **metadata}
         arrays = {"mean_shape": self.mean_shape_, "meta_json": np.array(json.dumps(meta))}
         for s in range(self.n_stages):
