@@ -191,7 +191,11 @@ def depth_to_metres(raw: np.ndarray, camera: Camera | None = None, scale_m: floa
     if not valid.any():
         raise InputError(source, "depth has no readings (all pixels are 0)")
     depth = a.astype(np.float32) * np.float32(scale_m)
-    med = float(np.median(depth[valid]))
+    # The median of the readings, from the raw units (scaling is monotonic: the same middle elements,
+    # averaged in float32 as np.median of the metres would) without gathering a float copy.
+    v = a[valid]
+    mid = sorted({(v.size - 1) // 2, v.size // 2})
+    med = float(np.mean(np.partition(v, mid)[[(v.size - 1) // 2, v.size // 2]].astype(np.float32) * np.float32(scale_m)))
     if med < 0.05:
         raise InputError(source, f"median depth is {med * 1000:.1f} mm at scale {scale_m} m/unit: the values look "
                                  "like metres stored as integers; store millimetres (or pass the right scale)")
@@ -355,18 +359,35 @@ def depth_components(depth_m: np.ndarray, mask: np.ndarray, jump_rel: float = 0.
         >>> depth_components(d, d > 0)[0].tolist()
         [[1, 1, 2, 2]]
     """
+    labels, n, _ = _depth_components(depth_m, mask, jump_rel, bridge_px, bridge_jump_rel)
+    return labels, n
+
+
+def _depth_components(depth_m, mask, jump_rel, bridge_px, bridge_jump_rel):
+    """:func:`depth_components` and each label's bounding box, (n + 1, 4) int ``y0, y1, x0, x1`` (end
+    exclusive; row 0 unused): the box of the label's interior pixels grown by the two steps in which
+    the border pixels join, so it holds every pixel of the label."""
     import cv2
 
-    d = np.where(mask, depth_m, 0).astype(np.float32)
+    depth_m = np.asarray(depth_m, np.float32)
     if bridge_px > 1:
         d, mask = _bridge_holes(depth_m, mask, bridge_px, bridge_jump_rel)
-        # The filled gap's edges then link with the looser tolerance too.
-        jump_rel = np.where(mask & ~(depth_m > 0), bridge_jump_rel, jump_rel)[:, :]
-        jump_rel = np.maximum(jump_rel, np.roll(jump_rel, 1, 0))
-        jump_rel = np.maximum(jump_rel, np.roll(jump_rel, 1, 1))
+        # The filled gap's edges then link with the looser tolerance too: a filled pixel, the pixel
+        # below it and the pixels right of those (np.roll's wrap-around at the last row and column
+        # kept, so the labels do not change from the earlier implementation).
+        loose = mask & ~(depth_m > 0)
+        lo2 = loose.copy()
+        lo2[1:] |= loose[:-1]
+        lo2[0] |= loose[-1]
+        lo3 = lo2.copy()
+        lo3[:, 1:] |= lo2[:, :-1]
+        lo3[:, 0] |= lo2[:, -1]
+        tol = np.where(lo3, np.float32(bridge_jump_rel), np.float32(jump_rel)) * d
+    else:
+        d = np.where(mask, depth_m, 0).astype(np.float32)
+        tol = np.float32(jump_rel) * d
     h, w = d.shape
     # Links to the right and down neighbours that lie on the same surface.
-    tol = np.broadcast_to(np.asarray(jump_rel, np.float32), d.shape) * d
     right = mask[:, :-1] & mask[:, 1:] & (np.abs(d[:, 1:] - d[:, :-1]) < np.maximum(tol[:, :-1], tol[:, 1:]))
     down = mask[:-1, :] & mask[1:, :] & (np.abs(d[1:, :] - d[:-1, :]) < np.maximum(tol[:-1, :], tol[1:, :]))
     # A pixel is interior when all of its links inside the mask hold; label the interiors, then give
@@ -377,20 +398,31 @@ def depth_components(depth_m: np.ndarray, mask: np.ndarray, jump_rel: float = 0.
     broken[:-1, :] |= mask[1:, :] & ~down
     broken[1:, :] |= mask[:-1, :] & ~down
     interior = mask & ~broken
-    n, labels = cv2.connectedComponents(interior.astype(np.uint8), connectivity=4)
-    labels = labels.astype(np.int32)
-    for _ in range(2):  # two passes reach border pixels one step from an interior pixel
-        lab = labels
-        todo = mask & (lab == 0)
-        if not todo.any():
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(interior.astype(np.uint8), connectivity=4,
+                                                            ltype=cv2.CV_32S)
+    # Border pixels are few (a part's outline): work on their index list, not on whole-image passes.
+    # Two passes reach border pixels one step from an interior pixel; within a pass every pixel reads
+    # the labels as the pass began, preferring its right, left, lower, then upper neighbour.
+    ty, tx = np.nonzero(mask & (labels == 0))
+    for _ in range(2):
+        if len(ty) == 0:
             break
-        new = lab.copy()
-        new[:, :-1] = np.where(todo[:, :-1] & right & (lab[:, 1:] > 0), lab[:, 1:], new[:, :-1])
-        new[:, 1:] = np.where(todo[:, 1:] & right & (lab[:, :-1] > 0) & (new[:, 1:] == 0), lab[:, :-1], new[:, 1:])
-        new[:-1, :] = np.where(todo[:-1, :] & down & (lab[1:, :] > 0) & (new[:-1, :] == 0), lab[1:, :], new[:-1, :])
-        new[1:, :] = np.where(todo[1:, :] & down & (lab[:-1, :] > 0) & (new[1:, :] == 0), lab[:-1, :], new[1:, :])
-        labels = new
-    return labels, int(n - 1)
+        got = np.zeros(len(ty), np.int32)
+        for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+            inside = (got == 0) & (ty + dy >= 0) & (ty + dy < h) & (tx + dx >= 0) & (tx + dx < w)
+            i = np.flatnonzero(inside)
+            yy, xx = ty[i], tx[i]
+            link = right[yy, np.minimum(xx, xx + dx)] if dy == 0 else down[np.minimum(yy, yy + dy), xx]
+            lab = labels[yy + dy, xx + dx]
+            ok = link & (lab > 0)
+            got[i[ok]] = lab[ok]
+        done = got > 0
+        labels[ty[done], tx[done]] = got[done]
+        ty, tx = ty[~done], tx[~done]
+    x0, y0, bw, bh = stats[:, 0], stats[:, 1], stats[:, 2], stats[:, 3]
+    boxes = np.stack([np.maximum(y0 - 2, 0), np.minimum(y0 + bh + 2, h),
+                      np.maximum(x0 - 2, 0), np.minimum(x0 + bw + 2, w)], axis=1).astype(np.int64)
+    return labels, int(n - 1), boxes
 
 
 def _bridge_holes(depth_m: np.ndarray, mask: np.ndarray, k: int, jump_rel: float) -> tuple[np.ndarray, np.ndarray]:
@@ -411,14 +443,34 @@ def _bridge_holes(depth_m: np.ndarray, mask: np.ndarray, k: int, jump_rel: float
     return d, mask | fill
 
 
+def _label_boxes(labels: np.ndarray) -> np.ndarray:
+    """Bounding boxes (L + 1, 4) ``y0, y1, x0, x1`` of the labels 1..L of an int image (empty ones 0, 0, 0, 0)."""
+    ys, xs = np.nonzero(labels > 0)
+    lab = labels[ys, xs]
+    m = int(labels.max()) + 1 if labels.size else 1
+    boxes = np.zeros((m, 4), np.int64)
+    if len(lab):
+        boxes[:, 0], boxes[:, 2] = labels.shape[0], labels.shape[1]
+        np.minimum.at(boxes[:, 0], lab, ys)
+        np.maximum.at(boxes[:, 1], lab, ys + 1)
+        np.minimum.at(boxes[:, 2], lab, xs)
+        np.maximum.at(boxes[:, 3], lab, xs + 1)
+        empty = boxes[:, 1] == 0
+        boxes[empty] = 0
+    return boxes
+
+
 def attach_fragments(labels: np.ndarray, person: int, depth_m: np.ndarray, reach_px: int,
-                     jump_rel: float = 0.10, max_share: float = 0.6, passes: int = 2) -> np.ndarray:
+                     jump_rel: float = 0.10, max_share: float = 0.6, passes: int = 2,
+                     boxes: np.ndarray | None = None) -> np.ndarray:
     """The person's mask (H, W) with the small parts that lie within ``reach_px`` of it at its depth.
 
     Edge holes cut thin limbs at a distance (a hand at 4 m is two pixels wide, and the sensor drops
     pixels beside depth jumps), leaving a hand, a foot or both shins as fragments of their own.  A
     part joins when it is smaller than ``max_share`` of the person and some of the person's pixels
     next to it lie within ``jump_rel`` of its median depth; ``passes`` rounds reach fragments of fragments.
+    ``boxes`` (L + 1, 4) ``y0, y1, x0, x1``: boxes holding each label (found when not given); each part
+    is examined in its box grown by ``reach_px``, not over the whole image.
 
     Example:
         >>> lab = np.zeros((1, 12), np.int32); lab[0, :6] = 1; lab[0, 8] = 2; lab[0, 7] = 3
@@ -431,29 +483,38 @@ def attach_fragments(labels: np.ndarray, person: int, depth_m: np.ndarray, reach
     mask = labels == person
     if reach_px < 1:
         return mask
-    k = np.ones((2 * reach_px + 1, 2 * reach_px + 1), np.uint8)
-    n_person = int(mask.sum())
+    if boxes is None:
+        boxes = _label_boxes(labels)
+    h, w = labels.shape
+    r = int(reach_px)
+    k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+    sizes = np.bincount(labels.ravel(), minlength=len(boxes))
+    n_person = int(sizes[person])
     out = mask.copy()
     done = {int(person)}
     for _ in range(passes):
-        near = cv2.dilate(out.astype(np.uint8), k).astype(bool)
+        near = cv2.dilate(out.view(np.uint8), k).view(bool)
         cand = [int(c) for c in np.unique(labels[near & ~out & (labels > 0)]) if int(c) not in done]
         grown = False
         for lab in cand:
-            part = labels == lab
-            if int(part.sum()) > max_share * n_person:
+            if int(sizes[lab]) > max_share * n_person:
                 continue
             done.add(lab)
-            touch = cv2.dilate(part.astype(np.uint8), k).astype(bool) & out & (depth_m > 0)
-            part_z = part & (depth_m > 0)
+            y0, y1, x0, x1 = boxes[lab]
+            y0, y1, x0, x1 = max(y0 - r, 0), min(y1 + r, h), max(x0 - r, 0), min(x1 + r, w)
+            part = labels[y0:y1, x0:x1] == lab
+            d = depth_m[y0:y1, x0:x1]
+            o = out[y0:y1, x0:x1]
+            touch = cv2.dilate(part.view(np.uint8), k).view(bool) & o & (d > 0)
+            part_z = part & (d > 0)
             if not touch.any() or not part_z.any():
                 continue
             # Joined when some of the person's pixels next to it lie at its depth (a raised knee
             # beside a standing shin is nearer; the thigh the shin belongs to is not).
-            z_part = float(np.median(depth_m[part_z]))
-            same = np.abs(depth_m[touch] - z_part) < jump_rel * z_part
+            z_part = float(np.median(d[part_z]))
+            same = np.abs(d[touch] - z_part) < jump_rel * z_part
             if int(same.sum()) >= min(3, int(touch.sum())):
-                out |= part
+                o |= part
                 grown = True
         if not grown:
             break
@@ -520,7 +581,16 @@ def silhouette_contour(mask: np.ndarray) -> np.ndarray:
     """
     import cv2
 
-    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if len(rows) == 0:
+        return np.zeros((0, 2), np.int32)
+    # The mask's box with a pixel of zeros around it (or the image edge, as for the whole image):
+    # the same contours, traced over the person instead of the whole frame.
+    h, w = mask.shape
+    y0, y1 = max(int(rows[0]) - 1, 0), min(int(rows[-1]) + 2, h)
+    x0, x1 = max(int(cols[0]) - 1, 0), min(int(cols[-1]) + 2, w)
+    contours, _ = cv2.findContours(np.ascontiguousarray(mask[y0:y1, x0:x1]).view(np.uint8), cv2.RETR_EXTERNAL,
+                                   cv2.CHAIN_APPROX_SIMPLE, offset=(x0, y0))
     if not contours:
         return np.zeros((0, 2), np.int32)
     best = max(contours, key=cv2.contourArea)
@@ -548,14 +618,20 @@ def head_center(points: np.ndarray, pixels: np.ndarray, up: np.ndarray, image_si
     band = heights > top - band_m
     w, h = image_size
     px = np.asarray(pixels).astype(np.int64)
-    img = np.zeros((h, w), np.uint8)
-    img[px[band, 1], px[band, 0]] = 1
+    bx, by = px[band, 0], px[band, 1]
+    # The band's blobs in its box grown by the dilation's pixel (blobs, and their raster-order
+    # numbering, are those of the whole image).
+    x0, y0 = max(int(bx.min()) - 1, 0), max(int(by.min()) - 1, 0)
+    x1, y1 = min(int(bx.max()) + 2, w), min(int(by.max()) + 2, h)
+    img = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    img[by - y0, bx - x0] = 1
     # Close one-pixel gaps (noise holes) before splitting the band into blobs.
     img = cv2.dilate(img, np.ones((3, 3), np.uint8))
     n, lab = cv2.connectedComponents(img, connectivity=8)
     sel = band
     if n > 2:
-        band_lab = lab[px[:, 1], px[:, 0]] * band
+        band_lab = np.zeros(len(P), lab.dtype)
+        band_lab[band] = lab[by - y0, bx - x0]
         counts = np.bincount(band_lab, minlength=n)
         counts[0] = 0
         sel = band_lab == int(np.argmax(counts))
@@ -586,6 +662,10 @@ def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None =
                    source: str | os.PathLike = "<depth>") -> PersonSegment:
     """Cut one raw depth frame (H, W) uint16 down to the person; see the module docstring.
 
+    Whole-image work is kept to a few vectorised passes (range and floor test, the depth-aware
+    labelling); everything after it runs on the parts' bounding boxes, and the points are lifted
+    only where they are needed (the whole point image only when a floor is searched for).
+
     Args:
         raw: (H, W) uint16 depth units (``config.scale_m`` metres each), 0 = no reading.
         camera: the depth camera's intrinsics at this image size.
@@ -600,36 +680,47 @@ def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None =
     if cfg.select not in ("nearest", "largest"):
         raise InputError("select", f"must be 'nearest' or 'largest', got {cfg.select!r}")
     depth = depth_to_metres(raw, camera, cfg.scale_m, source)
-    P = backproject_depth(depth, camera)
-    valid = (depth >= cfg.min_depth_m) & (depth <= cfg.max_depth_m)
+    h, w = depth.shape
+    rx, ry = _pixel_rays(camera, w, h)
+    fg = (depth >= cfg.min_depth_m) & (depth <= cfg.max_depth_m)
     if floor is None and cfg.floor:
-        floor = fit_floor_plane(P[valid], cfg.floor_inlier_m, cfg.floor_max_tilt_deg, cfg.floor_ransac_iters,
-                                cfg.floor_ransac_points, cfg.floor_min_fraction, cfg.floor_max_below)
-    fg = valid.copy()
+        floor = fit_floor_plane(backproject_depth(depth, camera)[fg], cfg.floor_inlier_m, cfg.floor_max_tilt_deg,
+                                cfg.floor_ransac_iters, cfg.floor_ransac_points, cfg.floor_min_fraction,
+                                cfg.floor_max_below)
     if floor is not None:
-        fg &= (P.reshape(-1, 3) @ floor.normal + floor.offset).reshape(depth.shape) > cfg.floor_clearance_m
+        fg &= depth * _floor_height_per_metre(rx, ry, floor) + floor.offset > cfg.floor_clearance_m
     if background is not None:
         fg &= background.foreground(depth)
     up = floor.normal if floor is not None else CAMERA_UP
     bridge = max(1, int(round(cfg.bridge_px * camera.size[0] / 640)))
-    labels, n = depth_components(depth, fg, cfg.jump_rel, bridge, cfg.bridge_jump_rel)
-    # Bridged pixels (holes between surfaces of one part) count for the silhouette, not for points.
-    labels_measured = np.where(fg, labels, 0)
+    labels, n, boxes = _depth_components(depth, fg, cfg.jump_rel, bridge, cfg.bridge_jump_rel)
     if n == 0:
         raise NoPersonError(source, "no person found: nothing in the depth range "
                                  f"{cfg.min_depth_m}-{cfg.max_depth_m} m apart from the floor/background")
-    best, best_key, sizes = _pick_person(labels_measured, n, P, depth, camera, up, cfg)
+    # Bridged pixels (holes between surfaces of one part) count for the silhouette, not for points.
+    labels_measured = np.where(fg, labels, 0)
+    best, best_key, sizes = _pick_person(labels_measured, n, depth, rx, ry, boxes, camera, up, cfg)
     if best < 0:
         raise NoPersonError(source, f"no person found: no part of plausible human size (height {cfg.min_height_m}-"
                                  f"{cfg.max_height_m} m, width <= {cfg.max_width_m} m, area >= {cfg.min_area_m2} m^2) "
                                  f"in the depth range {cfg.min_depth_m}-{cfg.max_depth_m} m")
-    mask = attach_fragments(labels, best, depth, bridge, cfg.bridge_jump_rel, cfg.fragment_max_share)
-    measured = mask & fg
-    ys, xs = np.nonzero(measured)
-    points = P[ys, xs]
+    mask = attach_fragments(labels, best, depth, bridge, cfg.bridge_jump_rel, cfg.fragment_max_share, boxes=boxes)
+    # The person's box: the points (row-major, as over the whole image) are taken from it.
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    y0, y1, x0, x1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    ys, xs = np.nonzero(mask[y0:y1, x0:x1] & fg[y0:y1, x0:x1])
+    ys += y0
+    xs += x0
+    points = _points_at(depth, rx, ry, ys, xs)
     pixels = np.stack([xs, ys], axis=1).astype(np.float32)
     if cfg.normals:
-        normals = depth_normals(P, measured, cfg.normal_step_px, cfg.normal_smooth_px, cfg.jump_rel)[ys, xs]
+        # On the box grown by the normals' reach (step + smoothing): outside it the mask is empty.
+        m = cfg.normal_step_px + cfg.normal_smooth_px
+        b0, b1, a0, a1 = max(y0 - m, 0), min(y1 + m, h), max(x0 - m, 0), min(x1 + m, w)
+        d = depth[b0:b1, a0:a1]
+        P = np.stack([rx[None, a0:a1] * d, ry[b0:b1, None] * d, d], axis=-1)
+        meas = mask[b0:b1, a0:a1] & fg[b0:b1, a0:a1]
+        normals = depth_normals(P, meas, cfg.normal_step_px, cfg.normal_smooth_px, cfg.jump_rel)[ys - b0, xs - a0]
     else:
         normals = np.full((len(ys), 3), np.nan, np.float32)
     # Size of the final silhouette (fragments attached), as _pick_person measures it.
@@ -645,9 +736,70 @@ def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None =
                          depth_m=depth)
 
 
-def _pick_person(labels, n, P, depth, camera, up, cfg):
-    """Index of the nearest/largest part of plausible human size, its key, and its (height, width)."""
-    flat = labels.ravel()
+def _pixel_rays(camera: Camera, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
+    """(W,), (H,) float32 ray slopes ``(x - cx) / fx``, ``(y - cy) / fy``: a point is ``(rx·z, ry·z, z)``,
+    bit for bit as :func:`backproject_depth` computes it."""
+    rx = (np.arange(w, dtype=np.float32) - np.float32(camera.cx)) / np.float32(camera.fx)
+    ry = (np.arange(h, dtype=np.float32) - np.float32(camera.cy)) / np.float32(camera.fy)
+    return rx, ry
+
+
+def _points_at(depth: np.ndarray, rx: np.ndarray, ry: np.ndarray, ys: np.ndarray, xs: np.ndarray) -> np.ndarray:
+    """Camera-space points (N, 3) float32 of the pixels (ys, xs): the rows of the point image there."""
+    z = depth[ys, xs]
+    return np.stack([rx[xs] * z, ry[ys] * z, z], axis=1)
+
+
+# The floor's height per metre of depth on the last pixel grid and floor (one camera, one floor in a
+# run): a static floor then costs one multiply-add a pixel and a frame.
+_FLOOR_GRID: list = [None, None]
+
+
+def _floor_height_per_metre(rx: np.ndarray, ry: np.ndarray, floor: FloorPlane) -> np.ndarray:
+    """(H, W) float64 ``normal · (rx, ry, 1)``: a pixel's height above ``floor`` is ``z ·`` this ``+ offset``."""
+    key = (rx.tobytes(), ry.tobytes(), np.asarray(floor.normal, np.float64).tobytes())
+    cached_key, grid = _FLOOR_GRID
+    if cached_key != key:
+        nx, ny, nz = np.asarray(floor.normal, np.float64)
+        grid = (rx.astype(np.float64)[None, :] * nx + ry.astype(np.float64)[:, None] * ny) + nz
+        _FLOOR_GRID[:] = [key, grid]
+    return grid
+
+
+# Points of a large part looked at first (below) to rule it out without the full percentiles.
+_BOUND_SAMPLE = 2000
+
+
+def _surely_too_big(depth, rx, ry, ys, xs, n, up, horiz, cfg) -> bool:
+    """True when a part of ``n`` pixels is certainly taller than ``cfg.max_height_m`` or wider than
+    ``cfg.max_width_m`` by the measure of :func:`_pick_person` (0.5-99.5 percentile range), from a
+    subset (ys, xs) of its pixels: walls hold tens of thousands of points, and their full
+    percentiles cost milliseconds a frame.
+
+    The bound is exact, not statistical: the k-th smallest of a subset is at least the k-th smallest of
+    the whole set (and the j-th largest at most), so the subset's order statistics at the whole set's
+    ranks bound the percentiles from inside; the range can only be wider than the bound.
+    """
+    pts = _points_at(depth, rx, ry, ys, xs)
+    m = len(pts)
+    # np.percentile (linear): p(0.5) <= x_(f0 + 1) and p(99.5) >= x_(f1), f = floor(q (n - 1)); one rank
+    # of slack each way covers numpy's own rounding of q (n - 1).
+    f0 = math.floor(0.005 * (n - 1)) + 1
+    f1 = math.floor(0.995 * (n - 1)) - 1
+    lo_rank, hi_rank = f0 + 1, m - 1 - (n - 1 - f1)   # subset ranks bounding x_(f0 + 1) and x_(f1)
+    if lo_rank > m - 1 or hi_rank < 0 or hi_rank <= lo_rank:
+        return False
+    for axis, limit in ((up, cfg.max_height_m), (horiz, cfg.max_width_m)):
+        v = np.partition(pts @ axis, (lo_rank, hi_rank))
+        if v[hi_rank] - v[lo_rank] > limit:
+            return True
+    return False
+
+
+def _pick_person(labels, n, depth, rx, ry, boxes, camera, up, cfg):
+    """Index of the nearest/largest part of plausible human size, its key, and its (height, width);
+    each part's points are taken from its box (``boxes`` (n + 1, 4) ``y0, y1, x0, x1``)."""
+    flat = labels.ravel().astype(np.intp)
     z = depth.ravel()
     counts = np.bincount(flat, minlength=n + 1)
     # Metric area of a pixel at depth z is z^2 / (fx fy).
@@ -659,7 +811,17 @@ def _pick_person(labels, n, P, depth, camera, up, cfg):
     for lab in np.flatnonzero((counts >= min_px) & (area >= cfg.min_area_m2)):
         if lab == 0:
             continue
-        pts = P.reshape(-1, 3)[flat == lab]
+        y0, y1, x0, x1 = boxes[lab]
+        if counts[lab] > 4 * _BOUND_SAMPLE:
+            # A subset: the part's pixels on a grid of every s-th row and column of its box.
+            st = max(1, int(math.sqrt(counts[lab] / _BOUND_SAMPLE)))
+            ys, xs = np.nonzero(labels[y0:y1:st, x0:x1:st] == lab)
+            if _surely_too_big(depth, rx, ry, ys * st + y0, xs * st + x0, int(counts[lab]), up, horiz, cfg):
+                continue
+        ys, xs = np.nonzero(labels[y0:y1, x0:x1] == lab)
+        ys += y0
+        xs += x0
+        pts = _points_at(depth, rx, ry, ys, xs)
         hgt = pts @ up
         wid = pts @ horiz
         height = float(np.percentile(hgt, 99.5) - np.percentile(hgt, 0.5))
