@@ -207,6 +207,9 @@ class LandmarkDetector:
         self.mean_shape = np.asarray(self.metadata["mean_shape"], dtype=np.float32)
         self.n_points = self.mean_shape.shape[0]
         self.convention = BoxConvention.from_dict(self.metadata.get("box_convention", {}))
+        # The annotations' horizontal offset the model was trained to keep under mirroring
+        # (training.lbf.LBFRegressor annotation_offset_x): the mirror of x is W - 1 - x + 2c.
+        self.annotation_offset_x = float((self.metadata.get("params") or {}).get("annotation_offset_x", 0.0))
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = int(threads)
         opts.inter_op_num_threads = 1
@@ -249,14 +252,16 @@ class LandmarkDetector:
         w_img = images.shape[2]
         m_boxes = boxes.copy()
         m_boxes[:, 0] = w_img - (boxes[:, 0] + boxes[:, 2]) + 2.0 * self.convention.offset[0] * boxes[:, 2]
+        # points mirror as x -> W - 1 + 2c - x (the annotation convention the model keeps)
+        c2 = 2.0 * self.annotation_offset_x
         if start_mean:  # detection: the mirrored face starts from the mean shape, as any face would
             m_init = init
         else:  # tracking: the given start shape, mirrored exactly into the mirrored box
             m_init = init[:, FLIP_68].astype(np.float64)
-            m_init[..., 0] = (1.0 - 2.0 * self.convention.offset[0]) - (m_init[..., 0] + 1.0 / boxes[:, None, 2])
+            m_init[..., 0] = (1.0 - 2.0 * self.convention.offset[0]) - (m_init[..., 0] + (1.0 - c2) / boxes[:, None, 2])
         m_pts = self._run_chunks(np.ascontiguousarray(images[:, :, ::-1]), m_boxes, image_index, m_init)
         back = m_pts[:, FLIP_68].copy()
-        back[..., 0] = (w_img - 1) - back[..., 0]
+        back[..., 0] = (w_img - 1 + c2) - back[..., 0]
         return (pts + back) / 2
 
     def _run_chunks(self, images, boxes, image_index, init) -> np.ndarray:
