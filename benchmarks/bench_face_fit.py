@@ -3,8 +3,11 @@
 Synthetic sequence with known truth: a random identity from the model's prior, a head turning and
 nodding (±20°) with expressions changing smoothly, seen by a long-focus camera (f = 3000 px,
 1920x1080, face at 1.2 m), landmarks with 0.5 px noise, the depth prior T_g = true T + 2 mm noise.
-One core (torch.set_num_threads(1)).  Peer in the same run: the same tracker with autograd Jacobians
-(torch.func.jacfwd), quoted as a ratio.
+One core (torch.set_num_threads(1)).  Peers in the same run, quoted as ratios: the same tracking loop
+through the generic block solvers (solve_pose / solve_expression with closed-form Jacobians: what
+FaceTracker ran before its HeldIdentityProblem fast path) and the tracker with autograd Jacobians
+(torch.func.jacfwd).  Per-frame times are medians over the frames, then the median over repeats;
+the machine's 1-minute load is recorded with each figure (the machine is shared).
 
     python benchmarks/bench_face_fit.py [--model default] [--frames 200] [--repeats 5]
 """
@@ -27,7 +30,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from hcap.camera import Camera  # noqa: E402
-from hcap.face.fitting import FaceTracker, FitConfig, fit, rodrigues  # noqa: E402
+from hcap.face.fitting import (FaceFitEnergy, FaceTracker, FitConfig, _check_prior, _prepare, fit,  # noqa: E402
+                               rodrigues, solve_expression, solve_pose)
 from hcap.face.model import BilinearFaceModel  # noqa: E402
 
 
@@ -73,6 +77,33 @@ def time_tracking(model, cam, lms, priors, cfg, repeats):
     return statistics.median(per_frame), statistics.median(per_frame_cpu), fits
 
 
+def time_generic_blocks(model, cam, lms, priors, cfg, w_id, repeats):
+    """The warm-start tracking loop through the generic block solvers (the pre-fast-path FaceTracker)."""
+    energy = FaceFitEnergy(model, torch.as_tensor(cam.K, dtype=torch.float32), cfg)
+    basis = model.landmark_exp_basis(w_id)
+    warm = FaceTracker(model, cam, cfg).hold_identity(w_id)
+    per_frame, errs = [], None
+    for _ in range(repeats):
+        warm.reset()
+        f0 = warm.track_frame(lms[0], priors[0])             # the same cold first frame, not timed
+        R = rodrigues(torch.from_numpy(f0.rotation).float())
+        T, w = torch.from_numpy(f0.translation).float(), torch.from_numpy(f0.w_exp).float()
+        times, pts3 = [], []
+        with torch.no_grad():
+            for lm_raw, tg_raw in zip(lms[1:], priors[1:]):
+                t0 = time.perf_counter()
+                lm, tg = _prepare(lm_raw, cam, "frame"), _check_prior(tg_raw, "frame")
+                for _ in range(cfg.rounds):
+                    pts = (basis @ w).reshape(68, 3)
+                    R, T = solve_pose(energy, R, T, pts, lm, tg, cfg.tracking_iterations)
+                    w = solve_expression(energy, R, T, basis, w, lm, cfg.tracking_iterations)
+                pts3.append(((basis @ w).reshape(68, 3) @ R.T + T).double().numpy())
+                times.append(time.perf_counter() - t0)
+        per_frame.append(statistics.median(times))
+        errs = pts3
+    return statistics.median(per_frame), errs
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--model", default="default")
@@ -101,6 +132,7 @@ def main() -> int:
     results["keyframe_identity_ms"] = (time.perf_counter() - t0) * 1e3
 
     med, med_cpu, fits = time_tracking(model, cam, lms, priors, cfg, args.repeats)
+    results["load_average_1min_tracking"] = os.getloadavg()[0]
     err = [np.linalg.norm(f.landmarks_3d - P, axis=1).mean() * 1e3 for f, P in zip(fits, truth[1:])]
     results["tracking_frame_ms"] = med * 1e3
     results["tracking_frame_cpu_ms"] = med_cpu * 1e3
@@ -113,6 +145,15 @@ def main() -> int:
     results["tracking_frame_cpu_ms_1_round"] = med1_cpu * 1e3
     results["tracking_3d_error_mm_median_1_round"] = statistics.median(
         np.linalg.norm(f.landmarks_3d - P, axis=1).mean() * 1e3 for f, P in zip(fits1, truth[1:]))
+
+    # Peer: the same loop through the generic block solvers (closed form, no reuse between blocks).
+    w_id = FaceTracker(model, cam, cfg).fit(lms, priors).w_id_
+    med_gb, pts_gb = time_generic_blocks(model, cam, lms, priors, cfg, w_id, args.repeats)
+    results["tracking_frame_ms_generic_blocks"] = med_gb * 1e3
+    results["tracking_3d_error_mm_median_generic_blocks"] = statistics.median(
+        np.linalg.norm(P3 - P, axis=1).mean() * 1e3 for P3, P in zip(pts_gb, truth[1:]))
+    results["speedup_fast_path_vs_generic_blocks"] = med_gb / med
+    results["load_average_1min_generic_blocks"] = os.getloadavg()[0]
 
     cfg_ad = FitConfig(jacobian="autograd")
     med_ad, _, _ = time_tracking(model, cam, lms[:40], priors[:40], cfg_ad, max(1, args.repeats // 2))

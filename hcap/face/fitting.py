@@ -20,6 +20,12 @@ block given its residual and Jacobian; :func:`solve_pose`, :func:`solve_identity
 from autograd (``torch.func.jacfwd``, the reference) or closed form (``jacobian="analytic"``, the
 default because it is ~10x faster; a test checks the two agree).
 
+Tracking (:class:`FaceTracker`, w_id held) runs the same (R, T) | w_exp blocks and the same LM rule
+through :class:`HeldIdentityProblem`: the identity-contracted landmark basis precomputed once, the
+closed forms in ~300 tensor ops a frame, and each accepted step's residual reused as the next block's
+linearisation point (~0.6 ms a frame on one core, 2.3-2.6x the generic blocks; tests compare it with
+the autograd tracker frame by frame).
+
 Example:
     >>> import numpy as np, torch
     >>> from hcap.camera import Camera
@@ -712,9 +718,10 @@ def fit(landmarks, model: BilinearFaceModel, camera: Camera | None, translation_
 class FaceTracker:
     """Tracks a face through a sequence: identity from a few keyframes, then held; each frame warm-starts.
 
-    scikit-learn style: configuration in the constructor, :meth:`fit` learns ``w_id_`` from keyframes,
-    :meth:`track` fits every frame (``rounds`` x ``tracking_iterations`` LM steps per block,
-    starting from the previous frame's R, T, w_exp).
+    scikit-learn style: configuration in the constructor, :meth:`fit` learns ``w_id_`` from keyframes
+    (or :meth:`hold_identity` takes a known one), :meth:`track` fits every frame (``rounds`` x
+    ``tracking_iterations`` LM steps per block, starting from the previous frame's R, T, w_exp) through
+    :class:`HeldIdentityProblem`, or through the generic block solvers with ``jacobian="autograd"``.
 
     Args:
         model: the face model.
