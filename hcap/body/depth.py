@@ -488,21 +488,27 @@ def attach_fragments(labels: np.ndarray, person: int, depth_m: np.ndarray, reach
     h, w = labels.shape
     r = int(reach_px)
     k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
-    sizes = np.bincount(labels.ravel(), minlength=len(boxes))
-    n_person = int(sizes[person])
+    n_person = int(np.count_nonzero(mask))
     out = mask.copy()
     done = {int(person)}
+
+    def grow(b):  # a box y0, y1, x0, x1 grown by the reach, inside the image
+        return max(int(b[0]) - r, 0), min(int(b[1]) + r, h), max(int(b[2]) - r, 0), min(int(b[3]) + r, w)
+
+    ob = tuple(int(v) for v in boxes[person])  # the box of `out`
     for _ in range(passes):
-        near = cv2.dilate(out.view(np.uint8), k).view(bool)
-        cand = [int(c) for c in np.unique(labels[near & ~out & (labels > 0)]) if int(c) not in done]
+        # Parts within reach of the mask: looked for in the mask's box grown by the reach.
+        y0, y1, x0, x1 = grow(ob)
+        o, lb = out[y0:y1, x0:x1], labels[y0:y1, x0:x1]
+        near = cv2.dilate(np.ascontiguousarray(o).view(np.uint8), k).view(bool)
+        cand = [int(c) for c in np.unique(lb[near & ~o & (lb > 0)]) if int(c) not in done]
         grown = False
         for lab in cand:
-            if int(sizes[lab]) > max_share * n_person:
+            y0, y1, x0, x1 = grow(boxes[lab])
+            part = labels[y0:y1, x0:x1] == lab
+            if int(np.count_nonzero(part)) > max_share * n_person:
                 continue
             done.add(lab)
-            y0, y1, x0, x1 = boxes[lab]
-            y0, y1, x0, x1 = max(y0 - r, 0), min(y1 + r, h), max(x0 - r, 0), min(x1 + r, w)
-            part = labels[y0:y1, x0:x1] == lab
             d = depth_m[y0:y1, x0:x1]
             o = out[y0:y1, x0:x1]
             touch = cv2.dilate(part.view(np.uint8), k).view(bool) & o & (d > 0)
@@ -515,6 +521,8 @@ def attach_fragments(labels: np.ndarray, person: int, depth_m: np.ndarray, reach
             same = np.abs(d[touch] - z_part) < jump_rel * z_part
             if int(same.sum()) >= min(3, int(touch.sum())):
                 o |= part
+                b = boxes[lab]
+                ob = (min(ob[0], int(b[0])), max(ob[1], int(b[1])), min(ob[2], int(b[2])), max(ob[3], int(b[3])))
                 grown = True
         if not grown:
             break
@@ -726,9 +734,7 @@ def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None =
     # Size of the final silhouette (fragments attached), as _pick_person measures it.
     horiz = np.cross(up, [0.0, 0.0, 1.0])
     horiz = horiz / max(np.linalg.norm(horiz), 1e-9)
-    hgt, wid = points @ up, points @ horiz
-    height = float(np.percentile(hgt, 99.5) - np.percentile(hgt, 0.5))
-    width = float(np.percentile(wid, 99.5) - np.percentile(wid, 0.5))
+    height, width = _extents(points, up, horiz)
     head = head_center(points, pixels, up, camera.size, cfg.head_band_m, cfg.head_depth_offset_m)
     log.debug("person: %d px, %.2f m tall, %.2f m wide, %s %.3f", len(points), height, width, cfg.select, best_key)
     return PersonSegment(mask=mask, points=points, pixels=pixels, normals=normals, contour=silhouette_contour(mask),
@@ -764,6 +770,13 @@ def _floor_height_per_metre(rx: np.ndarray, ry: np.ndarray, floor: FloorPlane) -
         grid = (rx.astype(np.float64)[None, :] * nx + ry.astype(np.float64)[:, None] * ny) + nz
         _FLOOR_GRID[:] = [key, grid]
     return grid
+
+
+def _extents(points: np.ndarray, up: np.ndarray, horiz: np.ndarray) -> tuple[float, float]:
+    """Height along ``up`` and width along ``horiz`` of points (N, 3): the 0.5-99.5 percentile ranges
+    (robust to a few stray pixels at depth edges); one np.percentile call for both."""
+    q = np.percentile(np.stack([points @ up, points @ horiz], axis=1), [0.5, 99.5], axis=0)
+    return float(q[1, 0] - q[0, 0]), float(q[1, 1] - q[0, 1])
 
 
 # Points of a large part looked at first (below) to rule it out without the full percentiles.
@@ -822,10 +835,7 @@ def _pick_person(labels, n, depth, rx, ry, boxes, camera, up, cfg):
         ys += y0
         xs += x0
         pts = _points_at(depth, rx, ry, ys, xs)
-        hgt = pts @ up
-        wid = pts @ horiz
-        height = float(np.percentile(hgt, 99.5) - np.percentile(hgt, 0.5))
-        width = float(np.percentile(wid, 99.5) - np.percentile(wid, 0.5))
+        height, width = _extents(pts, up, horiz)
         if not (cfg.min_height_m <= height <= cfg.max_height_m and width <= cfg.max_width_m):
             continue
         sub = pts[:: max(1, len(pts) // 2000)].astype(np.float64)
