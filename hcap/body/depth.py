@@ -187,15 +187,16 @@ def depth_to_metres(raw: np.ndarray, camera: Camera | None = None, scale_m: floa
     if camera is not None and tuple(camera.size) != (w, h):
         raise InputError(source, f"depth image is {w}x{h} but the intrinsics are for "
                                  f"{camera.size[0]}x{camera.size[1]}; give the depth camera's intrinsics at this size")
-    valid = a > 0
-    if not valid.any():
+    n_valid = int(np.count_nonzero(a))
+    if n_valid == 0:
         raise InputError(source, "depth has no readings (all pixels are 0)")
-    depth = a.astype(np.float32) * np.float32(scale_m)
-    # The median of the readings, from the raw units (scaling is monotonic: the same middle elements,
-    # averaged in float32 as np.median of the metres would) without gathering a float copy.
-    v = a[valid]
-    mid = sorted({(v.size - 1) // 2, v.size // 2})
-    med = float(np.mean(np.partition(v, mid)[[(v.size - 1) // 2, v.size // 2]].astype(np.float32) * np.float32(scale_m)))
+    depth = np.multiply(a, np.float32(scale_m), dtype=np.float32)
+    # The median reading is at least the lower middle one, so it can only be under 5 cm when more
+    # than half of the readings are (the usual frame is decided by one count, without a sort).
+    n_small = int(np.count_nonzero(depth < np.float32(0.05))) - (a.size - n_valid)
+    med = 1.0
+    if n_small > (n_valid - 1) // 2:
+        med = float(np.median(depth[a > 0]))
     if med < 0.05:
         raise InputError(source, f"median depth is {med * 1000:.1f} mm at scale {scale_m} m/unit: the values look "
                                  "like metres stored as integers; store millimetres (or pass the right scale)")
@@ -403,7 +404,7 @@ def _depth_components(depth_m, mask, jump_rel, bridge_px, bridge_jump_rel):
     # Border pixels are few (a part's outline): work on their index list, not on whole-image passes.
     # Two passes reach border pixels one step from an interior pixel; within a pass every pixel reads
     # the labels as the pass began, preferring its right, left, lower, then upper neighbour.
-    ty, tx = np.nonzero(mask & (labels == 0))
+    ty, tx = np.nonzero(mask & broken)  # the border pixels: in the mask, not interior, so unlabelled
     for _ in range(2):
         if len(ty) == 0:
             break
@@ -816,7 +817,7 @@ def _pick_person(labels, n, depth, rx, ry, boxes, camera, up, cfg):
     z = depth.ravel()
     counts = np.bincount(flat, minlength=n + 1)
     # Metric area of a pixel at depth z is z^2 / (fx fy).
-    area = np.bincount(flat, weights=z.astype(np.float64) ** 2, minlength=n + 1) / (camera.fx * camera.fy)
+    area = np.bincount(flat, weights=np.square(z, dtype=np.float64), minlength=n + 1) / (camera.fx * camera.fy)
     horiz = np.cross(up, [0.0, 0.0, 1.0])
     horiz = horiz / max(np.linalg.norm(horiz), 1e-9)
     best, best_key, best_size = -1, None, (0.0, 0.0)
