@@ -503,6 +503,8 @@ class HeldIdentityProblem:
         G0[3:, :, 0] = _EYE3
         self.G0 = G0.reshape(18, 1)
         self.blend = None if m.expression_factor is None else m.expression_factor[1:].contiguous()
+        self.names = m.expression_names if self.blend is not None else None
+        self.damping = energy.config.damping
 
     # -- frames and points ------------------------------------------------------------------------
     def frame(self, landmarks: Tensor, translation_prior: Tensor | None) -> tuple:
@@ -597,19 +599,18 @@ class HeldIdentityProblem:
     # -- the rounds -------------------------------------------------------------------------------
     def solve(self, x: HeldIdentityPoint, frame, rounds: int, iterations: int) -> HeldIdentityPoint:
         """``rounds`` of block coordinate descent (R, T) | w_exp from x, ``iterations`` LM steps per block."""
-        damping = self.energy.config.damping
         pose, exp = self.pose_block(frame), self.exp_block(frame)
         for _ in range(rounds):
-            x = levenberg_marquardt(pose[0], pose[1], x, pose[2], iterations, damping)[0]
-            x = levenberg_marquardt(exp[0], exp[1], x, exp[2], iterations, damping)[0]
+            x = levenberg_marquardt(pose[0], pose[1], x, pose[2], iterations, self.damping)[0]
+            x = levenberg_marquardt(exp[0], exp[1], x, exp[2], iterations, self.damping)[0]
         return x
 
     def result(self, x: HeldIdentityPoint, w_id: np.ndarray, source: str) -> FaceFit:
         """The :class:`FaceFit` of a solved point (``w_id`` as the float64 array the fit reports)."""
         w = x.d + self.mean
         bs = None
-        if self.energy.model.expression_names is not None and self.blend is not None:
-            bs = dict(zip(self.energy.model.expression_names, torch.mv(self.blend, w).clamp_(0.0, 1.0).tolist()))
+        if self.names is not None:
+            bs = dict(zip(self.names, torch.mv(self.blend, w).clamp_(0.0, 1.0).tolist()))
         n = self.n
         # One conversion to float64 numpy for T, w_exp and the landmarks (each is a tensor op otherwise).
         out = torch.cat([x.T, w, x.C.T.reshape(-1)]).double().numpy()
