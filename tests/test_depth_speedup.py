@@ -20,6 +20,9 @@ from hcap.body.depth import (
     BackgroundModel,
     DepthConfig,
     NoPersonError,
+    _depth_components,
+    _median,
+    _part_area,
     attach_fragments,
     depth_components,
     head_center,
@@ -169,6 +172,19 @@ def test_parts_same_on_random_scenes():
             lab_old, n_old = REF.old_depth_components(d, mask, 0.04, bridge, 0.1)
             lab_new, n_new = depth_components(d, mask, 0.04, bridge, 0.1)
             assert n_new == n_old and np.array_equal(lab_new, lab_old)
+            # The boxes hold their labels; the measured counts and areas are those of whole-image bincounts.
+            _, _, boxes, counts = _depth_components(d, mask, 0.04, bridge, 0.1)
+            measured = np.where(mask, lab_old, 0)
+            ref_counts = np.bincount(measured.ravel(), minlength=n_old + 1)
+            ref_counts[0] = 0
+            assert np.array_equal(counts, ref_counts)
+            ref_area = np.bincount(measured.ravel(), weights=d.ravel().astype(np.float64) ** 2, minlength=n_old + 1) / 7.0
+            for lab in range(1, n_old + 1):
+                y0, y1, x0, x1 = boxes[lab]
+                inside = np.zeros(d.shape, bool)
+                inside[y0:y1, x0:x1] = True
+                assert not np.any((lab_old == lab) & ~inside)
+                assert _part_area(lab_old, mask, d, lab, boxes[lab], 7.0) == ref_area[lab]
         counts = np.bincount(lab_old.ravel())
         counts[0] = 0
         person = int(np.argmax(counts))
@@ -209,3 +225,11 @@ def test_subset_bound_never_rules_out_a_part_the_percentiles_keep():
             fired += 1
             assert width > cfg.max_width_m or height > cfg.max_height_m
     assert fired > 20  # the short-cut does fire on clearly too wide parts
+
+
+def test_median_is_numpy_median():
+    rng = np.random.default_rng(5)
+    for _ in range(2000):
+        v = (rng.random(int(rng.integers(1, 400))) * 6).astype(np.float32)
+        v = np.round(v, int(rng.integers(1, 4))).astype(np.float32)   # ties, as mm depths have
+        assert _median(v) == float(np.median(v))

@@ -360,17 +360,19 @@ def depth_components(depth_m: np.ndarray, mask: np.ndarray, jump_rel: float = 0.
         >>> depth_components(d, d > 0)[0].tolist()
         [[1, 1, 2, 2]]
     """
-    labels, n, _ = _depth_components(depth_m, mask, jump_rel, bridge_px, bridge_jump_rel)
+    labels, n, _, _ = _depth_components(depth_m, mask, jump_rel, bridge_px, bridge_jump_rel)
     return labels, n
 
 
 def _depth_components(depth_m, mask, jump_rel, bridge_px, bridge_jump_rel):
-    """:func:`depth_components` and each label's bounding box, (n + 1, 4) int ``y0, y1, x0, x1`` (end
+    """:func:`depth_components`, each label's bounding box, (n + 1, 4) int ``y0, y1, x0, x1`` (end
     exclusive; row 0 unused): the box of the label's interior pixels grown by the two steps in which
-    the border pixels join, so it holds every pixel of the label."""
+    the border pixels join, so it holds every pixel of the label; and (n + 1,) the number of each
+    label's pixels inside ``mask`` (the measured ones; 0 for label 0)."""
     import cv2
 
     depth_m = np.asarray(depth_m, np.float32)
+    measured = mask
     if bridge_px > 1:
         d, mask = _bridge_holes(depth_m, mask, bridge_px, bridge_jump_rel)
         # The filled gap's edges then link with the looser tolerance too: a filled pixel, the pixel
@@ -404,6 +406,12 @@ def _depth_components(depth_m, mask, jump_rel, bridge_px, bridge_jump_rel):
     # Border pixels are few (a part's outline): work on their index list, not on whole-image passes.
     # Two passes reach border pixels one step from an interior pixel; within a pass every pixel reads
     # the labels as the pass began, preferring its right, left, lower, then upper neighbour.
+    # Pixels of each label inside ``measured`` (the caller's mask): the interiors' areas, less the
+    # bridged pixels among them, plus the measured border pixels that join below.
+    counts = stats[:, cv2.CC_STAT_AREA].astype(np.int64)
+    if measured is not mask:
+        uy, ux = np.nonzero(interior & ~measured)
+        counts -= np.bincount(labels[uy, ux], minlength=n)
     ty, tx = np.nonzero(mask & broken)  # the border pixels: in the mask, not interior, so unlabelled
     for _ in range(2):
         if len(ty) == 0:
@@ -419,11 +427,13 @@ def _depth_components(depth_m, mask, jump_rel, bridge_px, bridge_jump_rel):
             got[i[ok]] = lab[ok]
         done = got > 0
         labels[ty[done], tx[done]] = got[done]
+        counts += np.bincount(got[done & measured[ty, tx]], minlength=n)
         ty, tx = ty[~done], tx[~done]
     x0, y0, bw, bh = stats[:, 0], stats[:, 1], stats[:, 2], stats[:, 3]
     boxes = np.stack([np.maximum(y0 - 2, 0), np.minimum(y0 + bh + 2, h),
                       np.maximum(x0 - 2, 0), np.minimum(x0 + bw + 2, w)], axis=1).astype(np.int64)
-    return labels, int(n - 1), boxes
+    counts[0] = 0
+    return labels, int(n - 1), boxes, counts
 
 
 def _bridge_holes(depth_m: np.ndarray, mask: np.ndarray, k: int, jump_rel: float) -> tuple[np.ndarray, np.ndarray]:
@@ -442,6 +452,15 @@ def _bridge_holes(depth_m: np.ndarray, mask: np.ndarray, k: int, jump_rel: float
     d = np.where(mask, d_all, 0).astype(np.float32)
     d[fill] = near_fg[fill]
     return d, mask | fill
+
+
+def _median(v: np.ndarray) -> float:
+    """``float(np.median(v))`` of a non-empty 1-D array without NaN, the same value (the middle element,
+    or the two middle ones averaged in ``v``'s dtype) without np.median's per-call overhead, which
+    dominates for the small parts it is called on several times a frame."""
+    k = len(v)
+    p = np.partition(v, ((k - 1) // 2, k // 2))
+    return float((p[(k - 1) // 2] + p[k // 2]) / 2)
 
 
 def _label_boxes(labels: np.ndarray) -> np.ndarray:
@@ -518,7 +537,7 @@ def attach_fragments(labels: np.ndarray, person: int, depth_m: np.ndarray, reach
                 continue
             # Joined when some of the person's pixels next to it lie at its depth (a raised knee
             # beside a standing shin is nearer; the thigh the shin belongs to is not).
-            z_part = float(np.median(d[part_z]))
+            z_part = _median(d[part_z])
             same = np.abs(d[touch] - z_part) < jump_rel * z_part
             if int(same.sum()) >= min(3, int(touch.sum())):
                 o |= part
@@ -702,13 +721,12 @@ def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None =
         fg &= background.foreground(depth)
     up = floor.normal if floor is not None else CAMERA_UP
     bridge = max(1, int(round(cfg.bridge_px * camera.size[0] / 640)))
-    labels, n, boxes = _depth_components(depth, fg, cfg.jump_rel, bridge, cfg.bridge_jump_rel)
+    labels, n, boxes, counts = _depth_components(depth, fg, cfg.jump_rel, bridge, cfg.bridge_jump_rel)
     if n == 0:
         raise NoPersonError(source, "no person found: nothing in the depth range "
                                  f"{cfg.min_depth_m}-{cfg.max_depth_m} m apart from the floor/background")
     # Bridged pixels (holes between surfaces of one part) count for the silhouette, not for points.
-    labels_measured = np.where(fg, labels, 0)
-    best, best_key, sizes = _pick_person(labels_measured, n, depth, rx, ry, boxes, camera, up, cfg)
+    best, best_key, _ = _pick_person(labels, fg, counts, depth, rx, ry, boxes, camera, up, cfg)
     if best < 0:
         raise NoPersonError(source, f"no person found: no part of plausible human size (height {cfg.min_height_m}-"
                                  f"{cfg.max_height_m} m, width <= {cfg.max_width_m} m, area >= {cfg.min_area_m2} m^2) "
@@ -810,29 +828,40 @@ def _surely_too_big(depth, rx, ry, ys, xs, n, up, horiz, cfg) -> bool:
     return False
 
 
-def _pick_person(labels, n, depth, rx, ry, boxes, camera, up, cfg):
-    """Index of the nearest/largest part of plausible human size, its key, and its (height, width);
-    each part's points are taken from its box (``boxes`` (n + 1, 4) ``y0, y1, x0, x1``)."""
-    flat = labels.ravel().astype(np.intp)
-    z = depth.ravel()
-    counts = np.bincount(flat, minlength=n + 1)
-    # Metric area of a pixel at depth z is z^2 / (fx fy).
-    area = np.bincount(flat, weights=np.square(z, dtype=np.float64), minlength=n + 1) / (camera.fx * camera.fy)
+def _pick_person(labels, measured, counts, depth, rx, ry, boxes, camera, up, cfg):
+    """Index of the nearest/largest part of plausible human size, its key, and its (height, width).
+
+    A part is its label's pixels in ``measured`` (``counts`` of them, taken from its box in ``boxes``
+    (n + 1, 4) ``y0, y1, x0, x1``).  Its metric area (a pixel at depth z covers z^2 / (fx fy)) is
+    summed only when the depth range cannot decide the area test by itself.
+    """
+    fxfy = camera.fx * camera.fy
+    # Every measured pixel lies in the depth range: area bounds from the count alone (a hair of slack
+    # for the float rounding of the sum).
+    lo_m2, hi_m2 = cfg.min_depth_m ** 2 * (1 - 1e-9) / fxfy, cfg.max_depth_m ** 2 * (1 + 1e-9) / fxfy
     horiz = np.cross(up, [0.0, 0.0, 1.0])
     horiz = horiz / max(np.linalg.norm(horiz), 1e-9)
     best, best_key, best_size = -1, None, (0.0, 0.0)
     min_px = 20
-    for lab in np.flatnonzero((counts >= min_px) & (area >= cfg.min_area_m2)):
+    for lab in np.flatnonzero(counts >= min_px):
         if lab == 0:
             continue
+        c = int(counts[lab])
+        if c * hi_m2 < cfg.min_area_m2:
+            continue
         y0, y1, x0, x1 = boxes[lab]
-        if counts[lab] > 4 * _BOUND_SAMPLE:
-            # A subset: the part's pixels on a grid of every s-th row and column of its box.
-            st = max(1, int(math.sqrt(counts[lab] / _BOUND_SAMPLE)))
-            ys, xs = np.nonzero(labels[y0:y1:st, x0:x1:st] == lab)
-            if _surely_too_big(depth, rx, ry, ys * st + y0, xs * st + x0, int(counts[lab]), up, horiz, cfg):
+        area = None
+        if c * lo_m2 < cfg.min_area_m2:
+            area = _part_area(labels, measured, depth, lab, boxes[lab], fxfy)
+            if not area >= cfg.min_area_m2:
                 continue
-        ys, xs = np.nonzero(labels[y0:y1, x0:x1] == lab)
+        if c > 4 * _BOUND_SAMPLE:
+            # A subset: the part's pixels on a grid of every s-th row and column of its box.
+            st = max(1, int(math.sqrt(c / _BOUND_SAMPLE)))
+            ys, xs = np.nonzero((labels[y0:y1:st, x0:x1:st] == lab) & measured[y0:y1:st, x0:x1:st])
+            if _surely_too_big(depth, rx, ry, ys * st + y0, xs * st + x0, c, up, horiz, cfg):
+                continue
+        ys, xs = np.nonzero((labels[y0:y1, x0:x1] == lab) & measured[y0:y1, x0:x1])
         ys += y0
         xs += x0
         pts = _points_at(depth, rx, ry, ys, xs)
@@ -843,10 +872,23 @@ def _pick_person(labels, n, depth, rx, ry, boxes, camera, up, cfg):
         evals, evecs = np.linalg.eigh(np.cov((sub - sub.mean(0)).T))
         if math.sqrt(max(evals[0], 0.0)) < cfg.min_thickness_m and abs(evecs[:, 0] @ up) > math.cos(math.radians(45)):
             continue
-        key = float(np.median(pts[:, 2])) if cfg.select == "nearest" else -float(area[lab])
+        if cfg.select == "nearest":
+            key = _median(pts[:, 2])
+        else:
+            area = _part_area(labels, measured, depth, lab, boxes[lab], fxfy) if area is None else area
+            key = -float(area)
         if best_key is None or key < best_key:
             best, best_key, best_size = int(lab), key, (height, width)
     return best, (best_key if best_key is not None else 0.0), best_size
+
+
+def _part_area(labels, measured, depth, lab, box, fxfy) -> float:
+    """Metric area (m^2) of label ``lab``'s measured pixels: sum of z^2 / (fx fy), summed in row-major
+    order one term after the other as a whole-image np.bincount with weights does (the same value)."""
+    y0, y1, x0, x1 = box
+    sel = (labels[y0:y1, x0:x1] == lab) & measured[y0:y1, x0:x1]
+    z2 = np.square(depth[y0:y1, x0:x1][sel], dtype=np.float64)
+    return float(np.bincount(np.zeros(len(z2), np.intp), weights=z2, minlength=1)[0] / fxfy)
 
 
 def overlay_image(seg: PersonSegment, camera: Camera) -> np.ndarray:
