@@ -23,6 +23,7 @@ from hcap.body.depth import (
     _depth_components,
     _median,
     _part_area,
+    _percentiles,
     attach_fragments,
     depth_components,
     head_center,
@@ -233,3 +234,13 @@ def test_median_is_numpy_median():
         v = (rng.random(int(rng.integers(1, 400))) * 6).astype(np.float32)
         v = np.round(v, int(rng.integers(1, 4))).astype(np.float32)   # ties, as mm depths have
         assert _median(v) == float(np.median(v))
+
+
+def test_percentiles_are_numpy_percentiles():
+    rng = np.random.default_rng(6)
+    for _ in range(3000):
+        n = int(rng.integers(1, 3000))
+        v = (rng.standard_t(3, (n, 2)) * rng.uniform(0.01, 3)).astype(np.float32).astype(np.float64)
+        v = np.round(v, int(rng.integers(2, 8)))
+        assert np.array_equal(_percentiles(v, (0.5, 99.5)), np.percentile(v, [0.5, 99.5], axis=0))
+        assert _percentiles(v[:, 1], (99.5,))[0] == np.percentile(v[:, 1], 99.5)

@@ -387,7 +387,7 @@ def _depth_components(depth_m, mask, jump_rel, bridge_px, bridge_jump_rel):
         lo3[:, 0] |= lo2[:, -1]
         tol = np.where(lo3, np.float32(bridge_jump_rel), np.float32(jump_rel)) * d
     else:
-        d = np.where(mask, depth_m, 0).astype(np.float32)
+        d = np.where(mask, depth_m, np.float32(0))
         tol = np.float32(jump_rel) * d
     h, w = d.shape
     # Links to the right and down neighbours that lie on the same surface.
@@ -445,11 +445,12 @@ def _bridge_holes(depth_m: np.ndarray, mask: np.ndarray, k: int, jump_rel: float
     kernel = np.ones((k, k), np.uint8)
     d_all = np.asarray(depth_m, np.float32)
     big = np.float32(1e6)
+    pos = d_all > 0
     far = cv2.dilate(d_all, kernel)
-    near_all = cv2.erode(np.where(d_all > 0, d_all, big), kernel)
+    near_all = cv2.erode(np.where(pos, d_all, big), kernel)
     near_fg = cv2.erode(np.where(mask, d_all, big), kernel)
-    fill = (d_all <= 0) & (near_fg < 1e5) & (near_fg <= near_all) & (far - near_all < jump_rel * near_all)
-    d = np.where(mask, d_all, 0).astype(np.float32)
+    fill = ~pos & (near_fg < 1e5) & (near_fg <= near_all) & (far - near_all < jump_rel * near_all)
+    d = np.where(mask, d_all, np.float32(0))
     d[fill] = near_fg[fill]
     return d, mask | fill
 
@@ -642,7 +643,7 @@ def head_center(points: np.ndarray, pixels: np.ndarray, up: np.ndarray, image_si
 
     P = np.asarray(points, dtype=np.float64)
     heights = P @ up
-    top = np.percentile(heights, 99.5) if len(P) > 200 else heights.max()
+    top = _percentiles(heights, (99.5,))[0] if len(P) > 200 else heights.max()
     band = heights > top - band_m
     w, h = image_size
     px = np.asarray(pixels).astype(np.int64)
@@ -793,9 +794,32 @@ def _floor_height_per_metre(rx: np.ndarray, ry: np.ndarray, floor: FloorPlane) -
 
 def _extents(points: np.ndarray, up: np.ndarray, horiz: np.ndarray) -> tuple[float, float]:
     """Height along ``up`` and width along ``horiz`` of points (N, 3): the 0.5-99.5 percentile ranges
-    (robust to a few stray pixels at depth edges); one np.percentile call for both."""
-    q = np.percentile(np.stack([points @ up, points @ horiz], axis=1), [0.5, 99.5], axis=0)
+    (robust to a few stray pixels at depth edges)."""
+    q = _percentiles(np.stack([points @ up, points @ horiz], axis=1), (0.5, 99.5))
     return float(q[1, 0] - q[0, 0]), float(q[1, 1] - q[0, 1])
+
+
+def _percentiles(v: np.ndarray, qs: tuple[float, ...]) -> np.ndarray:
+    """``np.percentile(v, qs, axis=0)`` (linear method) of v (N,) or (N, K) float64, the same values:
+    numpy's virtual index, partition and interpolation done once for all columns, without its
+    per-call overhead (~0.1 ms, several calls a frame).  Falls back to numpy at the ends."""
+    n = v.shape[0]
+    idx = []
+    for q in qs:
+        q = q / 100
+        vi = (n - 1) * q                                    # numpy's virtual index for 'linear'
+        if not (0 <= vi < n - 1):
+            return np.percentile(v, qs, axis=0)
+        idx.append((vi, math.floor(vi)))
+    p = np.partition(v, sorted({k for _, f in idx for k in (f, f + 1)}), axis=0)
+    out = []
+    for vi, f in idx:
+        a, b = p[f], p[f + 1]
+        t = vi - f
+        diff = b - a
+        # numpy's _lerp: from the nearer end, so that the result is exact at t = 0 and t = 1.
+        out.append(b - diff * (1 - t) if t >= 0.5 else a + diff * t)
+    return np.array(out)
 
 
 # Points of a large part looked at first (below) to rule it out without the full percentiles.
