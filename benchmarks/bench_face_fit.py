@@ -73,8 +73,9 @@ def time_tracking(model, cam, lms, priors, cfg, repeats):
         per_frame.append(statistics.median(times))
         per_frame_cpu.append(statistics.median(cpu))
         fits = out
-    # Wall time is what a user sees; CPU time (this process only) is less disturbed by other load.
-    return statistics.median(per_frame), statistics.median(per_frame_cpu), fits
+    # Wall time is what a user sees; CPU time (this process only) is less disturbed by other load.  The
+    # best repeat is the least disturbed one on the shared machine (reported beside the median, not instead).
+    return statistics.median(per_frame), statistics.median(per_frame_cpu), min(per_frame), fits
 
 
 def time_generic_blocks(model, cam, lms, priors, cfg, w_id, repeats):
@@ -101,7 +102,7 @@ def time_generic_blocks(model, cam, lms, priors, cfg, w_id, repeats):
                 times.append(time.perf_counter() - t0)
         per_frame.append(statistics.median(times))
         errs = pts3
-    return statistics.median(per_frame), errs
+    return statistics.median(per_frame), min(per_frame), errs
 
 
 def main() -> int:
@@ -131,16 +132,17 @@ def main() -> int:
     FaceTracker(model, cam, cfg).fit(lms, priors)
     results["keyframe_identity_ms"] = (time.perf_counter() - t0) * 1e3
 
-    med, med_cpu, fits = time_tracking(model, cam, lms, priors, cfg, args.repeats)
+    med, med_cpu, best, fits = time_tracking(model, cam, lms, priors, cfg, args.repeats)
     results["load_average_1min_tracking"] = os.getloadavg()[0]
     err = [np.linalg.norm(f.landmarks_3d - P, axis=1).mean() * 1e3 for f, P in zip(fits, truth[1:])]
     results["tracking_frame_ms"] = med * 1e3
     results["tracking_frame_cpu_ms"] = med_cpu * 1e3
+    results["tracking_frame_ms_best_repeat"] = best * 1e3
     results["tracking_rmse_px_median"] = statistics.median(f.rmse_px for f in fits)
     results["tracking_3d_error_mm_median"] = statistics.median(err)
 
     # The speed / accuracy trade-off of the method's 3 tracking rounds: 1 round.
-    med1, med1_cpu, fits1 = time_tracking(model, cam, lms, priors, FitConfig(rounds=1), args.repeats)
+    med1, med1_cpu, _, fits1 = time_tracking(model, cam, lms, priors, FitConfig(rounds=1), args.repeats)
     results["tracking_frame_ms_1_round"] = med1 * 1e3
     results["tracking_frame_cpu_ms_1_round"] = med1_cpu * 1e3
     results["tracking_3d_error_mm_median_1_round"] = statistics.median(
@@ -148,15 +150,16 @@ def main() -> int:
 
     # Peer: the same loop through the generic block solvers (closed form, no reuse between blocks).
     w_id = FaceTracker(model, cam, cfg).fit(lms, priors).w_id_
-    med_gb, pts_gb = time_generic_blocks(model, cam, lms, priors, cfg, w_id, args.repeats)
+    med_gb, best_gb, pts_gb = time_generic_blocks(model, cam, lms, priors, cfg, w_id, args.repeats)
     results["tracking_frame_ms_generic_blocks"] = med_gb * 1e3
+    results["tracking_frame_ms_generic_blocks_best_repeat"] = best_gb * 1e3
     results["tracking_3d_error_mm_median_generic_blocks"] = statistics.median(
         np.linalg.norm(P3 - P, axis=1).mean() * 1e3 for P3, P in zip(pts_gb, truth[1:]))
     results["speedup_fast_path_vs_generic_blocks"] = med_gb / med
     results["load_average_1min_generic_blocks"] = os.getloadavg()[0]
 
     cfg_ad = FitConfig(jacobian="autograd")
-    med_ad, _, _ = time_tracking(model, cam, lms[:40], priors[:40], cfg_ad, max(1, args.repeats // 2))
+    med_ad, _, _, _ = time_tracking(model, cam, lms[:40], priors[:40], cfg_ad, max(1, args.repeats // 2))
     results["tracking_frame_ms_autograd"] = med_ad * 1e3
     results["speedup_analytic_vs_autograd"] = med_ad / med
     results["target_tracking_frame_ms"] = 1.0
