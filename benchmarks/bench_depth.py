@@ -403,22 +403,27 @@ def _time_pair(frames, camera, cfg, repeats, floor_once=True):
 
     floor = segment_person(frames[0], camera, cfg).floor if floor_once else None
     timed = frames[1:] if floor_once and len(frames) > 1 else frames
-    t_old, t_new = [], []
+    t = {0: [], 1: []}
     for rep in range(repeats):
         for i, raw in enumerate(timed):
             order = (0, 1) if (rep + i) % 2 == 0 else (1, 0)
             for which in order:
                 fn = old_segment_person if which == 0 else segment_person
-                t0 = time.perf_counter()
+                w0, c0 = time.perf_counter(), time.thread_time()
                 fn(raw, camera, cfg, floor=floor)
-                (t_old if which == 0 else t_new).append(time.perf_counter() - t0)
-    return np.array(t_old), np.array(t_new)
+                t[which].append((time.perf_counter() - w0, time.thread_time() - c0))
+    return np.array(t[0]), np.array(t[1])
 
 
 def _summary(t_old, t_new):
-    old_ms, new_ms = float(np.median(t_old) * 1000), float(np.median(t_new) * 1000)
-    return {"old_ms": old_ms, "new_ms": new_ms, "ratio": old_ms / new_ms, "calls": len(t_new),
-            "new_p90_ms": float(np.percentile(t_new, 90) * 1000), "old_p90_ms": float(np.percentile(t_old, 90) * 1000)}
+    """Medians of wall-clock time and of the thread's CPU time (the machine is shared: under load the
+    wall clock also counts the time the thread waited for a core, CPU time does not)."""
+    old_ms, new_ms = float(np.median(t_old[:, 0]) * 1000), float(np.median(t_new[:, 0]) * 1000)
+    old_cpu, new_cpu = float(np.median(t_old[:, 1]) * 1000), float(np.median(t_new[:, 1]) * 1000)
+    return {"old_ms": old_ms, "new_ms": new_ms, "ratio": old_ms / new_ms,
+            "old_cpu_ms": old_cpu, "new_cpu_ms": new_cpu, "ratio_cpu": old_cpu / new_cpu, "calls": len(t_new),
+            "new_p90_ms": float(np.percentile(t_new[:, 0], 90) * 1000),
+            "old_p90_ms": float(np.percentile(t_old[:, 0], 90) * 1000)}
 
 
 def _profile(fn, frames, camera, cfg, top=12):
@@ -460,15 +465,24 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         synthesize(data / args.clip, tmp, frames=args.frames, config=SynthConfig(size=(320, 240), start=args.start))
         cam = Camera.load(Path(tmp) / "intrinsics.json")
-        raws = [cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in sorted((Path(tmp) / "depth").glob("*.png"))]
-    results = {}
+        files = sorted((Path(tmp) / "depth").glob("*.png"))
+        raws = [cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in files]
+        # What the capture's "depth: person + head" stage also times: reading the frame's PNG.
+        t_png = []
+        for _ in range(args.repeats):
+            for f in files:
+                t0 = time.perf_counter()
+                cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+                t_png.append(time.perf_counter() - t0)
+    results = {"png_decode_320x240_ms": float(np.median(t_png) * 1000)}
+    log.info("%-30s %.2f ms (median of %d)", "PNG decode 320x240 uint16", results["png_decode_320x240_ms"], len(t_png))
     load_before = os.getloadavg()
     for name, cfg in (("synth_320x240_tracker_config", DepthConfig(normals=False)),
                       ("synth_320x240_default_config", DepthConfig())):
         results[name] = _summary(*_time_pair(raws, cam, cfg, args.repeats))
         r = results[name]
-        log.info("%-30s old %6.2f ms  new %5.2f ms  (median of %d)  old/new %.1fx", name, r["old_ms"], r["new_ms"],
-                 r["calls"], r["ratio"])
+        log.info("%-30s wall: old %6.2f ms  new %5.2f ms  %.1fx | CPU: old %6.2f ms  new %5.2f ms  %.1fx  (medians of %d)",
+                 name, r["old_ms"], r["new_ms"], r["ratio"], r["old_cpu_ms"], r["new_cpu_ms"], r["ratio_cpu"], r["calls"])
     # Real frames: each its own scene, the floor searched every call (RANSAC included).
     kinect = Camera(np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]]), size=(640, 480))
     devices = json.loads((data / "depth/realsense_d415_person/device_repository.json").read_text())
@@ -481,8 +495,9 @@ def main() -> None:
         frames = [cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in files]
         results[name] = _summary(*_time_pair(frames, camera, DepthConfig(), 3 * args.repeats, floor_once=False))
         r = results[name]
-        log.info("%-30s old %6.2f ms  new %5.2f ms  (median of %d, floor searched)  old/new %.1fx", name,
-                 r["old_ms"], r["new_ms"], r["calls"], r["ratio"])
+        log.info("%-30s wall: old %6.2f ms  new %5.2f ms  %.1fx | CPU: old %6.2f ms  new %5.2f ms  %.1fx  (medians of %d, "
+                 "floor searched)", name, r["old_ms"], r["new_ms"], r["ratio"], r["old_cpu_ms"], r["new_cpu_ms"],
+                 r["ratio_cpu"], r["calls"])
     load_after = os.getloadavg()
     if args.profile:
         from hcap.body.depth import segment_person

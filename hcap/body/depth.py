@@ -390,9 +390,10 @@ def _depth_components(depth_m, mask, jump_rel, bridge_px, bridge_jump_rel):
         d = np.where(mask, depth_m, np.float32(0))
         tol = np.float32(jump_rel) * d
     h, w = d.shape
-    # Links to the right and down neighbours that lie on the same surface.
-    right = mask[:, :-1] & mask[:, 1:] & (np.abs(d[:, 1:] - d[:, :-1]) < np.maximum(tol[:, :-1], tol[:, 1:]))
-    down = mask[:-1, :] & mask[1:, :] & (np.abs(d[1:, :] - d[:-1, :]) < np.maximum(tol[:-1, :], tol[1:, :]))
+    # Links to the right and down neighbours that lie on the same surface (|d1 - d0| and the larger
+    # tolerance by OpenCV on the image views: the same floats, half the time of numpy's temporaries).
+    right = mask[:, :-1] & mask[:, 1:] & _same_surface(d[:, :-1], d[:, 1:], tol[:, :-1], tol[:, 1:])
+    down = mask[:-1, :] & mask[1:, :] & _same_surface(d[:-1, :], d[1:, :], tol[:-1, :], tol[1:, :])
     # A pixel is interior when all of its links inside the mask hold; label the interiors, then give
     # each border pixel the label of a neighbour it links to (so the silhouette keeps its edge pixels).
     broken = np.zeros((h, w), bool)
@@ -434,6 +435,15 @@ def _depth_components(depth_m, mask, jump_rel, bridge_px, bridge_jump_rel):
                       np.maximum(x0 - 2, 0), np.minimum(x0 + bw + 2, w)], axis=1).astype(np.int64)
     counts[0] = 0
     return labels, int(n - 1), boxes, counts
+
+
+def _same_surface(d0, d1, t0, t1) -> np.ndarray:
+    """``|d1 - d0| < max(t0, t1)`` of float32 image views (OpenCV when the views are not empty)."""
+    import cv2
+
+    if d0.size == 0:
+        return np.zeros(d0.shape, bool)
+    return cv2.absdiff(d1, d0) < cv2.max(t0, t1)
 
 
 def _bridge_holes(depth_m: np.ndarray, mask: np.ndarray, k: int, jump_rel: float) -> tuple[np.ndarray, np.ndarray]:
