@@ -23,8 +23,8 @@ default because it is ~10x faster; a test checks the two agree).
 Tracking (:class:`FaceTracker`, w_id held) runs the same (R, T) | w_exp blocks and the same LM rule
 through :class:`HeldIdentityProblem`: the identity-contracted landmark basis precomputed once, the
 closed forms in ~300 tensor ops a frame, and each accepted step's residual reused as the next block's
-linearisation point (~0.6 ms a frame on one core, 2.3-2.6x the generic blocks; tests compare it with
-the autograd tracker frame by frame).
+linearisation point (0.73 ms a frame on one core in ``benchmarks/bench_face_fit.py``, 2.2x the generic
+blocks in the same run; tests compare it with the autograd tracker frame by frame).
 
 Example:
     >>> import numpy as np, torch
