@@ -24,7 +24,7 @@ from hcap.body.model import SkinnedBody
 from hcap.body.prior import PosePrior
 from hcap.body.synth import SynthConfig, synthesize
 from hcap.body.tracking import (BodyTracker, SkinningJacobian, TrackConfig, facing_camera_rotation,
-                                forward_kinematics_by_level, rotation_derivatives, track_folder,
+                                forward_kinematics_by_level, rotation_derivatives, so3_left_jacobian, track_folder,
                                 visible_vertices, world_from_camera)
 from hcap.camera import Camera
 from hcap.cli import main
@@ -173,6 +173,19 @@ def test_rotation_derivatives_match_finite_differences():
         e[a] = h
         fd = (axis_angle_to_matrix(aa + e) - axis_angle_to_matrix(aa - e)) / (2 * h)
         assert torch.allclose(d[..., a], fd, atol=1e-6)
+
+
+def test_left_jacobian_gives_the_autograd_rotation_derivatives():
+    aa = torch.tensor([[0.3, -0.7, 1.1], [1e-6, 0.0, 0.0], [2.9, 0.5, -0.4], [0.0, 0.0, 0.0]])
+    d = rotation_derivatives(aa)                                     # (J, 3, 3, 3) by forward-mode autograd
+    Jl = so3_left_jacobian(aa)
+    R = axis_angle_to_matrix(aa)
+    for a in range(3):
+        w = Jl[:, :, a]
+        skew = torch.zeros(len(aa), 3, 3)
+        skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+        skew = skew - skew.transpose(1, 2)
+        assert torch.allclose(skew @ R, d[..., a], atol=1e-6)
 
 
 def test_skinning_jacobian_equals_jacfwd(body):

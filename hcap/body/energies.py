@@ -96,6 +96,24 @@ class PointToPlaneEnergy(nn.Module):
             r = r * (robust_weights.sqrt() if r.ndim == 1 else robust_weights.sqrt()[:, None])
         return r.reshape(-1) / math.sqrt(max(n, 1))
 
+    def point_jacobian(self, model_points: torch.Tensor, target_normals: torch.Tensor | None,
+                       robust_weights: torch.Tensor | None = None) -> torch.Tensor:
+        """∂ residuals / ∂ model points, per point: (N, 1, 3) point-to-plane or (N, 3, 3) point-to-point
+        (each residual row depends on its own model point only), for the Gauss–Newton chain rule.
+
+        Example:
+            >>> icp = PointToPlaneEnergy()
+            >>> icp.point_jacobian(torch.zeros(4, 3), torch.tensor([[0.0, 0, 1]] * 4))[0].tolist()
+            [[0.0, 0.0, 50.0]]
+        """
+        n = model_points.shape[0]
+        scale = torch.full((n,), CM_PER_M / math.sqrt(max(n, 1)), dtype=model_points.dtype)
+        if robust_weights is not None:
+            scale = scale * robust_weights.sqrt()
+        if target_normals is None:
+            return scale[:, None, None] * torch.eye(3, dtype=model_points.dtype)
+        return (scale[:, None] * target_normals)[:, None, :]
+
     def forward(self, *args, **kwargs) -> torch.Tensor:
         return self.weight * self.residuals(*args, **kwargs).square().sum()
 
@@ -182,6 +200,17 @@ class SilhouetteEnergy(nn.Module):
             d = dist0 + ((uv - uv0) * grad0).sum(-1)
             z = depth0
         return d * z / self.K[0, 0] * CM_PER_M / math.sqrt(max(m, 1))
+
+    def point_jacobian(self, points: torch.Tensor, uv0, dist0, grad0, depth0) -> torch.Tensor:
+        """∂ linearised residuals / ∂ points (M, 1, 3) at points (M, 3) (see :meth:`residuals`)."""
+        m = points.shape[0]
+        x, y, z = points.unbind(-1)
+        z = z.clamp_min(1e-3)
+        fx, fy = self.K[0, 0], self.K[1, 1]
+        s = depth0 / fx * CM_PER_M / math.sqrt(max(m, 1))
+        gu, gv = grad0[:, 0] * fx / z, grad0[:, 1] * fy / z
+        # d(uv)/dv for the pinhole: u = fx x/z + cx, v = fy y/z + cy.
+        return (s[:, None] * torch.stack([gu, gv, -(gu * x + gv * y) / z], -1))[:, None, :]
 
     def linearise(self, points: torch.Tensor):
         """The expansion point for :meth:`residuals`: (uv0, dist0, grad0, depth0) of points (M, 3)."""

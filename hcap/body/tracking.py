@@ -11,7 +11,8 @@ One frame is fitted by a loop of small steps (each a plain function):
 3. the residual vector of all terms of :mod:`hcap.body.energies` (ICP, silhouette, smoothness,
    limits, prior) as a function of ``q`` only, and its Jacobian by ``torch.func.jacfwd``;
 4. a Levenberg–Marquardt step on the small normal equations (3 + 3J unknowns), accepted when
-   the energy drops (:func:`lm_step`).
+   the energy drops (:func:`lm_solve`); the normal equations are accumulated per model vertex
+   (:meth:`BodyTracker._normal_equations`) without forming the residuals' Jacobian.
 
 The first frame starts from the rest pose with the root at the centroid of the person's points,
 upright on the floor normal and facing the camera; every later frame starts from the previous
@@ -179,32 +180,43 @@ def forward_kinematics_by_level(rotations: torch.Tensor, rest_joints: torch.Tens
     that, not arithmetic, is what a small skeleton's Jacobian spends its time on.
     """
     B, J = rotations.shape[:2]
-    par = [int(p) for p in parents.tolist()]
-    levels = _levels(tuple(par))
+    par = tuple(int(p) for p in parents.tolist())
+    levels, parent_slots, order = _level_plan(par)
     rest = rest_joints.to(rotations.dtype)
-    offsets = rest.clone()
-    offsets[1:] = rest[1:] - rest[par[1:]]
+    offsets = rest - torch.cat([torch.zeros(1, 3, dtype=rest.dtype), rest[list(par[1:])]], 0)
     glob_R = rotations[:, :1]
     glob_t = (offsets[0].expand(B, 3) + root_translation)[:, None]
-    index_of = {0: 0}
-    for lev in levels[1:]:
-        pidx = torch.tensor([index_of[par[j]] for j in lev])
+    for lev, pidx in zip(levels[1:], parent_slots):
         Rp = glob_R[:, pidx]
-        tp = glob_t[:, pidx]
         R_new = Rp @ rotations[:, lev]
-        t_new = tp + (Rp @ offsets[lev][..., None]).squeeze(-1)
-        base = glob_R.shape[1]
+        t_new = glob_t[:, pidx] + (Rp @ offsets[lev][..., None]).squeeze(-1)
         glob_R = torch.cat([glob_R, R_new], 1)
         glob_t = torch.cat([glob_t, t_new], 1)
-        for k, j in enumerate(lev):
-            index_of[j] = base + k
-    order = torch.tensor([index_of[j] for j in range(J)])
     Rg = glob_R[:, order]
     tg = glob_t[:, order]
     bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=rotations.dtype).expand(B, J, 1, 4)
     return torch.cat([torch.cat([Rg, tg[..., None]], -1), bottom], -2)
 
 
+def _level_plan(par: tuple):
+    """For a parents tuple: the joints of each tree level (index tensors), the slots of their
+    parents in the level-ordered concatenation, and the permutation back to joint order (cached:
+    building these tensors per call cost as much as the kinematics)."""
+    if par not in _PLAN_CACHE:
+        levels = _levels(par)
+        slot = {0: 0}
+        parent_slots, n = [], 1
+        for lev in levels[1:]:
+            parent_slots.append(torch.tensor([slot[par[j]] for j in lev]))
+            for k, j in enumerate(lev):
+                slot[j] = n + k
+            n += len(lev)
+        order = torch.tensor([slot[j] for j in range(len(par))])
+        _PLAN_CACHE[par] = ([torch.tensor(lev) for lev in levels], parent_slots, order)
+    return _PLAN_CACHE[par]
+
+
+_PLAN_CACHE: dict = {}
 _LEVELS_CACHE: dict = {}
 
 
@@ -237,14 +249,39 @@ def rotation_derivatives(axis_angles: torch.Tensor) -> torch.Tensor:
     return d.permute(1, 2, 3, 0)
 
 
+def so3_left_jacobian(axis_angles: torch.Tensor) -> torch.Tensor:
+    """The left Jacobian J_l (..., 3, 3) of SO(3) at axis-angles (..., 3): turning the axis-angle by
+    ``dθ`` turns its rotation by the global angular velocity ``J_l dθ``, i.e.
+    ``∂R/∂θ_a = [J_l e_a]× R`` — :func:`rotation_derivatives` in closed form, a handful of batched ops.
+
+    ``J_l = I + (1 − cos t)/t² K + (t − sin t)/t³ K²`` with ``K = [θ]×`` and ``t = |θ|``
+    (a Taylor expansion below 1e-4 rad).
+
+    Example:
+        >>> so3_left_jacobian(torch.zeros(1, 3))[0].tolist()
+        [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    """
+    t2 = (axis_angles * axis_angles).sum(-1, keepdim=True)[..., None]
+    small = t2 < 1e-8
+    t2s = torch.where(small, torch.ones_like(t2), t2)
+    t = t2s.sqrt()
+    b = torch.where(small, 0.5 - t2 / 24.0, (1.0 - torch.cos(t)) / t2s)
+    c = torch.where(small, 1.0 / 6.0 - t2 / 120.0, (t - torch.sin(t)) / (t2s * t))
+    x, y, z = axis_angles.unbind(-1)
+    zero = torch.zeros_like(x)
+    K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(axis_angles.shape[:-1] + (3, 3))
+    return torch.eye(3, dtype=axis_angles.dtype).expand_as(K) + b * K + c * (K @ K)
+
+
 class SkinningJacobian:
     """Posed vertices of a subset of a body's mesh and their Jacobian with respect to the pose.
 
     The Jacobian follows the product rule through the kinematic tree: turning joint ``j`` by
     ``dθ_ja`` turns its whole subtree about the joint by the global generator
     ``W_ja = R_p(j) (∂R_j/∂θ_ja R_jᵀ) R_p(j)ᵀ``, so a skinned vertex moves by
-    ``W_ja (Σ_{k ∈ subtree(j)} w_k A_k v̂ − m_j t_j)`` with ``m_j`` its weight in the subtree; the
-    rotation derivatives come from autograd (:func:`rotation_derivatives`).  Equal to
+    ``W_ja (Σ_{k ∈ subtree(j)} w_k A_k v̂ − m_j t_j)`` with ``m_j`` its weight in the subtree.
+    ``W_ja`` is the cross product with the global axis ``R_p(j) J_l(θ_j) e_a``
+    (:func:`so3_left_jacobian`; :func:`rotation_derivatives` is its autograd reference).  Equal to
     ``torch.func.jacfwd`` of the skinning to float precision (tested), at a fraction of its cost.
 
     Args:
@@ -265,9 +302,8 @@ class SkinningJacobian:
                 j = par[j]
         w = body.skin_weights[vertex_index].float()
         self.weights = w
-        # (K, J, J): the vertex's weights restricted to each joint's subtree.
-        self.subtree_weights = w[:, None, :] * subtree[None]
-        self.subtree_mass = self.subtree_weights.sum(-1)
+        # subtree[j, k] = 1 when joint k is in joint j's subtree (j itself included).
+        self.subtree = subtree
         vh = torch.cat([body.rest_vertices[vertex_index].float(), torch.ones(len(vertex_index), 1)], 1)
         self.rest_h = vh
         self.phi = (w[:, :, None] * vh[:, None, :]).reshape(len(vertex_index), J * 4)
@@ -285,21 +321,36 @@ class SkinningJacobian:
         A = self.transforms(q)[3]
         return self.phi @ A.transpose(-1, -2).reshape(-1, 3)
 
-    def __call__(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Posed positions (K, 3) and their Jacobian (K, 3, D) at pose ``q`` (D,)."""
+    def __call__(self, q: torch.Tensor, joints: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Posed positions (K, 3) and their Jacobian (K, 3, D) at pose ``q`` (D,).
+
+        ``joints`` (J',): differentiate by the root translation and these joints' angles only, giving
+        (K, 3, 3 + 3 J') in the order of q (the tracker's held joints are never needed).
+        """
         with torch.no_grad():
             aa, R, G, A = self.transforms(q)
             K = self.rest_h.shape[0]
             J = R.shape[0]
             X = (self.rest_h @ A.reshape(J * 3, 4).T).reshape(K, J, 3)   # each bone's image of each vertex
             v = (self.weights[..., None] * X).sum(1)
-            dR = rotation_derivatives(aa)                                 # (J, 3, 3, 3)
             Rg, tg = G[:, :3, :3], G[:, :3, 3]
             Rp = torch.cat([torch.eye(3)[None], Rg[self.parents[1:]]], 0)
-            gen = Rp[:, None] @ (dR.permute(0, 3, 1, 2) @ R.transpose(1, 2)[:, None]) @ Rp.transpose(1, 2)[:, None]
-            rel = torch.bmm(self.subtree_weights, X) - self.subtree_mass[..., None] * tg[None]   # (K, J, 3)
-            d_rot = torch.einsum("jarc,kjc->krja", gen, rel).reshape(K, 3, 3 * J)
-            d = torch.cat([torch.eye(3).expand(K, 3, 3), d_rot], 2)
+            sub = self.subtree
+            if joints is not None:
+                aa, Rp, tg, sub = aa[joints], Rp[joints], tg[joints], sub[joints]
+            Jn = aa.shape[0]
+            # Global rotation axes (J', 3 xyz, 3 a) of each joint's three angles: Rp J_l.
+            axes = Rp @ so3_left_jacobian(aa)
+            # rel[k, j] = Σ_{l ∈ subtree(j)} w_kl X_kl − m_kj t_j: the part of vertex k that joint j
+            # turns, relative to the joint (one (J', J) x (J, 3K) product).
+            wX = (self.weights[..., None] * X).permute(1, 0, 2).reshape(J, K * 3)
+            mass = self.weights @ sub.T                                    # (K, J')
+            rel = (sub @ wX).reshape(Jn, K, 3).permute(1, 0, 2) - mass[..., None] * tg[None]
+            # d v_k / d θ_ja = axis_ja × rel_kj, written out (cheaper than linalg.cross's broadcast).
+            ax, ay, az = axes[:, 0], axes[:, 1], axes[:, 2]                # (J', 3 a)
+            rx, ry, rz = rel[..., 0:1], rel[..., 1:2], rel[..., 2:3]      # (K, J', 1)
+            d_rot = torch.stack([ay * rz - az * ry, az * rx - ax * rz, ax * ry - ay * rx], 1)
+            d = torch.cat([torch.eye(3).expand(K, 3, 3), d_rot.reshape(K, 3, 3 * Jn)], 2)
         return v, d
 
 
@@ -311,12 +362,15 @@ def lm_step(J: torch.Tensor, r: torch.Tensor, damping: float) -> torch.Tensor:
         >>> lm_step(J, r, 0.0).round(decimals=4).tolist()
         [-1.0, 2.0]
     """
-    H = J.T @ J
-    g = J.T @ r
+    return lm_solve(J.T @ J, J.T @ r, damping)
+
+
+def lm_solve(H: torch.Tensor, g: torch.Tensor, damping: float) -> torch.Tensor:
+    """:func:`lm_step` from the normal equations ``H = JᵀJ`` (D, D) and ``g = Jᵀr`` (D,)."""
     diag = torch.diagonal(H)
     # The epsilon keeps directions no term sees (an unseen finger) from blowing up.
     A = H + torch.diag(damping * diag + 1e-6 * (1.0 + diag.mean()))
-    return -torch.linalg.solve(A.double(), g.double()).to(J.dtype)
+    return -torch.linalg.solve(A.double(), g.double()).to(H.dtype)
 
 
 def facing_camera_rotation(up: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -373,6 +427,11 @@ class BodyTracker:
         wts = body.skin_weights[self._vidx].float()
         vh = torch.cat([body.rest_vertices[self._vidx].float(), torch.ones(len(self._vidx), 1)], 1)
         self._phi = (wts[:, :, None] * vh[:, None, :]).reshape(len(self._vidx), J * 4)
+        # The same for the whole mesh (correspondences pose it once per iteration: a GEMM is ~4x
+        # cheaper than the model's own forward, the same vertices to float precision).
+        wa = body.skin_weights.float()
+        va = torch.cat([body.rest_vertices.float(), torch.ones(V, 1)], 1)
+        self._phi_all = (wa[:, :, None] * va[:, None, :]).reshape(V, J * 4)
         self._skin_jac = SkinningJacobian(body, self._vidx)
         self._const_jac: dict = {}
         self._rng = np.random.default_rng(self.config.seed)
@@ -382,6 +441,7 @@ class BodyTracker:
         for j in held:
             free[3 + 3 * j: 6 + 3 * j] = False
         self._free = torch.from_numpy(np.flatnonzero(free))
+        self._free_joints = torch.tensor([j for j in range(J) if free[3 + 3 * j]])
         # Held joints sit at the prior's mean (the most likely angle), else at rest.
         self._held_value = torch.zeros(D)
         if prior is not None:
@@ -389,14 +449,15 @@ class BodyTracker:
         self._held = torch.from_numpy(np.flatnonzero(~free))
 
     # -- the residual vector -------------------------------------------------------------------
-    def posed_subset(self, q: torch.Tensor) -> torch.Tensor:
-        """Posed positions (K, 3) of the vertex subset at pose ``q`` (D,) (exact linear blend skinning)."""
+    def posed_subset(self, q: torch.Tensor, phi: torch.Tensor | None = None) -> torch.Tensor:
+        """Posed positions (K, 3) of the vertex subset (or of the design matrix ``phi`` given) at
+        pose ``q`` (D,) (exact linear blend skinning)."""
         b = self.body
         J = b.num_joints
         t, aa = split_pose(q[None], J)
         G = forward_kinematics_by_level(axis_angle_to_matrix(aa), b.rest_joints, b.parents, t)
         A = skinning_transforms(G, b.rest_joints)[0, :, :3, :]
-        return self._phi @ A.transpose(-1, -2).reshape(J * 4, 3)
+        return (self._phi if phi is None else phi) @ A.transpose(-1, -2).reshape(J * 4, 3)
 
     def _residual_fn(self, d2m, m2d, sil_data, q_prev, q_prev2):
         """The function q (D,) -> stacked weighted residuals (R,) with correspondences held fixed.
@@ -426,49 +487,75 @@ class BodyTracker:
 
         return residuals
 
-    def _linearise(self, q, d2m, m2d, sil_data, q_prev, q_prev2):
-        """Residuals (R,) and their Jacobian (R, F) over the free entries of q, by the chain rule:
-        the skinning's Jacobian (:class:`SkinningJacobian`) times each point term's derivative with
-        respect to its points (reverse-mode autograd: every residual row depends on one point), and
-        the pose terms' own (autograd; constant for the linear ones, cached)."""
+    def _normal_equations(self, q, d2m, m2d, sil_data, q_prev, q_prev2):
+        """Gauss–Newton normal equations over the free entries of q: ``H = JᵀJ`` (F, F), ``g = Jᵀr``
+        (F,) and the energy ``rᵀr``, by the chain rule without forming J.
+
+        Every point residual depends on one model vertex: its closed-form derivative ``D_i`` with
+        respect to that vertex (``point_jacobian`` of its term) is folded into a 3x3 block per vertex,
+        ``H_v = Σ_i D_iᵀD_i`` and ``g_v = Σ_i D_iᵀ r_i`` (a thousand depth points land on a few hundred
+        vertices), and then ``H = Σ_v ∂v/∂qᵀ H_v ∂v/∂q`` with the skinning's Jacobian
+        (:class:`SkinningJacobian`): two small GEMMs instead of a (rows x F) matrix.  The pose terms
+        add their own (diagonal for smoothness and limits, a constant for the linear prior).
+        ``jacobian = "autograd"`` builds J by torch.func instead (tested equal).
+        """
         sil, sil_idx, lin = sil_data
         w = self.config.weights
         free = self._free
-        v, dv = self._skin_jac(q)
-        dv = dv[..., free]
-        rows, jacs = [], []
+        v, dv = self._skin_jac(q, self._free_joints)
+        K, F = v.shape[0], dv.shape[-1]
+        Hv = torch.zeros(K, 3, 3)
+        gv = torch.zeros(K, 3)
+        energy = torch.zeros(())
 
-        def point_term(idx, fn):
-            P = v[idx].detach().requires_grad_(True)
-            r = fn(P)
-            k = r.numel() // max(P.shape[0], 1)
-            r2 = r.reshape(P.shape[0], k)
-            g = [torch.autograd.grad(r2[:, a].sum(), P, retain_graph=a < k - 1)[0] for a in range(k)]
-            Jt = torch.einsum("ank,nkd->nad", torch.stack(g), dv[idx]).reshape(-1, dv.shape[-1])
-            rows.append(r.detach())
-            jacs.append(Jt)
+        def point_term(idx, r, dr_dv):
+            nonlocal energy
+            rk = r.reshape(dr_dv.shape[0], dr_dv.shape[1])                # (N, k)
+            Hv.index_add_(0, idx, dr_dv.transpose(1, 2) @ dr_dv)
+            gv.index_add_(0, idx, (dr_dv.transpose(1, 2) @ rk[..., None]).squeeze(-1))
+            energy = energy + rk.square().sum()
 
-        for pairs in (d2m, m2d):
-            if pairs is not None and len(pairs[0]):
-                idx, p, n, c = pairs
-                point_term(idx, lambda P: math.sqrt(w.icp) * self.icp.residuals(P, p, n, c))
-        if sil is not None and len(sil_idx):
-            point_term(sil_idx, lambda P: math.sqrt(w.silhouette) * sil.residuals(P, *lin))
+        with torch.no_grad():
+            for pairs in (d2m, m2d):
+                if pairs is not None and len(pairs[0]):
+                    idx, p, n, c = pairs
+                    P = v[idx]
+                    sw = math.sqrt(w.icp)
+                    point_term(idx, sw * self.icp.residuals(P, p, n, c), sw * self.icp.point_jacobian(P, n, c))
+            if sil is not None and len(sil_idx):
+                P = v[sil_idx]
+                sw = math.sqrt(w.silhouette)
+                point_term(sil_idx, sw * sil.residuals(P, *lin), sw * sil.point_jacobian(P, *lin))
+            used = torch.nonzero(Hv.reshape(K, 9).abs().sum(1) > 0).squeeze(1)
+            dvu = dv[used]                                                 # (U, 3, F)
+            H = dvu.reshape(-1, F).T @ (Hv[used] @ dvu).reshape(-1, F)
+            g = dvu.reshape(-1, F).T @ gv[used].reshape(-1)
         qf = q.detach().requires_grad_(True)
+        pose_rows, pose_jacs = [], []
         if q_prev2 is not None and w.smooth > 0:
             # Each row depends on one entry of q: the Jacobian is the diagonal, one backward pass.
             r = math.sqrt(w.smooth) * self.smooth.residuals(qf, q_prev, q_prev2)
-            rows.append(r.detach())
-            jacs.append(torch.diag(torch.autograd.grad(r.sum(), qf)[0])[:, free])
+            pose_rows.append(r.detach())
+            pose_jacs.append(torch.autograd.grad(r.sum(), qf)[0][free])
         r = math.sqrt(w.bound) * self.bound.residuals(qf)
-        rows.append(r.detach())
-        jacs.append(torch.diag(torch.autograd.grad(r.sum(), qf)[0])[:, free])
-        if self.prior is not None and w.prior > 0:
-            if "prior" not in self._const_jac:   # linear in q: its Jacobian is a constant
-                self._const_jac["prior"] = torch.func.jacfwd(self.prior.residuals)(q.detach())[:, free] * math.sqrt(w.prior)
-            rows.append(math.sqrt(w.prior) * self.prior.residuals(q.detach()))
-            jacs.append(self._const_jac["prior"])
-        return torch.cat(rows), torch.cat(jacs)
+        pose_rows.append(r.detach())
+        pose_jacs.append(torch.autograd.grad(r.sum(), qf)[0][free])
+        with torch.no_grad():
+            for r, dj in zip(pose_rows, pose_jacs):                        # diagonal Jacobians (D,) -> free
+                rf = r[free]
+                H = H + torch.diag(dj * dj)
+                g = g + dj * rf
+                energy = energy + r.square().sum()
+            if self.prior is not None and w.prior > 0:
+                if "prior" not in self._const_jac:   # linear in q: its Jacobian, and JᵀJ, are constants
+                    Jp = torch.func.jacfwd(self.prior.residuals)(q.detach())[:, free] * math.sqrt(w.prior)
+                    self._const_jac["prior"] = (Jp, Jp.T @ Jp)
+                Jp, JtJ = self._const_jac["prior"]
+                rp = math.sqrt(w.prior) * self.prior.residuals(q.detach())
+                H = H + JtJ
+                g = g + Jp.T @ rp
+                energy = energy + rp.square().sum()
+        return H, g, float(energy)
 
     # -- one frame ----------------------------------------------------------------------------
     def initial_pose(self, seg: PersonSegment) -> np.ndarray:
@@ -526,7 +613,7 @@ class BodyTracker:
         vidx = self._vidx
         pts_np, pts, all_pts, data_tree, sil = frame.points_np, frame.points, frame.all_points, frame.tree, frame.silhouette
         with torch.no_grad():
-            verts = b(q[None]).vertices[0]
+            verts = self.posed_subset(q, self._phi_all)
             vn = vertex_normals(verts, b.faces)[vidx]
             vs = verts[vidx]
         vs_np, vn_np = vs.numpy(), vn.numpy()
@@ -612,12 +699,12 @@ class BodyTracker:
             if cfg.jacobian == "autograd":
                 r = fn(q)
                 Jm = torch.func.jacfwd(lambda x: fn(torch.index_put(q, (free,), x)))(q[free])
+                H, g, e0 = Jm.T @ Jm, Jm.T @ r, float(r.square().sum())
             else:
-                r, Jm = self._linearise(q, d2m, m2d, (sil, sil_sub, lin), qp, qp2)
-            e0 = float(r.square().sum())
+                H, g, e0 = self._normal_equations(q, d2m, m2d, (sil, sil_sub, lin), qp, qp2)
             for _ in range(4):
                 q_new = q.clone()
-                q_new[free] += lm_step(Jm, r, lam)
+                q_new[free] += lm_solve(H, g, lam)
                 e1 = float(fn(q_new).square().sum())
                 if e1 <= e0:
                     q = q_new
