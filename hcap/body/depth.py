@@ -762,8 +762,7 @@ def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None =
     else:
         normals = np.full((len(ys), 3), np.nan, np.float32)
     # Size of the final silhouette (fragments attached), as _pick_person measures it.
-    horiz = np.cross(up, [0.0, 0.0, 1.0])
-    horiz = horiz / max(np.linalg.norm(horiz), 1e-9)
+    horiz = _horizontal(up)
     height, width = _extents(points, up, horiz)
     head = head_center(points, pixels, up, camera.size, cfg.head_band_m, cfg.head_depth_offset_m)
     log.debug("person: %d px, %.2f m tall, %.2f m wide, %s %.3f", len(points), height, width, cfg.select, best_key)
@@ -783,7 +782,18 @@ def _pixel_rays(camera: Camera, w: int, h: int) -> tuple[np.ndarray, np.ndarray]
 def _points_at(depth: np.ndarray, rx: np.ndarray, ry: np.ndarray, ys: np.ndarray, xs: np.ndarray) -> np.ndarray:
     """Camera-space points (N, 3) float32 of the pixels (ys, xs): the rows of the point image there."""
     z = depth[ys, xs]
-    return np.stack([rx[xs] * z, ry[ys] * z, z], axis=1)
+    out = np.empty((len(z), 3), np.float32)
+    np.multiply(rx[xs], z, out=out[:, 0])
+    np.multiply(ry[ys], z, out=out[:, 1])
+    out[:, 2] = z
+    return out
+
+
+def _horizontal(up: np.ndarray) -> np.ndarray:
+    """(3,) unit ``up × z``: the horizontal direction across the image (np.cross written out; its
+    per-call overhead is several times the arithmetic)."""
+    h = np.array([up[1], -up[0], 0.0], dtype=np.float64)
+    return h / max(float(np.sqrt(h @ h)), 1e-9)
 
 
 # The floor's height per metre of depth on the last pixel grid and floor (one camera, one floor in a
@@ -873,8 +883,7 @@ def _pick_person(labels, measured, counts, depth, rx, ry, boxes, camera, up, cfg
     # Every measured pixel lies in the depth range: area bounds from the count alone (a hair of slack
     # for the float rounding of the sum).
     lo_m2, hi_m2 = cfg.min_depth_m ** 2 * (1 - 1e-9) / fxfy, cfg.max_depth_m ** 2 * (1 + 1e-9) / fxfy
-    horiz = np.cross(up, [0.0, 0.0, 1.0])
-    horiz = horiz / max(np.linalg.norm(horiz), 1e-9)
+    horiz = _horizontal(up)
     best, best_key, best_size = -1, None, (0.0, 0.0)
     min_px = 20
     for lab in np.flatnonzero(counts >= min_px):
