@@ -158,6 +158,7 @@ def main() -> int:
            "hcap": bench_hcap(args.model, test_dir, args.repeats)}
     peer = bench_dlib(test_dir, args.repeats)
     res["dlib"] = peer
+    res["load_average_end"] = os.getloadavg()  # a shared machine: the load before and after the run
     h = res["hcap"]
     print(f"hcap LBF ({h['model_mb']} MB): NME inter-pupil {h['accuracy']['nme_interpupil']:.2f} %, inter-ocular "
           f"{h['accuracy']['nme_interocular']:.2f} %, AUC@0.08 {h['accuracy']['auc_08']:.3f}, failure@8 % "

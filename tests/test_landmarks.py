@@ -164,6 +164,13 @@ def test_onnx_matches_native_predictor(small_model, tmp_path):
     assert det.metadata["box_convention"]["scale"] == pytest.approx(ts.convention.scale)
 
 
+def test_lbf_config_file_is_the_dataclass_defaults():
+    from hcap.config import load_config
+    from training.cli import LBFConfig
+
+    assert load_config(LBFConfig, ROOT / "configs" / "lbf.toml", section="lbf") == LBFConfig()
+
+
 def test_hcap_train_cli_writes_a_model(tmp_path, shared_data):
     folder = shared_data("faces68/train")
     cfg = tmp_path / "lbf.toml"

@@ -27,25 +27,30 @@ log = logging.getLogger("hcap.train")
 
 @dataclasses.dataclass
 class LBFConfig:
-    """The ``[lbf]`` table of ``configs/lbf.toml``: LBFRegressor parameters (see its docstring)."""
+    """The ``[lbf]`` table of ``configs/lbf.toml``: LBFRegressor parameters (see its docstring).
 
-    n_stages: int = 6
-    n_trees: int = 5
+    Defaults = the shipped default model's configuration (``configs/lbf.toml``, reasons there;
+    ``annotation_offset_x`` is a property of the 300-W annotations: set 0 for other data unless
+    measured, see :class:`training.lbf.LBFRegressor`).
+    """
+
+    n_stages: int = 7
+    n_trees: int = 4
     tree_depth: int = 5
     n_pool: int = 48
     n_candidates: int = 400
-    radii: tuple = (0.30, 0.20, 0.14, 0.10, 0.07, 0.05)
-    n_init: int = 4
+    radii: tuple = (0.30, 0.22, 0.16, 0.12, 0.09, 0.07, 0.05)
+    n_init: int = 8
     flip: bool = True
-    annotation_offset_x: float = 0.0
+    annotation_offset_x: float = 1.06
     jitter_scale: float = 0.08
     jitter_shift: float = 0.05
     jitter_rotation_deg: float = 10.0
-    subsample: float = 0.25
+    subsample: float = 0.15
     max_features: float = 0.15
     min_samples_leaf: int = 5
     ridge_alpha: float = 8.0
-    alpha_grid: tuple = ()
+    alpha_grid: tuple = (2.0, 4.0, 8.0)
     validation_fraction: float = 0.1
     n_components: int = 48
     cg_iterations: int = 30
