@@ -185,8 +185,7 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
         N("Transpose", ["init_d"], ["init_planar"], perm=[0, 2, 1]),
         N("Reshape", ["init_planar", c("s2l", np.array([-1, 2 * n_points], np.int64))], ["cur_0"]),
     ]
-    c("sim", sim)
-    c("rot", rot)
+    c("sim_rot", sim @ rot)   # state @ sim = [a, b]; [a, b] @ rot = [a, -b, b, a]: one MatMul
     c("s22", np.array([-1, 2, 2], np.int64))
     c("s2lp", np.array([-1, 2, n_points, p], np.int64))
     c("s2l1", np.array([-1, 2, n_points, 1], np.int64))
@@ -215,9 +214,8 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
         w_dtype = np.float32 if n_points * n_trees * 32768 <= 2 ** 24 else np.int32
         attrs = _tree_ensemble_attrs(uniq, thr.reshape(n_points * n_trees, -1), depth, feature_of_node)
         nodes += [
-            # similarity [a, b] and R = [[a, -b], [b, a]] as [a, -b, b, a]  (B, 4)
-            N("MatMul", [cur, "sim"], [t + "ab"]),
-            N("MatMul", [t + "ab", "rot"], [t + "r4"]),
+            # similarity R = [[a, -b], [b, a]] as [a, -b, b, a]  (B, 4)
+            N("MatMul", [cur, "sim_rot"], [t + "r4"]),
             # pool points (B, 2, L, P) in pixels: (box origin + 0.5 + size * shape) + (size * R) offsets,
             # then the nearest pixel, clamped, as a linear index y * W + x + image * H * W
             N("Mul", [t + "r4", "bwh4"], [t + "rs4"]),                                  # rows scaled by w, h
