@@ -2,7 +2,7 @@
 
 Every clip is retargeted onto the default body (``hcap.body.retarget``) and subsampled to 30 fps; the
 prior is a Gaussian of the local joint rotations of joints 1..30 (axis-angle, 90 dimensions) with
-Ledoit–Wolf shrinkage (``hcap.body.prior``).
+shrinkage 0.03 chosen by leave-one-clip-out log-likelihood (``--cv``; ``hcap.body.prior``).
 
 Held out (never used for the prior, so tracking accuracy can be measured on unseen motion):
 ``cmu_mb/fairmotion_01_01.bvh`` (the only MotionBuilder clip, on the default body's own skeleton),
@@ -44,22 +44,53 @@ def clip_lists(mocap: Path) -> tuple[list[Path], list[Path]]:
     return train, held
 
 
+def leave_one_clip_out(train: list[Path], body, fps: float,
+                       candidates=("ledoit-wolf", 0.01, 0.03, 0.1, 0.2, 0.4)) -> dict:
+    """Mean log-likelihood of each left-out training clip under the prior fitted on the others, per
+    shrinkage: how well the prior generalises to motion it has not seen (the held-out test clips
+    stay unused)."""
+    from hcap.body.prior import GaussianPosePrior, clip_angles, glitch_frames
+
+    data = []
+    for p in train:
+        X, obs = clip_angles(p, body, fps)
+        X = X[~glitch_frames(X, 150.0)]
+        data.append((X, np.broadcast_to(obs, X.shape)))
+    out = {}
+    for s in candidates:
+        lls = []
+        for i in range(len(data)):
+            rest = [d for j, d in enumerate(data) if j != i]
+            est = GaussianPosePrior(shrinkage=s).fit(np.concatenate([d[0] for d in rest]), np.concatenate([d[1] for d in rest]))
+            lls.append(float(np.mean(est.score_samples(data[i][0]))))
+        out[s] = float(np.mean(lls))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "hcap" / "assets" / "pose_prior_cmu.npz")
     ap.add_argument("--fps", type=float, default=30.0)
+    ap.add_argument("--shrinkage", default="0.03",
+                    help="'ledoit-wolf' or a value in [0, 1]; the default was chosen by leave-one-clip-out "
+                         "log-likelihood on the training clips (--cv prints it)")
+    ap.add_argument("--cv", action="store_true", help="print the leave-one-clip-out log-likelihood of candidate shrinkages")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     import torch
 
     torch.set_num_threads(1)
     from hcap.body.model import SkinnedBody
-    from hcap.body.prior import clip_angles, fit_prior_from_bvh
+    from hcap.body.prior import GaussianPosePrior, clip_angles, fit_prior_from_bvh
 
     mocap = shared_data_dir() / "mocap"
     train, held = clip_lists(mocap)
     body = SkinnedBody.load("default")
-    fit = fit_prior_from_bvh(train, body, fps=args.fps)
+    shrinkage = args.shrinkage if args.shrinkage == "ledoit-wolf" else float(args.shrinkage)
+    if args.cv:
+        for s, ll in leave_one_clip_out(train, body, args.fps).items():
+            log.info("shrinkage %s: leave-one-clip-out mean log-likelihood %.2f", s, ll)
+    fit = fit_prior_from_bvh(train, body, fps=args.fps, estimator=GaussianPosePrior(shrinkage=shrinkage))
     est = fit.estimator
     D = est.mean_.shape[0]
     train_d2 = np.concatenate([est.mahalanobis_sq(clip_angles(p, body, args.fps)[0]) for p in train[:: max(1, len(train) // 8)]])
