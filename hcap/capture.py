@@ -419,7 +419,8 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
         t0 = time.perf_counter()
         raw = depth_src.read_raw(k)
         try:
-            seg = segment_person(raw, cam_d, floor=floor, source=depth_src.files[k])
+            # The tracker's own preprocessing settings: it reads no depth normals, so none are computed.
+            seg = segment_person(raw, cam_d, tracker.config.depth, floor=floor, source=depth_src.files[k])
         except NoPersonError as exc:
             log.info("frame %d: %s", k, exc)
             seg = None
