@@ -121,11 +121,11 @@ def _tree_ensemble_attrs(pairs_used: np.ndarray, thr: np.ndarray, depth: int, fe
 def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
     """The ONNX model of fitted LBF ``model`` (a :class:`training.lbf.LBFRegressor`).
 
-    The graph is written for few operators per stage (onnxruntime's per-node cost dominates at
-    batch 1): the similarity is one MatMul (the mean shape is centred, so the current shape needs
-    no centring), pool points are one (B, 2, 2) x (2, L*P) MatMul in the planar layout, the
-    regression is Gather + integer ReduceSum + one MatMul with the scaled basis, and the rotation
-    of the increment is one batched MatMul.
+    The graph is written for the kernels onnxruntime runs fastest, not for few nodes (a node costs
+    only ~0.2 us, measured): the similarity is one MatMul (the mean shape is centred, so the
+    current shape needs no centring), pool points are one (B, 2, 2) x (2, L*P) MatMul in the
+    planar layout, pixels are read by GatherElements, the regression is Gather + exact ReduceSum
+    + one MatMul with the scaled basis, and the rotation of the increment is one batched MatMul.
     """
     if not hasattr(model, "weights_"):
         raise ValueError("the LBF model is not fitted")
