@@ -321,18 +321,21 @@ class SkinningJacobian:
         A = self.transforms(q)[3]
         return self.phi @ A.transpose(-1, -2).reshape(-1, 3)
 
-    def __call__(self, q: torch.Tensor, joints: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def __call__(self, q: torch.Tensor, joints: torch.Tensor | None = None,
+                 rows: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Posed positions (K, 3) and their Jacobian (K, 3, D) at pose ``q`` (D,).
 
         ``joints`` (J',): differentiate by the root translation and these joints' angles only, giving
         (K, 3, 3 + 3 J') in the order of q (the tracker's held joints are never needed).
+        ``rows`` (K',): only these vertices of the subset (K' rows out).
         """
         with torch.no_grad():
             aa, R, G, A = self.transforms(q)
-            K = self.rest_h.shape[0]
+            rest_h, weights = (self.rest_h, self.weights) if rows is None else (self.rest_h[rows], self.weights[rows])
+            K = rest_h.shape[0]
             J = R.shape[0]
-            X = (self.rest_h @ A.reshape(J * 3, 4).T).reshape(K, J, 3)   # each bone's image of each vertex
-            v = (self.weights[..., None] * X).sum(1)
+            X = (rest_h @ A.reshape(J * 3, 4).T).reshape(K, J, 3)   # each bone's image of each vertex
+            v = (weights[..., None] * X).sum(1)
             Rg, tg = G[:, :3, :3], G[:, :3, 3]
             Rp = torch.cat([torch.eye(3)[None], Rg[self.parents[1:]]], 0)
             sub = self.subtree
@@ -343,8 +346,8 @@ class SkinningJacobian:
             axes = Rp @ so3_left_jacobian(aa)
             # rel[k, j] = Σ_{l ∈ subtree(j)} w_kl X_kl − m_kj t_j: the part of vertex k that joint j
             # turns, relative to the joint (one (J', J) x (J, 3K) product).
-            wX = (self.weights[..., None] * X).permute(1, 0, 2).reshape(J, K * 3)
-            mass = self.weights @ sub.T                                    # (K, J')
+            wX = (weights[..., None] * X).permute(1, 0, 2).reshape(J, K * 3)
+            mass = weights @ sub.T                                         # (K, J')
             rel = (sub @ wX).reshape(Jn, K, 3).permute(1, 0, 2) - mass[..., None] * tg[None]
             # d v_k / d θ_ja = axis_ja × rel_kj, written out (cheaper than linalg.cross's broadcast).
             ax, ay, az = axes[:, 0], axes[:, 1], axes[:, 2]                # (J', 3 a)
@@ -502,8 +505,9 @@ class BodyTracker:
         sil, sil_idx, lin = sil_data
         w = self.config.weights
         free = self._free
-        v, dv = self._skin_jac(q, self._free_joints)
-        K, F = v.shape[0], dv.shape[-1]
+        with torch.no_grad():
+            v = self.posed_subset(q)
+        K, F = v.shape[0], len(free)
         Hv = torch.zeros(K, 3, 3)
         gv = torch.zeros(K, 3)
         energy = torch.zeros(())
@@ -526,8 +530,10 @@ class BodyTracker:
                 P = v[sil_idx]
                 sw = math.sqrt(w.silhouette)
                 point_term(sil_idx, sw * sil.residuals(P, *lin), sw * sil.point_jacobian(P, *lin))
+            # Only vertices some residual depends on (about half: the silhouette rows of vertices inside
+            # the silhouette are zero) need the skinning's Jacobian.
             used = torch.nonzero(Hv.reshape(K, 9).abs().sum(1) > 0).squeeze(1)
-            dvu = dv[used]                                                 # (U, 3, F)
+            dvu = self._skin_jac(q, self._free_joints, used)[1]            # (U, 3, F)
             H = dvu.reshape(-1, F).T @ (Hv[used] @ dvu).reshape(-1, F)
             g = dvu.reshape(-1, F).T @ gv[used].reshape(-1)
         qf = q.detach().requires_grad_(True)
