@@ -140,6 +140,12 @@ def test_joint_limits_in_degrees(body):
     assert math.isclose(float(e(q)), 20.0 * 4.0, rel_tol=1e-3)
 
 
+def test_prior_jacobian_equals_jacfwd(body, prior):
+    e = PosePriorEnergy.from_pose_prior(prior)
+    q = torch.randn(body.pose_dim) * 0.3
+    assert torch.allclose(e.jacobian(body.pose_dim), torch.func.jacfwd(e.residuals)(q), atol=1e-6)
+
+
 def test_prior_energy_equals_the_priors_own_mahalanobis(body, prior):
     e = PosePriorEnergy.from_pose_prior(prior)
     q = torch.randn(body.pose_dim) * 0.3

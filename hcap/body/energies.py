@@ -301,5 +301,13 @@ class PosePriorEnergy(nn.Module):
         _check("q", q, (None,))
         return (q[self.index] - self.mean) @ self.chol
 
+    def jacobian(self, pose_dim: int) -> torch.Tensor:
+        """∂ residuals / ∂ q (K, D), a constant (the residuals are linear in q): ``cholᵀ`` in the
+        prior's columns.  Written out rather than by ``torch.func.jacfwd``, whose first call imports
+        torch's compiler stack (~2 s on the first tracked frame)."""
+        J = torch.zeros(self.mean.shape[0], pose_dim, dtype=self.chol.dtype)
+        J[:, self.index] = self.chol.T
+        return J
+
     def forward(self, q: torch.Tensor) -> torch.Tensor:
         return self.weight * self.residuals(q).square().sum()

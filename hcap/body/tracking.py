@@ -554,7 +554,7 @@ class BodyTracker:
                 energy = energy + r.square().sum()
             if self.prior is not None and w.prior > 0:
                 if "prior" not in self._const_jac:   # linear in q: its Jacobian, and JᵀJ, are constants
-                    Jp = torch.func.jacfwd(self.prior.residuals)(q.detach())[:, free] * math.sqrt(w.prior)
+                    Jp = self.prior.jacobian(q.shape[0])[:, free] * math.sqrt(w.prior)
                     self._const_jac["prior"] = (Jp, Jp.T @ Jp)
                 Jp, JtJ = self._const_jac["prior"]
                 rp = math.sqrt(w.prior) * self.prior.residuals(q.detach())
