@@ -75,6 +75,10 @@ class CaptureConfig:
     # Re-detection runs the landmark model's own face detector in the ROI grown this many times
     # (the head's projection is known to a few centimetres; 0 disables it).
     roi_search: float = 3.0
+    # ... on a copy scaled so the expected face is this many pixels wide (0: full resolution): still
+    # well above the cascade's 40 px minimum size, while a long-focus face is 100-200 px wide
+    # (measured on simulated sessions: 19 ms a search at full size, 10.6 ms at 64 px, same faces found).
+    roi_face_px: float = 64.0
     # A face fit whose reprojection RMSE exceeds this (pixels) is treated as lost.
     face_max_rmse_px: float = 6.0
     # Refits of a frame with the translation prior re-placed by its fitted rotation (needed when
@@ -82,10 +86,11 @@ class CaptureConfig:
     prior_refits: int = 3
     # Also fit every face without the depth prior (colour only), for the comparison of the method.
     compare_color_only: bool = False
-    # Segment the next depth frame in a second thread while the body of this one is fitted.  Off:
-    # on the shared 2-core machine (load ~6) it was slower (pass 1: 10.6 s vs 7.8 s for 90 frames);
-    # worth trying on a quiet machine, where the second core is free.
-    prefetch_depth: bool = False
+    # Segment the next depth frame in a second thread while the body of this one is fitted (the
+    # same results: the floor is fixed once found; tested).  Since the segmentation is ~5 ms it
+    # gains 10-15 % of pass 1 (measured at load 3: 5.9-6.6 s against 6.9 s for 90 frames); under
+    # heavy load (~6, no free core) it was slower (10.6 s against 7.8 s with the old segmentation).
+    prefetch_depth: bool = True
     # Write the overlay videos (face landmarks + model on the face video, model on depth).
     overlays: bool = True
     # onnxruntime threads of the landmark detector.
@@ -690,9 +695,20 @@ def _boxes_in_roi(detector, gray: np.ndarray, roi: np.ndarray, cfg: CaptureConfi
     x1, y1 = np.minimum([w, h], np.ceil(c + half)).astype(int)
     if x1 - x0 < 24 or y1 - y0 < 24:
         return []
-    boxes = np.asarray(find(np.ascontiguousarray(gray[y0:y1, x0:x1])), dtype=np.float32).reshape(-1, 4)
+    crop = gray[y0:y1, x0:x1]
+    # The face's size is known from the ROI: search a copy scaled so the face is ~cfg.roi_face_px
+    # wide (a Haar cascade's cost grows with the pixels it scans).
+    scale = min(1.0, cfg.roi_face_px / max(float(roi[2]), 1.0)) if cfg.roi_face_px > 0 else 1.0
+    if scale < 1.0:
+        import cv2
+
+        crop = cv2.resize(crop, (max(24, round(crop.shape[1] * scale)), max(24, round(crop.shape[0] * scale))),
+                          interpolation=cv2.INTER_AREA)
+        scale = crop.shape[1] / (x1 - x0)
+    boxes = np.asarray(find(np.ascontiguousarray(crop)), dtype=np.float32).reshape(-1, 4)
     if len(boxes) == 0:
         return []
+    boxes /= scale
     boxes[:, :2] += [x0, y0]
     d = np.linalg.norm(boxes[:, :2] + boxes[:, 2:] / 2 - c, axis=1)
     return [boxes[int(np.argmin(d))]]

@@ -134,6 +134,14 @@ def test_resume_continues_from_the_last_finished_frame(session, captured, tmp_pa
     assert np.allclose(full.params["q_depth_body"], ref["q_depth_body"], atol=1e-5)
 
 
+def test_depth_prefetch_gives_the_same_fits(session, captured, tmp_path):
+    assert CaptureConfig().prefetch_depth            # the captured fixture ran with it
+    res = capture(session, tmp_path / "out", CaptureConfig(overlays=False, prefetch_depth=False), resume=False,
+                  progress=False, max_frames=12)
+    ref = captured[1].params
+    assert np.array_equal(res.params["q_depth_body"], ref["q_depth_body"][:12])
+
+
 def test_session_errors_name_the_file(tmp_path):
     with pytest.raises(InputError, match="session file not found"):
         load_session(tmp_path)
