@@ -294,6 +294,7 @@ class SkinningJacobian:
         J = body.num_joints
         par = body.parents.tolist()
         self.parents = par
+        self._last = None
         subtree = torch.zeros(J, J)
         for k in range(J):
             j = k
@@ -309,6 +310,18 @@ class SkinningJacobian:
         self.phi = (w[:, :, None] * vh[:, None, :]).reshape(len(vertex_index), J * 4)
 
     def transforms(self, q: torch.Tensor):
+        """(axis-angles (J, 3), rotations (J, 3, 3), global transforms (J, 4, 4), skinning transforms
+        (J, 3, 4)) at pose ``q`` (D,).  The last pose's are kept: a Gauss–Newton iteration needs them
+        for its correspondences and its normal equations at the same pose (plain tensors only)."""
+        key = q.detach().numpy().tobytes() if type(q) is torch.Tensor and not q.requires_grad else None
+        if key is not None and self._last is not None and self._last[0] == key:
+            return self._last[1]
+        out = self._transforms(q)
+        if key is not None:
+            self._last = (key, out)
+        return out
+
+    def _transforms(self, q: torch.Tensor):
         b = self.body
         t, aa = split_pose(q[None], b.num_joints)
         R = axis_angle_to_matrix(aa)
@@ -330,7 +343,7 @@ class SkinningJacobian:
         ``rows`` (K',): only these vertices of the subset (K' rows out).
         """
         with torch.no_grad():
-            aa, R, G, A = self.transforms(q)
+            aa, R, G, A = self.transforms(q.detach())
             rest_h, weights = (self.rest_h, self.weights) if rows is None else (self.rest_h[rows], self.weights[rows])
             K = rest_h.shape[0]
             J = R.shape[0]
@@ -506,7 +519,8 @@ class BodyTracker:
         w = self.config.weights
         free = self._free
         with torch.no_grad():
-            v = self.posed_subset(q)
+            A = self._skin_jac.transforms(q.detach())[3]
+            v = self._phi @ A.transpose(-1, -2).reshape(-1, 3)
         K, F = v.shape[0], len(free)
         Hv = torch.zeros(K, 3, 3)
         gv = torch.zeros(K, 3)
@@ -619,7 +633,8 @@ class BodyTracker:
         vidx = self._vidx
         pts_np, pts, all_pts, data_tree, sil = frame.points_np, frame.points, frame.all_points, frame.tree, frame.silhouette
         with torch.no_grad():
-            verts = self.posed_subset(q, self._phi_all)
+            A = self._skin_jac.transforms(q.detach())[3]
+            verts = self._phi_all @ A.transpose(-1, -2).reshape(-1, 3)
             vn = vertex_normals(verts, b.faces)[vidx]
             vs = verts[vidx]
         vs_np, vn_np = vs.numpy(), vn.numpy()
