@@ -24,7 +24,7 @@ from hcap.body.model import SkinnedBody
 from hcap.body.prior import PosePrior
 from hcap.body.synth import SynthConfig, synthesize
 from hcap.body.tracking import (BodyTracker, SkinningJacobian, TrackConfig, facing_camera_rotation,
-                                forward_kinematics_by_level, rotation_derivatives, so3_left_jacobian, track_folder,
+                                forward_kinematics_by_doubling, rotation_derivatives, so3_left_jacobian, track_folder,
                                 visible_vertices, world_from_camera)
 from hcap.camera import Camera
 from hcap.cli import main
@@ -160,13 +160,13 @@ def test_prior_energy_equals_the_priors_own_mahalanobis(body, prior):
 
 
 # -- kinematics and Jacobians ---------------------------------------------------------------------
-def test_level_fk_equals_the_body_fk(body):
+def test_doubling_fk_equals_the_body_fk(body):
     from hcap.body.lbs import forward_kinematics
 
     q = torch.randn(3, body.pose_dim) * 0.4
     R = axis_angle_to_matrix(q[:, 3:].reshape(3, -1, 3))
     a = forward_kinematics(R, body.rest_joints, body.parents, q[:, :3])
-    b = forward_kinematics_by_level(R, body.rest_joints, body.parents, q[:, :3])
+    b = forward_kinematics_by_doubling(R, body.rest_joints, body.parents, q[:, :3])
     assert torch.allclose(a, b, atol=1e-6)
 
 

@@ -171,62 +171,55 @@ def visible_vertices(points: np.ndarray, normals: np.ndarray, camera: Camera, to
     return (P[:, 2] > 1e-3) & facing & (P[:, 2] <= zbuf[cells(P)] + tolerance_m)
 
 
-def forward_kinematics_by_level(rotations: torch.Tensor, rest_joints: torch.Tensor, parents: torch.Tensor,
-                                root_translation: torch.Tensor) -> torch.Tensor:
-    """:func:`hcap.body.lbs.forward_kinematics` computed one tree level at a time.
+def forward_kinematics_by_doubling(rotations: torch.Tensor, rest_joints: torch.Tensor, parents: torch.Tensor,
+                                   root_translation: torch.Tensor) -> torch.Tensor:
+    """:func:`hcap.body.lbs.forward_kinematics` by pointer doubling: the same transforms (B, J, 4, 4).
 
-    The same transforms (B, J, 4, 4), but ~10 batched steps for a 31-joint body instead of 30
-    sequential ones: under ``torch.func.jacfwd`` every step costs a dispatch per tangent batch, and
-    that, not arithmetic, is what a small skeleton's Jacobian spends its time on.
+    Each joint's local transform is composed with its ancestor's ``2^k`` levels up, for
+    ``k = 0, 1, ...``: after ``ceil(log2(depth + 1))`` rounds (4 for a 31-joint body, against 30
+    sequential products or ~10 levels) every joint holds its global transform.  A handful of batched
+    products instead of a Python loop: on a small skeleton dispatch, not arithmetic, is the cost,
+    also under ``torch.func.jacfwd``.
+
+    Example:
+        >>> R = torch.eye(3).expand(1, 3, 3, 3); rest = torch.tensor([[0.0, 0, 0], [0, 1, 0], [0, 2, 0]])
+        >>> G = forward_kinematics_by_doubling(R, rest, torch.tensor([-1, 0, 1]), torch.tensor([[1.0, 0, 0]]))
+        >>> G[0, :, :3, 3].tolist()
+        [[1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [1.0, 2.0, 0.0]]
     """
     B, J = rotations.shape[:2]
-    par = tuple(int(p) for p in parents.tolist())
-    levels, parent_slots, order = _level_plan(par)
+    ancestors = _doubling_plan(tuple(int(p) for p in parents.tolist()))
     rest = rest_joints.to(rotations.dtype)
-    offsets = rest - torch.cat([torch.zeros(1, 3, dtype=rest.dtype), rest[list(par[1:])]], 0)
-    glob_R = rotations[:, :1]
-    glob_t = (offsets[0].expand(B, 3) + root_translation)[:, None]
-    for lev, pidx in zip(levels[1:], parent_slots):
-        Rp = glob_R[:, pidx]
-        R_new = Rp @ rotations[:, lev]
-        t_new = glob_t[:, pidx] + (Rp @ offsets[lev][..., None]).squeeze(-1)
-        glob_R = torch.cat([glob_R, R_new], 1)
-        glob_t = torch.cat([glob_t, t_new], 1)
-    Rg = glob_R[:, order]
-    tg = glob_t[:, order]
+    par = ancestors[0][:J]
+    offsets = rest - torch.where((par < J)[:, None], rest[par.clamp(max=J - 1)], torch.zeros_like(rest))
+    t = offsets.expand(B, J, 3).clone()
+    t[:, 0] = t[:, 0] + root_translation
     bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=rotations.dtype).expand(B, J, 1, 4)
-    return torch.cat([torch.cat([Rg, tg[..., None]], -1), bottom], -2)
+    local = torch.cat([torch.cat([rotations, t[..., None]], -1), bottom], -2)
+    # Slot J is the identity: the "ancestor" of the root and beyond.
+    P = torch.cat([local, torch.eye(4, dtype=rotations.dtype).expand(B, 1, 4, 4)], 1)
+    for anc in ancestors:
+        P = P[:, anc] @ P
+    return P[:, :J]
 
 
-def _level_plan(par: tuple):
-    """For a parents tuple: the joints of each tree level (index tensors), the slots of their
-    parents in the level-ordered concatenation, and the permutation back to joint order (cached:
-    building these tensors per call cost as much as the kinematics)."""
+def _doubling_plan(par: tuple) -> list[torch.Tensor]:
+    """The ancestor ``2^k`` levels up of every joint (J + 1,) for each round (cached); J = none."""
     if par not in _PLAN_CACHE:
-        levels = _levels(par)
-        slot = {0: 0}
-        parent_slots, n = [], 1
-        for lev in levels[1:]:
-            parent_slots.append(torch.tensor([slot[par[j]] for j in lev]))
-            for k, j in enumerate(lev):
-                slot[j] = n + k
-            n += len(lev)
-        order = torch.tensor([slot[j] for j in range(len(par))])
-        _PLAN_CACHE[par] = ([torch.tensor(lev) for lev in levels], parent_slots, order)
+        J = len(par)
+        anc = torch.tensor([p if p >= 0 else J for p in par] + [J])
+        depth = [0] * J
+        for j in range(1, J):
+            depth[j] = depth[par[j]] + 1
+        rounds = []
+        for _ in range(max(1, math.ceil(math.log2(max(depth) + 1)))):
+            rounds.append(anc)
+            anc = anc[anc]
+        _PLAN_CACHE[par] = rounds
     return _PLAN_CACHE[par]
 
 
 _PLAN_CACHE: dict = {}
-_LEVELS_CACHE: dict = {}
-
-
-def _levels(par: tuple) -> list[list[int]]:
-    if par not in _LEVELS_CACHE:
-        depth = [0] * len(par)
-        for j in range(1, len(par)):
-            depth[j] = depth[par[j]] + 1
-        _LEVELS_CACHE[par] = [[j for j in range(len(par)) if depth[j] == d] for d in range(max(depth) + 1)]
-    return _LEVELS_CACHE[par]
 
 
 def rotation_derivatives(axis_angles: torch.Tensor) -> torch.Tensor:
@@ -325,7 +318,7 @@ class SkinningJacobian:
         b = self.body
         t, aa = split_pose(q[None], b.num_joints)
         R = axis_angle_to_matrix(aa)
-        G = forward_kinematics_by_level(R, b.rest_joints, b.parents, t)
+        G = forward_kinematics_by_doubling(R, b.rest_joints, b.parents, t)
         A = skinning_transforms(G, b.rest_joints)[0, :, :3, :]
         return aa[0], R[0], G[0], A
 
@@ -471,7 +464,7 @@ class BodyTracker:
         b = self.body
         J = b.num_joints
         t, aa = split_pose(q[None], J)
-        G = forward_kinematics_by_level(axis_angle_to_matrix(aa), b.rest_joints, b.parents, t)
+        G = forward_kinematics_by_doubling(axis_angle_to_matrix(aa), b.rest_joints, b.parents, t)
         A = skinning_transforms(G, b.rest_joints)[0, :, :3, :]
         return (self._phi if phi is None else phi) @ A.transpose(-1, -2).reshape(J * 4, 3)
 
