@@ -306,7 +306,8 @@ class SkinningJacobian:
         """(axis-angles (J, 3), rotations (J, 3, 3), global transforms (J, 4, 4), skinning transforms
         (J, 3, 4)) at pose ``q`` (D,).  The last pose's are kept: a Gauss–Newton iteration needs them
         for its correspondences and its normal equations at the same pose (plain tensors only)."""
-        key = q.detach().numpy().tobytes() if type(q) is torch.Tensor and not q.requires_grad else None
+        plain = not q.requires_grad and not torch._C._functorch.is_functorch_wrapped_tensor(q)   # not under jacfwd
+        key = q.numpy().tobytes() if plain else None
         if key is not None and self._last is not None and self._last[0] == key:
             return self._last[1]
         out = self._transforms(q)
@@ -461,12 +462,8 @@ class BodyTracker:
     def posed_subset(self, q: torch.Tensor, phi: torch.Tensor | None = None) -> torch.Tensor:
         """Posed positions (K, 3) of the vertex subset (or of the design matrix ``phi`` given) at
         pose ``q`` (D,) (exact linear blend skinning)."""
-        b = self.body
-        J = b.num_joints
-        t, aa = split_pose(q[None], J)
-        G = forward_kinematics_by_doubling(axis_angle_to_matrix(aa), b.rest_joints, b.parents, t)
-        A = skinning_transforms(G, b.rest_joints)[0, :, :3, :]
-        return (self._phi if phi is None else phi) @ A.transpose(-1, -2).reshape(J * 4, 3)
+        A = self._skin_jac.transforms(q)[3]
+        return (self._phi if phi is None else phi) @ A.transpose(-1, -2).reshape(-1, 3)
 
     def _residual_fn(self, d2m, m2d, sil_data, q_prev, q_prev2):
         """The function q (D,) -> stacked weighted residuals (R,) with correspondences held fixed.
