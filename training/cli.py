@@ -40,13 +40,13 @@ class LBFConfig:
     n_pool: int = 48
     n_candidates: int = 400
     radii: tuple = (0.30, 0.22, 0.16, 0.12, 0.09, 0.07, 0.05)
-    n_init: int = 8
+    n_init: int = 12
     flip: bool = True
     annotation_offset_x: float = 1.06
     jitter_scale: float = 0.08
     jitter_shift: float = 0.05
     jitter_rotation_deg: float = 10.0
-    subsample: float = 0.15
+    subsample: float = 0.10
     max_features: float = 0.15
     min_samples_leaf: int = 5
     ridge_alpha: float = 8.0
