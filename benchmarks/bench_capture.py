@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import tempfile
 import time
@@ -91,7 +92,8 @@ def main() -> None:
                                                                           if k in ("sync", "calibration", "exports")},
         "peer_body_tracker_fps": body_fps, "ratio_pipeline_to_body_alone": (1.0 / per_frame) / body_fps,
         "method_body_fps": 3.0, "target_fps": 15.0, "meets_target": bool(1.0 / per_frame >= 15.0),
-        "torch_threads": 1, "machine": platform.platform(), "note": "measured under load unless re-run on a quiet machine",
+        "torch_threads": 1, "machine": platform.platform(), "load_average": list(os.getloadavg()),
+        "note": "with prefetch_depth the depth stage is timed in its thread, overlapping the body fit",
     }
     for k, v in med.items():
         print(f"{k:>22s}: {v * 1000:8.2f} ms/frame (median)")
