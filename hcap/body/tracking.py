@@ -81,9 +81,10 @@ class TrackConfig:
     # The data->model half compares whole offsets (point-to-point): seen from the front, a limb's
     # normals face the camera, and point-to-plane alone would let it slide sideways off its data.
     data_point_to_point: bool = True
-    # "chain": the skinning's Jacobian by the product rule over the tree (rotation derivatives by
-    # autograd) times the terms' autograd derivatives; "autograd": torch.func.jacfwd of the whole
-    # residual vector (the reference; ~10x slower).  Both give the same matrix (tested).
+    # "chain": the skinning's Jacobian by the product rule over the tree (rotation axes from the
+    # SO(3) left Jacobian) times the terms' closed-form point derivatives, folded into the normal
+    # equations per vertex; "autograd": torch.func.jacfwd of the whole residual vector (the
+    # reference; ~4x slower).  Both give the same step (tested).
     jacobian: str = "chain"
     # Model vertices lower than the floor clearance plus this are left out of the model->data and
     # silhouette terms: the floor cut took their data with it, and they would pull the feet up.
