@@ -267,6 +267,20 @@ def so3_left_jacobian(axis_angles: torch.Tensor) -> torch.Tensor:
     return torch.eye(3, dtype=axis_angles.dtype).expand_as(K) + b * K + c * (K @ K)
 
 
+def skinning_design_matrix(skin_weights: torch.Tensor, rest_vertices: torch.Tensor) -> torch.Tensor:
+    """The (V, 4J) matrix ``Φ`` with ``posed = Φ @ A_flat`` for skin weights (V, J) and rest vertices
+    (V, 3), where ``A_flat`` (4J, 3) stacks the transposed (3, 4) skinning transforms of all joints:
+    linear blend skinning as one GEMM (also under ``jacfwd``) instead of a per-vertex blend of 4x4s.
+
+    Example:
+        >>> skinning_design_matrix(torch.ones(1, 1), torch.tensor([[1.0, 2.0, 3.0]])).tolist()
+        [[1.0, 2.0, 3.0, 1.0]]
+    """
+    w = skin_weights.float()
+    vh = torch.cat([rest_vertices.float(), torch.ones(len(rest_vertices), 1)], 1)
+    return (w[:, :, None] * vh[:, None, :]).reshape(len(rest_vertices), -1)
+
+
 class SkinningJacobian:
     """Posed vertices of a subset of a body's mesh and their Jacobian with respect to the pose.
 
@@ -299,9 +313,8 @@ class SkinningJacobian:
         self.weights = w
         # subtree[j, k] = 1 when joint k is in joint j's subtree (j itself included).
         self.subtree = subtree
-        vh = torch.cat([body.rest_vertices[vertex_index].float(), torch.ones(len(vertex_index), 1)], 1)
-        self.rest_h = vh
-        self.phi = (w[:, :, None] * vh[:, None, :]).reshape(len(vertex_index), J * 4)
+        self.rest_h = torch.cat([body.rest_vertices[vertex_index].float(), torch.ones(len(vertex_index), 1)], 1)
+        self.phi = skinning_design_matrix(w, body.rest_vertices[vertex_index])
 
     def transforms(self, q: torch.Tensor):
         """(axis-angles (J, 3), rotations (J, 3, 3), global transforms (J, 4, 4), skinning transforms
@@ -324,10 +337,11 @@ class SkinningJacobian:
         A = skinning_transforms(G, b.rest_joints)[0, :, :3, :]
         return aa[0], R[0], G[0], A
 
-    def posed(self, q: torch.Tensor) -> torch.Tensor:
-        """Posed positions (K, 3) at pose ``q`` (D,), differentiable."""
+    def posed(self, q: torch.Tensor, phi: torch.Tensor | None = None) -> torch.Tensor:
+        """Posed positions (K, 3) at pose ``q`` (D,), differentiable; with ``phi``, of the vertices of
+        that design matrix (:func:`skinning_design_matrix`) instead of the subset."""
         A = self.transforms(q)[3]
-        return self.phi @ A.transpose(-1, -2).reshape(-1, 3)
+        return (self.phi if phi is None else phi) @ A.transpose(-1, -2).reshape(-1, 3)
 
     def __call__(self, q: torch.Tensor, joints: torch.Tensor | None = None,
                  rows: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -429,20 +443,13 @@ class BodyTracker:
         self.bound = JointLimitEnergy(lo, hi, w.bound)
         if prior is not None:
             prior.weight = w.prior
-        # The vertex subset, and its skinning design matrix: posed = Phi @ A_flat, where A_flat
-        # stacks the (4, 3) transposed skinning transforms of all joints.  One GEMM per evaluation,
-        # also under jacfwd (96 tangents), instead of a per-vertex blend of 4x4 matrices.
+        # The vertex subset the energy is evaluated on, posed (and differentiated) by its
+        # SkinningJacobian; the whole mesh's design matrix too (correspondences pose it once per
+        # iteration: a GEMM is ~4x cheaper than the model's own forward, the same vertices).
         V, J = body.num_vertices, body.num_joints
         step = max(1, V // max(1, self.config.n_model_vertices))
         self._vidx = torch.arange(0, V, step)
-        wts = body.skin_weights[self._vidx].float()
-        vh = torch.cat([body.rest_vertices[self._vidx].float(), torch.ones(len(self._vidx), 1)], 1)
-        self._phi = (wts[:, :, None] * vh[:, None, :]).reshape(len(self._vidx), J * 4)
-        # The same for the whole mesh (correspondences pose it once per iteration: a GEMM is ~4x
-        # cheaper than the model's own forward, the same vertices to float precision).
-        wa = body.skin_weights.float()
-        va = torch.cat([body.rest_vertices.float(), torch.ones(V, 1)], 1)
-        self._phi_all = (wa[:, :, None] * va[:, None, :]).reshape(V, J * 4)
+        self._phi_all = skinning_design_matrix(body.skin_weights, body.rest_vertices)
         self._skin_jac = SkinningJacobian(body, self._vidx)
         self._const_jac: dict = {}
         self._rng = np.random.default_rng(self.config.seed)
@@ -463,8 +470,7 @@ class BodyTracker:
     def posed_subset(self, q: torch.Tensor, phi: torch.Tensor | None = None) -> torch.Tensor:
         """Posed positions (K, 3) of the vertex subset (or of the design matrix ``phi`` given) at
         pose ``q`` (D,) (exact linear blend skinning)."""
-        A = self._skin_jac.transforms(q)[3]
-        return (self._phi if phi is None else phi) @ A.transpose(-1, -2).reshape(-1, 3)
+        return self._skin_jac.posed(q, phi)
 
     def _residual_fn(self, d2m, m2d, sil_data, q_prev, q_prev2):
         """The function q (D,) -> stacked weighted residuals (R,) with correspondences held fixed.
@@ -510,8 +516,7 @@ class BodyTracker:
         w = self.config.weights
         free = self._free
         with torch.no_grad():
-            A = self._skin_jac.transforms(q.detach())[3]
-            v = self._phi @ A.transpose(-1, -2).reshape(-1, 3)
+            v = self.posed_subset(q.detach())
         K, F = v.shape[0], len(free)
         Hv = torch.zeros(K, 3, 3)
         gv = torch.zeros(K, 3)
@@ -624,8 +629,7 @@ class BodyTracker:
         vidx = self._vidx
         pts_np, pts, all_pts, data_tree, sil = frame.points_np, frame.points, frame.all_points, frame.tree, frame.silhouette
         with torch.no_grad():
-            A = self._skin_jac.transforms(q.detach())[3]
-            verts = self._phi_all @ A.transpose(-1, -2).reshape(-1, 3)
+            verts = self.posed_subset(q.detach(), self._phi_all)
             vn = vertex_normals(verts, b.faces)[vidx]
             vs = verts[vidx]
         vs_np, vn_np = vs.numpy(), vn.numpy()
