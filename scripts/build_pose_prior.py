@@ -49,13 +49,9 @@ def leave_one_clip_out(train: list[Path], body, fps: float,
     """Mean log-likelihood of each left-out training clip under the prior fitted on the others, per
     shrinkage: how well the prior generalises to motion it has not seen (the held-out test clips
     stay unused)."""
-    from hcap.body.prior import GaussianPosePrior, clip_angles, glitch_frames
+    from hcap.body.prior import GaussianPosePrior, training_angles
 
-    data = []
-    for p in train:
-        X, obs = clip_angles(p, body, fps)
-        X = X[~glitch_frames(X, 150.0)]
-        data.append((X, np.broadcast_to(obs, X.shape)))
+    data = training_angles(train, body, fps)
     out = {}
     for s in candidates:
         lls = []
@@ -67,11 +63,24 @@ def leave_one_clip_out(train: list[Path], body, fps: float,
     return out
 
 
+def _shrinkage(text: str):
+    """--shrinkage: 'ledoit-wolf' or a number in [0, 1] (argparse reports anything else)."""
+    if text == "ledoit-wolf":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'ledoit-wolf' or a number in [0, 1], got {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {value}")
+    return value
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "hcap" / "assets" / "pose_prior_cmu.npz")
     ap.add_argument("--fps", type=float, default=30.0)
-    ap.add_argument("--shrinkage", default="0.03",
+    ap.add_argument("--shrinkage", default=0.03, type=_shrinkage,
                     help="'ledoit-wolf' or a value in [0, 1]; the default was chosen by leave-one-clip-out "
                          "log-likelihood on the training clips (--cv prints it)")
     ap.add_argument("--cv", action="store_true", help="print the leave-one-clip-out log-likelihood of candidate shrinkages")
@@ -86,11 +95,10 @@ def main() -> None:
     mocap = shared_data_dir() / "mocap"
     train, held = clip_lists(mocap)
     body = SkinnedBody.load("default")
-    shrinkage = args.shrinkage if args.shrinkage == "ledoit-wolf" else float(args.shrinkage)
     if args.cv:
         for s, ll in leave_one_clip_out(train, body, args.fps).items():
             log.info("shrinkage %s: leave-one-clip-out mean log-likelihood %.2f", s, ll)
-    fit = fit_prior_from_bvh(train, body, fps=args.fps, estimator=GaussianPosePrior(shrinkage=shrinkage))
+    fit = fit_prior_from_bvh(train, body, fps=args.fps, estimator=GaussianPosePrior(shrinkage=args.shrinkage))
     est = fit.estimator
     D = est.mean_.shape[0]
     train_d2 = np.concatenate([est.mahalanobis_sq(clip_angles(p, body, args.fps)[0]) for p in train[:: max(1, len(train) // 8)]])

@@ -288,20 +288,14 @@ def glitch_frames(X: np.ndarray, max_angle_deg: float = 150.0) -> np.ndarray:
     return (ang > np.radians(max_angle_deg)).any(1)
 
 
-def fit_prior_from_bvh(paths: Sequence[str | os.PathLike], body="default", fps: float = 30.0,
-                       estimator: GaussianPosePrior | None = None, max_angle_deg: float = 150.0) -> "PriorFit":
-    """Retarget clips onto the body and fit the prior (see :class:`PriorFit`).
-
-    Frames with a joint turned more than ``max_angle_deg`` (:func:`glitch_frames`) are left out.
-    """
+def training_angles(paths: Sequence[str | os.PathLike], body, fps: float = 30.0,
+                    max_angle_deg: float = 150.0) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per clip, the joint-angle vectors (F, 3K) retargeted onto ``body`` (a SkinnedBody) at ``fps``
+    and which of them the clip observes (F, 3K) bool, glitch frames (:func:`glitch_frames`) left out:
+    what a prior is fitted on."""
     from tqdm import tqdm
 
-    from hcap.body.model import SkinnedBody
-
-    body = SkinnedBody.load(body) if isinstance(body, (str, os.PathLike)) else body
-    if not paths:
-        raise InputError("BVH_PATHS", "no clips given")
-    parts, seen = [], []
+    out = []
     for p in tqdm(list(paths), desc="retarget", unit="clip", disable=None):
         X, obs = clip_angles(p, body, fps)
         if len(X) == 0:
@@ -310,12 +304,26 @@ def fit_prior_from_bvh(paths: Sequence[str | os.PathLike], body="default", fps: 
         if bad.any():
             log.info("%s: %d of %d frames left out (a joint turned over %g degrees)", p, bad.sum(), len(X), max_angle_deg)
         X = X[~bad]
-        parts.append(X)
-        seen.append(np.broadcast_to(obs, X.shape))
-    X = np.concatenate(parts)
+        out.append((X, np.broadcast_to(obs, X.shape)))
+    return out
+
+
+def fit_prior_from_bvh(paths: Sequence[str | os.PathLike], body="default", fps: float = 30.0,
+                       estimator: GaussianPosePrior | None = None, max_angle_deg: float = 150.0) -> "PriorFit":
+    """Retarget clips onto the body and fit the prior (see :class:`PriorFit`).
+
+    Frames with a joint turned more than ``max_angle_deg`` (:func:`glitch_frames`) are left out.
+    """
+    from hcap.body.model import SkinnedBody
+
+    body = SkinnedBody.load(body) if isinstance(body, (str, os.PathLike)) else body
+    if not paths:
+        raise InputError("BVH_PATHS", "no clips given")
+    parts = training_angles(paths, body, fps, max_angle_deg)
+    X = np.concatenate([x for x, _ in parts])
     if len(X) < 2:
         raise InputError(paths[0], "need at least 2 frames to fit a prior")
-    est = (estimator or GaussianPosePrior()).fit(X, np.concatenate(seen))
+    est = (estimator or GaussianPosePrior()).fit(X, np.concatenate([o for _, o in parts]))
     log.info("prior: %d frames from %d clips, shrinkage %.4f", len(X), len(parts), est.shrinkage_)
     return PriorFit(est, list(body.joint_names), [str(p) for p in paths])
 
