@@ -142,6 +142,31 @@ def test_depth_prefetch_gives_the_same_fits(session, captured, tmp_path):
     assert np.array_equal(res.params["q_depth_body"], ref["q_depth_body"][:12])
 
 
+def test_scaled_roi_search_finds_the_same_faces_and_boxes_that_fit_as_well(shared_data):
+    """Re-detection searches a copy of the ROI scaled to a 64 px face: on real faces (300-W test) it
+    finds the faces the full-resolution search finds, with boxes the landmarks fit from as well."""
+    from hcap.capture import _boxes_in_roi
+    from hcap.face.landmarks import LandmarkDetector
+    from training.data import read_dataset
+
+    det = LandmarkDetector("default")
+    found, err, widths = {0: 0, 64: 0}, {0: [], 64: []}, []
+    for a in read_dataset(shared_data("faces68/test"))[:60]:
+        img = cv2.imread(str(a.image), cv2.IMREAD_GRAYSCALE)
+        roi = det.box_from_points(a.points).astype(np.float32)
+        widths.append(roi[2])
+        boxes = {px: _boxes_in_roi(det, img, roi, CaptureConfig(roi_face_px=px)) for px in found}
+        iod = np.linalg.norm(a.points[36:42].mean(0) - a.points[42:48].mean(0))
+        for px, b in boxes.items():
+            found[px] += bool(b)
+            if b and all(boxes.values()):
+                p = np.asarray(det.fit(img, b[0])).reshape(-1, 2)
+                err[px].append(np.linalg.norm(p - a.points, axis=1).mean() / iod)
+    assert np.median(widths) > 1.5 * 64                    # most faces are large enough to be scaled
+    assert found[64] >= found[0] - 1 and found[0] >= 50
+    assert np.mean(err[64]) <= 1.1 * np.mean(err[0])
+
+
 def test_session_errors_name_the_file(tmp_path):
     with pytest.raises(InputError, match="session file not found"):
         load_session(tmp_path)
