@@ -3,9 +3,11 @@ side by side with dlib's 68-point ERT model when it is installed.
 
     python benchmarks/bench_landmarks.py [--model default|PATH] [--repeats 5]
 
-Accuracy (faces68/test, 224 faces): each face boxed by the runtime's own detector (the Haar
-cascade of the model's box convention); NME inter-pupil / inter-ocular in percent over the faces
-detected, AUC@0.08, failure rates at 8 % and 10 %, detection rate.
+Accuracy (faces68/test, 224 faces): each face boxed by the runtime's own detector (the model's box
+convention: dlib's HOG detector for the default model, the Haar cascade where HOG finds nothing);
+NME inter-pupil / inter-ocular in percent over the faces detected, AUC@0.08, failure rates at 8 %
+and 10 %, detection rate.  Face detection alone: ms per test image (median over 3 passes) of the
+HOG detector (no upsampling, as the model uses it) and the Haar cascade (equalised input).
 Speed (onnxruntime, ONE thread, after detection): ``single`` = one face per call, median ms over
 all detected test faces; ``batched`` = all detected faces in one call (images padded to a common
 size), faces/s.  Medians over ``--repeats``; each is given by wall clock and by this process's CPU
@@ -97,6 +99,29 @@ def bench_hcap(model: str, test_dir: Path, repeats: int) -> dict:
     }
 
 
+def bench_detectors(test_dir: Path, repeats: int = 3) -> dict:
+    """ms per image of each face detector on the test images (median over ``repeats`` passes)."""
+    import cv2
+
+    from hcap.face.face_detect import DlibHogFaceDetector, HaarFaceDetector, dlib_available
+    from training.data import read_dataset
+
+    grays = [cv2.imread(str(a.image), cv2.IMREAD_GRAYSCALE) for a in read_dataset(test_dir)]
+    dets = {"opencv-haar": HaarFaceDetector()}
+    if dlib_available():
+        dets["dlib-hog"] = DlibHogFaceDetector()
+    out = {}
+    for name, det in dets.items():
+        def run(det=det):
+            for g in grays:
+                det.detect(g)
+        w, c = _timed(run, repeats)
+        out[name] = {"ms_per_image_wall": 1000 * w / len(grays), "ms_per_image_cpu": 1000 * c / len(grays)}
+    out["images"] = len(grays)
+    out["image_size"] = [int(np.median([g.shape[0] for g in grays])), int(np.median([g.shape[1] for g in grays]))]
+    return out
+
+
 def bench_dlib(test_dir: Path, repeats: int) -> dict | None:
     if importlib.util.find_spec("dlib") is None or importlib.util.find_spec("face_recognition_models") is None:
         return None
@@ -156,6 +181,7 @@ def main() -> int:
     res = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
            "load_average": os.getloadavg(), "repeats": args.repeats,
            "hcap": bench_hcap(args.model, test_dir, args.repeats)}
+    res["detectors"] = bench_detectors(test_dir)
     peer = bench_dlib(test_dir, args.repeats)
     res["dlib"] = peer
     res["load_average_end"] = os.getloadavg()  # a shared machine: the load before and after the run
@@ -167,6 +193,9 @@ def main() -> int:
     print(f"  single: {s['single_ms_per_face_wall']:.3f} ms/face wall ({s['single_ms_per_face_cpu']:.3f} CPU); raw session "
           f"{s['single_raw_ms_per_face_wall']:.3f} ms ({s['single_raw_ms_per_face_cpu']:.3f} CPU); batched: "
           f"{s['batched_faces_per_s_wall']:.0f} faces/s wall ({s['batched_faces_per_s_cpu']:.0f} CPU)")
+    d = res["detectors"]
+    print("face detection: " + ", ".join(f"{k} {v['ms_per_image_wall']:.1f} ms/image ({v['ms_per_image_cpu']:.1f} CPU)"
+                                          for k, v in d.items() if isinstance(v, dict)) + f" (median image {d['image_size']})")
     if peer:
         pa, ps = peer["accuracy"], peer["speed"]
         print(f"dlib ERT: NME inter-pupil {pa['nme_interpupil']:.2f} %, inter-ocular {pa['nme_interocular']:.2f} %, "

@@ -12,7 +12,7 @@ Per stage: similarity from the mean shape (float64), pool coordinates in the pla
 layout, nearest-pixel GatherElements from the flattened images, pixel differences of the pairs
 the trees use, one ``TreeEnsembleRegressor`` whose output for tree ``k`` is the global id of the
 leaf the sample reaches, then a Gather of the int16 regression weights (in the principal
-directions of the increments), an exact integer-valued ReduceSum, a MatMul back to the 2L
+directions of the increments), a Cast to float32 and an exact integer-valued ReduceSum, a MatMul back to the 2L
 coordinates, and the increment rotated back into the image.  The exact sums and the float64
 geometry make the graph agree with the numpy predictor to ~1e-9 px before the float32 output
 (tested to 1e-3 px).
@@ -209,8 +209,10 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
         flat_pairs = (pairs + base[..., None]).reshape(-1, 2)   # into the (L*P) value vector
         uniq, inverse = np.unique(flat_pairs, axis=0, return_inverse=True)
         feature_of_node = inverse.reshape(n_points * n_trees, -1)
-        # float32 holding the int16 weights: a sum of K of them stays below 2^24 for K <= 512
-        # trees, so it is exact in any order (the float ReduceSum is also 2-3x faster than int32's)
+        # The int16 weights are stored and gathered as int16 (half the file and the memory of
+        # float32; same speed, measured) and cast to float32 for the sum: a sum of K of them stays
+        # below 2^24 for K <= 512 trees, so it is exact in any order (the float ReduceSum is also
+        # 2-3x faster than int32's)
         w_dtype = np.float32 if n_points * n_trees * 32768 <= 2 ** 24 else np.int32
         attrs = _tree_ensemble_attrs(uniq, thr.reshape(n_points * n_trees, -1), depth, feature_of_node)
         nodes += [
@@ -237,7 +239,8 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
             N("TreeEnsembleRegressor", [t + "feat"], [t + "leaf_f"], domain="ai.onnx.ml", **attrs),
             N("Cast", [t + "leaf_f"], [t + "leaf"], to=TensorProto.INT64),
             # global regression: exact integer sum of the quantised weights, then the basis
-            N("Gather", [c(t + "W", w_q.astype(w_dtype)), t + "leaf"], [t + "wg"], axis=0),   # (B, K, C)
+            N("Gather", [c(t + "W", w_q.astype(np.int16)), t + "leaf"], [t + "wg16"], axis=0),   # (B, K, C) int16
+            N("Cast", [t + "wg16"], [t + "wg"], to=TensorProto.FLOAT if w_dtype == np.float32 else TensorProto.INT32),
             N("ReduceSum", [t + "wg", "ax1_r"], [t + "wsum"], keepdims=0),                    # (B, C)
             N("Cast", [t + "wsum"], [t + "wsum_d"], to=TensorProto.DOUBLE),
             N("MatMul", [t + "wsum_d", c(t + "basis", planar_basis)], [t + "step0"]),         # (B, 2L)

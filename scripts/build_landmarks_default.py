@@ -34,7 +34,7 @@ def main() -> int:
     from hcap.cli.landmarks import evaluate
     from hcap.config import load_config, to_dict
     from hcap.io import write_text_atomic
-    from training.cli import LBFConfig, load_training_set
+    from training.cli import BoxesConfig, LBFConfig, load_training_set
     from training.lbf import LBFRegressor
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -50,13 +50,14 @@ def main() -> int:
 
     t0 = time.perf_counter()
     cfg = load_config(LBFConfig, args.config, section="lbf")
-    ts = load_training_set(data / "train", n_jobs=args.jobs, detection_cache=work / "detections.json")
+    box_cfg = load_config(BoxesConfig, args.config, section="boxes")
+    ts = load_training_set(data / "train", n_jobs=args.jobs, detection_cache=work / "detections.json", boxes=box_cfg)
     params = to_dict(cfg)
     params["radii"] = tuple(params["radii"])
     model = LBFRegressor(**params, n_jobs=args.jobs)
     model.fit(ts.images, ts.boxes, ts.shapes, box_offset_x=ts.convention.offset[0])
     train_s = time.perf_counter() - t0
-    meta = {"box_convention": ts.convention.to_dict(),
+    meta = {**ts.box_metadata(),
             "training_set": {"name": "faces68/train (300-W: LFPW train, HELEN train partial, AFW)", "faces": len(ts.images),
                              "detected": int(ts.detected.sum()),
                              "license": "iBUG 300-W annotations: non-commercial research use only"},

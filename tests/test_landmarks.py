@@ -16,7 +16,9 @@ import numpy as np
 import pytest
 
 from hcap.errors import InputError
-from hcap.face.face_detect import BoxConvention, HaarFaceDetector, box_from_landmarks, box_relative_to_landmarks, match_detection
+from hcap.face.face_detect import (HOG_CONVENTION, BoxConvention, DlibHogFaceDetector, FallbackFaceDetector, HaarFaceDetector,
+                                   box_from_landmarks, box_relative_to_landmarks, convert_box, iou, make_face_detector,
+                                   match_detection)
 from training.data import read_dataset, read_pts
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -84,9 +86,10 @@ def test_box_convention_round_trip():
     assert sc == pytest.approx(conv.scale)
 
 
-def test_haar_detector_finds_real_faces_and_matches_annotations(shared_data):
+@pytest.mark.parametrize("kind", ["haar", "hog"])
+def test_detectors_find_real_faces_and_match_annotations(shared_data, kind):
     anns = read_dataset(shared_data("faces68/test"))[:12]
-    det = HaarFaceDetector()
+    det = HaarFaceDetector() if kind == "haar" else DlibHogFaceDetector()
     matched = 0
     for a in anns:
         boxes = det.detect(cv2.imread(str(a.image), cv2.IMREAD_GRAYSCALE))
@@ -97,6 +100,73 @@ def test_haar_detector_finds_real_faces_and_matches_annotations(shared_data):
             # the box centre lies within a quarter of the face size of the landmarks' centre
             assert np.linalg.norm(centre - a.points.mean(axis=0)) < 0.25 * boxes[k, 2]
     assert matched >= 10
+
+
+def _measured(kind: str, anns) -> tuple[BoxConvention, list]:
+    """A detector's convention measured on faces ``anns`` (as training does), and its matched boxes (None if missed)."""
+    from training.boxes import match_boxes
+
+    det = HaarFaceDetector() if kind == "haar" else DlibHogFaceDetector()
+    dets = [det.detect(cv2.imread(str(a.image), cv2.IMREAD_GRAYSCALE)) for a in anns]
+    shapes = np.stack([a.points for a in anns])
+    tb = match_boxes(dets, shapes, det.conv)
+    return tb.convention, [tb.boxes[k] if tb.detected[k] else None for k in range(len(anns))]
+
+
+def test_convert_box_maps_haar_boxes_onto_hog_boxes(shared_data):
+    """A Haar box converted to the HOG convention lies where HOG put its box (real faces, both detectors)."""
+    anns = read_dataset(shared_data("faces68/test"))[:40]
+    haar_conv, haar = _measured("haar", anns)
+    hog_conv, hog = _measured("hog", anns)
+    assert hog_conv.detector.startswith("dlib-hog") and haar_conv.scale > hog_conv.scale  # Haar boxes are larger
+    raw, conv = [], []
+    for a, b in zip(haar, hog):
+        if a is not None and b is not None:
+            raw.append(iou(a, b))
+            conv.append(iou(convert_box(a, haar_conv, hog_conv), b))
+    assert len(conv) >= 30
+    # measured on these 40 faces: median IoU 0.73 raw, 0.80 converted (the two detectors' boxes
+    # relate to the landmarks with their own spread, so the conversion cannot be exact)
+    assert np.median(conv) > 0.75 and np.median(conv) > np.median(raw) + 0.05, (np.median(raw), np.median(conv))
+    # and back: converting twice is the identity
+    box = np.array([10.0, 20.0, 100.0, 100.0])
+    np.testing.assert_allclose(convert_box(convert_box(box, haar_conv, hog_conv), hog_conv, haar_conv), box, atol=1e-9)
+
+
+def test_fallback_detector_takes_over_where_hog_finds_nothing(shared_data, monkeypatch):
+    """A face too small for HOG (no upsampling: faces below ~80 px) is found by the Haar fallback, boxed in HOG's convention."""
+    import hcap.face.face_detect as fd
+
+    haar_conv = dataclasses_replace(BoxConvention(), offset=(-0.004, -0.149), scale=1.188)
+    hog_conv = dataclasses_replace(HOG_CONVENTION, offset=(-0.012, -0.099), scale=1.076)
+    a = read_dataset(shared_data("faces68/test"))[0]
+    gray = cv2.imread(str(a.image), cv2.IMREAD_GRAYSCALE)
+    small = cv2.resize(gray, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA)
+    pts = a.points * 0.25
+    assert len(DlibHogFaceDetector(hog_conv).detect(small)) == 0
+    det = make_face_detector(hog_conv, haar_conv)
+    assert isinstance(det, FallbackFaceDetector)
+    boxes = det.detect(small)
+    raw = HaarFaceDetector(haar_conv).detect(small)
+    assert len(boxes) == len(raw) >= 1
+    k = match_detection(boxes, pts, hog_conv)
+    assert k is not None
+    np.testing.assert_allclose(boxes[k], convert_box(raw[k], haar_conv, hog_conv))
+    # where HOG finds the face, its own box is returned
+    full = det.detect(gray)
+    np.testing.assert_array_equal(full, DlibHogFaceDetector(hog_conv).detect(gray))
+    # without dlib: the fallback alone, converted (and a HOG model without a fallback is an error)
+    monkeypatch.setattr(fd, "dlib_available", lambda: False)
+    alone = make_face_detector(hog_conv, haar_conv)
+    np.testing.assert_allclose(alone.detect(small), boxes)
+    with pytest.raises(RuntimeError, match="dlib-bin"):
+        make_face_detector(hog_conv)
+
+
+def dataclasses_replace(obj, **kw):
+    import dataclasses
+
+    return dataclasses.replace(obj, **kw)
 
 
 # --------------------------------------------------------------------------- training + export
@@ -112,7 +182,7 @@ def small_model(tmp_path_factory, shared_data):
     model = LBFRegressor(n_stages=3, n_trees=3, tree_depth=4, n_pool=24, n_candidates=120, radii=(0.3, 0.2, 0.12),
                          n_init=3, ridge_alpha=2.0, n_components=24, n_jobs=2, progress=False, seed=3)
     model.fit(ts.images, ts.boxes, ts.shapes, box_offset_x=ts.convention.offset[0])
-    model.metadata_ = {"box_convention": ts.convention.to_dict(), "training_set": {"name": "150 faces of faces68/train"}}
+    model.metadata_ = {**ts.box_metadata(), "training_set": {"name": "150 faces of faces68/train"}}
     path = tmp_path_factory.mktemp("lbf") / "small.npz"
     model.save(path, **model.metadata_)
     return model, ts, path
@@ -162,13 +232,18 @@ def test_onnx_matches_native_predictor(small_model, tmp_path):
     batched = np.concatenate(det.fit_batch(ts.images[:20], [ts.boxes[k:k + 1] for k in range(20)]))
     np.testing.assert_allclose(batched, native, atol=1e-3)
     assert det.metadata["box_convention"]["scale"] == pytest.approx(ts.convention.scale)
+    # the model's detector is the one it was trained with (HOG), with the Haar fallback behind it
+    assert ts.convention.kind == "dlib-hog" and ts.fallback_convention.kind == "opencv-haar"
+    assert isinstance(det.detector, FallbackFaceDetector) and det.detector.conv == ts.convention
+    assert det.detector.fallback.conv == ts.fallback_convention
 
 
 def test_lbf_config_file_is_the_dataclass_defaults():
     from hcap.config import load_config
-    from training.cli import LBFConfig
+    from training.cli import BoxesConfig, LBFConfig
 
     assert load_config(LBFConfig, ROOT / "configs" / "lbf.toml", section="lbf") == LBFConfig()
+    assert load_config(BoxesConfig, ROOT / "configs" / "lbf.toml", section="boxes") == BoxesConfig()
 
 
 def test_hcap_train_cli_writes_a_model(tmp_path, shared_data):

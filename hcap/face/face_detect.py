@@ -30,6 +30,11 @@ import numpy as np
 # frontal-face cascade: fewer neighbours gives more false boxes, a larger factor misses scales.
 # min_size 40 px: below that the 68 points are less than 2 px apart and the regressor cannot work.
 HAAR_CASCADE = "haarcascade_frontalface_default.xml"
+# dlib's HOG + linear SVM frontal-face detector (dlib.get_frontal_face_detector(); built into the
+# dlib-bin wheel, no model file).  Its boxes sit closer to the landmarks than Haar's (box scale
+# spread across 300-W faces: see docs/landmarks.md), which is what a regressor starting from the
+# mean shape in the box needs.  min_size filters its boxes as for Haar.
+DLIB_HOG = "dlib-hog:frontal_face_detector"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,6 +52,9 @@ class BoxConvention:
     min_size: int = 40
     offset: tuple[float, float] = (0.0, 0.0)
     scale: float = 1.0
+    # dlib HOG only: times the image is doubled before the search (0: faces from ~80 px; each
+    # doubling halves that and costs ~3.5x the time).
+    upsample: int = 0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -56,6 +64,14 @@ class BoxConvention:
         d = dict(d)
         d["offset"] = tuple(float(v) for v in d.get("offset", (0.0, 0.0)))
         return cls(**d)
+
+    @property
+    def kind(self) -> str:
+        """``"opencv-haar"`` or ``"dlib-hog"``: the part of ``detector`` before the colon."""
+        return self.detector.split(":", 1)[0]
+
+
+HOG_CONVENTION = BoxConvention(detector=DLIB_HOG, scale_factor=0.0, min_neighbors=0, min_size=40)
 
 
 def landmark_extent(points: np.ndarray) -> tuple[np.ndarray, float]:
@@ -71,6 +87,25 @@ def box_from_landmarks(points: np.ndarray, conv: BoxConvention) -> np.ndarray:
     side = conv.scale * size
     cx, cy = centre + np.asarray(conv.offset) * side
     return np.array([cx - side / 2, cy - side / 2, side, side])
+
+
+def convert_box(box: np.ndarray, src: BoxConvention, dst: BoxConvention) -> np.ndarray:
+    """The box (4,) detector ``dst`` would give the face that detector ``src`` boxed as ``box``.
+
+    Through the landmarks' extent both conventions describe: src's box -> landmark centre and size
+    -> dst's box.  Used to run a model on a fallback detector's boxes.
+
+    >>> a, b = BoxConvention(offset=(0.0, -0.1), scale=1.2), BoxConvention(offset=(0.0, 0.1), scale=1.0)
+    >>> convert_box(np.array([0.0, 0.0, 120.0, 120.0]), a, b).round(2).tolist()
+    [10.0, 32.0, 100.0, 100.0]
+    """
+    x, y, w, h = np.asarray(box, dtype=np.float64)
+    side = np.sqrt(w * h)
+    size = side / src.scale
+    centre = np.array([x + w / 2, y + h / 2]) - np.asarray(src.offset) * side
+    new = dst.scale * size
+    cx, cy = centre + np.asarray(dst.offset) * new
+    return np.array([cx - new / 2, cy - new / 2, new, new])
 
 
 def box_relative_to_landmarks(box: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, float]:
@@ -166,3 +201,104 @@ class HaarFaceDetector:
         boxes = np.asarray(found, dtype=np.float64).reshape(-1, 4)
         order = np.argsort(-(boxes[:, 2] * boxes[:, 3]), kind="stable")
         return boxes[order]
+
+
+def dlib_available() -> bool:
+    """Whether dlib (the ``dlib-bin`` wheel) can be imported."""
+    import importlib.util
+
+    return importlib.util.find_spec("dlib") is not None
+
+
+class DlibHogFaceDetector:
+    """dlib's HOG frontal-face detector with the parameters of a :class:`BoxConvention`.
+
+    ``detect(gray)`` returns boxes (K, 4) ``(x, y, w, h)`` float64, largest first; dlib's
+    rectangles are inclusive (``right - left + 1`` pixels wide).  No histogram equalisation: the
+    HOG features are contrast-normalised already.  One detector object per thread (dlib's
+    detector object is not documented as thread-safe).
+    """
+
+    def __init__(self, conv: BoxConvention | None = None):
+        import dlib  # noqa: F401  - fail early when dlib is missing
+
+        self.conv = conv or HOG_CONVENTION
+        _hog()
+
+    def detect(self, gray: np.ndarray) -> np.ndarray:
+        if gray.ndim != 2 or gray.dtype != np.uint8:
+            raise ValueError(f"expected a (H, W) uint8 image, got {gray.shape} {gray.dtype}")
+        rects = _hog()(np.ascontiguousarray(gray), int(self.conv.upsample))
+        boxes = np.array([[r.left(), r.top(), r.right() - r.left() + 1, r.bottom() - r.top() + 1] for r in rects],
+                         dtype=np.float64).reshape(-1, 4)
+        boxes = boxes[np.sqrt(boxes[:, 2] * boxes[:, 3]) >= self.conv.min_size]
+        order = np.argsort(-(boxes[:, 2] * boxes[:, 3]), kind="stable")
+        return boxes[order]
+
+
+def _hog():
+    if not hasattr(_local, "hog"):
+        import dlib
+
+        _local.hog = dlib.get_frontal_face_detector()
+    return _local.hog
+
+
+class FallbackFaceDetector:
+    """A primary detector, and a fallback for images where it finds nothing.
+
+    The fallback's boxes are converted to the primary's convention (:func:`convert_box`), so the
+    model always sees boxes of the kind it was trained on (the fallback's are noisier, but a face
+    is better than none).  ``detect(gray)`` -> (K, 4) float64, largest first.
+    """
+
+    def __init__(self, primary, fallback):
+        self.primary, self.fallback = primary, fallback
+        self.conv = primary.conv
+
+    def detect(self, gray: np.ndarray) -> np.ndarray:
+        boxes = self.primary.detect(gray) if self.primary is not None else np.zeros((0, 4))
+        if len(boxes) or self.fallback is None:
+            return boxes
+        found = self.fallback.detect(gray)
+        return np.array([convert_box(b, self.fallback.conv, self.conv) for b in found]).reshape(-1, 4)
+
+
+def make_face_detector(conv: BoxConvention, fallback: BoxConvention | None = None):
+    """The detector of a model's box convention, with the fallback convention's detector behind it.
+
+    A ``dlib-hog`` convention without dlib installed runs the fallback alone (boxes converted to
+    the primary convention; less accurate: a warning says so); without a fallback that is an error.
+    """
+    import logging
+
+    if conv.kind == "opencv-haar":
+        primary = HaarFaceDetector(conv)
+    elif conv.kind == "dlib-hog":
+        if dlib_available():
+            primary = DlibHogFaceDetector(conv)
+        elif fallback is not None:
+            logging.getLogger(__name__).warning(
+                "dlib is not installed (pip install dlib-bin): the model's HOG face detector is replaced by its "
+                "fallback %s, with converted boxes (less accurate landmarks)", fallback.detector)
+            primary = None
+        else:
+            raise RuntimeError("the landmark model expects dlib's HOG face detector: pip install dlib-bin")
+    else:
+        raise ValueError(f"unknown face detector {conv.detector!r}")
+    if fallback is None:
+        return primary
+    fb = make_face_detector(fallback)
+    if primary is None:
+        return _Converted(fb, conv)
+    return FallbackFaceDetector(primary, fb)
+
+
+class _Converted:
+    """A detector whose boxes are converted to another convention."""
+
+    def __init__(self, det, conv: BoxConvention):
+        self.det, self.conv = det, conv
+
+    def detect(self, gray: np.ndarray) -> np.ndarray:
+        return np.array([convert_box(b, self.det.conv, self.conv) for b in self.det.detect(gray)]).reshape(-1, 4)

@@ -27,7 +27,7 @@ from typing import Sequence
 import numpy as np
 
 from hcap.errors import InputError
-from hcap.face.face_detect import BoxConvention, HaarFaceDetector, box_from_landmarks
+from hcap.face.face_detect import BoxConvention, box_from_landmarks, make_face_detector
 
 log = logging.getLogger(__name__)
 
@@ -182,8 +182,10 @@ class LandmarkDetector:
         model: ``"default"`` (the shipped 68-point model) or the path of an exported ``.onnx``.
         threads: onnxruntime intra-op threads (1 is fastest per face on a loaded machine; batches
             gain from more).
-        detector: face detector with ``detect(gray) -> (K, 4)``; default: the model's own
-            (the Haar cascade with the parameters in the model's box convention).
+        detector: face detector with ``detect(gray) -> (K, 4)``; default: the model's own, from
+            its box convention (the default model: dlib's HOG detector, with OpenCV's Haar cascade
+            where HOG finds nothing or dlib is missing, its boxes converted to the HOG convention:
+            :func:`hcap.face.face_detect.make_face_detector`).
         flip_average: also run the cascade on the mirrored face and average the two (68-point
             models): twice the cost, lower error (the model was trained on mirrored faces too).
 
@@ -207,6 +209,8 @@ class LandmarkDetector:
         self.mean_shape = np.asarray(self.metadata["mean_shape"], dtype=np.float32)
         self.n_points = self.mean_shape.shape[0]
         self.convention = BoxConvention.from_dict(self.metadata.get("box_convention", {}))
+        fb = self.metadata.get("fallback_box_convention")
+        self.fallback_convention = BoxConvention.from_dict(fb) if fb else None
         # The annotations' horizontal offset the model was trained to keep under mirroring
         # (training.lbf.LBFRegressor annotation_offset_x): the mirror of x is W - 1 - x + 2c.
         self.annotation_offset_x = float((self.metadata.get("params") or {}).get("annotation_offset_x", 0.0))
@@ -218,7 +222,7 @@ class LandmarkDetector:
             self.session = ort.InferenceSession(os.fspath(path), opts, providers=["CPUExecutionProvider"])
         except Exception as exc:
             raise InputError(path, f"onnxruntime cannot load the model ({exc.__class__.__name__})") from None
-        self.detector = detector if detector is not None else HaarFaceDetector(self.convention)
+        self.detector = detector if detector is not None else make_face_detector(self.convention, self.fallback_convention)
         if flip_average and self.n_points != 68:
             raise InputError(path, "flip_average needs a 68-point model (the iBUG mirror permutation)")
         self.flip_average = flip_average
