@@ -27,9 +27,9 @@ import numpy as np
 def run(tracker, segs_raw, camera, depth_cfg, gt):
     from hcap.body.depth import segment_person
 
-    from hcap.body.tracking import _reference_rms
+    from hcap.body.tracking import _reference_rms, reseed_due
 
-    t_seg, t_fit, poses, iters, rms = [], [], [], [], []
+    t_seg, t_fit, poses, iters, rms, fits = [], [], [], [], [], []
     floor = None
     q1 = q2 = None
     for raw in segs_raw:
@@ -37,9 +37,11 @@ def run(tracker, segs_raw, camera, depth_cfg, gt):
         seg = segment_person(raw, camera, depth_cfg, floor=floor)
         floor = seg.floor if floor is None else floor
         t1 = time.perf_counter()
-        fit = tracker.track_frame(seg, q1, q2, _reference_rms(None, [r for r in rms]))
+        fit = tracker.track_frame(seg, q1, q2, _reference_rms(None, [r for r in rms]),
+                                  reseed=reseed_due(fits, tracker.config.reseed_retry_every))
         t2 = time.perf_counter()
         rms.append(fit.icp_rms_m)
+        fits.append(fit)
         t_seg.append(t1 - t0)
         t_fit.append(t2 - t1)
         iters.append(fit.iterations)
@@ -50,7 +52,11 @@ def run(tracker, segs_raw, camera, depth_cfg, gt):
     # The first frame starts from the rest pose (tens of iterations): speed is measured on the rest.
     seg_ms = float(np.median(t_seg[1:]) * 1000)
     fit_ms = float(np.median(t_fit[1:]) * 1000)
+    # The median hides the frames that try limb re-seeding (~50-80 ms each); the mean counts them.
+    mean_ms = float((np.mean(t_seg[1:]) + np.mean(t_fit[1:])) * 1000)
     return {"segment_ms": seg_ms, "fit_ms": fit_ms, "frame_ms": seg_ms + fit_ms, "fps": 1000.0 / (seg_ms + fit_ms),
+            "mean_frame_ms": mean_ms, "mean_fps": 1000.0 / mean_ms,
+            "reseed_tried": int(sum(f.reseed_tried for f in fits)), "reseeded": int(sum(f.reseeded > 0 for f in fits)),
             "first_frame_s": float(t_fit[0]), "mean_iterations": float(np.mean(iters[1:])),
             "mpjpe_mm": float(err.mean())}
 
@@ -94,8 +100,9 @@ def main() -> None:
         results[name]["frames"] = n
         r = results[name]
         print(f"{name:9s} {n:3d} frames: segment {r['segment_ms']:.1f} ms + fit {r['fit_ms']:.1f} ms = "
-              f"{r['frame_ms']:.1f} ms/frame -> {r['fps']:.1f} frames/s (median; {r['mean_iterations']:.1f} iterations), "
-              f"MPJPE {r['mpjpe_mm']:.1f} mm")
+              f"{r['frame_ms']:.1f} ms/frame -> {r['fps']:.1f} frames/s (median; {r['mean_iterations']:.1f} iterations); "
+              f"mean {r['mean_frame_ms']:.1f} ms -> {r['mean_fps']:.1f} frames/s (re-seeding tried on {r['reseed_tried']} "
+              f"frames, kept on {r['reseeded']}); MPJPE {r['mpjpe_mm']:.1f} mm")
     ratio = results["autograd"]["fit_ms"] / results["chain"]["fit_ms"]
     print(f"fit speed-up of the chain-rule Jacobian over jacfwd: {ratio:.1f}x; target 30 frames/s, method 3 frames/s")
     out = {"clip": args.clip, "start": args.start, "size": [320, 240], "threads": args.threads,

@@ -408,6 +408,7 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
     faces = FaceFrames(face_src)
     floor = None
     q_prev = q_prev2 = None
+    body_fits: list = []   # the last body fits (limb re-seeding's retry schedule)
     pts_prev = None
     track_conv = np.full(3, np.nan)  # (offset x, offset y, scale) of the detector's box on this face
     for s in states:
@@ -453,7 +454,9 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
             pending = (k + 1, pool.submit(segment, k + 1, floor))
         with timer("body fit"):
             if seg is not None:
-                fit = tracker.fit_frame(seg, q_prev, q_prev2)
+                fit = tracker.track_frame(seg, q_prev, q_prev2,
+                                          reseed=tracking.reseed_due(body_fits, tracker.config.reseed_retry_every))
+                body_fits = body_fits[-8:] + [fit]
                 q_prev2, q_prev = q_prev, fit.q
                 st.update(q=fit.q, body_ok=np.array(True), icp_rms_m=np.array(fit.icp_rms_m))
             else:

@@ -413,3 +413,85 @@ def test_recovery_refit_keeps_the_better_fit(body, prior, clip):
     kept = tr.track_frame(seg, q_bad, q_bad, reference_rms_m=1e-3)      # forces the refit
     assert kept.icp_rms_m <= plain.icp_rms_m + 1e-9
     assert tr.track_frame(seg, q_gt[5], q_gt[4], reference_rms_m=None).iterations >= 2   # no reference: no refit
+
+
+# -- limb re-seeding ---------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def arm_out_frame(tmp_path_factory, shared_data):
+    """One 320x240 render of the held-out indian_14 with the left arm held out from the body
+    (source frame 812: the 18th frame of the 30 fps window from 740 that the tracker lost the arm in)."""
+    out = tmp_path_factory.mktemp("arm_out")
+    synthesize(shared_data("mocap/cmu_daz/indian_14.bvh"), out, frames=1, config=SynthConfig(size=(320, 240), start=812))
+    return out
+
+
+def test_reseeding_brings_back_a_lost_arm(body, prior, arm_out_frame):
+    cam = Camera.load(arm_out_frame / "intrinsics.json")
+    q_gt = np.load(arm_out_frame / "gt_pose.npz")["q_camera"][0]
+    gt = np.load(arm_out_frame / "gt_joints.npy")[0]
+    seg = segment_person(cv2.imread(str(arm_out_frame / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED), cam)
+    pe = PosePriorEnergy.from_pose_prior(prior)
+    tr = BodyTracker(body, cam, pe, TrackConfig())
+    # The tracker's belief: the true pose but the left arm where the prior holds a lost arm (its mean).
+    li = list(tr.config.reseed_limbs).index("LeftShoulder")
+    limb = tr._limbs[li]
+    q_lost = q_gt.copy()
+    q_lost[limb.columns.numpy()] = limb.angles[0].numpy()
+    hand = body.joint_index("LeftHand")
+
+    def hand_error(q):
+        return float(np.linalg.norm(tr.joints(q[None])[0, hand] - gt[hand]))
+
+    plain = tr.fit_frame(seg, q_lost, q_lost)
+    assert hand_error(plain.q) > 0.25                  # the plain fit keeps the arm lost (~47 cm off)
+    assert tr.unexplained_points(tr.frame_data(seg), plain.q).mean() > tr.config.reseed_unexplained
+    kept = tr.track_frame(seg, q_lost, q_lost)
+    assert kept.reseed_tried and kept.reseeded == 1 + li
+    assert hand_error(kept.q) < 0.05                   # back on the data (~1.4 cm)
+    off = BodyTracker(body, cam, pe, TrackConfig(reseed_unexplained=0.0)).track_frame(seg, q_lost, q_lost)
+    assert not off.reseed_tried and hand_error(off.q) > 0.25
+    # A frame the pose explains is left alone.
+    fine = tr.track_frame(seg, q_gt, q_gt)
+    assert not fine.reseed_tried and hand_error(fine.q) < 0.05
+
+
+def test_directed_candidates_aim_the_limb_at_the_unexplained_points(body, prior, arm_out_frame):
+    from hcap.body.tracking import FrameData
+
+    cam = Camera.load(arm_out_frame / "intrinsics.json")
+    q = np.load(arm_out_frame / "gt_pose.npz")["q_camera"][0]
+    tr = BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior), TrackConfig())
+    J = tr.joints(q[None])[0]
+    for limb in tr._limbs:
+        ball, _, end = limb.joints
+        target = J[ball] + np.array([0.3, -0.2, -0.25])
+        pts = (target + np.random.default_rng(0).normal(0, 0.01, (20, 3))).astype(np.float32)
+        frame = FrameData(None, pts, torch.from_numpy(pts), pts, None, None, None)
+        angles = tr.directed_limb_candidates(frame, q, np.ones(20, bool), limb)
+        assert angles.shape == (3, 9)
+        moved = q.copy()
+        moved[limb.columns.numpy()] = angles[0].numpy()
+        J2 = tr.joints(moved[None])[0]
+        d = J2[end] - J2[ball]
+        # Straightened and pointing at the far points; the ball joint itself stays put.
+        assert np.dot(d, target - J[ball]) / np.linalg.norm(d) / np.linalg.norm(target - J[ball]) > 0.999
+        assert np.linalg.norm(J2[ball] - J[ball]) < 1e-5
+        far = FrameData(None, pts + 5.0, torch.from_numpy(pts + 5.0), pts, None, None, None)
+        assert tr.directed_limb_candidates(far, q, np.ones(20, bool), limb).shape[0] == 0   # out of reach
+
+
+def test_spinning_root_stays_wrapped_and_continuous():
+    from hcap.body.tracking import nearest_equivalent_axis_angle, wrap_axis_angle
+
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        aa = rng.normal(size=3) * 3.0
+        w = wrap_axis_angle(aa)
+        assert np.linalg.norm(w) <= math.pi + 1e-9
+        R1 = axis_angle_to_matrix(torch.from_numpy(aa)[None])[0]
+        R2 = axis_angle_to_matrix(torch.from_numpy(w)[None])[0]
+        assert torch.allclose(R1, R2, atol=1e-9)
+        ref = aa + rng.normal(size=3) * 0.05
+        near = nearest_equivalent_axis_angle(w, ref)
+        assert torch.allclose(axis_angle_to_matrix(torch.from_numpy(near)[None])[0], R1, atol=1e-9)
+        assert np.linalg.norm(near - ref) <= np.linalg.norm(w - ref) + 1e-9

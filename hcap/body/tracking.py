@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from hcap.body.depth import DepthConfig, PersonSegment
-from hcap.body.energies import (EnergyWeights, JointLimitEnergy, PointToPlaneEnergy, PosePriorEnergy,
+from hcap.body.energies import (CM_PER_M, EnergyWeights, JointLimitEnergy, PointToPlaneEnergy, PosePriorEnergy,
                                 SilhouetteEnergy, SmoothnessEnergy)
 from hcap.body.lbs import axis_angle_to_matrix, matrix_to_axis_angle, skinning_transforms, split_pose
 from hcap.camera import Camera
@@ -98,6 +98,26 @@ class TrackConfig:
     # changed MPJPE by 1 mm (lost arms barely raise the ICP RMS).
     recover_factor: float = 0.0
     recover_iterations: int = 15
+    # Limb re-seeding (BodyTracker.reseed_limbs): an arm or leg lost in a fast move stays lost, because
+    # the prior holds it where it is and the data term is a mean in which the limb's points are a few
+    # percent.  It shows in the depth: the share of sampled points farther than reseed_distance_m
+    # from the posed mesh is 0.1-0.8 % while tracking and 2-5.5 % with a limb lost (measured on the
+    # held-out clips).  Above reseed_unexplained, each limb of reseed_limbs (a chain of three joints
+    # from the one named) is tried at reseed_candidates angle vectors drawn from the prior's
+    # marginal, scored by a batched approximation of the data terms (no prior: it is what holds the
+    # limb), plus a few aimed at the unexplained points; the reseed_refits best are refitted, and the
+    # refit that explains the data best is kept if it beats the plain fit by reseed_min_gain.
+    # 0 turns it off.
+    reseed_unexplained: float = 0.012
+    reseed_distance_m: float = 0.08
+    reseed_candidates: int = 100
+    reseed_refits: int = 2          # candidates refitted (each a warm-started frame's fit, ~25 ms)
+    reseed_min_gain: float = 0.05   # a refit must lower the data terms by this share to replace the fit
+    reseed_limbs: tuple[str, ...] = ("LeftShoulder", "RightShoulder", "LeftUpLeg", "RightUpLeg")
+    reseed_nearest_limbs: int = 2   # only the limbs whose roots lie nearest the unexplained points are tried
+    # While the depth stays unexplained and re-seeding finds nothing (a limb hidden behind the body
+    # leaves the data ambiguous), it is tried again only every this many frames (see reseed_due).
+    reseed_retry_every: int = 3
     # Seed of the point subsampling (fixed: a run is reproducible).
     seed: int = 0
 
@@ -111,6 +131,7 @@ class FrameData(NamedTuple):
     all_points: np.ndarray      # (M, 3) float32 every person point (model -> data half)
     tree: object                # scipy cKDTree of all_points
     silhouette: object          # SilhouetteEnergy or None
+    depth_image: torch.Tensor   # (H, W) the person's depth in metres (0 elsewhere)
 
 
 @dataclass
@@ -122,6 +143,9 @@ class FrameFit:
     iterations: int
     icp_rms_m: float       # RMS point-to-plane distance of the matched pairs (both directions)
     tracked: bool = True   # False when the frame had no person and the pose was held
+    reseeded: int = 0      # 0, or 1 + the index in reseed_limbs of the limb brought back (see reseed_limbs)
+    unexplained: float = float("nan")   # share of sampled depth points > reseed_distance_m from the mesh
+    reseed_tried: bool = False          # limb re-seeding was tried on this frame
 
 
 def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
@@ -417,6 +441,107 @@ def facing_camera_rotation(up: np.ndarray, centre: np.ndarray) -> np.ndarray:
     return matrix_to_axis_angle(torch.from_numpy(R)).numpy()
 
 
+class LimbCandidates(NamedTuple):
+    """One limb's re-seeding candidates (:meth:`BodyTracker.reseed_limbs`)."""
+
+    name: str
+    columns: torch.Tensor      # (k,) entries of q: the chain's joint angles
+    angles: torch.Tensor       # (C, k) candidate values (the prior's mean first, then draws)
+    rows: torch.Tensor         # (L,) vertices of the tracker's subset that the limb moves (every other one)
+    bones: torch.Tensor        # (L,) each such vertex's heaviest joint (its normal turns with it)
+    row_weight: float          # vertices moved per vertex in rows (sums over rows are scaled by it)
+    fixed: torch.Tensor        # (K,) bool: the subset's vertices the limb does not move
+    joints: tuple[int, int, int]   # (ball, child, end): the limb's long segments, ball -> child -> end
+
+
+def limb_chain(parents: list[int], root: int, length: int = 3) -> list[int]:
+    """Joint ``root`` and its first child, grandchild, ... (``length`` joints): shoulder, arm, forearm.
+
+    Example:
+        >>> limb_chain([-1, 0, 1, 2, 0], 1)
+        [1, 2, 3]
+    """
+    chain = [root]
+    while len(chain) < length:
+        kids = [k for k, p in enumerate(parents) if p == chain[-1]]
+        if not kids:
+            break
+        chain.append(kids[0])
+    return chain
+
+
+def prior_marginal_samples(prior: PosePriorEnergy, columns: torch.Tensor, n: int,
+                           rng: np.random.Generator) -> torch.Tensor:
+    """(n, k) values of the pose entries ``columns`` (k,): the prior's mean, then ``n - 1`` draws from
+    its marginal Gaussian over those entries (the covariance's block: marginals of a Gaussian are
+    its sub-blocks)."""
+    pos = {int(c): i for i, c in enumerate(prior.index.tolist())}
+    missing = [int(c) for c in columns.tolist() if int(c) not in pos]
+    if missing:
+        raise ValueError(f"the pose prior does not cover pose entries {missing}")
+    kk = torch.tensor([pos[int(c)] for c in columns.tolist()])
+    cov = torch.cholesky_inverse(prior.chol.double())[kk][:, kk]
+    mean = prior.mean.double()[kk]
+    L = torch.linalg.cholesky(cov + 1e-9 * torch.eye(len(kk), dtype=cov.dtype))
+    z = torch.from_numpy(rng.standard_normal((max(0, n - 1), len(kk))))
+    return torch.cat([mean[None], mean + z @ L.T]).float()
+
+
+def wrap_axis_angle(aa: np.ndarray) -> np.ndarray:
+    """The same rotation (3,) with angle at most π: a spinning root's axis-angle grows past 2π, where
+    its limits hold it and the parametrisation degenerates.
+
+    Example:
+        >>> wrap_axis_angle(np.array([0.0, 1.5 * np.pi, 0.0]))[1].round(4)
+        np.float64(-1.5708)
+    """
+    t = float(np.linalg.norm(aa))
+    if t <= math.pi:
+        return np.asarray(aa, float).copy()
+    k = math.floor((t + math.pi) / (2 * math.pi))
+    return np.asarray(aa, float) * (1.0 - 2 * math.pi * k / t)
+
+
+def nearest_equivalent_axis_angle(aa: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Of the axis-angles ``aa + 2πk·axis`` (k integer, all one rotation), the one closest to ``ref``
+    (3,): keeps the previous poses continuous across a wrap (velocity prediction, E_smooth).
+
+    Example:
+        >>> nearest_equivalent_axis_angle(np.array([0.0, -3.0, 0.0]), np.array([0.0, 3.1, 0.0])).round(4).tolist()
+        [0.0, 3.2832, 0.0]
+    """
+    aa = np.asarray(aa, float)
+    t = float(np.linalg.norm(aa))
+    if t < 1e-9:
+        return aa.copy()
+    axis = aa / t
+    cands = [aa + 2 * math.pi * k * axis for k in range(-2, 3)]
+    return min(cands, key=lambda c: float(np.linalg.norm(c - ref)))
+
+
+def _rotation_between(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """The least rotation (3, 3) turning direction ``a`` (3,) onto direction ``b`` (3,)."""
+    a = a / a.norm().clamp_min(1e-12)
+    b = b / b.norm().clamp_min(1e-12)
+    axis = torch.linalg.cross(a, b)
+    s, c = axis.norm(), (a * b).sum()
+    if s < 1e-8:
+        if c > 0:
+            return torch.eye(3, dtype=a.dtype)
+        # Opposite: half a turn about any axis perpendicular to a.
+        perp = torch.linalg.cross(a, torch.eye(3, dtype=a.dtype)[int(torch.argmin(a.abs()))])
+        return axis_angle_to_matrix((math.pi * perp / perp.norm())[None])[0]
+    return axis_angle_to_matrix((axis / s * torch.atan2(s, c))[None])[0]
+
+
+def robust_square_cm(d_m: torch.Tensor, huber_m: float) -> torch.Tensor:
+    """The tracker's robust cost of distances (metres) in cm²: ``d²`` below ``huber_m``, ``huber_m · d``
+    beyond (the squared residual times the Huber weight ``min(1, huber_m / d)``)."""
+    d = d_m * CM_PER_M
+    h = huber_m * CM_PER_M
+    return torch.where(d < h, d * d, h * d)
+
+
 class BodyTracker:
     """Track a skinned body through depth frames (an estimator: configure, then :meth:`fit`).
 
@@ -465,6 +590,37 @@ class BodyTracker:
         if prior is not None:
             self._held_value[prior.index] = prior.mean
         self._held = torch.from_numpy(np.flatnonzero(~free))
+        self._limbs = self._limb_candidates() if prior is not None and self.config.reseed_unexplained > 0 else []
+
+    def _limb_candidates(self) -> list[LimbCandidates]:
+        """The re-seeding candidates of each limb of ``reseed_limbs`` (drawn once, from the config's seed)."""
+        cfg, b = self.config, self.body
+        rng = np.random.default_rng(cfg.seed + 1)
+        par = b.parents.tolist()
+        weights = self._skin_jac.weights                                    # (K, J)
+        rest_n = vertex_normals(b.rest_vertices.float(), b.faces)[self._vidx]
+        self._rest_normals = rest_n
+        limbs = []
+        for name in cfg.reseed_limbs:
+            if name not in b.joint_names:
+                raise ValueError(f"reseed_limbs: the body has no joint {name!r}")
+            chain = limb_chain(par, b.joint_index(name))
+            cols = torch.tensor([3 + 3 * j + a for j in chain for a in range(3)])
+            angles = prior_marginal_samples(self.prior, cols, cfg.reseed_candidates, rng)
+            # Vertices any joint of the limb's subtree moves (its blended shoulder or hip included).
+            moved = (weights * self._skin_jac.subtree[chain[0]][None]).sum(1) > 1e-3
+            # Every other one is scored: the candidates' scores cost (points x candidates x vertices).
+            moved_rows = torch.nonzero(moved).squeeze(1)
+            rows = moved_rows[::2]
+            # The ball joint: the chain's joint with the longest bone (the arm's, not the clavicle's).
+            rest = b.rest_joints
+            ends = chain[1:] + [next(k for k, p in enumerate(par) if p == chain[-1])]
+            ball = max(range(len(chain)), key=lambda i: float((rest[ends[i]] - rest[chain[i]]).norm()))
+            child = ends[ball]
+            end = next(k for k, p in enumerate(par) if p == child)
+            limbs.append(LimbCandidates(name, cols, angles, rows, weights[rows].argmax(1),
+                                        len(moved_rows) / len(rows), ~moved, (chain[ball], child, end)))
+        return limbs
 
     # -- the residual vector -------------------------------------------------------------------
     def posed_subset(self, q: torch.Tensor, phi: torch.Tensor | None = None) -> torch.Tensor:
@@ -593,13 +749,17 @@ class BodyTracker:
         return seg.points
 
     def track_frame(self, seg: PersonSegment, q_prev: np.ndarray | None = None, q_prev2: np.ndarray | None = None,
-                    reference_rms_m: float | None = None) -> FrameFit:
-        """:meth:`fit_frame`, and when the fit is much worse than usual (its ICP RMS above
-        ``recover_factor`` times ``reference_rms_m``, the recent median) a second fit from a fresh
-        start — the fitted root with the limbs at the prior's mean, as on a first frame — keeping
-        whichever explains the depth better: a limb lost in a fast move comes back."""
+                    reference_rms_m: float | None = None, reseed: bool = True) -> FrameFit:
+        """:meth:`fit_frame`, then (when ``reseed``; see :func:`reseed_due`) :meth:`reseed_limbs`,
+        which brings back a limb lost in a fast move; and when the fit is much worse than usual (its
+        ICP RMS above ``recover_factor`` times ``reference_rms_m``, the recent median) a second fit
+        from a fresh start — the fitted root with the limbs at the prior's mean, as on a first frame —
+        keeping whichever explains the depth better."""
         cfg = self.config
-        fit = self.fit_frame(seg, q_prev, q_prev2)
+        frame = self.frame_data(seg)
+        fit = self.fit_frame(seg, q_prev, q_prev2, frame=frame)
+        if q_prev is not None and reseed:
+            fit = self.reseed_limbs(seg, fit, q_prev, q_prev2, frame)
         if (q_prev is None or reference_rms_m is None or not cfg.recover_factor > 0
                 or not fit.icp_rms_m > cfg.recover_factor * reference_rms_m):
             return fit
@@ -617,7 +777,11 @@ class BodyTracker:
         pts_np = self._sample_points(seg).astype(np.float32)
         all_pts = seg.points.astype(np.float32)
         sil = SilhouetteEnergy(seg.mask, self.camera.K, cfg.weights.silhouette) if cfg.weights.silhouette > 0 else None
-        return FrameData(seg, pts_np, torch.from_numpy(pts_np), all_pts, cKDTree(all_pts), sil)
+        depth = torch.zeros(seg.mask.shape)
+        if len(seg.points):
+            px = torch.from_numpy(np.asarray(seg.pixels)).long()
+            depth[px[:, 1], px[:, 0]] = torch.from_numpy(all_pts[:, 2])
+        return FrameData(seg, pts_np, torch.from_numpy(pts_np), all_pts, cKDTree(all_pts), sil, depth)
 
     def _matches(self, q: torch.Tensor, frame: "FrameData", gate: float):
         """Correspondences at pose ``q`` (D,): (d2m, m2d, silhouette vertex subset, its linearisation)."""
@@ -665,29 +829,223 @@ class BodyTracker:
         return d2m, m2d, sil_sub, lin
 
     def frame_energy(self, frame: FrameData, q: np.ndarray, q_prev: np.ndarray | None = None,
-                     q_prev2: np.ndarray | None = None) -> float:
-        """The energy at pose ``q`` (D,) with correspondences found at ``q`` (compares poses of one frame)."""
+                     q_prev2: np.ndarray | None = None, prior: bool = True) -> float:
+        """The energy at pose ``q`` (D,) with correspondences found at ``q`` (compares poses of one
+        frame); ``prior=False`` leaves the pose prior out (how well a pose explains the data)."""
         qt = torch.from_numpy(np.asarray(q, np.float32))
         d2m, m2d, sil_sub, lin = self._matches(qt, frame, self.config.max_match_m)
         qp = torch.from_numpy(np.asarray(q_prev, np.float32)) if q_prev is not None else None
         qp2 = torch.from_numpy(np.asarray(q_prev2, np.float32)) if q_prev2 is not None else None
+        saved = self.prior
+        if not prior:
+            self.prior = None
+        try:
+            with torch.no_grad():
+                return float(self._residual_fn(d2m, m2d, (frame.silhouette, sil_sub, lin), qp, qp2)(qt).square().sum())
+        finally:
+            self.prior = saved
+
+    # -- limb re-seeding ----------------------------------------------------------------------
+    def unexplained_points(self, frame: FrameData, q: np.ndarray) -> np.ndarray:
+        """(N,) bool: which of the frame's sampled depth points lie farther than ``reseed_distance_m``
+        from the model's mesh posed at ``q`` (D,) — a lost limb leaves its points unexplained."""
+        from scipy.spatial import cKDTree
+
+        with torch.no_grad():   # the whole mesh: the subset's ~4 cm spacing would blur the 8 cm test
+            v = self.posed_subset(torch.from_numpy(np.asarray(q, np.float32)), self._phi_all).numpy()
+        # An unbalanced tree builds in half the time and the bound prunes the search (same answer).
+        d, _ = cKDTree(v, balanced_tree=False, compact_nodes=False).query(
+            frame.points_np, k=1, distance_upper_bound=self.config.reseed_distance_m)
+        return ~np.isfinite(d)
+
+    def _posed_batch(self, Q: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Subset vertices ``rows`` (L,) posed at poses Q (B, D): positions (B, L, 3) and the global
+        joint transforms (B, J, 4, 4) (linear blend skinning of many poses at once)."""
+        b = self.body
+        t, aa = split_pose(Q, b.num_joints)
+        G = forward_kinematics_by_doubling(axis_angle_to_matrix(aa), b.rest_joints, b.parents, t)
+        A = skinning_transforms(G, b.rest_joints)[..., :3, :]
+        return self._skin_jac.phi[rows] @ A.transpose(-1, -2).reshape(Q.shape[0], -1, 3), G
+
+    def directed_limb_candidates(self, frame: FrameData, q: np.ndarray, lost: np.ndarray,
+                                 limb: LimbCandidates) -> torch.Tensor:
+        """(M, k) angle vectors of ``limb`` aimed at the unexplained depth points ``lost`` (N,) within
+        its reach: the limb's upper segment turned (the least rotation, twist kept) towards the
+        farthest of them (with the limb straightened, and with its lower joint as it is) and towards
+        their centre (straightened).  A lost limb's data usually stick out of the body where the
+        limb is, which samples of the prior rarely hit; empty when no such points are in reach."""
+        b = self.body
+        ball, child, end = limb.joints
+        qt = torch.from_numpy(np.asarray(q, np.float32))
+        aa, _, G, _ = self._skin_jac.transforms(qt)
+        rest = b.rest_joints.float()
+        o_u, o_f = rest[child] - rest[ball], rest[end] - rest[child]
+        pos = G[ball, :3, 3]
+        P = torch.from_numpy(frame.points_np[lost])
+        dist = (P - pos).norm(dim=1)
+        P, dist = P[dist < 1.15 * float(o_u.norm() + o_f.norm())], dist[dist < 1.15 * float(o_u.norm() + o_f.norm())]
+        if len(P) < 5:
+            return torch.zeros(0, len(limb.columns))
+        far = P[int(torch.argsort(dist)[int(0.9 * (len(P) - 1))])]
+        straight = matrix_to_axis_angle(_rotation_between(o_f, o_u))
+        par = int(b.parents[ball])
+        R_parent = G[par, :3, :3] if par >= 0 else torch.eye(3)
+        R_ball = G[ball, :3, :3]
+        out = []
+        for target, lower in ((far, straight), (far, aa[child]), (P.mean(0), straight)):
+            turn = _rotation_between(R_ball @ o_u, target - pos)
+            angles = aa.clone()
+            # The ball's global rotation becomes turn · R_ball; its local one R_parentᵀ · turn · R_ball.
+            angles[ball] = matrix_to_axis_angle(R_parent.T @ turn @ R_ball)
+            angles[child] = lower
+            out.append(angles.reshape(-1)[limb.columns - 3])
+        return torch.stack(out)
+
+    def limb_candidate_scores(self, frame: FrameData, q: np.ndarray, limb: LimbCandidates,
+                              angles: torch.Tensor | None = None) -> torch.Tensor:
+        """Approximate change (C,) of the data terms (and limits) when ``limb``'s angles take each
+        candidate value (``angles`` (C, k), by default the limb's own), all at once, relative to ``q`` (D,).
+
+        Only the limb's vertices move, so only their terms are recomputed: data -> model from each
+        depth point the fixed part of the body leaves unexplained (farther than 5 cm) to the nearer
+        of the fixed part and the candidate limb; model -> data projectively (the depth reading at
+        each camera-facing limb vertex's pixel: a lookup, not a search; normals turned with each
+        vertex's heaviest bone; no self-occlusion — the exact rescoring of the best candidates has
+        it); the silhouette's distance transform at the projected limb vertices; the joint limits.
+        Robust costs and normalisations follow the energy's terms (means of squared cm).
+        """
+        from scipy.spatial import cKDTree
+
+        cfg, w = self.config, self.config.weights
+        qt = torch.from_numpy(np.asarray(q, np.float32))
+        angles = limb.angles if angles is None else angles
+        C = angles.shape[0]
+        Q = qt.expand(C + 1, -1).clone()
+        Q[1:, limb.columns] = angles
         with torch.no_grad():
-            return float(self._residual_fn(d2m, m2d, (frame.silhouette, sil_sub, lin), qp, qp2)(qt).square().sum())
+            V, G = self._posed_batch(Q, limb.rows)                                   # (B, L, 3)
+            n = (G[:, limb.bones, :3, :3] @ self._rest_normals[limb.rows][..., None]).squeeze(-1)
+            facing = (n * V).sum(-1) < 0
+            v_all = self.posed_subset(qt)
+            # data -> model
+            d_fixed, _ = cKDTree(v_all[limb.fixed].numpy()).query(frame.points_np, k=1)
+            far = np.flatnonzero(d_fixed > 0.05)
+            # At most 150 of them (evenly spread in the sampled order, their cost scaled up).
+            n_far = len(far)
+            far = far[np.linspace(0, n_far - 1, min(n_far, 150)).astype(int)] if n_far else far
+            score = torch.zeros(C + 1)
+            if n_far:
+                P = frame.points[torch.from_numpy(far)]
+                # Squared distances of every point to every candidate's vertices in one GEMM.
+                Vf = V.reshape(-1, 3)
+                d2 = (P.square().sum(1)[:, None] + Vf.square().sum(1)[None]) - 2.0 * (P @ Vf.T)
+                d_limb = d2.reshape(len(P), C + 1, -1).amin(-1).clamp_min(0).sqrt().T   # (B, Nf)
+                d = torch.minimum(d_limb, torch.from_numpy(d_fixed[far].astype(np.float32))[None])
+                score += (w.icp * n_far / len(far) / len(frame.points_np)
+                          * robust_square_cm(d.clamp(max=cfg.data_match_m), cfg.huber_m).sum(-1))
+            # model -> data, projectively, and the silhouette
+            K = self.camera.K
+            z = V[..., 2].clamp_min(1e-3)
+            u = (V[..., 0] / z * float(K[0, 0]) + float(K[0, 2])).round().long()
+            v = (V[..., 1] / z * float(K[1, 1]) + float(K[1, 2])).round().long()
+            depth = frame.depth_image
+            H, W = depth.shape
+            inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+            zd = depth[v.clamp(0, H - 1), u.clamp(0, W - 1)]
+            # Vertices within the floor cut have no data (as in the exact terms, they are left out).
+            seg = frame.seg
+            if seg.floor is not None and cfg.depth.floor:
+                nrm = torch.as_tensor(np.asarray(seg.floor.normal), dtype=V.dtype)
+                observable = V @ nrm + float(seg.floor.offset) > cfg.depth.floor_clearance_m + cfg.floor_margin_m
+            else:
+                observable = torch.ones(V.shape[:2], dtype=torch.bool)
+            seen = facing & inside & (zd > 0) & observable
+            dz = (z - zd).abs()
+            m2d_cost = torch.where(seen & (dz < cfg.max_match_m), robust_square_cm(dz, cfg.huber_m), torch.zeros_like(dz))
+            # The term is a mean over the visible vertices: about half the subset faces the camera.
+            score += w.icp * limb.row_weight * m2d_cost.sum(-1) / max(1.0, 0.5 * v_all.shape[0])
+            sil = frame.silhouette
+            if sil is not None:
+                flat = V.reshape(-1, 3)
+                dt, _ = sil.sample(sil.project(flat))
+                r = (dt * flat[:, 2] / sil.K[0, 0] * CM_PER_M).reshape(V.shape[:2]) * observable
+                score += w.silhouette * limb.row_weight * r.square().sum(-1) / v_all.shape[0]
+            over = torch.relu(Q - self.bound.upper.clamp(max=1e6)) - torch.relu(self.bound.lower.clamp(min=-1e6) - Q)
+            score += w.bound * (over * self.bound.units).square().sum(-1)
+        return score[1:] - score[0]
+
+    def reseed_limbs(self, seg: PersonSegment, fit: FrameFit, q_prev: np.ndarray, q_prev2: np.ndarray | None,
+                     frame: FrameData) -> FrameFit:
+        """A lost limb brought back (see ``TrackConfig.reseed_unexplained``): ``fit`` itself when the
+        frame's depth is explained, no candidate explains it better, or the refit does not."""
+        cfg = self.config
+        if not self._limbs:
+            return fit
+        lost = self.unexplained_points(frame, fit.q)
+        share = float(lost.mean())
+        fit.unexplained = share
+        if share <= cfg.reseed_unexplained:
+            return fit
+        fit.reseed_tried = True
+        # The limbs whose roots (shoulder, hip) lie nearest the unexplained points: a lost limb's
+        # data stay attached to the body where the limb is.
+        with torch.no_grad():
+            joints = self._skin_jac.transforms(torch.from_numpy(np.asarray(fit.q, np.float32)))[2][:, :3, 3].numpy()
+        lost_centre = frame.points_np[lost].mean(0)
+        roots = np.array([self.body.joint_index(limb.name) for limb in self._limbs])
+        order = np.argsort(np.linalg.norm(joints[roots] - lost_centre, axis=1))[:cfg.reseed_nearest_limbs]
+        # Per limb tried, the best draw of the prior and the best aimed candidate by the approximate
+        # score (the aimed ones are straightened limbs, which the approximation ranks low before a
+        # refit bends them onto the data); the best few are refitted and judged by the exact data terms.
+        cands = []
+        for li in order.tolist():
+            limb = self._limbs[li]
+            angles = torch.cat([limb.angles, self.directed_limb_candidates(frame, fit.q, lost, limb)])
+            delta = self.limb_candidate_scores(frame, fit.q, limb, angles)
+            n_prior = len(limb.angles)
+            for lo, hi in ((0, n_prior), (n_prior, len(angles))):
+                if hi > lo:
+                    c = lo + int(torch.argmin(delta[lo:hi]))
+                    cands.append((float(delta[c]), li, angles[c]))
+        cands.sort(key=lambda r: r[0])
+        e_fit = self.frame_energy(frame, fit.q, prior=False)
+        best, best_e = fit, (1.0 - cfg.reseed_min_gain) * e_fit
+        for _, li, value in cands[:cfg.reseed_refits]:
+            cand = fit.q.copy()
+            cand[self._limbs[li].columns.numpy()] = value.double().numpy()
+            refit = self.fit_frame(seg, q_prev, q_prev2, q_init=cand, frame=frame)
+            e = self.frame_energy(frame, refit.q, prior=False)
+            # The data terms are gated, so a pose that drifted off its data also costs little: a
+            # refit must leave no more depth unexplained, too.
+            if e < best_e:
+                share_refit = float(self.unexplained_points(frame, refit.q).mean())
+                if share_refit <= share:
+                    best, best_e = refit, e
+                    refit.reseeded, refit.reseed_tried, refit.unexplained = 1 + li, True, share_refit
+        log.debug("limb re-seeding: data energy %.2f -> %.2f (limb %d)", e_fit, best_e, best.reseeded - 1)
+        return best
 
     def fit_frame(self, seg: PersonSegment, q_prev: np.ndarray | None = None, q_prev2: np.ndarray | None = None,
-                  q_init: np.ndarray | None = None) -> FrameFit:
+                  q_init: np.ndarray | None = None, frame: FrameData | None = None) -> FrameFit:
         """Fit one frame; ``q_prev``/``q_prev2`` are the poses of the two frames before (None at the
-        start, which starts from :meth:`initial_pose` or ``q_init`` with the first frame's schedule)."""
+        start, which starts from :meth:`initial_pose` or ``q_init`` with the first frame's schedule).
+        ``q_init`` on a later frame replaces the constant-velocity start (the schedule stays a
+        warm-started frame's); ``frame`` is the frame's :meth:`frame_data` when already made."""
         cfg = self.config
         first = q_prev is None
+        if q_prev is not None and q_prev2 is not None:
+            q_prev2 = np.array(q_prev2, dtype=float)
+            q_prev2[3:6] = nearest_equivalent_axis_angle(q_prev2[3:6], q_prev[3:6])
         if first:
             q0 = self.initial_pose(seg) if q_init is None else np.asarray(q_init, float)
+        elif q_init is not None:
+            q0 = np.asarray(q_init, float)
         elif q_prev2 is not None and cfg.predict_velocity:
             q0 = 2 * q_prev - q_prev2
         else:
             q0 = q_prev.copy()
         iters = (cfg.first_iterations if q_init is None else cfg.recover_iterations) if first else cfg.iterations
-        frame = self.frame_data(seg)
+        frame = self.frame_data(seg) if frame is None else frame
         sil = frame.silhouette
         qp = torch.from_numpy(np.asarray(q_prev, np.float32)) if q_prev is not None else None
         qp2 = torch.from_numpy(np.asarray(q_prev2, np.float32)) if q_prev2 is not None else None
@@ -738,7 +1096,9 @@ class BodyTracker:
                     idx, p, n, _ = pairs
                     res.append(((v[idx] - p) * n).sum(-1) if n is not None else (v[idx] - p).norm(dim=-1))
             icp_rms = float(torch.cat(res).square().mean().sqrt()) if res else float("nan")
-        return FrameFit(q=q.double().numpy(), energy=energy, iterations=it, icp_rms_m=icp_rms)
+        q_out = q.double().numpy()
+        q_out[3:6] = wrap_axis_angle(q_out[3:6])
+        return FrameFit(q=q_out, energy=energy, iterations=it, icp_rms_m=icp_rms)
 
     # -- a sequence ---------------------------------------------------------------------------
     def fit(self, segments, q_start: np.ndarray | None = None) -> "BodyTracker":
@@ -758,7 +1118,8 @@ class BodyTracker:
                     raise ValueError("the first frame has no person")
                 fit = FrameFit(q=q1.copy(), energy=float("nan"), iterations=0, icp_rms_m=float("nan"), tracked=False)
             else:
-                fit = self.track_frame(seg, q1, q2, _reference_rms(fits))
+                fit = self.track_frame(seg, q1, q2, _reference_rms(fits),
+                                       reseed=reseed_due(fits, self.config.reseed_retry_every))
             poses.append(fit.q)
             fits.append(fit)
             q2, q1 = q1, fit.q
@@ -781,6 +1142,14 @@ def _reference_rms(fits, rms_values=None, window: int = 30, min_frames: int = 5)
 
 
 # -- whole recordings ------------------------------------------------------------------------------
+def reseed_due(recent_fits, retry_every: int) -> bool:
+    """Whether the next frame may try limb re-seeding: not while one of the last ``retry_every - 1``
+    frames tried it in vain (the limb is then usually hidden and the data cannot place it; trying
+    every frame would cost ~50 ms each)."""
+    k = max(0, int(retry_every) - 1)
+    return not any(f.reseed_tried and not f.reseeded for f in (list(recent_fits)[-k:] if k else []))
+
+
 def world_from_camera(floor) -> np.ndarray:
     """4x4 transform from depth-camera space to a Y-up world on the floor (for BVH output).
 
@@ -879,7 +1248,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     fp = _fingerprint(files, camera, cfg, str(body), str(prior))
     ckpt = out / "track_checkpoint.npz"
     q_done = np.zeros((0, D))
-    meta = {"tracked": [], "energy": [], "icp_rms_m": [], "head": []}
+    meta = {"tracked": [], "energy": [], "icp_rms_m": [], "reseeded": [], "unexplained": [], "head": []}
     floor = None
     if ckpt.is_file() and not restart:
         with np.load(ckpt, allow_pickle=False) as z:
@@ -896,6 +1265,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                 log.warning("%s is from another input or other settings; starting from frame 0", ckpt)
     start = len(q_done)
     poses = [q for q in q_done]
+    recent: list = []   # the last fits (re-seeding's retry schedule)
     q1 = poses[-1] if poses else None
     q2 = poses[-2] if len(poses) > 1 else None
 
@@ -920,12 +1290,16 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
             fit = FrameFit(q=q1.copy(), energy=float("nan"), iterations=0, icp_rms_m=float("nan"), tracked=False)
             head = np.full(3, np.nan)
         else:
-            fit = tracker.track_frame(seg, q1, q2, _reference_rms(None, meta["icp_rms_m"]))
+            fit = tracker.track_frame(seg, q1, q2, _reference_rms(None, meta["icp_rms_m"]),
+                                      reseed=reseed_due(recent, cfg.reseed_retry_every))
             head = seg.head_center
+        recent = recent[-8:] + [fit]
         poses.append(fit.q)
         meta["tracked"].append(float(fit.tracked))
         meta["energy"].append(fit.energy)
         meta["icp_rms_m"].append(fit.icp_rms_m)
+        meta["reseeded"].append(fit.reseeded)
+        meta["unexplained"].append(fit.unexplained)
         meta["head"].append(head)
         q2, q1 = q1, fit.q
         if (i + 1) % checkpoint_every == 0:
@@ -940,6 +1314,8 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     M = world_from_camera(floor)
     save_npz_atomic(out / "pose.npz", q=Q, tracked=np.asarray(meta["tracked"]) > 0.5,
                     energy=np.asarray(meta["energy"]), icp_rms_m=np.asarray(meta["icp_rms_m"]),
+                    reseeded=np.asarray(meta["reseeded"], dtype=np.int64),
+                    unexplained=np.asarray(meta["unexplained"], dtype=np.float64),
                     head_center=np.asarray(meta["head"]).reshape(-1, 3), world_from_camera=M,
                     joint_names=np.array(skinned.joint_names), frames=np.array([f.name for f in files]),
                     K=camera.K, size=np.array(camera.size), fps=np.array(fps),
