@@ -495,3 +495,25 @@ def test_spinning_root_stays_wrapped_and_continuous():
         near = nearest_equivalent_axis_angle(w, ref)
         assert torch.allclose(axis_angle_to_matrix(torch.from_numpy(near)[None])[0], R1, atol=1e-9)
         assert np.linalg.norm(near - ref) <= np.linalg.norm(w - ref) + 1e-9
+
+
+def test_a_lost_body_is_found_again(body, prior, clip):
+    cam = Camera.load(clip / "intrinsics.json")
+    q_gt = np.load(clip / "gt_pose.npz")["q_camera"]
+    gt = np.load(clip / "gt_joints.npy")
+    seg = segment_person(cv2.imread(str(clip / "depth" / "000006.png"), cv2.IMREAD_UNCHANGED), cam)
+    pe = PosePriorEnergy.from_pose_prior(prior)
+    # The previous poses a metre to the side of the person, and moving away fast.
+    q1, q2 = q_gt[5].copy(), q_gt[4].copy()
+    q1[0] += 1.0
+    q2[0] += 0.5
+    cfg = TrackConfig()
+    tr = BodyTracker(body, cam, pe, cfg)
+    plain = tr.fit_frame(seg, q1, q2)
+    # No data reach the body: the plain fit stays lost.
+    assert tr.unexplained_points(tr.frame_data(seg), plain.q).mean() > cfg.relocate_unexplained
+    found = tr.track_frame(seg, q1, q2)
+    assert found.relocated and found.unexplained < 0.05
+    assert np.linalg.norm(tr.joints(found.q[None])[0, 0] - gt[6, 0]) < 0.10
+    off = BodyTracker(body, cam, pe, TrackConfig(relocate_unexplained=0.0)).track_frame(seg, q1, q2)
+    assert not off.relocated and np.linalg.norm(tr.joints(off.q[None])[0, 0] - gt[6, 0]) > 0.5

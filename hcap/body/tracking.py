@@ -118,6 +118,11 @@ class TrackConfig:
     # While the depth stays unexplained and re-seeding finds nothing (a limb hidden behind the body
     # leaves the data ambiguous), it is tried again only every this many frames (see reseed_due).
     reseed_retry_every: int = 3
+    # A fit that leaves more than this share of the depth unexplained has lost the body: it is fitted
+    # again from a fresh start (BodyTracker.relocate); 0 turns that off.
+    relocate_unexplained: float = 0.3
+    # The constant-velocity start moves the root at most this far a frame (4.5 m/s at 30 fps).
+    max_root_step_m: float = 0.15
     # Seed of the point subsampling (fixed: a run is reproducible).
     seed: int = 0
 
@@ -146,6 +151,7 @@ class FrameFit:
     reseeded: int = 0      # 0, or 1 + the index in reseed_limbs of the limb brought back (see reseed_limbs)
     unexplained: float = float("nan")   # share of sampled depth points > reseed_distance_m from the mesh
     reseed_tried: bool = False          # limb re-seeding was tried on this frame
+    relocated: bool = False             # the body was lost and found again from a fresh start (relocate)
 
 
 def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
@@ -487,6 +493,21 @@ def prior_marginal_samples(prior: PosePriorEnergy, columns: torch.Tensor, n: int
     return torch.cat([mean[None], mean + z @ L.T]).float()
 
 
+def predict_pose(q_prev: np.ndarray, q_prev2: np.ndarray, max_root_step_m: float) -> np.ndarray:
+    """The constant-velocity guess (D,) of the next pose, the root's step capped at ``max_root_step_m``:
+    a body that lost its data must not fly off at the speed of its last jump.
+
+    Example:
+        >>> predict_pose(np.array([1.0, 0, 0, 0.2]), np.array([0.0, 0, 0, 0.1]), 0.15).round(3).tolist()
+        [1.15, 0.0, 0.0, 0.3]
+    """
+    step = np.asarray(q_prev, float) - np.asarray(q_prev2, float)
+    speed = float(np.linalg.norm(step[:3]))
+    if speed > max_root_step_m:
+        step[:3] *= max_root_step_m / speed
+    return np.asarray(q_prev, float) + step
+
+
 def wrap_axis_angle(aa: np.ndarray) -> np.ndarray:
     """The same rotation (3,) with angle at most π: a spinning root's axis-angle grows past 2π, where
     its limits hold it and the parametrisation degenerates.
@@ -760,6 +781,8 @@ class BodyTracker:
         fit = self.fit_frame(seg, q_prev, q_prev2, frame=frame)
         if q_prev is not None and reseed:
             fit = self.reseed_limbs(seg, fit, q_prev, q_prev2, frame)
+        if q_prev is not None and cfg.relocate_unexplained > 0:
+            fit = self.relocate(seg, fit, frame)
         if (q_prev is None or reference_rms_m is None or not cfg.recover_factor > 0
                 or not fit.icp_rms_m > cfg.recover_factor * reference_rms_m):
             return fit
@@ -974,6 +997,24 @@ class BodyTracker:
             score += w.bound * (over * self.bound.units).square().sum(-1)
         return score[1:] - score[0]
 
+    def relocate(self, seg: PersonSegment, fit: FrameFit, frame: FrameData) -> FrameFit:
+        """The body found again when the fit lost it (more than ``relocate_unexplained`` of the
+        depth unexplained: the correspondences' gates then see no data, and nothing pulls the body
+        back): a fresh fit as on a first frame — the rest pose at the points' centroid, facing the
+        camera — kept when it leaves less of the depth unexplained."""
+        share = fit.unexplained if np.isfinite(fit.unexplained) else float(self.unexplained_points(frame, fit.q).mean())
+        fit.unexplained = share
+        if share <= self.config.relocate_unexplained:
+            return fit
+        fresh = self.fit_frame(seg, q_init=self.initial_pose(seg), frame=frame)
+        fresh.unexplained = float(self.unexplained_points(frame, fresh.q).mean())
+        log.info("body lost (%.0f %% of the depth unexplained): found again from a fresh start (%.0f %%)%s",
+                 100 * share, 100 * fresh.unexplained, "" if fresh.unexplained < share else " - not better, kept")
+        if fresh.unexplained < share:
+            fresh.relocated = True
+            return fresh
+        return fit
+
     def reseed_limbs(self, seg: PersonSegment, fit: FrameFit, q_prev: np.ndarray, q_prev2: np.ndarray | None,
                      frame: FrameData) -> FrameFit:
         """A lost limb brought back (see ``TrackConfig.reseed_unexplained``): ``fit`` itself when the
@@ -1041,7 +1082,7 @@ class BodyTracker:
         elif q_init is not None:
             q0 = np.asarray(q_init, float)
         elif q_prev2 is not None and cfg.predict_velocity:
-            q0 = 2 * q_prev - q_prev2
+            q0 = predict_pose(q_prev, q_prev2, cfg.max_root_step_m)
         else:
             q0 = q_prev.copy()
         iters = (cfg.first_iterations if q_init is None else cfg.recover_iterations) if first else cfg.iterations
@@ -1248,7 +1289,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     fp = _fingerprint(files, camera, cfg, str(body), str(prior))
     ckpt = out / "track_checkpoint.npz"
     q_done = np.zeros((0, D))
-    meta = {"tracked": [], "energy": [], "icp_rms_m": [], "reseeded": [], "unexplained": [], "head": []}
+    meta = {"tracked": [], "energy": [], "icp_rms_m": [], "reseeded": [], "unexplained": [], "relocated": [], "head": []}
     floor = None
     if ckpt.is_file() and not restart:
         with np.load(ckpt, allow_pickle=False) as z:
@@ -1300,6 +1341,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
         meta["icp_rms_m"].append(fit.icp_rms_m)
         meta["reseeded"].append(fit.reseeded)
         meta["unexplained"].append(fit.unexplained)
+        meta["relocated"].append(float(fit.relocated))
         meta["head"].append(head)
         q2, q1 = q1, fit.q
         if (i + 1) % checkpoint_every == 0:
@@ -1316,6 +1358,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                     energy=np.asarray(meta["energy"]), icp_rms_m=np.asarray(meta["icp_rms_m"]),
                     reseeded=np.asarray(meta["reseeded"], dtype=np.int64),
                     unexplained=np.asarray(meta["unexplained"], dtype=np.float64),
+                    relocated=np.asarray(meta["relocated"]) > 0.5,
                     head_center=np.asarray(meta["head"]).reshape(-1, 3), world_from_camera=M,
                     joint_names=np.array(skinned.joint_names), frames=np.array([f.name for f in files]),
                     K=camera.K, size=np.array(camera.size), fps=np.array(fps),
