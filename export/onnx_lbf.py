@@ -12,7 +12,7 @@ Per stage: similarity from the mean shape (float64), pool coordinates in the pla
 layout, nearest-pixel GatherElements from the flattened images, pixel differences of the pairs
 the trees use, one ``TreeEnsembleRegressor`` whose output for tree ``k`` is the global id of the
 leaf the sample reaches, then a Gather of the int16 regression weights (in the principal
-directions of the increments), a Cast to float32 and an exact integer-valued ReduceSum, a MatMul back to the 2L
+directions of the increments), an exact integer-valued ReduceSum, a MatMul back to the 2L
 coordinates, and the increment rotated back into the image.  The exact sums and the float64
 geometry make the graph agree with the numpy predictor to ~1e-9 px before the float32 output
 (tested to 1e-3 px).
@@ -45,17 +45,21 @@ def _pool_index_nodes(t: str) -> list:
 
     Cast truncates towards zero: it differs from floor only below 0, which clamps to 0 either way,
     so clamp + Cast equals the predictor's clamp(floor(v + 0.5)) with one pass less over the
-    coordinates.  The clamp runs on the doubles, before the Cast (the same integers: truncation of
-    a value in [0, W - 1] stays in it; measured 15 % faster for this part than clamping the
-    int64s); the index arithmetic then stays in int64 (exact).
+    coordinates.  The x and y planes are clamped apart by ``Clip`` with scalar bounds, on the
+    doubles (truncation of a value in [0, W - 1] stays in it), then ``x + W y`` in int64 (exact).
+    Measured against the earlier Cast, broadcast Max/Min against (2, 1, 1) bounds and a
+    (1, 2) x (2, L*P) int64 MatMul for the strides: 17 against 24 us a stage for one face, 15
+    against 23 in batches (one thread; the same indices).
     """
     N = helper.make_node
     return [
-        N("Max", [t + "pxy", "zero_d"], [t + "pc0"]),
-        N("Min", [t + "pc0", "WHmax_d"], [t + "pcd"]),
-        N("Cast", [t + "pcd"], [t + "pc"], to=TensorProto.INT64),
-        N("Reshape", [t + "pc", "s2lpf"], [t + "pc3"]),                # (B, 2, L*P)
-        N("MatMul", ["stride_row", t + "pc3"], [t + "lin"]),           # (B, 1, L*P): x + W y
+        N("Split", [t + "pxy", "split11"], [t + "px", t + "py"], axis=1),   # (B, 1, L, P) each
+        N("Clip", [t + "px", "zero_d", "Wmax_d"], [t + "cx"]),
+        N("Clip", [t + "py", "zero_d", "Hmax_d"], [t + "cy"]),
+        N("Cast", [t + "cx"], [t + "ix"], to=TensorProto.INT64),
+        N("Cast", [t + "cy"], [t + "iy"], to=TensorProto.INT64),
+        N("Mul", [t + "iy", "Wi"], [t + "yw"]),
+        N("Add", [t + "ix", t + "yw"], [t + "lin"]),
         N("Add", [t + "lin", "img_base"], [t + "lin_b"]),              # + image * H * W
         N("Reshape", [t + "lin_b", "flat"], [t + "idx_f"])]
 
@@ -161,17 +165,15 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
         N("Slice", ["img_shape", c("s1", np.array([1], np.int64)), c("s3", np.array([3], np.int64))], ["HW2"]),  # [H, W]
         N("ReduceProd", ["HW2"], ["HW"], keepdims=1),
         N("Reshape", ["image", c("flat", np.array([-1], np.int64))], ["pixels"]),
-        # per-axis clamp max (2, 1, 1) = [W - 1, H - 1] and index strides [1, W] (int64)
+        # clamp bounds W - 1, H - 1 (double scalars) and the row stride W (int64)
         N("Sub", ["HW2", c("one_i", np.array([1], np.int64))], ["HWmax"]),
-        N("Gather", ["HWmax", c("rev", np.array([1, 0], np.int64))], ["WHmax0"], axis=0),
-        N("Reshape", ["WHmax0", c("s211", np.array([2, 1, 1], np.int64))], ["WHmax"]),
-        N("Cast", ["WHmax"], ["WHmax_d"], to=TensorProto.DOUBLE),
-        N("Gather", ["HW2", "s1"], ["Wi"], axis=0),
-        N("Concat", ["one_i", "Wi"], ["stride0"], axis=0),
-        N("Reshape", ["stride0", c("s12", np.array([1, 2], np.int64))], ["stride_row"]),   # [1, W]
+        N("Cast", ["HWmax"], ["HWmax_d"], to=TensorProto.DOUBLE),
+        N("Gather", ["HWmax_d", c("i0", np.array(0, np.int64))], ["Hmax_d"], axis=0),   # scalars: Clip's bounds
+        N("Gather", ["HWmax_d", c("i1", np.array(1, np.int64))], ["Wmax_d"], axis=0),
+        N("Gather", ["HW2", "i1"], ["Wi"], axis=0),                                    # the row stride W
         # image_index (B,) -> (B, 1, 1) offset into the flat pixels
         N("Mul", ["image_index", "HW"], ["img_base0"]),
-        N("Reshape", ["img_base0", c("sb11", np.array([-1, 1, 1], np.int64))], ["img_base"]),
+        N("Reshape", ["img_base0", c("sb111", np.array([-1, 1, 1, 1], np.int64))], ["img_base"]),
         # boxes (B, 4) -> [w, w, h, h] (scales the rotation rows), and the planar (B, 2L) scale
         # [w]*L + [h]*L and origin (+ 0.5 for rounding) of the box
         N("Cast", ["boxes"], ["boxes_d"], to=TensorProto.DOUBLE),
@@ -192,7 +194,7 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
     c("s22", np.array([-1, 2, 2], np.int64))
     c("s2lp", np.array([-1, 2, n_points, p], np.int64))
     c("s2l1", np.array([-1, 2, n_points, 1], np.int64))
-    c("s2lpf", np.array([-1, 2, n_points * p], np.int64))
+    c("split11", np.array([1, 1], np.int64))
     c("s2l_planar", np.array([-1, 2, n_points], np.int64))
     c("slp", np.array([-1, n_points * p], np.int64))
     c("zero_d", np.array(0.0))
@@ -212,10 +214,10 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
         flat_pairs = (pairs + base[..., None]).reshape(-1, 2)   # into the (L*P) value vector
         uniq, inverse = np.unique(flat_pairs, axis=0, return_inverse=True)
         feature_of_node = inverse.reshape(n_points * n_trees, -1)
-        # The int16 weights are stored and gathered as int16 (half the file and the memory of
-        # float32; same speed, measured) and cast to float32 for the sum: a sum of K of them stays
-        # below 2^24 for K <= 512 trees, so it is exact in any order (the float ReduceSum is also
-        # 2-3x faster than int32's)
+        # float32 holding the int16 weights: a sum of K of them stays below 2^24 for K <= 512
+        # trees, so it is exact in any order (the float ReduceSum is also 2-3x faster than int32's).
+        # Gathering int16 and casting (half the file) was measured: the Cast of the (B, K, C)
+        # gathered rows costs ~5 us a face a stage in batches (profiled, 32 faces), so not done.
         w_dtype = np.float32 if n_points * n_trees * 32768 <= 2 ** 24 else np.int32
         attrs = _tree_ensemble_attrs(uniq, thr.reshape(n_points * n_trees, -1), depth, feature_of_node)
         nodes += [
@@ -242,8 +244,7 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
             N("TreeEnsembleRegressor", [t + "feat"], [t + "leaf_f"], domain="ai.onnx.ml", **attrs),
             N("Cast", [t + "leaf_f"], [t + "leaf"], to=TensorProto.INT64),
             # global regression: exact integer sum of the quantised weights, then the basis
-            N("Gather", [c(t + "W", w_q.astype(np.int16)), t + "leaf"], [t + "wg16"], axis=0),   # (B, K, C) int16
-            N("Cast", [t + "wg16"], [t + "wg"], to=TensorProto.FLOAT if w_dtype == np.float32 else TensorProto.INT32),
+            N("Gather", [c(t + "W", w_q.astype(w_dtype)), t + "leaf"], [t + "wg"], axis=0),   # (B, K, C)
             N("ReduceSum", [t + "wg", "ax1_r"], [t + "wsum"], keepdims=0),                    # (B, C)
             N("Cast", [t + "wsum"], [t + "wsum_d"], to=TensorProto.DOUBLE),
             N("MatMul", [t + "wsum_d", c(t + "basis", planar_basis)], [t + "step0"]),         # (B, 2L)
