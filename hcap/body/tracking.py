@@ -114,7 +114,7 @@ class TrackConfig:
     reseed_refits: int = 2          # candidates refitted (each a warm-started frame's fit, ~25 ms)
     reseed_min_gain: float = 0.05   # a refit must lower the data terms by this share to replace the fit
     reseed_limbs: tuple[str, ...] = ("LeftShoulder", "RightShoulder", "LeftUpLeg", "RightUpLeg")
-    reseed_nearest_limbs: int = 2   # only the limbs whose roots lie nearest the unexplained points are tried
+    reseed_nearest_limbs: int = 2   # only the limbs nearest the most unexplained points are tried
     # While the depth stays unexplained and re-seeding finds nothing (a limb hidden behind the body
     # leaves the data ambiguous), it is tried again only every this many frames (see reseed_due).
     reseed_retry_every: int = 3
@@ -1028,13 +1028,15 @@ class BodyTracker:
         if share <= cfg.reseed_unexplained:
             return fit
         fit.reseed_tried = True
-        # The limbs whose roots (shoulder, hip) lie nearest the unexplained points: a lost limb's
-        # data stay attached to the body where the limb is.
+        # The limbs that the most unexplained points lie nearest to (by their roots, shoulder or hip:
+        # a lost limb's data stay attached to the body where the limb is; two lost limbs both count).
         with torch.no_grad():
             joints = self._skin_jac.transforms(torch.from_numpy(np.asarray(fit.q, np.float32)))[2][:, :3, 3].numpy()
-        lost_centre = frame.points_np[lost].mean(0)
-        roots = np.array([self.body.joint_index(limb.name) for limb in self._limbs])
-        order = np.argsort(np.linalg.norm(joints[roots] - lost_centre, axis=1))[:cfg.reseed_nearest_limbs]
+        roots = joints[[self.body.joint_index(limb.name) for limb in self._limbs]]
+        nearest = np.linalg.norm(frame.points_np[lost][:, None] - roots[None], axis=-1).argmin(1)
+        votes = np.bincount(nearest, minlength=len(roots))
+        order = np.argsort(-votes, kind="stable")[:cfg.reseed_nearest_limbs]
+        order = order[votes[order] > 0]
         # Per limb tried, the best draw of the prior and the best aimed candidate by the approximate
         # score (the aimed ones are straightened limbs, which the approximation ranks low before a
         # refit bends them onto the data); the best few are refitted and judged by the exact data terms.
