@@ -74,10 +74,11 @@ def _pair_difference_nodes(t: str, c, uniq: np.ndarray) -> list:
     and wins instead (GatherElements would need the indices expanded to (B, 2F)).
     """
     N = helper.make_node
-    n_feat = len(uniq)
+    # two GatherElements rather than one of both index sets and a Split (saves the Split's copy:
+    # 17.7 -> 16.0 us a stage for one face, measured)
     single = [
-        N("GatherElements", [t + "vals", c(t + "pij", np.concatenate([uniq[:, 0], uniq[:, 1]])[None])], [t + "v2"], axis=1),
-        N("Split", [t + "v2", c(t + "split", np.array([n_feat, n_feat], np.int64))], [t + "vi1", t + "vj1"], axis=1),
+        N("GatherElements", [t + "vals", c(t + "pi1", uniq[:, 0][None])], [t + "vi1"], axis=1),
+        N("GatherElements", [t + "vals", c(t + "pj1", uniq[:, 1][None])], [t + "vj1"], axis=1),
         N("Sub", [t + "vi1", t + "vj1"], [t + "feat1"])]
     batch = [
         N("Transpose", [t + "vals"], [t + "vals_t"], perm=[1, 0]),
