@@ -597,6 +597,17 @@ class BodyTracker:
         self._vidx = torch.arange(0, V, step)
         self._phi_all = skinning_design_matrix(body.skin_weights, body.rest_vertices)
         self._skin_jac = SkinningJacobian(body, self._vidx)
+        # The subset's vertex normals from the faces around its vertices only (the same sums as
+        # vertex_normals of the whole mesh, a third of the scatter): which face each used corner is
+        # on, and which subset vertex it adds to.
+        slot = torch.full((V,), -1, dtype=torch.long)
+        slot[self._vidx] = torch.arange(len(self._vidx))
+        corner_slot = slot[body.faces]
+        near = (corner_slot >= 0).any(1)
+        self._normal_faces = body.faces[near]
+        used = corner_slot[near] >= 0
+        self._normal_corner_face = torch.nonzero(used)[:, 0]
+        self._normal_corner_slot = corner_slot[near][used]
         self._const_jac: dict = {}
         self._rng = np.random.default_rng(self.config.seed)
         # Free entries of q: all but the rotations of the held joints.
@@ -642,6 +653,15 @@ class BodyTracker:
             limbs.append(LimbCandidates(name, cols, angles, rows, weights[rows].argmax(1),
                                         len(moved_rows) / len(rows), ~moved, (chain[ball], child, end)))
         return limbs
+
+    def _subset_normals(self, vertices: torch.Tensor) -> torch.Tensor:
+        """Unit normals (K, 3) of the vertex subset on the posed mesh (V, 3): ``vertex_normals(vertices,
+        faces)[subset]``, from the faces around the subset only."""
+        tri = vertices[self._normal_faces]
+        fn = torch.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=-1)
+        vn = torch.zeros(len(self._vidx), 3, dtype=vertices.dtype).index_add_(
+            0, self._normal_corner_slot, fn[self._normal_corner_face])
+        return vn / vn.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
     # -- the residual vector -------------------------------------------------------------------
     def posed_subset(self, q: torch.Tensor, phi: torch.Tensor | None = None) -> torch.Tensor:
@@ -817,7 +837,7 @@ class BodyTracker:
         pts_np, pts, all_pts, data_tree, sil = frame.points_np, frame.points, frame.all_points, frame.tree, frame.silhouette
         with torch.no_grad():
             verts = self.posed_subset(q.detach(), self._phi_all)
-            vn = vertex_normals(verts, b.faces)[vidx]
+            vn = self._subset_normals(verts)
             vs = verts[vidx]
         vs_np, vn_np = vs.numpy(), vn.numpy()
         vis = visible_vertices(vs_np, vn_np, self.camera, cfg.visibility_m, occluders=verts.numpy())
