@@ -1388,8 +1388,12 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     _write_bvh(out / "motion.bvh", skinned, Q, M, fps)
     ckpt.unlink(missing_ok=True)
     n_tracked = int(sum(1 for t in meta["tracked"] if t > 0.5))
-    log.info("tracked %d frames (%d with a person) into %s", len(Q), n_tracked, out)
-    return {"frames": int(len(Q)), "tracked": n_tracked, "out": str(out)}
+    n_reseeded = int(sum(1 for r in meta["reseeded"] if r > 0))
+    n_relocated = int(sum(1 for r in meta["relocated"] if r > 0.5))
+    log.info("tracked %d frames (%d with a person; a limb re-seeded on %d, the body found again on %d) into %s",
+             len(Q), n_tracked, n_reseeded, n_relocated, out)
+    return {"frames": int(len(Q)), "tracked": n_tracked, "reseeded": n_reseeded, "relocated": n_relocated,
+            "out": str(out)}
 
 
 def _write_bvh(path, body, Q: np.ndarray, world_from_cam: np.ndarray, fps: float) -> None:

@@ -64,5 +64,6 @@ def run_track(args: argparse.Namespace) -> int:
     summary = track_folder(args.depth_dir, args.intrinsics, args.out, body=args.body, prior=args.prior,
                            config_path=args.config, scale_m=args.scale_m, select=args.select, fps=args.fps,
                            max_frames=args.frames, restart=args.restart)
-    print(f"tracked {summary['frames']} frames ({summary['tracked']} with a person) -> {summary['out']}")
+    print(f"tracked {summary['frames']} frames ({summary['tracked']} with a person; a lost limb re-seeded on "
+          f"{summary['reseeded']}, the body found again on {summary['relocated']}) -> {summary['out']}")
     return 0
