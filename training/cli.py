@@ -64,7 +64,7 @@ class BoxesConfig:
     ``detector``: ``"dlib-hog"`` (dlib's HOG frontal-face detector, in the ``dlib-bin`` wheel) or
     ``"opencv-haar"`` (OpenCV's Haar cascade, inside opencv-python).  HOG is the default: measured
     on 500 training faces, the same cascade trained and tested on HOG boxes gave 6.21 % inter-pupil
-    NME against 6.47 % on Haar boxes (and it costs less, 9.7 vs 44.6 ms CPU a test image).
+    NME against 6.47 % on Haar boxes (and it costs ~4x less CPU: 9.8 vs 39.7-44.6 ms a test image).
     ``fallback``: the detector used where the primary finds nothing (its boxes converted to the
     primary's convention), and in place of HOG when dlib is missing; ``""`` for none.
     """
