@@ -75,10 +75,11 @@ class CaptureConfig:
     # Re-detection runs the landmark model's own face detector in the ROI grown this many times
     # (the head's projection is known to a few centimetres; 0 disables it).
     roi_search: float = 3.0
-    # ... on a copy scaled so the expected face is this many pixels wide (0: full resolution): still
-    # well above the cascade's 40 px minimum size, while a long-focus face is 100-200 px wide
-    # (measured on simulated sessions: 19 ms a search at full size, 10.6 ms at 64 px, same faces found).
-    roi_face_px: float = 64.0
+    # ... on a copy scaled so the expected face is this many pixels wide (0: full resolution): above
+    # the HOG detector's 80 px window (at 64 px it missed 7 of 80 real 300-W faces, which fell back to
+    # Haar boxes: 5.46 % NME against 5.04 % at 96 px), while a long-focus face is 100-200 px wide
+    # (on those 80 faces: 9.3 ms a search at full size, 3.8 ms at 96 px, 2.1 ms at 64 px).
+    roi_face_px: float = 96.0
     # A face fit whose reprojection RMSE exceeds this (pixels) is treated as lost.
     face_max_rmse_px: float = 6.0
     # Refits of a frame with the translation prior re-placed by its fitted rotation (needed when

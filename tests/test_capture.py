@@ -143,14 +143,16 @@ def test_depth_prefetch_gives_the_same_fits(session, captured, tmp_path):
 
 
 def test_scaled_roi_search_finds_the_same_faces_and_boxes_that_fit_as_well(shared_data):
-    """Re-detection searches a copy of the ROI scaled to a 64 px face: on real faces (300-W test) it
-    finds the faces the full-resolution search finds, with boxes the landmarks fit from as well."""
+    """Re-detection searches a copy of the ROI scaled to the default face size (96 px): on real faces
+    (300-W test) it finds the faces the full-resolution search finds, with boxes the landmarks fit
+    from as well."""
     from hcap.capture import _boxes_in_roi
     from hcap.face.landmarks import LandmarkDetector
     from training.data import read_dataset
 
     det = LandmarkDetector("default")
-    found, err, widths = {0: 0, 64: 0}, {0: [], 64: []}, []
+    px = CaptureConfig().roi_face_px
+    found, err, widths = {0: 0, px: 0}, {0: [], px: []}, []
     for a in read_dataset(shared_data("faces68/test"))[:60]:
         img = cv2.imread(str(a.image), cv2.IMREAD_GRAYSCALE)
         roi = det.box_from_points(a.points).astype(np.float32)
@@ -162,9 +164,9 @@ def test_scaled_roi_search_finds_the_same_faces_and_boxes_that_fit_as_well(share
             if b and all(boxes.values()):
                 p = np.asarray(det.fit(img, b[0])).reshape(-1, 2)
                 err[px].append(np.linalg.norm(p - a.points, axis=1).mean() / iod)
-    assert np.median(widths) > 1.5 * 64                    # most faces are large enough to be scaled
-    assert found[64] >= found[0] - 1 and found[0] >= 50
-    assert np.mean(err[64]) <= 1.1 * np.mean(err[0])
+    assert np.median(widths) > 1.3 * px                    # most faces are large enough to be scaled
+    assert found[px] >= found[0] - 1 and found[0] >= 50
+    assert np.mean(err[px]) <= 1.1 * np.mean(err[0])
 
 
 def test_session_errors_name_the_file(tmp_path):
