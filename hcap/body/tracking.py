@@ -669,7 +669,7 @@ class BodyTracker:
         pose ``q`` (D,) (exact linear blend skinning)."""
         return self._skin_jac.posed(q, phi)
 
-    def _residual_fn(self, d2m, m2d, sil_data, q_prev, q_prev2):
+    def _residual_fn(self, d2m, m2d, sil_data, q_prev, q_prev2, with_prior: bool = True):
         """The function q (D,) -> stacked weighted residuals (R,) with correspondences held fixed.
 
         ``d2m``/``m2d``: (subset index (N,), depth points (N, 3), normals (N, 3), robust weights (N,))
@@ -691,7 +691,7 @@ class BodyTracker:
             if q_prev2 is not None and w.smooth > 0:
                 parts.append(sw["smooth"] * self.smooth.residuals(q, q_prev, q_prev2))
             parts.append(sw["bound"] * self.bound.residuals(q))
-            if self.prior is not None and w.prior > 0:
+            if with_prior and self.prior is not None and w.prior > 0:
                 parts.append(sw["prior"] * self.prior.residuals(q))
             return torch.cat(parts)
 
@@ -879,14 +879,9 @@ class BodyTracker:
         d2m, m2d, sil_sub, lin = self._matches(qt, frame, self.config.max_match_m)
         qp = torch.from_numpy(np.asarray(q_prev, np.float32)) if q_prev is not None else None
         qp2 = torch.from_numpy(np.asarray(q_prev2, np.float32)) if q_prev2 is not None else None
-        saved = self.prior
-        if not prior:
-            self.prior = None
-        try:
-            with torch.no_grad():
-                return float(self._residual_fn(d2m, m2d, (frame.silhouette, sil_sub, lin), qp, qp2)(qt).square().sum())
-        finally:
-            self.prior = saved
+        with torch.no_grad():
+            fn = self._residual_fn(d2m, m2d, (frame.silhouette, sil_sub, lin), qp, qp2, with_prior=prior)
+            return float(fn(qt).square().sum())
 
     # -- limb re-seeding ----------------------------------------------------------------------
     def unexplained_points(self, frame: FrameData, q: np.ndarray) -> np.ndarray:
@@ -914,8 +909,8 @@ class BodyTracker:
                                  limb: LimbCandidates) -> torch.Tensor:
         """(M, k) angle vectors of ``limb`` aimed at the unexplained depth points ``lost`` (N,) within
         its reach: the limb's upper segment turned (the least rotation, twist kept) towards the
-        farthest of them (with the limb straightened, and with its lower joint as it is) and towards
-        their centre (straightened).  A lost limb's data usually stick out of the body where the
+        farthest of them (their 90th percentile of distance from the ball joint; with the limb
+        straightened, and with its lower joint as it is) and towards their centre (straightened).  A lost limb's data usually stick out of the body where the
         limb is, which samples of the prior rarely hit; empty when no such points are in reach."""
         b = self.body
         ball, child, end = limb.joints
@@ -926,7 +921,8 @@ class BodyTracker:
         pos = G[ball, :3, 3]
         P = torch.from_numpy(frame.points_np[lost])
         dist = (P - pos).norm(dim=1)
-        P, dist = P[dist < 1.15 * float(o_u.norm() + o_f.norm())], dist[dist < 1.15 * float(o_u.norm() + o_f.norm())]
+        reach = dist < 1.15 * float(o_u.norm() + o_f.norm())
+        P, dist = P[reach], dist[reach]
         if len(P) < 5:
             return torch.zeros(0, len(limb.columns))
         far = P[int(torch.argsort(dist)[int(0.9 * (len(P) - 1))])]
