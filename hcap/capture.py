@@ -92,6 +92,12 @@ class CaptureConfig:
     # gains 10-15 % of pass 1 (measured at load 3: 5.9-6.6 s against 6.9 s for 90 frames); under
     # heavy load (~6, no free core) it was slower (10.6 s against 7.8 s with the old segmentation).
     prefetch_depth: bool = True
+    # Limb re-seeding in the body fit (hcap.body.tracking.BodyTracker.reseed_limbs): brings back lost
+    # arms and legs (the demo session's body MPJPE 57.3 -> 46.0 mm) at ~100 ms a try; on the demo
+    # session it tries on ~10 of 89 frames, and benchmarks/bench_capture.py fell from 20-23 to
+    # 14-16 frames/s per frame, around the capture's 15 frames/s target: off by default for that
+    # reason (hcap body track has it on). A lost body is found again either way.
+    body_reseed: bool = False
     # Write the overlay videos (face landmarks + model on the face video, model on depth).
     overlays: bool = True
     # onnxruntime threads of the landmark detector.
@@ -455,8 +461,8 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
             pending = (k + 1, pool.submit(segment, k + 1, floor))
         with timer("body fit"):
             if seg is not None:
-                fit = tracker.track_frame(seg, q_prev, q_prev2,
-                                          reseed=tracking.reseed_due(body_fits, tracker.config.reseed_retry_every))
+                fit = tracker.track_frame(seg, q_prev, q_prev2, reseed=cfg.body_reseed and tracking.reseed_due(
+                    body_fits, tracker.config.reseed_retry_every))
                 body_fits = body_fits[-8:] + [fit]
                 q_prev2, q_prev = q_prev, fit.q
                 st.update(q=fit.q, body_ok=np.array(True), icp_rms_m=np.array(fit.icp_rms_m))

@@ -517,3 +517,18 @@ def test_a_lost_body_is_found_again(body, prior, clip):
     assert np.linalg.norm(tr.joints(found.q[None])[0, 0] - gt[6, 0]) < 0.10
     off = BodyTracker(body, cam, pe, TrackConfig(relocate_unexplained=0.0)).track_frame(seg, q1, q2)
     assert not off.relocated and np.linalg.norm(tr.joints(off.q[None])[0, 0] - gt[6, 0]) > 0.5
+
+
+def test_reseed_schedule_retries_later():
+    from hcap.body.tracking import FrameFit, reseed_due
+
+    def fit(share=0.002, tried=False, kept=0):
+        return FrameFit(q=np.zeros(3), energy=0.0, iterations=2, icp_rms_m=0.01, unexplained=share,
+                        reseed_tried=tried, reseeded=kept)
+
+    cfg = TrackConfig()
+    assert reseed_due([], cfg.reseed_retry_every)
+    assert not reseed_due([fit(), fit(0.03, tried=True)], 3)            # a vain try one frame ago
+    assert not reseed_due([fit(0.03, tried=True), fit()], 3)            # ... two frames ago
+    assert reseed_due([fit(0.03, tried=True), fit(), fit()], 3)         # ... three: due again
+    assert reseed_due([fit(), fit(0.03, tried=True, kept=1)], 3)        # a try that brought a limb back

@@ -111,7 +111,8 @@ class TrackConfig:
     reseed_unexplained: float = 0.012
     reseed_distance_m: float = 0.08
     reseed_candidates: int = 100
-    reseed_refits: int = 2          # candidates refitted (each a warm-started frame's fit, ~25 ms)
+    reseed_refits: int = 2          # candidates refitted (each a warm-started frame's fit)
+    reseed_refit_iterations: int = 6   # ... of at most this many iterations (as a frame's own fit)
     reseed_min_gain: float = 0.05   # a refit must lower the data terms by this share to replace the fit
     reseed_limbs: tuple[str, ...] = ("LeftShoulder", "RightShoulder", "LeftUpLeg", "RightUpLeg")
     reseed_nearest_limbs: int = 2   # only the limbs nearest the most unexplained points are tried
@@ -1072,7 +1073,7 @@ class BodyTracker:
         for _, li, value in cands[:cfg.reseed_refits]:
             cand = fit.q.copy()
             cand[self._limbs[li].columns.numpy()] = value.double().numpy()
-            refit = self.fit_frame(seg, q_prev, q_prev2, q_init=cand, frame=frame)
+            refit = self.fit_frame(seg, q_prev, q_prev2, q_init=cand, frame=frame, max_iterations=cfg.reseed_refit_iterations)
             e = self.frame_energy(frame, refit.q, prior=False)
             # The data terms are gated, so a pose that drifted off its data also costs little: a
             # refit must leave no more depth unexplained, too.
@@ -1085,11 +1086,13 @@ class BodyTracker:
         return best
 
     def fit_frame(self, seg: PersonSegment, q_prev: np.ndarray | None = None, q_prev2: np.ndarray | None = None,
-                  q_init: np.ndarray | None = None, frame: FrameData | None = None) -> FrameFit:
+                  q_init: np.ndarray | None = None, frame: FrameData | None = None,
+                  max_iterations: int | None = None) -> FrameFit:
         """Fit one frame; ``q_prev``/``q_prev2`` are the poses of the two frames before (None at the
         start, which starts from :meth:`initial_pose` or ``q_init`` with the first frame's schedule).
         ``q_init`` on a later frame replaces the constant-velocity start (the schedule stays a
-        warm-started frame's); ``frame`` is the frame's :meth:`frame_data` when already made."""
+        warm-started frame's); ``frame`` is the frame's :meth:`frame_data` when already made;
+        ``max_iterations`` caps a warm-started frame's iterations (default ``config.max_iterations``)."""
         cfg = self.config
         first = q_prev is None
         if q_prev is not None and q_prev2 is not None:
@@ -1114,7 +1117,7 @@ class BodyTracker:
         energy, icp_rms = float("nan"), float("nan")
         it, e_before = 0, float("inf")
         while True:
-            if it >= (iters if first else cfg.max_iterations):
+            if it >= (iters if first else (cfg.max_iterations if max_iterations is None else max_iterations)):
                 break
             if not first and it >= iters and not (energy < e_before * (1.0 - cfg.min_decrease)):
                 break
