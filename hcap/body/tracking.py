@@ -832,7 +832,6 @@ class BodyTracker:
         from scipy.spatial import cKDTree
 
         cfg = self.config
-        b = self.body
         seg = frame.seg
         vidx = self._vidx
         pts_np, pts, all_pts, data_tree, sil = frame.points_np, frame.points, frame.all_points, frame.tree, frame.silhouette
