@@ -381,6 +381,14 @@ def test_cli_bad_input(tmp_path, shared_data, capsys):
         rc = main(["body", "track", str(zd), "--intrinsics", str(d / "intrinsics.json"), "--out", str(tmp_path / name / "o")])
         msg = capsys.readouterr().err
         assert rc == 1 and ("all pixels are 0" in msg if name == "zero" else "no person found" in msg)
+    # Re-seeding limbs the body does not have, or joints that do not start a limb: the config file named.
+    for limbs, words in ((["Foo"], "has no joint 'Foo'"), (["Head"], "'Head' does not start a limb")):
+        bad = tmp_path / f"limbs_{limbs[0]}.toml"
+        bad.write_text(f"reseed_limbs = {json.dumps(limbs)}\n")
+        rc = main(["body", "track", str(d / "depth"), "--intrinsics", str(d / "intrinsics.json"), "--config", str(bad),
+                   "--out", str(tmp_path / "o3")])
+        msg = capsys.readouterr().err
+        assert rc == 1 and str(bad) in msg and words in msg
 
 
 def test_eval_bad_input(tmp_path, capsys):
@@ -466,7 +474,7 @@ def test_directed_candidates_aim_the_limb_at_the_unexplained_points(body, prior,
         ball, _, end = limb.joints
         target = J[ball] + np.array([0.3, -0.2, -0.25])
         pts = (target + np.random.default_rng(0).normal(0, 0.01, (20, 3))).astype(np.float32)
-        frame = FrameData(None, pts, torch.from_numpy(pts), pts, None, None, None)
+        frame = FrameData(None, pts, torch.from_numpy(pts), pts, None, None)
         angles = tr.directed_limb_candidates(frame, q, np.ones(20, bool), limb)
         assert angles.shape == (3, 9)
         moved = q.copy()
@@ -476,7 +484,7 @@ def test_directed_candidates_aim_the_limb_at_the_unexplained_points(body, prior,
         # Straightened and pointing at the far points; the ball joint itself stays put.
         assert np.dot(d, target - J[ball]) / np.linalg.norm(d) / np.linalg.norm(target - J[ball]) > 0.999
         assert np.linalg.norm(J2[ball] - J[ball]) < 1e-5
-        far = FrameData(None, pts + 5.0, torch.from_numpy(pts + 5.0), pts, None, None, None)
+        far = FrameData(None, pts + 5.0, torch.from_numpy(pts + 5.0), pts, None, None)
         assert tr.directed_limb_candidates(far, q, np.ones(20, bool), limb).shape[0] == 0   # out of reach
 
 

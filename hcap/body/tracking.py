@@ -112,7 +112,6 @@ class TrackConfig:
     reseed_distance_m: float = 0.08
     reseed_candidates: int = 100
     reseed_refits: int = 2          # candidates refitted (each a warm-started frame's fit)
-    reseed_refit_iterations: int = 6   # ... of at most this many iterations (as a frame's own fit)
     reseed_min_gain: float = 0.05   # a refit must lower the data terms by this share to replace the fit
     reseed_limbs: tuple[str, ...] = ("LeftShoulder", "RightShoulder", "LeftUpLeg", "RightUpLeg")
     reseed_nearest_limbs: int = 2   # only the limbs nearest the most unexplained points are tried
@@ -137,7 +136,6 @@ class FrameData(NamedTuple):
     all_points: np.ndarray      # (M, 3) float32 every person point (model -> data half)
     tree: object                # scipy cKDTree of all_points
     silhouette: object          # SilhouetteEnergy or None
-    depth_image: torch.Tensor   # (H, W) the person's depth in metres (0 elsewhere)
 
 
 @dataclass
@@ -298,6 +296,16 @@ def so3_left_jacobian(axis_angles: torch.Tensor) -> torch.Tensor:
     return torch.eye(3, dtype=axis_angles.dtype).expand_as(K) + b * K + c * (K @ K)
 
 
+def pose_transforms(body, Q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Axis-angles (B, J, 3), local rotations (B, J, 3, 3), global transforms (B, J, 4, 4) and
+    skinning transforms (B, J, 3, 4) of ``body`` at poses Q (B, D): what posing by
+    :func:`skinning_design_matrix` needs, for one pose or many."""
+    t, aa = split_pose(Q, body.num_joints)
+    R = axis_angle_to_matrix(aa)
+    G = forward_kinematics_by_doubling(R, body.rest_joints, body.parents, t)
+    return aa, R, G, skinning_transforms(G, body.rest_joints)[..., :3, :]
+
+
 def skinning_design_matrix(skin_weights: torch.Tensor, rest_vertices: torch.Tensor) -> torch.Tensor:
     """The (V, 4J) matrix ``Φ`` with ``posed = Φ @ A_flat`` for skin weights (V, J) and rest vertices
     (V, 3), where ``A_flat`` (4J, 3) stacks the transposed (3, 4) skinning transforms of all joints:
@@ -361,12 +369,8 @@ class SkinningJacobian:
         return out
 
     def _transforms(self, q: torch.Tensor):
-        b = self.body
-        t, aa = split_pose(q[None], b.num_joints)
-        R = axis_angle_to_matrix(aa)
-        G = forward_kinematics_by_doubling(R, b.rest_joints, b.parents, t)
-        A = skinning_transforms(G, b.rest_joints)[0, :, :3, :]
-        return aa[0], R[0], G[0], A
+        aa, R, G, A = pose_transforms(self.body, q[None])
+        return aa[0], R[0], G[0], A[0]
 
     def posed(self, q: torch.Tensor, phi: torch.Tensor | None = None) -> torch.Tensor:
         """Posed positions (K, 3) at pose ``q`` (D,), differentiable; with ``phi``, of the vertices of
@@ -556,6 +560,16 @@ def _rotation_between(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return axis_angle_to_matrix((axis / s * torch.atan2(s, c))[None])[0]
 
 
+def person_depth_image(seg: PersonSegment) -> torch.Tensor:
+    """(H, W) the person's depth in metres at their pixels, 0 elsewhere (a lookup for projective
+    model -> data distances)."""
+    depth = torch.zeros(seg.mask.shape)
+    if len(seg.points):
+        px = torch.from_numpy(np.asarray(seg.pixels)).long()
+        depth[px[:, 1], px[:, 0]] = torch.from_numpy(np.asarray(seg.points[:, 2], np.float32))
+    return depth
+
+
 def robust_square_cm(d_m: torch.Tensor, huber_m: float) -> torch.Tensor:
     """The tracker's robust cost of distances (metres) in cm²: ``d²`` below ``huber_m``, ``huber_m · d``
     beyond (the squared residual times the Huber weight ``min(1, huber_m / d)``)."""
@@ -634,10 +648,15 @@ class BodyTracker:
         rest_n = vertex_normals(b.rest_vertices.float(), b.faces)[self._vidx]
         self._rest_normals = rest_n
         limbs = []
+        if cfg.reseed_candidates < 1:
+            raise ValueError(f"reseed_candidates must be at least 1, got {cfg.reseed_candidates}")
         for name in cfg.reseed_limbs:
             if name not in b.joint_names:
                 raise ValueError(f"reseed_limbs: the body has no joint {name!r}")
             chain = limb_chain(par, b.joint_index(name))
+            if len(chain) < 3 or not any(p == chain[-1] for p in par):
+                raise ValueError(f"reseed_limbs: {name!r} does not start a limb (a chain of three joints "
+                                 f"and a joint after them, as shoulder, arm, forearm, hand)")
             cols = torch.tensor([3 + 3 * j + a for j in chain for a in range(3)])
             angles = prior_marginal_samples(self.prior, cols, cfg.reseed_candidates, rng)
             # Vertices any joint of the limb's subtree moves (its blended shoulder or hip included).
@@ -821,11 +840,7 @@ class BodyTracker:
         pts_np = self._sample_points(seg).astype(np.float32)
         all_pts = seg.points.astype(np.float32)
         sil = SilhouetteEnergy(seg.mask, self.camera.K, cfg.weights.silhouette) if cfg.weights.silhouette > 0 else None
-        depth = torch.zeros(seg.mask.shape)
-        if len(seg.points):
-            px = torch.from_numpy(np.asarray(seg.pixels)).long()
-            depth[px[:, 1], px[:, 0]] = torch.from_numpy(all_pts[:, 2])
-        return FrameData(seg, pts_np, torch.from_numpy(pts_np), all_pts, cKDTree(all_pts), sil, depth)
+        return FrameData(seg, pts_np, torch.from_numpy(pts_np), all_pts, cKDTree(all_pts), sil)
 
     def _matches(self, q: torch.Tensor, frame: "FrameData", gate: float):
         """Correspondences at pose ``q`` (D,): (d2m, m2d, silhouette vertex subset, its linearisation)."""
@@ -899,10 +914,7 @@ class BodyTracker:
     def _posed_batch(self, Q: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Subset vertices ``rows`` (L,) posed at poses Q (B, D): positions (B, L, 3) and the global
         joint transforms (B, J, 4, 4) (linear blend skinning of many poses at once)."""
-        b = self.body
-        t, aa = split_pose(Q, b.num_joints)
-        G = forward_kinematics_by_doubling(axis_angle_to_matrix(aa), b.rest_joints, b.parents, t)
-        A = skinning_transforms(G, b.rest_joints)[..., :3, :]
+        _, _, G, A = pose_transforms(self.body, Q)
         return self._skin_jac.phi[rows] @ A.transpose(-1, -2).reshape(Q.shape[0], -1, 3), G
 
     def directed_limb_candidates(self, frame: FrameData, q: np.ndarray, lost: np.ndarray,
@@ -941,9 +953,10 @@ class BodyTracker:
         return torch.stack(out)
 
     def limb_candidate_scores(self, frame: FrameData, q: np.ndarray, limb: LimbCandidates,
-                              angles: torch.Tensor | None = None) -> torch.Tensor:
+                              angles: torch.Tensor | None = None, depth: torch.Tensor | None = None) -> torch.Tensor:
         """Approximate change (C,) of the data terms (and limits) when ``limb``'s angles take each
-        candidate value (``angles`` (C, k), by default the limb's own), all at once, relative to ``q`` (D,).
+        candidate value (``angles`` (C, k), by default the limb's own), all at once, relative to ``q`` (D,);
+        ``depth`` is the frame's :func:`person_depth_image` when already made.
 
         Only the limb's vertices move, so only their terms are recomputed: data -> model from each
         depth point the fixed part of the body leaves unexplained (farther than 5 cm) to the nearer
@@ -987,7 +1000,7 @@ class BodyTracker:
             z = V[..., 2].clamp_min(1e-3)
             u = (V[..., 0] / z * float(K[0, 0]) + float(K[0, 2])).round().long()
             v = (V[..., 1] / z * float(K[1, 1]) + float(K[1, 2])).round().long()
-            depth = frame.depth_image
+            depth = person_depth_image(frame.seg) if depth is None else depth
             H, W = depth.shape
             inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
             zd = depth[v.clamp(0, H - 1), u.clamp(0, W - 1)]
@@ -1057,10 +1070,11 @@ class BodyTracker:
         # score (the aimed ones are straightened limbs, which the approximation ranks low before a
         # refit bends them onto the data); the best few are refitted and judged by the exact data terms.
         cands = []
+        depth = person_depth_image(frame.seg)
         for li in order.tolist():
             limb = self._limbs[li]
             angles = torch.cat([limb.angles, self.directed_limb_candidates(frame, fit.q, lost, limb)])
-            delta = self.limb_candidate_scores(frame, fit.q, limb, angles)
+            delta = self.limb_candidate_scores(frame, fit.q, limb, angles, depth)
             n_prior = len(limb.angles)
             for lo, hi in ((0, n_prior), (n_prior, len(angles))):
                 if hi > lo:
@@ -1072,7 +1086,7 @@ class BodyTracker:
         for _, li, value in cands[:cfg.reseed_refits]:
             cand = fit.q.copy()
             cand[self._limbs[li].columns.numpy()] = value.double().numpy()
-            refit = self.fit_frame(seg, q_prev, q_prev2, q_init=cand, frame=frame, max_iterations=cfg.reseed_refit_iterations)
+            refit = self.fit_frame(seg, q_prev, q_prev2, q_init=cand, frame=frame)
             e = self.frame_energy(frame, refit.q, prior=False)
             # The data terms are gated, so a pose that drifted off its data also costs little: a
             # refit must leave no more depth unexplained, too.
@@ -1085,13 +1099,11 @@ class BodyTracker:
         return best
 
     def fit_frame(self, seg: PersonSegment, q_prev: np.ndarray | None = None, q_prev2: np.ndarray | None = None,
-                  q_init: np.ndarray | None = None, frame: FrameData | None = None,
-                  max_iterations: int | None = None) -> FrameFit:
+                  q_init: np.ndarray | None = None, frame: FrameData | None = None) -> FrameFit:
         """Fit one frame; ``q_prev``/``q_prev2`` are the poses of the two frames before (None at the
         start, which starts from :meth:`initial_pose` or ``q_init`` with the first frame's schedule).
         ``q_init`` on a later frame replaces the constant-velocity start (the schedule stays a
-        warm-started frame's); ``frame`` is the frame's :meth:`frame_data` when already made;
-        ``max_iterations`` caps a warm-started frame's iterations (default ``config.max_iterations``)."""
+        warm-started frame's); ``frame`` is the frame's :meth:`frame_data` when already made."""
         cfg = self.config
         first = q_prev is None
         if q_prev is not None and q_prev2 is not None:
@@ -1116,7 +1128,7 @@ class BodyTracker:
         energy, icp_rms = float("nan"), float("nan")
         it, e_before = 0, float("inf")
         while True:
-            if it >= (iters if first else (cfg.max_iterations if max_iterations is None else max_iterations)):
+            if it >= (iters if first else cfg.max_iterations):
                 break
             if not first and it >= iters and not (energy < e_before * (1.0 - cfg.min_decrease)):
                 break
@@ -1304,7 +1316,10 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
         pp = PosePrior.load(prior)
         pp.check_body(skinned)
         prior_energy = PosePriorEnergy.from_pose_prior(pp)
-    tracker = BodyTracker(skinned, camera, prior_energy, cfg)
+    try:
+        tracker = BodyTracker(skinned, camera, prior_energy, cfg)
+    except ValueError as exc:   # settings the body cannot take (a re-seeding limb it does not have)
+        raise InputError(config_path if config_path is not None else "the tracker's settings", str(exc)) from None
     D = skinned.pose_dim
     fp = _fingerprint(files, camera, cfg, str(body), str(prior))
     ckpt = out / "track_checkpoint.npz"
