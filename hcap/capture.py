@@ -707,7 +707,7 @@ def _boxes_in_roi(detector, gray: np.ndarray, roi: np.ndarray, cfg: CaptureConfi
         return []
     crop = gray[y0:y1, x0:x1]
     # The face's size is known from the ROI: search a copy scaled so the face is ~cfg.roi_face_px
-    # wide (a Haar cascade's cost grows with the pixels it scans).
+    # wide (a face detector's cost grows with the pixels it scans).
     scale = min(1.0, cfg.roi_face_px / max(float(roi[2]), 1.0)) if cfg.roi_face_px > 0 else 1.0
     if scale < 1.0:
         import cv2
