@@ -218,7 +218,7 @@ def build_world(config: SimConfig, motion: str | os.PathLike | None = None, body
     from hcap.body.bvh import read_bvh
     from hcap.body.model import SkinnedBody
     from hcap.body.retarget import retarget_to_body
-    from hcap.body.synth import look_at, rotate_motion
+    from hcap.body.synth import look_at, rotate_motion, stand_on_floor
     from hcap.face.model import BilinearFaceModel
     from hcap.merge import FACE_TO_HEAD
 
@@ -234,6 +234,7 @@ def build_world(config: SimConfig, motion: str | os.PathLike | None = None, body
     rt = retarget_to_body(bvh, body)
     rest_root = body.rest_joints[0].double().numpy()
     q = rotate_motion(rt.q, rest_root, _heading_to_camera(body, rt.q))
+    q = stand_on_floor(q, body)  # the retargeted root height left the demo clip's soles 7.7 cm above the floor
     # Centre the motion over the model origin (on the floor), where the cameras look.
     from hcap.body.lbs import joint_positions
 

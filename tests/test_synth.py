@@ -202,3 +202,34 @@ def test_projector_shadow_band_beside_the_person(body):
     no_proj = render_depth(body, body.zero_pose(), cam, M, Room(wall_z=-1.5),
                            SensorModel(**{**sensor.__dict__, "projector_baseline_m": 0.0}), rng=0)
     assert ((no_proj.depth_m[row] == 0) & ~r.person_mask[row]).sum() == 0
+
+
+@pytest.mark.parametrize("clip", ["mocap/cmu_daz/indian_14.bvh", "mocap/cmu_mb/fairmotion_01_01.bvh"])
+def test_synth_stands_the_clip_on_the_floor(body, shared_data, tmp_path, clip):
+    from hcap.body.synth import SynthConfig, synthesize
+
+    def lowest_skin_cm(out):
+        q = np.load(out / "gt_pose.npz", allow_pickle=False)["q"]
+        with torch.no_grad():
+            return 100 * body(torch.from_numpy(q).float()).vertices[..., 1].amin(1).numpy()
+
+    def feet_pixels(out):  # person pixels below the ankles' image rows: the visible feet
+        gt = np.load(out / "gt_joints.npy")
+        cam = Camera.load(out / "intrinsics.json")
+        n = 0
+        for f in range(len(gt)):
+            mask = cv2.imread(str(out / "mask" / f"{f:06d}.png"), cv2.IMREAD_UNCHANGED) > 0
+            ankles = gt[f, [body.joint_index("LeftFoot"), body.joint_index("RightFoot")]]
+            row = int(np.ceil((cam.fy * ankles[:, 1] / ankles[:, 2] + cam.cy).min()))
+            n += int(mask[max(row, 0):].sum())
+        return n
+
+    for name, ground in (("on", True), ("raw", False)):
+        synthesize(shared_data(clip), tmp_path / name, frames=30, config=SynthConfig(size=(80, 60), start=300, ground=ground))
+    low_on, low_raw = lowest_skin_cm(tmp_path / "on"), lowest_skin_cm(tmp_path / "raw")
+    # Retargeted as it is, the default body's soles miss the floor (DAZ clips: sunk into it, MB: above it) ...
+    assert abs(np.median(low_raw)) > 5
+    # ... stood on the floor, a sole touches it (retargeted feet slide and dip by a few cm).
+    assert -1 < np.median(low_on) < 4 and low_on.min() > -3
+    if np.median(low_raw) < 0:  # feet sunk into the floor are hidden by it; on it they are seen
+        assert feet_pixels(tmp_path / "on") > 1.2 * feet_pixels(tmp_path / "raw")  # measured 1004 vs 793 px

@@ -35,6 +35,7 @@ from hcap.camera import Camera
 log = logging.getLogger(__name__)
 
 KINECT_V1_FOCAL_640 = 525.0  # Kinect v1 depth focal length at 640x480 (the PCL/OpenNI default)
+GROUND_PERCENTILE = 5.0  # of the frames' lowest skin points: the ground under a motion (ground_height)
 
 
 @dataclass(frozen=True)
@@ -338,6 +339,12 @@ class SynthConfig:
     min_distance_m: float = 2.5  # Kinect v1 sees a whole standing person from about 2.5 m
     wall_behind_m: float = 1.0  # wall this far behind the farthest joint
     face_camera: bool = True  # turn the clip about the vertical so the first frame faces the camera
+    # Stand the clip on the floor (its soles' ground, measured over the whole clip, at y = 0):
+    # retargeting keeps the source's root height (scaled by hip height),
+    # and the source's own ground is not y = 0 on every skeleton: on the CMU DAZ clips the default
+    # body's soles sank ~9 cm into the floor (feet hidden in it), on the MotionBuilder and 3dsMax
+    # clips they floated 7-9 cm above it.  False keeps the retargeted height.
+    ground: bool = True
     seed: int = 0
     sensor: SensorModel = field(default_factory=SensorModel)
 
@@ -352,6 +359,41 @@ def _heading_rotation(q: np.ndarray, body) -> np.ndarray:
     ang = np.arctan2(fwd[0], fwd[2])
     c, s = np.cos(-ang), np.sin(-ang)
     return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def ground_height(body, q: np.ndarray, percentile: float = GROUND_PERCENTILE, chunk: int = 256) -> float:
+    """Height (model y, metres) of the ground the motion ``q`` (F, 3 + 3J) stands on.
+
+    Each frame's lowest skin point is a sole on the ground, except while both feet are in the air;
+    a low percentile of it over the frames is the ground, robust to jumps and to a few frames of
+    retargeted feet dipping lower.
+
+    >>> from hcap.body.model import SkinnedBody
+    >>> body = SkinnedBody.load("default")
+    >>> abs(ground_height(body, body.zero_pose().numpy())) < 1e-3  # the rest pose stands on y = 0
+    True
+    """
+    q = np.asarray(q, dtype=np.float64)
+    if q.ndim != 2 or len(q) == 0:
+        raise ValueError(f"q must be (F, D) with F > 0, got {q.shape}")
+    lows = []
+    with torch.no_grad():
+        for k in range(0, len(q), chunk):
+            v = body(torch.from_numpy(q[k:k + chunk]).to(body.rest_vertices.dtype)).vertices
+            lows.append(v[..., 1].amin(dim=1).double().numpy())
+    return float(np.percentile(np.concatenate(lows), percentile))
+
+
+def stand_on_floor(q: np.ndarray, body, ground_q: np.ndarray | None = None,
+                   percentile: float = GROUND_PERCENTILE) -> np.ndarray:
+    """The motion ``q`` (F, 3 + 3J) moved vertically so that it stands on ``y = 0``.
+
+    ``ground_q``: the motion whose :func:`ground_height` is the ground (default ``q`` itself); pass
+    the whole clip when ``q`` is a window of it, so that every window stands on the same floor.
+    """
+    q = np.array(q, dtype=np.float64)
+    q[:, 1] -= ground_height(body, q if ground_q is None else ground_q, percentile)
+    return q
 
 
 def rotate_motion(q: np.ndarray, rest_root: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -391,6 +433,8 @@ def synthesize(bvh_path: str | os.PathLike, out_dir: str | os.PathLike, frames: 
     rest_root = body.rest_joints[0].double().numpy()
     if config.face_camera:
         q = rotate_motion(q, rest_root, _heading_rotation(q, body))
+    if config.ground:  # the ground of the whole clip (turning about the vertical keeps heights)
+        q = stand_on_floor(q, body, retarget_to_body(bvh.frames(0, None, step), body, joint_map).q)
     P = joint_positions(torch.from_numpy(q), body.rest_joints.double(), body.parents).numpy()  # (F, J, 3)
     W, H = config.size
     camera = Camera.from_focal(KINECT_V1_FOCAL_640, (640, 480)).scaled((W, H))
