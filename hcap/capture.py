@@ -428,12 +428,14 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
 
         fl = states[-1]["floor"]
         floor = FloorPlane(fl[:3], float(fl[3]))
-    def segment(k: int, floor):
+    def segment(k: int, floor, previous=None):
         t0 = time.perf_counter()
         raw = depth_src.read_raw(k)
         try:
-            # The tracker's own preprocessing settings: it reads no depth normals, so none are computed.
-            seg = segment_person(raw, cam_d, tracker.config.depth, floor=floor, source=depth_src.files[k])
+            # The tracker's own preprocessing settings: it reads no depth normals, so none are computed;
+            # the previous frame's person mask re-joins a person cut in two by a depth jump.
+            seg = segment_person(raw, cam_d, tracker.config.depth, floor=floor, source=depth_src.files[k],
+                                 previous=previous)
         except NoPersonError as exc:
             log.info("frame %d: %s", k, exc)
             seg = None
@@ -446,6 +448,7 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
 
     pool = ThreadPoolExecutor(max_workers=1) if cfg.prefetch_depth else None
     pending = None
+    prev_seg = None   # the last frame's person segment (None after a frame without one)
     t_pass1 = time.perf_counter()
     bar = tqdm(range(len(states), n), desc="capture", unit="frame", disable=not progress, initial=len(states), total=n)
     for k in bar:
@@ -453,12 +456,13 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
         if pending is not None and pending[0] == k:
             seg, dt = pending[1].result()
         else:
-            seg, dt = segment(k, floor)
+            seg, dt = segment(k, floor, prev_seg)
         pending = None
         floor = seg.floor if seg is not None and seg.floor is not None else floor
+        prev_seg = seg
         timer.add("depth: person + head", dt)
         if pool is not None and floor is not None and k + 1 < n:
-            pending = (k + 1, pool.submit(segment, k + 1, floor))
+            pending = (k + 1, pool.submit(segment, k + 1, floor, prev_seg))
         with timer("body fit"):
             if seg is not None:
                 fit = tracker.track_frame(seg, q_prev, q_prev2, reseed=cfg.body_reseed and tracking.reseed_due(

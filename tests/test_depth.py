@@ -159,6 +159,38 @@ def test_background_model_separates_person_touching_furniture():
     assert no_bg.width_m > seg.width_m + 0.05
 
 
+def _split_person(cam: Camera, legs_z: float) -> np.ndarray:
+    """A wall at 4.5 m, a torso (0.9 m) at 3 m and legs (1.1 m, with feet joined below) at ``legs_z``,
+    the wall seen between the legs.  At 2.75 m the legs are parted from the torso by a depth jump."""
+    w, h = cam.size
+    z = np.full((h, w), 4.5)
+    z[20:60, 70:90] = 3.0
+    z[60:110, 72:88] = legs_z
+    z[70:105, 78:82] = 4.5
+    return np.round(z * 1000).astype(np.uint16)
+
+
+def test_previous_frame_rejoins_a_person_cut_by_a_depth_jump():
+    cam = Camera.from_focal(130.0, (160, 120))
+    cfg = DepthConfig(floor=False)
+    whole = segment_person(_split_person(cam, 2.95), cam, cfg)          # legs and torso at one depth
+    assert whole.mask[20:60, 70:90].all() and whole.mask[60:70, 72:88].all()
+    split = _split_person(cam, 2.75)
+    alone = segment_person(split, cam, cfg)
+    # The nearer legs are tall enough for a person and are taken for it, without the torso.
+    assert alone.mask[60:70, 72:88].all() and not alone.mask[20:60, 70:90].any()
+    tracked = segment_person(split, cam, cfg, previous=whole)
+    assert tracked.mask[20:60, 70:90].all() and tracked.mask[60:70, 72:88].all()
+    # The wall between the legs lies where the person was, but 1.5 m behind it then: not joined.
+    assert not tracked.mask[70:105, 78:82].any()
+    assert abs(tracked.height_m - 90 * 3.0 / 130) < 0.35 and tracked.height_m > alone.height_m + 0.5
+    # Where the person was not (another place in the image), nothing joins.
+    moved = segment_person(split, cam, cfg, previous=segment_person(np.roll(_split_person(cam, 2.95), 60, axis=1), cam, cfg))
+    assert not moved.mask[20:60, 70:90].any()
+    with pytest.raises(InputError, match="previous frame"):
+        segment_person(split[:, :100], Camera.from_focal(130.0, (100, 120)), cfg, previous=whole)
+
+
 def test_floor_ransac_recovers_tilted_plane_with_outliers():
     rng = np.random.default_rng(3)
     n_true = np.array([0.0, -np.cos(np.radians(20)), -np.sin(np.radians(20))])  # camera pitched 20 deg down

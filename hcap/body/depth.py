@@ -100,6 +100,14 @@ class DepthConfig:
     # Parts smaller than this share of the person, within bridge_px of it at its depth, join it:
     # edge holes cut thin limbs off at a distance (both shins of a person 4 m away, at 320x240).
     fragment_max_share: float = 0.6
+    # Tracking (segment_person's ``previous``): parts of a frame lying mostly (this share of their
+    # pixels) where the person was in the previous frame, grown by previous_reach_px (at 640 wide;
+    # a kicking foot moves ~15 cm, ~20 px at 640 and 3.5 m, in a frame), join the person ...
+    previous_share: float = 0.5
+    previous_reach_px: int = 16
+    # ... when, where they overlap it, their depth changed by less than this since (a limb moves
+    # ~15 cm a frame; the wall seen between the legs where a leg was lies a metre behind it).
+    previous_change_m: float = 0.3
     # Background subtraction margin (when a background model is given): a pixel is foreground when
     # it is this much (plus jump_rel of its depth) in front of the empty scene.
     background_margin_m: float = 0.05
@@ -696,9 +704,54 @@ def face_translation_prior(p_depth: np.ndarray, rig: Rig) -> np.ndarray:
 
 
 # -- composition ---------------------------------------------------------------------------
+def join_previous(labels: np.ndarray, mask: np.ndarray, depth_m: np.ndarray, previous_mask: np.ndarray,
+                  previous_depth_m: np.ndarray, reach_px: int, share: float = 0.5, max_change_m: float = 0.3,
+                  boxes: np.ndarray | None = None, min_pixels: int = 20) -> np.ndarray:
+    """``mask`` (H, W) with the parts of ``labels`` that lie where the person was, at the depth it was.
+
+    A part of at least ``min_pixels`` (smaller ones are sensor speckle or fragments, which
+    :func:`attach_fragments` judges by depth) joins when at least ``share`` of its pixels lie in
+    ``previous_mask`` (the last frame's person) grown by ``reach_px``, and on the pixels it shares
+    with that person its depth (``depth_m`` (H, W) metres, 0 = none) differs from the person's then
+    (``previous_depth_m``) by less than ``max_change_m`` in the median: the wall seen between the
+    legs lies where a leg was, but a metre behind it.  Returns ``mask`` itself when nothing joins.
+
+    Example:
+        >>> lab = np.zeros((1, 12), np.int32); lab[0, :4] = 1; lab[0, 5:8] = 2; lab[0, 9] = 3; lab[0, 6] = 4
+        >>> d = np.full((1, 12), 2.0); d[0, 6] = 3.5                    # part 4: the wall, seen now
+        >>> prev = np.zeros((1, 12), bool); prev[0, :8] = True           # the person was over 0-7, at 2 m
+        >>> join_previous(lab, lab == 1, d, prev, np.full((1, 12), 2.0), 1, min_pixels=1).astype(int).tolist()
+        [[1, 1, 1, 1, 0, 1, 0, 1, 0, 0, 0, 0]]
+    """
+    import cv2
+
+    if boxes is None:
+        boxes = _label_boxes(labels)
+    r = int(reach_px)
+    k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+    was = cv2.dilate(np.ascontiguousarray(previous_mask).view(np.uint8), k).view(bool)
+    cand = np.unique(labels[was & ~mask & (labels > 0)])
+    out = mask
+    for lab in cand:
+        y0, y1, x0, x1 = (int(v) for v in boxes[lab])
+        part = labels[y0:y1, x0:x1] == lab
+        n = np.count_nonzero(part)
+        if n < min_pixels or mask[y0:y1, x0:x1][part].any():
+            continue
+        if np.count_nonzero(part & was[y0:y1, x0:x1]) < share * n:
+            continue
+        z, zp = depth_m[y0:y1, x0:x1], previous_depth_m[y0:y1, x0:x1]
+        both = part & previous_mask[y0:y1, x0:x1] & (z > 0) & (zp > 0)
+        if not both.any() or _median(np.abs(z[both] - zp[both])) >= max_change_m:
+            continue
+        out = out.copy() if out is mask else out
+        out[y0:y1, x0:x1] |= part
+    return out
+
+
 def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None = None,
                    floor: FloorPlane | None = None, background: BackgroundModel | None = None,
-                   source: str | os.PathLike = "<depth>") -> PersonSegment:
+                   source: str | os.PathLike = "<depth>", previous: "PersonSegment | None" = None) -> PersonSegment:
     """Cut one raw depth frame (H, W) uint16 down to the person; see the module docstring.
 
     Whole-image work is kept to a few vectorised passes (range and floor test, the depth-aware
@@ -711,6 +764,11 @@ def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None =
         floor: a floor found earlier (a static camera); searched for when None and ``config.floor``.
         background: the empty scene's depth, when recorded.
         source: the file name for error messages.
+        previous: the previous frame's segment (tracking).  A depth jump can cut the person in two
+            (a hand before the hips at 3.5 m parted the legs from the body, and the legs, nearer and
+            tall enough, were taken for the person; a leg stretched back parted from the other);
+            parts lying where the person was, at its depth then (:func:`join_previous`), join the
+            part picked.
 
     Raises:
         InputError: bad frame (see :func:`depth_to_metres`) or no person-sized part in it.
@@ -743,6 +801,18 @@ def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None =
                                  f"{cfg.max_height_m} m, width <= {cfg.max_width_m} m, area >= {cfg.min_area_m2} m^2) "
                                  f"in the depth range {cfg.min_depth_m}-{cfg.max_depth_m} m")
     mask = attach_fragments(labels, best, depth, bridge, cfg.bridge_jump_rel, cfg.fragment_max_share, boxes=boxes)
+    if previous is not None:
+        if previous.mask.shape != depth.shape:
+            raise InputError(source, f"the previous frame is {list(previous.mask.shape)}, this one {[h, w]}")
+        reach = max(1, int(round(cfg.previous_reach_px * camera.size[0] / 640)))
+        joined = join_previous(labels, mask, depth, previous.mask, previous.depth_m, reach, cfg.previous_share,
+                               cfg.previous_change_m, boxes)
+        if joined is not mask:
+            # kept only while the whole stays person-sized (the previous mask may have held a neighbour)
+            ys, xs = np.nonzero(joined & fg)
+            hj, wj = _extents(_points_at(depth, rx, ry, ys, xs), up, _horizontal(up))
+            if hj <= cfg.max_height_m and wj <= cfg.max_width_m:
+                mask = joined
     # The person's box: the points (row-major, as over the whole image) are taken from it.
     rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
     y0, y1, x0, x1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1

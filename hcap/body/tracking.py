@@ -1344,6 +1344,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     recent: list = []   # the last fits (re-seeding's retry schedule)
     q1 = poses[-1] if poses else None
     q2 = poses[-2] if len(poses) > 1 else None
+    prev_seg = None   # the last frame's person segment (not checkpointed: a resumed run starts without)
 
     def save_checkpoint():
         save_npz_atomic(ckpt, fingerprint=np.array(fp), q=np.asarray(poses).reshape(-1, D),
@@ -1355,13 +1356,15 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
         raw = read_raw_depth(f, i)
         try:
             # The camera stands still: the floor found once serves every later frame.
-            seg = segment_person(raw, camera, cfg.depth, floor=floor, source=f)
+            # The previous frame's person mask re-joins a person a depth jump cut in two.
+            seg = segment_person(raw, camera, cfg.depth, floor=floor, source=f, previous=prev_seg)
             floor = seg.floor if floor is None else floor
         except NoPersonError as exc:
             if q1 is None:
                 raise
             log.warning("%s; holding the previous pose", exc)
             seg = None
+        prev_seg = seg
         if seg is None:
             fit = FrameFit(q=q1.copy(), energy=float("nan"), iterations=0, icp_rms_m=float("nan"), tracked=False)
             head = np.full(3, np.nan)
