@@ -463,6 +463,28 @@ def test_reseeding_brings_back_a_lost_arm(body, prior, arm_out_frame):
     assert not fine.reseed_tried and hand_error(fine.q) < 0.05
 
 
+def test_first_frame_reseeding_finds_the_limbs_the_rest_pose_left(body, prior, tmp_path, shared_data):
+    """A salsa turn's first frame (held-out salsa_27, source frame 480): fitted from the rest pose
+    alone, an arm stays down by the body; rounds of re-seeding bring the limbs onto the data."""
+    import dataclasses
+
+    synthesize(shared_data("mocap/cmu_daz/salsa_27.bvh"), tmp_path, frames=1, config=SynthConfig(size=(320, 240), start=480))
+    cam = Camera.load(tmp_path / "intrinsics.json")
+    gt = np.load(tmp_path / "gt_joints.npy")[0]
+    seg = segment_person(cv2.imread(str(tmp_path / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED), cam)
+    pe = PosePriorEnergy.from_pose_prior(prior)
+
+    def mpjpe(rounds):
+        tr = BodyTracker(body, cam, pe, dataclasses.replace(TrackConfig(), first_reseed_rounds=rounds))
+        fit = tr.track_frame(seg)
+        return float(np.linalg.norm(tr.joints(fit.q[None])[0] - gt, axis=-1).mean()), fit
+
+    before, _ = mpjpe(0)
+    after, fit = mpjpe(TrackConfig().first_reseed_rounds)
+    assert before > 0.09                 # measured 112 mm
+    assert after < 0.05 and fit.reseeded > 0   # measured 34 mm
+
+
 def test_directed_candidates_aim_the_limb_at_the_unexplained_points(body, prior, arm_out_frame):
     from hcap.body.tracking import FrameData
 

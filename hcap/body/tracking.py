@@ -111,13 +111,16 @@ class TrackConfig:
     reseed_unexplained: float = 0.012
     reseed_distance_m: float = 0.08
     reseed_candidates: int = 100
-    reseed_refits: int = 2          # candidates refitted (each a warm-started frame's fit)
+    reseed_refits: int = 2          # candidates refitted per limb tried (each a warm-started frame's fit)
     reseed_min_gain: float = 0.05   # a refit must lower the data terms by this share to replace the fit
     reseed_limbs: tuple[str, ...] = ("LeftShoulder", "RightShoulder", "LeftUpLeg", "RightUpLeg")
     reseed_nearest_limbs: int = 2   # only the limbs nearest the most unexplained points are tried
     # While the depth stays unexplained and re-seeding finds nothing (a limb hidden behind the body
     # leaves the data ambiguous), it is tried again only every this many frames (see reseed_due).
     reseed_retry_every: int = 3
+    # The first frame starts from the rest pose, far from a dancer's: its lost limbs are re-seeded
+    # up to this many rounds (two limbs a round) while a round still explains more of the depth.
+    first_reseed_rounds: int = 3
     # A fit that leaves more than this share of the depth unexplained has lost the body: it is fitted
     # again from a fresh start (BodyTracker.relocate); 0 turns that off.
     relocate_unexplained: float = 0.3
@@ -812,15 +815,20 @@ class BodyTracker:
     def track_frame(self, seg: PersonSegment, q_prev: np.ndarray | None = None, q_prev2: np.ndarray | None = None,
                     reference_rms_m: float | None = None, reseed: bool = True) -> FrameFit:
         """:meth:`fit_frame`, then (when ``reseed``; see :func:`reseed_due`) :meth:`reseed_limbs`,
-        which brings back a limb lost in a fast move; and when the fit is much worse than usual (its
+        which brings back a limb lost in a fast move (on a first frame, up to ``first_reseed_rounds``
+        rounds: the rest pose it starts from leaves a dancer's limbs behind); and when the fit is much worse than usual (its
         ICP RMS above ``recover_factor`` times ``reference_rms_m``, the recent median) a second fit
         from a fresh start — the fitted root with the limbs at the prior's mean, as on a first frame —
         keeping whichever explains the depth better."""
         cfg = self.config
         frame = self.frame_data(seg)
         fit = self.fit_frame(seg, q_prev, q_prev2, frame=frame)
-        if q_prev is not None and reseed:
-            fit = self.reseed_limbs(seg, fit, q_prev, q_prev2, frame)
+        if reseed:
+            for _ in range(1 if q_prev is not None else cfg.first_reseed_rounds):
+                new = self.reseed_limbs(seg, fit, q_prev, q_prev2, frame)
+                if new is fit:
+                    break
+                fit = new
         if q_prev is not None and cfg.relocate_unexplained > 0:
             fit = self.relocate(seg, fit, frame)
         if (q_prev is None or reference_rms_m is None or not cfg.recover_factor > 0
@@ -1080,22 +1088,50 @@ class BodyTracker:
                 if hi > lo:
                     c = lo + int(torch.argmin(delta[lo:hi]))
                     cands.append((float(delta[c]), li, angles[c]))
+        # reseed_refits per limb: ranked across limbs, the aimed candidates would lose every place to
+        # the prior's draws before any refit (a dancer's raised arm: the aimed one refits to 127 mm
+        # from 242 mm, and was never tried).
         cands.sort(key=lambda r: r[0])
+        chosen, per_limb = [], np.zeros(len(self._limbs), int)
+        for c in cands:
+            if per_limb[c[1]] < cfg.reseed_refits:
+                chosen.append(c)
+                per_limb[c[1]] += 1
         e_fit = self.frame_energy(frame, fit.q, prior=False)
         best, best_e = fit, (1.0 - cfg.reseed_min_gain) * e_fit
-        for _, li, value in cands[:cfg.reseed_refits]:
+        gains = {}   # limb -> its best accepted refit
+        for _, li, value in chosen:
             cand = fit.q.copy()
             cand[self._limbs[li].columns.numpy()] = value.double().numpy()
             refit = self.fit_frame(seg, q_prev, q_prev2, q_init=cand, frame=frame)
             e = self.frame_energy(frame, refit.q, prior=False)
             # The data terms are gated, so a pose that drifted off its data also costs little: a
             # refit must leave no more depth unexplained, too.
-            if e < best_e:
+            if e < e_fit:
                 share_refit = float(self.unexplained_points(frame, refit.q).mean())
                 if share_refit <= share:
-                    best, best_e = refit, e
                     refit.reseeded, refit.reseed_tried, refit.unexplained = 1 + li, True, share_refit
-        log.debug("limb re-seeding: data energy %.2f -> %.2f (limb %d)", e_fit, best_e, best.reseeded - 1)
+                    if li not in gains or e < gains[li][0]:
+                        gains[li] = (e, refit)
+                    if e < best_e:
+                        best, best_e = refit, e
+        if len(gains) > 1:
+            # Two limbs that each explain more (a raised arm and a raised leg): the better refit with
+            # the other limb's angles too, refitted.  Alone, each may fall short of the gain, or the
+            # greedy choice keeps one limb a frame.
+            li_a, li_b = sorted(gains, key=lambda k: gains[k][0])[:2]
+            cand = gains[li_a][1].q.copy()
+            cols = self._limbs[li_b].columns.numpy()
+            cand[cols] = gains[li_b][1].q[cols]
+            both = self.fit_frame(seg, q_prev, q_prev2, q_init=cand, frame=frame)
+            e = self.frame_energy(frame, both.q, prior=False)
+            if e < best_e:
+                share_both = float(self.unexplained_points(frame, both.q).mean())
+                if share_both <= min(share, gains[li_a][1].unexplained):
+                    both.reseeded, both.reseed_tried, both.unexplained = 1 + li_a, True, share_both
+                    best, best_e = both, e
+        log.debug("limb re-seeding: data energy %.2f -> %.2f (limb %d)", e_fit, self.frame_energy(frame, best.q, prior=False),
+                  best.reseeded - 1)
         return best
 
     def fit_frame(self, seg: PersonSegment, q_prev: np.ndarray | None = None, q_prev2: np.ndarray | None = None,
