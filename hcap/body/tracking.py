@@ -816,8 +816,8 @@ class BodyTracker:
                     reference_rms_m: float | None = None, reseed: bool = True) -> FrameFit:
         """:meth:`fit_frame`, then (when ``reseed``; see :func:`reseed_due`) :meth:`reseed_limbs`,
         which brings back a limb lost in a fast move (on a first frame, up to ``first_reseed_rounds``
-        rounds: the rest pose it starts from leaves a dancer's limbs behind); and when the fit is much worse than usual (its
-        ICP RMS above ``recover_factor`` times ``reference_rms_m``, the recent median) a second fit
+        rounds: the rest pose it starts from leaves a dancer's limbs behind); and when the fit is
+        much worse than usual (its ICP RMS above ``recover_factor`` times ``reference_rms_m``, the recent median) a second fit
         from a fresh start — the fitted root with the limbs at the prior's mean, as on a first frame —
         keeping whichever explains the depth better."""
         cfg = self.config
@@ -1099,7 +1099,7 @@ class BodyTracker:
                 per_limb[c[1]] += 1
         e_fit = self.frame_energy(frame, fit.q, prior=False)
         best, best_e = fit, (1.0 - cfg.reseed_min_gain) * e_fit
-        gains = {}   # limb -> its best accepted refit
+        gains = {}   # limb -> (data terms, refit) of its best refit that explains more than the fit
         for _, li, value in chosen:
             cand = fit.q.copy()
             cand[self._limbs[li].columns.numpy()] = value.double().numpy()
@@ -1130,7 +1130,7 @@ class BodyTracker:
                 if share_both <= min(share, gains[li_a][1].unexplained):
                     both.reseeded, both.reseed_tried, both.unexplained = 1 + li_a, True, share_both
                     best, best_e = both, e
-        log.debug("limb re-seeding: data energy %.2f -> %.2f (limb %d)", e_fit, self.frame_energy(frame, best.q, prior=False),
+        log.debug("limb re-seeding: data energy %.2f -> %.2f (limb %d)", e_fit, e_fit if best is fit else best_e,
                   best.reseeded - 1)
         return best
 
@@ -1392,7 +1392,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
         raw = read_raw_depth(f, i)
         try:
             # The camera stands still: the floor found once serves every later frame.
-            # The previous frame's person mask re-joins a person a depth jump cut in two.
+            # The previous frame's segment re-joins a person a depth jump cut in two.
             seg = segment_person(raw, camera, cfg.depth, floor=floor, source=f, previous=prev_seg)
             floor = seg.floor if floor is None else floor
         except NoPersonError as exc:
