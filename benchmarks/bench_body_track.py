@@ -30,11 +30,12 @@ def run(tracker, segs_raw, camera, depth_cfg, gt):
     from hcap.body.tracking import _reference_rms, reseed_due
 
     t_seg, t_fit, poses, iters, rms, fits = [], [], [], [], [], []
-    floor = None
+    floor = seg = None
     q1 = q2 = None
     for raw in segs_raw:
         t0 = time.perf_counter()
-        seg = segment_person(raw, camera, depth_cfg, floor=floor)
+        # as track_folder: the floor found once, the previous frame's segment to re-join a cut person
+        seg = segment_person(raw, camera, depth_cfg, floor=floor, previous=seg)
         floor = seg.floor if floor is None else floor
         t1 = time.perf_counter()
         fit = tracker.track_frame(seg, q1, q2, _reference_rms(None, [r for r in rms]),
@@ -52,11 +53,12 @@ def run(tracker, segs_raw, camera, depth_cfg, gt):
     # The first frame starts from the rest pose (tens of iterations): speed is measured on the rest.
     seg_ms = float(np.median(t_seg[1:]) * 1000)
     fit_ms = float(np.median(t_fit[1:]) * 1000)
-    # The median hides the frames that try limb re-seeding (~50-80 ms each); the mean counts them.
+    # The median hides the frames that try limb re-seeding (~100 ms each); the mean counts them.
     mean_ms = float((np.mean(t_seg[1:]) + np.mean(t_fit[1:])) * 1000)
     return {"segment_ms": seg_ms, "fit_ms": fit_ms, "frame_ms": seg_ms + fit_ms, "fps": 1000.0 / (seg_ms + fit_ms),
             "mean_frame_ms": mean_ms, "mean_fps": 1000.0 / mean_ms,
-            "reseed_tried": int(sum(f.reseed_tried for f in fits)), "reseeded": int(sum(f.reseeded > 0 for f in fits)),
+            # after the first frame (which re-seeds in rounds from the rest pose)
+            "reseed_tried": int(sum(f.reseed_tried for f in fits[1:])), "reseeded": int(sum(f.reseeded > 0 for f in fits[1:])),
             "first_frame_s": float(t_fit[0]), "mean_iterations": float(np.mean(iters[1:])),
             "mpjpe_mm": float(err.mean())}
 

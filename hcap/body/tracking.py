@@ -111,7 +111,7 @@ class TrackConfig:
     reseed_unexplained: float = 0.012
     reseed_distance_m: float = 0.08
     reseed_candidates: int = 100
-    reseed_refits: int = 2          # candidates refitted per limb tried (each a warm-started frame's fit)
+    reseed_refits: int = 2          # candidates refitted, best across the limbs (first frame: per limb)
     reseed_min_gain: float = 0.05   # a refit must lower the data terms by this share to replace the fit
     reseed_limbs: tuple[str, ...] = ("LeftShoulder", "RightShoulder", "LeftUpLeg", "RightUpLeg")
     reseed_nearest_limbs: int = 2   # only the limbs nearest the most unexplained points are tried
@@ -1052,10 +1052,14 @@ class BodyTracker:
             return fresh
         return fit
 
-    def reseed_limbs(self, seg: PersonSegment, fit: FrameFit, q_prev: np.ndarray, q_prev2: np.ndarray | None,
-                     frame: FrameData) -> FrameFit:
+    def reseed_limbs(self, seg: PersonSegment, fit: FrameFit, q_prev: np.ndarray | None, q_prev2: np.ndarray | None,
+                     frame: FrameData, thorough: bool | None = None) -> FrameFit:
         """A lost limb brought back (see ``TrackConfig.reseed_unexplained``): ``fit`` itself when the
-        frame's depth is explained, no candidate explains it better, or the refit does not."""
+        frame's depth is explained, no candidate explains it better, or the refit does not.
+
+        ``thorough`` (default: on a first frame, ``q_prev`` None) refits ``reseed_refits`` candidates
+        per limb tried instead of the best ones across them, and combines two limbs that both explain
+        more; it costs ~2x a try, which a first frame can afford and a live frame cannot."""
         cfg = self.config
         if not self._limbs:
             return fit
@@ -1088,15 +1092,19 @@ class BodyTracker:
                 if hi > lo:
                     c = lo + int(torch.argmin(delta[lo:hi]))
                     cands.append((float(delta[c]), li, angles[c]))
-        # reseed_refits per limb: ranked across limbs, the aimed candidates would lose every place to
-        # the prior's draws before any refit (a dancer's raised arm: the aimed one refits to 127 mm
-        # from 242 mm, and was never tried).
         cands.sort(key=lambda r: r[0])
-        chosen, per_limb = [], np.zeros(len(self._limbs), int)
-        for c in cands:
-            if per_limb[c[1]] < cfg.reseed_refits:
-                chosen.append(c)
-                per_limb[c[1]] += 1
+        thorough = q_prev is None if thorough is None else thorough
+        if thorough:
+            # reseed_refits per limb: ranked across limbs, the aimed candidates can lose every place
+            # to the prior's draws before any refit (a dancer's raised arm on a first frame: the aimed
+            # one refits to 127 mm from 242 mm, and was not tried).
+            chosen, per_limb = [], np.zeros(len(self._limbs), int)
+            for c in cands:
+                if per_limb[c[1]] < cfg.reseed_refits:
+                    chosen.append(c)
+                    per_limb[c[1]] += 1
+        else:
+            chosen = cands[:cfg.reseed_refits]
         e_fit = self.frame_energy(frame, fit.q, prior=False)
         best, best_e = fit, (1.0 - cfg.reseed_min_gain) * e_fit
         gains = {}   # limb -> (data terms, refit) of its best refit that explains more than the fit
@@ -1115,7 +1123,7 @@ class BodyTracker:
                         gains[li] = (e, refit)
                     if e < best_e:
                         best, best_e = refit, e
-        if len(gains) > 1:
+        if thorough and len(gains) > 1:
             # Two limbs that each explain more (a raised arm and a raised leg): the better refit with
             # the other limb's angles too, refitted.  Alone, each may fall short of the gain, or the
             # greedy choice keeps one limb a frame.
