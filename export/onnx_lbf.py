@@ -9,13 +9,16 @@ Graph (opset 18 + ai.onnx.ml 3):
 - output: ``points`` (B, L, 2) float32, 0-based pixels.
 
 Per stage: similarity from the mean shape (float64), pool coordinates in the planar (2, L, P)
-layout, nearest-pixel GatherElements from the flattened images, pixel differences of the pairs
-the trees use, one ``TreeEnsembleRegressor`` whose output for tree ``k`` is the global id of the
-leaf the sample reaches, then a Gather of the int16 regression weights (in the principal
-directions of the increments), an exact integer-valued ReduceSum, a MatMul back to the 2L
-coordinates, and the increment rotated back into the image.  The exact sums and the float64
-geometry make the graph agree with the numpy predictor to ~1e-9 px before the float32 output
-(tested to 1e-3 px).
+layout in float32, nearest-pixel GatherElements (int32 indices) from the flattened images, pixel
+differences of the pairs the trees use, one ``TreeEnsembleRegressor`` whose output for tree ``k``
+is the global id of the leaf the sample reaches, then a Gather of the int16 regression weights
+(in the principal directions of the increments), an exact integer-valued ReduceSum, a MatMul back
+to the 2L coordinates, and the increment rotated back into the image (the shape state float64).
+The numpy predictor (:func:`training.lbf.pool_pixel_index_f32`) rounds the float32 pool
+coordinates exactly as onnxruntime does (its MatMul of K = 2 is two fused multiply-adds in k
+order on CPUs with FMA: tested), and the sums are exact, so the graph agrees with it to ~2e-5 px
+(float32 output rounding; tested to 1e-3 px).  float32 instead of float64 for the (B, 2, L, P)
+coordinates: one face 0.82 -> 0.74 ms, batches 2500 -> 3330 faces/s (CPU time, one thread).
 
 Why not fold the regression into the trees (a ``TreeEnsembleRegressor`` with ``n_targets`` = C
 whose leaf weights are the rows of W, summed by the ensemble)?  Measured on the default model
@@ -41,23 +44,24 @@ ML_OPSET = 3
 
 
 def _pool_index_nodes(t: str) -> list:
-    """Pool coordinates ``t+pxy`` (B, 2, L, P) float64 (+0.5 already added) -> flat pixel indices ``t+idx_f`` (B*L*P,).
+    """Pool coordinates ``t+pxy`` (B, 2, L, P) float32 (+0.5 already added) -> flat pixel indices ``t+idx_f`` (B*L*P,) int32.
 
     Cast truncates towards zero: it differs from floor only below 0, which clamps to 0 either way,
     so clamp + Cast equals the predictor's clamp(floor(v + 0.5)) with one pass less over the
-    coordinates.  The x and y planes are clamped apart by ``Clip`` with scalar bounds, on the
-    doubles (truncation of a value in [0, W - 1] stays in it), then ``x + W y`` in int64 (exact).
-    Measured against the earlier Cast, broadcast Max/Min against (2, 1, 1) bounds and a
-    (1, 2) x (2, L*P) int64 MatMul for the strides: 17 against 24 us a stage for one face, 15
-    against 23 in batches (one thread; the same indices).
+    coordinates.  The x and y planes are clamped apart by ``Clip`` with scalar bounds (truncation
+    of a value in [0, W - 1] stays in it), then ``x + W y`` in int32 (exact; the runtime refuses
+    inputs of 2^31 pixels or more).  Measured against the earlier Cast, broadcast Max/Min against
+    (2, 1, 1) bounds and a (1, 2) x (2, L*P) int64 MatMul for the strides: 17 against 24 us a
+    stage for one face, 15 against 23 in batches (one thread; the same indices, float64); int32
+    instead of int64 indices then saved a further ~4 % in batches.
     """
     N = helper.make_node
     return [
         N("Split", [t + "pxy", "split11"], [t + "px", t + "py"], axis=1),   # (B, 1, L, P) each
         N("Clip", [t + "px", "zero_d", "Wmax_d"], [t + "cx"]),
         N("Clip", [t + "py", "zero_d", "Hmax_d"], [t + "cy"]),
-        N("Cast", [t + "cx"], [t + "ix"], to=TensorProto.INT64),
-        N("Cast", [t + "cy"], [t + "iy"], to=TensorProto.INT64),
+        N("Cast", [t + "cx"], [t + "ix"], to=TensorProto.INT32),
+        N("Cast", [t + "cy"], [t + "iy"], to=TensorProto.INT32),
         N("Mul", [t + "iy", "Wi"], [t + "yw"]),
         N("Add", [t + "ix", t + "yw"], [t + "lin"]),
         N("Add", [t + "lin", "img_base"], [t + "lin_b"]),              # + image * H * W
@@ -168,13 +172,15 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
         N("Reshape", ["image", c("flat", np.array([-1], np.int64))], ["pixels"]),
         # clamp bounds W - 1, H - 1 (double scalars) and the row stride W (int64)
         N("Sub", ["HW2", c("one_i", np.array([1], np.int64))], ["HWmax"]),
-        N("Cast", ["HWmax"], ["HWmax_d"], to=TensorProto.DOUBLE),
+        N("Cast", ["HWmax"], ["HWmax_d"], to=TensorProto.FLOAT),
         N("Gather", ["HWmax_d", c("i0", np.array(0, np.int64))], ["Hmax_d"], axis=0),   # scalars: Clip's bounds
         N("Gather", ["HWmax_d", c("i1", np.array(1, np.int64))], ["Wmax_d"], axis=0),
-        N("Gather", ["HW2", "i1"], ["Wi"], axis=0),                                    # the row stride W
+        N("Gather", ["HW2", "i1"], ["Wi64"], axis=0),                                  # the row stride W
+        N("Cast", ["Wi64"], ["Wi"], to=TensorProto.INT32),
         # image_index (B,) -> (B, 1, 1) offset into the flat pixels
         N("Mul", ["image_index", "HW"], ["img_base0"]),
-        N("Reshape", ["img_base0", c("sb111", np.array([-1, 1, 1, 1], np.int64))], ["img_base"]),
+        N("Reshape", ["img_base0", c("sb111", np.array([-1, 1, 1, 1], np.int64))], ["img_base64"]),
+        N("Cast", ["img_base64"], ["img_base"], to=TensorProto.INT32),
         # boxes (B, 4) -> [w, w, h, h] (scales the rotation rows), and the planar (B, 2L) scale
         # [w]*L + [h]*L and origin (+ 0.5 for rounding) of the box
         N("Cast", ["boxes"], ["boxes_d"], to=TensorProto.DOUBLE),
@@ -198,7 +204,7 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
     c("split11", np.array([1, 1], np.int64))
     c("s2l_planar", np.array([-1, 2, n_points], np.int64))
     c("slp", np.array([-1, n_points * p], np.int64))
-    c("zero_d", np.array(0.0))
+    c("zero_d", np.array(0.0, np.float32))
     c("ax1_r", np.array([1], np.int64))
 
     cur = "cur_0"
@@ -228,11 +234,15 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
             # then the nearest pixel, clamped, as a linear index y * W + x + image * H * W
             N("Mul", [t + "r4", "bwh4"], [t + "rs4"]),                                  # rows scaled by w, h
             N("Reshape", [t + "rs4", "s22"], [t + "Rs"]),
-            N("MatMul", [t + "Rs", c(t + "off", offsets)], [t + "ro"]),                # (B, 2, L*P)
+            # the (B, 2, L, P) pool coordinates in float32 (training.lbf.pool_pixel_index_f32 is
+            # the same arithmetic): half the memory traffic of doubles, the per-face terms rounded
+            N("Cast", [t + "Rs"], [t + "Rs_f"], to=TensorProto.FLOAT),
+            N("MatMul", [t + "Rs_f", c(t + "off", offsets.astype(np.float32))], [t + "ro"]),   # (B, 2, L*P)
             N("Reshape", [t + "ro", "s2lp"], [t + "ro4"]),
             N("Mul", [cur, "bscale"], [t + "cs"]),
             N("Add", [t + "cs", "borigin_r"], [t + "cpx"]),                             # (B, 2L)
-            N("Reshape", [t + "cpx", "s2l1"], [t + "cpx4"]),
+            N("Cast", [t + "cpx"], [t + "cpx_f"], to=TensorProto.FLOAT),
+            N("Reshape", [t + "cpx_f", "s2l1"], [t + "cpx4"]),
             N("Add", [t + "cpx4", t + "ro4"], [t + "pxy"]),
         ] + _pool_index_nodes(t) + [
             # GatherElements, not Gather: onnxruntime's Gather copies one block per index (~6 ns

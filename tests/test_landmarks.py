@@ -238,6 +238,50 @@ def test_onnx_matches_native_predictor(small_model, tmp_path):
     assert det.detector.fallback.conv == ts.fallback_convention
 
 
+def test_float32_pool_geometry_rounds_as_onnxruntime():
+    """The numpy twin of the graph's float32 pool coordinates rounds every value as onnxruntime does.
+
+    Independent reference: a one-node MatMul graph run by onnxruntime itself, (B, 2, 2) x (2, L*P)
+    float32 as in each stage, against the twin's arithmetic; and the twin's pixels against the
+    float64 training geometry (they may differ only where a coordinate lies within float32
+    rounding of a pixel boundary).
+    """
+    import onnxruntime as ort
+    from onnx import TensorProto, helper, numpy_helper
+
+    from training.lbf import nearest_pixel_index, pool_coords_f32, pool_pixel_coords, pool_pixel_index_f32
+
+    rng = np.random.default_rng(5)
+    n, n_points, n_pool = 32, 68, 48
+    offsets = rng.uniform(-0.3, 0.3, (2, n_points, n_pool))
+    graph = helper.make_graph([helper.make_node("MatMul", ["R", "off"], ["y"])], "g",
+                              [helper.make_tensor_value_info("R", TensorProto.FLOAT, ["B", 2, 2])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)],
+                              [numpy_helper.from_array(offsets.reshape(2, -1).astype(np.float32), "off")])
+    m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    m.ir_version = 9
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    sess = ort.InferenceSession(m.SerializeToString(), opts, providers=["CPUExecutionProvider"])
+    shapes = rng.uniform(0.1, 0.9, (n, n_points, 2))
+    a, b = rng.uniform(0.8, 1.2, n), rng.uniform(-0.3, 0.3, n)
+    boxes = np.column_stack([rng.uniform(-50, 200, (n, 2)), rng.uniform(40, 400, (n, 2))])
+    r = np.stack([np.column_stack([a * boxes[:, 2], -b * boxes[:, 2]]), np.column_stack([b * boxes[:, 3], a * boxes[:, 3]])], axis=1)
+    ro = sess.run(None, {"R": r.astype(np.float32)})[0].reshape(n, 2, n_points, n_pool)
+    x32, y32 = pool_coords_f32(shapes, offsets, a, b, boxes)
+    for k, coords in ((0, x32), (1, y32)):  # bit for bit: the same float32 values
+        centre = (shapes[:, :, k] * boxes[:, 2 + k, None] + (boxes[:, k, None] + 0.5)).astype(np.float32)[..., None]
+        np.testing.assert_array_equal(coords, ro[:, k] + centre)
+    big = np.full(n, 10 ** 6)
+    xi, yi = pool_pixel_index_f32(shapes, offsets, a, b, boxes, big, big)
+    np.testing.assert_array_equal(xi, np.maximum(x32, 0).astype(np.int64))
+    # against the float64 geometry of training: the same pixels but for float32 rounding at boundaries
+    x, y = pool_pixel_coords(shapes, offsets, a, b, boxes)
+    x64, y64 = nearest_pixel_index(x, y, big[:, None, None], big[:, None, None])
+    assert (x64 != xi).mean() < 1e-3 and (y64 != yi).mean() < 1e-3
+    assert np.abs(x64 - xi).max() <= 1 and np.abs(y64 - yi).max() <= 1
+
+
 def test_lbf_config_file_is_the_dataclass_defaults():
     from hcap.config import load_config
     from training.cli import BoxesConfig, LBFConfig

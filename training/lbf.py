@@ -12,8 +12,9 @@ Each stage ``t``:
 4. one global ridge regression from all leaves of all landmarks to all landmark increments (in the
    mean-shape frame) updates the shape: ``S += R(a, b) (W[leaves].sum())``.
 
-The geometry runs in float64 and the trees compare integer pixel differences, so the exported ONNX
-graph (which follows the same arithmetic) reproduces this predictor to well below 1e-3 px.
+Training runs the geometry in float64; prediction computes the pool coordinates in float32 with the
+exported ONNX graph's rounding (:func:`pool_pixel_index_f32`), and the trees compare integer pixel
+differences, so the graph reproduces this predictor to well below 1e-3 px.
 
 Example (a tiny synthetic fit: bright dots on dark images, landmarks on the dots):
     >>> rng = np.random.default_rng(0)
@@ -88,6 +89,44 @@ def pool_pixel_coords(norm_shapes: np.ndarray, offsets: np.ndarray, a: np.ndarra
     x = boxes[:, 0, None, None] + u * boxes[:, 2, None, None]
     y = boxes[:, 1, None, None] + v * boxes[:, 3, None, None]
     return x, y
+
+
+def pool_coords_f32(norm_shapes: np.ndarray, offsets: np.ndarray, a: np.ndarray, b: np.ndarray,
+                    boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pool point coordinates (N, L, P) x and y + 0.5, float32, rounded exactly as the ONNX graph rounds them.
+
+    Per face in float64, rounded to float32: ``R = [[a w, -b w], [b h, a h]]`` and the landmark
+    centres in pixels + 0.5; then, in float32, ``R @ offsets`` as onnxruntime's MatMul of K = 2
+    computes it, ``fma(r1, o1, round(r0 o0))`` (two fused multiply-adds in k order: MLAS on FMA
+    CPUs, tested; emulated in float64, where float32 products are exact: only a double rounding,
+    ~2^-29 of the values, could differ), plus the centre.
+    """
+    f32, f64 = np.float32, np.float64
+    w, h = boxes[:, 2], boxes[:, 3]
+    o0, o1 = (offsets[k].astype(f32).astype(f64)[None] for k in (0, 1))          # (1, L, P)
+
+    def plane(r0, r1, origin, norm, size):
+        r0, r1 = (r.astype(f32).astype(f64)[:, None, None] for r in (r0, r1))
+        ro = (r1 * o1 + (r0 * o0).astype(f32)).astype(f32)                          # fma(r1, o1, round(r0 o0))
+        return ro + (norm * size[:, None] + (origin[:, None] + 0.5)).astype(f32)[..., None]
+
+    return (plane(a * w, -b * w, boxes[:, 0], norm_shapes[:, :, 0], w),
+            plane(b * h, a * h, boxes[:, 1], norm_shapes[:, :, 1], h))
+
+
+def pool_pixel_index_f32(norm_shapes: np.ndarray, offsets: np.ndarray, a: np.ndarray, b: np.ndarray,
+                         boxes: np.ndarray, width: np.ndarray, height: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest pixels (N, L, P) x and y of the pool points, in the float32 arithmetic of the ONNX graph.
+
+    The prediction twin of :func:`pool_pixel_coords` + :func:`nearest_pixel_index` (training keeps
+    float64): :func:`pool_coords_f32`, clamped into the image (``width``, ``height`` (N,) of each
+    face's image) and truncated (= floor(v + 0.5) of the coordinate).
+    """
+    x, y = pool_coords_f32(norm_shapes, offsets, a, b, boxes)
+    f32 = np.float32
+    xi = np.clip(x, f32(0), (width - 1).astype(f32)[:, None, None]).astype(np.int64)
+    yi = np.clip(y, f32(0), (height - 1).astype(f32)[:, None, None]).astype(np.int64)
+    return xi, yi
 
 
 def nearest_pixel_index(x: np.ndarray, y: np.ndarray, width: np.ndarray, height: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -214,6 +253,11 @@ class PackedImages:
         xi, yi = nearest_pixel_index(x, y, w, h)
         xi = np.where(flip[extra], w - 1 - xi, xi)
         return self.pixels[self.start[image][extra] + yi * w + xi].astype(np.int16)
+
+    def read(self, image: np.ndarray, xi: np.ndarray, yi: np.ndarray) -> np.ndarray:
+        """Pixel values (N, ...) int16 at integer in-image pixels xi, yi (N, ...) of image ``image`` (N,)."""
+        extra = (slice(None),) + (None,) * (xi.ndim - 1)
+        return self.pixels[self.start[image][extra] + yi * self.width[image][extra] + xi].astype(np.int16)
 
 
 # --------------------------------------------------------------------------- the estimator
@@ -528,15 +572,19 @@ class LBFRegressor:
     def _predict_packed(self, packed: PackedImages, image_index: np.ndarray, boxes: np.ndarray,
                         init: np.ndarray | None) -> np.ndarray:
         n = len(boxes)
-        cur = np.broadcast_to(self.mean_shape_, (n,) + self.mean_shape_.shape).copy() if init is None else \
+        # The start shape rounded to float32, as the ONNX graph receives it (``init_shape`` is float32):
+        # the float32 pool geometry would otherwise round differently where a coordinate falls on a
+        # pixel boundary (a 6e-6 px difference moved 2 of the 224 test faces by >1 px, measured).
+        start = self.mean_shape_.astype(np.float32).astype(np.float64)
+        cur = np.broadcast_to(start, (n,) + start.shape).copy() if init is None else \
             np.asarray(init, dtype=np.float64).copy()
         n_points = self.mean_shape_.shape[0]
-        no_flip = np.zeros(n, bool)
         for offsets, pairs, thr, w, scale, basis in zip(self.offsets_, self.pairs_, self.thresholds_, self.weights_,
                                                         self.weight_scales_, self.bases_):
             a, b = similarity_from_mean(self.mean_shape_, cur)
-            x, y = pool_pixel_coords(cur, offsets, a, b, boxes)
-            values = packed.sample(image_index, no_flip, x, y).reshape(n, -1)  # (N, L*P)
+            # float32 pool geometry, as the ONNX graph (training samples in float64)
+            xi, yi = pool_pixel_index_f32(cur, offsets, a, b, boxes, packed.width[image_index], packed.height[image_index])
+            values = packed.read(image_index, xi, yi).reshape(n, -1)  # (N, L*P)
             leaves = self._leaves(values, pairs, thr)
             step = self._regress(w, scale, basis, leaves).reshape(n, n_points, 2)
             cur = cur + self._rotate(step, a, b)

@@ -244,6 +244,9 @@ class LandmarkDetector:
         if init is None:
             init = np.broadcast_to(self.mean_shape, (b, self.n_points, 2))
         images = np.ascontiguousarray(images, dtype=np.uint8)
+        if images.size >= 2 ** 31:  # the graph indexes the flat pixels in int32 (export.onnx_lbf)
+            raise InputError("images", f"{images.shape} holds {images.size} pixels: a call takes fewer than 2^31 "
+                                       "(split the batch)")
         boxes = np.ascontiguousarray(boxes, dtype=np.float32)
         image_index = np.ascontiguousarray(image_index, dtype=np.int64)
         init = np.ascontiguousarray(init, dtype=np.float32)
