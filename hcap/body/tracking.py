@@ -1096,8 +1096,8 @@ class BodyTracker:
         thorough = q_prev is None if thorough is None else thorough
         if thorough:
             # reseed_refits per limb: ranked across limbs, the aimed candidates can lose every place
-            # to the prior's draws before any refit (a dancer's raised arm on a first frame: the aimed
-            # one refits to 127 mm from 242 mm, and was not tried).
+            # to the prior's draws before any refit (on 8 first frames of the dev windows that
+            # re-seeding changes, this search improved one: indian_14 from 480, 101 -> 56 mm).
             chosen, per_limb = [], np.zeros(len(self._limbs), int)
             for c in cands:
                 if per_limb[c[1]] < cfg.reseed_refits:
