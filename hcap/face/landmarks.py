@@ -274,7 +274,7 @@ class LandmarkDetector:
     def _run_chunks(self, images, boxes, image_index, init) -> np.ndarray:
         b = len(boxes)
         out = []
-        # Chunks of BATCH_CHUNK faces: the (B, 2, L, P) float64 pool coordinates of larger batches
+        # Chunks of BATCH_CHUNK faces: the (B, 2, L, P) pool coordinates (float64 then) of larger batches
         # fall out of the CPU caches, and throughput drops (measured on the 218 test faces, one
         # thread: 16-32 faces a call 1680-1740 faces/s, 64 1590, all 218 at once 1230).
         for k in range(0, b, BATCH_CHUNK):
