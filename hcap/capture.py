@@ -96,7 +96,8 @@ class CaptureConfig:
     # arms and legs (the demo session's body MPJPE 57.3 -> 46.0 mm) at ~100 ms a try; on the demo
     # session it tries on ~10 of 89 frames, and benchmarks/bench_capture.py fell from 20-23 to
     # 14-16 frames/s per frame, around the capture's 15 frames/s target: off by default for that
-    # reason (hcap body track has it on). A lost body is found again either way.
+    # reason (hcap body track has it on). A lost body is found again either way, and the first
+    # frame is always re-seeded.
     body_reseed: bool = False
     # Write the overlay videos (face landmarks + model on the face video, model on depth).
     overlays: bool = True
@@ -465,8 +466,11 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
             pending = (k + 1, pool.submit(segment, k + 1, floor, prev_seg))
         with timer("body fit"):
             if seg is not None:
-                fit = tracker.track_frame(seg, q_prev, q_prev2, reseed=cfg.body_reseed and tracking.reseed_due(
+                # The first body fit is re-seeded either way (once a take; from the rest pose a
+                # raised arm stays by the body); later frames when body_reseed is on.
+                reseed = q_prev is None or (cfg.body_reseed and tracking.reseed_due(
                     body_fits, tracker.config.reseed_retry_every))
+                fit = tracker.track_frame(seg, q_prev, q_prev2, reseed=reseed)
                 body_fits = body_fits[-8:] + [fit]
                 q_prev2, q_prev = q_prev, fit.q
                 st.update(q=fit.q, body_ok=np.array(True), icp_rms_m=np.array(fit.icp_rms_m))
