@@ -68,6 +68,9 @@ def test_kinect_five_people_nearest_and_largest(shared_data, tmp_path):
     assert np.median(near.points[:, 2]) < np.median(large.points[:, 2])
     area = lambda s: float((s.points[:, 2] ** 2).sum()) / (KINECT.fx * KINECT.fy)
     assert area(large) > area(near)
+    # Tracking a still scene: the others, where the person is not, do not join it.
+    for cfg, seg in ((DepthConfig(select="nearest"), near), (DepthConfig(select="largest"), large)):
+        assert np.array_equal(segment_person(raw, KINECT, cfg, previous=seg).mask, seg.mask)
     # Every other reading nearer than the chosen person is floor, outside the range, or tiny specks.
     cv2.imwrite(str(tmp_path / "five_people_nearest.png"), overlay_image(near, KINECT))
 
