@@ -1388,13 +1388,20 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     recent: list = []   # the last fits (re-seeding's retry schedule)
     q1 = poses[-1] if poses else None
     q2 = poses[-2] if len(poses) > 1 else None
-    prev_seg = None   # the last frame's person segment (not checkpointed: a resumed run starts without)
+    prev_seg = None   # the last frame's person segment (see the loop)
 
     def save_checkpoint():
         save_npz_atomic(ckpt, fingerprint=np.array(fp), q=np.asarray(poses).reshape(-1, D),
                         floor=np.array([] if floor is None else [*floor.normal, floor.offset]),
                         **{k: np.asarray(v, dtype=np.float64) for k, v in meta.items()})
 
+    if start > 0:
+        # Not checkpointed (an image): a resumed run segments its last finished frame again.
+        try:
+            prev_seg = segment_person(read_raw_depth(files[start - 1], start - 1), camera, cfg.depth, floor=floor,
+                                      source=files[start - 1])
+        except NoPersonError:
+            prev_seg = None
     for i in tqdm(range(start, len(files)), desc="track", unit="frame", initial=start, total=len(files), disable=None):
         f = files[i]
         raw = read_raw_depth(f, i)
