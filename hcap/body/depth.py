@@ -10,7 +10,9 @@ The pipeline for one frame (each step a plain function; :func:`segment_person` c
 4. foreground = readings in the depth range, off the floor, and (when a :class:`BackgroundModel`
    of the empty scene is given) in front of the background;
 5. :func:`depth_components` splits the foreground at depth discontinuities into connected parts;
-   the person is the nearest (or the largest) part of plausible human size;
+   the person is the nearest (or the largest) part of plausible human size, with its fragments
+   (:func:`attach_fragments`) and, when tracking, the parts that lie where it was in the previous
+   frame at its depth then (:func:`join_previous`);
 6. :func:`depth_normals` from cross products of neighbouring points, :func:`silhouette_contour`,
    and :func:`head_center` (the top of the person's segment), which gives the face fit's
    translation prior through :func:`face_translation_prior` (``T_g = M⁻¹ · P_depth``).
