@@ -727,12 +727,23 @@ def join_previous(labels: np.ndarray, mask: np.ndarray, depth_m: np.ndarray, pre
     """
     import cv2
 
+    rows, cols = np.flatnonzero(previous_mask.any(axis=1)), np.flatnonzero(previous_mask.any(axis=0))
+    if not len(rows):
+        return mask
     if boxes is None:
         boxes = _label_boxes(labels)
     r = int(reach_px)
     k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
-    was = cv2.dilate(np.ascontiguousarray(previous_mask).view(np.uint8), k).view(bool)
-    cand = np.unique(labels[was & ~mask & (labels > 0)])
+    # Where the person was, grown by the reach: dilated in the previous person's box grown by it
+    # (nothing outside it is within reach), not over the whole image.
+    h, w = labels.shape
+    wy0, wy1 = max(int(rows[0]) - r, 0), min(int(rows[-1]) + 1 + r, h)
+    wx0, wx1 = max(int(cols[0]) - r, 0), min(int(cols[-1]) + 1 + r, w)
+    was = np.zeros((h, w), bool)
+    win = np.ascontiguousarray(previous_mask[wy0:wy1, wx0:wx1]).view(np.uint8)
+    was[wy0:wy1, wx0:wx1] = cv2.dilate(win, k, borderType=cv2.BORDER_CONSTANT, borderValue=0).view(bool)
+    lw = labels[wy0:wy1, wx0:wx1]
+    cand = np.unique(lw[was[wy0:wy1, wx0:wx1] & ~mask[wy0:wy1, wx0:wx1] & (lw > 0)])
     out = mask
     for lab in cand:
         y0, y1, x0, x1 = (int(v) for v in boxes[lab])
