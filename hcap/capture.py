@@ -434,7 +434,7 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
         raw = depth_src.read_raw(k)
         try:
             # The tracker's own preprocessing settings: it reads no depth normals, so none are computed;
-            # the previous frame's person mask re-joins a person cut in two by a depth jump.
+            # the previous frame's segment re-joins a person cut in two by a depth jump.
             seg = segment_person(raw, cam_d, tracker.config.depth, floor=floor, source=depth_src.files[k],
                                  previous=previous)
         except NoPersonError as exc:

@@ -817,9 +817,9 @@ class BodyTracker:
         """:meth:`fit_frame`, then (when ``reseed``; see :func:`reseed_due`) :meth:`reseed_limbs`,
         which brings back a limb lost in a fast move (on a first frame, up to ``first_reseed_rounds``
         rounds: the rest pose it starts from leaves a dancer's limbs behind); and when the fit is
-        much worse than usual (its ICP RMS above ``recover_factor`` times ``reference_rms_m``, the recent median) a second fit
-        from a fresh start — the fitted root with the limbs at the prior's mean, as on a first frame —
-        keeping whichever explains the depth better."""
+        much worse than usual (its ICP RMS above ``recover_factor`` times ``reference_rms_m``, the
+        recent median) a second fit from a fresh start — the fitted root with the limbs at the
+        prior's mean, as on a first frame — keeping whichever explains the depth better."""
         cfg = self.config
         frame = self.frame_data(seg)
         fit = self.fit_frame(seg, q_prev, q_prev2, frame=frame)
@@ -1135,7 +1135,7 @@ class BodyTracker:
             e = self.frame_energy(frame, both.q, prior=False)
             if e < best_e:
                 share_both = float(self.unexplained_points(frame, both.q).mean())
-                if share_both <= min(share, gains[li_a][1].unexplained):
+                if share_both <= gains[li_a][1].unexplained:   # (which is at most the fit's share)
                     both.reseeded, both.reseed_tried, both.unexplained = 1 + li_a, True, share_both
                     best, best_e = both, e
         log.debug("limb re-seeding: data energy %.2f -> %.2f (limb %d)", e_fit, e_fit if best is fit else best_e,
