@@ -11,14 +11,23 @@ Graph (opset 18 + ai.onnx.ml 3):
 Per stage: similarity from the mean shape (float64), pool coordinates in the planar (2, L, P)
 layout in float32, nearest-pixel GatherElements (int32 indices) from the flattened images, pixel
 differences of the pairs the trees use, one ``TreeEnsembleRegressor`` whose output for tree ``k``
-is the global id of the leaf the sample reaches, then a Gather of the int16 regression weights
-(in the principal directions of the increments), an exact integer-valued ReduceSum, a MatMul back
-to the 2L coordinates, and the increment rotated back into the image (the shape state float64).
+is the global id of the leaf the sample reaches (int32), then a Gather of the int16 regression
+weights (in the principal directions of the increments), their exact integer-valued sum over the
+trees as a MatMul of ones, a MatMul back to the 2L coordinates, and the increment rotated back into the image (the shape state float64).
 The numpy predictor (:func:`training.lbf.pool_pixel_index_f32`) rounds the float32 pool
 coordinates exactly as onnxruntime does (its MatMul of K = 2 is two fused multiply-adds in k
 order on CPUs with FMA: tested), and the sums are exact, so the graph agrees with it to ~2e-5 px
 (float32 output rounding; tested to 1e-3 px).  float32 instead of float64 for the (B, 2, L, P)
 coordinates: one face 0.82 -> 0.74 ms, batches 2500 -> 3330 faces/s (CPU time, one thread).
+The tree sum as a (1, K) x (B, K, C) MatMul of ones instead of a ReduceSum over the middle axis
+(same sums, outputs bit-identical), with int32 leaf ids and pair indices: one face 1.066 -> 1.004
+and 1.141 -> 1.052 ms, batches 1927 -> 1966 and 1798 -> 1866 faces/s (two interleaved sets of 30
+rounds, one thread, wall clock, load 2.7-4.6: the host ~1.4x slower than for the figures above).
+Measured then and not kept: one top-level ``If`` around two whole cascades instead of one per
+stage (21.4 MB, within the noise both ways); GatherElements with the pair indices expanded to
+(B, F) for both cases, no ``If`` (one face the same, batches ~10 % slower); session options (no
+memory pattern or arena, extended optimisation): within the noise.  A node costs ~0.45 us
+(a chain of 300 trivial ones), so ~0.12 ms of a run is node overhead.
 
 Why not fold the regression into the trees (a ``TreeEnsembleRegressor`` with ``n_targets`` = C
 whose leaf weights are the rows of W, summed by the ensemble)?  Measured on the default model
@@ -81,13 +90,13 @@ def _pair_difference_nodes(t: str, c, uniq: np.ndarray) -> list:
     # two GatherElements rather than one of both index sets and a Split (saves the Split's copy:
     # 17.7 -> 16.0 us a stage for one face, measured)
     single = [
-        N("GatherElements", [t + "vals", c(t + "pi1", uniq[:, 0][None])], [t + "vi1"], axis=1),
-        N("GatherElements", [t + "vals", c(t + "pj1", uniq[:, 1][None])], [t + "vj1"], axis=1),
+        N("GatherElements", [t + "vals", c(t + "pi1", uniq[:, 0][None].astype(np.int32))], [t + "vi1"], axis=1),
+        N("GatherElements", [t + "vals", c(t + "pj1", uniq[:, 1][None].astype(np.int32))], [t + "vj1"], axis=1),
         N("Sub", [t + "vi1", t + "vj1"], [t + "feat1"])]
     batch = [
         N("Transpose", [t + "vals"], [t + "vals_t"], perm=[1, 0]),
-        N("Gather", [t + "vals_t", c(t + "pi", uniq[:, 0])], [t + "vi"], axis=0),
-        N("Gather", [t + "vals_t", c(t + "pj", uniq[:, 1])], [t + "vj"], axis=0),
+        N("Gather", [t + "vals_t", c(t + "pi", uniq[:, 0].astype(np.int32))], [t + "vi"], axis=0),
+        N("Gather", [t + "vals_t", c(t + "pj", uniq[:, 1].astype(np.int32))], [t + "vj"], axis=0),
         N("Sub", [t + "vi", t + "vj"], [t + "feat_t"]),
         N("Transpose", [t + "feat_t"], [t + "featB"], perm=[1, 0])]
     g1 = helper.make_graph(single, t + "single", [], [helper.make_tensor_value_info(t + "feat1", TensorProto.FLOAT, None)])
@@ -133,10 +142,10 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
     """The ONNX model of fitted LBF ``model`` (a :class:`training.lbf.LBFRegressor`).
 
     The graph is written for the kernels onnxruntime runs fastest, not for few nodes (a node costs
-    only ~0.2 us, measured): the similarity is one MatMul (the mean shape is centred, so the
+    only ~0.2-0.5 us, measured): the similarity is one MatMul (the mean shape is centred, so the
     current shape needs no centring), pool points are one (B, 2, 2) x (2, L*P) MatMul in the
-    planar layout, pixels are read by GatherElements, the regression is Gather + exact ReduceSum
-    + one MatMul with the scaled basis, and the rotation of the increment is one batched MatMul.
+    planar layout, pixels are read by GatherElements, the regression is Gather + exact sum (a MatMul
+    of ones) + one MatMul with the scaled basis, and the rotation of the increment is one batched MatMul.
     """
     if not hasattr(model, "weights_"):
         raise ValueError("the LBF model is not fitted")
@@ -205,7 +214,6 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
     c("s2l_planar", np.array([-1, 2, n_points], np.int64))
     c("slp", np.array([-1, n_points * p], np.int64))
     c("zero_d", np.array(0.0, np.float32))
-    c("ax1_r", np.array([1], np.int64))
 
     cur = "cur_0"
     for s in range(model.n_stages):
@@ -226,6 +234,9 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
         # Gathering int16 and casting (half the file) was measured: the Cast of the (B, K, C)
         # gathered rows costs ~5 us a face a stage in batches (profiled, 32 faces), so not done.
         w_dtype = np.float32 if n_points * n_trees * 32768 <= 2 ** 24 else np.int32
+        ones_k = f"ones_{n_points * n_trees}_{np.dtype(w_dtype).name}"   # (1, K), shared by the stages
+        if not any(i.name == ones_k for i in inits):
+            c(ones_k, np.ones((1, n_points * n_trees), w_dtype))
         attrs = _tree_ensemble_attrs(uniq, thr.reshape(n_points * n_trees, -1), depth, feature_of_node)
         nodes += [
             # similarity R = [[a, -b], [b, a]] as [a, -b, b, a]  (B, 4)
@@ -253,10 +264,12 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
         ] + _pair_difference_nodes(t, c, uniq) + [
             # the trees: the global id of the leaf each reaches (B, K)
             N("TreeEnsembleRegressor", [t + "feat"], [t + "leaf_f"], domain="ai.onnx.ml", **attrs),
-            N("Cast", [t + "leaf_f"], [t + "leaf"], to=TensorProto.INT64),
-            # global regression: exact integer sum of the quantised weights, then the basis
+            N("Cast", [t + "leaf_f"], [t + "leaf"], to=TensorProto.INT32),
+            # global regression: exact integer sum of the quantised weights, then the basis; the sum
+            # over the K trees as a (1, K) x (B, K, C) MatMul of ones rather than a ReduceSum (exact
+            # either way, see w_dtype; one face 6-8 % faster overall, batches the same: module docstring)
             N("Gather", [c(t + "W", w_q.astype(w_dtype)), t + "leaf"], [t + "wg"], axis=0),   # (B, K, C)
-            N("ReduceSum", [t + "wg", "ax1_r"], [t + "wsum"], keepdims=0),                    # (B, C)
+            N("MatMul", [ones_k, t + "wg"], [t + "wsum"]),                                      # (B, 1, C)
             N("Cast", [t + "wsum"], [t + "wsum_d"], to=TensorProto.DOUBLE),
             N("MatMul", [t + "wsum_d", c(t + "basis", planar_basis)], [t + "step0"]),         # (B, 2L)
             N("Reshape", [t + "step0", "s2l_planar"], [t + "step"]),                           # (B, 2, L)
