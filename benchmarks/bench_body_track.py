@@ -27,27 +27,24 @@ import numpy as np
 def run(tracker, segs_raw, camera, depth_cfg, gt):
     from hcap.body.depth import segment_person
 
-    from hcap.body.tracking import _reference_rms, reseed_due
+    from hcap.body.tracking import BodySequence
 
-    t_seg, t_fit, poses, iters, rms, fits = [], [], [], [], [], []
+    t_seg, t_fit, poses, iters, fits = [], [], [], [], []
     floor = seg = None
-    q1 = q2 = None
+    seq = BodySequence(tracker)
     for raw in segs_raw:
         t0 = time.perf_counter()
         # as track_folder: the floor found once, the previous frame's segment to re-join a cut person
         seg = segment_person(raw, camera, depth_cfg, floor=floor, previous=seg)
         floor = seg.floor if floor is None else floor
         t1 = time.perf_counter()
-        fit = tracker.track_frame(seg, q1, q2, _reference_rms(None, [r for r in rms]),
-                                  reseed=reseed_due(fits, tracker.config.reseed_retry_every))
+        fit = seq.step(seg)
         t2 = time.perf_counter()
-        rms.append(fit.icp_rms_m)
         fits.append(fit)
         t_seg.append(t1 - t0)
         t_fit.append(t2 - t1)
         iters.append(fit.iterations)
-        poses.append(fit.q)
-        q2, q1 = q1, fit.q
+        poses.append(fit.estimate)
     J = tracker.joints(np.stack(poses))
     err = np.linalg.norm(J - gt[: len(J)], axis=-1) * 1000
     # The first frame starts from the rest pose (tens of iterations): speed is measured on the rest.

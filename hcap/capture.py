@@ -42,7 +42,7 @@ from hcap.errors import InputError
 
 log = logging.getLogger(__name__)
 
-STATE_VERSION = 1
+STATE_VERSION = 2   # 2: a frame's state holds the tracked body pose q_track beside the reported q
 #: The per-frame stages of pass 1, timed frame by frame (params.npz ``frame_seconds``).
 FRAME_STAGES = ("depth: person + head", "body fit", "decode face", "landmarks")
 
@@ -415,15 +415,19 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
     tracker = tracking.BodyTracker(body, cam_d, prior=prior)
     faces = FaceFrames(face_src)
     floor = None
-    q_prev = q_prev2 = None
-    body_fits: list = []   # the last body fits (limb re-seeding's retry schedule)
     pts_prev = None
     track_conv = np.full(3, np.nan)  # (offset x, offset y, scale) of the detector's box on this face
+    q_done, q_last = [], None   # resumed frames' tracked body poses (FrameFit.q, which the next fit starts from)
     for s in states:
         track_conv = s["track_conv"]
         if bool(s["body_ok"]):
-            q_prev2, q_prev = q_prev, s["q"]
+            q_done.append(s["q_track"])
+            q_last = s["q"]
         pts_prev = s["landmarks"] if bool(s["lm_ok"]) else None
+    # The first body fit is re-seeded either way (once a take; from the rest pose a raised arm
+    # stays by the body); later frames when body_reseed is on.
+    body_seq = tracking.BodySequence(tracker, np.asarray(q_done[-2:]) if q_done else None, reseed=cfg.body_reseed,
+                                       last_estimate=q_last)
     if states and "floor" in states[-1] and np.all(np.isfinite(states[-1]["floor"])):
         from hcap.body.depth import FloorPlane
 
@@ -450,6 +454,9 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
     pool = ThreadPoolExecutor(max_workers=1) if cfg.prefetch_depth else None
     pending = None
     prev_seg = None   # the last frame's person segment (None after a frame without one)
+    if states:
+        # Not kept in the state (an image): a resumed run segments its last finished frame again.
+        prev_seg = segment(len(states) - 1, floor)[0]
     t_pass1 = time.perf_counter()
     bar = tqdm(range(len(states), n), desc="capture", unit="frame", disable=not progress, initial=len(states), total=n)
     for k in bar:
@@ -466,16 +473,13 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
             pending = (k + 1, pool.submit(segment, k + 1, floor, prev_seg))
         with timer("body fit"):
             if seg is not None:
-                # The first body fit is re-seeded either way (once a take; from the rest pose a
-                # raised arm stays by the body); later frames when body_reseed is on.
-                reseed = q_prev is None or (cfg.body_reseed and tracking.reseed_due(
-                    body_fits, tracker.config.reseed_retry_every))
-                fit = tracker.track_frame(seg, q_prev, q_prev2, reseed=reseed)
-                body_fits = body_fits[-8:] + [fit]
-                q_prev2, q_prev = q_prev, fit.q
-                st.update(q=fit.q, body_ok=np.array(True), icp_rms_m=np.array(fit.icp_rms_m))
+                fit = body_seq.step(seg)
+                st.update(q=fit.estimate, q_track=fit.q, body_ok=np.array(True), icp_rms_m=np.array(fit.icp_rms_m))
             else:
-                st.update(q=np.full(body.pose_dim, np.nan) if q_prev is None else q_prev, body_ok=np.array(False),
+                # no person: the last pose held (NaN before the first), not counted as a frame
+                nan = np.full(body.pose_dim, np.nan)
+                st.update(q=nan if body_seq.last_estimate is None else body_seq.last_estimate,
+                          q_track=nan if body_seq.q_prev is None else body_seq.q_prev, body_ok=np.array(False),
                           icp_rms_m=np.array(np.nan))
         P_depth = seg.head_center if seg is not None else np.full(3, np.nan)
         T_g = face_translation_prior(P_depth, rig) if seg is not None else np.full(3, np.nan)

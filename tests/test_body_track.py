@@ -562,3 +562,49 @@ def test_reseed_schedule_retries_later():
     assert not reseed_due([fit(0.03, tried=True), fit()], 3)            # ... two frames ago
     assert reseed_due([fit(0.03, tried=True), fit(), fit()], 3)         # ... three: due again
     assert reseed_due([fit(), fit(0.03, tried=True, kept=1)], 3)        # a try that brought a limb back
+
+
+# -- the polish ----------------------------------------------------------------------------------------
+def test_polish_step_is_the_weak_prior_step_of_the_same_linearisation(body, prior, clip):
+    """The free polish (fit_frame's q_polished) equals the LM step of normal equations built with the
+    prior at polish_prior_weight, at the same pose and correspondences."""
+    cam = Camera.load(clip / "intrinsics.json")
+    q_gt = np.load(clip / "gt_pose.npz")["q_camera"]
+    seg = segment_person(cv2.imread(str(clip / "depth" / "000006.png"), cv2.IMREAD_UNCHANGED), cam)
+    tr = BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior))
+    frame = tr.frame_data(seg)
+    q = torch.from_numpy(q_gt[5].astype(np.float32))
+    d2m, m2d, sil_sub, lin = tr._matches(q, frame, tr.config.max_match_m)
+    qp, qp2 = (torch.from_numpy(q_gt[k].astype(np.float32)) for k in (5, 4))
+    sil = (frame.silhouette, sil_sub, lin)
+    H, g, _ = tr._normal_equations(q, d2m, m2d, sil, qp, qp2)
+    Hw, gw, _ = tr._normal_equations(q, d2m, m2d, sil, qp, qp2, prior_weight=tr.config.polish_prior_weight)
+    from hcap.body.tracking import lm_solve
+
+    want = q.clone()
+    want[tr._free] += lm_solve(Hw, gw, 1e-3)
+    got = tr._polish_step(q, H, g, 1e-3)
+    assert np.abs(got[6:] - want.double().numpy()[6:]).max() < 1e-4
+    assert np.abs(got - q.double().numpy()).max() > 1e-3          # it does move
+
+
+def test_polish_brings_the_reported_pose_nearer_the_truth(body, prior, clip):
+    """Each frame fitted from its two ground-truth poses before: the method's prior holds the
+    optimum off the truth, and the polished estimate is nearer it; off, the estimate is the fit."""
+    cam = Camera.load(clip / "intrinsics.json")
+    q_gt = np.load(clip / "gt_pose.npz")["q_camera"]
+    gt = np.load(clip / "gt_joints.npy")
+    segs = [segment_person(cv2.imread(str(clip / "depth" / f"{k:06d}.png"), cv2.IMREAD_UNCHANGED), cam)
+            for k in range(2, 12)]
+    err = {}
+    for name, cfg in {"linear": TrackConfig(), "iterated": TrackConfig(polish_iterations=2),
+                      "off": TrackConfig(polish_prior_weight=-1.0)}.items():
+        tr = BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior), cfg)
+        fits = [tr.track_frame(s, q_gt[k + 1], q_gt[k], reseed=False) for k, s in enumerate(segs)]
+        tracked = mpjpe(tr.joints(np.stack([f.q for f in fits])), gt[2:]).mean_mm
+        err[name] = (tracked, mpjpe(tr.joints(np.stack([f.estimate for f in fits])), gt[2:]).mean_mm)
+        if name == "off":
+            assert all(f.q_polished is None and f.estimate is f.q for f in fits)
+    assert err["linear"][0] == pytest.approx(err["off"][0], abs=1e-6)   # the tracked pose is untouched
+    assert err["linear"][1] < 0.9 * err["linear"][0], err
+    assert err["iterated"][1] < err["linear"][1], err

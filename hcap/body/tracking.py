@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
 import numpy as np
@@ -61,6 +61,19 @@ class TrackConfig:
     max_iterations: int = 6
     min_decrease: float = 0.03
     first_iterations: int = 40
+    # The polish.  At the method's weights the prior outweighs a centimetre of fit over a limb's
+    # points (the data terms are means, the prior a sum over ~80 angles), so the energy's minimum sits
+    # off the true pose even from a perfect start: fitting each frame from the two ground-truth poses
+    # before it gives 26.9 mm MPJPE on fairmotion_01_01 (from 300), 17.2 mm with the prior at 0.1.
+    # A weaker prior in the tracking itself loses spinning dancers, so the tracked pose (FrameFit.q,
+    # which the next frame starts from) keeps the method's prior, and the pose reported
+    # (FrameFit.estimate) is moved to the optimum of the energy with the prior at polish_prior_weight:
+    # the last Gauss-Newton linearisation solved again (one small solve, no new correspondences), then
+    # polish_iterations full iterations.  On the 23 dev windows: 53.9 -> 50.2 mm (0.1: 50.6, 0.01:
+    # 50.1), and with 1 / 2 iterations 48.1 / 46.9 mm at ~8 ms a frame each.  A negative
+    # weight (or one at least the prior's) turns the polish off.
+    polish_prior_weight: float = 0.03
+    polish_iterations: int = 0
     # Joints held at the prior's mean instead of fitted: at 320x240 a hand is ~6x12 pixels, so finger
     # and thumb angles are not observable, and the zero-length hip bones (LHipJoint/RHipJoint) and the
     # second neck bone only duplicate the rotations of their neighbours.
@@ -154,6 +167,12 @@ class FrameFit:
     unexplained: float = float("nan")   # share of sampled depth points > reseed_distance_m from the mesh
     reseed_tried: bool = False          # limb re-seeding was tried on this frame
     relocated: bool = False             # the body was lost and found again from a fresh start (relocate)
+    q_polished: np.ndarray | None = None   # (D,) q moved to the weak-prior optimum (TrackConfig.polish_prior_weight)
+
+    @property
+    def estimate(self) -> np.ndarray:
+        """The pose to report: ``q_polished`` when made, else ``q`` (``q`` is what the next frame starts from)."""
+        return self.q if self.q_polished is None else self.q_polished
 
 
 def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
@@ -692,14 +711,17 @@ class BodyTracker:
         pose ``q`` (D,) (exact linear blend skinning)."""
         return self._skin_jac.posed(q, phi)
 
-    def _residual_fn(self, d2m, m2d, sil_data, q_prev, q_prev2, with_prior: bool = True):
+    def _residual_fn(self, d2m, m2d, sil_data, q_prev, q_prev2, with_prior: bool = True,
+                     prior_weight: float | None = None):
         """The function q (D,) -> stacked weighted residuals (R,) with correspondences held fixed.
 
         ``d2m``/``m2d``: (subset index (N,), depth points (N, 3), normals (N, 3), robust weights (N,))
-        for the data->model and model->data halves of E_icp.
+        for the data->model and model->data halves of E_icp; ``prior_weight`` replaces the config's.
         """
         sil, sil_idx, lin = sil_data
         w = self.config.weights
+        if prior_weight is not None:
+            w = replace(w, prior=prior_weight)
         sw = {k: math.sqrt(getattr(w, k)) for k in ("icp", "silhouette", "smooth", "bound", "prior")}
 
         def residuals(q: torch.Tensor) -> torch.Tensor:
@@ -720,7 +742,7 @@ class BodyTracker:
 
         return residuals
 
-    def _normal_equations(self, q, d2m, m2d, sil_data, q_prev, q_prev2):
+    def _normal_equations(self, q, d2m, m2d, sil_data, q_prev, q_prev2, prior_weight: float | None = None):
         """Gauss–Newton normal equations over the free entries of q: ``H = JᵀJ`` (F, F), ``g = Jᵀr``
         (F,) and the energy ``rᵀr``, by the chain rule without forming J.
 
@@ -734,6 +756,8 @@ class BodyTracker:
         """
         sil, sil_idx, lin = sil_data
         w = self.config.weights
+        if prior_weight is not None:
+            w = replace(w, prior=prior_weight)
         free = self._free
         with torch.no_grad():
             v = self.posed_subset(q.detach())
@@ -783,15 +807,23 @@ class BodyTracker:
                 g = g + dj * rf
                 energy = energy + r.square().sum()
             if self.prior is not None and w.prior > 0:
-                if "prior" not in self._const_jac:   # linear in q: its Jacobian, and JᵀJ, are constants
-                    Jp = self.prior.jacobian(q.shape[0])[:, free] * math.sqrt(w.prior)
-                    self._const_jac["prior"] = (Jp, Jp.T @ Jp)
-                Jp, JtJ = self._const_jac["prior"]
-                rp = math.sqrt(w.prior) * self.prior.residuals(q.detach())
+                JtJ, g_p, e_p = self._prior_normal_terms(q, w.prior)
                 H = H + JtJ
-                g = g + Jp.T @ rp
-                energy = energy + rp.square().sum()
+                g = g + g_p
+                energy = energy + e_p
         return H, g, float(energy)
+
+    def _prior_normal_terms(self, q: torch.Tensor, weight: float):
+        """The prior's share of the normal equations at q with weight ``weight``: ``JᵀJ`` (F, F),
+        ``Jᵀr`` (F,) and its energy (the prior is linear in q: its Jacobian, and JᵀJ, are constants,
+        made once unweighted)."""
+        if "prior" not in self._const_jac:
+            Jp = self.prior.jacobian(q.shape[0])[:, self._free]
+            self._const_jac["prior"] = (Jp, Jp.T @ Jp)
+        Jp, JtJ = self._const_jac["prior"]
+        with torch.no_grad():
+            rp = self.prior.residuals(q.detach())
+        return weight * JtJ, weight * (Jp.T @ rp), weight * rp.square().sum()
 
     # -- one frame ----------------------------------------------------------------------------
     def initial_pose(self, seg: PersonSegment) -> np.ndarray:
@@ -831,14 +863,28 @@ class BodyTracker:
                 fit = new
         if q_prev is not None and cfg.relocate_unexplained > 0:
             fit = self.relocate(seg, fit, frame)
-        if (q_prev is None or reference_rms_m is None or not cfg.recover_factor > 0
-                or not fit.icp_rms_m > cfg.recover_factor * reference_rms_m):
+        if (q_prev is not None and reference_rms_m is not None and cfg.recover_factor > 0
+                and fit.icp_rms_m > cfg.recover_factor * reference_rms_m):
+            q_reset = self._held_value.double().numpy().copy()
+            q_reset[:6] = fit.q[:6]
+            retry = self.fit_frame(seg, q_init=q_reset)
+            log.debug("recovery fit: ICP RMS %.3f -> %.3f m", fit.icp_rms_m, retry.icp_rms_m)
+            fit = retry if retry.icp_rms_m < fit.icp_rms_m else fit
+        return self.polish(seg, fit, q_prev, q_prev2, frame)
+
+    def polish(self, seg: PersonSegment, fit: FrameFit, q_prev: np.ndarray | None = None,
+               q_prev2: np.ndarray | None = None, frame: FrameData | None = None) -> FrameFit:
+        """``fit`` with ``q_polished`` refined by ``polish_iterations`` Gauss–Newton iterations (fresh
+        correspondences each) of the energy with the prior at ``polish_prior_weight``, from the
+        linearised polish :meth:`fit_frame` made; ``fit.q``, which the next frame starts from, stays.
+        Unchanged when ``polish_iterations`` is 0 or the polish is off."""
+        cfg = self.config
+        if not (cfg.polish_iterations > 0 and self._polishes() and fit.tracked):
             return fit
-        q_reset = self._held_value.double().numpy().copy()
-        q_reset[:6] = fit.q[:6]
-        retry = self.fit_frame(seg, q_init=q_reset)
-        log.debug("recovery fit: ICP RMS %.3f -> %.3f m", fit.icp_rms_m, retry.icp_rms_m)
-        return retry if retry.icp_rms_m < fit.icp_rms_m else fit
+        first = q_prev is None
+        pol = self.fit_frame(seg, fit.q if first else q_prev, None if first else q_prev2, q_init=fit.estimate,
+                             frame=frame, prior_weight=cfg.polish_prior_weight, iterations=cfg.polish_iterations)
+        return replace(fit, q_polished=pol.q)
 
     def frame_data(self, seg: PersonSegment) -> "FrameData":
         """What every iteration of a frame's fit reads: sampled points, a KD-tree of all points, the silhouette term."""
@@ -1143,11 +1189,18 @@ class BodyTracker:
         return best
 
     def fit_frame(self, seg: PersonSegment, q_prev: np.ndarray | None = None, q_prev2: np.ndarray | None = None,
-                  q_init: np.ndarray | None = None, frame: FrameData | None = None) -> FrameFit:
+                  q_init: np.ndarray | None = None, frame: FrameData | None = None,
+                  prior_weight: float | None = None, iterations: int | None = None) -> FrameFit:
         """Fit one frame; ``q_prev``/``q_prev2`` are the poses of the two frames before (None at the
         start, which starts from :meth:`initial_pose` or ``q_init`` with the first frame's schedule).
         ``q_init`` on a later frame replaces the constant-velocity start (the schedule stays a
-        warm-started frame's); ``frame`` is the frame's :meth:`frame_data` when already made."""
+        warm-started frame's); ``frame`` is the frame's :meth:`frame_data` when already made.
+        ``prior_weight`` replaces the config's prior weight, and ``iterations`` (a later frame only)
+        the schedule by exactly that many iterations (both for :meth:`polish`).
+
+        With the config's prior weight, the fit also gets its ``q_polished`` (see
+        ``TrackConfig.polish_prior_weight``): the last linearisation solved again with the weaker
+        prior, at the cost of one small solve."""
         cfg = self.config
         first = q_prev is None
         if q_prev is not None and q_prev2 is not None:
@@ -1162,6 +1215,9 @@ class BodyTracker:
         else:
             q0 = q_prev.copy()
         iters = (cfg.first_iterations if q_init is None else cfg.recover_iterations) if first else cfg.iterations
+        max_iters = iters if first else cfg.max_iterations
+        if iterations is not None and not first:
+            iters = max_iters = int(iterations)
         frame = self.frame_data(seg) if frame is None else frame
         sil = frame.silhouette
         qp = torch.from_numpy(np.asarray(q_prev, np.float32)) if q_prev is not None else None
@@ -1172,7 +1228,7 @@ class BodyTracker:
         energy, icp_rms = float("nan"), float("nan")
         it, e_before = 0, float("inf")
         while True:
-            if it >= (iters if first else cfg.max_iterations):
+            if it >= max_iters:
                 break
             if not first and it >= iters and not (energy < e_before * (1.0 - cfg.min_decrease)):
                 break
@@ -1184,7 +1240,7 @@ class BodyTracker:
                 frac = min(1.0, (it - 1) / max(1, iters // 2))
                 gate = cfg.first_max_match_m * (cfg.max_match_m / cfg.first_max_match_m) ** frac
             d2m, m2d, sil_sub, lin = self._matches(q, frame, gate)
-            fn = self._residual_fn(d2m, m2d, (sil, sil_sub, lin), qp, qp2)
+            fn = self._residual_fn(d2m, m2d, (sil, sil_sub, lin), qp, qp2, prior_weight=prior_weight)
             # Differentiate with respect to the free entries of q only (the held joints stay put).
             free = self._free
             if cfg.jacobian == "autograd":
@@ -1192,7 +1248,8 @@ class BodyTracker:
                 Jm = torch.func.jacfwd(lambda x: fn(torch.index_put(q, (free,), x)))(q[free])
                 H, g, e0 = Jm.T @ Jm, Jm.T @ r, float(r.square().sum())
             else:
-                H, g, e0 = self._normal_equations(q, d2m, m2d, (sil, sil_sub, lin), qp, qp2)
+                H, g, e0 = self._normal_equations(q, d2m, m2d, (sil, sil_sub, lin), qp, qp2, prior_weight)
+            last = (q, H, g)
             for _ in range(4):
                 q_new = q.clone()
                 q_new[free] += lm_solve(H, g, lam)
@@ -1215,7 +1272,26 @@ class BodyTracker:
             icp_rms = float(torch.cat(res).square().mean().sqrt()) if res else float("nan")
         q_out = q.double().numpy()
         q_out[3:6] = wrap_axis_angle(q_out[3:6])
-        return FrameFit(q=q_out, energy=energy, iterations=it, icp_rms_m=icp_rms)
+        q_pol = None
+        if it > 0 and prior_weight is None and self._polishes():
+            q_pol = self._polish_step(*last, lam)
+        return FrameFit(q=q_out, energy=energy, iterations=it, icp_rms_m=icp_rms, q_polished=q_pol)
+
+    def _polishes(self) -> bool:
+        w = self.config.polish_prior_weight
+        return self.prior is not None and self.config.weights.prior > 0 and 0 <= w < self.config.weights.prior
+
+    def _polish_step(self, q_lin: torch.Tensor, H: torch.Tensor, g: torch.Tensor, damping: float) -> np.ndarray:
+        """The pose the normal equations ``H``, ``g`` made at ``q_lin`` put at the optimum of the
+        energy with the prior at ``polish_prior_weight``: one Levenberg–Marquardt step from ``q_lin``
+        with the prior's share of ``H`` and ``g`` lowered (the rest of the energy is unchanged)."""
+        cut = self.config.weights.prior - self.config.polish_prior_weight
+        JtJ, g_p, _ = self._prior_normal_terms(q_lin, cut)
+        q = q_lin.clone()
+        q[self._free] += lm_solve(H - JtJ, g - g_p, damping)
+        q_out = q.double().numpy()
+        q_out[3:6] = wrap_axis_angle(q_out[3:6])
+        return q_out
 
     # -- a sequence ---------------------------------------------------------------------------
     def fit(self, segments, q_start: np.ndarray | None = None) -> "BodyTracker":
@@ -1223,24 +1299,13 @@ class BodyTracker:
 
         ``q_start`` (K, D): poses of the frames just before (to resume a run), else None.
         """
-        poses, fits = [], []
-        q1 = q2 = None
-        if q_start is not None and len(q_start):
-            q_start = np.asarray(q_start)
-            q1 = q_start[-1]
-            q2 = q_start[-2] if len(q_start) > 1 else None
+        seq = BodySequence(self, q_start)
+        fits = []
         for seg in segments:
-            if seg is None:
-                if q1 is None:
-                    raise ValueError("the first frame has no person")
-                fit = FrameFit(q=q1.copy(), energy=float("nan"), iterations=0, icp_rms_m=float("nan"), tracked=False)
-            else:
-                fit = self.track_frame(seg, q1, q2, _reference_rms(fits),
-                                       reseed=reseed_due(fits, self.config.reseed_retry_every))
-            poses.append(fit.q)
-            fits.append(fit)
-            q2, q1 = q1, fit.q
-        self.poses_ = np.stack(poses) if poses else np.zeros((0, self.body.pose_dim))
+            if seg is None and seq.q_prev is None:
+                raise ValueError("the first frame has no person")
+            fits.append(seq.step(seg))
+        self.poses_ = np.stack([f.estimate for f in fits]) if fits else np.zeros((0, self.body.pose_dim))
         self.fits_ = fits
         return self
 
@@ -1249,6 +1314,58 @@ class BodyTracker:
         with torch.no_grad():
             q = torch.from_numpy(np.asarray(poses, np.float32))
             return self.body(q).joints.double().numpy()
+
+
+class BodySequence:
+    """What tracking one take carries from frame to frame: the two tracked poses (``FrameFit.q``) the
+    next fit starts from, and the recent fits (limb re-seeding's retry schedule, :func:`reseed_due`,
+    and the recovery's reference ICP RMS).  The one loop ``hcap body track``, ``hcap capture``,
+    :meth:`BodyTracker.fit` and the benchmark share.
+
+    Args:
+        tracker: the :class:`BodyTracker`.
+        q_start: (K, D) tracked poses of the frames just before (to resume a run), or None.
+        reseed: limb re-seeding on later frames when due; the first frame is always re-seeded (the
+            rest pose it starts from leaves a dancer's raised arm by the body).
+        last_estimate: (D,) the last reported pose (``FrameFit.estimate``) of a resumed run, which a
+            frame without a person holds; ``q_start[-1]`` when None.
+
+    ``last_estimate`` is the reported pose of the last frame stepped.
+    """
+
+    window = 30   # fits kept: the reference RMS's window (re-seeding looks at fewer)
+
+    def __init__(self, tracker: BodyTracker, q_start: np.ndarray | None = None, reseed: bool = True,
+                 last_estimate: np.ndarray | None = None):
+        self.tracker = tracker
+        self.reseed = reseed
+        self.q_prev = self.q_prev2 = None
+        self.last_estimate = None if last_estimate is None else np.asarray(last_estimate, dtype=np.float64)
+        self.recent: list[FrameFit] = []
+        if q_start is not None and len(q_start):
+            q_start = np.asarray(q_start, dtype=np.float64)
+            self.q_prev = q_start[-1]
+            self.q_prev2 = q_start[-2] if len(q_start) > 1 else None
+            if self.last_estimate is None:
+                self.last_estimate = self.q_prev
+
+    def step(self, seg: PersonSegment | None) -> FrameFit:
+        """Fit the next frame's person ``seg``; None (no person) holds the last pose (``tracked``
+        False), which then counts as a still frame.  Raises ValueError when the first frame has none."""
+        if seg is None:
+            if self.q_prev is None:
+                raise ValueError("no pose to hold: the first frame has no person")
+            fit = FrameFit(q=self.q_prev.copy(), energy=float("nan"), iterations=0, icp_rms_m=float("nan"),
+                           tracked=False, q_polished=None if self.last_estimate is None else self.last_estimate.copy())
+        else:
+            cfg = self.tracker.config
+            first = self.q_prev is None
+            reseed = first or (self.reseed and reseed_due(self.recent, cfg.reseed_retry_every))
+            fit = self.tracker.track_frame(seg, self.q_prev, self.q_prev2, _reference_rms(self.recent), reseed=reseed)
+        self.recent = self.recent[-(self.window - 1):] + [fit]
+        self.q_prev2, self.q_prev = self.q_prev, fit.q
+        self.last_estimate = fit.estimate
+        return fit
 
 
 def _reference_rms(fits, rms_values=None, window: int = 30, min_frames: int = 5) -> float | None:
@@ -1368,12 +1485,14 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     fp = _fingerprint(files, camera, cfg, str(body), str(prior))
     ckpt = out / "track_checkpoint.npz"
     q_done = np.zeros((0, D))
+    q_track_done = q_done   # the tracked poses (FrameFit.q) behind the reported ones (see TrackConfig polish)
     meta = {"tracked": [], "energy": [], "icp_rms_m": [], "reseeded": [], "unexplained": [], "relocated": [], "head": []}
     floor = None
     if ckpt.is_file() and not restart:
         with np.load(ckpt, allow_pickle=False) as z:
             if str(z["fingerprint"]) == fp:
                 q_done = z["q"]
+                q_track_done = z["q_track"] if "q_track" in z.files else q_done
                 for k in meta:
                     meta[k] = list(z[k])
                 if "floor" in z.files and z["floor"].size == 4:
@@ -1385,13 +1504,13 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                 log.warning("%s is from another input or other settings; starting from frame 0", ckpt)
     start = len(q_done)
     poses = [q for q in q_done]
-    recent: list = []   # the last fits (re-seeding's retry schedule)
-    q1 = poses[-1] if poses else None
-    q2 = poses[-2] if len(poses) > 1 else None
+    tracked_poses = [q for q in q_track_done]
+    seq = BodySequence(tracker, q_track_done, last_estimate=q_done[-1] if len(q_done) else None)
     prev_seg = None   # the last frame's person segment (see the loop)
 
     def save_checkpoint():
         save_npz_atomic(ckpt, fingerprint=np.array(fp), q=np.asarray(poses).reshape(-1, D),
+                        q_track=np.asarray(tracked_poses).reshape(-1, D),
                         floor=np.array([] if floor is None else [*floor.normal, floor.offset]),
                         **{k: np.asarray(v, dtype=np.float64) for k, v in meta.items()})
 
@@ -1411,20 +1530,15 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
             seg = segment_person(raw, camera, cfg.depth, floor=floor, source=f, previous=prev_seg)
             floor = seg.floor if floor is None else floor
         except NoPersonError as exc:
-            if q1 is None:
+            if seq.q_prev is None:
                 raise
             log.warning("%s; holding the previous pose", exc)
             seg = None
         prev_seg = seg
-        if seg is None:
-            fit = FrameFit(q=q1.copy(), energy=float("nan"), iterations=0, icp_rms_m=float("nan"), tracked=False)
-            head = np.full(3, np.nan)
-        else:
-            fit = tracker.track_frame(seg, q1, q2, _reference_rms(None, meta["icp_rms_m"]),
-                                      reseed=reseed_due(recent, cfg.reseed_retry_every))
-            head = seg.head_center
-        recent = recent[-8:] + [fit]
-        poses.append(fit.q)
+        fit = seq.step(seg)
+        head = np.full(3, np.nan) if seg is None else seg.head_center
+        poses.append(fit.estimate)
+        tracked_poses.append(fit.q)
         meta["tracked"].append(float(fit.tracked))
         meta["energy"].append(fit.energy)
         meta["icp_rms_m"].append(fit.icp_rms_m)
@@ -1432,7 +1546,6 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
         meta["unexplained"].append(fit.unexplained)
         meta["relocated"].append(float(fit.relocated))
         meta["head"].append(head)
-        q2, q1 = q1, fit.q
         if (i + 1) % checkpoint_every == 0:
             save_checkpoint()
     if not poses:
