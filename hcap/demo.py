@@ -28,6 +28,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hcap.io.arrays import read_npz
+
 log = logging.getLogger(__name__)
 
 SUMMARY_KEYS = ("sync_error_frames", "calib_baseline_error_mm", "landmark_nme", "face_vertex_error_mm",
@@ -53,10 +55,8 @@ def evaluate(session_dir: str | os.PathLike, capture_dir: str | os.PathLike, fac
     from hcap.simulate import face_head_centre
 
     sdir, cdir = Path(session_dir), Path(capture_dir)
-    with np.load(sdir / "truth.npz", allow_pickle=False) as z:
-        t = {k: z[k] for k in z.files}
-    with np.load(cdir / "params.npz", allow_pickle=False) as z:
-        p = {k: z[k] for k in z.files}
+    t = read_npz(sdir / "truth.npz", "a simulated session's ground truth")
+    p = read_npz(cdir / "params.npz", "a capture's parameters")
     summary_cap = json.loads((cdir / "summary.json").read_text())
     model = face_model if face_model is not None else BilinearFaceModel.load("default")
     F = len(p["times_s"])

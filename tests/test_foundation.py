@@ -154,3 +154,31 @@ def test_atomic_write_keeps_umask_permissions(tmp_path):
     assert (tmp_path / "out.txt").read_text() == "x"
     assert (tmp_path / "out.txt").stat().st_mode & 0o777 == 0o644
     assert [p.name for p in tmp_path.iterdir()] == ["out.txt"]  # no temporary left behind
+
+
+def test_numpy_inputs_are_read_with_errors_naming_the_file(tmp_path):
+    from hcap.body.fusion import TSDFVolume
+    from hcap.body.model import SkinnedBody
+    from hcap.body.prior import PosePrior
+    from hcap.io import read_npy, read_npz
+
+    good = tmp_path / "good.npz"
+    np.savez(good, a=np.arange(4), b=np.eye(2))
+    assert set(read_npz(good, required=["a"])) == {"a", "b"}
+    pickled = tmp_path / "pickled.npz"
+    np.savez(pickled, a=np.array([{"x": 1}], dtype=object))      # object arrays need pickle: refused
+    truncated = tmp_path / "truncated.npz"
+    truncated.write_bytes(good.read_bytes()[:40])
+    for path, problem in ((tmp_path / "none.npz", "file not found"), (pickled, "not a readable .npz"),
+                          (truncated, "not a readable .npz"), (good, "missing tsdf")):
+        with pytest.raises(InputError, match=problem) as err:
+            TSDFVolume.load(path)
+        assert err.value.source == str(path)
+    with pytest.raises(InputError, match="not a pose prior: missing mean"):
+        PosePrior.load(good)
+    with pytest.raises(InputError, match="body"):
+        SkinnedBody.load(good)
+    np.save(tmp_path / "a.npy", np.zeros(3))
+    assert read_npy(tmp_path / "a.npy").shape == (3,)
+    with pytest.raises(InputError, match="not a readable .npy"):
+        read_npy(good)

@@ -60,13 +60,10 @@ def mpjpe(pred: np.ndarray, gt: np.ndarray, joint_names: list[str] | None = None
 
 def load_joints(path: str | os.PathLike) -> np.ndarray:
     """Read a joints ``.npy`` (F, J, 3) float array, with errors naming the file."""
+    from hcap.io.arrays import read_npy
+
     p = Path(path)
-    if not p.is_file():
-        raise InputError(p, "file not found")
-    try:
-        a = np.load(p, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise InputError(p, f"not a readable .npy array ({exc})") from None
+    a = read_npy(p, "joints (F, J, 3)")
     if a.ndim != 3 or a.shape[-1] != 3 or not np.issubdtype(a.dtype, np.floating):
         raise InputError(p, f"expected float joints of shape (F, J, 3), got {a.dtype} {list(a.shape)}")
     if not np.all(np.isfinite(a)):

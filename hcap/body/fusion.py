@@ -177,9 +177,11 @@ class TSDFVolume:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "TSDFVolume":
-        with np.load(path, allow_pickle=False) as z:
-            return cls(torch.from_numpy(z["tsdf"]), torch.from_numpy(z["weight"]), torch.from_numpy(z["behind"]),
-                       z["origin"], float(z["voxel_m"]), float(z["truncation_m"]))
+        from hcap.io.arrays import read_npz
+
+        z = read_npz(path, "a TSDF volume", required=("tsdf", "weight", "behind", "origin", "voxel_m", "truncation_m"))
+        return cls(torch.from_numpy(z["tsdf"]), torch.from_numpy(z["weight"]), torch.from_numpy(z["behind"]),
+                   z["origin"], float(z["voxel_m"]), float(z["truncation_m"]))
 
 
 def _rays_norm(camera: Camera) -> torch.Tensor:

@@ -141,14 +141,9 @@ class SkinnedBody(nn.Module):
     def load(cls, which: str | os.PathLike = "default") -> "SkinnedBody":
         """Load ``"default"`` (the shipped MakeHuman body) or a body ``.npz`` path."""
         path = default_body_path() if str(which) == "default" else Path(which)
-        if not path.is_file():
-            raise InputError(path, "body file not found")
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                arrays = {k: z[k] for k in z.files}
-        except (OSError, ValueError) as exc:
-            raise InputError(path, f"not a readable body .npz ({exc})") from None
-        arrays = validate_body_arrays(arrays, path)
+        from hcap.io.arrays import read_npz
+
+        arrays = validate_body_arrays(read_npz(path, "a body file"), path)
         return cls(**{k: arrays[k] for k in REQUIRED_KEYS}, source=path)
 
     def to_arrays(self) -> dict[str, np.ndarray]:

@@ -235,18 +235,9 @@ class PosePrior(nn.Module):
 
 
 def read_prior_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(p, "prior file not found")
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as exc:
-        raise InputError(p, f"not a readable prior .npz ({exc})") from None
-    missing = [k for k in ("mean", "precision", "joint_names", "first_joint") if k not in d]
-    if missing:
-        raise InputError(p, f"not a pose prior: missing {', '.join(missing)}")
-    return d
+    from hcap.io.arrays import read_npz
+
+    return read_npz(path, "a pose prior", required=("mean", "precision", "joint_names", "first_joint"))
 
 
 def save_prior(path: str | os.PathLike, prior: GaussianPosePrior, joint_names: Sequence[str], first_joint: int = 1,

@@ -1,5 +1,6 @@
 """Reading recordings (videos, image folders, depth folders) and writing outputs atomically."""
 
+from hcap.io.arrays import read_npy, read_npz
 from hcap.io.atomic import atomic_path, write_bytes_atomic, write_text_atomic, save_npz_atomic
 from hcap.io.frames import (
     DepthFolder,
@@ -13,6 +14,8 @@ from hcap.io.frames import (
 )
 
 __all__ = [
+    "read_npz",
+    "read_npy",
     "atomic_path",
     "write_bytes_atomic",
     "write_text_atomic",
