@@ -124,7 +124,7 @@ class TrackConfig:
     reseed_unexplained: float = 0.012
     reseed_distance_m: float = 0.08
     reseed_candidates: int = 100
-    reseed_refits: int = 2          # candidates refitted, best across the limbs (first frame: per limb)
+    reseed_refits: int = 2          # candidates refitted, best across the limbs (first frame: see first_reseed_draws)
     reseed_min_gain: float = 0.05   # a refit must lower the data terms by this share to replace the fit
     reseed_limbs: tuple[str, ...] = ("LeftShoulder", "RightShoulder", "LeftUpLeg", "RightUpLeg")
     reseed_nearest_limbs: int = 2   # only the limbs nearest the most unexplained points are tried
@@ -134,6 +134,12 @@ class TrackConfig:
     # The first frame starts from the rest pose, far from a dancer's: its lost limbs are re-seeded
     # up to this many rounds (two limbs a round) while a round still explains more of the depth.
     first_reseed_rounds: int = 3
+    # ... each round refits, per limb tried, the best first_reseed_draws of the prior's draws and of
+    # the aimed candidates by the approximate score (a live frame: the best reseed_refits of all).  The
+    # approximation ranks a raised leg's right angles below wrong ones: on the 23 dev windows' first
+    # frames 3 gave 55.2 -> 49.3 mm (salsa_27 from 740: 71 -> 18 mm; none worse), 5 the same as 3,
+    # at 0.85 -> 1.5 s for the first frame of a take.
+    first_reseed_draws: int = 3
     # A fit that leaves more than this share of the depth unexplained has lost the body: it is fitted
     # again from a fresh start (BodyTracker.relocate); 0 turns that off.
     relocate_unexplained: float = 0.3
@@ -1103,9 +1109,10 @@ class BodyTracker:
         """A lost limb brought back (see ``TrackConfig.reseed_unexplained``): ``fit`` itself when the
         frame's depth is explained, no candidate explains it better, or the refit does not.
 
-        ``thorough`` (default: on a first frame, ``q_prev`` None) refits ``reseed_refits`` candidates
-        per limb tried instead of the best ones across them, and combines two limbs that both explain
-        more; it costs ~2x a try, which a first frame can afford and a live frame cannot."""
+        ``thorough`` (default: on a first frame, ``q_prev`` None) refits the best
+        ``first_reseed_draws`` prior draws and aimed candidates of each limb tried instead of the best
+        ``reseed_refits`` across them, and combines two limbs that both explain more; it costs several
+        times a try, which a first frame can afford and a live frame cannot."""
         cfg = self.config
         if not self._limbs:
             return fit
@@ -1129,6 +1136,8 @@ class BodyTracker:
         # refit bends them onto the data); the best few are refitted and judged by the exact data terms.
         cands = []
         depth = person_depth_image(frame.seg)
+        thorough = q_prev is None if thorough is None else thorough
+        per_group = cfg.first_reseed_draws if thorough else 1
         for li in order.tolist():
             limb = self._limbs[li]
             angles = torch.cat([limb.angles, self.directed_limb_candidates(frame, fit.q, lost, limb)])
@@ -1136,19 +1145,14 @@ class BodyTracker:
             n_prior = len(limb.angles)
             for lo, hi in ((0, n_prior), (n_prior, len(angles))):
                 if hi > lo:
-                    c = lo + int(torch.argmin(delta[lo:hi]))
-                    cands.append((float(delta[c]), li, angles[c]))
+                    for c in (lo + torch.argsort(delta[lo:hi])[:per_group]).tolist():
+                        cands.append((float(delta[c]), li, angles[c]))
         cands.sort(key=lambda r: r[0])
-        thorough = q_prev is None if thorough is None else thorough
         if thorough:
-            # reseed_refits per limb: ranked across limbs, the aimed candidates can lose every place
+            # Every limb's candidates: ranked across limbs, the aimed candidates can lose every place
             # to the prior's draws before any refit (on 8 first frames of the dev windows that
             # re-seeding changes, this search improved one: indian_14 from 480, 101 -> 56 mm).
-            chosen, per_limb = [], np.zeros(len(self._limbs), int)
-            for c in cands:
-                if per_limb[c[1]] < cfg.reseed_refits:
-                    chosen.append(c)
-                    per_limb[c[1]] += 1
+            chosen = cands
         else:
             chosen = cands[:cfg.reseed_refits]
         e_fit = self.frame_energy(frame, fit.q, prior=False)
