@@ -1282,6 +1282,7 @@ class BodyTracker:
         return FrameFit(q=q_out, energy=energy, iterations=it, icp_rms_m=icp_rms, q_polished=q_pol)
 
     def _polishes(self) -> bool:
+        """Whether fits get a ``q_polished``: a prior to weaken, and a polish weight below its weight."""
         w = self.config.polish_prior_weight
         return self.prior is not None and self.config.weights.prior > 0 and 0 <= w < self.config.weights.prior
 
