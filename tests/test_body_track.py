@@ -608,3 +608,29 @@ def test_polish_brings_the_reported_pose_nearer_the_truth(body, prior, clip):
     assert err["linear"][0] == pytest.approx(err["off"][0], abs=1e-6)   # the tracked pose is untouched
     assert err["linear"][1] < 0.9 * err["linear"][0], err
     assert err["iterated"][1] < err["linear"][1], err
+
+
+# -- output smoothing ----------------------------------------------------------------------------------
+def test_smooth_poses_filters_rotations_as_rotations(clip):
+    from scipy.ndimage import gaussian_filter1d
+    from scipy.spatial.transform import Rotation
+
+    from hcap.body.tracking import smooth_poses
+
+    # About one axis the quaternion filter is the plain filter of the angle.
+    q = np.zeros((9, 9))
+    q[:, 7] = np.linspace(0.2, 1.0, 9) + 0.05 * (-1) ** np.arange(9)
+    assert np.allclose(smooth_poses(q, 1.0)[:, 7], gaussian_filter1d(q[:, 7], 1.0, mode="nearest"), atol=2e-3)
+    # A spin through pi flips the axis-angle's sign; the rotations stay continuous.
+    ang = np.linspace(np.pi - 0.3, np.pi + 0.3, 9)
+    spin = np.zeros((9, 6))
+    spin[:, 3:] = Rotation.from_euler("y", ang[:, None]).as_rotvec()
+    got = Rotation.from_rotvec(smooth_poses(spin, 1.0)[:, 3:])
+    want = Rotation.from_euler("y", gaussian_filter1d(ang, 1.0, mode="nearest")[:, None])
+    assert (got * want.inv()).magnitude().max() < 2e-3
+    # Noisy ground-truth poses of the clip come out nearer the truth.
+    q_gt = np.load(clip / "gt_pose.npz")["q_camera"]
+    noisy = q_gt + np.random.default_rng(0).normal(0.0, 0.03, q_gt.shape)
+    def err(x):
+        return np.abs(x - q_gt).mean()
+    assert err(smooth_poses(noisy, 1.0)) < 0.7 * err(noisy)

@@ -74,6 +74,10 @@ class TrackConfig:
     # weight (or one at least the prior's) turns the polish off.
     polish_prior_weight: float = 0.03
     polish_iterations: int = 0
+    # hcap body track (offline) smooths the reported poses over time by a Gaussian of this many frames
+    # (smooth_poses; 0: off): each frame's fit carries the depth's noise.  On the 23 dev windows
+    # 49.4 -> 48.4 mm at 1 frame, 22 of 23 windows better (0.7: 48.5, 1.5: 49.0 mm: lag).
+    output_smoothing_frames: float = 1.0
     # Joints held at the prior's mean instead of fitted: at 320x240 a hand is ~6x12 pixels, so finger
     # and thumb angles are not observable, and the zero-length hip bones (LHipJoint/RHipJoint) and the
     # second neck bone only duplicate the rotations of their neighbours.
@@ -1389,6 +1393,43 @@ def reseed_due(recent_fits, retry_every: int) -> bool:
     return not any(f.reseed_tried and not f.reseeded for f in (list(recent_fits)[-k:] if k else []))
 
 
+def smooth_poses(poses: np.ndarray, sigma_frames: float) -> np.ndarray:
+    """Poses (F, 3 + 3J) smoothed over time by a Gaussian of ``sigma_frames`` (zero phase: offline).
+
+    The root translation is filtered as it is; each rotation as a unit quaternion, signs made
+    continuous first (q and -q are the same rotation), the filtered quaternion normalised.  Frame
+    by frame the fit carries the depth's noise into the joints; a Gaussian of one frame (at 30 fps)
+    averages it out without the lag of a wider one (see ``TrackConfig.output_smoothing_frames``).
+
+    Example:
+        >>> q = np.zeros((5, 6)); q[:, 4] = [0.0, 0.2, 0.0, 0.2, 0.0]     # a jittering yaw
+        >>> smooth_poses(q, 1.0)[:, 4].round(3).tolist()
+        [0.049, 0.091, 0.097, 0.091, 0.049]
+        >>> bool(np.array_equal(smooth_poses(q, 0.0), q))
+        True
+    """
+    from scipy.ndimage import gaussian_filter1d
+    from scipy.spatial.transform import Rotation
+
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 2 or (poses.shape[1] - 3) % 3:
+        raise ValueError(f"poses must have shape (F, 3 + 3J), got {poses.shape}")
+    if not sigma_frames > 0 or len(poses) < 2:
+        return poses.copy()
+    F = len(poses)
+    out = poses.copy()
+    out[:, :3] = gaussian_filter1d(poses[:, :3], sigma_frames, axis=0, mode="nearest")
+    aa = poses[:, 3:].reshape(F, -1, 3)
+    quat = Rotation.from_rotvec(aa.reshape(-1, 3)).as_quat().reshape(F, -1, 4)
+    flips = np.sign(np.einsum("fjk,fjk->fj", quat[1:], quat[:-1]))
+    flips[flips == 0] = 1.0
+    quat[1:] *= np.cumprod(flips, axis=0)[..., None]
+    quat = gaussian_filter1d(quat, sigma_frames, axis=0, mode="nearest")
+    quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
+    out[:, 3:] = Rotation.from_quat(quat.reshape(-1, 4)).as_rotvec().reshape(F, -1)
+    return out
+
+
 def world_from_camera(floor) -> np.ndarray:
     """4x4 transform from depth-camera space to a Y-up world on the floor (for BVH output).
 
@@ -1556,12 +1597,13 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     if not poses:
         raise InputError(depth_dir, "no frames to track")
     save_checkpoint()
-    Q = np.asarray(poses)
+    Q_frames = np.asarray(poses)
+    Q = smooth_poses(Q_frames, cfg.output_smoothing_frames)
     joints = tracker.joints(Q).astype(np.float32)
     with atomic_path(out / "joints.npy", suffix=".npy") as tmp:
         np.save(tmp, joints)
     M = world_from_camera(floor)
-    save_npz_atomic(out / "pose.npz", q=Q, tracked=np.asarray(meta["tracked"]) > 0.5,
+    save_npz_atomic(out / "pose.npz", q=Q, q_per_frame=Q_frames, tracked=np.asarray(meta["tracked"]) > 0.5,
                     energy=np.asarray(meta["energy"]), icp_rms_m=np.asarray(meta["icp_rms_m"]),
                     reseeded=np.asarray(meta["reseeded"], dtype=np.int64),
                     unexplained=np.asarray(meta["unexplained"], dtype=np.float64),
