@@ -99,6 +99,10 @@ class CaptureConfig:
     # reason (hcap body track has it on). A lost body is found again either way, and the first
     # frame is always re-seeded.
     body_reseed: bool = False
+    # The body poses of the take smoothed over time before the merge (hcap.body.tracking.smooth_poses,
+    # a Gaussian of this many frames; 0: off), as hcap body track does: the capture has the whole
+    # recording.  On the body tracker's 23 dev windows 1 frame gave 49.4 -> 48.4 mm.
+    body_smoothing_frames: float = 1.0
     # Write the overlay videos (face landmarks + model on the face video, model on depth).
     overlays: bool = True
     # onnxruntime threads of the landmark detector.
@@ -567,6 +571,8 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
         F = len(states)
         q_body = np.stack([s["q"] for s in states])
         q_body, body_filled = fill_vectors(q_body, body_ok)
+        q_body_frames = q_body
+        q_body = tracking.smooth_poses(q_body, cfg.body_smoothing_frames)
         if not face_ok.any():
             raise InputError(sess.face_video, "no frame with a usable face fit")
         R_face = np.stack([f["R"] for f in face_fits])
@@ -608,7 +614,7 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
     times = t_k[:F] - t_k[0]
     face_rmse = np.array([f["rmse_px"] for f in face_fits])
     params = dict(
-        times_s=t_k[:F], face_frame=f_idx[:F], q_depth=merged.q, q_depth_body=q_body, q_world=q_world,
+        times_s=t_k[:F], face_frame=f_idx[:F], q_depth=merged.q, q_depth_body=q_body, q_depth_body_per_frame=q_body_frames, q_world=q_world,
         world_from_camera=W2C, head_global_depth=merged.head_global, head_global_depth_body=merged.head_global_body,
         face_R=R_face, face_T=T_face, w_id=np.asarray(w_id), w_exp=W_exp, blendshapes=blend,
         expression_names=np.array(face_model.expression_names or []), landmarks=landmarks, T_g=T_g,

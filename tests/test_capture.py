@@ -139,7 +139,8 @@ def test_depth_prefetch_gives_the_same_fits(session, captured, tmp_path):
     res = capture(session, tmp_path / "out", CaptureConfig(overlays=False, prefetch_depth=False), resume=False,
                   progress=False, max_frames=12)
     ref = captured[1].params
-    assert np.array_equal(res.params["q_depth_body"], ref["q_depth_body"][:12])
+    # the per-frame fits (the smoothed take differs at its end: 12 frames against the whole take)
+    assert np.array_equal(res.params["q_depth_body_per_frame"], ref["q_depth_body_per_frame"][:12])
 
 
 def test_scaled_roi_search_finds_the_same_faces_and_boxes_that_fit_as_well(shared_data):
