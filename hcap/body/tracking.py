@@ -1377,9 +1377,9 @@ class BodySequence:
         return fit
 
 
-def _reference_rms(fits, rms_values=None, window: int = 30, min_frames: int = 5) -> float | None:
+def _reference_rms(fits, window: int = 30, min_frames: int = 5) -> float | None:
     """Median ICP RMS of the last ``window`` tracked frames (None before ``min_frames`` of them)."""
-    vals = [f.icp_rms_m for f in fits if f.tracked] if rms_values is None else list(rms_values)
+    vals = [f.icp_rms_m for f in fits if f.tracked]
     vals = [v for v in vals[-window:] if v is not None and np.isfinite(v)]
     return float(np.median(vals)) if len(vals) >= min_frames else None
 
@@ -1560,20 +1560,21 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                         floor=np.array([] if floor is None else [*floor.normal, floor.offset]),
                         **{k: np.asarray(v, dtype=np.float64) for k, v in meta.items()})
 
+    def segment(i: int, previous):
+        # The camera stands still: the floor found once serves every later frame.
+        # The previous frame's segment re-joins a person a depth jump cut in two.
+        return segment_person(read_raw_depth(files[i], i), camera, cfg.depth, floor=floor, source=files[i],
+                              previous=previous)
+
     if start > 0:
         # Not checkpointed (an image): a resumed run segments its last finished frame again.
         try:
-            prev_seg = segment_person(read_raw_depth(files[start - 1], start - 1), camera, cfg.depth, floor=floor,
-                                      source=files[start - 1])
+            prev_seg = segment(start - 1, None)
         except NoPersonError:
             prev_seg = None
     for i in tqdm(range(start, len(files)), desc="track", unit="frame", initial=start, total=len(files), disable=None):
-        f = files[i]
-        raw = read_raw_depth(f, i)
         try:
-            # The camera stands still: the floor found once serves every later frame.
-            # The previous frame's segment re-joins a person a depth jump cut in two.
-            seg = segment_person(raw, camera, cfg.depth, floor=floor, source=f, previous=prev_seg)
+            seg = segment(i, prev_seg)
             floor = seg.floor if floor is None else floor
         except NoPersonError as exc:
             if seq.q_prev is None:
