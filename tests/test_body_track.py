@@ -634,3 +634,23 @@ def test_smooth_poses_filters_rotations_as_rotations(clip):
     def err(x):
         return np.abs(x - q_gt).mean()
     assert err(smooth_poses(noisy, 1.0)) < 0.7 * err(noisy)
+
+
+def test_first_frame_draws_find_a_limb_one_draw_misses(body, prior, tmp_path, shared_data):
+    """salsa_27 from source frame 740: the approximate score ranks the raised limb's right angles
+    below wrong ones, so one draw a limb refits the wrong start; three find it."""
+    # the whole window (the camera is placed for its motion), its first frame fitted
+    synthesize(shared_data("mocap/cmu_daz/salsa_27.bvh"), tmp_path, frames=90, config=SynthConfig(size=(320, 240), start=740))
+    cam = Camera.load(tmp_path / "intrinsics.json")
+    gt = np.load(tmp_path / "gt_joints.npy")[0]
+    seg = segment_person(cv2.imread(str(tmp_path / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED), cam,
+                         TrackConfig().depth)
+    pe = PosePriorEnergy.from_pose_prior(prior)
+
+    def mpjpe(draws):
+        tr = BodyTracker(body, cam, pe, TrackConfig(first_reseed_draws=draws))
+        fit = tr.track_frame(seg)
+        return float(np.linalg.norm(tr.joints(fit.estimate[None])[0] - gt, axis=-1).mean())
+
+    one, three = mpjpe(1), mpjpe(TrackConfig().first_reseed_draws)
+    assert one > 0.05 and three < 0.03, (one, three)   # measured 71 and 18 mm
