@@ -247,6 +247,22 @@ def test_bad_landmarks_and_missing_camera_are_input_errors(default_model, tmp_pa
         read_landmarks(bad)
 
 
+def test_truncated_or_npz_landmark_npy_is_an_input_error_naming_the_file(tmp_path):
+    good = tmp_path / "good.npy"
+    pts = np.random.default_rng(0).uniform(100, 200, (68, 2))
+    np.save(good, pts)
+    assert np.array_equal(read_landmarks(good), pts)
+    truncated = tmp_path / "truncated.npy"
+    truncated.write_bytes(good.read_bytes()[:100])                 # the header and part of the data
+    archive = tmp_path / "archive.npy"
+    with open(archive, "wb") as f:
+        np.savez(f, landmarks=np.zeros((68, 2)))                   # an npz under an .npy name
+    for path in (truncated, archive):
+        with pytest.raises(InputError, match="not a readable .npy") as err:
+            read_landmarks(path)
+        assert err.value.source == str(path)
+
+
 # -- CLI and config -----------------------------------------------------------------------------------
 def test_config_file_matches_the_dataclass_defaults():
     cfg = load_config(FitConfig, ROOT / "configs" / "face_fit.toml")

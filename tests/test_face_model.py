@@ -104,10 +104,26 @@ def test_bad_model_files_are_input_errors(tmp_path):
         BilinearFaceModel.load(str(bad))
     obj = tmp_path / "obj.npz"
     np.savez(obj, format=np.array(["hcap.face.bilinear", None], dtype=object))
-    with pytest.raises(InputError, match="cannot read face model"):
+    with pytest.raises(InputError, match="not a readable .npz"):   # object arrays need pickle: refused
         BilinearFaceModel.load(str(obj))
     with pytest.raises(InputError, match="Tester_"):
         BilinearFaceModel.load(f"facewarehouse:{tmp_path}")
+
+
+def test_truncated_or_incomplete_model_and_ict_npz_are_input_errors_naming_the_file(tmp_path):
+    model = {"format": np.array("hcap.face.bilinear"), "version": np.array(1), "core": np.zeros((3, 2, 2))}
+    ict = {"neutral": np.zeros((4, 3)), "id_deltas": np.zeros((1, 4, 3)), "expr_deltas": np.zeros((1, 4, 3)),
+           "expr_names": np.array(["a"]), "triangles": np.zeros((1, 3), int)}     # no landmarks_multipie68
+    for load, arrays, missing in ((BilinearFaceModel.load_npz, model, "missing id_mean"),
+                                  (read_ict, ict, "missing landmarks_multipie68")):
+        incomplete = tmp_path / "incomplete.npz"
+        np.savez(incomplete, **arrays)
+        truncated = tmp_path / "truncated.npz"
+        truncated.write_bytes(incomplete.read_bytes()[:60])
+        for path, problem in ((truncated, "not a readable .npz"), (incomplete, missing)):
+            with pytest.raises(InputError, match=problem) as err:
+                load(path)
+            assert err.value.source == str(path)
 
 
 # -- FaceWarehouse layout ------------------------------------------------------------------------

@@ -275,13 +275,16 @@ def read_ict(path: str | os.PathLike) -> LinearFaceModel:
     """ICT-FaceKit from its compact npz or from its original folder (``FaceXModel/*.obj`` + ``vertex_indices.json``)."""
     p = Path(path)
     if p.is_file():
+        from hcap.io.arrays import read_npz
+
+        d = read_npz(p, "an ICT-FaceKit npz", required=("neutral", "id_deltas", "expr_deltas", "expr_names",
+                                                          "triangles", "landmarks_multipie68"))
         try:
-            with np.load(p, allow_pickle=False) as d:
-                tri = d["triangles"].astype(np.int64)
-                return LinearFaceModel(d["neutral"].astype(np.float64), d["id_deltas"].astype(np.float64),
-                                       d["expr_deltas"].astype(np.float64), [str(x) for x in d["expr_names"]],
-                                       tri, d["landmarks_multipie68"].astype(np.int64))
-        except (OSError, ValueError, KeyError) as exc:
+            tri = d["triangles"].astype(np.int64)
+            return LinearFaceModel(d["neutral"].astype(np.float64), d["id_deltas"].astype(np.float64),
+                                   d["expr_deltas"].astype(np.float64), [str(x) for x in d["expr_names"]],
+                                   tri, d["landmarks_multipie68"].astype(np.int64))
+        except (ValueError, TypeError) as exc:   # arrays of the wrong kind (text where numbers belong, ...)
             raise InputError(p, f"not an ICT-FaceKit npz ({exc})") from None
     if p.is_dir():
         if p.name != "FaceXModel" and (p / "FaceXModel").is_dir():

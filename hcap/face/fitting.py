@@ -857,7 +857,9 @@ def read_landmarks(path) -> np.ndarray:
             body = text[text.index("{") + 1: text.index("}")] if "{" in text else text
             pts = np.array([[float(v) for v in line.split()] for line in body.splitlines() if line.strip()]) - 1.0
         elif suffix == ".npy":
-            pts = np.load(p, allow_pickle=False)
+            from hcap.io.arrays import read_npy
+
+            pts = read_npy(p, "68 landmarks (68, 2)")
         elif suffix == ".json":
             d = json.loads(p.read_text())
             pts = np.asarray(d["landmarks"] if isinstance(d, dict) else d, dtype=np.float64)

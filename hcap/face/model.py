@@ -203,24 +203,22 @@ class BilinearFaceModel(nn.Module):
 
     @classmethod
     def load_npz(cls, path: str | os.PathLike) -> "BilinearFaceModel":
+        from hcap.io.arrays import read_npz
+
         p = Path(path)
-        if not p.is_file():
-            raise InputError(p, "face model file not found")
+        tensors = ("core", "id_mean", "id_cov", "exp_mean", "exp_cov", "triangles", "landmark_ids")
+        d = read_npz(p, "an hcap face model", required=("format", "version") + tensors)
+        if str(d["format"]) != MODEL_FORMAT:
+            raise InputError(p, f"not an hcap face model (no format '{MODEL_FORMAT}')")
         try:
-            with np.load(p, allow_pickle=False) as d:
-                if "format" not in d or str(d["format"]) != MODEL_FORMAT:
-                    raise InputError(p, f"not an hcap face model (no format '{MODEL_FORMAT}')")
-                if int(d["version"]) > FORMAT_VERSION:
-                    raise InputError(p, f"face model version {int(d['version'])} is newer than this hcap reads")
-                t = {k: torch.from_numpy(np.array(d[k])) for k in
-                     ("core", "id_mean", "id_cov", "exp_mean", "exp_cov", "triangles", "landmark_ids")}
-                vb = torch.from_numpy(np.array(d["vertex_basis"])) if "vertex_basis" in d else None
-                names = [str(x) for x in d["expression_names"]] if "expression_names" in d else None
-                ef = torch.from_numpy(np.array(d["expression_factor"])) if "expression_factor" in d else None
-                name = str(d["name"]) if "name" in d else p.name
-        except InputError:
-            raise
-        except (OSError, ValueError, KeyError) as exc:
+            if int(d["version"]) > FORMAT_VERSION:
+                raise InputError(p, f"face model version {int(d['version'])} is newer than this hcap reads")
+            t = {k: torch.from_numpy(np.array(d[k])) for k in tensors}
+            vb = torch.from_numpy(np.array(d["vertex_basis"])) if "vertex_basis" in d else None
+            names = [str(x) for x in d["expression_names"]] if "expression_names" in d else None
+            ef = torch.from_numpy(np.array(d["expression_factor"])) if "expression_factor" in d else None
+            name = str(d["name"]) if "name" in d else p.name
+        except (ValueError, TypeError) as exc:   # arrays of the wrong kind (a non-scalar version, ...)
             raise InputError(p, f"cannot read face model ({exc})") from None
         try:
             return cls(t["core"], t["id_mean"], t["id_cov"], t["exp_mean"], t["exp_cov"], t["triangles"],
