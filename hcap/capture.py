@@ -299,8 +299,16 @@ def _state_path(out: Path, k: int) -> Path:
     return out / ".state" / f"frame_{k:06d}.npz"
 
 
+# The arrays pass 1 writes into each frame's state (and a resumed run reads back).
+STATE_KEYS = ("q", "q_track", "body_ok", "icp_rms_m", "landmarks", "lm_ok", "track_conv", "redetected",
+              "P_depth", "T_g", "R_guess", "floor", "seconds")
+
+
 def _read_states(out: Path, n: int, signature: str) -> list[dict]:
-    """The consecutive finished frames of an earlier run with the same inputs and settings."""
+    """The consecutive finished frames of an earlier run with the same inputs and settings (up to the
+    first missing or unusable one, which is warned about: the run restarts there)."""
+    from hcap.io.arrays import read_npz
+
     sig = out / ".state" / "run.json"
     if not sig.is_file() or json.loads(sig.read_text()).get("signature") != signature:
         return []
@@ -310,10 +318,9 @@ def _read_states(out: Path, n: int, signature: str) -> list[dict]:
         if not p.is_file():
             break
         try:
-            with np.load(p, allow_pickle=False) as z:
-                states.append({key: z[key] for key in z.files})
-        except (OSError, ValueError):
-            log.warning("%s is unreadable; resuming before it", p)
+            states.append(read_npz(p, "a capture frame's state", required=STATE_KEYS))
+        except InputError as exc:   # truncated, corrupt or incomplete: that frame is done again
+            log.warning("%s; resuming before it", exc)
             break
     return states
 

@@ -252,3 +252,28 @@ def test_config_file_mirrors_the_defaults():
     assert load_config(CaptureConfig, path) == CaptureConfig()
     with pytest.raises(InputError, match="unknown option"):
         load_config(CaptureConfig, None, not_an_option=1)
+
+
+def test_resume_stops_at_a_corrupt_or_incomplete_state_naming_it(tmp_path, caplog):
+    import logging
+
+    from hcap.capture import STATE_KEYS, _read_states, _state_path
+
+    (tmp_path / ".state").mkdir()
+    (tmp_path / ".state" / "run.json").write_text(json.dumps({"signature": "sig"}))
+    good = {k: np.zeros(2) for k in STATE_KEYS}
+    for k in range(3):
+        np.savez(_state_path(tmp_path, k), **good)
+    assert len(_read_states(tmp_path, 3, "sig")) == 3
+    assert set(_read_states(tmp_path, 3, "sig")[0]) == set(STATE_KEYS)
+    bad = _state_path(tmp_path, 1)
+    truncated = _state_path(tmp_path, 0).read_bytes()[:60]
+    incomplete = {k: v for k, v in good.items() if k != "q_track"}
+    for write, problem in ((lambda: bad.write_bytes(truncated), "not a readable .npz"),
+                           (lambda: np.savez(bad, **incomplete), "missing q_track")):
+        write()
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="hcap.capture"):
+            states = _read_states(tmp_path, 3, "sig")
+        assert len(states) == 1        # the frames from the unusable one on are done again
+        assert any(str(bad) in r.getMessage() and problem in r.getMessage() for r in caplog.records)
