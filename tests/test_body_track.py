@@ -360,6 +360,44 @@ def test_cli_track_resumes_after_an_interruption(tmp_path, shared_data, caplog):
     assert np.allclose(resumed, fresh, atol=2e-3)   # the same result as an uninterrupted run
 
 
+def test_cli_track_restarts_from_an_unusable_checkpoint(tmp_path, shared_data, caplog):
+    """A truncated or incomplete checkpoint (a run killed mid-write where renames are not atomic, a
+    file from another version) is warned about by name and the run starts afresh: never a zipfile
+    traceback, never a resume from half a state."""
+    d, cfg = _small_clip(tmp_path, shared_data, frames=4)
+    fresh = tmp_path / "fresh"
+    track_folder(d / "depth", d / "intrinsics.json", fresh, config_path=cfg)
+    expected = np.load(fresh / "joints.npy")
+    # A real checkpoint: a run stopped by a broken frame 3 after checkpointing frames 0-2.
+    frames = sorted((d / "depth").glob("*.png"))
+    good = frames[3].read_bytes()
+    frames[3].write_bytes(b"not a png")
+    with pytest.raises(InputError):
+        track_folder(d / "depth", d / "intrinsics.json", tmp_path / "stopped", config_path=cfg, checkpoint_every=1)
+    frames[3].write_bytes(good)
+    real = tmp_path / "stopped" / "track_checkpoint.npz"
+    with np.load(real, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    assert len(arrays["q"]) == 3
+    broken = {
+        "truncated": lambda p: p.write_bytes(real.read_bytes()[: real.stat().st_size // 2]),
+        "incomplete": lambda p: np.savez(p, **{k: v for k, v in arrays.items() if k != "energy"}),
+        "ragged": lambda p: np.savez(p, **{**arrays, "q": arrays["q"][:2]}),
+    }
+    for name, write in broken.items():
+        out = tmp_path / name
+        out.mkdir()
+        ckpt = out / "track_checkpoint.npz"
+        write(ckpt)
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="hcap.body.tracking"):
+            track_folder(d / "depth", d / "intrinsics.json", out, config_path=cfg)
+        warned = [r.getMessage() for r in caplog.records if "starting from frame 0" in r.getMessage()]
+        assert len(warned) == 1 and str(ckpt) in warned[0], (name, warned)
+        assert np.allclose(np.load(out / "joints.npy"), expected, atol=1e-6), name
+        assert not ckpt.exists()
+
+
 def test_cli_bad_input(tmp_path, shared_data, capsys):
     d, cfg = _small_clip(tmp_path, shared_data, frames=2)
     wrong = tmp_path / "wrong.json"

@@ -1475,6 +1475,30 @@ def _fingerprint(files, camera: Camera, config: TrackConfig, body_name: str, pri
     return h.hexdigest()[:16]
 
 
+def _read_checkpoint(path, fingerprint: str, pose_dim: int, n_files: int, meta_keys: tuple) -> dict | None:
+    """The arrays of ``track_folder``'s checkpoint when it can be resumed from, else None with a warning
+    saying why (another input or other settings, a truncated or incomplete file): the run then starts
+    from frame 0 and overwrites it, as an interrupted run must never stop a new one."""
+    from hcap.errors import InputError
+    from hcap.io.arrays import read_npz
+
+    try:
+        z = read_npz(path, "a body-tracking checkpoint", required=("fingerprint", "q", *meta_keys))
+    except InputError as exc:
+        log.warning("%s; starting from frame 0", exc)
+        return None
+    if str(z["fingerprint"]) != fingerprint:
+        log.warning("%s is from another input or other settings; starting from frame 0", path)
+        return None
+    n = len(z["q"])
+    shapes_ok = (z["q"].shape == (n, pose_dim) and n <= n_files and all(len(z[k]) == n for k in meta_keys)
+                 and ("q_track" not in z or z["q_track"].shape == (n, pose_dim)))
+    if not shapes_ok:
+        log.warning("%s: its arrays disagree in length (an incomplete write?); starting from frame 0", path)
+        return None
+    return z
+
+
 def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default", config_path=None,
                  scale_m: float | None = None, select: str | None = None, fps: float = 30.0,
                  max_frames: int | None = None, restart: bool = False, checkpoint_every: int = 25) -> dict:
@@ -1535,19 +1559,17 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     meta = {"tracked": [], "energy": [], "icp_rms_m": [], "reseeded": [], "unexplained": [], "relocated": [], "head": []}
     floor = None
     if ckpt.is_file() and not restart:
-        with np.load(ckpt, allow_pickle=False) as z:
-            if str(z["fingerprint"]) == fp:
-                q_done = z["q"]
-                q_track_done = z["q_track"] if "q_track" in z.files else q_done
-                for k in meta:
-                    meta[k] = list(z[k])
-                if "floor" in z.files and z["floor"].size == 4:
-                    from hcap.body.depth import FloorPlane
+        z = _read_checkpoint(ckpt, fp, D, len(files), tuple(meta))
+        if z is not None:
+            q_done = z["q"]
+            q_track_done = z["q_track"] if "q_track" in z else q_done
+            for k in meta:
+                meta[k] = list(z[k])
+            if "floor" in z and z["floor"].size == 4:
+                from hcap.body.depth import FloorPlane
 
-                    floor = FloorPlane(z["floor"][:3].astype(float), float(z["floor"][3]))
-                log.info("resuming from frame %d of %d (%s)", len(q_done), len(files), ckpt)
-            else:
-                log.warning("%s is from another input or other settings; starting from frame 0", ckpt)
+                floor = FloorPlane(z["floor"][:3].astype(float), float(z["floor"][3]))
+            log.info("resuming from frame %d of %d (%s)", len(q_done), len(files), ckpt)
     start = len(q_done)
     poses = [q for q in q_done]
     tracked_poses = [q for q in q_track_done]
