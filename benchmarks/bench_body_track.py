@@ -7,7 +7,8 @@ frames/s on 2 cores; the method ran at 3 frames/s).  The peer in the same run is
 Jacobian by ``torch.func.jacfwd`` of the whole residual vector (``jacobian = "autograd"``); the ratio
 is quoted.  MPJPE against the render's ground truth is reported beside the speed.
 
-Run: ``python benchmarks/bench_body_track.py [--frames 60] [--clip mocap/cmu_daz/salsa_27.bvh]``
+Run: ``python benchmarks/bench_body_track.py [--frames 60] [--clip mocap/cmu_daz/salsa_27.bvh]``.  A last row times
+``hcap body track`` itself on the same render (offline: all of ``TrackConfig.passes``, reading, smoothing, writing).
 Writes ``benchmarks/results/bench_body_track.json`` (``bench_body_track_threads<N>.json`` for other --threads).
 """
 
@@ -84,24 +85,41 @@ def main() -> None:
     from hcap.body.tracking import BodyTracker, TrackConfig
     from hcap.camera import Camera
 
+    from hcap.body.evaluate import evaluate_files
+    from hcap.body.tracking import track_folder
+
     bvh = shared_data_dir() / args.clip
-    with tempfile.TemporaryDirectory() as tmp:
-        synthesize(bvh, tmp, frames=args.frames, config=SynthConfig(size=(320, 240), start=args.start))
-        camera = Camera.load(Path(tmp) / "intrinsics.json")
-        raws = [cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in sorted((Path(tmp) / "depth").glob("*.png"))]
-        gt = np.load(Path(tmp) / "gt_joints.npy")
     body = SkinnedBody.load("default")
     prior = PosePrior.load("default")
     results = {}
-    for name, cfg, n in (("chain", TrackConfig(), len(raws)), ("autograd", TrackConfig(jacobian="autograd"), args.peer_frames)):
-        tracker = BodyTracker(body, camera, PosePriorEnergy.from_pose_prior(prior), cfg)
-        results[name] = run(tracker, raws[:n], camera, cfg.depth, gt)
-        results[name]["frames"] = n
-        r = results[name]
-        print(f"{name:9s} {n:3d} frames: segment {r['segment_ms']:.1f} ms + fit {r['fit_ms']:.1f} ms = "
-              f"{r['frame_ms']:.1f} ms/frame -> {r['fps']:.1f} frames/s (median; {r['mean_iterations']:.1f} iterations); "
-              f"mean {r['mean_frame_ms']:.1f} ms -> {r['mean_fps']:.1f} frames/s (re-seeding tried on {r['reseed_tried']} "
-              f"frames, kept on {r['reseeded']}); MPJPE {r['mpjpe_mm']:.1f} mm")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        synthesize(bvh, tmp, frames=args.frames, config=SynthConfig(size=(320, 240), start=args.start))
+        camera = Camera.load(tmp / "intrinsics.json")
+        raws = [cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in sorted((tmp / "depth").glob("*.png"))]
+        gt = np.load(tmp / "gt_joints.npy")
+        for name, cfg, n in (("chain", TrackConfig(), len(raws)), ("autograd", TrackConfig(jacobian="autograd"), args.peer_frames)):
+            tracker = BodyTracker(body, camera, PosePriorEnergy.from_pose_prior(prior), cfg)
+            results[name] = run(tracker, raws[:n], camera, cfg.depth, gt)
+            results[name]["frames"] = n
+            r = results[name]
+            print(f"{name:9s} {n:3d} frames: segment {r['segment_ms']:.1f} ms + fit {r['fit_ms']:.1f} ms = "
+                  f"{r['frame_ms']:.1f} ms/frame -> {r['fps']:.1f} frames/s (median; {r['mean_iterations']:.1f} iterations); "
+                  f"mean {r['mean_frame_ms']:.1f} ms -> {r['mean_fps']:.1f} frames/s (re-seeding tried on {r['reseed_tried']} "
+                  f"frames, kept on {r['reseeded']}); MPJPE {r['mpjpe_mm']:.1f} mm")
+        # What `hcap body track` does offline: reading the frames, both passes (TrackConfig.bidirectional),
+        # the smoothing and the outputs; the whole run's time over its frames (the first frame's search
+        # included, once per pass).  The forward rows above are the real-time tracker.
+        t0 = time.perf_counter()
+        info = track_folder(tmp / "depth", tmp / "intrinsics.json", tmp / "out", restart=True)
+        seconds = time.perf_counter() - t0
+        offline_mm = evaluate_files(tmp / "out" / "joints.npy", tmp / "gt_joints.npy").mean_mm
+    results["offline_track_folder"] = {"seconds": seconds, "frames": len(raws), "mean_frame_ms": 1000 * seconds / len(raws),
+                                       "mean_fps": len(raws) / seconds, "backward_frames": info["backward"],
+                                       "mpjpe_mm": offline_mm}
+    r = results["offline_track_folder"]
+    print(f"offline (hcap body track, both passes) {len(raws)} frames: {r['mean_frame_ms']:.1f} ms/frame -> "
+          f"{r['mean_fps']:.1f} frames/s (whole run); {info['backward']} frames from the backward pass; MPJPE {offline_mm:.1f} mm")
     ratio = results["autograd"]["fit_ms"] / results["chain"]["fit_ms"]
     print(f"fit speed-up of the chain-rule Jacobian over jacfwd: {ratio:.1f}x; target 30 frames/s, method 3 frames/s")
     out = {"clip": args.clip, "start": args.start, "size": [320, 240], "threads": args.threads,

@@ -360,6 +360,59 @@ def test_cli_track_resumes_after_an_interruption(tmp_path, shared_data, caplog):
     assert np.allclose(resumed, fresh, atol=2e-3)   # the same result as an uninterrupted run
 
 
+def test_cli_track_reports_per_frame_the_pass_that_explains_the_depth_better(tmp_path, shared_data, body, prior):
+    """passes: frames the first (forward) pass keeps are the forward-only run's, bit for bit; the
+    frames a later pass took are explained better by its pose than by the forward one."""
+    d, cfg = _small_clip(tmp_path, shared_data, frames=8)
+    fwd_cfg = tmp_path / "forward.toml"
+    fwd_cfg.write_text(cfg.read_text() + "passes = 1\n")
+    track_folder(d / "depth", d / "intrinsics.json", tmp_path / "fwd", config_path=fwd_cfg)
+    info = track_folder(d / "depth", d / "intrinsics.json", tmp_path / "both", config_path=cfg)
+    with np.load(tmp_path / "fwd" / "pose.npz") as a, np.load(tmp_path / "both" / "pose.npz") as b:
+        q_fwd, q_both, which, which_fwd = a["q_per_frame"], b["q_per_frame"], b["pass_index"], a["pass_index"]
+    assert not which_fwd.any() and set(which.tolist()) <= set(range(TrackConfig().passes))
+    assert info["from_later_passes"] == [int((which == p).sum()) for p in range(1, TrackConfig().passes)]
+    back = which > 0
+    assert 0 < back.sum() < len(back), which              # the first and a later pass win frames on this clip
+    assert np.array_equal(q_both[~back], q_fwd[~back])
+    assert not np.allclose(q_both[back], q_fwd[back])
+    cam = Camera.load(d / "intrinsics.json")
+    tr = BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior), load_config(TrackConfig, cfg))
+    files = sorted((d / "depth").glob("*.png"))
+    floor = segment_person(cv2.imread(str(files[0]), cv2.IMREAD_UNCHANGED), cam).floor
+    for i in np.flatnonzero(back):
+        seg = segment_person(cv2.imread(str(files[i]), cv2.IMREAD_UNCHANGED), cam, floor=floor)
+        assert tr.choose_pose(seg, [q_fwd[i], q_both[i]], key=i) == 1, i
+
+
+def test_cli_track_resumes_in_the_backward_pass(tmp_path, shared_data, caplog, monkeypatch):
+    """A run interrupted in its second (backward) pass (Ctrl-C) resumes there, not from frame 0."""
+    import hcap.body.tracking as tracking
+
+    d, cfg = _small_clip(tmp_path, shared_data, frames=6)
+    track_folder(d / "depth", d / "intrinsics.json", tmp_path / "whole", config_path=cfg)
+    whole = np.load(tmp_path / "whole" / "joints.npy")
+    step, calls = tracking.TrackingPass.step, []
+
+    def interrupted(self, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        return step(self, *args, **kwargs)
+
+    out = tmp_path / "out"
+    monkeypatch.setattr(tracking.TrackingPass, "step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        track_folder(d / "depth", d / "intrinsics.json", out, config_path=cfg, checkpoint_every=1)
+    monkeypatch.setattr(tracking.TrackingPass, "step", step)
+    with np.load(out / "track_checkpoint.npz") as z:
+        assert int(z["pass_index"]) == 1 and int(z["pass_done"]) == 3 and len(z["q"]) == 6
+    with caplog.at_level(logging.INFO, logger="hcap.body.tracking"):
+        track_folder(d / "depth", d / "intrinsics.json", out, config_path=cfg, checkpoint_every=1)
+    assert any("resuming pass 2 of 3 after 3 of its frames" in r.getMessage() for r in caplog.records)
+    assert np.allclose(np.load(out / "joints.npy"), whole, atol=2e-3)
+
+
 def test_cli_track_restarts_from_an_unusable_checkpoint(tmp_path, shared_data, caplog):
     """A truncated or incomplete checkpoint (a run killed mid-write where renames are not atomic, a
     file from another version) is warned about by name and the run starts afresh: never a zipfile
@@ -405,6 +458,9 @@ def test_cli_bad_input(tmp_path, shared_data, capsys):
     rc = main(["body", "track", str(d / "depth"), "--intrinsics", str(wrong), "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert rc == 1 and "depth image is 160x120 but the intrinsics are for 640x480" in err
+    rc = main(["body", "track", str(d / "depth"), "--intrinsics", str(d / "intrinsics.json"), "--passes", "0",
+               "--out", str(tmp_path / "o0")])
+    assert rc == 1 and "--passes" in (err := capsys.readouterr().err) and "whole number >= 1, got 0" in err
     # Depth saved as float metres (a 32-bit float TIFF) is refused with the fix named.
     fdir = tmp_path / "float"
     fdir.mkdir()
@@ -499,6 +555,23 @@ def test_reseeding_brings_back_a_lost_arm(body, prior, arm_out_frame):
     # A frame the pose explains is left alone.
     fine = tr.track_frame(seg, q_gt, q_gt)
     assert not fine.reseed_tried and hand_error(fine.q) < 0.05
+
+
+def test_choose_pose_prefers_the_pose_the_depth_shows(body, prior, arm_out_frame):
+    """The pose the depth shows beats one with the arm where a lost arm sits, in either order;
+    choosing does not move the tracker's own sampling."""
+    cam = Camera.load(arm_out_frame / "intrinsics.json")
+    q_gt = np.load(arm_out_frame / "gt_pose.npz")["q_camera"][0]
+    seg = segment_person(cv2.imread(str(arm_out_frame / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED), cam)
+    tr = BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior), TrackConfig())
+    limb = tr._limbs[list(tr.config.reseed_limbs).index("LeftShoulder")]
+    q_lost = q_gt.copy()
+    q_lost[limb.columns.numpy()] = limb.angles[0].numpy()      # the arm at the prior's mean
+    state = tr._rng.bit_generator.state
+    assert tr.choose_pose(seg, [q_lost, q_gt], key=3) == 1
+    assert tr.choose_pose(seg, [q_gt, q_lost], key=3) == 0
+    assert tr._rng.bit_generator.state == state
+    assert tr.choose_pose(seg, [q_lost]) == 0
 
 
 def test_first_frame_reseeding_finds_the_limbs_the_rest_pose_left(body, prior, tmp_path, shared_data):

@@ -78,6 +78,17 @@ class TrackConfig:
     # (smooth_poses; 0: off): each frame's fit carries the depth's noise.  On the 23 dev windows
     # 49.4 -> 48.4 mm at 1 frame, 22 of 23 windows better (0.7: 48.5, 1.5: 49.0 mm: lag).
     output_smoothing_frames: float = 1.0
+    # hcap body track (offline) tracks the recording this many times, alternately backwards (from the
+    # last frame to the first) and forwards, each pass after the first two with another seed, and
+    # reports for each frame whichever pass's pose explains that frame's depth best (choose_pose: the
+    # data terms, no prior).  The tracker is chaotic: a limb lost in one pass is usually held in
+    # another, and a backward pass meets each move from its other side.  On the 23 dev windows
+    # (passes' outputs combined offline): 1 pass 48.4 mm, 2 (+ backward) 40.3, 3 (+ forward, seed + 1)
+    # 37.8, 4 (+ backward, seed + 1) 37.1; two forward passes (seeds 0, 1) 42.8.  The library with 3:
+    # see docs/body_tracking.md.  Offline only, at ~passes times the tracking time; 1 is the plain
+    # forward tracker.  Tried: a backward pass that starts a frame from the forward pose where that
+    # explains the frame better than its own prediction: 46.0 mm (it then follows the forward pass).
+    passes: int = 3
     # Joints held at the prior's mean instead of fitted: at 320x240 a hand is ~6x12 pixels, so finger
     # and thumb angles are not observable, and the zero-length hip bones (LHipJoint/RHipJoint) and the
     # second neck bone only duplicate the rotations of their neighbours.
@@ -848,10 +859,10 @@ class BodyTracker:
         q[3:6] = facing_camera_rotation(seg.up, c)
         return q
 
-    def _sample_points(self, seg: PersonSegment) -> np.ndarray:
+    def _sample_points(self, seg: PersonSegment, rng: np.random.Generator | None = None) -> np.ndarray:
         n = len(seg.points)
         if n > self.config.n_points:
-            return seg.points[np.sort(self._rng.choice(n, self.config.n_points, replace=False))]
+            return seg.points[np.sort((rng or self._rng).choice(n, self.config.n_points, replace=False))]
         return seg.points
 
     def track_frame(self, seg: PersonSegment, q_prev: np.ndarray | None = None, q_prev2: np.ndarray | None = None,
@@ -896,12 +907,13 @@ class BodyTracker:
                              frame=frame, prior_weight=cfg.polish_prior_weight, iterations=cfg.polish_iterations)
         return replace(fit, q_polished=pol.q)
 
-    def frame_data(self, seg: PersonSegment) -> "FrameData":
-        """What every iteration of a frame's fit reads: sampled points, a KD-tree of all points, the silhouette term."""
+    def frame_data(self, seg: PersonSegment, rng: np.random.Generator | None = None) -> "FrameData":
+        """What every iteration of a frame's fit reads: sampled points, a KD-tree of all points, the
+        silhouette term.  The points are drawn with ``rng``, by default the tracker's own generator."""
         from scipy.spatial import cKDTree
 
         cfg = self.config
-        pts_np = self._sample_points(seg).astype(np.float32)
+        pts_np = self._sample_points(seg, rng).astype(np.float32)
         all_pts = seg.points.astype(np.float32)
         sil = SilhouetteEnergy(seg.mask, self.camera.K, cfg.weights.silhouette) if cfg.weights.silhouette > 0 else None
         return FrameData(seg, pts_np, torch.from_numpy(pts_np), all_pts, cKDTree(all_pts), sil)
@@ -961,6 +973,18 @@ class BodyTracker:
         with torch.no_grad():
             fn = self._residual_fn(d2m, m2d, (frame.silhouette, sil_sub, lin), qp, qp2, with_prior=prior)
             return float(fn(qt).square().sum())
+
+    def choose_pose(self, seg: PersonSegment, poses, key: int = 0) -> int:
+        """Index of the pose among ``poses`` (each (D,)) that explains the frame's depth best: the
+        energy's data terms and joint limits at correspondences found at each pose, no prior (it
+        prefers the pose nearer its mean, not the one nearer the data) and no smoothness.  Every pose
+        is scored on the same sampled points, drawn with a generator of their own seeded by
+        (``seed``, ``key``), so that choosing does not move the tracker's own sampling.
+        """
+        if len(poses) == 1:
+            return 0
+        frame = self.frame_data(seg, np.random.default_rng([int(self.config.seed), int(key)]))
+        return int(np.argmin([self.frame_energy(frame, q, prior=False) for q in poses]))
 
     # -- limb re-seeding ----------------------------------------------------------------------
     def unexplained_points(self, frame: FrameData, q: np.ndarray) -> np.ndarray:
@@ -1306,16 +1330,29 @@ class BodyTracker:
     def fit(self, segments, q_start: np.ndarray | None = None) -> "BodyTracker":
         """Track an iterable of :class:`PersonSegment` (None for a frame without a person).
 
-        ``q_start`` (K, D): poses of the frames just before (to resume a run), else None.
+        ``q_start`` (K, D): poses of the frames just before (to resume a run), else None.  With
+        ``passes`` > 1 (and no ``q_start``: a whole take) the take is tracked again, backwards first
+        (:func:`pass_plan`), and each frame keeps the best pass's fit (:class:`TrackingPass`);
+        ``pass_index_`` (F,) says which pass each frame's fit is from (0: the first, forward).
         """
+        segments = list(segments)
         seq = BodySequence(self, q_start)
         fits = []
         for seg in segments:
             if seg is None and seq.q_prev is None:
                 raise ValueError("the first frame has no person")
             fits.append(seq.step(seg))
+        chosen = np.zeros(len(fits), np.int64)
+        if q_start is None and len(fits) > 1:
+            for p, (order, seed) in enumerate(pass_plan(self.config.passes, len(fits), self.config.seed), start=1):
+                other = TrackingPass(pass_tracker(self, seed))
+                for i in order:
+                    fit = other.step(i, segments[i], fits[i].estimate, fits[i].tracked)
+                    if fit is not None:
+                        fits[i], chosen[i] = fit, p
         self.poses_ = np.stack([f.estimate for f in fits]) if fits else np.zeros((0, self.body.pose_dim))
         self.fits_ = fits
+        self.pass_index_ = chosen
         return self
 
     def joints(self, poses: np.ndarray) -> np.ndarray:
@@ -1375,6 +1412,56 @@ class BodySequence:
         self.q_prev2, self.q_prev = self.q_prev, fit.q
         self.last_estimate = fit.estimate
         return fit
+
+
+class TrackingPass:
+    """Another pass over a take for offline tracking (``TrackConfig.passes``): its frames in either
+    order through a :class:`BodySequence` of its own, each frame's fit kept where it explains the
+    depth better than the pose reported so far (:meth:`BodyTracker.choose_pose`).
+
+    ``q_start`` / ``last_estimate``: this pass's state when resuming it (as for BodySequence).
+    """
+
+    def __init__(self, tracker: "BodyTracker", q_start: np.ndarray | None = None,
+                 last_estimate: np.ndarray | None = None):
+        self.sequence = BodySequence(tracker, q_start, last_estimate=last_estimate)
+
+    def step(self, index: int, seg: PersonSegment | None, reported_pose: np.ndarray,
+             reported_tracked: bool = True) -> "FrameFit | None":
+        """This pass's fit of frame ``index`` (person ``seg``, None for none) when it is the better
+        one, else None (``reported_pose`` (D,), from the earlier passes, stays)."""
+        seq = self.sequence
+        if seg is None:
+            if seq.q_prev is not None:
+                seq.step(None)       # held, as the first pass holds
+            return None
+        fit = seq.step(seg)
+        if not reported_tracked:     # the earlier passes held a pose here; this one saw a person
+            return fit
+        return fit if seq.tracker.choose_pose(seg, [reported_pose, fit.estimate], key=index) == 1 else None
+
+
+def pass_plan(passes: int, n_frames: int, seed: int) -> list[tuple[list[int], int]]:
+    """The frames (in order) and the seed of each pass after the first (``TrackConfig.passes``):
+    backward, forward, backward, ... with the seed raised by one every two passes.
+
+    Example:
+        >>> [(frames[0], s) for frames, s in pass_plan(4, 3, seed=0)]
+        [(2, 0), (0, 1), (2, 1)]
+    """
+    plan = []
+    for p in range(1, max(1, int(passes))):
+        order = list(range(n_frames - 1, -1, -1)) if p % 2 else list(range(n_frames))
+        plan.append((order, int(seed) + p // 2))
+    return plan
+
+
+def pass_tracker(tracker: "BodyTracker", seed: int) -> "BodyTracker":
+    """``tracker`` itself for its own seed, else a tracker like it with that seed (its own point
+    sampling and re-seeding draws: the diversity another pass needs)."""
+    if seed == tracker.config.seed:
+        return tracker
+    return BodyTracker(tracker.body, tracker.camera, tracker.prior, replace(tracker.config, seed=seed))
 
 
 def _reference_rms(fits, window: int = 30, min_frames: int = 5) -> float | None:
@@ -1493,6 +1580,11 @@ def _read_checkpoint(path, fingerprint: str, pose_dim: int, n_files: int, meta_k
     n = len(z["q"])
     shapes_ok = (z["q"].shape == (n, pose_dim) and n <= n_files and all(len(z[k]) == n for k in meta_keys)
                  and ("q_track" not in z or z["q_track"].shape == (n, pose_dim)))
+    if "pass_index" in z:   # a later pass's state (TrackConfig.passes)
+        shapes_ok = (shapes_ok and n == n_files and all(k in z for k in ("pass_done", "pass_q_track", "pass_last_estimate"))
+                     and 0 <= int(z.get("pass_done", -1)) <= n
+                     and all(z[k].ndim == 2 and z[k].shape[1] == pose_dim and len(z[k]) <= 2
+                             for k in ("pass_q_track", "pass_last_estimate") if k in z))
     if not shapes_ok:
         log.warning("%s: its arrays disagree in length (an incomplete write?); starting from frame 0", path)
         return None
@@ -1501,7 +1593,8 @@ def _read_checkpoint(path, fingerprint: str, pose_dim: int, n_files: int, meta_k
 
 def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default", config_path=None,
                  scale_m: float | None = None, select: str | None = None, fps: float = 30.0,
-                 max_frames: int | None = None, restart: bool = False, checkpoint_every: int = 25) -> dict:
+                 max_frames: int | None = None, restart: bool = False, checkpoint_every: int = 25,
+                 passes: int | None = None) -> dict:
     """Track a folder of uint16 depth frames; write ``joints.npy``, ``pose.npz``, ``motion.bvh`` to ``out_dir``.
 
     A checkpoint (``out_dir/track_checkpoint.npz``, written atomically every ``checkpoint_every``
@@ -1536,6 +1629,11 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
         cfg.depth.scale_m = float(scale_m)
     if select is not None:
         cfg.depth.select = select
+    if passes is not None:
+        cfg.passes = passes
+    if not (isinstance(cfg.passes, int) and cfg.passes >= 1):
+        raise InputError("--passes" if passes is not None else (config_path or "passes"),
+                         f"passes must be a whole number >= 1, got {cfg.passes!r}")
     if not fps > 0:
         raise InputError("--fps", f"must be positive, got {fps}")
     skinned = SkinnedBody.load(body)
@@ -1556,8 +1654,12 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     ckpt = out / "track_checkpoint.npz"
     q_done = np.zeros((0, D))
     q_track_done = q_done   # the tracked poses (FrameFit.q) behind the reported ones (see TrackConfig polish)
-    meta = {"tracked": [], "energy": [], "icp_rms_m": [], "reseeded": [], "unexplained": [], "relocated": [], "head": []}
+    meta = {"tracked": [], "energy": [], "icp_rms_m": [], "reseeded": [], "unexplained": [], "relocated": [], "head": [],
+            "pass": []}   # per frame, of the fit reported: which pass it is from (TrackConfig.passes)
     floor = None
+    # The later passes (TrackConfig.passes): the one under way (1, 2, ...; 0 before them), the frames it
+    # finished, its last two tracked poses and its last estimate.
+    pass_index, pass_done, pass_q_track, pass_last = 0, 0, np.zeros((0, D)), np.zeros((0, D))
     if ckpt.is_file() and not restart:
         z = _read_checkpoint(ckpt, fp, D, len(files), tuple(meta))
         if z is not None:
@@ -1569,18 +1671,30 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                 from hcap.body.depth import FloorPlane
 
                 floor = FloorPlane(z["floor"][:3].astype(float), float(z["floor"][3]))
-            log.info("resuming from frame %d of %d (%s)", len(q_done), len(files), ckpt)
+            if "pass_index" in z:
+                pass_index, pass_done = int(z["pass_index"]), int(z["pass_done"])
+                pass_q_track, pass_last = z["pass_q_track"], z["pass_last_estimate"]
+            if pass_index:
+                log.info("resuming pass %d of %d after %d of its frames (%s)", pass_index + 1, cfg.passes, pass_done, ckpt)
+            else:
+                log.info("resuming from frame %d of %d (%s)", len(q_done), len(files), ckpt)
     start = len(q_done)
     poses = [q for q in q_done]
     tracked_poses = [q for q in q_track_done]
     seq = BodySequence(tracker, q_track_done, last_estimate=q_done[-1] if len(q_done) else None)
     prev_seg = None   # the last frame's person segment (see the loop)
 
-    def save_checkpoint():
+    def save_checkpoint(later=None):
+        extra = {}
+        if later is not None:   # a later pass's progress (the frames it won are already in poses/meta)
+            sq = later.sequence
+            extra = dict(pass_index=np.array(pass_index), pass_done=np.array(pass_done),
+                         pass_q_track=np.asarray([q for q in (sq.q_prev2, sq.q_prev) if q is not None]).reshape(-1, D),
+                         pass_last_estimate=np.asarray([] if sq.last_estimate is None else [sq.last_estimate]).reshape(-1, D))
         save_npz_atomic(ckpt, fingerprint=np.array(fp), q=np.asarray(poses).reshape(-1, D),
                         q_track=np.asarray(tracked_poses).reshape(-1, D),
                         floor=np.array([] if floor is None else [*floor.normal, floor.offset]),
-                        **{k: np.asarray(v, dtype=np.float64) for k, v in meta.items()})
+                        **{k: np.asarray(v, dtype=np.float64) for k, v in meta.items()}, **extra)
 
     def segment(i: int, previous):
         # The camera stands still: the floor found once serves every later frame.
@@ -1605,21 +1719,43 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
             seg = None
         prev_seg = seg
         fit = seq.step(seg)
-        head = np.full(3, np.nan) if seg is None else seg.head_center
         poses.append(fit.estimate)
         tracked_poses.append(fit.q)
-        meta["tracked"].append(float(fit.tracked))
-        meta["energy"].append(fit.energy)
-        meta["icp_rms_m"].append(fit.icp_rms_m)
-        meta["reseeded"].append(fit.reseeded)
-        meta["unexplained"].append(fit.unexplained)
-        meta["relocated"].append(float(fit.relocated))
-        meta["head"].append(head)
+        for k, v in _fit_record(fit, seg, 0).items():
+            meta[k].append(v)
         if (i + 1) % checkpoint_every == 0:
             save_checkpoint()
     if not poses:
         raise InputError(depth_dir, "no frames to track")
     save_checkpoint()
+    plan = pass_plan(cfg.passes, len(files), cfg.seed) if len(files) > 1 else []
+    for p, (order, seed) in enumerate(plan, start=1):
+        if p < pass_index:
+            continue
+        resuming = p == pass_index
+        later = TrackingPass(pass_tracker(tracker, seed), pass_q_track if resuming and len(pass_q_track) else None,
+                             pass_last[-1] if resuming and len(pass_last) else None)
+        pass_index, pass_done = p, pass_done if resuming else 0
+        try:   # the frame before the first one to do, in this pass's order (it re-joins a cut person)
+            prev_seg = segment(order[pass_done - 1], None) if pass_done else None
+        except NoPersonError:
+            prev_seg = None
+        for i in tqdm(order[pass_done:], desc=f"track, pass {p + 1} of {cfg.passes}", unit="frame", initial=pass_done,
+                      total=len(order), disable=None):
+            try:
+                seg = segment(i, prev_seg)
+            except NoPersonError:   # the first pass warned about it
+                seg = None
+            prev_seg = seg
+            fit = later.step(i, seg, poses[i], meta["tracked"][i] > 0.5)
+            if fit is not None:
+                poses[i] = fit.estimate
+                for k, v in _fit_record(fit, seg, p).items():
+                    meta[k][i] = v
+            pass_done += 1
+            if pass_done % checkpoint_every == 0:
+                save_checkpoint(later)
+        save_checkpoint(later)
     Q_frames = np.asarray(poses)
     Q = smooth_poses(Q_frames, cfg.output_smoothing_frames)
     joints = tracker.joints(Q).astype(np.float32)
@@ -1631,6 +1767,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                     reseeded=np.asarray(meta["reseeded"], dtype=np.int64),
                     unexplained=np.asarray(meta["unexplained"], dtype=np.float64),
                     relocated=np.asarray(meta["relocated"]) > 0.5,
+                    pass_index=np.asarray(meta["pass"], dtype=np.int64),
                     head_center=np.asarray(meta["head"]).reshape(-1, 3), world_from_camera=M,
                     joint_names=np.array(skinned.joint_names), frames=np.array([f.name for f in files]),
                     K=camera.K, size=np.array(camera.size), fps=np.array(fps),
@@ -1640,10 +1777,18 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     n_tracked = int(sum(1 for t in meta["tracked"] if t > 0.5))
     n_reseeded = int(sum(1 for r in meta["reseeded"] if r > 0))
     n_relocated = int(sum(1 for r in meta["relocated"] if r > 0.5))
-    log.info("tracked %d frames (%d with a person; a limb re-seeded on %d, the body found again on %d) into %s",
-             len(Q), n_tracked, n_reseeded, n_relocated, out)
+    from_later = [int(sum(1 for x in meta["pass"] if int(x) == p)) for p in range(1, max(1, cfg.passes))]
+    log.info("tracked %d frames (%d with a person; a limb re-seeded on %d, the body found again on %d; "
+             "from the later passes: %s) into %s", len(Q), n_tracked, n_reseeded, n_relocated, from_later or "none", out)
     return {"frames": int(len(Q)), "tracked": n_tracked, "reseeded": n_reseeded, "relocated": n_relocated,
-            "out": str(out)}
+            "from_later_passes": from_later, "out": str(out)}
+
+
+def _fit_record(fit: FrameFit, seg: PersonSegment | None, pass_index: int) -> dict:
+    """What ``pose.npz`` keeps of a frame's fit besides its pose (``pass_index``: the pass it is from)."""
+    return {"tracked": float(fit.tracked), "energy": fit.energy, "icp_rms_m": fit.icp_rms_m, "reseeded": fit.reseeded,
+            "unexplained": fit.unexplained, "relocated": float(fit.relocated),
+            "head": np.full(3, np.nan) if seg is None else seg.head_center, "pass": float(pass_index)}
 
 
 def _write_bvh(path, body, Q: np.ndarray, world_from_cam: np.ndarray, fps: float) -> None:

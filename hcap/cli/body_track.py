@@ -24,6 +24,8 @@ def register(body_sub) -> None:
     p.add_argument("--select", choices=["nearest", "largest"], default=None, help="which person when there are several")
     p.add_argument("--fps", type=float, default=30.0, help="frame rate of the recording, for motion.bvh (default 30)")
     p.add_argument("--frames", type=int, default=None, help="track only the first N frames")
+    p.add_argument("--passes", type=int, default=None,
+                   help="passes over the recording (default: the config's, 3; 1 = forward only, ~3x faster)")
     p.add_argument("--restart", action="store_true", help="ignore a checkpoint in OUT and start from frame 0")
     p.set_defaults(func=run_track)
 
@@ -63,7 +65,8 @@ def run_track(args: argparse.Namespace) -> int:
 
     summary = track_folder(args.depth_dir, args.intrinsics, args.out, body=args.body, prior=args.prior,
                            config_path=args.config, scale_m=args.scale_m, select=args.select, fps=args.fps,
-                           max_frames=args.frames, restart=args.restart)
+                           max_frames=args.frames, restart=args.restart, passes=args.passes)
     print(f"tracked {summary['frames']} frames ({summary['tracked']} with a person; a lost limb re-seeded on "
-          f"{summary['reseeded']}, the body found again on {summary['relocated']}) -> {summary['out']}")
+          f"{summary['reseeded']}, the body found again on {summary['relocated']}; frames taken from later passes: "
+          f"{summary['from_later_passes'] or 'none'}) -> {summary['out']}")
     return 0
