@@ -365,6 +365,7 @@ def test_cli_track_reports_per_frame_the_pass_that_explains_the_depth_better(tmp
     frames a later pass took are explained better by its pose than by the forward one."""
     d, cfg = _small_clip(tmp_path, shared_data, frames=8)
     fwd_cfg = tmp_path / "forward.toml"
+    cfg.write_text(cfg.read_text() + "refine_iterations = 0\n")   # (it would mix each frame's neighbours in)
     fwd_cfg.write_text(cfg.read_text() + "passes = 1\n")
     track_folder(d / "depth", d / "intrinsics.json", tmp_path / "fwd", config_path=fwd_cfg)
     info = track_folder(d / "depth", d / "intrinsics.json", tmp_path / "both", config_path=cfg)
@@ -719,6 +720,27 @@ def test_polish_brings_the_reported_pose_nearer_the_truth(body, prior, clip):
     assert err["linear"][0] == pytest.approx(err["off"][0], abs=1e-6)   # the tracked pose is untouched
     assert err["linear"][1] < 0.9 * err["linear"][0], err
     assert err["iterated"][1] < err["linear"][1], err
+
+
+def test_refine_brings_tracked_poses_nearer_the_truth_and_zero_iterations_is_identity(body, prior, clip):
+    """The offline refinement of a tracked take (each frame against the refined ones before it) is
+    nearer the truth than the estimates it starts from; with 0 iterations it returns them."""
+    cam = Camera.load(clip / "intrinsics.json")
+    gt = np.load(clip / "gt_joints.npy")
+    segs, floor = [], None
+    for k in range(12):
+        segs.append(segment_person(cv2.imread(str(clip / "depth" / f"{k:06d}.png"), cv2.IMREAD_UNCHANGED), cam,
+                                   floor=floor))
+        floor = segs[-1].floor
+    tr = BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior), TrackConfig(passes=1, refine_iterations=0))
+    est = tr.fit(segs).poses_
+    refiner = BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior), TrackConfig())
+    refined = est.copy()
+    for i, seg in enumerate(segs):
+        refined[i] = refiner.refine(seg, est[i], refined[i - 1] if i else None, refined[i - 2] if i > 1 else None)
+    before, after = mpjpe(tr.joints(est), gt).mean_mm, mpjpe(tr.joints(refined), gt).mean_mm
+    assert after < 0.9 * before, (before, after)
+    assert np.array_equal(tr.refine(segs[3], est[3], est[2], est[1]), est[3])
 
 
 # -- output smoothing ----------------------------------------------------------------------------------

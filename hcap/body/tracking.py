@@ -89,6 +89,12 @@ class TrackConfig:
     # forward tracker.  Tried: a backward pass that starts a frame from the forward pose where that
     # explains the frame better than its own prediction: 46.0 mm (it then follows the forward pass).
     passes: int = 3
+    # ... then (offline) each frame's reported pose is refined by this many Gauss-Newton iterations of
+    # the energy with the prior at polish_prior_weight and the smoothness to the refined frames before
+    # it (BodyTracker.refine; 0: off).  On the 3 passes' outputs of the 23 dev windows: 38.2 -> 34.9 mm
+    # at 2 iterations, 33.7 at 4, 32.7 at 8, 32.1 at 15 (~8 ms each); 2 iterations inside every pass
+    # instead (polish_iterations = 2): 35.2 mm at three times the cost.
+    refine_iterations: int = 8
     # Joints held at the prior's mean instead of fitted: at 320x240 a hand is ~6x12 pixels, so finger
     # and thumb angles are not observable, and the zero-length hip bones (LHipJoint/RHipJoint) and the
     # second neck bone only duplicate the rotations of their neighbours.
@@ -907,6 +913,24 @@ class BodyTracker:
                              frame=frame, prior_weight=cfg.polish_prior_weight, iterations=cfg.polish_iterations)
         return replace(fit, q_polished=pol.q)
 
+    def refine(self, seg: PersonSegment, q: np.ndarray, q_prev: np.ndarray | None = None,
+               q_prev2: np.ndarray | None = None) -> np.ndarray:
+        """``q`` (D,) moved towards the optimum of the energy with the prior at ``polish_prior_weight``
+        (the method's weight when the polish is off): ``refine_iterations`` Gauss-Newton iterations
+        from ``q`` with fresh correspondences, with the smoothness term when the (refined) poses of
+        the two frames before, ``q_prev`` and ``q_prev2``, are given.  The offline last step of
+        ``hcap body track`` (TrackConfig.refine_iterations); ``q`` itself when that is 0."""
+        cfg = self.config
+        q = np.asarray(q, dtype=np.float64)
+        if cfg.refine_iterations <= 0:
+            return q.copy()
+        weight = cfg.polish_prior_weight if self._polishes() else None
+        # With q_prev given the fit is a later frame's (its gates and iterations); a take's first
+        # frame is refined against itself, without the smoothness term.
+        fit = self.fit_frame(seg, q if q_prev is None else q_prev, None if q_prev is None else q_prev2, q_init=q,
+                             prior_weight=weight, iterations=cfg.refine_iterations)
+        return fit.q
+
     def frame_data(self, seg: PersonSegment, rng: np.random.Generator | None = None) -> "FrameData":
         """What every iteration of a frame's fit reads: sampled points, a KD-tree of all points, the
         silhouette term.  The points are drawn with ``rng``, by default the tracker's own generator."""
@@ -1333,7 +1357,8 @@ class BodyTracker:
         ``q_start`` (K, D): poses of the frames just before (to resume a run), else None.  With
         ``passes`` > 1 (and no ``q_start``: a whole take) the take is tracked again, backwards first
         (:func:`pass_plan`), and each frame keeps the best pass's fit (:class:`TrackingPass`);
-        ``pass_index_`` (F,) says which pass each frame's fit is from (0: the first, forward).
+        ``pass_index_`` (F,) says which pass each frame's fit is from (0: the first, forward).  Then
+        (a whole take) each reported pose is refined (:meth:`refine`; ``fits_[i].estimate``).
         """
         segments = list(segments)
         seq = BodySequence(self, q_start)
@@ -1350,6 +1375,12 @@ class BodyTracker:
                     fit = other.step(i, segments[i], fits[i].estimate, fits[i].tracked)
                     if fit is not None:
                         fits[i], chosen[i] = fit, p
+        if q_start is None and self.config.refine_iterations > 0:
+            for i, seg in enumerate(segments):
+                if seg is not None and fits[i].tracked:
+                    q = self.refine(seg, fits[i].estimate, fits[i - 1].estimate if i else None,
+                                    fits[i - 2].estimate if i > 1 else None)
+                    fits[i] = replace(fits[i], q_polished=q)
         self.poses_ = np.stack([f.estimate for f in fits]) if fits else np.zeros((0, self.body.pose_dim))
         self.fits_ = fits
         self.pass_index_ = chosen
@@ -1634,6 +1665,9 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     if not (isinstance(cfg.passes, int) and cfg.passes >= 1):
         raise InputError("--passes" if passes is not None else (config_path or "passes"),
                          f"passes must be a whole number >= 1, got {cfg.passes!r}")
+    if not (isinstance(cfg.refine_iterations, int) and cfg.refine_iterations >= 0):
+        raise InputError(config_path or "refine_iterations",
+                         f"refine_iterations must be a whole number >= 0, got {cfg.refine_iterations!r}")
     if not fps > 0:
         raise InputError("--fps", f"must be positive, got {fps}")
     skinned = SkinnedBody.load(body)
@@ -1675,7 +1709,8 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                 pass_index, pass_done = int(z["pass_index"]), int(z["pass_done"])
                 pass_q_track, pass_last = z["pass_q_track"], z["pass_last_estimate"]
             if pass_index:
-                log.info("resuming pass %d of %d after %d of its frames (%s)", pass_index + 1, cfg.passes, pass_done, ckpt)
+                stage = f"pass {pass_index + 1} of {cfg.passes}" if pass_index < max(1, cfg.passes) else "the refinement"
+                log.info("resuming %s after %d of its frames (%s)", stage, pass_done, ckpt)
             else:
                 log.info("resuming from frame %d of %d (%s)", len(q_done), len(files), ckpt)
     start = len(q_done)
@@ -1684,13 +1719,13 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     seq = BodySequence(tracker, q_track_done, last_estimate=q_done[-1] if len(q_done) else None)
     prev_seg = None   # the last frame's person segment (see the loop)
 
-    def save_checkpoint(later=None):
+    def save_checkpoint(sequence=None):
         extra = {}
-        if later is not None:   # a later pass's progress (the frames it won are already in poses/meta)
-            sq = later.sequence
+        if pass_index:   # a later stage's progress (what it changed is already in poses/meta)
+            rows = [] if sequence is None else [q for q in (sequence.q_prev2, sequence.q_prev) if q is not None]
+            last = [] if sequence is None or sequence.last_estimate is None else [sequence.last_estimate]
             extra = dict(pass_index=np.array(pass_index), pass_done=np.array(pass_done),
-                         pass_q_track=np.asarray([q for q in (sq.q_prev2, sq.q_prev) if q is not None]).reshape(-1, D),
-                         pass_last_estimate=np.asarray([] if sq.last_estimate is None else [sq.last_estimate]).reshape(-1, D))
+                         pass_q_track=np.asarray(rows).reshape(-1, D), pass_last_estimate=np.asarray(last).reshape(-1, D))
         save_npz_atomic(ckpt, fingerprint=np.array(fp), q=np.asarray(poses).reshape(-1, D),
                         q_track=np.asarray(tracked_poses).reshape(-1, D),
                         floor=np.array([] if floor is None else [*floor.normal, floor.offset]),
@@ -1754,8 +1789,28 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                     meta[k][i] = v
             pass_done += 1
             if pass_done % checkpoint_every == 0:
-                save_checkpoint(later)
-        save_checkpoint(later)
+                save_checkpoint(later.sequence)
+        save_checkpoint(later.sequence)
+    refine_stage = len(plan) + 1   # its frames in order, each refined against the refined ones before it
+    if cfg.refine_iterations > 0 and pass_index <= refine_stage:
+        pass_done = pass_done if pass_index == refine_stage else 0
+        pass_index = refine_stage
+        try:
+            prev_seg = segment(pass_done - 1, None) if pass_done else None
+        except NoPersonError:
+            prev_seg = None
+        for i in tqdm(range(pass_done, len(files)), desc="refine", unit="frame", initial=pass_done, total=len(files),
+                      disable=None):
+            try:
+                seg = segment(i, prev_seg)
+            except NoPersonError:
+                seg = None
+            prev_seg = seg
+            if seg is not None and meta["tracked"][i] > 0.5:
+                poses[i] = tracker.refine(seg, poses[i], poses[i - 1] if i else None, poses[i - 2] if i > 1 else None)
+            pass_done += 1
+            if pass_done % checkpoint_every == 0:
+                save_checkpoint()
     Q_frames = np.asarray(poses)
     Q = smooth_poses(Q_frames, cfg.output_smoothing_frames)
     joints = tracker.joints(Q).astype(np.float32)
