@@ -386,31 +386,44 @@ def test_cli_track_reports_per_frame_the_pass_that_explains_the_depth_better(tmp
         assert tr.choose_pose(seg, [q_fwd[i], q_both[i]], key=i) == 1, i
 
 
-def test_cli_track_resumes_in_the_backward_pass(tmp_path, shared_data, caplog, monkeypatch):
-    """A run interrupted in its second (backward) pass (Ctrl-C) resumes there, not from frame 0."""
+@pytest.mark.parametrize("stage", ["pass", "refine"])
+def test_cli_track_resumes_in_a_later_stage(stage, tmp_path, shared_data, caplog, monkeypatch):
+    """A run interrupted (Ctrl-C) in its second, backward pass or in the refinement resumes there,
+    not from frame 0, and gives the uninterrupted run's result."""
     import hcap.body.tracking as tracking
 
     d, cfg = _small_clip(tmp_path, shared_data, frames=6)
     track_folder(d / "depth", d / "intrinsics.json", tmp_path / "whole", config_path=cfg)
     whole = np.load(tmp_path / "whole" / "joints.npy")
-    step, calls = tracking.TrackingPass.step, []
+    owner, name = (tracking.TrackingPass, "step") if stage == "pass" else (tracking.BodyTracker, "refine")
+    original, calls = getattr(owner, name), []
 
     def interrupted(self, *args, **kwargs):
         calls.append(1)
         if len(calls) == 4:
             raise KeyboardInterrupt
-        return step(self, *args, **kwargs)
+        return original(self, *args, **kwargs)
 
     out = tmp_path / "out"
-    monkeypatch.setattr(tracking.TrackingPass, "step", interrupted)
+    monkeypatch.setattr(owner, name, interrupted)
     with pytest.raises(KeyboardInterrupt):
         track_folder(d / "depth", d / "intrinsics.json", out, config_path=cfg, checkpoint_every=1)
-    monkeypatch.setattr(tracking.TrackingPass, "step", step)
+    resumed_calls = []
+
+    def counted(self, *args, **kwargs):
+        resumed_calls.append(1)
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(owner, name, counted)
+    expected_index = 1 if stage == "pass" else TrackConfig().passes   # the refinement follows the passes
     with np.load(out / "track_checkpoint.npz") as z:
-        assert int(z["pass_index"]) == 1 and int(z["pass_done"]) == 3 and len(z["q"]) == 6
+        assert int(z["pass_index"]) == expected_index and int(z["pass_done"]) == 3 and len(z["q"]) == 6
     with caplog.at_level(logging.INFO, logger="hcap.body.tracking"):
         track_folder(d / "depth", d / "intrinsics.json", out, config_path=cfg, checkpoint_every=1)
-    assert any("resuming pass 2 of 3 after 3 of its frames" in r.getMessage() for r in caplog.records)
+    message = "resuming pass 2 of 3 after 3 of its frames" if stage == "pass" else "resuming the refinement after 3"
+    assert any(message in r.getMessage() for r in caplog.records)
+    # Only what was left is done again: pass 2's frames 2-0 and pass 3's six, or the refinement's frames 3-5.
+    assert len(resumed_calls) == (3 + 6 if stage == "pass" else 3), len(resumed_calls)
     assert np.allclose(np.load(out / "joints.npy"), whole, atol=2e-3)
 
 
