@@ -115,11 +115,12 @@ def main() -> None:
         seconds = time.perf_counter() - t0
         offline_mm = evaluate_files(tmp / "out" / "joints.npy", tmp / "gt_joints.npy").mean_mm
     results["offline_track_folder"] = {"seconds": seconds, "frames": len(raws), "mean_frame_ms": 1000 * seconds / len(raws),
-                                       "mean_fps": len(raws) / seconds, "backward_frames": info["backward"],
+                                       "mean_fps": len(raws) / seconds, "frames_from_later_passes": info["from_later_passes"],
                                        "mpjpe_mm": offline_mm}
     r = results["offline_track_folder"]
-    print(f"offline (hcap body track, both passes) {len(raws)} frames: {r['mean_frame_ms']:.1f} ms/frame -> "
-          f"{r['mean_fps']:.1f} frames/s (whole run); {info['backward']} frames from the backward pass; MPJPE {offline_mm:.1f} mm")
+    print(f"offline (hcap body track, {TrackConfig().passes} passes + refinement) {len(raws)} frames: {r['mean_frame_ms']:.1f} ms/frame -> "
+          f"{r['mean_fps']:.1f} frames/s (whole run); frames from the later passes {info['from_later_passes']}; "
+          f"MPJPE {offline_mm:.1f} mm")
     ratio = results["autograd"]["fit_ms"] / results["chain"]["fit_ms"]
     print(f"fit speed-up of the chain-rule Jacobian over jacfwd: {ratio:.1f}x; target 30 frames/s, method 3 frames/s")
     out = {"clip": args.clip, "start": args.start, "size": [320, 240], "threads": args.threads,
