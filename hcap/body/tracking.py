@@ -1628,6 +1628,11 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                  passes: int | None = None) -> dict:
     """Track a folder of uint16 depth frames; write ``joints.npy``, ``pose.npz``, ``motion.bvh`` to ``out_dir``.
 
+    Offline: ``TrackConfig.passes`` passes over the frames (forward, backward, forward with another
+    seed; each frame reports the pass whose pose explains its depth best), then the refinement of
+    each reported pose (``refine_iterations``) and the smoothing over time (``output_smoothing_frames``);
+    ``passes`` overrides the config's.
+
     A checkpoint (``out_dir/track_checkpoint.npz``, written atomically every ``checkpoint_every``
     frames) lets an interrupted run resume from its last finished frame, when the input, the
     intrinsics, the body, the prior and the settings are the same.
