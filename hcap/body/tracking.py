@@ -908,10 +908,8 @@ class BodyTracker:
         cfg = self.config
         if not (cfg.polish_iterations > 0 and self._polishes() and fit.tracked):
             return fit
-        first = q_prev is None
-        pol = self.fit_frame(seg, fit.q if first else q_prev, None if first else q_prev2, q_init=fit.estimate,
-                             frame=frame, prior_weight=cfg.polish_prior_weight, iterations=cfg.polish_iterations)
-        return replace(fit, q_polished=pol.q)
+        return replace(fit, q_polished=self._weak_prior_fit(seg, fit.estimate, q_prev, q_prev2, cfg.polish_iterations,
+                                                            frame))
 
     def refine(self, seg: PersonSegment, q: np.ndarray, q_prev: np.ndarray | None = None,
                q_prev2: np.ndarray | None = None) -> np.ndarray:
@@ -920,16 +918,22 @@ class BodyTracker:
         from ``q`` with fresh correspondences, with the smoothness term when the (refined) poses of
         the two frames before, ``q_prev`` and ``q_prev2``, are given.  The offline last step of
         ``hcap body track`` (TrackConfig.refine_iterations); ``q`` itself when that is 0."""
-        cfg = self.config
         q = np.asarray(q, dtype=np.float64)
-        if cfg.refine_iterations <= 0:
+        if self.config.refine_iterations <= 0:
             return q.copy()
-        weight = cfg.polish_prior_weight if self._polishes() else None
-        # With q_prev given the fit is a later frame's (its gates and iterations); a take's first
-        # frame is refined against itself, without the smoothness term.
-        fit = self.fit_frame(seg, q if q_prev is None else q_prev, None if q_prev is None else q_prev2, q_init=q,
-                             prior_weight=weight, iterations=cfg.refine_iterations)
-        return fit.q
+        return self._weak_prior_fit(seg, q, q_prev, q_prev2, self.config.refine_iterations)
+
+    def _weak_prior_fit(self, seg: PersonSegment, q_init: np.ndarray, q_prev: np.ndarray | None,
+                        q_prev2: np.ndarray | None, iterations: int, frame: FrameData | None = None) -> np.ndarray:
+        """Exactly ``iterations`` Gauss-Newton iterations from ``q_init`` (D,) of the energy with the
+        prior at ``polish_prior_weight`` (the method's weight when the polish is off), the smoothness
+        term when both poses before are given: what :meth:`polish` and :meth:`refine` iterate.  With
+        ``q_prev`` None (a take's first frame) the fit is still a later frame's (its gates and that many
+        iterations), against ``q_init`` itself, without the smoothness term."""
+        weight = self.config.polish_prior_weight if self._polishes() else None
+        first = q_prev is None
+        return self.fit_frame(seg, q_init if first else q_prev, None if first else q_prev2, q_init=q_init,
+                              frame=frame, prior_weight=weight, iterations=iterations).q
 
     def frame_data(self, seg: PersonSegment, rng: np.random.Generator | None = None) -> "FrameData":
         """What every iteration of a frame's fit reads: sampled points, a KD-tree of all points, the
@@ -1612,10 +1616,10 @@ def _read_checkpoint(path, fingerprint: str, pose_dim: int, n_files: int, meta_k
     shapes_ok = (z["q"].shape == (n, pose_dim) and n <= n_files and all(len(z[k]) == n for k in meta_keys)
                  and ("q_track" not in z or z["q_track"].shape == (n, pose_dim)))
     if "pass_index" in z:   # a later pass's state (TrackConfig.passes)
-        shapes_ok = (shapes_ok and n == n_files and all(k in z for k in ("pass_done", "pass_q_track", "pass_last_estimate"))
-                     and 0 <= int(z.get("pass_done", -1)) <= n
-                     and all(z[k].ndim == 2 and z[k].shape[1] == pose_dim and len(z[k]) <= 2
-                             for k in ("pass_q_track", "pass_last_estimate") if k in z))
+        rows = ("pass_q_track", "pass_last_estimate")
+        shapes_ok = (shapes_ok and n == n_files and all(k in z for k in ("pass_done", *rows))
+                     and 0 <= int(z["pass_done"]) <= n
+                     and all(z[k].ndim == 2 and z[k].shape[1] == pose_dim and len(z[k]) <= 2 for k in rows))
     if not shapes_ok:
         log.warning("%s: its arrays disagree in length (an incomplete write?); starting from frame 0", path)
         return None
@@ -1742,12 +1746,16 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
         return segment_person(read_raw_depth(files[i], i), camera, cfg.depth, floor=floor, source=files[i],
                               previous=previous)
 
+    def segment_or_none(i: int | None, previous):
+        # None for a frame without a person (the first pass warned about it) or no frame (i None).
+        try:
+            return None if i is None else segment(i, previous)
+        except NoPersonError:
+            return None
+
     if start > 0:
         # Not checkpointed (an image): a resumed run segments its last finished frame again.
-        try:
-            prev_seg = segment(start - 1, None)
-        except NoPersonError:
-            prev_seg = None
+        prev_seg = segment_or_none(start - 1, None)
     for i in tqdm(range(start, len(files)), desc="track", unit="frame", initial=start, total=len(files), disable=None):
         try:
             seg = segment(i, prev_seg)
@@ -1776,17 +1784,11 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
         later = TrackingPass(pass_tracker(tracker, seed), pass_q_track if resuming and len(pass_q_track) else None,
                              pass_last[-1] if resuming and len(pass_last) else None)
         pass_index, pass_done = p, pass_done if resuming else 0
-        try:   # the frame before the first one to do, in this pass's order (it re-joins a cut person)
-            prev_seg = segment(order[pass_done - 1], None) if pass_done else None
-        except NoPersonError:
-            prev_seg = None
+        # the frame before the first one to do, in this pass's order (it re-joins a cut person)
+        prev_seg = segment_or_none(order[pass_done - 1] if pass_done else None, None)
         for i in tqdm(order[pass_done:], desc=f"track, pass {p + 1} of {cfg.passes}", unit="frame", initial=pass_done,
                       total=len(order), disable=None):
-            try:
-                seg = segment(i, prev_seg)
-            except NoPersonError:   # the first pass warned about it
-                seg = None
-            prev_seg = seg
+            seg = prev_seg = segment_or_none(i, prev_seg)
             fit = later.step(i, seg, poses[i], meta["tracked"][i] > 0.5)
             if fit is not None:
                 poses[i] = fit.estimate
@@ -1800,17 +1802,10 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     if cfg.refine_iterations > 0 and pass_index <= refine_stage:
         pass_done = pass_done if pass_index == refine_stage else 0
         pass_index = refine_stage
-        try:
-            prev_seg = segment(pass_done - 1, None) if pass_done else None
-        except NoPersonError:
-            prev_seg = None
+        prev_seg = segment_or_none(pass_done - 1 if pass_done else None, None)
         for i in tqdm(range(pass_done, len(files)), desc="refine", unit="frame", initial=pass_done, total=len(files),
                       disable=None):
-            try:
-                seg = segment(i, prev_seg)
-            except NoPersonError:
-                seg = None
-            prev_seg = seg
+            seg = prev_seg = segment_or_none(i, prev_seg)
             if seg is not None and meta["tracked"][i] > 0.5:
                 poses[i] = tracker.refine(seg, poses[i], poses[i - 1] if i else None, poses[i - 2] if i > 1 else None)
             pass_done += 1
