@@ -95,6 +95,17 @@ def test_point_to_plane_and_point_to_point_residuals():
     assert np.allclose(e.residuals(T(v), T(p), None).numpy(), point)
     c = rng.uniform(0.1, 1, 50)
     assert np.allclose(e.residuals(T(v), T(p), T(n), T(c)).numpy(), plane * np.sqrt(c))
+    # With a tangent weight: the squared residual is the plane's part plus the weighted rest of the
+    # offset, an independent decomposition (1: point-to-point, whatever the normal).
+    for a in (0.3, 1.0):
+        r = e.residuals(T(v), T(p), T(n), tangent_weight=a).numpy().reshape(50, 3)
+        d = (v - p) * 100 / math.sqrt(50)
+        along = np.einsum("ij,ij->i", d, n)
+        tangential = np.linalg.norm(d - along[:, None] * n, axis=1)
+        assert np.allclose((r ** 2).sum(1), along ** 2 + a ** 2 * tangential ** 2)
+        J = e.point_jacobian(T(v), T(n), tangent_weight=a)
+        assert np.allclose(np.einsum("nij,nj->ni", J.numpy(), v - p), r)    # the residual is linear in v
+    assert np.allclose(e.residuals(T(v), T(p), T(n), tangent_weight=1.0).numpy(), point)
 
 
 def test_smoothness_is_zero_at_constant_velocity_and_is_the_plain_formula():
@@ -207,14 +218,17 @@ def test_skinning_jacobian_equals_jacfwd(body):
     assert torch.allclose(d, ref_d, atol=2e-5)
 
 
-def test_chain_and_autograd_jacobians_give_the_same_step(body, prior, clip):
+@pytest.mark.parametrize("tangent_weight", [1.0, 0.3, 0.0])
+def test_chain_and_autograd_jacobians_give_the_same_step(body, prior, clip, tangent_weight):
     cam = Camera.load(clip / "intrinsics.json")
     q_gt = np.load(clip / "gt_pose.npz")["q_camera"]
     seg = segment_person(cv2.imread(str(clip / "depth" / "000005.png"), cv2.IMREAD_UNCHANGED), cam)
     out = []
     for jac in ("chain", "autograd"):
-        tr = BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior), TrackConfig(jacobian=jac, iterations=1, max_iterations=1))
+        cfg = TrackConfig(jacobian=jac, iterations=1, max_iterations=1, data_tangent_weight=tangent_weight)
+        tr = BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior), cfg)
         out.append(tr.fit_frame(seg, q_gt[4] + 0.02, q_gt[3]).q)
+    assert np.abs(out[0] - (q_gt[4] + 0.02)).max() > 1e-3          # the step moved
     assert np.allclose(out[0], out[1], atol=2e-4)
 
 
@@ -800,3 +814,37 @@ def test_first_frame_draws_find_a_limb_one_draw_misses(body, prior, tmp_path, sh
 
     one, three = mpjpe(1), mpjpe(TrackConfig().first_reseed_draws)
     assert one > 0.05 and three < 0.03, (one, three)   # measured 71 and 18 mm
+
+
+def test_tangent_weights_must_lie_between_plane_and_point(body):
+    cam = Camera.from_focal(262.5, (320, 240))
+    for bad in ({"data_tangent_weight": 1.5}, {"refine_tangent_weight": -0.1}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            BodyTracker(body, cam, None, TrackConfig(**bad))
+
+
+def test_refinement_with_the_plane_weighted_data_term_stays_nearer_the_truth(body, prior, shared_data, tmp_path):
+    """From the true poses of a noise-free render, the refinement's energy should keep the truth: the
+    point-to-point data->model half (tangent weight 1) moves the limbs to line the sparse vertices up
+    with the depth, the plane-weighted one (the refinement's 0.3) much less."""
+    from hcap.body.synth import SensorModel
+
+    clean = SensorModel(sigma0_m=0.0, sigma2_m=0.0, edge_drop=0.0, grazing_start_deg=89.0, grazing_end_deg=89.9,
+                        projector_baseline_m=0.0)
+    synthesize(shared_data("mocap/cmu_daz/martial_08.bvh"), tmp_path, frames=25,
+               config=SynthConfig(size=(320, 240), start=300, sensor=clean))
+    cam = Camera.load(tmp_path / "intrinsics.json")
+    q_gt = np.load(tmp_path / "gt_pose.npz")["q_camera"]
+    gt = np.load(tmp_path / "gt_joints.npy")
+    trackers = {tw: BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior),
+                                TrackConfig(refine_iterations=16, refine_tangent_weight=tw)) for tw in (1.0, 0.3)}
+    err = {tw: [] for tw in trackers}
+    seg = None
+    for i in range(25):
+        seg = segment_person(cv2.imread(str(tmp_path / "depth" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED), cam, previous=seg)
+        if i >= 2 and i % 3 == 0:
+            for tw, tr in trackers.items():
+                q = tr.refine(seg, q_gt[i], q_gt[i - 1], q_gt[i - 2])
+                err[tw].append(mpjpe(tr.joints(q[None]), gt[i:i + 1]).mean_mm)
+    mean = {tw: float(np.mean(e)) for tw, e in err.items()}
+    assert mean[0.3] < 0.8 * mean[1.0], mean

@@ -72,7 +72,16 @@ class PointToPlaneEnergy(nn.Module):
     """E_icp: mean squared point-to-plane distance (cm) of model points to their closest depth points.
 
     ``r_i = sqrt(c_i / N) · n_i · (v_i − p_i) · 100`` with robust weights ``c_i`` (1 when not given);
-    without normals the whole offset ``v_i − p_i`` (point-to-point).
+    without normals the whole offset ``v_i − p_i`` (point-to-point).  With normals and a
+    ``tangent_weight`` α > 0 the offset's component along the plane counts too, scaled by α:
+    ``r_i = sqrt(c_i / N) · (n nᵀ + α (I − n nᵀ)) (v_i − p_i) · 100`` (3 rows a point), whose square is
+    ``(n·d)² + α² |d − (n·d) n|²``: α = 1 is point-to-point, α = 0 point-to-plane.
+
+    Example:
+        >>> icp = PointToPlaneEnergy()
+        >>> v = torch.tensor([[0.03, 0.0, 2.01]]); p = torch.tensor([[0.0, 0.0, 2.0]]); n = torch.tensor([[0.0, 0.0, -1.0]])
+        >>> [round(float(icp(v, p, n, tangent_weight=a)), 4) for a in (0.0, 0.5, 1.0)]   # 1 cm along n, 3 cm along the plane
+        [1.0, 3.25, 10.0]
     """
 
     def __init__(self, weight: float = 1.0):
@@ -80,9 +89,10 @@ class PointToPlaneEnergy(nn.Module):
         self.weight = float(weight)
 
     def residuals(self, model_points: torch.Tensor, target_points: torch.Tensor, target_normals: torch.Tensor | None,
-                  robust_weights: torch.Tensor | None = None) -> torch.Tensor:
+                  robust_weights: torch.Tensor | None = None, tangent_weight: float = 0.0) -> torch.Tensor:
         """Residuals for model points (N, 3), depth points (N, 3) and unit normals (N, 3): (N,)
-        point-to-plane distances, or (3N,) point-to-point offsets when ``target_normals`` is None."""
+        point-to-plane distances, or (3N,) offsets when ``target_normals`` is None (point-to-point)
+        or ``tangent_weight`` > 0 (the plane's component scaled by it)."""
         _check("model_points", model_points, (None, 3))
         n = model_points.shape[0]
         _check("target_points", target_points, (n, 3))
@@ -92,14 +102,17 @@ class PointToPlaneEnergy(nn.Module):
         else:
             _check("target_normals", target_normals, (n, 3))
             r = (d * target_normals).sum(-1)
+            if tangent_weight > 0:
+                r = r[:, None] * target_normals + tangent_weight * (d - r[:, None] * target_normals)
         if robust_weights is not None:
             r = r * (robust_weights.sqrt() if r.ndim == 1 else robust_weights.sqrt()[:, None])
         return r.reshape(-1) / math.sqrt(max(n, 1))
 
     def point_jacobian(self, model_points: torch.Tensor, target_normals: torch.Tensor | None,
-                       robust_weights: torch.Tensor | None = None) -> torch.Tensor:
+                       robust_weights: torch.Tensor | None = None, tangent_weight: float = 0.0) -> torch.Tensor:
         """∂ residuals / ∂ model points, per point: (N, 1, 3) point-to-plane or (N, 3, 3) point-to-point
-        (each residual row depends on its own model point only), for the Gauss–Newton chain rule.
+        or with a ``tangent_weight`` (each residual row depends on its own model point only), for the
+        Gauss–Newton chain rule.
 
         Example:
             >>> icp = PointToPlaneEnergy()
@@ -112,6 +125,10 @@ class PointToPlaneEnergy(nn.Module):
             scale = scale * robust_weights.sqrt()
         if target_normals is None:
             return scale[:, None, None] * torch.eye(3, dtype=model_points.dtype)
+        if tangent_weight > 0:
+            nn_t = target_normals[:, :, None] * target_normals[:, None, :]
+            eye = torch.eye(3, dtype=model_points.dtype)
+            return scale[:, None, None] * (nn_t + tangent_weight * (eye - nn_t))
         return (scale[:, None] * target_normals)[:, None, :]
 
     def forward(self, *args, **kwargs) -> torch.Tensor:

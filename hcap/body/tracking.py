@@ -95,6 +95,14 @@ class TrackConfig:
     # at 2 iterations, 33.7 at 4, 32.7 at 8, 32.1 at 15 (~8 ms each); 2 iterations inside every pass
     # instead (polish_iterations = 2): 35.2 mm at three times the cost.
     refine_iterations: int = 8
+    # ... with the data->model half at this tangent weight (see data_tangent_weight) instead of the
+    # tracking's.  From GT poses on clean renders the point-to-point half moves the elbows ~6 cm off
+    # (it lines the sparse vertices up with the data), point-to-plane ~2 cm.  The refinement starts
+    # where the passes left the limbs, so the plane's weaker hold on a sliding limb matters less: on
+    # the 3 passes' outputs of the 23 dev windows 32.7 mm (1) -> 30.8 (0.1), 30.7 (0.3), 31.0 (0.5),
+    # 30.9 (0).  In the tracking itself 0.3 gave 32.6 mm: better on most windows, but two lost a limb
+    # for good (indian_14 from 740: 22.6 -> 45.1 mm).
+    refine_tangent_weight: float = 0.3
     # Joints held at the prior's mean instead of fitted: at 320x240 a hand is ~6x12 pixels, so finger
     # and thumb angles are not observable, and the zero-length hip bones (LHipJoint/RHipJoint) and the
     # second neck bone only duplicate the rotations of their neighbours.
@@ -112,9 +120,13 @@ class TrackConfig:
     # A model vertex is visible when no other vertex splats this much nearer into its z-buffer cell
     # (cells of ~3 cm at the person's depth): about the thickness of an arm in front of the torso.
     visibility_m: float = 0.05
-    # The data->model half compares whole offsets (point-to-point): seen from the front, a limb's
-    # normals face the camera, and point-to-plane alone would let it slide sideways off its data.
-    data_point_to_point: bool = True
+    # The data->model half: each depth point's offset from its closest model vertex, the component
+    # along the vertex normal in full and the one along the tangent plane scaled by this (1:
+    # point-to-point, 0: point-to-plane).  Point-to-plane alone lets a limb, whose normals face the
+    # camera, slide sideways off its data; but the vertices it is evaluated on lie ~4 cm apart, and a
+    # depth point between two of them is ~2 cm from either along the plane, so point-to-point
+    # prefers poses that line vertices up with the data over the true one (see docs/body_tracking.md).
+    data_tangent_weight: float = 1.0
     # "chain": the skinning's Jacobian by the product rule over the tree (rotation axes from the
     # SO(3) left Jacobian) times the terms' closed-form point derivatives, folded into the normal
     # equations per vertex; "autograd": torch.func.jacfwd of the whole residual vector (the
@@ -645,6 +657,10 @@ class BodyTracker:
         self.camera = camera
         self.prior = prior
         self.config = config or TrackConfig()
+        for name in ("data_tangent_weight", "refine_tangent_weight"):
+            if not 0.0 <= float(getattr(self.config, name)) <= 1.0:
+                raise ValueError(f"{name} must lie in [0, 1] (1: point-to-point, 0: point-to-plane), "
+                                 f"got {getattr(self.config, name)}")
         w = self.config.weights
         D = body.pose_dim
         self.icp = PointToPlaneEnergy(w.icp)
@@ -756,8 +772,8 @@ class BodyTracker:
             parts = []
             for pairs in (d2m, m2d):
                 if pairs is not None and len(pairs[0]):
-                    idx, p, n, c = pairs
-                    parts.append(sw["icp"] * self.icp.residuals(v[idx], p, n, c))
+                    idx, p, n, c, tw = pairs
+                    parts.append(sw["icp"] * self.icp.residuals(v[idx], p, n, c, tw))
             if sil is not None and len(sil_idx):
                 parts.append(sw["silhouette"] * sil.residuals(v[sil_idx], *lin))
             if q_prev2 is not None and w.smooth > 0:
@@ -803,10 +819,10 @@ class BodyTracker:
         with torch.no_grad():
             for pairs in (d2m, m2d):
                 if pairs is not None and len(pairs[0]):
-                    idx, p, n, c = pairs
+                    idx, p, n, c, tw = pairs
                     P = v[idx]
                     sw = math.sqrt(w.icp)
-                    point_term(idx, sw * self.icp.residuals(P, p, n, c), sw * self.icp.point_jacobian(P, n, c))
+                    point_term(idx, sw * self.icp.residuals(P, p, n, c, tw), sw * self.icp.point_jacobian(P, n, c, tw))
             if sil is not None and len(sil_idx):
                 P = v[sil_idx]
                 sw = math.sqrt(w.silhouette)
@@ -916,15 +932,18 @@ class BodyTracker:
         """``q`` (D,) moved towards the optimum of the energy with the prior at ``polish_prior_weight``
         (the method's weight when the polish is off): ``refine_iterations`` Gauss-Newton iterations
         from ``q`` with fresh correspondences, with the smoothness term when the (refined) poses of
-        the two frames before, ``q_prev`` and ``q_prev2``, are given.  The offline last step of
-        ``hcap body track`` (TrackConfig.refine_iterations); ``q`` itself when that is 0."""
+        the two frames before, ``q_prev`` and ``q_prev2``, are given, and the data->model half at
+        ``refine_tangent_weight``.  The offline last step of ``hcap body track``
+        (TrackConfig.refine_iterations); ``q`` itself when that is 0."""
         q = np.asarray(q, dtype=np.float64)
         if self.config.refine_iterations <= 0:
             return q.copy()
-        return self._weak_prior_fit(seg, q, q_prev, q_prev2, self.config.refine_iterations)
+        return self._weak_prior_fit(seg, q, q_prev, q_prev2, self.config.refine_iterations,
+                                    tangent_weight=self.config.refine_tangent_weight)
 
     def _weak_prior_fit(self, seg: PersonSegment, q_init: np.ndarray, q_prev: np.ndarray | None,
-                        q_prev2: np.ndarray | None, iterations: int, frame: FrameData | None = None) -> np.ndarray:
+                        q_prev2: np.ndarray | None, iterations: int, frame: FrameData | None = None,
+                        tangent_weight: float | None = None) -> np.ndarray:
         """Exactly ``iterations`` Gauss-Newton iterations from ``q_init`` (D,) of the energy with the
         prior at ``polish_prior_weight`` (the method's weight when the polish is off), the smoothness
         term when both poses before are given: what :meth:`polish` and :meth:`refine` iterate.  With
@@ -933,7 +952,7 @@ class BodyTracker:
         weight = self.config.polish_prior_weight if self._polishes() else None
         first = q_prev is None
         return self.fit_frame(seg, q_init if first else q_prev, None if first else q_prev2, q_init=q_init,
-                              frame=frame, prior_weight=weight, iterations=iterations).q
+                              frame=frame, prior_weight=weight, iterations=iterations, tangent_weight=tangent_weight).q
 
     def frame_data(self, seg: PersonSegment, rng: np.random.Generator | None = None) -> "FrameData":
         """What every iteration of a frame's fit reads: sampled points, a KD-tree of all points, the
@@ -946,8 +965,9 @@ class BodyTracker:
         sil = SilhouetteEnergy(seg.mask, self.camera.K, cfg.weights.silhouette) if cfg.weights.silhouette > 0 else None
         return FrameData(seg, pts_np, torch.from_numpy(pts_np), all_pts, cKDTree(all_pts), sil)
 
-    def _matches(self, q: torch.Tensor, frame: "FrameData", gate: float):
-        """Correspondences at pose ``q`` (D,): (d2m, m2d, silhouette vertex subset, its linearisation)."""
+    def _matches(self, q: torch.Tensor, frame: "FrameData", gate: float, tangent_weight: float | None = None):
+        """Correspondences at pose ``q`` (D,): (d2m, m2d, silhouette vertex subset, its linearisation);
+        the data->model pairs carry ``tangent_weight`` (default: the config's ``data_tangent_weight``)."""
         from scipy.spatial import cKDTree
 
         cfg = self.config
@@ -977,7 +997,8 @@ class BodyTracker:
             c = torch.from_numpy(np.minimum(1.0, cfg.huber_m / np.maximum(dist[keep], 1e-9)).astype(np.float32))
             # Point-to-plane along the model's normal: the mesh normal is exact, while normals of
             # a Kinect's depth at 3 m (noise ~2 cm) are not; it is held fixed within the iteration.
-            d2m = (sub, pts[keep], None if cfg.data_point_to_point else vn[sub], c)
+            tw = float(cfg.data_tangent_weight if tangent_weight is None else tangent_weight)
+            d2m = (sub, pts[keep], None if tw >= 1 else vn[sub], c, tw)
             # model -> data: each visible model vertex to its closest depth point (the method's E_icp).
             # Only where the depth could show it: the soles near the floor were cut away with it.
             seen_idx = vis_idx[observable[vis_idx]]
@@ -985,7 +1006,7 @@ class BodyTracker:
             keep2 = dist2 < gate
             sub2 = torch.from_numpy(seen_idx[keep2])
             c2 = torch.from_numpy(np.minimum(1.0, cfg.huber_m / np.maximum(dist2[keep2], 1e-9)).astype(np.float32))
-            m2d = (sub2, torch.from_numpy(all_pts[k2[keep2]]), vn[sub2], c2)
+            m2d = (sub2, torch.from_numpy(all_pts[k2[keep2]]), vn[sub2], c2, 0.0)
         sil_sub = torch.from_numpy(np.flatnonzero(observable))
         lin = sil.linearise(vs[sil_sub]) if sil is not None else None
         return d2m, m2d, sil_sub, lin
@@ -1250,13 +1271,15 @@ class BodyTracker:
 
     def fit_frame(self, seg: PersonSegment, q_prev: np.ndarray | None = None, q_prev2: np.ndarray | None = None,
                   q_init: np.ndarray | None = None, frame: FrameData | None = None,
-                  prior_weight: float | None = None, iterations: int | None = None) -> FrameFit:
+                  prior_weight: float | None = None, iterations: int | None = None,
+                  tangent_weight: float | None = None) -> FrameFit:
         """Fit one frame; ``q_prev``/``q_prev2`` are the poses of the two frames before (None at the
         start, which starts from :meth:`initial_pose` or ``q_init`` with the first frame's schedule).
         ``q_init`` on a later frame replaces the constant-velocity start (the schedule stays a
         warm-started frame's); ``frame`` is the frame's :meth:`frame_data` when already made.
         ``prior_weight`` replaces the config's prior weight, and ``iterations`` (a later frame only)
-        the schedule by exactly that many iterations (both for :meth:`polish`).
+        the schedule by exactly that many iterations (both for :meth:`polish`); ``tangent_weight``
+        the config's ``data_tangent_weight`` (for :meth:`refine`).
 
         With the config's prior weight, the fit also gets its ``q_polished`` (see
         ``TrackConfig.polish_prior_weight``): the last linearisation solved again with the weaker
@@ -1299,7 +1322,7 @@ class BodyTracker:
                 # Tighten the gate geometrically from first_max_match_m to max_match_m over the first half.
                 frac = min(1.0, (it - 1) / max(1, iters // 2))
                 gate = cfg.first_max_match_m * (cfg.max_match_m / cfg.first_max_match_m) ** frac
-            d2m, m2d, sil_sub, lin = self._matches(q, frame, gate)
+            d2m, m2d, sil_sub, lin = self._matches(q, frame, gate, tangent_weight)
             fn = self._residual_fn(d2m, m2d, (sil, sil_sub, lin), qp, qp2, prior_weight=prior_weight)
             # Differentiate with respect to the free entries of q only (the held joints stay put).
             free = self._free
@@ -1327,7 +1350,7 @@ class BodyTracker:
             res = []
             for pairs in (d2m, m2d):
                 if pairs is not None and len(pairs[0]):
-                    idx, p, n, _ = pairs
+                    idx, p, n, _, _ = pairs
                     res.append(((v[idx] - p) * n).sum(-1) if n is not None else (v[idx] - p).norm(dim=-1))
             icp_rms = float(torch.cat(res).square().mean().sqrt()) if res else float("nan")
         q_out = q.double().numpy()
