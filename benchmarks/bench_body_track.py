@@ -2,14 +2,14 @@
 
 Renders a held-out CMU clip with the synth (Kinect-like noise, holes, floor and wall), then times, per
 frame, the depth preprocessing (``segment_person`` with the floor found once) and the pose fit
-(``BodyTracker.track_frame``, warm-started), with torch on one thread by default (the target: >= 30
-frames/s on 2 cores; the method ran at 3 frames/s).  The peer in the same run is the same tracker with the
+(``BodyTracker.track_frame``, warm-started), with torch on 2 threads and on 1 in the same run, in
+turn, ``--rounds`` times each (the target: >= 30 frames/s on 2 cores; the method ran at 3 frames/s).  The peer in the same run is the same tracker with the
 Jacobian by ``torch.func.jacfwd`` of the whole residual vector (``jacobian = "autograd"``); the ratio
 is quoted.  MPJPE against the render's ground truth is reported beside the speed.
 
 Run: ``python benchmarks/bench_body_track.py [--frames 60] [--clip mocap/cmu_daz/salsa_27.bvh]``.  A last row times
 ``hcap body track`` itself on the same render (offline: all of ``TrackConfig.passes``, reading, smoothing, writing).
-Writes ``benchmarks/results/bench_body_track.json`` (``bench_body_track_threads<N>.json`` for other --threads).
+Writes ``benchmarks/results/bench_body_track.json``.
 """
 
 from __future__ import annotations
@@ -66,17 +66,20 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--clip", default="mocap/cmu_3dsmax/bvh11_131_03.bvh", help="held out from the prior")
     ap.add_argument("--start", type=int, default=120, help="first source frame (skips the T-pose frames)")
-    # One thread: the per-frame work is many small tensor operations, and a second thread only adds
-    # synchronisation (measured: 2 threads were ~7x slower on the shared machine); the second core
-    # stays free for the camera and the rest of the pipeline.
-    ap.add_argument("--threads", type=int, default=1)
+    # The target is on 2 cores; 1 thread (what hcap capture uses, leaving the other core to the face)
+    # is timed beside it.  Session 7: 2 threads ~1.2x faster (in session 4, on a loaded host, ~7x slower).
+    ap.add_argument("--threads", default="2,1", help="torch thread counts timed in turn, e.g. 2,1")
+    ap.add_argument("--rounds", type=int, default=3, help="runs of each thread count, interleaved (the median is kept)")
     ap.add_argument("--peer-frames", type=int, default=15, help="frames for the slow autograd peer")
     args = ap.parse_args()
 
     import cv2
     import torch
 
-    torch.set_num_threads(args.threads)
+    threads = [int(t) for t in str(args.threads).split(",")]
+    if not threads or min(threads) < 1:
+        ap.error(f"--threads: thread counts of at least 1, got {args.threads!r}")
+    torch.set_num_threads(threads[0])
     from hcap._shared import REPO_ROOT, shared_data_dir
     from hcap.body.energies import PosePriorEnergy
     from hcap.body.model import SkinnedBody
@@ -88,6 +91,12 @@ def main() -> None:
     from hcap.body.evaluate import evaluate_files
     from hcap.body.tracking import track_folder
 
+    def report(name, r):
+        print(f"{name:18s} {r['frames']:3d} frames: segment {r['segment_ms']:.1f} ms + fit {r['fit_ms']:.1f} ms = "
+              f"{r['frame_ms']:.1f} ms/frame -> {r['fps']:.1f} frames/s (median; {r['mean_iterations']:.1f} iterations); "
+              f"mean {r['mean_frame_ms']:.1f} ms -> {r['mean_fps']:.1f} frames/s (re-seeding tried on {r['reseed_tried']} "
+              f"frames, kept on {r['reseeded']}); MPJPE {r['mpjpe_mm']:.1f} mm")
+
     bvh = shared_data_dir() / args.clip
     body = SkinnedBody.load("default")
     prior = PosePrior.load("default")
@@ -98,17 +107,28 @@ def main() -> None:
         camera = Camera.load(tmp / "intrinsics.json")
         raws = [cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in sorted((tmp / "depth").glob("*.png"))]
         gt = np.load(tmp / "gt_joints.npy")
-        for name, cfg, n in (("chain", TrackConfig(), len(raws)), ("autograd", TrackConfig(jacobian="autograd"), args.peer_frames)):
-            tracker = BodyTracker(body, camera, PosePriorEnergy.from_pose_prior(prior), cfg)
-            results[name] = run(tracker, raws[:n], camera, cfg.depth, gt)
-            results[name]["frames"] = n
-            r = results[name]
-            print(f"{name:9s} {n:3d} frames: segment {r['segment_ms']:.1f} ms + fit {r['fit_ms']:.1f} ms = "
-                  f"{r['frame_ms']:.1f} ms/frame -> {r['fps']:.1f} frames/s (median; {r['mean_iterations']:.1f} iterations); "
-                  f"mean {r['mean_frame_ms']:.1f} ms -> {r['mean_fps']:.1f} frames/s (re-seeding tried on {r['reseed_tried']} "
-                  f"frames, kept on {r['reseeded']}); MPJPE {r['mpjpe_mm']:.1f} mm")
-        # What `hcap body track` does offline: reading the frames, both passes (TrackConfig.bidirectional),
-        # the smoothing and the outputs; the whole run's time over its frames (the first frame's search
+        # The thread counts in turn, round after round (the host's speed drifts; interleaving shares
+        # the drift), each run a fresh tracker; per count the run with the median mean frame time.
+        runs = {t: [] for t in threads}
+        for _ in range(max(1, args.rounds)):
+            for t in threads:
+                torch.set_num_threads(t)
+                tracker = BodyTracker(body, camera, PosePriorEnergy.from_pose_prior(prior), TrackConfig())
+                runs[t].append(dict(run(tracker, raws, camera, TrackConfig().depth, gt), frames=len(raws), threads=t))
+        for t in threads:
+            ordered = sorted(runs[t], key=lambda r: r["mean_frame_ms"])
+            results[f"chain_{t}_threads"] = dict(ordered[len(ordered) // 2], rounds=len(ordered),
+                                                 mean_fps_runs=[r["mean_fps"] for r in runs[t]],
+                                                 fps_runs=[r["fps"] for r in runs[t]])
+            report(f"chain, {t} thread{'s' if t > 1 else ''}", results[f"chain_{t}_threads"])
+        torch.set_num_threads(threads[0])
+        cfg = TrackConfig(jacobian="autograd")
+        tracker = BodyTracker(body, camera, PosePriorEnergy.from_pose_prior(prior), cfg)
+        results["autograd"] = dict(run(tracker, raws[:args.peer_frames], camera, cfg.depth, gt), frames=args.peer_frames,
+                                   threads=threads[0])
+        report(f"autograd, {threads[0]} thr.", results["autograd"])
+        # What `hcap body track` does offline: reading the frames, all its passes, the refinement, the
+        # smoothing and the outputs; the whole run's time over its frames (the first frame's search
         # included, once per pass).  The forward rows above are the real-time tracker.
         t0 = time.perf_counter()
         info = track_folder(tmp / "depth", tmp / "intrinsics.json", tmp / "out", restart=True)
@@ -116,18 +136,19 @@ def main() -> None:
         offline_mm = evaluate_files(tmp / "out" / "joints.npy", tmp / "gt_joints.npy").mean_mm
     results["offline_track_folder"] = {"seconds": seconds, "frames": len(raws), "mean_frame_ms": 1000 * seconds / len(raws),
                                        "mean_fps": len(raws) / seconds, "frames_from_later_passes": info["from_later_passes"],
-                                       "mpjpe_mm": offline_mm}
+                                       "mpjpe_mm": offline_mm, "threads": threads[0]}
     r = results["offline_track_folder"]
-    print(f"offline (hcap body track, {TrackConfig().passes} passes + refinement) {len(raws)} frames: {r['mean_frame_ms']:.1f} ms/frame -> "
-          f"{r['mean_fps']:.1f} frames/s (whole run); frames from the later passes {info['from_later_passes']}; "
-          f"MPJPE {offline_mm:.1f} mm")
-    ratio = results["autograd"]["fit_ms"] / results["chain"]["fit_ms"]
-    print(f"fit speed-up of the chain-rule Jacobian over jacfwd: {ratio:.1f}x; target 30 frames/s, method 3 frames/s")
-    out = {"clip": args.clip, "start": args.start, "size": [320, 240], "threads": args.threads,
+    print(f"offline (hcap body track, {TrackConfig().passes} passes + refinement, {threads[0]} threads) {len(raws)} frames: "
+          f"{r['mean_frame_ms']:.1f} ms/frame -> {r['mean_fps']:.1f} frames/s (whole run); frames from the later passes "
+          f"{info['from_later_passes']}; MPJPE {offline_mm:.1f} mm")
+    chain = results[f"chain_{threads[0]}_threads"]
+    ratio = results["autograd"]["fit_ms"] / chain["fit_ms"]
+    print(f"fit speed-up of the chain-rule Jacobian over jacfwd ({threads[0]} threads): {ratio:.1f}x; "
+          f"target 30 frames/s on 2 cores, method 3 frames/s")
+    out = {"clip": args.clip, "start": args.start, "size": [320, 240], "threads": threads, "rounds": args.rounds,
            "load_average": os.getloadavg(), "machine": platform.platform(), "results": results,
            "speedup_chain_over_autograd": ratio, "target_fps": 30.0, "method_fps": 3.0}
-    name = "bench_body_track.json" if args.threads == 1 else f"bench_body_track_threads{args.threads}.json"
-    path = REPO_ROOT / "benchmarks" / "results" / name
+    path = REPO_ROOT / "benchmarks" / "results" / "bench_body_track.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=2) + "\n")
     print(f"wrote {path}")
