@@ -75,7 +75,8 @@ class PointToPlaneEnergy(nn.Module):
     without normals the whole offset ``v_i − p_i`` (point-to-point).  With normals and a
     ``tangent_weight`` α > 0 the offset's component along the plane counts too, scaled by α:
     ``r_i = sqrt(c_i / N) · (n nᵀ + α (I − n nᵀ)) (v_i − p_i) · 100`` (3 rows a point), whose square is
-    ``(n·d)² + α² |d − (n·d) n|²``: α = 1 is point-to-point, α = 0 point-to-plane.
+    ``(n·d)² + α² |d − (n·d) n|²``: α = 1 is point-to-point (the normals are then not used), α = 0
+    point-to-plane.
 
     Example:
         >>> icp = PointToPlaneEnergy()
@@ -97,10 +98,11 @@ class PointToPlaneEnergy(nn.Module):
         n = model_points.shape[0]
         _check("target_points", target_points, (n, 3))
         d = (model_points - target_points) * CM_PER_M
-        if target_normals is None:
+        if target_normals is not None:
+            _check("target_normals", target_normals, (n, 3))
+        if target_normals is None or tangent_weight >= 1:
             r = d
         else:
-            _check("target_normals", target_normals, (n, 3))
             r = (d * target_normals).sum(-1)
             if tangent_weight > 0:
                 r = r[:, None] * target_normals + tangent_weight * (d - r[:, None] * target_normals)
@@ -123,13 +125,28 @@ class PointToPlaneEnergy(nn.Module):
         scale = torch.full((n,), CM_PER_M / math.sqrt(max(n, 1)), dtype=model_points.dtype)
         if robust_weights is not None:
             scale = scale * robust_weights.sqrt()
-        if target_normals is None:
+        if target_normals is None or tangent_weight >= 1:
             return scale[:, None, None] * torch.eye(3, dtype=model_points.dtype)
         if tangent_weight > 0:
             nn_t = target_normals[:, :, None] * target_normals[:, None, :]
             eye = torch.eye(3, dtype=model_points.dtype)
             return scale[:, None, None] * (nn_t + tangent_weight * (eye - nn_t))
         return (scale[:, None] * target_normals)[:, None, :]
+
+    def distances(self, model_points: torch.Tensor, target_points: torch.Tensor, target_normals: torch.Tensor | None,
+                  tangent_weight: float = 0.0) -> torch.Tensor:
+        """The distance (N,) in metres this term measures for each pair (its residual rows, unweighted):
+        along the normal, the whole offset, or the two parts with the tangent's scaled.
+
+        Example:
+            >>> icp = PointToPlaneEnergy()
+            >>> v = torch.tensor([[0.03, 0.0, 2.04]]); p = torch.tensor([[0.0, 0.0, 2.0]]); n = torch.tensor([[0.0, 0.0, -1.0]])
+            >>> [round(float(icp.distances(v, p, n, a)[0]), 4) for a in (0.0, 1.0)]
+            [0.04, 0.05]
+        """
+        n = model_points.shape[0]
+        r = self.residuals(model_points, target_points, target_normals, None, tangent_weight).reshape(n, -1)
+        return r.norm(dim=-1) * math.sqrt(max(n, 1)) / CM_PER_M
 
     def forward(self, *args, **kwargs) -> torch.Tensor:
         return self.weight * self.residuals(*args, **kwargs).square().sum()

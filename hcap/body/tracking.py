@@ -200,7 +200,7 @@ class FrameFit:
     q: np.ndarray          # (D,) pose vector, depth-camera frame
     energy: float          # total energy at q (with the last correspondences)
     iterations: int
-    icp_rms_m: float       # RMS point-to-plane distance of the matched pairs (both directions)
+    icp_rms_m: float       # RMS distance of the matched pairs as E_icp measures them (both directions)
     tracked: bool = True   # False when the frame had no person and the pose was held
     reseeded: int = 0      # 0, or 1 + the index in reseed_limbs of the limb brought back (see reseed_limbs)
     unexplained: float = float("nan")   # share of sampled depth points > reseed_distance_m from the mesh
@@ -998,7 +998,7 @@ class BodyTracker:
             # Point-to-plane along the model's normal: the mesh normal is exact, while normals of
             # a Kinect's depth at 3 m (noise ~2 cm) are not; it is held fixed within the iteration.
             tw = float(cfg.data_tangent_weight if tangent_weight is None else tangent_weight)
-            d2m = (sub, pts[keep], None if tw >= 1 else vn[sub], c, tw)
+            d2m = (sub, pts[keep], vn[sub], c, tw)
             # model -> data: each visible model vertex to its closest depth point (the method's E_icp).
             # Only where the depth could show it: the soles near the floor were cut away with it.
             seen_idx = vis_idx[observable[vis_idx]]
@@ -1350,8 +1350,8 @@ class BodyTracker:
             res = []
             for pairs in (d2m, m2d):
                 if pairs is not None and len(pairs[0]):
-                    idx, p, n, _, _ = pairs
-                    res.append(((v[idx] - p) * n).sum(-1) if n is not None else (v[idx] - p).norm(dim=-1))
+                    idx, p, n, _, tw = pairs
+                    res.append(self.icp.distances(v[idx], p, n, tw))
             icp_rms = float(torch.cat(res).square().mean().sqrt()) if res else float("nan")
         q_out = q.double().numpy()
         q_out[3:6] = wrap_axis_angle(q_out[3:6])
