@@ -151,6 +151,24 @@ def test_joint_limits_in_degrees(body):
     assert math.isclose(float(e(q)), 20.0 * 4.0, rel_tol=1e-3)
 
 
+def test_pose_terms_diagonal_jacobians_equal_jacfwd(body):
+    # The normal equations use these diagonals in place of a backward pass: the joint limits' is
+    # the unit scale outside the box and zero inside (at random poses many entries are outside),
+    # the smoothness's the unit scale everywhere.
+    lo, hi = body.pose_limits()
+    bound = JointLimitEnergy(lo, hi)
+    smooth = SmoothnessEnergy(body.pose_dim)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        q = torch.randn(body.pose_dim, generator=gen) * 1.5
+        J = torch.func.jacfwd(bound.residuals)(q)
+        assert torch.count_nonzero(J) > 10 and torch.count_nonzero(J - torch.diag(torch.diagonal(J))) == 0
+        assert torch.equal(bound.diagonal_jacobian(q), torch.diagonal(J))
+        qp, qp2 = torch.randn(body.pose_dim, generator=gen), torch.randn(body.pose_dim, generator=gen)
+        Js = torch.func.jacfwd(lambda x: smooth.residuals(x, qp, qp2))(q)
+        assert torch.equal(smooth.diagonal_jacobian(), torch.diagonal(Js))
+
+
 def test_prior_jacobian_equals_jacfwd(body, prior):
     e = PosePriorEnergy.from_pose_prior(prior)
     q = torch.randn(body.pose_dim) * 0.3

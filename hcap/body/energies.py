@@ -165,6 +165,10 @@ class SmoothnessEnergy(nn.Module):
         _check("q", q, (self.units.shape[0],))
         return (q - 2 * q_prev + q_prev2) * self.units
 
+    def diagonal_jacobian(self) -> torch.Tensor:
+        """∂ residuals / ∂ q (D,): each residual depends on its own entry of q only (the diagonal)."""
+        return self.units.clone()
+
     def forward(self, q, q_prev, q_prev2) -> torch.Tensor:
         return self.weight * self.residuals(q, q_prev, q_prev2).square().sum()
 
@@ -192,8 +196,8 @@ class SilhouetteEnergy(nn.Module):
         outside = (~mask).astype(np.uint8)
         dt = cv2.distanceTransform(outside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE).astype(np.float32)
         gy, gx = np.gradient(dt)
-        self.register_buffer("dt", torch.from_numpy(dt))
-        self.register_buffer("grad", torch.from_numpy(np.stack([gx, gy], -1).astype(np.float32)))
+        # (H, W, 3): the distance and its gradient (x, y) per pixel, gathered together by sample().
+        self.register_buffer("field", torch.from_numpy(np.stack([dt, gx, gy], -1).astype(np.float32)))
         self.register_buffer("K", torch.as_tensor(np.asarray(K, dtype=np.float32)))
 
     def project(self, points: torch.Tensor) -> torch.Tensor:
@@ -204,18 +208,17 @@ class SilhouetteEnergy(nn.Module):
     def sample(self, uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Bilinear distance (M,) and gradient (M, 2) of the distance transform at pixels (M, 2);
         pixels beyond the image take the border's value plus their distance from it."""
-        h, w = self.dt.shape
+        h, w = self.field.shape[:2]
         u = uv[:, 0].clamp(0, w - 1.001)
         v = uv[:, 1].clamp(0, h - 1.001)
         u0, v0 = u.floor().long(), v.floor().long()
         fu, fv = (u - u0), (v - v0)
-        wts = [((1 - fu) * (1 - fv)), (fu * (1 - fv)), ((1 - fu) * fv), (fu * fv)]
-        idx = [(v0, u0), (v0, u0 + 1), (v0 + 1, u0), (v0 + 1, u0 + 1)]
-        d = sum(wt * self.dt[i, j] for wt, (i, j) in zip(wts, idx))
-        g = sum(wt[:, None] * self.grad[i, j] for wt, (i, j) in zip(wts, idx))
+        wts = torch.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv], 1)        # (M, 4)
+        # The four neighbours' (distance, gradient) in one gather of the flattened field.
+        corner = (v0 * w + u0)[:, None] + torch.tensor([0, 1, w, w + 1], dtype=u0.dtype)
+        dg = (wts[..., None] * self.field.reshape(h * w, 3)[corner]).sum(1)                     # (M, 3)
         beyond = (uv - torch.stack([u, v], -1))
-        d = d + beyond.norm(dim=-1)
-        return d, g
+        return dg[:, 0] + beyond.norm(dim=-1), dg[:, 1:]
 
     def residuals(self, points: torch.Tensor, uv0: torch.Tensor | None = None, dist0: torch.Tensor | None = None,
                   grad0: torch.Tensor | None = None, depth0: torch.Tensor | None = None) -> torch.Tensor:
@@ -280,6 +283,19 @@ class JointLimitEnergy(nn.Module):
         _check("q", q, (self.lower.shape[0],))
         over = torch.relu(q - self.upper.clamp(max=1e6)) - torch.relu(self.lower.clamp(min=-1e6) - q)
         return over * self.units
+
+    def diagonal_jacobian(self, q: torch.Tensor) -> torch.Tensor:
+        """∂ residuals / ∂ q (D,) at ``q`` (D,), the diagonal (each residual is its own entry's excess):
+        the unit scale outside the box, 0 inside (and on its edge, as autograd's ``relu``).
+
+        Example:
+            >>> e = JointLimitEnergy(torch.tensor([0.0, 0, 0, -1]), torch.tensor([0.0, 0, 0, 1]))
+            >>> [round(x, 3) for x in e.diagonal_jacobian(torch.tensor([0.0, 0, 0, 2])).tolist()]
+            [0.0, 0.0, 0.0, 57.296]
+        """
+        _check("q", q, (self.lower.shape[0],))
+        outside = (q > self.upper.clamp(max=1e6)) | (q < self.lower.clamp(min=-1e6))
+        return outside.to(self.units.dtype) * self.units
 
     def forward(self, q: torch.Tensor) -> torch.Tensor:
         return self.weight * self.residuals(q).square().sum()

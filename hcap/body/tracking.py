@@ -462,16 +462,21 @@ class SkinningJacobian:
             Jn = aa.shape[0]
             # Global rotation axes (J', 3 xyz, 3 a) of each joint's three angles: Rp J_l.
             axes = Rp @ so3_left_jacobian(aa)
-            # rel[k, j] = Σ_{l ∈ subtree(j)} w_kl X_kl − m_kj t_j: the part of vertex k that joint j
+            # rel[j, k] = Σ_{l ∈ subtree(j)} w_kl X_kl − m_kj t_j: the part of vertex k that joint j
             # turns, relative to the joint (one (J', J) x (J, 3K) product).
             wX = (weights[..., None] * X).permute(1, 0, 2).reshape(J, K * 3)
-            mass = weights @ sub.T                                         # (K, J')
-            rel = (sub @ wX).reshape(Jn, K, 3).permute(1, 0, 2) - mass[..., None] * tg[None]
-            # d v_k / d θ_ja = axis_ja × rel_kj, written out (cheaper than linalg.cross's broadcast).
+            mass = sub @ weights.T                                         # (J', K)
+            rel = (sub @ wX).reshape(Jn, K, 3) - mass[..., None] * tg[:, None]
+            # d v_k / d θ_ja = axis_ja × rel_jk = [axis_ja]x rel_jk: per joint, the three axes' cross
+            # products as one (3 c) x (3 i · 3 a) matrix, all vertices in one batched product (half
+            # the time of the cross product written out over (K, J', 3) and stacked).
             ax, ay, az = axes[:, 0], axes[:, 1], axes[:, 2]                # (J', 3 a)
-            rx, ry, rz = rel[..., 0:1], rel[..., 1:2], rel[..., 2:3]      # (K, J', 1)
-            d_rot = torch.stack([ay * rz - az * ry, az * rx - ax * rz, ax * ry - ay * rx], 1)
-            d = torch.cat([torch.eye(3).expand(K, 3, 3), d_rot.reshape(K, 3, 3 * Jn)], 2)
+            zero = torch.zeros_like(ax)
+            skew = torch.stack([zero, -az, ay, az, zero, -ax, -ay, ax, zero], 1).reshape(Jn, 3, 3, 3)   # (J', i, c, a)
+            d_rot = torch.bmm(rel, skew.permute(0, 2, 1, 3).reshape(Jn, 3, 9))                       # (J', K, i·a)
+            d = torch.empty(K, 3, 3 + 3 * Jn)
+            d[:, :, :3] = torch.eye(3)
+            d[:, :, 3:].view(K, 3, Jn, 3).copy_(d_rot.view(Jn, K, 3, 3).permute(1, 2, 0, 3))
         return v, d
 
 
@@ -833,17 +838,14 @@ class BodyTracker:
             dvu = self._skin_jac(q, self._free_joints, used)[1]            # (U, 3, F)
             H = dvu.reshape(-1, F).T @ (Hv[used] @ dvu).reshape(-1, F)
             g = dvu.reshape(-1, F).T @ gv[used].reshape(-1)
-        qf = q.detach().requires_grad_(True)
-        pose_rows, pose_jacs = [], []
-        if q_prev2 is not None and w.smooth > 0:
-            # Each row depends on one entry of q: the Jacobian is the diagonal, one backward pass.
-            r = math.sqrt(w.smooth) * self.smooth.residuals(qf, q_prev, q_prev2)
-            pose_rows.append(r.detach())
-            pose_jacs.append(torch.autograd.grad(r.sum(), qf)[0][free])
-        r = math.sqrt(w.bound) * self.bound.residuals(qf)
-        pose_rows.append(r.detach())
-        pose_jacs.append(torch.autograd.grad(r.sum(), qf)[0][free])
-        with torch.no_grad():
+            # Each pose row depends on one entry of q: the Jacobians are diagonals (D,).
+            q = q.detach()
+            pose_rows, pose_jacs = [], []
+            if q_prev2 is not None and w.smooth > 0:
+                pose_rows.append(math.sqrt(w.smooth) * self.smooth.residuals(q, q_prev, q_prev2))
+                pose_jacs.append((math.sqrt(w.smooth) * self.smooth.diagonal_jacobian())[free])
+            pose_rows.append(math.sqrt(w.bound) * self.bound.residuals(q))
+            pose_jacs.append((math.sqrt(w.bound) * self.bound.diagonal_jacobian(q))[free])
             for r, dj in zip(pose_rows, pose_jacs):                        # diagonal Jacobians (D,) -> free
                 rf = r[free]
                 H = H + torch.diag(dj * dj)
@@ -1125,10 +1127,12 @@ class BodyTracker:
             score = torch.zeros(C + 1)
             if n_far:
                 P = frame.points[torch.from_numpy(far)]
-                # Squared distances of every point to every candidate's vertices in one GEMM.
+                # Squared distances of every point to every candidate's vertices in one GEMM: the
+                # minimum over a candidate's vertices of |v|² − 2 p·v (one fused product), then + |p|².
                 Vf = V.reshape(-1, 3)
-                d2 = (P.square().sum(1)[:, None] + Vf.square().sum(1)[None]) - 2.0 * (P @ Vf.T)
-                d_limb = d2.reshape(len(P), C + 1, -1).amin(-1).clamp_min(0).sqrt().T   # (B, Nf)
+                d2 = torch.addmm(Vf.square().sum(1)[None], P, Vf.T, alpha=-2.0)
+                d2 = d2.reshape(len(P), C + 1, -1).amin(-1) + P.square().sum(1)[:, None]
+                d_limb = d2.clamp_min(0).sqrt().T                                          # (B, Nf)
                 d = torch.minimum(d_limb, torch.from_numpy(d_fixed[far].astype(np.float32))[None])
                 score += (w.icp * n_far / len(far) / len(frame.points_np)
                           * robust_square_cm(d.clamp(max=cfg.data_match_m), cfg.huber_m).sum(-1))
