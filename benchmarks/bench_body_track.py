@@ -7,7 +7,8 @@ turn, ``--rounds`` times each (the target: >= 30 frames/s on 2 cores; the method
 Jacobian by ``torch.func.jacfwd`` of the whole residual vector (``jacobian = "autograd"``); the ratio
 is quoted.  MPJPE against the render's ground truth is reported beside the speed.
 
-Run: ``python benchmarks/bench_body_track.py [--frames 60] [--clip mocap/cmu_daz/salsa_27.bvh]``.  A last row times
+Run: ``python benchmarks/bench_body_track.py [--frames 60] [--clip mocap/cmu_daz/salsa_27.bvh] [--busy]``
+(``--busy``: each thread count timed once more beside a process that keeps the other core busy).  A last row times
 ``hcap body track`` itself on the same render (offline: all of ``TrackConfig.passes``, reading, smoothing, writing).
 Writes ``benchmarks/results/bench_body_track.json``.
 """
@@ -23,6 +24,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+
+def _spin(seconds: float) -> None:
+    """Keep one core busy (a plain Python loop), as another program on the machine would."""
+    t_end = time.perf_counter() + seconds
+    while time.perf_counter() < t_end:
+        sum(range(10000))
 
 
 def run(tracker, segs_raw, camera, depth_cfg, gt):
@@ -67,10 +75,13 @@ def main() -> None:
     ap.add_argument("--clip", default="mocap/cmu_3dsmax/bvh11_131_03.bvh", help="held out from the prior")
     ap.add_argument("--start", type=int, default=120, help="first source frame (skips the T-pose frames)")
     # The target is on 2 cores; 1 thread (what hcap capture uses, leaving the other core to the face)
-    # is timed beside it.  Session 7: 2 threads ~1.2x faster (in session 4, on a loaded host, ~7x slower).
+    # is timed beside it.  Session 8: 2 threads 1.05-1.2x faster on an idle host, 5-8x slower by the mean
+    # with the other core busy (--busy; session 4, on a loaded host: ~7x slower).
     ap.add_argument("--threads", default="2,1", help="torch thread counts timed in turn, e.g. 2,1")
     ap.add_argument("--rounds", type=int, default=3, help="runs of each thread count, interleaved (the median is kept)")
     ap.add_argument("--peer-frames", type=int, default=15, help="frames for the slow autograd peer")
+    ap.add_argument("--busy", action="store_true",
+                    help="also time each thread count once with the other core kept busy by another process")
     args = ap.parse_args()
 
     import cv2
@@ -115,6 +126,25 @@ def main() -> None:
                 torch.set_num_threads(t)
                 tracker = BodyTracker(body, camera, PosePriorEnergy.from_pose_prior(prior), TrackConfig())
                 runs[t].append(dict(run(tracker, raws, camera, TrackConfig().depth, gt), frames=len(raws), threads=t))
+        if args.busy:
+            # A second torch thread gains ~1.1x on an idle machine; with the other core taken by
+            # another program, torch's threads wait on each other.  One run per count beside a
+            # process that spins.
+            import multiprocessing
+
+            for t in threads:
+                torch.set_num_threads(t)
+                spinner = multiprocessing.get_context("spawn").Process(target=_spin, args=(600.0,), daemon=True)
+                spinner.start()
+                time.sleep(0.5)
+                try:
+                    tracker = BodyTracker(body, camera, PosePriorEnergy.from_pose_prior(prior), TrackConfig())
+                    results[f"chain_{t}_threads_other_core_busy"] = dict(
+                        run(tracker, raws, camera, TrackConfig().depth, gt), frames=len(raws), threads=t, rounds=1)
+                finally:
+                    spinner.terminate()
+                    spinner.join()
+                report(f"{t} thr., core busy", results[f"chain_{t}_threads_other_core_busy"])
         for t in threads:
             ordered = sorted(runs[t], key=lambda r: r["mean_frame_ms"])
             results[f"chain_{t}_threads"] = dict(ordered[len(ordered) // 2], rounds=len(ordered),
@@ -129,16 +159,18 @@ def main() -> None:
         report(f"autograd, {threads[0]} thr.", results["autograd"])
         # What `hcap body track` does offline: reading the frames, all its passes, the refinement, the
         # smoothing and the outputs; the whole run's time over its frames (the first frame's search
-        # included, once per pass).  The forward rows above are the real-time tracker.
+        # included, once per pass), on the CLI's default of one torch thread.  The forward rows above
+        # are the real-time tracker.
+        torch.set_num_threads(1)
         t0 = time.perf_counter()
         info = track_folder(tmp / "depth", tmp / "intrinsics.json", tmp / "out", restart=True)
         seconds = time.perf_counter() - t0
         offline_mm = evaluate_files(tmp / "out" / "joints.npy", tmp / "gt_joints.npy").mean_mm
     results["offline_track_folder"] = {"seconds": seconds, "frames": len(raws), "mean_frame_ms": 1000 * seconds / len(raws),
                                        "mean_fps": len(raws) / seconds, "frames_from_later_passes": info["from_later_passes"],
-                                       "mpjpe_mm": offline_mm, "threads": threads[0]}
+                                       "mpjpe_mm": offline_mm, "threads": 1}
     r = results["offline_track_folder"]
-    print(f"offline (hcap body track, {TrackConfig().passes} passes + refinement, {threads[0]} threads) {len(raws)} frames: "
+    print(f"offline (hcap body track, {TrackConfig().passes} passes + refinement, 1 thread) {len(raws)} frames: "
           f"{r['mean_frame_ms']:.1f} ms/frame -> {r['mean_fps']:.1f} frames/s (whole run); frames from the later passes "
           f"{info['from_later_passes']}; MPJPE {offline_mm:.1f} mm")
     chain = results[f"chain_{threads[0]}_threads"]

@@ -497,6 +497,29 @@ def test_cli_track_restarts_from_an_unusable_checkpoint(tmp_path, shared_data, c
         assert not ckpt.exists()
 
 
+def test_cli_track_runs_torch_on_the_threads_asked_and_restores_them(tmp_path, shared_data, monkeypatch):
+    import hcap.body.tracking as tracking
+
+    d, cfg = _small_clip(tmp_path, shared_data, frames=2)
+    seen, real = [], tracking.track_folder
+
+    def recording(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(tracking, "track_folder", recording)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        for extra, expected in (([], 1), (["--threads", "2"], 2)):
+            rc = main(["body", "track", str(d / "depth"), "--intrinsics", str(d / "intrinsics.json"), "--config",
+                       str(cfg), "--passes", "1", "--out", str(tmp_path / f"o{expected}"), *extra])
+            assert rc == 0 and seen[-1] == expected and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    assert (tmp_path / "o1" / "joints.npy").is_file()
+
+
 def test_cli_bad_input(tmp_path, shared_data, capsys):
     d, cfg = _small_clip(tmp_path, shared_data, frames=2)
     wrong = tmp_path / "wrong.json"
@@ -507,6 +530,9 @@ def test_cli_bad_input(tmp_path, shared_data, capsys):
     rc = main(["body", "track", str(d / "depth"), "--intrinsics", str(d / "intrinsics.json"), "--passes", "0",
                "--out", str(tmp_path / "o0")])
     assert rc == 1 and "--passes" in (err := capsys.readouterr().err) and "whole number >= 1, got 0" in err
+    rc = main(["body", "track", str(d / "depth"), "--intrinsics", str(d / "intrinsics.json"), "--threads", "0",
+               "--out", str(tmp_path / "t0")])
+    assert rc == 1 and "--threads" in (err := capsys.readouterr().err) and "whole number >= 1, got 0" in err
     # Depth saved as float metres (a 32-bit float TIFF) is refused with the fix named.
     fdir = tmp_path / "float"
     fdir.mkdir()

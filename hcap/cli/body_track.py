@@ -28,6 +28,12 @@ def register(body_sub) -> None:
                    help="passes over the recording (default: the config's, 3; 1 = forward only; the "
                         "refinement after them is the config's refine_iterations)")
     p.add_argument("--restart", action="store_true", help="ignore a checkpoint in OUT and start from frame 0")
+    # One thread by default: the per-frame problems are small, so a second torch thread gains 5-20 % on an
+    # idle 2-core machine, and its threads wait on each other when another program keeps the other core
+    # busy (5-8x slower; python benchmarks/bench_body_track.py --busy).
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads for the fit (default 1: a second gains 5-20 %% on an idle machine "
+                        "and costs 5-8x while another program keeps the other core busy)")
     p.set_defaults(func=run_track)
 
     e = body_sub.add_parser("eval", help="MPJPE of tracked joints against ground truth",
@@ -62,11 +68,21 @@ def run_eval(args: argparse.Namespace) -> int:
 
 
 def run_track(args: argparse.Namespace) -> int:
-    from hcap.body.tracking import track_folder
+    import torch
 
-    summary = track_folder(args.depth_dir, args.intrinsics, args.out, body=args.body, prior=args.prior,
-                           config_path=args.config, scale_m=args.scale_m, select=args.select, fps=args.fps,
-                           max_frames=args.frames, restart=args.restart, passes=args.passes)
+    from hcap.body import tracking
+    from hcap.errors import InputError
+
+    if args.threads < 1:
+        raise InputError("--threads", f"must be a whole number >= 1, got {args.threads}")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(args.threads)
+    try:
+        summary = tracking.track_folder(args.depth_dir, args.intrinsics, args.out, body=args.body, prior=args.prior,
+                                        config_path=args.config, scale_m=args.scale_m, select=args.select, fps=args.fps,
+                                        max_frames=args.frames, restart=args.restart, passes=args.passes)
+    finally:
+        torch.set_num_threads(threads)   # (for a caller in the same process: tests, pipelines)
     print(f"tracked {summary['frames']} frames ({summary['tracked']} with a person; a lost limb re-seeded on "
           f"{summary['reseeded']}, the body found again on {summary['relocated']}; frames taken from later passes: "
           f"{summary['from_later_passes'] or 'none'}) -> {summary['out']}")
