@@ -427,7 +427,8 @@ def test_cli_track_resumes_in_a_later_stage(stage, tmp_path, shared_data, caplog
     d, cfg = _small_clip(tmp_path, shared_data, frames=6)
     track_folder(d / "depth", d / "intrinsics.json", tmp_path / "whole", config_path=cfg)
     whole = np.load(tmp_path / "whole" / "joints.npy")
-    owner, name = (tracking.TrackingPass, "step") if stage == "pass" else (tracking.BodyTracker, "refine")
+    # (a frame's refinement refines every pass's pose: one refine_best call a frame)
+    owner, name = (tracking.TrackingPass, "step") if stage == "pass" else (tracking.BodyTracker, "refine_best")
     original, calls = getattr(owner, name), []
 
     def interrupted(self, *args, **kwargs):
@@ -495,6 +496,24 @@ def test_cli_track_restarts_from_an_unusable_checkpoint(tmp_path, shared_data, c
         assert len(warned) == 1 and str(ckpt) in warned[0], (name, warned)
         assert np.allclose(np.load(out / "joints.npy"), expected, atol=1e-6), name
         assert not ckpt.exists()
+
+
+def test_track_folder_and_body_tracker_fit_report_the_same_poses(tmp_path, shared_data, body, prior):
+    """The library's whole-take fit and ``hcap body track`` run the same passes and refinement (every
+    pass's pose refined, the chosen pass recorded): the same poses and pass per frame."""
+    d, cfg = _small_clip(tmp_path, shared_data, frames=6)
+    track_folder(d / "depth", d / "intrinsics.json", tmp_path / "out", config_path=cfg)
+    cam = Camera.load(d / "intrinsics.json")
+    config = load_config(TrackConfig, cfg)
+    segs, seg, floor = [], None, None
+    for f in sorted((d / "depth").glob("*.png")):
+        seg = segment_person(cv2.imread(str(f), cv2.IMREAD_UNCHANGED), cam, config.depth, floor=floor, previous=seg)
+        floor = seg.floor if floor is None else floor
+        segs.append(seg)
+    tr = BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior), config).fit(segs)
+    with np.load(tmp_path / "out" / "pose.npz") as z:
+        assert np.allclose(z["q_per_frame"], tr.poses_, atol=1e-9)
+        assert np.array_equal(z["pass_index"], tr.pass_index_) and len(set(tr.pass_index_.tolist())) > 1
 
 
 def test_cli_track_runs_torch_on_the_threads_asked_and_restores_them(tmp_path, shared_data, monkeypatch):
@@ -644,6 +663,35 @@ def test_choose_pose_prefers_the_pose_the_depth_shows(body, prior, arm_out_frame
     assert tr.choose_pose(seg, [q_gt, q_lost], key=3) == 0
     assert tr._rng.bit_generator.state == state
     assert tr.choose_pose(seg, [q_lost]) == 0
+
+
+def test_refine_best_reports_the_refined_candidate_the_depth_and_prior_favour(body, prior, arm_out_frame):
+    """Of two passes' poses, one with the arm where a lost arm sits, the refinement reports the
+    refined true one, in either order, and each refined pose is what refine() makes of it."""
+    cam = Camera.load(arm_out_frame / "intrinsics.json")
+    q_gt = np.load(arm_out_frame / "gt_pose.npz")["q_camera"][0]
+    seg = segment_person(cv2.imread(str(arm_out_frame / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED), cam)
+    pe = PosePriorEnergy.from_pose_prior(prior)
+
+    def tracker():   # (refinements draw the frame's points from the tracker's generator: fresh ones)
+        return BodyTracker(body, cam, pe, TrackConfig())
+
+    tr = tracker()
+    limb = tr._limbs[list(tr.config.reseed_limbs).index("LeftShoulder")]
+    q_lost = q_gt.copy()
+    q_lost[limb.columns.numpy()] = limb.angles[0].numpy()
+    hand = body.joint_index("LeftHand")
+    gt = np.load(arm_out_frame / "gt_joints.npy")[0]
+    q, k = tr.refine_best(seg, [q_lost, q_gt], key=4)
+    same = tracker()
+    refined = [same.refine(seg, q_lost), same.refine(seg, q_gt)]
+    assert k == 1 and np.array_equal(q, refined[1])
+    assert np.linalg.norm(tr.joints(q[None])[0, hand] - gt[hand]) < 0.05
+    assert np.linalg.norm(tr.joints(refined[0][None])[0, hand] - gt[hand]) > 0.15   # refined, still lost
+    q2, k2 = tracker().refine_best(seg, [q_gt, q_lost], key=4)
+    assert k2 == 0 and np.linalg.norm(tr.joints(q2[None])[0, hand] - gt[hand]) < 0.05
+    q1, k1 = tracker().refine_best(seg, [q_lost])
+    assert k1 == 0 and np.array_equal(q1, tracker().refine(seg, q_lost))
 
 
 def test_first_frame_reseeding_finds_the_limbs_the_rest_pose_left(body, prior, tmp_path, shared_data):

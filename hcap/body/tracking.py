@@ -103,6 +103,13 @@ class TrackConfig:
     # 30.9 (0).  In the tracking itself 0.3 gave 32.6 mm: better on most windows, but two lost a limb
     # for good (indian_14 from 740: 22.6 -> 45.1 mm).
     refine_tangent_weight: float = 0.3
+    # ... and every pass's pose of a frame is refined, the frame reporting the refined pose of lowest
+    # energy with the prior at polish_prior_weight (data terms, limits and that prior: no smoothness;
+    # BodyTracker.refine_best); False refines only the pose the data terms chose among the passes.  On
+    # the 23 dev windows (session 7's passes' outputs): 30.5 -> 29.7 mm, 19 windows better, at the
+    # refinement's cost times the passes (~1.4x the offline time).  Choosing by that energy before
+    # refining only the chosen pose: 30.4 mm.
+    refine_every_pass: bool = True
     # Joints held at the prior's mean instead of fitted: at 320x240 a hand is ~6x12 pixels, so finger
     # and thumb angles are not observable, and the zero-length hip bones (LHipJoint/RHipJoint) and the
     # second neck bone only duplicate the rotations of their neighbours.
@@ -943,6 +950,29 @@ class BodyTracker:
         return self._weak_prior_fit(seg, q, q_prev, q_prev2, self.config.refine_iterations,
                                     tangent_weight=self.config.refine_tangent_weight)
 
+    def refine_best(self, seg: PersonSegment, candidates, q_prev: np.ndarray | None = None,
+                    q_prev2: np.ndarray | None = None, key: int = 0) -> tuple[np.ndarray, int]:
+        """Each candidate pose (D,) of one frame (the passes' poses) refined (:meth:`refine`), and the
+        refined pose of lowest weak-prior energy with its index: the data terms and joint limits at
+        correspondences found at the pose (on points drawn as :meth:`choose_pose` draws them, keyed by
+        ``key``) plus the prior at ``polish_prior_weight``; no smoothness (``q_prev``/``q_prev2`` are
+        each refinement's).  A refinement starts from where a pass left the limbs, so one pass's
+        wrong basin is refined out of less often than chosen against (``refine_every_pass``)."""
+        refined = [self.refine(seg, q, q_prev, q_prev2) for q in candidates]
+        if len(refined) == 1:
+            return refined[0], 0
+        frame = self.frame_data(seg, np.random.default_rng([int(self.config.seed), int(key)]))
+        weight = self.config.polish_prior_weight if self._polishes() else self.config.weights.prior
+        scores = []
+        for q in refined:
+            e = self.frame_energy(frame, q, prior=False)
+            if self.prior is not None and weight > 0:
+                with torch.no_grad():
+                    e += weight * float(self.prior.residuals(torch.from_numpy(np.asarray(q, np.float32))).square().sum())
+            scores.append(e)
+        k = int(np.argmin(scores))
+        return refined[k], k
+
     def _weak_prior_fit(self, seg: PersonSegment, q_init: np.ndarray, q_prev: np.ndarray | None,
                         q_prev2: np.ndarray | None, iterations: int, frame: FrameData | None = None,
                         tangent_weight: float | None = None) -> np.ndarray:
@@ -1389,7 +1419,9 @@ class BodyTracker:
         ``passes`` > 1 (and no ``q_start``: a whole take) the take is tracked again, backwards first
         (:func:`pass_plan`), and each frame keeps the best pass's fit (:class:`TrackingPass`);
         ``pass_index_`` (F,) says which pass each frame's fit is from (0: the first, forward).  Then
-        (a whole take) each reported pose is refined (:meth:`refine`; ``fits_[i].estimate``).
+        (a whole take) each reported pose is refined (:meth:`refine`; ``fits_[i].estimate``), or with
+        ``refine_every_pass`` every pass's pose of the frame, the best refined one reported
+        (:meth:`refine_best`; its pass in ``pass_index_``), as :func:`track_folder` does.
         """
         segments = list(segments)
         seq = BodySequence(self, q_start)
@@ -1399,18 +1431,28 @@ class BodyTracker:
                 raise ValueError("the first frame has no person")
             fits.append(seq.step(seg))
         chosen = np.zeros(len(fits), np.int64)
+        # Each pass's fit of each frame (None where it saw no person): the refinement's candidates.
+        candidates = [[f if f.tracked else None for f in fits]]
         if q_start is None and len(fits) > 1:
             for p, (order, seed) in enumerate(pass_plan(self.config.passes, len(fits), self.config.seed), start=1):
                 other = TrackingPass(pass_tracker(self, seed))
+                candidates.append([None] * len(fits))
                 for i in order:
                     fit = other.step(i, segments[i], fits[i].estimate, fits[i].tracked)
+                    if other.last is not None and other.last.tracked:
+                        candidates[p][i] = other.last
                     if fit is not None:
                         fits[i], chosen[i] = fit, p
         if q_start is None and self.config.refine_iterations > 0:
             for i, seg in enumerate(segments):
                 if seg is not None and fits[i].tracked:
-                    q = self.refine(seg, fits[i].estimate, fits[i - 1].estimate if i else None,
-                                    fits[i - 2].estimate if i > 1 else None)
+                    prev = (fits[i - 1].estimate if i else None, fits[i - 2].estimate if i > 1 else None)
+                    passes = [p for p in range(len(candidates)) if candidates[p][i] is not None]
+                    if self.config.refine_every_pass and len(passes) > 1:
+                        q, k = self.refine_best(seg, [candidates[p][i].estimate for p in passes], *prev, key=i)
+                        fits[i], chosen[i] = candidates[passes[k]][i], passes[k]
+                    else:
+                        q = self.refine(seg, fits[i].estimate, *prev)
                     fits[i] = replace(fits[i], q_polished=q)
         self.poses_ = np.stack([f.estimate for f in fits]) if fits else np.zeros((0, self.body.pose_dim))
         self.fits_ = fits
@@ -1487,17 +1529,20 @@ class TrackingPass:
     def __init__(self, tracker: "BodyTracker", q_start: np.ndarray | None = None,
                  last_estimate: np.ndarray | None = None):
         self.sequence = BodySequence(tracker, q_start, last_estimate=last_estimate)
+        self.last: FrameFit | None = None   # this pass's fit of the last frame stepped (None: no person)
 
     def step(self, index: int, seg: PersonSegment | None, reported_pose: np.ndarray,
              reported_tracked: bool = True) -> "FrameFit | None":
         """This pass's fit of frame ``index`` (person ``seg``, None for none) when it is the better
-        one, else None (``reported_pose`` (D,), from the earlier passes, stays)."""
+        one, else None (``reported_pose`` (D,), from the earlier passes, stays); ``last`` is the fit
+        either way."""
         seq = self.sequence
+        self.last = None
         if seg is None:
             if seq.q_prev is not None:
                 seq.step(None)       # held, as the first pass holds
             return None
-        fit = seq.step(seg)
+        fit = self.last = seq.step(seg)
         if not reported_tracked:     # the earlier passes held a pose here; this one saw a person
             return fit
         return fit if seq.tracker.choose_pose(seg, [reported_pose, fit.estimate], key=index) == 1 else None
@@ -1624,7 +1669,8 @@ def _fingerprint(files, camera: Camera, config: TrackConfig, body_name: str, pri
     return h.hexdigest()[:16]
 
 
-def _read_checkpoint(path, fingerprint: str, pose_dim: int, n_files: int, meta_keys: tuple) -> dict | None:
+def _read_checkpoint(path, fingerprint: str, pose_dim: int, n_files: int, meta_keys: tuple, n_passes: int,
+                     cand_keys: tuple) -> dict | None:
     """The arrays of ``track_folder``'s checkpoint when it can be resumed from, else None with a warning
     saying why (another input or other settings, a truncated or incomplete file): the run then starts
     from frame 0 and overwrites it, as an interrupted run must never stop a new one."""
@@ -1632,7 +1678,8 @@ def _read_checkpoint(path, fingerprint: str, pose_dim: int, n_files: int, meta_k
     from hcap.io.arrays import read_npz
 
     try:
-        z = read_npz(path, "a body-tracking checkpoint", required=("fingerprint", "q", *meta_keys))
+        z = read_npz(path, "a body-tracking checkpoint",
+                     required=("fingerprint", "q", *meta_keys, "cand_q", *("cand_" + k for k in cand_keys)))
     except InputError as exc:
         log.warning("%s; starting from frame 0", exc)
         return None
@@ -1641,7 +1688,9 @@ def _read_checkpoint(path, fingerprint: str, pose_dim: int, n_files: int, meta_k
         return None
     n = len(z["q"])
     shapes_ok = (z["q"].shape == (n, pose_dim) and n <= n_files and all(len(z[k]) == n for k in meta_keys)
-                 and ("q_track" not in z or z["q_track"].shape == (n, pose_dim)))
+                 and ("q_track" not in z or z["q_track"].shape == (n, pose_dim))
+                 and z["cand_q"].shape == (n_passes, n, pose_dim) and all(z["cand_" + k].shape == (n_passes, n)
+                                                                          for k in cand_keys))
     if "pass_index" in z:   # a later pass's state (TrackConfig.passes)
         rows = ("pass_q_track", "pass_last_estimate")
         shapes_ok = (shapes_ok and n == n_files and all(k in z for k in ("pass_done", *rows))
@@ -1660,9 +1709,10 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     """Track a folder of uint16 depth frames; write ``joints.npy``, ``pose.npz``, ``motion.bvh`` to ``out_dir``.
 
     Offline: ``TrackConfig.passes`` passes over the frames (forward, backward, forward with another
-    seed; each frame reports the pass whose pose explains its depth best), then the refinement of
-    each reported pose (``refine_iterations``) and the smoothing over time (``output_smoothing_frames``);
-    ``passes`` overrides the config's.
+    seed; each frame reports the pass whose pose explains its depth best), then the refinement
+    (``refine_iterations``; of every pass's pose of a frame, reporting the best refined one, with
+    ``refine_every_pass``) and the smoothing over time (``output_smoothing_frames``); ``passes``
+    overrides the config's.
 
     A checkpoint (``out_dir/track_checkpoint.npz``, written atomically every ``checkpoint_every``
     frames) lets an interrupted run resume from its last finished frame, when the input, the
@@ -1726,12 +1776,17 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     q_track_done = q_done   # the tracked poses (FrameFit.q) behind the reported ones (see TrackConfig polish)
     meta = {"tracked": [], "energy": [], "icp_rms_m": [], "reseeded": [], "unexplained": [], "relocated": [], "head": [],
             "pass": []}   # per frame, of the fit reported: which pass it is from (TrackConfig.passes)
+    # Each pass's pose and record of each frame: the refinement's candidates (TrackConfig.refine_every_pass).
+    n_passes = max(1, cfg.passes)
+    cand_keys = ("tracked", "energy", "icp_rms_m", "reseeded", "unexplained", "relocated")
+    cand_q = np.zeros((n_passes, len(files), D))
+    cand = {k: np.zeros((n_passes, len(files))) for k in cand_keys}
     floor = None
     # The later passes (TrackConfig.passes): the one under way (1, 2, ...; 0 before them), the frames it
     # finished, its last two tracked poses and its last estimate.
     pass_index, pass_done, pass_q_track, pass_last = 0, 0, np.zeros((0, D)), np.zeros((0, D))
     if ckpt.is_file() and not restart:
-        z = _read_checkpoint(ckpt, fp, D, len(files), tuple(meta))
+        z = _read_checkpoint(ckpt, fp, D, len(files), tuple(meta), n_passes, cand_keys)
         if z is not None:
             q_done = z["q"]
             q_track_done = z["q_track"] if "q_track" in z else q_done
@@ -1744,6 +1799,10 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
             if "pass_index" in z:
                 pass_index, pass_done = int(z["pass_index"]), int(z["pass_done"])
                 pass_q_track, pass_last = z["pass_q_track"], z["pass_last_estimate"]
+            n = len(q_done)
+            cand_q[:, :n] = z["cand_q"]
+            for k in cand_keys:
+                cand[k][:, :n] = z["cand_" + k]
             if pass_index:
                 stage = f"pass {pass_index + 1} of {cfg.passes}" if pass_index < max(1, cfg.passes) else "the refinement"
                 log.info("resuming %s after %d of its frames (%s)", stage, pass_done, ckpt)
@@ -1762,10 +1821,12 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
             last = [] if sequence is None or sequence.last_estimate is None else [sequence.last_estimate]
             extra = dict(pass_index=np.array(pass_index), pass_done=np.array(pass_done),
                          pass_q_track=np.asarray(rows).reshape(-1, D), pass_last_estimate=np.asarray(last).reshape(-1, D))
+        n = len(poses)
         save_npz_atomic(ckpt, fingerprint=np.array(fp), q=np.asarray(poses).reshape(-1, D),
                         q_track=np.asarray(tracked_poses).reshape(-1, D),
                         floor=np.array([] if floor is None else [*floor.normal, floor.offset]),
-                        **{k: np.asarray(v, dtype=np.float64) for k, v in meta.items()}, **extra)
+                        **{k: np.asarray(v, dtype=np.float64) for k, v in meta.items()}, **extra,
+                        cand_q=cand_q[:, :n], **{"cand_" + k: v[:, :n] for k, v in cand.items()})
 
     def segment(i: int, previous):
         # The camera stands still: the floor found once serves every later frame.
@@ -1796,8 +1857,12 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
         fit = seq.step(seg)
         poses.append(fit.estimate)
         tracked_poses.append(fit.q)
-        for k, v in _fit_record(fit, seg, 0).items():
+        record = _fit_record(fit, seg, 0)
+        for k, v in record.items():
             meta[k].append(v)
+        cand_q[0, i] = fit.estimate
+        for k in cand_keys:
+            cand[k][0, i] = record[k]
         if (i + 1) % checkpoint_every == 0:
             save_checkpoint()
     if not poses:
@@ -1817,6 +1882,12 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                       total=len(order), disable=None):
             seg = prev_seg = segment_or_none(i, prev_seg)
             fit = later.step(i, seg, poses[i], meta["tracked"][i] > 0.5)
+            cand["tracked"][p, i] = 0.0
+            if later.last is not None:
+                record = _fit_record(later.last, seg, p)
+                cand_q[p, i] = later.last.estimate
+                for k in cand_keys:
+                    cand[k][p, i] = record[k]
             if fit is not None:
                 poses[i] = fit.estimate
                 for k, v in _fit_record(fit, seg, p).items():
@@ -1834,7 +1905,15 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                       disable=None):
             seg = prev_seg = segment_or_none(i, prev_seg)
             if seg is not None and meta["tracked"][i] > 0.5:
-                poses[i] = tracker.refine(seg, poses[i], poses[i - 1] if i else None, poses[i - 2] if i > 1 else None)
+                prev = (poses[i - 1] if i else None, poses[i - 2] if i > 1 else None)
+                seen = [p for p in range(n_passes) if cand["tracked"][p, i] > 0.5]
+                if cfg.refine_every_pass and len(seen) > 1:
+                    poses[i], k = tracker.refine_best(seg, [cand_q[p, i] for p in seen], *prev, key=i)
+                    for key in cand_keys:
+                        meta[key][i] = float(cand[key][seen[k], i])
+                    meta["pass"][i] = float(seen[k])
+                else:
+                    poses[i] = tracker.refine(seg, poses[i], *prev)
             pass_done += 1
             if pass_done % checkpoint_every == 0:
                 save_checkpoint()
