@@ -106,9 +106,9 @@ class TrackConfig:
     # ... and every pass's pose of a frame is refined, the frame reporting the refined pose of lowest
     # energy with the prior at polish_prior_weight (data terms, limits and that prior: no smoothness;
     # BodyTracker.refine_best); False refines only the pose the data terms chose among the passes.  On
-    # the 23 dev windows (session 7's passes' outputs): 30.5 -> 29.7 mm, 19 windows better, at the
-    # refinement's cost times the passes (~1.4x the offline time).  Choosing by that energy before
-    # refining only the chosen pose: 30.4 mm.
+    # the 23 dev windows end to end 31.2 -> 30.1 mm, 19 windows better (on session 7's passes' outputs
+    # 30.5 -> 29.7), at the refinement's cost times the passes (hcap body track ~1.3x the time).
+    # Choosing by that energy but refining only the chosen pose: 30.4 mm.
     refine_every_pass: bool = True
     # Joints held at the prior's mean instead of fitted: at 320x240 a hand is ~6x12 pixels, so finger
     # and thumb angles are not observable, and the zero-length hip bones (LHipJoint/RHipJoint) and the
@@ -956,8 +956,8 @@ class BodyTracker:
         refined pose of lowest weak-prior energy with its index: the data terms and joint limits at
         correspondences found at the pose (on points drawn as :meth:`choose_pose` draws them, keyed by
         ``key``) plus the prior at ``polish_prior_weight``; no smoothness (``q_prev``/``q_prev2`` are
-        each refinement's).  A refinement starts from where a pass left the limbs, so one pass's
-        wrong basin is refined out of less often than chosen against (``refine_every_pass``)."""
+        each refinement's).  A pass with a limb in a wrong basin can explain the depth best before
+        the refinement and worse after it, which choosing first misses (``refine_every_pass``)."""
         refined = [self.refine(seg, q, q_prev, q_prev2) for q in candidates]
         if len(refined) == 1:
             return refined[0], 0
