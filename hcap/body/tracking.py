@@ -973,6 +973,15 @@ class BodyTracker:
         k = int(np.argmin(scores))
         return refined[k], k
 
+    def refine_frame(self, seg: PersonSegment, chosen: np.ndarray, candidates, q_prev: np.ndarray | None = None,
+                     q_prev2: np.ndarray | None = None, key: int = 0) -> tuple[np.ndarray, int | None]:
+        """The offline refinement of one frame, as :func:`track_folder` and :meth:`fit` make it: with
+        ``refine_every_pass`` and several passes' poses (``candidates``, each (D,)), :meth:`refine_best`
+        of them and the index of the one reported; else :meth:`refine` of the ``chosen`` pose (D,) and None."""
+        if self.config.refine_every_pass and len(candidates) > 1:
+            return self.refine_best(seg, candidates, q_prev, q_prev2, key=key)
+        return self.refine(seg, chosen, q_prev, q_prev2), None
+
     def _weak_prior_fit(self, seg: PersonSegment, q_init: np.ndarray, q_prev: np.ndarray | None,
                         q_prev2: np.ndarray | None, iterations: int, frame: FrameData | None = None,
                         tangent_weight: float | None = None) -> np.ndarray:
@@ -1448,11 +1457,10 @@ class BodyTracker:
                 if seg is not None and fits[i].tracked:
                     prev = (fits[i - 1].estimate if i else None, fits[i - 2].estimate if i > 1 else None)
                     passes = [p for p in range(len(candidates)) if candidates[p][i] is not None]
-                    if self.config.refine_every_pass and len(passes) > 1:
-                        q, k = self.refine_best(seg, [candidates[p][i].estimate for p in passes], *prev, key=i)
+                    q, k = self.refine_frame(seg, fits[i].estimate, [candidates[p][i].estimate for p in passes], *prev,
+                                             key=i)
+                    if k is not None:
                         fits[i], chosen[i] = candidates[passes[k]][i], passes[k]
-                    else:
-                        q = self.refine(seg, fits[i].estimate, *prev)
                     fits[i] = replace(fits[i], q_polished=q)
         self.poses_ = np.stack([f.estimate for f in fits]) if fits else np.zeros((0, self.body.pose_dim))
         self.fits_ = fits
@@ -1907,13 +1915,11 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
             if seg is not None and meta["tracked"][i] > 0.5:
                 prev = (poses[i - 1] if i else None, poses[i - 2] if i > 1 else None)
                 seen = [p for p in range(n_passes) if cand["tracked"][p, i] > 0.5]
-                if cfg.refine_every_pass and len(seen) > 1:
-                    poses[i], k = tracker.refine_best(seg, [cand_q[p, i] for p in seen], *prev, key=i)
+                poses[i], k = tracker.refine_frame(seg, poses[i], [cand_q[p, i] for p in seen], *prev, key=i)
+                if k is not None:   # the pass reported is the one refined best: its record
                     for key in cand_keys:
                         meta[key][i] = float(cand[key][seen[k], i])
                     meta["pass"][i] = float(seen[k])
-                else:
-                    poses[i] = tracker.refine(seg, poses[i], *prev)
             pass_done += 1
             if pass_done % checkpoint_every == 0:
                 save_checkpoint()
