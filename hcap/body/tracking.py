@@ -962,14 +962,7 @@ class BodyTracker:
         if len(refined) == 1:
             return refined[0], 0
         frame = self.frame_data(seg, np.random.default_rng([int(self.config.seed), int(key)]))
-        weight = self.config.polish_prior_weight if self._polishes() else self.config.weights.prior
-        scores = []
-        for q in refined:
-            e = self.frame_energy(frame, q, prior=False)
-            if self.prior is not None and weight > 0:
-                with torch.no_grad():
-                    e += weight * float(self.prior.residuals(torch.from_numpy(np.asarray(q, np.float32))).square().sum())
-            scores.append(e)
+        scores = [self.frame_energy(frame, q, prior_weight=self._weak_prior_weight()) for q in refined]
         k = int(np.argmin(scores))
         return refined[k], k
 
@@ -990,10 +983,15 @@ class BodyTracker:
         term when both poses before are given: what :meth:`polish` and :meth:`refine` iterate.  With
         ``q_prev`` None (a take's first frame) the fit is still a later frame's (its gates and that many
         iterations), against ``q_init`` itself, without the smoothness term."""
-        weight = self.config.polish_prior_weight if self._polishes() else None
         first = q_prev is None
         return self.fit_frame(seg, q_init if first else q_prev, None if first else q_prev2, q_init=q_init,
-                              frame=frame, prior_weight=weight, iterations=iterations, tangent_weight=tangent_weight).q
+                              frame=frame, prior_weight=self._weak_prior_weight(), iterations=iterations,
+                              tangent_weight=tangent_weight).q
+
+    def _weak_prior_weight(self) -> float | None:
+        """The prior weight of the polish and the refinement: ``polish_prior_weight``, or None (the
+        config's) when the polish is off."""
+        return self.config.polish_prior_weight if self._polishes() else None
 
     def frame_data(self, seg: PersonSegment, rng: np.random.Generator | None = None) -> "FrameData":
         """What every iteration of a frame's fit reads: sampled points, a KD-tree of all points, the
@@ -1053,15 +1051,17 @@ class BodyTracker:
         return d2m, m2d, sil_sub, lin
 
     def frame_energy(self, frame: FrameData, q: np.ndarray, q_prev: np.ndarray | None = None,
-                     q_prev2: np.ndarray | None = None, prior: bool = True) -> float:
+                     q_prev2: np.ndarray | None = None, prior: bool = True, prior_weight: float | None = None) -> float:
         """The energy at pose ``q`` (D,) with correspondences found at ``q`` (compares poses of one
-        frame); ``prior=False`` leaves the pose prior out (how well a pose explains the data)."""
+        frame); ``prior=False`` leaves the pose prior out (how well a pose explains the data),
+        ``prior_weight`` replaces the config's."""
         qt = torch.from_numpy(np.asarray(q, np.float32))
         d2m, m2d, sil_sub, lin = self._matches(qt, frame, self.config.max_match_m)
         qp = torch.from_numpy(np.asarray(q_prev, np.float32)) if q_prev is not None else None
         qp2 = torch.from_numpy(np.asarray(q_prev2, np.float32)) if q_prev2 is not None else None
         with torch.no_grad():
-            fn = self._residual_fn(d2m, m2d, (frame.silhouette, sil_sub, lin), qp, qp2, with_prior=prior)
+            fn = self._residual_fn(d2m, m2d, (frame.silhouette, sil_sub, lin), qp, qp2, with_prior=prior,
+                                   prior_weight=prior_weight)
             return float(fn(qt).square().sum())
 
     def choose_pose(self, seg: PersonSegment, poses, key: int = 0) -> int:
@@ -1891,14 +1891,14 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
             seg = prev_seg = segment_or_none(i, prev_seg)
             fit = later.step(i, seg, poses[i], meta["tracked"][i] > 0.5)
             cand["tracked"][p, i] = 0.0
-            if later.last is not None:
+            if later.last is not None:   # (fit, when not None, is later.last)
                 record = _fit_record(later.last, seg, p)
                 cand_q[p, i] = later.last.estimate
                 for k in cand_keys:
                     cand[k][p, i] = record[k]
             if fit is not None:
                 poses[i] = fit.estimate
-                for k, v in _fit_record(fit, seg, p).items():
+                for k, v in record.items():
                     meta[k][i] = v
             pass_done += 1
             if pass_done % checkpoint_every == 0:
