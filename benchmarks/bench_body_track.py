@@ -74,7 +74,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--clip", default="mocap/cmu_3dsmax/bvh11_131_03.bvh", help="held out from the prior")
     ap.add_argument("--start", type=int, default=120, help="first source frame (skips the T-pose frames)")
-    # The target is on 2 cores; 1 thread (what hcap capture uses, leaving the other core to the face)
+    # The target is on 2 cores; 1 thread (what hcap capture and hcap body track use by default)
     # is timed beside it.  Session 8: 2 threads 1.05-1.2x faster on an idle host, 5-8x slower by the mean
     # with the other core busy (--busy; session 4, on a loaded host: ~7x slower).
     ap.add_argument("--threads", default="2,1", help="torch thread counts timed in turn, e.g. 2,1")
@@ -127,7 +127,7 @@ def main() -> None:
                 tracker = BodyTracker(body, camera, PosePriorEnergy.from_pose_prior(prior), TrackConfig())
                 runs[t].append(dict(run(tracker, raws, camera, TrackConfig().depth, gt), frames=len(raws), threads=t))
         if args.busy:
-            # A second torch thread gains ~1.1x on an idle machine; with the other core taken by
+            # A second torch thread gains 1.05-1.2x on an idle machine; with the other core taken by
             # another program, torch's threads wait on each other.  One run per count beside a
             # process that spins.
             import multiprocessing
