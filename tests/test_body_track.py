@@ -24,8 +24,8 @@ from hcap.body.model import SkinnedBody
 from hcap.body.prior import PosePrior
 from hcap.body.synth import SynthConfig, synthesize
 from hcap.body.tracking import (BodyTracker, SkinningJacobian, TrackConfig, facing_camera_rotation,
-                                forward_kinematics_by_doubling, rotation_derivatives, so3_left_jacobian, track_folder,
-                                visible_vertices, world_from_camera)
+                                forward_kinematics_by_doubling, pose_transforms, rotation_derivatives, so3_left_jacobian,
+                                track_folder, visible_vertices, world_from_camera)
 from hcap.camera import Camera
 from hcap.cli import main
 from hcap.config import load_config
@@ -229,7 +229,11 @@ def test_skinning_jacobian_equals_jacfwd(body):
     sj = SkinningJacobian(body, vidx)
     q = torch.randn(body.pose_dim) * 0.4
     q[3:6] = torch.tensor([3.0, 0.2, -0.1])
+    q[9:12] = 1e-6                                                 # a joint near rest: the Taylor branch
     v, d = sj(q)
+    # The one-pose float64 path (_plain_transforms) and the batched torch one agree.
+    for plain, batched in zip(sj.transforms(q), (x[0] for x in pose_transforms(body, q[None]))):
+        assert torch.allclose(plain, batched, atol=1e-6)
     ref_v = body(q[None]).vertices[0, vidx]
     ref_d = torch.func.jacfwd(lambda x: body(x[None]).vertices[0, vidx])(q)
     assert torch.allclose(v, ref_v, atol=1e-5)

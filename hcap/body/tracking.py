@@ -422,6 +422,12 @@ class SkinningJacobian:
         self.subtree = subtree
         self.rest_h = torch.cat([body.rest_vertices[vertex_index].float(), torch.ones(len(vertex_index), 1)], 1)
         self.phi = skinning_design_matrix(w, body.rest_vertices[vertex_index])
+        # The skeleton for _plain_transforms (float64 numpy): rest joints, offsets from the parents,
+        # and the pointer-doubling plan of forward_kinematics_by_doubling.
+        rest = body.rest_joints.double().numpy()
+        self._rest_np = rest
+        self._offsets_np = rest - np.where(np.array(par)[:, None] >= 0, rest[np.maximum(par, 0)], 0.0)
+        self._plan_np = [a.numpy() for a in _doubling_plan(tuple(par))]
 
     def transforms(self, q: torch.Tensor):
         """(axis-angles (J, 3), rotations (J, 3, 3), global transforms (J, 4, 4), skinning transforms
@@ -431,7 +437,7 @@ class SkinningJacobian:
         key = q.numpy().tobytes() if plain else None
         if key is not None and self._last is not None and self._last[0] == key:
             return self._last[1]
-        out = self._transforms(q)
+        out = self._plain_transforms(q.numpy()) if plain else self._transforms(q)
         if key is not None:
             self._last = (key, out)
         return out
@@ -439,6 +445,39 @@ class SkinningJacobian:
     def _transforms(self, q: torch.Tensor):
         aa, R, G, A = pose_transforms(self.body, q[None])
         return aa[0], R[0], G[0], A[0]
+
+    def _plain_transforms(self, q: np.ndarray):
+        """:meth:`_transforms` of one pose (D,) with no gradient, in float64 numpy (returned as
+        float32 tensors): on 31 joints each torch op's dispatch costs more than its arithmetic, and
+        numpy's per-call cost is a fifth of it (0.16 against 0.73 ms a pose, measured in session 9;
+        tested equal to :func:`pose_transforms`).  Rodrigues' formula as
+        :func:`hcap.body.lbs.axis_angle_to_matrix`, the tree as :func:`forward_kinematics_by_doubling`."""
+        J = len(self.parents)
+        q = np.asarray(q, np.float64)
+        aa = q[3:].reshape(J, 3)
+        t2 = (aa * aa).sum(-1)
+        small = t2 < 1e-8
+        t2s = np.where(small, 1.0, t2)
+        t = np.sqrt(t2s)
+        a = np.where(small, 1.0 - t2 / 6.0, np.sin(t) / t)
+        b = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(t)) / t2s)
+        K = np.zeros((J, 3, 3))
+        K[:, 2, 1], K[:, 0, 2], K[:, 1, 0] = aa[:, 0], aa[:, 1], aa[:, 2]
+        K[:, 1, 2], K[:, 2, 0], K[:, 0, 1] = -aa[:, 0], -aa[:, 1], -aa[:, 2]
+        R = np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
+        # Slot J is the identity, the "ancestor" of the root (as in forward_kinematics_by_doubling).
+        P = np.zeros((J + 1, 4, 4))
+        P[:J, :3, :3] = R
+        P[:J, :3, 3] = self._offsets_np
+        P[0, :3, 3] += q[:3]
+        P[:, 3, 3] = 1.0
+        P[J, :3, :3] = np.eye(3)
+        for anc in self._plan_np:
+            P = P[anc] @ P
+        G = P[:J]
+        A = G[:, :3, :].copy()
+        A[:, :, 3] -= np.einsum("jab,jb->ja", G[:, :3, :3], self._rest_np)
+        return tuple(torch.from_numpy(x.astype(np.float32)) for x in (aa, R, G, A))
 
     def posed(self, q: torch.Tensor, phi: torch.Tensor | None = None) -> torch.Tensor:
         """Posed positions (K, 3) at pose ``q`` (D,), differentiable; with ``phi``, of the vertices of
@@ -460,7 +499,8 @@ class SkinningJacobian:
             K = rest_h.shape[0]
             J = R.shape[0]
             X = (rest_h @ A.reshape(J * 3, 4).T).reshape(K, J, 3)   # each bone's image of each vertex
-            v = (weights[..., None] * X).sum(1)
+            wX = weights[..., None] * X                                   # (K, J, 3)
+            v = wX.sum(1)
             Rg, tg = G[:, :3, :3], G[:, :3, 3]
             Rp = torch.cat([torch.eye(3)[None], Rg[self.parents[1:]]], 0)
             sub = self.subtree
@@ -471,7 +511,7 @@ class SkinningJacobian:
             axes = Rp @ so3_left_jacobian(aa)
             # rel[j, k] = Σ_{l ∈ subtree(j)} w_kl X_kl − m_kj t_j: the part of vertex k that joint j
             # turns, relative to the joint (one (J', J) x (J, 3K) product).
-            wX = (weights[..., None] * X).permute(1, 0, 2).reshape(J, K * 3)
+            wX = wX.permute(1, 0, 2).reshape(J, K * 3)
             mass = sub @ weights.T                                         # (J', K)
             rel = (sub @ wX).reshape(Jn, K, 3) - mass[..., None] * tg[:, None]
             # d v_k / d θ_ja = axis_ja × rel_jk = [axis_ja]x rel_jk: per joint, the three axes' cross
