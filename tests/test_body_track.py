@@ -23,7 +23,7 @@ from hcap.body.lbs import axis_angle_to_matrix
 from hcap.body.model import SkinnedBody
 from hcap.body.prior import PosePrior
 from hcap.body.synth import SynthConfig, synthesize
-from hcap.body.tracking import (BodyTracker, SkinningJacobian, TrackConfig, facing_camera_rotation,
+from hcap.body.tracking import (BodyTracker, SkinningJacobian, TrackConfig, choose_passes, facing_camera_rotation,
                                 forward_kinematics_by_doubling, pose_transforms, rotation_derivatives, so3_left_jacobian,
                                 track_folder, visible_vertices, world_from_camera)
 from hcap.camera import Camera
@@ -431,8 +431,8 @@ def test_cli_track_resumes_in_a_later_stage(stage, tmp_path, shared_data, caplog
     d, cfg = _small_clip(tmp_path, shared_data, frames=6)
     track_folder(d / "depth", d / "intrinsics.json", tmp_path / "whole", config_path=cfg)
     whole = np.load(tmp_path / "whole" / "joints.npy")
-    # (a frame's refinement refines every pass's pose: one refine_best call a frame)
-    owner, name = (tracking.TrackingPass, "step") if stage == "pass" else (tracking.BodyTracker, "refine_best")
+    # (a frame's refinement refines every pass's pose: one refine_candidates call a frame)
+    owner, name = (tracking.TrackingPass, "step") if stage == "pass" else (tracking.BodyTracker, "refine_candidates")
     original, calls = getattr(owner, name), []
 
     def interrupted(self, *args, **kwargs):
@@ -457,10 +457,12 @@ def test_cli_track_resumes_in_a_later_stage(stage, tmp_path, shared_data, caplog
         assert int(z["pass_index"]) == expected_index and int(z["pass_done"]) == 3 and len(z["q"]) == 6
     with caplog.at_level(logging.INFO, logger="hcap.body.tracking"):
         track_folder(d / "depth", d / "intrinsics.json", out, config_path=cfg, checkpoint_every=1)
-    message = "resuming pass 2 of 3 after 3 of its frames" if stage == "pass" else "resuming the refinement after 3"
+    passes = TrackConfig().passes
+    message = f"resuming pass 2 of {passes} after 3 of its frames" if stage == "pass" else "resuming the refinement after 3"
     assert any(message in r.getMessage() for r in caplog.records)
-    # Only what was left is done again: pass 2's frames 2-0 and pass 3's six, or the refinement's frames 3-5.
-    assert len(resumed_calls) == (3 + 6 if stage == "pass" else 3), len(resumed_calls)
+    # Only what was left is done again: pass 2's frames 2-0 and the six of each pass after it, or the
+    # refinement's frames 3-5.
+    assert len(resumed_calls) == (3 + 6 * (passes - 2) if stage == "pass" else 3), len(resumed_calls)
     assert np.allclose(np.load(out / "joints.npy"), whole, atol=2e-3)
 
 
@@ -944,3 +946,37 @@ def test_refinement_with_the_plane_weighted_data_term_stays_nearer_the_truth(bod
                 err[tw].append(mpjpe(tr.joints(q[None]), gt[i:i + 1]).mean_mm)
     mean = {tw: float(np.mean(e)) for tw, e in err.items()}
     assert mean[0.3] < 0.8 * mean[1.0], mean
+
+
+def test_choose_passes_finds_the_cheapest_path_and_breaks_it_at_frames_without_candidates():
+    """The Viterbi choice against brute force over every path: its cost (scores plus the weighted
+    squared joint jumps between consecutive frames) is the least, on random cases with missing
+    candidates and frames without any (-1, the path broken there)."""
+    import itertools
+
+    def cost(path, S, Jt, w):
+        c = 0.0
+        for f, p in enumerate(path):
+            if p >= 0:
+                c += S[p, f]
+                if f and path[f - 1] >= 0:
+                    c += w * ((Jt[p, f] - Jt[path[f - 1], f - 1]) ** 2).sum(-1).mean() * 1e4
+        return c
+
+    rng = np.random.default_rng(1)
+    breaks = 0
+    for _ in range(150):
+        P, F = int(rng.integers(1, 4)), int(rng.integers(1, 6))
+        S = rng.random((P, F))
+        S[rng.random((P, F)) < 0.25] = np.inf
+        Jt = rng.normal(size=(P, F, 2, 3)) * 0.1
+        w = float(rng.choice([0.0, 0.01, 1.0]))
+        got = choose_passes(S, Jt, w)
+        options = [np.flatnonzero(np.isfinite(S[:, f])).tolist() or [-1] for f in range(F)]
+        best = min(cost(path, S, Jt, w) for path in itertools.product(*options))
+        assert cost(tuple(got), S, Jt, w) == pytest.approx(best, abs=1e-9)
+        assert [g == -1 for g in got] == [opts == [-1] for opts in options]
+        breaks += sum(opts == [-1] for opts in options)
+    assert breaks > 10
+    with pytest.raises(ValueError, match="scores must have shape"):
+        choose_passes(np.zeros((2, 3)), np.zeros((2, 4, 1, 3)), 0.01)

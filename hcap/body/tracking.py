@@ -76,8 +76,10 @@ class TrackConfig:
     polish_iterations: int = 0
     # hcap body track (offline) smooths the reported poses over time by a Gaussian of this many frames
     # (smooth_poses; 0: off): each frame's fit carries the depth's noise.  On the 23 dev windows
-    # 49.4 -> 48.4 mm at 1 frame, 22 of 23 windows better (0.7: 48.5, 1.5: 49.0 mm: lag).
-    output_smoothing_frames: float = 1.0
+    # 49.4 -> 48.4 mm at 1 frame, 22 of 23 windows better (0.7: 48.5, 1.5: 49.0 mm: lag).  Session 9,
+    # on the outputs of the Viterbi choice (choice_jump_weight): 28.9 mm unsmoothed, 0.5: 28.2,
+    # 0.7: 28.0, 1: 28.4, 1.5: 30.3 (session 8's outputs: 0.7 29.8, 1: 30.1).
+    output_smoothing_frames: float = 0.7
     # hcap body track (offline) tracks the recording this many times, alternately backwards (from the
     # last frame to the first) and forwards, each pass after the first two with another seed, and
     # reports for each frame whichever pass's pose explains that frame's depth best (choose_pose: the
@@ -88,7 +90,7 @@ class TrackConfig:
     # see docs/body_tracking.md.  Offline only, at ~passes times the tracking time; 1 is the plain
     # forward tracker.  Tried: a backward pass that starts a frame from the forward pose where that
     # explains the frame better than its own prediction: 46.0 mm (it then follows the forward pass).
-    passes: int = 3
+    passes: int = 5
     # ... then (offline) each frame's reported pose is refined by this many Gauss-Newton iterations of
     # the energy with the prior at polish_prior_weight and the smoothness to the refined frames before
     # it (BodyTracker.refine; 0: off).  On the 3 passes' outputs of the 23 dev windows: 38.2 -> 34.9 mm
@@ -110,6 +112,13 @@ class TrackConfig:
     # 30.5 -> 29.7), at the refinement's cost times the passes (hcap body track ~1.3x the time).
     # Choosing by that energy but refining only the chosen pose: 30.4 mm.
     refine_every_pass: bool = True
+    # ... each pass's pose refined along its own pass (the smoothness to that pass's refined frames
+    # before), and the pass each frame reports chosen over the whole take (choose_passes: Viterbi):
+    # the refined poses' scores plus this weight times the mean squared joint displacement (cm²)
+    # between the poses reported on consecutive frames.  Frame by frame the scores of a right and
+    # a wrong limb are often within noise, while a wrong limb jumps by decimetres from the frames
+    # around it.  0: each frame's lowest score on its own.
+    choice_jump_weight: float = 0.03
     # Joints held at the prior's mean instead of fitted: at 320x240 a hand is ~6x12 pixels, so finger
     # and thumb angles are not observable, and the zero-length hip bones (LHipJoint/RHipJoint) and the
     # second neck bone only duplicate the rotations of their neighbours.
@@ -990,30 +999,29 @@ class BodyTracker:
         return self._weak_prior_fit(seg, q, q_prev, q_prev2, self.config.refine_iterations,
                                     tangent_weight=self.config.refine_tangent_weight)
 
+    def refine_candidates(self, seg: PersonSegment, candidates, previous, key: int = 0) -> tuple[list, np.ndarray]:
+        """Each candidate pose (D,) of one frame (the passes' poses) refined (:meth:`refine`) against
+        its own refined poses of the two frames before (``previous``: a ``(q_prev, q_prev2)`` per
+        candidate, either None), and the refined poses' scores (C,): the weak-prior energy, i.e. the
+        data terms and joint limits at correspondences found at the pose (on points drawn as
+        :meth:`choose_pose` draws them, keyed by ``key``) plus the prior at ``polish_prior_weight``; no
+        smoothness.  A pass with a limb in a wrong basin can explain the depth best before the
+        refinement and worse after it, which choosing first misses (``refine_every_pass``)."""
+        refined = [self.refine(seg, q, *prev) for q, prev in zip(candidates, previous)]
+        frame = self.frame_data(seg, np.random.default_rng([int(self.config.seed), int(key)]))
+        scores = np.array([self.frame_energy(frame, q, prior_weight=self._weak_prior_weight()) for q in refined])
+        return refined, scores
+
     def refine_best(self, seg: PersonSegment, candidates, q_prev: np.ndarray | None = None,
                     q_prev2: np.ndarray | None = None, key: int = 0) -> tuple[np.ndarray, int]:
-        """Each candidate pose (D,) of one frame (the passes' poses) refined (:meth:`refine`), and the
-        refined pose of lowest weak-prior energy with its index: the data terms and joint limits at
-        correspondences found at the pose (on points drawn as :meth:`choose_pose` draws them, keyed by
-        ``key``) plus the prior at ``polish_prior_weight``; no smoothness (``q_prev``/``q_prev2`` are
-        each refinement's).  A pass with a limb in a wrong basin can explain the depth best before
-        the refinement and worse after it, which choosing first misses (``refine_every_pass``)."""
-        refined = [self.refine(seg, q, q_prev, q_prev2) for q in candidates]
-        if len(refined) == 1:
-            return refined[0], 0
-        frame = self.frame_data(seg, np.random.default_rng([int(self.config.seed), int(key)]))
-        scores = [self.frame_energy(frame, q, prior_weight=self._weak_prior_weight()) for q in refined]
+        """Of the candidate poses (D,) of one frame, each refined against the same poses before
+        (``q_prev``, ``q_prev2``; :meth:`refine_candidates`), the refined pose of lowest score and
+        its index: the choice of one frame on its own (``choice_jump_weight`` 0)."""
+        if len(candidates) == 1:
+            return self.refine(seg, candidates[0], q_prev, q_prev2), 0
+        refined, scores = self.refine_candidates(seg, candidates, [(q_prev, q_prev2)] * len(candidates), key)
         k = int(np.argmin(scores))
         return refined[k], k
-
-    def refine_frame(self, seg: PersonSegment, chosen: np.ndarray, candidates, q_prev: np.ndarray | None = None,
-                     q_prev2: np.ndarray | None = None, key: int = 0) -> tuple[np.ndarray, int | None]:
-        """The offline refinement of one frame, as :func:`track_folder` and :meth:`fit` make it: with
-        ``refine_every_pass`` and several passes' poses (``candidates``, each (D,)), :meth:`refine_best`
-        of them and the index of the one reported; else :meth:`refine` of the ``chosen`` pose (D,) and None."""
-        if self.config.refine_every_pass and len(candidates) > 1:
-            return self.refine_best(seg, candidates, q_prev, q_prev2, key=key)
-        return self.refine(seg, chosen, q_prev, q_prev2), None
 
     def _weak_prior_fit(self, seg: PersonSegment, q_init: np.ndarray, q_prev: np.ndarray | None,
                         q_prev2: np.ndarray | None, iterations: int, frame: FrameData | None = None,
@@ -1027,6 +1035,11 @@ class BodyTracker:
         return self.fit_frame(seg, q_init if first else q_prev, None if first else q_prev2, q_init=q_init,
                               frame=frame, prior_weight=self._weak_prior_weight(), iterations=iterations,
                               tangent_weight=tangent_weight).q
+
+    def _refines_every_pass(self, n_passes: int) -> bool:
+        """Whether the offline refinement refines every pass's pose and chooses among them
+        (``refine_every_pass`` with more than one pass), or refines the chosen pose only."""
+        return bool(self.config.refine_every_pass) and n_passes > 1
 
     def _weak_prior_weight(self) -> float | None:
         """The prior weight of the polish and the refinement: ``polish_prior_weight``, or None (the
@@ -1492,16 +1505,28 @@ class BodyTracker:
                         candidates[p][i] = other.last
                     if fit is not None:
                         fits[i], chosen[i] = fit, p
-        if q_start is None and self.config.refine_iterations > 0:
+        if q_start is None and self.config.refine_iterations > 0 and self._refines_every_pass(len(candidates)):
+            # Every pass's pose of each frame refined along its own pass, then the passes reported
+            # chosen over the whole take (choose_passes), as track_folder does.
+            P, F, D = len(candidates), len(fits), self.body.pose_dim
+            refined, scores = np.zeros((P, F, D)), np.full((P, F), np.inf)
+            for i, seg in enumerate(segments):
+                if seg is None or not fits[i].tracked:
+                    continue
+                seen = [p for p in range(P) if candidates[p][i] is not None]
+                qs, sc = self.refine_candidates(seg, [candidates[p][i].estimate for p in seen],
+                                                [_own_previous(refined[p], scores[p], i) for p in seen], key=i)
+                refined[seen, i], scores[seen, i] = qs, sc
+            choice = choose_passes(scores, self.joints(refined.reshape(-1, D)).reshape(P, F, -1, 3),
+                                   self.config.choice_jump_weight)
+            for i in np.flatnonzero(choice >= 0):
+                p = int(choice[i])
+                fits[i], chosen[i] = replace(candidates[p][i], q_polished=refined[p, i]), p
+        elif q_start is None and self.config.refine_iterations > 0:
             for i, seg in enumerate(segments):
                 if seg is not None and fits[i].tracked:
                     prev = (fits[i - 1].estimate if i else None, fits[i - 2].estimate if i > 1 else None)
-                    passes = [p for p in range(len(candidates)) if candidates[p][i] is not None]
-                    q, k = self.refine_frame(seg, fits[i].estimate, [candidates[p][i].estimate for p in passes], *prev,
-                                             key=i)
-                    if k is not None:
-                        fits[i], chosen[i] = candidates[passes[k]][i], passes[k]
-                    fits[i] = replace(fits[i], q_polished=q)
+                    fits[i] = replace(fits[i], q_polished=self.refine(seg, fits[i].estimate, *prev))
         self.poses_ = np.stack([f.estimate for f in fits]) if fits else np.zeros((0, self.body.pose_dim))
         self.fits_ = fits
         self.pass_index_ = chosen
@@ -1633,6 +1658,63 @@ def reseed_due(recent_fits, retry_every: int) -> bool:
     every frame would cost ~50 ms each)."""
     k = max(0, int(retry_every) - 1)
     return not any(f.reseed_tried and not f.reseeded for f in (list(recent_fits)[-k:] if k else []))
+
+
+def _own_previous(refined: np.ndarray, scores: np.ndarray, i: int) -> tuple:
+    """A pass's refined poses of frames ``i - 1`` and ``i - 2`` (``refined`` (F, D)), each None where
+    that frame was not refined (``scores`` (F,) not finite, or before the first frame)."""
+    return tuple(refined[j] if j >= 0 and np.isfinite(scores[j]) else None for j in (i - 1, i - 2))
+
+
+def choose_passes(scores: np.ndarray, joints: np.ndarray, jump_weight: float) -> np.ndarray:
+    """The candidate (pass) reported for each frame (F,): the path through the frames that minimises
+    the candidates' scores plus ``jump_weight`` times the mean squared joint displacement (cm²)
+    between the candidates reported on consecutive frames (Viterbi, exact).
+
+    Args:
+        scores: (P, F) each candidate's score (lower is better; ``inf``: no candidate).  A frame
+            without any finite score has none to report (-1) and breaks the path: the frames on
+            either side are not compared.
+        joints: (P, F, J, 3) each candidate's joint positions in metres.
+        jump_weight: 0 chooses each frame's lowest score on its own.
+
+    Frame by frame the scores of the right limb and of a wrong one are often within noise of each
+    other, while a wrong limb jumps by decimetres from the frames around it (see
+    ``TrackConfig.choice_jump_weight``).
+
+    Example:
+        >>> scores = np.array([[1.0, 1.0, 1.0], [1.1, 0.9, 1.1]])        # pass 1 wins frame 1 alone
+        >>> joints = np.zeros((2, 3, 1, 3)); joints[1, :, 0, 0] = 0.3      # ... where pass 1 is 30 cm off
+        >>> choose_passes(scores, joints, 0.0).tolist(), choose_passes(scores, joints, 0.01).tolist()
+        ([0, 1, 0], [0, 0, 0])
+    """
+    scores = np.asarray(scores, dtype=np.float64)
+    joints = np.asarray(joints, dtype=np.float64)
+    if scores.ndim != 2 or joints.shape[:2] != scores.shape or joints.ndim != 4 or joints.shape[-1] != 3:
+        raise ValueError(f"scores must have shape (P, F) and joints (P, F, J, 3), got {scores.shape} and {joints.shape}")
+    P, F = scores.shape
+    choice = np.full(F, -1, dtype=np.int64)
+    ok = np.isfinite(scores)
+    back = np.zeros((F, P), dtype=np.int64)   # back[f, p]: the candidate before p on the best path to it
+    cost = None                               # the best path's cost ending in each candidate of frame f
+    for f in range(F + 1):
+        if f < F and ok[:, f].any():
+            u = np.where(ok[:, f], scores[:, f], np.inf)
+            if cost is None:
+                cost, first = u, f
+            else:
+                jump = ((joints[:, f, None] - joints[None, :, f - 1]) ** 2).sum(-1).mean(-1) * 1e4   # (P, P before)
+                total = cost[None, :] + jump_weight * jump
+                back[f] = np.argmin(total, axis=1)
+                cost = u + total[np.arange(P), back[f]]
+            continue
+        if cost is not None:   # a stretch of frames with candidates ended at f - 1: trace it back
+            k = int(np.argmin(cost))
+            for g in range(f - 1, first - 1, -1):
+                choice[g] = k
+                k = int(back[g, k])
+        cost = None
+    return choice
 
 
 def smooth_poses(poses: np.ndarray, sigma_frames: float) -> np.ndarray:
@@ -1829,12 +1911,14 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     cand_keys = ("tracked", "energy", "icp_rms_m", "reseeded", "unexplained", "relocated")
     cand_q = np.zeros((n_passes, len(files), D))
     cand = {k: np.zeros((n_passes, len(files))) for k in cand_keys}
+    # ... and the refinement's score of each pass's refined pose (inf: not refined; choose_passes).
+    cand["score"] = np.full((n_passes, len(files)), np.inf)
     floor = None
     # The later passes (TrackConfig.passes): the one under way (1, 2, ...; 0 before them), the frames it
     # finished, its last two tracked poses and its last estimate.
     pass_index, pass_done, pass_q_track, pass_last = 0, 0, np.zeros((0, D)), np.zeros((0, D))
     if ckpt.is_file() and not restart:
-        z = _read_checkpoint(ckpt, fp, D, len(files), tuple(meta), n_passes, cand_keys)
+        z = _read_checkpoint(ckpt, fp, D, len(files), tuple(meta), n_passes, tuple(cand))
         if z is not None:
             q_done = z["q"]
             q_track_done = z["q_track"] if "q_track" in z else q_done
@@ -1849,7 +1933,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                 pass_q_track, pass_last = z["pass_q_track"], z["pass_last_estimate"]
             n = len(q_done)
             cand_q[:, :n] = z["cand_q"]
-            for k in cand_keys:
+            for k in cand:
                 cand[k][:, :n] = z["cand_" + k]
             if pass_index:
                 stage = f"pass {pass_index + 1} of {cfg.passes}" if pass_index < max(1, cfg.passes) else "the refinement"
@@ -1945,6 +2029,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                 save_checkpoint(later.sequence)
         save_checkpoint(later.sequence)
     refine_stage = len(plan) + 1   # its frames in order, each refined against the refined ones before it
+    every_pass = tracker._refines_every_pass(n_passes)
     if cfg.refine_iterations > 0 and pass_index <= refine_stage:
         pass_done = pass_done if pass_index == refine_stage else 0
         pass_index = refine_stage
@@ -1953,16 +2038,27 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                       disable=None):
             seg = prev_seg = segment_or_none(i, prev_seg)
             if seg is not None and meta["tracked"][i] > 0.5:
-                prev = (poses[i - 1] if i else None, poses[i - 2] if i > 1 else None)
-                seen = [p for p in range(n_passes) if cand["tracked"][p, i] > 0.5]
-                poses[i], k = tracker.refine_frame(seg, poses[i], [cand_q[p, i] for p in seen], *prev, key=i)
-                if k is not None:   # the pass reported is the one refined best: its record
-                    for key in cand_keys:
-                        meta[key][i] = float(cand[key][seen[k], i])
-                    meta["pass"][i] = float(seen[k])
+                if every_pass:   # each pass's pose refined along its own pass, in place (cand_q)
+                    seen = [p for p in range(n_passes) if cand["tracked"][p, i] > 0.5]
+                    qs, sc = tracker.refine_candidates(seg, [cand_q[p, i] for p in seen],
+                                                       [_own_previous(cand_q[p], cand["score"][p], i) for p in seen],
+                                                       key=i)
+                    cand_q[seen, i], cand["score"][seen, i] = qs, sc
+                else:
+                    poses[i] = tracker.refine(seg, poses[i], poses[i - 1] if i else None, poses[i - 2] if i > 1 else None)
             pass_done += 1
             if pass_done % checkpoint_every == 0:
                 save_checkpoint()
+        if every_pass:
+            # The pass each frame reports, chosen over the whole take: its refined pose and its record.
+            choice = choose_passes(cand["score"], tracker.joints(cand_q.reshape(-1, D)).reshape(n_passes, len(files), -1, 3),
+                                   cfg.choice_jump_weight)
+            for i in np.flatnonzero(choice >= 0):
+                p = int(choice[i])
+                poses[i] = cand_q[p, i].copy()
+                for key in cand_keys:
+                    meta[key][i] = float(cand[key][p, i])
+                meta["pass"][i] = float(p)
     Q_frames = np.asarray(poses)
     Q = smooth_poses(Q_frames, cfg.output_smoothing_frames)
     joints = tracker.joints(Q).astype(np.float32)
