@@ -3,7 +3,9 @@
 Renders a held-out CMU clip with the synth (Kinect-like noise, holes, floor and wall), then times, per
 frame, the depth preprocessing (``segment_person`` with the floor found once) and the pose fit
 (``BodyTracker.track_frame``, warm-started), with torch on 2 threads and on 1 in the same run, in
-turn, ``--rounds`` times each (the target: >= 30 frames/s on 2 cores; the method ran at 3 frames/s).  The peer in the same run is the same tracker with the
+turn, ``--rounds`` times each (the target: >= 30 frames/s on 2 cores; the method ran at 3 frames/s),
+and as ``hcap capture`` runs it on 2 cores: one torch thread fitting while a second thread segments
+the next frame's depth (the wall time from fit to fit).  The peer in the same run is the same tracker with the
 Jacobian by ``torch.func.jacfwd`` of the whole residual vector (``jacobian = "autograd"``); the ratio
 is quoted.  MPJPE against the render's ground truth is reported beside the speed.
 
@@ -33,35 +35,56 @@ def _spin(seconds: float) -> None:
         sum(range(10000))
 
 
-def run(tracker, segs_raw, camera, depth_cfg, gt):
+def run(tracker, segs_raw, camera, depth_cfg, gt, prefetch: bool = False):
+    """Track the frames in turn; with ``prefetch`` the next frame's depth is segmented in a second
+    thread while this frame's body is fitted, as ``hcap capture`` runs it (``prefetch_depth``): the
+    frame time is then the wall time from one finished fit to the next."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from hcap.body.depth import segment_person
 
     from hcap.body.tracking import BodySequence
 
-    t_seg, t_fit, poses, iters, fits = [], [], [], [], []
-    floor = seg = None
+    t_seg, t_fit, t_wall, poses, iters, fits = [], [], [], [], [], []
     seq = BodySequence(tracker)
-    for raw in segs_raw:
+
+    def segment(raw, floor, previous):
         t0 = time.perf_counter()
         # as track_folder: the floor found once, the previous frame's segment to re-join a cut person
-        seg = segment_person(raw, camera, depth_cfg, floor=floor, previous=seg)
-        floor = seg.floor if floor is None else floor
+        seg = segment_person(raw, camera, depth_cfg, floor=floor, previous=previous)
+        return seg, time.perf_counter() - t0
+
+    pool = ThreadPoolExecutor(max_workers=1) if prefetch else None
+    seg, dt = segment(segs_raw[0], None, None)
+    floor = seg.floor
+    pending = None   # the next frame's segmentation, under way in the pool
+    t_prev = time.perf_counter()
+    for k in range(len(segs_raw)):
+        if k:
+            seg, dt = pending.result() if pool is not None else segment(segs_raw[k], floor, seg)
+        pending = pool.submit(segment, segs_raw[k + 1], floor, seg) if pool is not None and k + 1 < len(segs_raw) else None
         t1 = time.perf_counter()
         fit = seq.step(seg)
         t2 = time.perf_counter()
         fits.append(fit)
-        t_seg.append(t1 - t0)
+        t_seg.append(dt)
         t_fit.append(t2 - t1)
+        t_wall.append(t2 - t_prev)
+        t_prev = t2
         iters.append(fit.iterations)
         poses.append(fit.estimate)
+    if pool is not None:
+        pool.shutdown()
     J = tracker.joints(np.stack(poses))
     err = np.linalg.norm(J - gt[: len(J)], axis=-1) * 1000
     # The first frame starts from the rest pose (tens of iterations): speed is measured on the rest.
     seg_ms = float(np.median(t_seg[1:]) * 1000)
     fit_ms = float(np.median(t_fit[1:]) * 1000)
     # The median hides the frames that try limb re-seeding (~100 ms each); the mean counts them.
-    mean_ms = float((np.mean(t_seg[1:]) + np.mean(t_fit[1:])) * 1000)
-    return {"segment_ms": seg_ms, "fit_ms": fit_ms, "frame_ms": seg_ms + fit_ms, "fps": 1000.0 / (seg_ms + fit_ms),
+    # Frames in turn: a frame costs its segmentation and its fit; prefetched, the wall time between fits.
+    frame_ms = float(np.median(t_wall[1:]) * 1000) if prefetch else seg_ms + fit_ms
+    mean_ms = float(np.mean(t_wall[1:]) * 1000 if prefetch else (np.mean(t_seg[1:]) + np.mean(t_fit[1:])) * 1000)
+    return {"segment_ms": seg_ms, "fit_ms": fit_ms, "frame_ms": frame_ms, "fps": 1000.0 / frame_ms, "prefetch": prefetch,
             "mean_frame_ms": mean_ms, "mean_fps": 1000.0 / mean_ms,
             # after the first frame (which re-seeds in rounds from the rest pose)
             "reseed_tried": int(sum(f.reseed_tried for f in fits[1:])), "reseeded": int(sum(f.reseeded > 0 for f in fits[1:])),
@@ -120,12 +143,16 @@ def main() -> None:
         gt = np.load(tmp / "gt_joints.npy")
         # The thread counts in turn, round after round (the host's speed drifts; interleaving shares
         # the drift), each run a fresh tracker; per count the run with the median mean frame time.
-        runs = {t: [] for t in threads}
+        # Beside them, as hcap capture runs the tracker on 2 cores: one torch thread fitting while a
+        # second thread segments the next frame's depth ("1+prefetch").
+        variants = [(t, False) for t in threads] + [(1, True)]
+        runs = {v: [] for v in variants}
         for _ in range(max(1, args.rounds)):
-            for t in threads:
+            for t, prefetch in variants:
                 torch.set_num_threads(t)
                 tracker = BodyTracker(body, camera, PosePriorEnergy.from_pose_prior(prior), TrackConfig())
-                runs[t].append(dict(run(tracker, raws, camera, TrackConfig().depth, gt), frames=len(raws), threads=t))
+                runs[t, prefetch].append(dict(run(tracker, raws, camera, TrackConfig().depth, gt, prefetch=prefetch),
+                                              frames=len(raws), threads=t))
         if args.busy:
             # A second torch thread gains 1.05-1.2x on an idle machine; with the other core taken by
             # another program, torch's threads wait on each other.  One run per count beside a
@@ -145,12 +172,13 @@ def main() -> None:
                     spinner.terminate()
                     spinner.join()
                 report(f"{t} thr., core busy", results[f"chain_{t}_threads_other_core_busy"])
-        for t in threads:
-            ordered = sorted(runs[t], key=lambda r: r["mean_frame_ms"])
-            results[f"chain_{t}_threads"] = dict(ordered[len(ordered) // 2], rounds=len(ordered),
-                                                 mean_fps_runs=[r["mean_fps"] for r in runs[t]],
-                                                 fps_runs=[r["fps"] for r in runs[t]])
-            report(f"chain, {t} thread{'s' if t > 1 else ''}", results[f"chain_{t}_threads"])
+        for t, prefetch in variants:
+            ordered = sorted(runs[t, prefetch], key=lambda r: r["mean_frame_ms"])
+            key = "chain_1_thread_depth_prefetched" if prefetch else f"chain_{t}_threads"
+            results[key] = dict(ordered[len(ordered) // 2], rounds=len(ordered),
+                                mean_fps_runs=[r["mean_fps"] for r in runs[t, prefetch]],
+                                fps_runs=[r["fps"] for r in runs[t, prefetch]])
+            report("chain, 1+prefetch" if prefetch else f"chain, {t} thread{'s' if t > 1 else ''}", results[key])
         torch.set_num_threads(threads[0])
         cfg = TrackConfig(jacobian="autograd")
         tracker = BodyTracker(body, camera, PosePriorEnergy.from_pose_prior(prior), cfg)
