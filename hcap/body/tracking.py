@@ -105,9 +105,11 @@ class TrackConfig:
     # 30.9 (0).  In the tracking itself 0.3 gave 32.6 mm: better on most windows, but two lost a limb
     # for good (indian_14 from 740: 22.6 -> 45.1 mm).
     refine_tangent_weight: float = 0.3
-    # ... and every pass's pose of a frame is refined, the frame reporting the refined pose of lowest
-    # energy with the prior at polish_prior_weight (data terms, limits and that prior: no smoothness;
-    # BodyTracker.refine_best); False refines only the pose the data terms chose among the passes.  On
+    # ... and every pass's pose of a frame is refined, scored by the energy with the prior at
+    # polish_prior_weight (data terms, limits and that prior: no smoothness; refine_candidates), the
+    # frame reporting one of them (session 8: the lowest score, BodyTracker.refine_best; since session
+    # 9 chosen over the take, see choice_jump_weight); False refines only the pose the data terms
+    # chose among the passes.  On
     # the 23 dev windows end to end 31.2 -> 30.1 mm, 19 windows better (on session 7's passes' outputs
     # 30.5 -> 29.7), at the refinement's cost times the passes (hcap body track ~1.3x the time).
     # Choosing by that energy but refining only the chosen pose: 30.4 mm.
@@ -1482,8 +1484,9 @@ class BodyTracker:
         (:func:`pass_plan`), and each frame keeps the best pass's fit (:class:`TrackingPass`);
         ``pass_index_`` (F,) says which pass each frame's fit is from (0: the first, forward).  Then
         (a whole take) each reported pose is refined (:meth:`refine`; ``fits_[i].estimate``), or with
-        ``refine_every_pass`` every pass's pose of the frame, the best refined one reported
-        (:meth:`refine_best`; its pass in ``pass_index_``), as :func:`track_folder` does.
+        ``refine_every_pass`` every pass's pose of each frame refined along its pass
+        (:meth:`refine_candidates`) and the passes reported chosen over the take
+        (:func:`choose_passes`; in ``pass_index_``), as :func:`track_folder` does.
         """
         segments = list(segments)
         seq = BodySequence(self, q_start)
@@ -1839,9 +1842,9 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     """Track a folder of uint16 depth frames; write ``joints.npy``, ``pose.npz``, ``motion.bvh`` to ``out_dir``.
 
     Offline: ``TrackConfig.passes`` passes over the frames (forward, backward, forward with another
-    seed; each frame reports the pass whose pose explains its depth best), then the refinement
-    (``refine_iterations``; of every pass's pose of a frame, reporting the best refined one, with
-    ``refine_every_pass``) and the smoothing over time (``output_smoothing_frames``); ``passes``
+    seed, ...), then the refinement (``refine_iterations``; with ``refine_every_pass`` of every pass's
+    pose of a frame, along its pass, the pass each frame reports chosen over the take by
+    :func:`choose_passes`) and the smoothing over time (``output_smoothing_frames``); ``passes``
     overrides the config's.
 
     A checkpoint (``out_dir/track_checkpoint.npz``, written atomically every ``checkpoint_every``
