@@ -1038,6 +1038,14 @@ class BodyTracker:
                               frame=frame, prior_weight=self._weak_prior_weight(), iterations=iterations,
                               tangent_weight=tangent_weight).q
 
+    def choose_passes(self, refined: np.ndarray, scores: np.ndarray) -> np.ndarray:
+        """The pass (F,) each frame reports (-1: none) among the passes' refined poses (P, F, D) with
+        their scores (P, F) (inf: not refined): :func:`choose_passes` on the poses' joints with the
+        config's ``choice_jump_weight``."""
+        P, F, D = refined.shape
+        joints = self.joints(refined.reshape(-1, D)).reshape(P, F, -1, 3)
+        return choose_passes(scores, joints, self.config.choice_jump_weight)
+
     def _refines_every_pass(self, n_passes: int) -> bool:
         """Whether the offline refinement refines every pass's pose and chooses among them
         (``refine_every_pass`` with more than one pass), or refines the chosen pose only."""
@@ -1520,8 +1528,7 @@ class BodyTracker:
                 qs, sc = self.refine_candidates(seg, [candidates[p][i].estimate for p in seen],
                                                 [_own_previous(refined[p], scores[p], i) for p in seen], key=i)
                 refined[seen, i], scores[seen, i] = qs, sc
-            choice = choose_passes(scores, self.joints(refined.reshape(-1, D)).reshape(P, F, -1, 3),
-                                   self.config.choice_jump_weight)
+            choice = self.choose_passes(refined, scores)
             for i in np.flatnonzero(choice >= 0):
                 p = int(choice[i])
                 fits[i], chosen[i] = replace(candidates[p][i], q_polished=refined[p, i]), p
@@ -2054,8 +2061,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                 save_checkpoint()
         if every_pass:
             # The pass each frame reports, chosen over the whole take: its refined pose and its record.
-            choice = choose_passes(cand["score"], tracker.joints(cand_q.reshape(-1, D)).reshape(n_passes, len(files), -1, 3),
-                                   cfg.choice_jump_weight)
+            choice = tracker.choose_passes(cand_q, cand["score"])
             for i in np.flatnonzero(choice >= 0):
                 p = int(choice[i])
                 poses[i] = cand_q[p, i].copy()
