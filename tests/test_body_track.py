@@ -671,9 +671,9 @@ def test_choose_pose_prefers_the_pose_the_depth_shows(body, prior, arm_out_frame
     assert tr.choose_pose(seg, [q_lost]) == 0
 
 
-def test_refine_best_reports_the_refined_candidate_the_depth_and_prior_favour(body, prior, arm_out_frame):
-    """Of two passes' poses, one with the arm where a lost arm sits, the refinement reports the
-    refined true one, in either order, and each refined pose is what refine() makes of it."""
+def test_refined_candidates_score_the_true_arm_below_a_lost_one(body, prior, arm_out_frame):
+    """Of two passes' poses, one with the arm where a lost arm sits, the refinement's scores favour
+    the refined true one, in either order, and each refined pose is what refine() makes of it."""
     cam = Camera.load(arm_out_frame / "intrinsics.json")
     q_gt = np.load(arm_out_frame / "gt_pose.npz")["q_camera"][0]
     seg = segment_person(cv2.imread(str(arm_out_frame / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED), cam)
@@ -688,16 +688,17 @@ def test_refine_best_reports_the_refined_candidate_the_depth_and_prior_favour(bo
     q_lost[limb.columns.numpy()] = limb.angles[0].numpy()
     hand = body.joint_index("LeftHand")
     gt = np.load(arm_out_frame / "gt_joints.npy")[0]
-    q, k = tr.refine_best(seg, [q_lost, q_gt], key=4)
+    no_prev = [(None, None)] * 2
+    qs, scores = tr.refine_candidates(seg, [q_lost, q_gt], no_prev, key=4)
     same = tracker()
     refined = [same.refine(seg, q_lost), same.refine(seg, q_gt)]
-    assert k == 1 and np.array_equal(q, refined[1])
-    assert np.linalg.norm(tr.joints(q[None])[0, hand] - gt[hand]) < 0.05
+    assert int(np.argmin(scores)) == 1 and np.array_equal(qs[1], refined[1]) and np.array_equal(qs[0], refined[0])
+    assert np.linalg.norm(tr.joints(qs[1][None])[0, hand] - gt[hand]) < 0.05
     assert np.linalg.norm(tr.joints(refined[0][None])[0, hand] - gt[hand]) > 0.15   # refined, still lost
-    q2, k2 = tracker().refine_best(seg, [q_gt, q_lost], key=4)
-    assert k2 == 0 and np.linalg.norm(tr.joints(q2[None])[0, hand] - gt[hand]) < 0.05
-    q1, k1 = tracker().refine_best(seg, [q_lost])
-    assert k1 == 0 and np.array_equal(q1, tracker().refine(seg, q_lost))
+    qs2, scores2 = tracker().refine_candidates(seg, [q_gt, q_lost], no_prev, key=4)
+    assert int(np.argmin(scores2)) == 0 and np.linalg.norm(tr.joints(qs2[0][None])[0, hand] - gt[hand]) < 0.05
+    qs1, scores1 = tracker().refine_candidates(seg, [q_lost], no_prev[:1])
+    assert len(scores1) == 1 and np.isfinite(scores1[0]) and np.array_equal(qs1[0], tracker().refine(seg, q_lost))
 
 
 def test_first_frame_reseeding_finds_the_limbs_the_rest_pose_left(body, prior, tmp_path, shared_data):

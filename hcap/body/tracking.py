@@ -107,9 +107,8 @@ class TrackConfig:
     refine_tangent_weight: float = 0.3
     # ... and every pass's pose of a frame is refined, scored by the energy with the prior at
     # polish_prior_weight (data terms, limits and that prior: no smoothness; refine_candidates), the
-    # frame reporting one of them (session 8: the lowest score, BodyTracker.refine_best; since session
-    # 9 chosen over the take, see choice_jump_weight); False refines only the pose the data terms
-    # chose among the passes.  On
+    # frame reporting one of them (session 8: the lowest score; since session 9 chosen over the take,
+    # see choice_jump_weight); False refines only the pose the data terms chose among the passes.  On
     # the 23 dev windows end to end 31.2 -> 30.1 mm, 19 windows better (on session 7's passes' outputs
     # 30.5 -> 29.7), at the refinement's cost times the passes (hcap body track ~1.3x the time).
     # Choosing by that energy but refining only the chosen pose: 30.4 mm.
@@ -1013,17 +1012,6 @@ class BodyTracker:
         frame = self.frame_data(seg, np.random.default_rng([int(self.config.seed), int(key)]))
         scores = np.array([self.frame_energy(frame, q, prior_weight=self._weak_prior_weight()) for q in refined])
         return refined, scores
-
-    def refine_best(self, seg: PersonSegment, candidates, q_prev: np.ndarray | None = None,
-                    q_prev2: np.ndarray | None = None, key: int = 0) -> tuple[np.ndarray, int]:
-        """Of the candidate poses (D,) of one frame, each refined against the same poses before
-        (``q_prev``, ``q_prev2``; :meth:`refine_candidates`), the refined pose of lowest score and
-        its index: the choice of one frame on its own (``choice_jump_weight`` 0)."""
-        if len(candidates) == 1:
-            return self.refine(seg, candidates[0], q_prev, q_prev2), 0
-        refined, scores = self.refine_candidates(seg, candidates, [(q_prev, q_prev2)] * len(candidates), key)
-        k = int(np.argmin(scores))
-        return refined[k], k
 
     def _weak_prior_fit(self, seg: PersonSegment, q_init: np.ndarray, q_prev: np.ndarray | None,
                         q_prev2: np.ndarray | None, iterations: int, frame: FrameData | None = None,
@@ -2038,7 +2026,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
             if pass_done % checkpoint_every == 0:
                 save_checkpoint(later.sequence)
         save_checkpoint(later.sequence)
-    refine_stage = len(plan) + 1   # its frames in order, each refined against the refined ones before it
+    refine_stage = len(plan) + 1   # its frames in order, each refined against its pass's refined frames before it
     every_pass = tracker._refines_every_pass(n_passes)
     if cfg.refine_iterations > 0 and pass_index <= refine_stage:
         pass_done = pass_done if pass_index == refine_stage else 0

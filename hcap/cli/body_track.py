@@ -25,7 +25,7 @@ def register(body_sub) -> None:
     p.add_argument("--fps", type=float, default=30.0, help="frame rate of the recording, for motion.bvh (default 30)")
     p.add_argument("--frames", type=int, default=None, help="track only the first N frames")
     p.add_argument("--passes", type=int, default=None,
-                   help="passes over the recording (default: the config's, 3; 1 = forward only; the "
+                   help="passes over the recording (default: the config's, 5; 1 = forward only; the "
                         "refinement after them is the config's refine_iterations)")
     p.add_argument("--restart", action="store_true", help="ignore a checkpoint in OUT and start from frame 0")
     # One thread by default: the per-frame problems are small, so a second torch thread gains 5-20 % on an
