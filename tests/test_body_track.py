@@ -922,6 +922,18 @@ def test_tangent_weights_must_lie_between_plane_and_point(body):
             BodyTracker(body, cam, None, TrackConfig(**bad))
 
 
+def test_a_bad_choice_jump_weight_is_an_error_naming_the_config(body, tmp_path, shared_data):
+    cam = Camera.from_focal(262.5, (320, 240))
+    for bad in (-0.01, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="choice_jump_weight must be a finite number >= 0"):
+            BodyTracker(body, cam, None, TrackConfig(choice_jump_weight=bad))
+    d, _ = _small_clip(tmp_path, shared_data, frames=2)
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("choice_jump_weight = -1.0\n")
+    with pytest.raises(InputError, match="bad.toml.*choice_jump_weight"):
+        track_folder(d / "depth", d / "intrinsics.json", tmp_path / "out", config_path=cfg)
+
+
 def test_refinement_with_the_plane_weighted_data_term_stays_nearer_the_truth(body, prior, shared_data, tmp_path):
     """From the true poses of a noise-free render, the refinement's energy should keep the truth: the
     point-to-point data->model half (tangent weight 1) moves the limbs to line the sparse vertices up

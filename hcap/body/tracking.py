@@ -723,6 +723,9 @@ class BodyTracker:
             if not 0.0 <= float(getattr(self.config, name)) <= 1.0:
                 raise ValueError(f"{name} must lie in [0, 1] (1: point-to-point, 0: point-to-plane), "
                                  f"got {getattr(self.config, name)}")
+        if not (math.isfinite(float(self.config.choice_jump_weight)) and self.config.choice_jump_weight >= 0):
+            raise ValueError(f"choice_jump_weight must be a finite number >= 0 (0: each frame's choice on its own), "
+                             f"got {self.config.choice_jump_weight}")
         w = self.config.weights
         D = body.pose_dim
         self.icp = PointToPlaneEnergy(w.icp)
