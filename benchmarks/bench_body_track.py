@@ -5,8 +5,7 @@ frame, the depth preprocessing (``segment_person`` with the floor found once) an
 (``BodyTracker.track_frame``, warm-started), with torch on 2 threads and on 1 in the same run, in
 turn, ``--rounds`` times each (the target: >= 30 frames/s on 2 cores; the method ran at 3 frames/s),
 and as ``hcap capture`` runs it on 2 cores: one torch thread fitting while a second thread segments
-the next frame's depth (the wall time from fit to fit), and that with half of each limb re-seeding try
-made in a second process (``ReseedHelper``: the same poses).  The peer in the same run is the same tracker with the
+the next frame's depth (the wall time from fit to fit).  The peer in the same run is the same tracker with the
 Jacobian by ``torch.func.jacfwd`` of the whole residual vector (``jacobian = "autograd"``); the ratio
 is quoted.  MPJPE against the render's ground truth is reported beside the speed.
 
@@ -36,11 +35,10 @@ def _spin(seconds: float) -> None:
         sum(range(10000))
 
 
-def run(tracker, segs_raw, camera, depth_cfg, gt, prefetch: bool = False, helper=None):
+def run(tracker, segs_raw, camera, depth_cfg, gt, prefetch: bool = False):
     """Track the frames in turn; with ``prefetch`` the next frame's depth is segmented in a second
     thread while this frame's body is fitted, as ``hcap capture`` runs it (``prefetch_depth``): the
-    frame time is then the wall time from one finished fit to the next.  ``helper``: a
-    ``ReseedHelper`` making half of each re-seeding try in a second process (the same poses)."""
+    frame time is then the wall time from one finished fit to the next."""
     from concurrent.futures import ThreadPoolExecutor
 
     from hcap.body.depth import segment_person
@@ -48,7 +46,7 @@ def run(tracker, segs_raw, camera, depth_cfg, gt, prefetch: bool = False, helper
     from hcap.body.tracking import BodySequence
 
     t_seg, t_fit, t_wall, poses, iters, fits = [], [], [], [], [], []
-    seq = BodySequence(tracker, helper=helper)
+    seq = BodySequence(tracker)
 
     def segment(raw, floor, previous):
         t0 = time.perf_counter()
@@ -120,7 +118,6 @@ def main() -> None:
     from hcap.body.energies import PosePriorEnergy
     from hcap.body.model import SkinnedBody
     from hcap.body.prior import PosePrior
-    from hcap.body.reseed_helper import ReseedHelper
     from hcap.body.synth import SynthConfig, synthesize
     from hcap.body.tracking import BodyTracker, TrackConfig
     from hcap.camera import Camera
@@ -147,22 +144,15 @@ def main() -> None:
         # The thread counts in turn, round after round (the host's speed drifts; interleaving shares
         # the drift), each run a fresh tracker; per count the run with the median mean frame time.
         # Beside them, as hcap capture runs the tracker on 2 cores: one torch thread fitting while a
-        # second thread segments the next frame's depth ("1+prefetch"), and that with half of each
-        # re-seeding try made in a second process ("1+prefetch+helper": all of both cores).
-        variants = [(t, False, False) for t in threads] + [(1, True, False), (1, True, True)]
+        # second thread segments the next frame's depth ("1+prefetch").
+        variants = [(t, False) for t in threads] + [(1, True)]
         runs = {v: [] for v in variants}
         for _ in range(max(1, args.rounds)):
-            for t, prefetch, with_helper in variants:
+            for t, prefetch in variants:
                 torch.set_num_threads(t)
                 tracker = BodyTracker(body, camera, PosePriorEnergy.from_pose_prior(prior), TrackConfig())
-                helper = ReseedHelper(tracker) if with_helper else None   # (started before the clock)
-                try:
-                    runs[t, prefetch, with_helper].append(dict(
-                        run(tracker, raws, camera, TrackConfig().depth, gt, prefetch=prefetch, helper=helper),
-                        frames=len(raws), threads=t, reseed_helper=with_helper))
-                finally:
-                    if helper is not None:
-                        helper.close()
+                runs[t, prefetch].append(dict(run(tracker, raws, camera, TrackConfig().depth, gt, prefetch=prefetch),
+                                              frames=len(raws), threads=t))
         if args.busy:
             # A second torch thread gains 1.05-1.2x on an idle machine; with the other core taken by
             # another program, torch's threads wait on each other.  One run per count beside a
@@ -182,16 +172,13 @@ def main() -> None:
                     spinner.terminate()
                     spinner.join()
                 report(f"{t} thr., core busy", results[f"chain_{t}_threads_other_core_busy"])
-        for v in variants:
-            t, prefetch, with_helper = v
-            ordered = sorted(runs[v], key=lambda r: r["mean_frame_ms"])
-            key = (f"chain_{t}_threads" if not prefetch else
-                   "chain_1_thread_depth_prefetched" + ("_reseed_helper" if with_helper else ""))
+        for t, prefetch in variants:
+            ordered = sorted(runs[t, prefetch], key=lambda r: r["mean_frame_ms"])
+            key = "chain_1_thread_depth_prefetched" if prefetch else f"chain_{t}_threads"
             results[key] = dict(ordered[len(ordered) // 2], rounds=len(ordered),
-                                mean_fps_runs=[r["mean_fps"] for r in runs[v]], fps_runs=[r["fps"] for r in runs[v]])
-            name = (f"chain, {t} thread{'s' if t > 1 else ''}" if not prefetch else
-                    "chain, 1+pref.+helper" if with_helper else "chain, 1+prefetch")
-            report(name, results[key])
+                                mean_fps_runs=[r["mean_fps"] for r in runs[t, prefetch]],
+                                fps_runs=[r["fps"] for r in runs[t, prefetch]])
+            report("chain, 1+prefetch" if prefetch else f"chain, {t} thread{'s' if t > 1 else ''}", results[key])
         torch.set_num_threads(threads[0])
         cfg = TrackConfig(jacobian="autograd")
         tracker = BodyTracker(body, camera, PosePriorEnergy.from_pose_prior(prior), cfg)

@@ -654,64 +654,6 @@ def test_reseeding_brings_back_a_lost_arm(body, prior, arm_out_frame):
     assert not fine.reseed_tried and hand_error(fine.q) < 0.05
 
 
-def test_the_reseeding_helper_process_makes_the_same_fits(body, prior, arm_out_frame, tmp_path, shared_data):
-    """Half of each try made in the helper process: the same fits as made in turn, on a live frame
-    (the lost arm), a first frame (its thorough search: a salsa turn, see the first-frame test) and
-    a short take; a failure in the worker comes back as an error with the worker's traceback."""
-    def load(folder, k=0):
-        cam = Camera.load(folder / "intrinsics.json")
-        return cam, segment_person(cv2.imread(str(folder / "depth" / f"{k:06d}.png"), cv2.IMREAD_UNCHANGED), cam)
-
-    def fresh(camera):   # each run its own tracker: a tracker's point sampling moves on with each frame
-        return BodyTracker(body, camera, PosePriorEnergy.from_pose_prior(prior), TrackConfig())
-
-    def same(a, b):
-        return np.array_equal(a.q, b.q) and a.reseeded == b.reseeded and a.unexplained == b.unexplained
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)   # as the worker: on two threads the sums are taken in another order
-    try:
-        _check_the_helper(arm_out_frame, tmp_path, shared_data, load, fresh, same)
-    finally:
-        torch.set_num_threads(threads)
-
-
-def _check_the_helper(arm_out_frame, tmp_path, shared_data, load, fresh, same):
-    from hcap.body.reseed_helper import ReseedHelper
-    from hcap.body.tracking import BodySequence
-
-    cam, seg = load(arm_out_frame)
-    q_gt = np.load(arm_out_frame / "gt_pose.npz")["q_camera"][0]
-    tr = fresh(cam)
-    limb = tr._limbs[list(tr.config.reseed_limbs).index("LeftShoulder")]
-    q_lost = q_gt.copy()
-    q_lost[limb.columns.numpy()] = limb.angles[0].numpy()
-    with ReseedHelper(tr) as helper:
-        in_turn = fresh(cam).track_frame(seg, q_lost, q_lost)
-        helped = fresh(cam).track_frame(seg, q_lost, q_lost, helper=helper)
-        assert in_turn.reseeded and same(in_turn, helped)
-        assert helper.jobs == 1                   # one limb tried: the second of its two refits made there
-        with pytest.raises(RuntimeError, match="IndexError"):   # a limb the tracker does not have
-            helper.refits(tr.frame_data(seg), q_lost, [(0.0, 99, limb.angles[0])], q_lost, q_lost, 1e9).result()
-    with pytest.raises(RuntimeError, match="closed"):
-        helper.candidates(tr.frame_data(seg), q_lost, np.ones(10, bool), [0], 1)
-
-    synthesize(shared_data("mocap/cmu_daz/salsa_27.bvh"), tmp_path, frames=4, config=SynthConfig(size=(320, 240), start=480))
-    cam, seg = load(tmp_path)
-    with ReseedHelper(fresh(cam)) as helper:
-        first = fresh(cam).track_frame(seg)
-        assert first.reseeded and same(first, fresh(cam).track_frame(seg, helper=helper))
-        assert helper.jobs >= 1                   # half the refits of the limb's draws made there
-        frame = tr.frame_data(seg)
-        lost = tr.unexplained_points(frame, first.q)
-        mine = tr.limb_try_candidates(frame, first.q, lost, [0, 1, 2, 3], 3)
-        theirs = helper.candidates(frame, first.q, lost, [0, 1, 2, 3], 3).result()
-        assert len(mine) == len(theirs) >= 12 and all(a[:2] == b[:2] and torch.equal(a[2], b[2]) for a, b in zip(mine, theirs))
-        takes = [BodySequence(fresh(cam), helper=h) for h in (None, helper)]
-        for k in range(4):
-            assert same(*(take.step(load(tmp_path, k)[1]) for take in takes))
-
-
 def test_choose_pose_prefers_the_pose_the_depth_shows(body, prior, arm_out_frame):
     """The pose the depth shows beats one with the arm where a lost arm sits, in either order;
     choosing does not move the tracker's own sampling."""

@@ -950,20 +950,19 @@ class BodyTracker:
         return seg.points
 
     def track_frame(self, seg: PersonSegment, q_prev: np.ndarray | None = None, q_prev2: np.ndarray | None = None,
-                    reference_rms_m: float | None = None, reseed: bool = True, helper=None) -> FrameFit:
+                    reference_rms_m: float | None = None, reseed: bool = True) -> FrameFit:
         """:meth:`fit_frame`, then (when ``reseed``; see :func:`reseed_due`) :meth:`reseed_limbs`,
         which brings back a limb lost in a fast move (on a first frame, up to ``first_reseed_rounds``
         rounds: the rest pose it starts from leaves a dancer's limbs behind); and when the fit is
         much worse than usual (its ICP RMS above ``recover_factor`` times ``reference_rms_m``, the
         recent median) a second fit from a fresh start — the fitted root with the limbs at the
-        prior's mean, as on a first frame — keeping whichever explains the depth better.
-        ``helper``: a :class:`~hcap.body.reseed_helper.ReseedHelper` for the re-seeding."""
+        prior's mean, as on a first frame — keeping whichever explains the depth better."""
         cfg = self.config
         frame = self.frame_data(seg)
         fit = self.fit_frame(seg, q_prev, q_prev2, frame=frame)
         if reseed:
             for _ in range(1 if q_prev is not None else cfg.first_reseed_rounds):
-                new = self.reseed_limbs(seg, fit, q_prev, q_prev2, frame, helper=helper)
+                new = self.reseed_limbs(seg, fit, q_prev, q_prev2, frame)
                 if new is fit:
                     break
                 fit = new
@@ -1048,15 +1047,13 @@ class BodyTracker:
         config's) when the polish is off."""
         return self.config.polish_prior_weight if self._polishes() else None
 
-    def frame_data(self, seg: PersonSegment, rng: np.random.Generator | None = None,
-                   points: np.ndarray | None = None) -> "FrameData":
+    def frame_data(self, seg: PersonSegment, rng: np.random.Generator | None = None) -> "FrameData":
         """What every iteration of a frame's fit reads: sampled points, a KD-tree of all points, the
-        silhouette term.  The points are drawn with ``rng``, by default the tracker's own generator,
-        or are ``points`` (N, 3) when given (points drawn for this frame before)."""
+        silhouette term.  The points are drawn with ``rng``, by default the tracker's own generator."""
         from scipy.spatial import cKDTree
 
         cfg = self.config
-        pts_np = (self._sample_points(seg, rng) if points is None else points).astype(np.float32)
+        pts_np = self._sample_points(seg, rng).astype(np.float32)
         all_pts = seg.points.astype(np.float32)
         sil = SilhouetteEnergy(seg.mask, self.camera.K, cfg.weights.silhouette) if cfg.weights.silhouette > 0 else None
         return FrameData(seg, pts_np, torch.from_numpy(pts_np), all_pts, cKDTree(all_pts), sil)
@@ -1282,17 +1279,14 @@ class BodyTracker:
         return fit
 
     def reseed_limbs(self, seg: PersonSegment, fit: FrameFit, q_prev: np.ndarray | None, q_prev2: np.ndarray | None,
-                     frame: FrameData, thorough: bool | None = None, helper=None) -> FrameFit:
+                     frame: FrameData, thorough: bool | None = None) -> FrameFit:
         """A lost limb brought back (see ``TrackConfig.reseed_unexplained``): ``fit`` itself when the
         frame's depth is explained, no candidate explains it better, or the refit does not.
 
         ``thorough`` (default: on a first frame, ``q_prev`` None) refits the best
         ``first_reseed_draws`` prior draws and aimed candidates of each limb tried instead of the best
         ``reseed_refits`` across them, and combines two limbs that both explain more; it costs several
-        times a try, which a first frame can afford and a live frame cannot.
-
-        ``helper``: a :class:`~hcap.body.reseed_helper.ReseedHelper`, whose process makes half of
-        the try (the same result)."""
+        times a try, which a first frame can afford and a live frame cannot."""
         cfg = self.config
         if not self._limbs:
             return fit
@@ -1311,16 +1305,22 @@ class BodyTracker:
         votes = np.bincount(nearest, minlength=len(roots))
         order = np.argsort(-votes, kind="stable")[:cfg.reseed_nearest_limbs]
         order = order[votes[order] > 0]
+        # Per limb tried, the best draw of the prior and the best aimed candidate by the approximate
+        # score (the aimed ones are straightened limbs, which the approximation ranks low before a
+        # refit bends them onto the data); the best few are refitted and judged by the exact data terms.
+        cands = []
+        depth = person_depth_image(frame.seg)
         thorough = q_prev is None if thorough is None else thorough
         per_group = cfg.first_reseed_draws if thorough else 1
-        limbs = order.tolist()
-        # With a helper process, it makes the second limb's candidates meanwhile, and below half
-        # the refits: the same numbers as made here, in about half the time.
-        job = helper.candidates(frame, fit.q, lost, limbs[1:], per_group) if helper is not None and len(limbs) > 1 else None
-        cands = self.limb_try_candidates(frame, fit.q, lost, limbs[:1] if job is not None else limbs, per_group)
-        e_fit = self.frame_energy(frame, fit.q, prior=False)
-        if job is not None:
-            cands += job.result()
+        for li in order.tolist():
+            limb = self._limbs[li]
+            angles = torch.cat([limb.angles, self.directed_limb_candidates(frame, fit.q, lost, limb)])
+            delta = self.limb_candidate_scores(frame, fit.q, limb, angles, depth)
+            n_prior = len(limb.angles)
+            for lo, hi in ((0, n_prior), (n_prior, len(angles))):
+                if hi > lo:
+                    for c in (lo + torch.argsort(delta[lo:hi])[:per_group]).tolist():
+                        cands.append((float(delta[c]), li, angles[c]))
         cands.sort(key=lambda r: r[0])
         if thorough:
             # Every limb's candidates: ranked across limbs, the aimed candidates can lose every place
@@ -1329,22 +1329,24 @@ class BodyTracker:
             chosen = cands
         else:
             chosen = cands[:cfg.reseed_refits]
-        mine = (len(chosen) + 1) // 2 if helper is not None else len(chosen)
-        job = helper.refits(frame, fit.q, chosen[mine:], q_prev, q_prev2, e_fit) if mine < len(chosen) else None
-        tries = [self.limb_try(frame, fit.q, li, value, q_prev, q_prev2, e_fit) for _, li, value in chosen[:mine]]
-        if job is not None:
-            tries += job.result()
+        e_fit = self.frame_energy(frame, fit.q, prior=False)
         best, best_e = fit, (1.0 - cfg.reseed_min_gain) * e_fit
         gains = {}   # limb -> (data terms, refit) of its best refit that explains more than the fit
-        for (_, li, _), (refit, e, share_refit) in zip(chosen, tries):
+        for _, li, value in chosen:
+            cand = fit.q.copy()
+            cand[self._limbs[li].columns.numpy()] = value.double().numpy()
+            refit = self.fit_frame(seg, q_prev, q_prev2, q_init=cand, frame=frame)
+            e = self.frame_energy(frame, refit.q, prior=False)
             # The data terms are gated, so a pose that drifted off its data also costs little: a
             # refit must leave no more depth unexplained, too.
-            if share_refit is not None and share_refit <= share:
-                refit.reseeded, refit.reseed_tried, refit.unexplained = 1 + li, True, share_refit
-                if li not in gains or e < gains[li][0]:
-                    gains[li] = (e, refit)
-                if e < best_e:
-                    best, best_e = refit, e
+            if e < e_fit:
+                share_refit = float(self.unexplained_points(frame, refit.q).mean())
+                if share_refit <= share:
+                    refit.reseeded, refit.reseed_tried, refit.unexplained = 1 + li, True, share_refit
+                    if li not in gains or e < gains[li][0]:
+                        gains[li] = (e, refit)
+                    if e < best_e:
+                        best, best_e = refit, e
         if thorough and len(gains) > 1:
             # Two limbs that each explain more (a raised arm and a raised leg): the better refit with
             # the other limb's angles too, refitted.  Alone, each may fall short of the gain, or the
@@ -1363,38 +1365,6 @@ class BodyTracker:
         log.debug("limb re-seeding: data energy %.2f -> %.2f (limb %d)", e_fit, e_fit if best is fit else best_e,
                   best.reseeded - 1)
         return best
-
-    def limb_try_candidates(self, frame: FrameData, q: np.ndarray, lost: np.ndarray, limbs: list[int],
-                            per_group: int) -> list[tuple[float, int, torch.Tensor]]:
-        """Re-seeding candidates for the limbs ``limbs`` (indices into ``reseed_limbs``) of the fit
-        ``q`` (D,) with the depth points ``lost`` (N,) unexplained: per limb, the best ``per_group`` of
-        the prior's draws and of the aimed candidates by the approximate score, as (score, limb,
-        angles).  The aimed ones are straightened limbs, which the approximation ranks low before a
-        refit bends them onto the data, so each group keeps its own best."""
-        cands = []
-        depth = person_depth_image(frame.seg)
-        for li in limbs:
-            limb = self._limbs[li]
-            angles = torch.cat([limb.angles, self.directed_limb_candidates(frame, q, lost, limb)])
-            delta = self.limb_candidate_scores(frame, q, limb, angles, depth)
-            n_prior = len(limb.angles)
-            for lo, hi in ((0, n_prior), (n_prior, len(angles))):
-                if hi > lo:
-                    for c in (lo + torch.argsort(delta[lo:hi])[:per_group]).tolist():
-                        cands.append((float(delta[c]), li, angles[c]))
-        return cands
-
-    def limb_try(self, frame: FrameData, q: np.ndarray, limb: int, angles: torch.Tensor, q_prev: np.ndarray | None,
-                 q_prev2: np.ndarray | None, e_fit: float) -> tuple[FrameFit, float, float | None]:
-        """One re-seeding candidate tried: the frame fitted from ``q`` (D,) with limb ``limb``'s angles
-        set to ``angles``, the refit's data terms (no prior) and, when they are below ``e_fit`` (the
-        plain fit's), the share of the depth it leaves unexplained (else None)."""
-        cand = np.array(q, dtype=np.float64)
-        cand[self._limbs[limb].columns.numpy()] = angles.double().numpy()
-        refit = self.fit_frame(frame.seg, q_prev, q_prev2, q_init=cand, frame=frame)
-        e = self.frame_energy(frame, refit.q, prior=False)
-        share = float(self.unexplained_points(frame, refit.q).mean()) if e < e_fit else None
-        return refit, e, share
 
     def fit_frame(self, seg: PersonSegment, q_prev: np.ndarray | None = None, q_prev2: np.ndarray | None = None,
                   q_init: np.ndarray | None = None, frame: FrameData | None = None,
@@ -1583,8 +1553,6 @@ class BodySequence:
             rest pose it starts from leaves a dancer's raised arm by the body).
         last_estimate: (D,) the last reported pose (``FrameFit.estimate``) of a resumed run, which a
             frame without a person holds; ``q_start[-1]`` when None.
-        helper: a :class:`~hcap.body.reseed_helper.ReseedHelper`: half of each re-seeding try made in
-            a second process (the same poses in about half a try's time), or None.
 
     ``last_estimate`` is the reported pose of the last frame stepped.
     """
@@ -1592,10 +1560,9 @@ class BodySequence:
     window = 30   # fits kept: the reference RMS's window (re-seeding looks at fewer)
 
     def __init__(self, tracker: BodyTracker, q_start: np.ndarray | None = None, reseed: bool = True,
-                 last_estimate: np.ndarray | None = None, helper=None):
+                 last_estimate: np.ndarray | None = None):
         self.tracker = tracker
         self.reseed = reseed
-        self.helper = helper
         self.q_prev = self.q_prev2 = None
         self.last_estimate = None if last_estimate is None else np.asarray(last_estimate, dtype=np.float64)
         self.recent: list[FrameFit] = []
@@ -1618,8 +1585,7 @@ class BodySequence:
             cfg = self.tracker.config
             first = self.q_prev is None
             reseed = first or (self.reseed and reseed_due(self.recent, cfg.reseed_retry_every))
-            fit = self.tracker.track_frame(seg, self.q_prev, self.q_prev2, _reference_rms(self.recent), reseed=reseed,
-                                           helper=self.helper)
+            fit = self.tracker.track_frame(seg, self.q_prev, self.q_prev2, _reference_rms(self.recent), reseed=reseed)
         self.recent = self.recent[-(self.window - 1):] + [fit]
         self.q_prev2, self.q_prev = self.q_prev, fit.q
         self.last_estimate = fit.estimate
