@@ -42,7 +42,8 @@ from hcap.errors import InputError
 
 log = logging.getLogger(__name__)
 
-STATE_VERSION = 2   # 2: a frame's state holds the tracked body pose q_track beside the reported q
+STATE_VERSION = 3   # 2: a frame's state holds the tracked body pose q_track beside the reported q;
+#                     3: and the body sequence's history (BodySequence.history) after the frame
 #: The per-frame stages of pass 1, timed frame by frame (params.npz ``frame_seconds``).
 FRAME_STAGES = ("depth: person + head", "body fit", "decode face", "landmarks")
 
@@ -300,7 +301,7 @@ def _state_path(out: Path, k: int) -> Path:
 
 
 # The arrays pass 1 writes into each frame's state (and a resumed run reads back).
-STATE_KEYS = ("q", "q_track", "body_ok", "icp_rms_m", "landmarks", "lm_ok", "track_conv", "redetected",
+STATE_KEYS = ("q", "q_track", "q_history", "body_ok", "icp_rms_m", "landmarks", "lm_ok", "track_conv", "redetected",
               "P_depth", "T_g", "R_guess", "floor", "seconds")
 
 
@@ -428,16 +429,18 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
     floor = None
     pts_prev = None
     track_conv = np.full(3, np.nan)  # (offset x, offset y, scale) of the detector's box on this face
-    q_done, q_last = [], None   # resumed frames' tracked body poses (FrameFit.q, which the next fit starts from)
+    q_last = None
     for s in states:
         track_conv = s["track_conv"]
         if bool(s["body_ok"]):
-            q_done.append(s["q_track"])
             q_last = s["q"]
         pts_prev = s["landmarks"] if bool(s["lm_ok"]) else None
+    # The poses the next body fit starts from (NaN rows: none yet), as the last finished frame left them.
+    history = states[-1]["q_history"] if states else np.zeros((0, body.pose_dim))
+    history = history[np.all(np.isfinite(history), axis=1)]
     # The first body fit is re-seeded either way (once a take; from the rest pose a raised arm
     # stays by the body); later frames when body_reseed is on.
-    body_seq = tracking.BodySequence(tracker, np.asarray(q_done[-2:]) if q_done else None, reseed=cfg.body_reseed,
+    body_seq = tracking.BodySequence(tracker, history if len(history) else None, reseed=cfg.body_reseed,
                                        last_estimate=q_last)
     if states and "floor" in states[-1] and np.all(np.isfinite(states[-1]["floor"])):
         from hcap.body.depth import FloorPlane
@@ -492,6 +495,8 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
                 st.update(q=nan if body_seq.last_estimate is None else body_seq.last_estimate,
                           q_track=nan if body_seq.q_prev is None else body_seq.q_prev, body_ok=np.array(False),
                           icp_rms_m=np.array(np.nan))
+            rows = body_seq.history   # (what a resumed run goes on from)
+            st["q_history"] = np.vstack([np.full((2 - len(rows), body.pose_dim), np.nan), rows])
         P_depth = seg.head_center if seg is not None else np.full(3, np.nan)
         T_g = face_translation_prior(P_depth, rig) if seg is not None else np.full(3, np.nan)
         # The body's head orientation as the colour camera would see it: the ROI's guess of R.

@@ -787,6 +787,41 @@ def test_a_lost_body_is_found_again(body, prior, clip):
     assert not off.relocated and np.linalg.norm(tr.joints(off.q[None])[0, 0] - gt[6, 0]) > 0.5
 
 
+def test_no_velocity_across_a_reseeded_limb_or_a_relocated_body(body, prior, arm_out_frame, clip):
+    """After a frame re-seeds a limb, the next frame starts that limb where it was found (the last two
+    poses agree on its angles; the rest keeps its velocity); after a relocation, the whole body."""
+    from hcap.body.tracking import BodySequence
+
+    cam = Camera.load(arm_out_frame / "intrinsics.json")
+    q_gt = np.load(arm_out_frame / "gt_pose.npz")["q_camera"][0]
+    seg = segment_person(cv2.imread(str(arm_out_frame / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED), cam)
+    pe = PosePriorEnergy.from_pose_prior(prior)
+    tr = BodyTracker(body, cam, pe, TrackConfig())
+    li = list(tr.config.reseed_limbs).index("LeftShoulder")
+    cols = tr._limbs[li].columns.numpy()
+    q_lost = q_gt.copy()
+    q_lost[cols] = tr._limbs[li].angles[0].numpy()
+    q_before = q_lost.copy()
+    q_before[cols] += 0.05                    # the lost arm was moving
+    seq = BodySequence(tr, np.stack([q_before, q_lost]))
+    fit = seq.step(seg)
+    assert fit.reseeded == 1 + li
+    older, newer = seq.history
+    assert np.array_equal(newer, fit.q) and np.array_equal(older[cols], fit.q[cols])
+    others = np.setdiff1d(np.arange(len(q_lost)), cols)
+    assert np.array_equal(older[others], q_lost[others])
+
+    cam = Camera.load(clip / "intrinsics.json")
+    q_gt = np.load(clip / "gt_pose.npz")["q_camera"]
+    seg = segment_person(cv2.imread(str(clip / "depth" / "000006.png"), cv2.IMREAD_UNCHANGED), cam)
+    q1, q2 = q_gt[5].copy(), q_gt[4].copy()   # a metre to the side and moving away (see the test above)
+    q1[0] += 1.0
+    q2[0] += 0.5
+    seq = BodySequence(BodyTracker(body, cam, pe, TrackConfig()), np.stack([q2, q1]))
+    fit = seq.step(seg)
+    assert fit.relocated and np.array_equal(seq.history, np.stack([fit.q, fit.q]))
+
+
 def test_reseed_schedule_retries_later():
     from hcap.body.tracking import FrameFit, reseed_due
 

@@ -1548,7 +1548,8 @@ class BodySequence:
 
     Args:
         tracker: the :class:`BodyTracker`.
-        q_start: (K, D) tracked poses of the frames just before (to resume a run), or None.
+        q_start: (K, D) the poses to go on from (to resume a run): a sequence's :attr:`history`, or
+            the tracked poses of the frames just before; None to start a take.
         reseed: limb re-seeding on later frames when due; the first frame is always re-seeded (the
             rest pose it starts from leaves a dancer's raised arm by the body).
         last_estimate: (D,) the last reported pose (``FrameFit.estimate``) of a resumed run, which a
@@ -1573,6 +1574,13 @@ class BodySequence:
             if self.last_estimate is None:
                 self.last_estimate = self.q_prev
 
+    @property
+    def history(self) -> np.ndarray:
+        """(K, D), K <= 2: the poses the next frame starts from, oldest first (``q_start`` resumes them):
+        the last two tracked poses, but for a limb re-seeding just brought back (see :meth:`step`)."""
+        D = self.tracker.body.pose_dim
+        return np.asarray([q for q in (self.q_prev2, self.q_prev) if q is not None], dtype=np.float64).reshape(-1, D)
+
     def step(self, seg: PersonSegment | None) -> FrameFit:
         """Fit the next frame's person ``seg``; None (no person) holds the last pose (``tracked``
         False), which then counts as a still frame.  Raises ValueError when the first frame has none."""
@@ -1588,6 +1596,15 @@ class BodySequence:
             fit = self.tracker.track_frame(seg, self.q_prev, self.q_prev2, _reference_rms(self.recent), reseed=reseed)
         self.recent = self.recent[-(self.window - 1):] + [fit]
         self.q_prev2, self.q_prev = self.q_prev, fit.q
+        if self.q_prev2 is not None and (fit.relocated or fit.reseeded):
+            # A limb re-seeding brought back (or the whole body, found again) jumped to its pose: the
+            # next frame's constant-velocity start and smoothness term would throw it on by as much
+            # again.  No velocity across the jump (on the 23 dev windows, session 10: 28.0 -> 27.9 mm,
+            # median 27.3 -> 26.6, 13 windows better).
+            q2 = np.array(self.q_prev2, dtype=np.float64)
+            cols = slice(None) if fit.relocated else self.tracker._limbs[fit.reseeded - 1].columns.numpy()
+            q2[cols] = fit.q[cols]
+            self.q_prev2 = q2
         self.last_estimate = fit.estimate
         return fit
 
@@ -1822,6 +1839,8 @@ def _read_checkpoint(path, fingerprint: str, pose_dim: int, n_files: int, meta_k
                  and ("q_track" not in z or z["q_track"].shape == (n, pose_dim))
                  and z["cand_q"].shape == (n_passes, n, pose_dim) and all(z["cand_" + k].shape == (n_passes, n)
                                                                           for k in cand_keys))
+    if "history" in z:      # the first pass's BodySequence.history
+        shapes_ok = shapes_ok and z["history"].ndim == 2 and z["history"].shape[1] == pose_dim and len(z["history"]) <= 2
     if "pass_index" in z:   # a later pass's state (TrackConfig.passes)
         rows = ("pass_q_track", "pass_last_estimate")
         shapes_ok = (shapes_ok and n == n_files and all(k in z for k in ("pass_done", *rows))
@@ -1905,6 +1924,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     ckpt = out / "track_checkpoint.npz"
     q_done = np.zeros((0, D))
     q_track_done = q_done   # the tracked poses (FrameFit.q) behind the reported ones (see TrackConfig polish)
+    history = None          # the first pass's BodySequence.history when checkpointed
     meta = {"tracked": [], "energy": [], "icp_rms_m": [], "reseeded": [], "unexplained": [], "relocated": [], "head": [],
             "pass": []}   # per frame, of the fit reported: which pass it is from (TrackConfig.passes)
     # Each pass's pose and record of each frame: the refinement's candidates (TrackConfig.refine_every_pass).
@@ -1923,6 +1943,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
         if z is not None:
             q_done = z["q"]
             q_track_done = z["q_track"] if "q_track" in z else q_done
+            history = z["history"] if "history" in z and len(z["history"]) else None
             for k in meta:
                 meta[k] = list(z[k])
             if "floor" in z and z["floor"].size == 4:
@@ -1944,13 +1965,14 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     start = len(q_done)
     poses = [q for q in q_done]
     tracked_poses = [q for q in q_track_done]
-    seq = BodySequence(tracker, q_track_done, last_estimate=q_done[-1] if len(q_done) else None)
+    seq = BodySequence(tracker, q_track_done if history is None else history,
+                       last_estimate=q_done[-1] if len(q_done) else None)
     prev_seg = None   # the last frame's person segment (see the loop)
 
     def save_checkpoint(sequence=None):
-        extra = {}
+        extra = {"history": seq.history}
         if pass_index:   # a later stage's progress (what it changed is already in poses/meta)
-            rows = [] if sequence is None else [q for q in (sequence.q_prev2, sequence.q_prev) if q is not None]
+            rows = [] if sequence is None else sequence.history
             last = [] if sequence is None or sequence.last_estimate is None else [sequence.last_estimate]
             extra = dict(pass_index=np.array(pass_index), pass_done=np.array(pass_done),
                          pass_q_track=np.asarray(rows).reshape(-1, D), pass_last_estimate=np.asarray(last).reshape(-1, D))
