@@ -1577,7 +1577,8 @@ class BodySequence:
     @property
     def history(self) -> np.ndarray:
         """(K, D), K <= 2: the poses the next frame starts from, oldest first (``q_start`` resumes them):
-        the last two tracked poses, but for a limb re-seeding just brought back (see :meth:`step`)."""
+        the last two tracked poses, the older one with the angles of a limb the last frame re-seeded
+        (all of it after a relocation) set to the newer one's (see :meth:`step`)."""
         D = self.tracker.body.pose_dim
         return np.asarray([q for q in (self.q_prev2, self.q_prev) if q is not None], dtype=np.float64).reshape(-1, D)
 
@@ -1974,7 +1975,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
         if pass_index:   # a later stage's progress (what it changed is already in poses/meta)
             rows = [] if sequence is None else sequence.history
             last = [] if sequence is None or sequence.last_estimate is None else [sequence.last_estimate]
-            extra = dict(pass_index=np.array(pass_index), pass_done=np.array(pass_done),
+            extra.update(pass_index=np.array(pass_index), pass_done=np.array(pass_done),
                          pass_q_track=np.asarray(rows).reshape(-1, D), pass_last_estimate=np.asarray(last).reshape(-1, D))
         n = len(poses)
         save_npz_atomic(ckpt, fingerprint=np.array(fp), q=np.asarray(poses).reshape(-1, D),
