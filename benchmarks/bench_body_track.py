@@ -12,7 +12,8 @@ is quoted.  MPJPE against the render's ground truth is reported beside the speed
 Run: ``python benchmarks/bench_body_track.py [--frames 60] [--clip mocap/cmu_daz/salsa_27.bvh] [--busy]``
 (``--busy``: each thread count timed once more beside a process that keeps the other core busy).  A last row times
 ``hcap body track`` itself on the same render (offline: all of ``TrackConfig.passes``, reading, smoothing, writing).
-Writes ``benchmarks/results/bench_body_track.json``.
+Writes ``benchmarks/results/bench_body_track.json``, with the host's speed before and after the run (the
+seconds of a plain 10^7-step Python loop: figures from different days compare only beside it).
 """
 
 from __future__ import annotations
@@ -33,6 +34,16 @@ def _spin(seconds: float) -> None:
     t_end = time.perf_counter() + seconds
     while time.perf_counter() < t_end:
         sum(range(10000))
+
+
+def python_loop_seconds() -> float:
+    """Seconds for a plain 10^7-step Python loop: the host's speed beside the figures (it has ranged
+    0.24-1.0 s on this project's machines; the tracker's many small tensor ops scale with it)."""
+    t0 = time.perf_counter()
+    s = 0
+    for i in range(10**7):
+        s += i
+    return time.perf_counter() - t0
 
 
 def run(tracker, segs_raw, camera, depth_cfg, gt, prefetch: bool = False):
@@ -110,6 +121,7 @@ def main() -> None:
     import cv2
     import torch
 
+    loop_start = python_loop_seconds()
     threads = [int(t) for t in str(args.threads).split(",")]
     if not threads or min(threads) < 1:
         ap.error(f"--threads: thread counts of at least 1, got {args.threads!r}")
@@ -205,8 +217,11 @@ def main() -> None:
     ratio = results["autograd"]["fit_ms"] / chain["fit_ms"]
     print(f"fit speed-up of the chain-rule Jacobian over jacfwd ({threads[0]} threads): {ratio:.1f}x; "
           f"target 30 frames/s on 2 cores, method 3 frames/s")
+    loop_end = python_loop_seconds()
+    print(f"host: a 10^7-step Python loop took {loop_start:.2f} s before the run and {loop_end:.2f} s after")
     out = {"clip": args.clip, "start": args.start, "size": [320, 240], "threads": threads, "rounds": args.rounds,
            "load_average": os.getloadavg(), "machine": platform.platform(), "results": results,
+           "python_loop_s": [loop_start, loop_end],
            "speedup_chain_over_autograd": ratio, "target_fps": 30.0, "method_fps": 3.0}
     path = REPO_ROOT / "benchmarks" / "results" / "bench_body_track.json"
     path.parent.mkdir(parents=True, exist_ok=True)
