@@ -484,11 +484,12 @@ def test_cli_track_restarts_from_an_unusable_checkpoint(tmp_path, shared_data, c
     real = tmp_path / "stopped" / "track_checkpoint.npz"
     with np.load(real, allow_pickle=False) as z:
         arrays = {k: z[k] for k in z.files}
-    assert len(arrays["q"]) == 3
+    assert len(arrays["q"]) == 3 and arrays["history"].shape == (2, arrays["q"].shape[1])
     broken = {
         "truncated": lambda p: p.write_bytes(real.read_bytes()[: real.stat().st_size // 2]),
         "incomplete": lambda p: np.savez(p, **{k: v for k, v in arrays.items() if k != "energy"}),
         "ragged": lambda p: np.savez(p, **{**arrays, "q": arrays["q"][:2]}),
+        "bad history": lambda p: np.savez(p, **{**arrays, "history": arrays["history"][:, :5]}),
     }
     for name, write in broken.items():
         out = tmp_path / name
