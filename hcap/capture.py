@@ -319,10 +319,15 @@ def _read_states(out: Path, n: int, signature: str) -> list[dict]:
         if not p.is_file():
             break
         try:
-            states.append(read_npz(p, "a capture frame's state", required=STATE_KEYS))
+            st = read_npz(p, "a capture frame's state", required=STATE_KEYS)
         except InputError as exc:   # truncated, corrupt or incomplete: that frame is done again
             log.warning("%s; resuming before it", exc)
             break
+        if st["q_history"].shape != (2,) + st["q"].shape:   # two body poses, as q
+            log.warning("%s: q_history has shape %s, expected %s; resuming before it", p, st["q_history"].shape,
+                        (2,) + st["q"].shape)
+            break
+        states.append(st)
     return states
 
 

@@ -261,7 +261,7 @@ def test_resume_stops_at_a_corrupt_or_incomplete_state_naming_it(tmp_path, caplo
 
     (tmp_path / ".state").mkdir()
     (tmp_path / ".state" / "run.json").write_text(json.dumps({"signature": "sig"}))
-    good = {k: np.zeros(2) for k in STATE_KEYS}
+    good = {k: np.zeros((2, 2) if k == "q_history" else 2) for k in STATE_KEYS}
     for k in range(3):
         np.savez(_state_path(tmp_path, k), **good)
     assert len(_read_states(tmp_path, 3, "sig")) == 3
@@ -270,7 +270,8 @@ def test_resume_stops_at_a_corrupt_or_incomplete_state_naming_it(tmp_path, caplo
     truncated = _state_path(tmp_path, 0).read_bytes()[:60]
     incomplete = {k: v for k, v in good.items() if k != "q_track"}
     for write, problem in ((lambda: bad.write_bytes(truncated), "not a readable .npz"),
-                           (lambda: np.savez(bad, **incomplete), "missing q_track")):
+                           (lambda: np.savez(bad, **incomplete), "missing q_track"),
+                           (lambda: np.savez(bad, **{**good, "q_history": np.zeros(2)}), "q_history has shape")):
         write()
         caplog.clear()
         with caplog.at_level(logging.WARNING, logger="hcap.capture"):
