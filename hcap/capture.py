@@ -445,7 +445,7 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
     history = history[np.all(np.isfinite(history), axis=1)]
     # The first body fit is re-seeded either way (once a take; from the rest pose a raised arm
     # stays by the body); later frames when body_reseed is on.
-    body_seq = tracking.BodySequence(tracker, history if len(history) else None, reseed=cfg.body_reseed,
+    body_seq = tracking.BodySequence(tracker, history, reseed=cfg.body_reseed,
                                        last_estimate=q_last)
     if states and "floor" in states[-1] and np.all(np.isfinite(states[-1]["floor"])):
         from hcap.body.depth import FloorPlane

@@ -1840,13 +1840,15 @@ def _read_checkpoint(path, fingerprint: str, pose_dim: int, n_files: int, meta_k
                  and ("q_track" not in z or z["q_track"].shape == (n, pose_dim))
                  and z["cand_q"].shape == (n_passes, n, pose_dim) and all(z["cand_" + k].shape == (n_passes, n)
                                                                           for k in cand_keys))
+    def last_poses_ok(a):   # at most two poses (a BodySequence's history, a last estimate)
+        return a.ndim == 2 and a.shape[1] == pose_dim and len(a) <= 2
+
     if "history" in z:      # the first pass's BodySequence.history
-        shapes_ok = shapes_ok and z["history"].ndim == 2 and z["history"].shape[1] == pose_dim and len(z["history"]) <= 2
+        shapes_ok = shapes_ok and last_poses_ok(z["history"])
     if "pass_index" in z:   # a later pass's state (TrackConfig.passes)
         rows = ("pass_q_track", "pass_last_estimate")
         shapes_ok = (shapes_ok and n == n_files and all(k in z for k in ("pass_done", *rows))
-                     and 0 <= int(z["pass_done"]) <= n
-                     and all(z[k].ndim == 2 and z[k].shape[1] == pose_dim and len(z[k]) <= 2 for k in rows))
+                     and 0 <= int(z["pass_done"]) <= n and all(last_poses_ok(z[k]) for k in rows))
     if not shapes_ok:
         log.warning("%s: its arrays disagree in length (an incomplete write?); starting from frame 0", path)
         return None
@@ -1944,7 +1946,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
         if z is not None:
             q_done = z["q"]
             q_track_done = z["q_track"] if "q_track" in z else q_done
-            history = z["history"] if "history" in z and len(z["history"]) else None
+            history = z["history"] if "history" in z else None
             for k in meta:
                 meta[k] = list(z[k])
             if "floor" in z and z["floor"].size == 4:
