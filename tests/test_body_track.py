@@ -25,7 +25,7 @@ from hcap.body.prior import PosePrior
 from hcap.body.synth import SynthConfig, synthesize
 from hcap.body.tracking import (BodyTracker, SkinningJacobian, TrackConfig, choose_passes, facing_camera_rotation,
                                 forward_kinematics_by_doubling, pose_transforms, rotation_derivatives, so3_left_jacobian,
-                                track_folder, visible_vertices, world_from_camera)
+                                sparse_design, track_folder, visible_vertices, world_from_camera)
 from hcap.camera import Camera
 from hcap.cli import main
 from hcap.config import load_config
@@ -238,6 +238,28 @@ def test_skinning_jacobian_equals_jacfwd(body):
     ref_d = torch.func.jacfwd(lambda x: body(x[None]).vertices[0, vidx])(q)
     assert torch.allclose(v, ref_v, atol=1e-5)
     assert torch.allclose(d, ref_d, atol=2e-5)
+
+
+def test_sparse_posing_equals_the_dense_design_and_the_model(body):
+    # SkinningJacobian.posed multiplies the CSR design matrix for a plain pose and the dense one
+    # under autograd: both must pose the body as the model itself does.
+    torch.manual_seed(1)
+    vidx = torch.arange(0, body.num_vertices, 3)
+    sj = SkinningJacobian(body, vidx)
+    design_all = sparse_design(body.skin_weights, body.rest_vertices)
+    for _ in range(5):
+        q = torch.randn(body.pose_dim) * 0.5
+        ref = body(q[None]).vertices[0]
+        A_flat = sj.transforms(q)[3].transpose(-1, -2).reshape(-1, 3)
+        for design, rows in ((None, vidx), (design_all, slice(None))):
+            sparse = sj.posed(q, design)
+            dense = (sj.phi if design is None else design[0]) @ A_flat
+            assert sparse.is_contiguous() and sparse.shape == dense.shape
+            assert torch.allclose(sparse, dense, rtol=0, atol=1e-6)
+            assert torch.allclose(sparse, ref[rows], atol=1e-5)
+        qg = q.clone().requires_grad_(True)          # the autograd path: the dense product, differentiable
+        sj.posed(qg).sum().backward()
+        assert qg.grad is not None and torch.isfinite(qg.grad).all()
 
 
 @pytest.mark.parametrize("tangent_weight", [1.0, 0.3, 0.0])

@@ -216,7 +216,9 @@ class SilhouetteEnergy(nn.Module):
         wts = torch.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv], 1)        # (M, 4)
         # The four neighbours' (distance, gradient) in one gather of the flattened field.
         corner = (v0 * w + u0)[:, None] + torch.tensor([0, 1, w, w + 1], dtype=u0.dtype)
-        dg = (wts[..., None] * self.field.reshape(h * w, 3)[corner]).sum(1)                     # (M, 3)
+        # (index_select: the same gather as fancy indexing, ~3x faster.)
+        near = self.field.reshape(h * w, 3).index_select(0, corner.reshape(-1)).view(len(uv), 4, 3)
+        dg = (wts[..., None] * near).sum(1)                                                       # (M, 3)
         beyond = (uv - torch.stack([u, v], -1))
         return dg[:, 0] + beyond.norm(dim=-1), dg[:, 1:]
 

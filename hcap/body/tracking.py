@@ -398,6 +398,17 @@ def skinning_design_matrix(skin_weights: torch.Tensor, rest_vertices: torch.Tens
     return (w[:, :, None] * vh[:, None, :]).reshape(len(rest_vertices), -1)
 
 
+def sparse_design(skin_weights: torch.Tensor, rest_vertices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`skinning_design_matrix` (V, 4J) dense and as a sparse CSR tensor (what
+    :meth:`SkinningJacobian.posed` takes for other vertices than its subset)."""
+    import warnings
+
+    dense = skinning_design_matrix(skin_weights, rest_vertices)
+    with warnings.catch_warnings():   # "sparse CSR support is in beta": only its product with a dense matrix is used
+        warnings.simplefilter("ignore", UserWarning)
+        return dense, dense.to_sparse_csr()
+
+
 class SkinningJacobian:
     """Posed vertices of a subset of a body's mesh and their Jacobian with respect to the pose.
 
@@ -419,6 +430,7 @@ class SkinningJacobian:
         J = body.num_joints
         par = body.parents.tolist()
         self.parents = par
+        self._parents_t = torch.tensor(par[1:])      # the parents of joints 1.. (the root has none)
         self._last = None
         subtree = torch.zeros(J, J)
         for k in range(J):
@@ -431,7 +443,7 @@ class SkinningJacobian:
         # subtree[j, k] = 1 when joint k is in joint j's subtree (j itself included).
         self.subtree = subtree
         self.rest_h = torch.cat([body.rest_vertices[vertex_index].float(), torch.ones(len(vertex_index), 1)], 1)
-        self.phi = skinning_design_matrix(w, body.rest_vertices[vertex_index])
+        self.phi, self.phi_csr = sparse_design(w, body.rest_vertices[vertex_index])
         # The skeleton for _plain_transforms (float64 numpy): rest joints, offsets from the parents,
         # and the pointer-doubling plan of forward_kinematics_by_doubling.
         rest = body.rest_joints.double().numpy()
@@ -489,11 +501,18 @@ class SkinningJacobian:
         A[:, :, 3] -= np.einsum("jab,jb->ja", G[:, :3, :3], self._rest_np)
         return tuple(torch.from_numpy(x.astype(np.float32)) for x in (aa, R, G, A))
 
-    def posed(self, q: torch.Tensor, phi: torch.Tensor | None = None) -> torch.Tensor:
-        """Posed positions (K, 3) at pose ``q`` (D,), differentiable; with ``phi``, of the vertices of
-        that design matrix (:func:`skinning_design_matrix`) instead of the subset."""
-        A = self.transforms(q)[3]
-        return (self.phi if phi is None else phi) @ A.transpose(-1, -2).reshape(-1, 3)
+    def posed(self, q: torch.Tensor, design: tuple | None = None) -> torch.Tensor:
+        """Posed positions (K, 3) at pose ``q`` (D,), differentiable; with ``design`` (from
+        :func:`sparse_design`), of those vertices instead of the subset.
+
+        A plain pose multiplies the sparse (CSR) design matrix, each vertex's few bones only (a
+        dense Φ is ~90 % zeros; ~1.5-3x faster, the same positions: tested, and bit-equal on the
+        benchmark's render here); autograd and ``jacfwd`` take the dense one."""
+        dense, csr = (self.phi, self.phi_csr) if design is None else design
+        A_flat = self.transforms(q)[3].transpose(-1, -2).reshape(-1, 3)
+        if q.requires_grad or torch._C._functorch.is_functorch_wrapped_tensor(q):
+            return dense @ A_flat
+        return csr @ A_flat
 
     def __call__(self, q: torch.Tensor, joints: torch.Tensor | None = None,
                  rows: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -505,17 +524,18 @@ class SkinningJacobian:
         """
         with torch.no_grad():
             aa, R, G, A = self.transforms(q.detach())
-            rest_h, weights = (self.rest_h, self.weights) if rows is None else (self.rest_h[rows], self.weights[rows])
+            rest_h, weights = ((self.rest_h, self.weights) if rows is None else
+                               (self.rest_h.index_select(0, rows), self.weights.index_select(0, rows)))
             K = rest_h.shape[0]
             J = R.shape[0]
             X = (rest_h @ A.reshape(J * 3, 4).T).reshape(K, J, 3)   # each bone's image of each vertex
             wX = weights[..., None] * X                                   # (K, J, 3)
             v = wX.sum(1)
             Rg, tg = G[:, :3, :3], G[:, :3, 3]
-            Rp = torch.cat([torch.eye(3)[None], Rg[self.parents[1:]]], 0)
+            Rp = torch.cat([torch.eye(3)[None], Rg.index_select(0, self._parents_t)], 0)
             sub = self.subtree
             if joints is not None:
-                aa, Rp, tg, sub = aa[joints], Rp[joints], tg[joints], sub[joints]
+                aa, Rp, tg, sub = (x.index_select(0, joints) for x in (aa, Rp, tg, sub))
             Jn = aa.shape[0]
             # Global rotation axes (J', 3 xyz, 3 a) of each joint's three angles: Rp J_l.
             axes = Rp @ so3_left_jacobian(aa)
@@ -740,7 +760,7 @@ class BodyTracker:
         V, J = body.num_vertices, body.num_joints
         step = max(1, V // max(1, self.config.n_model_vertices))
         self._vidx = torch.arange(0, V, step)
-        self._phi_all = skinning_design_matrix(body.skin_weights, body.rest_vertices)
+        self._design_all = sparse_design(body.skin_weights, body.rest_vertices)
         self._skin_jac = SkinningJacobian(body, self._vidx)
         # The subset's vertex normals from the faces around its vertices only (the same sums as
         # vertex_normals of the whole mesh, a third of the scatter): which face each used corner is
@@ -807,17 +827,19 @@ class BodyTracker:
     def _subset_normals(self, vertices: torch.Tensor) -> torch.Tensor:
         """Unit normals (K, 3) of the vertex subset on the posed mesh (V, 3): ``vertex_normals(vertices,
         faces)[subset]``, from the faces around the subset only."""
-        tri = vertices[self._normal_faces]
+        # index_select rather than fancy indexing throughout the fit's hot paths: the same gather,
+        # 3-4x faster on these sizes.
+        tri = vertices.index_select(0, self._normal_faces.reshape(-1)).view(-1, 3, 3)
         fn = torch.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=-1)
         vn = torch.zeros(len(self._vidx), 3, dtype=vertices.dtype).index_add_(
-            0, self._normal_corner_slot, fn[self._normal_corner_face])
+            0, self._normal_corner_slot, fn.index_select(0, self._normal_corner_face))
         return vn / vn.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
     # -- the residual vector -------------------------------------------------------------------
-    def posed_subset(self, q: torch.Tensor, phi: torch.Tensor | None = None) -> torch.Tensor:
-        """Posed positions (K, 3) of the vertex subset (or of the design matrix ``phi`` given) at
-        pose ``q`` (D,) (exact linear blend skinning)."""
-        return self._skin_jac.posed(q, phi)
+    def posed_subset(self, q: torch.Tensor, design: tuple | None = None) -> torch.Tensor:
+        """Posed positions (K, 3) of the vertex subset (or of the vertices of ``design``, from
+        :func:`sparse_design`) at pose ``q`` (D,) (exact linear blend skinning)."""
+        return self._skin_jac.posed(q, design)
 
     def _residual_fn(self, d2m, m2d, sil_data, q_prev, q_prev2, with_prior: bool = True,
                      prior_weight: float | None = None):
@@ -838,9 +860,9 @@ class BodyTracker:
             for pairs in (d2m, m2d):
                 if pairs is not None and len(pairs[0]):
                     idx, p, n, c, tw = pairs
-                    parts.append(sw["icp"] * self.icp.residuals(v[idx], p, n, c, tw))
+                    parts.append(sw["icp"] * self.icp.residuals(v.index_select(0, idx), p, n, c, tw))
             if sil is not None and len(sil_idx):
-                parts.append(sw["silhouette"] * sil.residuals(v[sil_idx], *lin))
+                parts.append(sw["silhouette"] * sil.residuals(v.index_select(0, sil_idx), *lin))
             if q_prev2 is not None and w.smooth > 0:
                 parts.append(sw["smooth"] * self.smooth.residuals(q, q_prev, q_prev2))
             parts.append(sw["bound"] * self.bound.residuals(q))
@@ -885,19 +907,19 @@ class BodyTracker:
             for pairs in (d2m, m2d):
                 if pairs is not None and len(pairs[0]):
                     idx, p, n, c, tw = pairs
-                    P = v[idx]
+                    P = v.index_select(0, idx)
                     sw = math.sqrt(w.icp)
                     point_term(idx, sw * self.icp.residuals(P, p, n, c, tw), sw * self.icp.point_jacobian(P, n, c, tw))
             if sil is not None and len(sil_idx):
-                P = v[sil_idx]
+                P = v.index_select(0, sil_idx)
                 sw = math.sqrt(w.silhouette)
                 point_term(sil_idx, sw * sil.residuals(P, *lin), sw * sil.point_jacobian(P, *lin))
             # Only vertices some residual depends on (about half: the silhouette rows of vertices inside
             # the silhouette are zero) need the skinning's Jacobian.
             used = torch.nonzero(Hv.reshape(K, 9).abs().sum(1) > 0).squeeze(1)
             dvu = self._skin_jac(q, self._free_joints, used)[1]            # (U, 3, F)
-            H = dvu.reshape(-1, F).T @ (Hv[used] @ dvu).reshape(-1, F)
-            g = dvu.reshape(-1, F).T @ gv[used].reshape(-1)
+            H = dvu.reshape(-1, F).T @ (Hv.index_select(0, used) @ dvu).reshape(-1, F)
+            g = dvu.reshape(-1, F).T @ gv.index_select(0, used).reshape(-1)
             # Each pose row depends on one entry of q: the Jacobians are diagonals (D,).
             q = q.detach()
             pose_rows, pose_jacs = [], []
@@ -1068,9 +1090,9 @@ class BodyTracker:
         vidx = self._vidx
         pts_np, pts, all_pts, data_tree, sil = frame.points_np, frame.points, frame.all_points, frame.tree, frame.silhouette
         with torch.no_grad():
-            verts = self.posed_subset(q.detach(), self._phi_all)
+            verts = self.posed_subset(q.detach(), self._design_all)
             vn = self._subset_normals(verts)
-            vs = verts[vidx]
+            vs = verts.index_select(0, vidx)
         vs_np, vn_np = vs.numpy(), vn.numpy()
         vis = visible_vertices(vs_np, vn_np, self.camera, cfg.visibility_m, occluders=verts.numpy())
         vis_idx = np.flatnonzero(vis)
@@ -1091,7 +1113,7 @@ class BodyTracker:
             # Point-to-plane along the model's normal: the mesh normal is exact, while normals of
             # a Kinect's depth at 3 m (noise ~2 cm) are not; it is held fixed within the iteration.
             tw = float(cfg.data_tangent_weight if tangent_weight is None else tangent_weight)
-            d2m = (sub, pts[keep], vn[sub], c, tw)
+            d2m = (sub, pts[keep], vn.index_select(0, sub), c, tw)
             # model -> data: each visible model vertex to its closest depth point (the method's E_icp).
             # Only where the depth could show it: the soles near the floor were cut away with it.
             seen_idx = vis_idx[observable[vis_idx]]
@@ -1099,9 +1121,9 @@ class BodyTracker:
             keep2 = dist2 < gate
             sub2 = torch.from_numpy(seen_idx[keep2])
             c2 = torch.from_numpy(np.minimum(1.0, cfg.huber_m / np.maximum(dist2[keep2], 1e-9)).astype(np.float32))
-            m2d = (sub2, torch.from_numpy(all_pts[k2[keep2]]), vn[sub2], c2, 0.0)
+            m2d = (sub2, torch.from_numpy(all_pts[k2[keep2]]), vn.index_select(0, sub2), c2, 0.0)
         sil_sub = torch.from_numpy(np.flatnonzero(observable))
-        lin = sil.linearise(vs[sil_sub]) if sil is not None else None
+        lin = sil.linearise(vs.index_select(0, sil_sub)) if sil is not None else None
         return d2m, m2d, sil_sub, lin
 
     def frame_energy(self, frame: FrameData, q: np.ndarray, q_prev: np.ndarray | None = None,
@@ -1137,7 +1159,7 @@ class BodyTracker:
         from scipy.spatial import cKDTree
 
         with torch.no_grad():   # the whole mesh: the subset's ~4 cm spacing would blur the 8 cm test
-            v = self.posed_subset(torch.from_numpy(np.asarray(q, np.float32)), self._phi_all).numpy()
+            v = self.posed_subset(torch.from_numpy(np.asarray(q, np.float32)), self._design_all).numpy()
         # An unbalanced tree builds in half the time and the bound prunes the search (same answer).
         d, _ = cKDTree(v, balanced_tree=False, compact_nodes=False).query(
             frame.points_np, k=1, distance_upper_bound=self.config.reseed_distance_m)
