@@ -30,3 +30,8 @@ class InputError(HcapError):
         self.source = os.fspath(source)
         self.problem = problem
         super().__init__(f"{self.source}: {problem}")
+
+    def __reduce__(self):
+        # Pickled with its two arguments (the message alone would not rebuild it): a worker
+        # process's error reaches the caller as itself (hcap.body.depth.SegmentWorker).
+        return type(self), (self.source, self.problem)

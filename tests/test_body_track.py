@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from hcap._shared import REPO_ROOT
-from hcap.body.depth import segment_person
+from hcap.body.depth import SegmentWorker, segment_person, segment_take
 from hcap.body.energies import (JointLimitEnergy, PointToPlaneEnergy, PosePriorEnergy,
                                 SilhouetteEnergy, SmoothnessEnergy)
 from hcap.body.evaluate import evaluate_files, mpjpe
@@ -350,6 +350,61 @@ def test_held_out_clips_meet_the_accuracy_target(rel, shared_data, tmp_path):
     res = evaluate_files(tmp_path / "out" / "joints.npy", tmp_path / "gt_joints.npy")
     logging.getLogger(__name__).info("%s: MPJPE %.1f mm", rel, res.mean_mm)
     assert res.mean_mm <= 30.0, f"{rel}: MPJPE {res.mean_mm:.1f} mm"
+
+
+# -- a take's frames segmented in a worker process ----------------------------------------------------
+def _same_segment(a, b):
+    if a is None or b is None:
+        return a is b
+    return (all(np.array_equal(getattr(a, k), getattr(b, k), equal_nan=True)
+                for k in ("mask", "points", "pixels", "normals", "contour", "head_center", "up", "depth_m"))
+            and (a.floor is None) == (b.floor is None)
+            and (a.floor is None or np.array_equal(a.floor.normal, b.floor.normal) and a.floor.offset == b.floor.offset))
+
+
+def test_segment_worker_gives_the_frames_of_segment_take(clip, tmp_path):
+    cam = Camera.load(clip / "intrinsics.json")
+    files = sorted((clip / "depth").glob("*.png"))
+    nobody = tmp_path / "nobody.png"                        # a valid frame without a person: a wall at 4 m
+    cv2.imwrite(str(nobody), np.full((240, 320), 4000, np.uint16))
+    take = files[:5] + [nobody] + files[5:8]
+    in_turn = list(segment_take(take, cam))
+    with SegmentWorker(take, cam, ahead=2) as worker:
+        worked = list(worker)
+    assert [f.index for f in worked] == [f.index for f in in_turn] == list(range(len(take)))
+    assert in_turn[5].segment is None and "no person" in in_turn[5].no_person
+    assert [f.no_person for f in worked] == [f.no_person for f in in_turn]
+    assert all(_same_segment(a.segment, b.segment) for a, b in zip(worked, in_turn))
+    assert in_turn[4].segment.floor is not None             # a floor was found (and then held)
+    # start/stop and a given floor and previous segment, as a resumed run passes them
+    part = list(SegmentWorker(take, cam, floor=in_turn[1].segment.floor, previous=in_turn[1].segment, start=2, stop=5))
+    assert [f.index for f in part] == [2, 3, 4]
+    assert all(_same_segment(a.segment, b.segment) for a, b in zip(part, in_turn[2:5]))
+
+
+def test_segment_worker_raises_a_bad_frame_after_the_frames_before_it(clip, tmp_path):
+    cam = Camera.load(clip / "intrinsics.json")
+    files = sorted((clip / "depth").glob("*.png"))
+    bad = tmp_path / "000003.png"
+    bad.write_bytes(b"not a png")
+    worker = SegmentWorker(files[:3] + [bad] + files[3:6], cam)
+    got = [next(worker).index for _ in range(3)]
+    with pytest.raises(InputError, match=r"000003\.png.*could not be decoded"):
+        next(worker)
+    assert got == [0, 1, 2]
+    with pytest.raises(StopIteration):                     # closed after the error
+        next(worker)
+
+
+def test_segment_worker_that_dies_is_an_error_not_a_hang(clip):
+    cam = Camera.load(clip / "intrinsics.json")
+    files = sorted((clip / "depth").glob("*.png"))
+    worker = SegmentWorker(files, cam, ahead=1)
+    next(worker)
+    worker._process.kill()
+    with pytest.raises(RuntimeError, match="worker stopped"):
+        for _ in files:
+            next(worker)
 
 
 # -- CLI ------------------------------------------------------------------------------------------

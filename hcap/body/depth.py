@@ -34,6 +34,7 @@ import logging
 import math
 import os
 from dataclasses import dataclass, field
+from typing import Iterator, NamedTuple
 
 import numpy as np
 
@@ -852,6 +853,135 @@ def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None =
     return PersonSegment(mask=mask, points=points, pixels=pixels, normals=normals, contour=silhouette_contour(mask),
                          head_center=head, floor=floor, up=np.asarray(up, float), height_m=height, width_m=width,
                          depth_m=depth)
+
+
+class TakeFrame(NamedTuple):
+    """One frame of :func:`segment_take`: its index, its person (None: none found, ``no_person`` says
+    why) and the seconds its segmentation took."""
+
+    index: int
+    segment: PersonSegment | None
+    seconds: float
+    no_person: str = ""
+
+
+def segment_take(files, camera: Camera, config: DepthConfig | None = None, floor: FloorPlane | None = None,
+                 previous: PersonSegment | None = None, start: int = 0, stop: int | None = None) -> Iterator[TakeFrame]:
+    """The person in each of a take's depth files (``files[start:stop]``, raw uint16 images), in order,
+    as a tracker reads them: each frame cut with the previous frame's segment (``previous`` before
+    the first; None after a frame without a person), and a floor, once found (or given), held fixed.
+
+    A frame without a person comes out with ``segment`` None (a tracker skips it); any other bad
+    frame raises :class:`~hcap.errors.InputError` naming its file.
+    """
+    import time
+
+    from hcap.io.frames import read_raw_depth
+
+    stop = len(files) if stop is None else stop
+    for k in range(start, stop):
+        t0 = time.perf_counter()
+        try:
+            seg = segment_person(read_raw_depth(files[k], k), camera, config, floor=floor, source=files[k],
+                                 previous=previous)
+            why = ""
+        except NoPersonError as exc:
+            seg, why = None, str(exc)
+        if seg is not None and seg.floor is not None:
+            floor = seg.floor
+        previous = seg
+        yield TakeFrame(k, seg, time.perf_counter() - t0, why)
+
+
+def _segment_take_worker(out, files, camera, config, floor, previous, start, stop) -> None:
+    """:class:`SegmentWorker`'s process: :func:`segment_take` into the queue ``out``, then its error if any."""
+    import pickle
+
+    try:
+        for frame in segment_take(files, camera, config, floor, previous, start, stop):
+            out.put(("frame", frame))
+    except Exception as exc:   # reaches the caller, who raises it at that frame
+        try:
+            pickle.dumps(exc)
+        except Exception:
+            exc = RuntimeError(f"{type(exc).__name__}: {exc}")
+        out.put(("error", exc))
+
+
+class SegmentWorker:
+    """:func:`segment_take` in a worker process, up to ``ahead`` frames ahead of the caller: the two
+    cores of a live rig, one fitting the body while the other cuts the next frames' person out.
+
+    The frames are those :func:`segment_take` gives in the caller's process, in the same order (the
+    same floor and previous segments: the same arrays).  A thread does not serve here: the fit's many
+    small torch ops hold the GIL between them (measured in session 11: a thread made the forward
+    tracker's frames slower than segmenting in turn, the worker faster; see docs/body_tracking.md).
+    The worker is spawned (a fresh interpreter: safe beside torch's and OpenCV's thread pools), so a
+    script using it needs the usual ``if __name__ == "__main__":`` guard.
+
+    Iterate it for :class:`TakeFrame` s; a bad frame's :class:`~hcap.errors.InputError` is raised at that
+    frame, after the frames before it.  Close it (or use ``with``) to stop the worker early.
+
+    Args:
+        files: the take's depth image paths.
+        camera, config, floor, previous, start, stop: as :func:`segment_take`.
+        ahead: how many segmented frames may wait for the caller (each ~0.5 MB in the queue).
+    """
+
+    def __init__(self, files, camera: Camera, config: DepthConfig | None = None, floor: FloorPlane | None = None,
+                 previous: PersonSegment | None = None, start: int = 0, stop: int | None = None, ahead: int = 2):
+        import multiprocessing
+
+        files = [os.fspath(f) for f in files]
+        self._next = int(start)
+        self._stop = len(files) if stop is None else int(stop)
+        ctx = multiprocessing.get_context("spawn")
+        self._queue = ctx.Queue(maxsize=max(1, int(ahead)))
+        self._process = ctx.Process(target=_segment_take_worker, name="hcap-segment", daemon=True,
+                                    args=(self._queue, files, camera, config, floor, previous, self._next, self._stop))
+        self._process.start()
+
+    def __iter__(self) -> "SegmentWorker":
+        return self
+
+    def __next__(self) -> TakeFrame:
+        import queue
+
+        if self._next >= self._stop or getattr(self, "_process", None) is None:
+            self.close()
+            raise StopIteration
+        while True:
+            try:
+                kind, payload = self._queue.get(timeout=0.5)
+                break
+            except queue.Empty:
+                if not self._process.is_alive():
+                    code = self._process.exitcode
+                    self.close()
+                    raise RuntimeError(f"the depth segmentation worker stopped (exit code {code}) before "
+                                       f"frame {self._next}") from None
+        if kind == "error":
+            self.close()
+            raise payload
+        self._next += 1
+        return payload
+
+    def close(self) -> None:
+        """Stop the worker (it may be waiting to hand over frames no one will read)."""
+        if getattr(self, "_process", None) is not None:
+            self._process.terminate()
+            self._process.join()
+            self._process = None
+            self._queue.close()
+
+    def __enter__(self) -> "SegmentWorker":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):
+        self.close()
 
 
 def _pixel_rays(camera: Camera, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
