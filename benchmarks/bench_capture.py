@@ -5,8 +5,8 @@ time per frame of each per-frame stage (over all frames but the first, which sta
 the rest pose), the face fit per frame, the one-time stages, and the frame rates:
 
 * ``fps_per_frame``: frames / (pass 1's wall time + face fit + merge): the per-frame work, with
-  the depth segmentation of the next frame overlapping the body fit of this one (capture's
-  ``prefetch_depth``), so it is more than 1 / the sum of the stage medians;
+  the depth segmentation of the next frames overlapping the body fit of this one (capture's
+  ``prefetch_depth``: a worker process), so it is more than 1 / the sum of the stage medians;
 * ``fps_total``: frames over the whole run's wall time (sync, calibration and exports included).
 
 Peer in the same run: the body tracker alone on the same depth frames (``BodyTracker.fit_frame``;
@@ -93,7 +93,7 @@ def main() -> None:
         "peer_body_tracker_fps": body_fps, "ratio_pipeline_to_body_alone": (1.0 / per_frame) / body_fps,
         "method_body_fps": 3.0, "target_fps": 15.0, "meets_target": bool(1.0 / per_frame >= 15.0),
         "torch_threads": 1, "machine": platform.platform(), "load_average": list(os.getloadavg()),
-        "note": "with prefetch_depth the depth stage is timed in its thread, overlapping the body fit",
+        "note": "with prefetch_depth the depth stage is timed in its worker process, overlapping the body fit",
     }
     for k, v in med.items():
         print(f"{k:>22s}: {v * 1000:8.2f} ms/frame (median)")

@@ -88,10 +88,11 @@ class CaptureConfig:
     prior_refits: int = 3
     # Also fit every face without the depth prior (colour only), for the comparison of the method.
     compare_color_only: bool = False
-    # Segment the next depth frame in a second thread while the body of this one is fitted (the
-    # same results: the floor is fixed once found; tested).  Since the segmentation is ~5 ms it
-    # gains 10-15 % of pass 1 (measured at load 3: 5.9-6.6 s against 6.9 s for 90 frames); under
-    # heavy load (~6, no free core) it was slower (10.6 s against 7.8 s with the old segmentation).
+    # Segment the depth frames in a worker process (hcap.body.depth.SegmentWorker), ahead of the
+    # body fit, on the second core (the same segments: tested).  Until session 11 a second thread
+    # did this: it gained 10-15 % of pass 1 at load 3, but beside the fit's many small torch ops
+    # (which hold the GIL between them) the forward tracker's frames took longer than segmenting in
+    # turn (benchmarks/bench_body_track.py, session 11); the process gains ~10 %.
     prefetch_depth: bool = True
     # Limb re-seeding in the body fit (hcap.body.tracking.BodyTracker.reseed_limbs): brings back lost
     # arms and legs (the demo session's body MPJPE 57.3 -> 46.0 mm) at ~100 ms a try; on the demo
@@ -363,7 +364,7 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
     torch.set_num_threads(1)
 
     # Models of the parts (loaded first: a missing part fails before any work).
-    from hcap.body.depth import NoPersonError, face_translation_prior, segment_person
+    from hcap.body.depth import face_translation_prior
     from hcap.body.model import SkinnedBody
 
     body = SkinnedBody.load(cfg.body_model)
@@ -452,114 +453,101 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
 
         fl = states[-1]["floor"]
         floor = FloorPlane(fl[:3], float(fl[3]))
-    def segment(k: int, floor, previous=None):
-        t0 = time.perf_counter()
-        raw = depth_src.read_raw(k)
-        try:
-            # The tracker's own preprocessing settings: it reads no depth normals, so none are computed;
-            # the previous frame's segment re-joins a person cut in two by a depth jump.
-            seg = segment_person(raw, cam_d, tracker.config.depth, floor=floor, source=depth_src.files[k],
-                                 previous=previous)
-        except NoPersonError as exc:
-            log.info("frame %d: %s", k, exc)
-            seg = None
-        return seg, time.perf_counter() - t0
+    # The depth frames in order, each cut with the previous frame's segment (a person cut in two by a
+    # depth jump is re-joined) and the floor held once known, with the tracker's own preprocessing
+    # settings (it reads no depth normals, so none are computed): with prefetch_depth in a worker
+    # process, ahead of the body fit on this one; the same segments either way (tested).  The
+    # previous segment is not kept in the state (an image): a resumed run segments its last
+    # finished frame again and drops it.
+    from hcap.body.depth import SegmentWorker, segment_take
 
-    # The next frame's depth is segmented on the second core while this frame's body is fitted
-    # (numpy, OpenCV and torch release the GIL); once a floor is known it is held fixed, so the
-    # result is the same as in order.
-    from concurrent.futures import ThreadPoolExecutor
-
-    pool = ThreadPoolExecutor(max_workers=1) if cfg.prefetch_depth else None
-    pending = None
-    prev_seg = None   # the last frame's person segment (None after a frame without one)
+    first = len(states) - 1 if states else 0
+    depth_frames = (SegmentWorker if cfg.prefetch_depth else segment_take)(
+        depth_src.files, cam_d, tracker.config.depth, floor=floor, start=first, stop=n)
     if states:
-        # Not kept in the state (an image): a resumed run segments its last finished frame again.
-        prev_seg = segment(len(states) - 1, floor)[0]
+        next(depth_frames)
     t_pass1 = time.perf_counter()
     bar = tqdm(range(len(states), n), desc="capture", unit="frame", disable=not progress, initial=len(states), total=n)
-    for k in bar:
-        st: dict[str, np.ndarray] = {}
-        if pending is not None and pending[0] == k:
-            seg, dt = pending[1].result()
-        else:
-            seg, dt = segment(k, floor, prev_seg)
-        pending = None
-        floor = seg.floor if seg is not None and seg.floor is not None else floor
-        prev_seg = seg
-        timer.add("depth: person + head", dt)
-        if pool is not None and floor is not None and k + 1 < n:
-            pending = (k + 1, pool.submit(segment, k + 1, floor, prev_seg))
-        with timer("body fit"):
-            if seg is not None:
-                fit = body_seq.step(seg)
-                st.update(q=fit.estimate, q_track=fit.q, body_ok=np.array(True), icp_rms_m=np.array(fit.icp_rms_m))
+    try:
+        for k in bar:
+            st: dict[str, np.ndarray] = {}
+            frame = next(depth_frames)
+            seg = frame.segment
+            if seg is None:
+                log.info("frame %d: %s", k, frame.no_person)
+            floor = seg.floor if seg is not None and seg.floor is not None else floor
+            timer.add("depth: person + head", frame.seconds)
+            with timer("body fit"):
+                if seg is not None:
+                    fit = body_seq.step(seg)
+                    st.update(q=fit.estimate, q_track=fit.q, body_ok=np.array(True), icp_rms_m=np.array(fit.icp_rms_m))
+                else:
+                    # no person: the last pose held (NaN before the first), not counted as a frame
+                    nan = np.full(body.pose_dim, np.nan)
+                    st.update(q=nan if body_seq.last_estimate is None else body_seq.last_estimate,
+                              q_track=nan if body_seq.q_prev is None else body_seq.q_prev, body_ok=np.array(False),
+                              icp_rms_m=np.array(np.nan))
+                rows = body_seq.history   # (what a resumed run goes on from)
+                st["q_history"] = np.vstack([np.full((2 - len(rows), body.pose_dim), np.nan), rows])
+            P_depth = seg.head_center if seg is not None else np.full(3, np.nan)
+            T_g = face_translation_prior(P_depth, rig) if seg is not None else np.full(3, np.nan)
+            # The body's head orientation as the colour camera would see it: the ROI's guess of R.
+            if np.all(np.isfinite(st["q"])):
+                from hcap.merge import global_rotations
+
+                G = global_rotations(body, st["q"][None])[0, head_j]
+                R_guess = R_cd.T @ G @ FACE_TO_HEAD
             else:
-                # no person: the last pose held (NaN before the first), not counted as a frame
-                nan = np.full(body.pose_dim, np.nan)
-                st.update(q=nan if body_seq.last_estimate is None else body_seq.last_estimate,
-                          q_track=nan if body_seq.q_prev is None else body_seq.q_prev, body_ok=np.array(False),
-                          icp_rms_m=np.array(np.nan))
-            rows = body_seq.history   # (what a resumed run goes on from)
-            st["q_history"] = np.vstack([np.full((2 - len(rows), body.pose_dim), np.nan), rows])
-        P_depth = seg.head_center if seg is not None else np.full(3, np.nan)
-        T_g = face_translation_prior(P_depth, rig) if seg is not None else np.full(3, np.nan)
-        # The body's head orientation as the colour camera would see it: the ROI's guess of R.
-        if np.all(np.isfinite(st["q"])):
-            from hcap.merge import global_rotations
-
-            G = global_rotations(body, st["q"][None])[0, head_j]
-            R_guess = R_cd.T @ G @ FACE_TO_HEAD
-        else:
-            R_guess = np.eye(3)
-        T_face_g = T_g - R_guess @ c_face
-        with timer("decode face"):
-            img = faces.get(int(f_idx[k])) if f_idx[k] >= 0 else None
-        pts, lm_ok, redetected = None, False, False
-        with timer("landmarks"):
-            if img is not None:
-                gray = lmk.to_gray_u8(img)
-                expected = None
-                if np.all(np.isfinite(T_g)) and T_g[2] > 0:
-                    expected = project_face_landmarks(lm_mean3, R_guess, T_face_g, cam_c)
-                periodic = cfg.redetect_every > 0 and k % cfg.redetect_every == 0
-                if pts_prev is not None and not periodic:
-                    box = _tracking_box(detector, pts_prev, track_conv)
-                    cand = _fit_landmarks(detector, gray, box, pts_prev)
-                    lm_ok = _landmarks_ok(detector, cand, gray, expected, cfg)
-                    pts = cand if lm_ok else None
-                if not lm_ok and expected is not None:
-                    roi = detector.box_from_points(expected).astype(np.float32)
-                    # The model's own face detector inside the ROI gives boxes of its training
-                    # convention; the ROI box itself (the convention applied to the projected mean
-                    # face) is the fallback when it finds nothing there.
-                    found = _boxes_in_roi(detector, gray, roi, cfg)
-                    for box in found + [roi]:
-                        cand = _fit_landmarks(detector, gray, box, None)
+                R_guess = np.eye(3)
+            T_face_g = T_g - R_guess @ c_face
+            with timer("decode face"):
+                img = faces.get(int(f_idx[k])) if f_idx[k] >= 0 else None
+            pts, lm_ok, redetected = None, False, False
+            with timer("landmarks"):
+                if img is not None:
+                    gray = lmk.to_gray_u8(img)
+                    expected = None
+                    if np.all(np.isfinite(T_g)) and T_g[2] > 0:
+                        expected = project_face_landmarks(lm_mean3, R_guess, T_face_g, cam_c)
+                    periodic = cfg.redetect_every > 0 and k % cfg.redetect_every == 0
+                    if pts_prev is not None and not periodic:
+                        box = _tracking_box(detector, pts_prev, track_conv)
+                        cand = _fit_landmarks(detector, gray, box, pts_prev)
                         lm_ok = _landmarks_ok(detector, cand, gray, expected, cfg)
-                        if lm_ok:
-                            break
-                    pts = cand if lm_ok else None
-                    redetected = True
-                    # Track with boxes placed as the detector placed this one (the convention
-                    # measured on this face), or the model's stored convention after a fallback.
-                    track_conv = np.full(3, np.nan)
-                    if lm_ok and found and box is found[0]:
-                        from hcap.face.face_detect import box_relative_to_landmarks
+                        pts = cand if lm_ok else None
+                    if not lm_ok and expected is not None:
+                        roi = detector.box_from_points(expected).astype(np.float32)
+                        # The model's own face detector inside the ROI gives boxes of its training
+                        # convention; the ROI box itself (the convention applied to the projected mean
+                        # face) is the fallback when it finds nothing there.
+                        found = _boxes_in_roi(detector, gray, roi, cfg)
+                        for box in found + [roi]:
+                            cand = _fit_landmarks(detector, gray, box, None)
+                            lm_ok = _landmarks_ok(detector, cand, gray, expected, cfg)
+                            if lm_ok:
+                                break
+                        pts = cand if lm_ok else None
+                        redetected = True
+                        # Track with boxes placed as the detector placed this one (the convention
+                        # measured on this face), or the model's stored convention after a fallback.
+                        track_conv = np.full(3, np.nan)
+                        if lm_ok and found and box is found[0]:
+                            from hcap.face.face_detect import box_relative_to_landmarks
 
-                        off, sc = box_relative_to_landmarks(box, pts)
-                        track_conv = np.array([off[0], off[1], sc])
-        pts_prev = pts
-        st.update(landmarks=pts if pts is not None else np.full((68, 2), np.nan), lm_ok=np.array(lm_ok),
-                  track_conv=track_conv,
-                  redetected=np.array(redetected), P_depth=P_depth, T_g=T_g, R_guess=R_guess,
-                  floor=np.r_[floor.normal, floor.offset] if floor is not None else np.full(4, np.nan))
-        st["seconds"] = np.array([timer.last.get(name, 0.0) for name in FRAME_STAGES])
-        save_npz_atomic(_state_path(out, k), compressed=False, **st)
-        states.append(st)
-    bar.close()
-    if pool is not None:
-        pool.shutdown(wait=True)
+                            off, sc = box_relative_to_landmarks(box, pts)
+                            track_conv = np.array([off[0], off[1], sc])
+            pts_prev = pts
+            st.update(landmarks=pts if pts is not None else np.full((68, 2), np.nan), lm_ok=np.array(lm_ok),
+                      track_conv=track_conv,
+                      redetected=np.array(redetected), P_depth=P_depth, T_g=T_g, R_guess=R_guess,
+                      floor=np.r_[floor.normal, floor.offset] if floor is not None else np.full(4, np.nan))
+            st["seconds"] = np.array([timer.last.get(name, 0.0) for name in FRAME_STAGES])
+            save_npz_atomic(_state_path(out, k), compressed=False, **st)
+            states.append(st)
+    finally:
+        bar.close()
+        if isinstance(depth_frames, SegmentWorker):
+            depth_frames.close()   # (also when a frame fails: the worker may be waiting to hand over more)
     timer.add("pass 1 (wall)", time.perf_counter() - t_pass1)
     if not states:
         raise InputError(sess.depth, "no depth frames")
