@@ -121,10 +121,7 @@ class PointToPlaneEnergy(nn.Module):
             >>> icp.point_jacobian(torch.zeros(4, 3), torch.tensor([[0.0, 0, 1]] * 4))[0].tolist()
             [[0.0, 0.0, 50.0]]
         """
-        n = model_points.shape[0]
-        scale = torch.full((n,), CM_PER_M / math.sqrt(max(n, 1)), dtype=model_points.dtype)
-        if robust_weights is not None:
-            scale = scale * robust_weights.sqrt()
+        scale = self.point_scale(model_points, robust_weights)
         if target_normals is None or tangent_weight >= 1:
             return scale[:, None, None] * torch.eye(3, dtype=model_points.dtype)
         if tangent_weight > 0:
@@ -132,6 +129,13 @@ class PointToPlaneEnergy(nn.Module):
             eye = torch.eye(3, dtype=model_points.dtype)
             return scale[:, None, None] * (nn_t + tangent_weight * (eye - nn_t))
         return (scale[:, None] * target_normals)[:, None, :]
+
+    def point_scale(self, model_points: torch.Tensor, robust_weights: torch.Tensor | None = None) -> torch.Tensor:
+        """The (N,) scale ``s_i = 100 sqrt(c_i / N)`` of each pair's residual rows: point-to-point,
+        :meth:`point_jacobian` is ``s_i I`` (which a Gauss–Newton step can use as it is)."""
+        n = model_points.shape[0]
+        scale = torch.full((n,), CM_PER_M / math.sqrt(max(n, 1)), dtype=model_points.dtype)
+        return scale if robust_weights is None else scale * robust_weights.sqrt()
 
     def distances(self, model_points: torch.Tensor, target_points: torch.Tensor, target_normals: torch.Tensor | None,
                   tangent_weight: float = 0.0) -> torch.Tensor:
@@ -199,11 +203,14 @@ class SilhouetteEnergy(nn.Module):
         # (H, W, 3): the distance and its gradient (x, y) per pixel, gathered together by sample().
         self.register_buffer("field", torch.from_numpy(np.stack([dt, gx, gy], -1).astype(np.float32)))
         self.register_buffer("K", torch.as_tensor(np.asarray(K, dtype=np.float32)))
+        # (fx, fy) and (cx, cy) made once: the fit projects several times an iteration.
+        self.register_buffer("focal", torch.stack([self.K[0, 0], self.K[1, 1]]), persistent=False)
+        self.register_buffer("centre", torch.stack([self.K[0, 2], self.K[1, 2]]), persistent=False)
 
     def project(self, points: torch.Tensor) -> torch.Tensor:
         """Pixels (M, 2) of camera-space points (M, 3)."""
         z = points[:, 2:3].clamp_min(1e-3)
-        return points[:, :2] / z * torch.stack([self.K[0, 0], self.K[1, 1]]) + torch.stack([self.K[0, 2], self.K[1, 2]])
+        return points[:, :2] / z * self.focal + self.centre
 
     def sample(self, uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Bilinear distance (M,) and gradient (M, 2) of the distance transform at pixels (M, 2);
@@ -351,7 +358,7 @@ class PosePriorEnergy(nn.Module):
     def residuals(self, q: torch.Tensor) -> torch.Tensor:
         """(K,) whitened deviations of ``q`` (D,) from the prior mean."""
         _check("q", q, (None,))
-        return (q[self.index] - self.mean) @ self.chol
+        return (q.index_select(0, self.index) - self.mean) @ self.chol
 
     def jacobian(self, pose_dim: int) -> torch.Tensor:
         """∂ residuals / ∂ q (K, D), a constant (the residuals are linear in q): ``cholᵀ`` in the

@@ -264,7 +264,8 @@ def visible_vertices(points: np.ndarray, normals: np.ndarray, camera: Camera, to
     O = P if occluders is None else np.asarray(occluders, dtype=np.float64)
     facing = np.einsum("ij,ij->i", np.asarray(normals, np.float64), P) < 0
     ok_o = O[:, 2] > 1e-3
-    zmed = float(np.median(O[ok_o, 2])) if ok_o.any() else 1.0
+    all_ok = bool(ok_o.all())   # (the usual case: no mask to apply)
+    zmed = float(np.median(O[:, 2] if all_ok else O[ok_o, 2])) if ok_o.any() else 1.0
     cell_px = max(1.0, cell_m * camera.fx / zmed)
     gw, gh = int(camera.size[0] / cell_px) + 2, int(camera.size[1] / cell_px) + 2
 
@@ -275,7 +276,10 @@ def visible_vertices(points: np.ndarray, normals: np.ndarray, camera: Camera, to
         return iv * gw + iu
 
     zbuf = np.full(gw * gh, np.inf)
-    np.minimum.at(zbuf, cells(O)[ok_o], O[ok_o, 2])
+    if all_ok:
+        np.minimum.at(zbuf, cells(O), O[:, 2])
+    else:
+        np.minimum.at(zbuf, cells(O)[ok_o], O[ok_o, 2])
     return (P[:, 2] > 1e-3) & facing & (P[:, 2] <= zbuf[cells(P)] + tolerance_m)
 
 
@@ -769,7 +773,7 @@ class BodyTracker:
         slot[self._vidx] = torch.arange(len(self._vidx))
         corner_slot = slot[body.faces]
         near = (corner_slot >= 0).any(1)
-        self._normal_faces = body.faces[near]
+        self._normal_corners = tuple(body.faces[near][:, i].contiguous() for i in range(3))   # (corner 0, 1, 2 of each face)
         used = corner_slot[near] >= 0
         self._normal_corner_face = torch.nonzero(used)[:, 0]
         self._normal_corner_slot = corner_slot[near][used]
@@ -829,8 +833,8 @@ class BodyTracker:
         faces)[subset]``, from the faces around the subset only."""
         # index_select rather than fancy indexing throughout the fit's hot paths: the same gather,
         # 3-4x faster on these sizes.
-        tri = vertices.index_select(0, self._normal_faces.reshape(-1)).view(-1, 3, 3)
-        fn = torch.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=-1)
+        v0, v1, v2 = (vertices.index_select(0, corner) for corner in self._normal_corners)
+        fn = torch.cross(v1 - v0, v2 - v0, dim=-1)
         vn = torch.zeros(len(self._vidx), 3, dtype=vertices.dtype).index_add_(
             0, self._normal_corner_slot, fn.index_select(0, self._normal_corner_face))
         return vn / vn.norm(dim=-1, keepdim=True).clamp_min(1e-12)
@@ -899,8 +903,15 @@ class BodyTracker:
         def point_term(idx, r, dr_dv):
             nonlocal energy
             rk = r.reshape(dr_dv.shape[0], dr_dv.shape[1])                # (N, k)
-            Hv.index_add_(0, idx, dr_dv.transpose(1, 2) @ dr_dv)
-            gv.index_add_(0, idx, (dr_dv.transpose(1, 2) @ rk[..., None]).squeeze(-1))
+            if dr_dv.shape[1] == 1:
+                # One row a point: DᵀD is an outer product and Dᵀr a scaling, single products each (the
+                # same numbers as the batched matrix products, without their per-matrix cost).
+                row = dr_dv[:, 0]
+                Hv.index_add_(0, idx, row[:, :, None] * row[:, None, :])
+                gv.index_add_(0, idx, row * rk)
+            else:
+                Hv.index_add_(0, idx, dr_dv.transpose(1, 2) @ dr_dv)
+                gv.index_add_(0, idx, (dr_dv.transpose(1, 2) @ rk[..., None]).squeeze(-1))
             energy = energy + rk.square().sum()
 
         with torch.no_grad():
@@ -909,7 +920,15 @@ class BodyTracker:
                     idx, p, n, c, tw = pairs
                     P = v.index_select(0, idx)
                     sw = math.sqrt(w.icp)
-                    point_term(idx, sw * self.icp.residuals(P, p, n, c, tw), sw * self.icp.point_jacobian(P, n, c, tw))
+                    r = sw * self.icp.residuals(P, p, n, c, tw)
+                    if n is None or tw >= 1:
+                        # Point-to-point: D = s_i I, so DᵀD = s_i² I and Dᵀr = s_i r_i.
+                        s_i = sw * self.icp.point_scale(P, c)
+                        Hv.diagonal(dim1=1, dim2=2).index_add_(0, idx, (s_i * s_i)[:, None].expand(-1, 3))
+                        gv.index_add_(0, idx, s_i[:, None] * r.reshape(-1, 3))
+                        energy = energy + r.square().sum()
+                    else:
+                        point_term(idx, r, sw * self.icp.point_jacobian(P, n, c, tw))
             if sil is not None and len(sil_idx):
                 P = v.index_select(0, sil_idx)
                 sw = math.sqrt(w.silhouette)
@@ -1113,7 +1132,7 @@ class BodyTracker:
             # Point-to-plane along the model's normal: the mesh normal is exact, while normals of
             # a Kinect's depth at 3 m (noise ~2 cm) are not; it is held fixed within the iteration.
             tw = float(cfg.data_tangent_weight if tangent_weight is None else tangent_weight)
-            d2m = (sub, pts[keep], vn.index_select(0, sub), c, tw)
+            d2m = (sub, pts.index_select(0, torch.from_numpy(np.flatnonzero(keep))), vn.index_select(0, sub), c, tw)
             # model -> data: each visible model vertex to its closest depth point (the method's E_icp).
             # Only where the depth could show it: the soles near the floor were cut away with it.
             seen_idx = vis_idx[observable[vis_idx]]
