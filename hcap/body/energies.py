@@ -206,6 +206,8 @@ class SilhouetteEnergy(nn.Module):
         # (fx, fy) and (cx, cy) made once: the fit projects several times an iteration.
         self.register_buffer("focal", torch.stack([self.K[0, 0], self.K[1, 1]]), persistent=False)
         self.register_buffer("centre", torch.stack([self.K[0, 2], self.K[1, 2]]), persistent=False)
+        w = dt.shape[1]   # a pixel's four bilinear neighbours in the flattened field
+        self.register_buffer("_corner_offsets", torch.tensor([0, 1, w, w + 1]), persistent=False)
 
     def project(self, points: torch.Tensor) -> torch.Tensor:
         """Pixels (M, 2) of camera-space points (M, 3)."""
@@ -222,7 +224,7 @@ class SilhouetteEnergy(nn.Module):
         fu, fv = (u - u0), (v - v0)
         wts = torch.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv], 1)        # (M, 4)
         # The four neighbours' (distance, gradient) in one gather of the flattened field.
-        corner = (v0 * w + u0)[:, None] + torch.tensor([0, 1, w, w + 1], dtype=u0.dtype)
+        corner = (v0 * w + u0)[:, None] + self._corner_offsets
         # (index_select: the same gather as fancy indexing, ~3x faster.)
         near = self.field.reshape(h * w, 3).index_select(0, corner.reshape(-1)).view(len(uv), 4, 3)
         dg = (wts[..., None] * near).sum(1)                                                       # (M, 3)

@@ -32,7 +32,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from hcap.body.depth import DepthConfig, PersonSegment
+from hcap.body.depth import DepthConfig, PersonSegment, _median
 from hcap.body.energies import (CM_PER_M, EnergyWeights, JointLimitEnergy, PointToPlaneEnergy, PosePriorEnergy,
                                 SilhouetteEnergy, SmoothnessEnergy)
 from hcap.body.lbs import axis_angle_to_matrix, matrix_to_axis_angle, skinning_transforms, split_pose
@@ -246,13 +246,15 @@ def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
 
 
 def visible_vertices(points: np.ndarray, normals: np.ndarray, camera: Camera, tolerance_m: float = 0.05,
-                     cell_m: float = 0.04, occluders: np.ndarray | None = None) -> np.ndarray:
+                     cell_m: float = 0.04, occluders: np.ndarray | None = None,
+                     point_rows: np.ndarray | None = None) -> np.ndarray:
     """Bool (N,) of camera-space points (N, 3) with normals (N, 3) that the camera sees.
 
     A point is seen when it faces the camera and no occluder (default: the points themselves; give
     all of a mesh's vertices to test a subset) splats more than ``tolerance_m`` nearer into its
     z-buffer cell; cells are ``cell_m`` wide at the median depth, wider than the mesh's vertex
-    spacing so a surface fills them without gaps and hides what is behind it.
+    spacing so a surface fills them without gaps and hides what is behind it.  ``point_rows`` (N,)
+    says the points are those rows of ``occluders`` (their cells are then looked up, not recomputed).
 
     Example:
         >>> cam = Camera.from_focal(100.0, (64, 48))
@@ -265,7 +267,7 @@ def visible_vertices(points: np.ndarray, normals: np.ndarray, camera: Camera, to
     facing = np.einsum("ij,ij->i", np.asarray(normals, np.float64), P) < 0
     ok_o = O[:, 2] > 1e-3
     all_ok = bool(ok_o.all())   # (the usual case: no mask to apply)
-    zmed = float(np.median(O[:, 2] if all_ok else O[ok_o, 2])) if ok_o.any() else 1.0
+    zmed = _median(O[:, 2] if all_ok else O[ok_o, 2]) if ok_o.any() else 1.0
     cell_px = max(1.0, cell_m * camera.fx / zmed)
     gw, gh = int(camera.size[0] / cell_px) + 2, int(camera.size[1] / cell_px) + 2
 
@@ -276,11 +278,13 @@ def visible_vertices(points: np.ndarray, normals: np.ndarray, camera: Camera, to
         return iv * gw + iu
 
     zbuf = np.full(gw * gh, np.inf)
+    cells_o = cells(O)
     if all_ok:
-        np.minimum.at(zbuf, cells(O), O[:, 2])
+        np.minimum.at(zbuf, cells_o, O[:, 2])
     else:
-        np.minimum.at(zbuf, cells(O)[ok_o], O[ok_o, 2])
-    return (P[:, 2] > 1e-3) & facing & (P[:, 2] <= zbuf[cells(P)] + tolerance_m)
+        np.minimum.at(zbuf, cells_o[ok_o], O[ok_o, 2])
+    cells_p = cells_o if occluders is None else (cells_o[point_rows] if point_rows is not None else cells(P))
+    return (P[:, 2] > 1e-3) & facing & (P[:, 2] <= zbuf[cells_p] + tolerance_m)
 
 
 def forward_kinematics_by_doubling(rotations: torch.Tensor, rest_joints: torch.Tensor, parents: torch.Tensor,
@@ -764,6 +768,7 @@ class BodyTracker:
         V, J = body.num_vertices, body.num_joints
         step = max(1, V // max(1, self.config.n_model_vertices))
         self._vidx = torch.arange(0, V, step)
+        self._vidx_np = self._vidx.numpy()
         self._design_all = sparse_design(body.skin_weights, body.rest_vertices)
         self._skin_jac = SkinningJacobian(body, self._vidx)
         # The subset's vertex normals from the faces around its vertices only (the same sums as
@@ -1113,7 +1118,7 @@ class BodyTracker:
             vn = self._subset_normals(verts)
             vs = verts.index_select(0, vidx)
         vs_np, vn_np = vs.numpy(), vn.numpy()
-        vis = visible_vertices(vs_np, vn_np, self.camera, cfg.visibility_m, occluders=verts.numpy())
+        vis = visible_vertices(vs_np, vn_np, self.camera, cfg.visibility_m, occluders=verts.numpy(), point_rows=self._vidx_np)
         vis_idx = np.flatnonzero(vis)
         # Model vertices the preprocessing could not have kept: those within the floor's clearance.
         if seg.floor is not None and cfg.depth.floor:
