@@ -46,13 +46,14 @@ def python_loop_seconds() -> float:
     return time.perf_counter() - t0
 
 
-def run(tracker, segs_raw, camera, depth_cfg, gt, prefetch: bool = False):
-    """Track the frames in turn; with ``prefetch`` the next frame's depth is segmented in a second
-    thread while this frame's body is fitted, as ``hcap capture`` runs it (``prefetch_depth``): the
-    frame time is then the wall time from one finished fit to the next."""
+def run(tracker, segs_raw, camera, depth_cfg, gt, prefetch: str | None = None, files=None):
+    """Track the frames in turn; with ``prefetch`` the next frames' depth is segmented while this frame's
+    body is fitted, in a second thread (``"thread"``) or in a worker process (``"process"``, a
+    :class:`~hcap.body.depth.SegmentWorker` reading ``files``): the frame time is then the wall time
+    from one finished fit to the next."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from hcap.body.depth import segment_person
+    from hcap.body.depth import SegmentWorker, segment_person
 
     from hcap.body.tracking import BodySequence
 
@@ -65,7 +66,22 @@ def run(tracker, segs_raw, camera, depth_cfg, gt, prefetch: bool = False):
         seg = segment_person(raw, camera, depth_cfg, floor=floor, previous=previous)
         return seg, time.perf_counter() - t0
 
-    pool = ThreadPoolExecutor(max_workers=1) if prefetch else None
+    if prefetch == "process":
+        with SegmentWorker(files, camera, depth_cfg) as worker:
+            t_prev = time.perf_counter()
+            for frame in worker:
+                t1 = time.perf_counter()
+                fit = seq.step(frame.segment)
+                t2 = time.perf_counter()
+                fits.append(fit)
+                t_seg.append(frame.seconds)
+                t_fit.append(t2 - t1)
+                t_wall.append(t2 - t_prev)
+                t_prev = t2
+                iters.append(fit.iterations)
+                poses.append(fit.estimate)
+        return _summary(tracker, fits, poses, iters, t_seg, t_fit, t_wall, gt, prefetch)
+    pool = ThreadPoolExecutor(max_workers=1) if prefetch == "thread" else None
     seg, dt = segment(segs_raw[0], None, None)
     floor = seg.floor
     pending = None   # the next frame's segmentation, under way in the pool
@@ -86,6 +102,10 @@ def run(tracker, segs_raw, camera, depth_cfg, gt, prefetch: bool = False):
         poses.append(fit.estimate)
     if pool is not None:
         pool.shutdown()
+    return _summary(tracker, fits, poses, iters, t_seg, t_fit, t_wall, gt, prefetch)
+
+
+def _summary(tracker, fits, poses, iters, t_seg, t_fit, t_wall, gt, prefetch) -> dict:
     J = tracker.joints(np.stack(poses))
     err = np.linalg.norm(J - gt[: len(J)], axis=-1) * 1000
     # The first frame starts from the rest pose (tens of iterations): speed is measured on the rest.
@@ -155,16 +175,18 @@ def main() -> None:
         gt = np.load(tmp / "gt_joints.npy")
         # The thread counts in turn, round after round (the host's speed drifts; interleaving shares
         # the drift), each run a fresh tracker; per count the run with the median mean frame time.
-        # Beside them, as hcap capture runs the tracker on 2 cores: one torch thread fitting while a
-        # second thread segments the next frame's depth ("1+prefetch").
-        variants = [(t, False) for t in threads] + [(1, True)]
+        # Beside them, the tracker on 2 cores: one torch thread fitting while a second thread
+        # segments the next frame's depth ("1+thread"), or while a worker process segments the
+        # next frames ("1+process", hcap.body.depth.SegmentWorker: no GIL shared).
+        files = sorted((tmp / "depth").glob("*.png"))
+        variants = [(t, None) for t in threads] + [(1, "thread"), (1, "process")]
         runs = {v: [] for v in variants}
         for _ in range(max(1, args.rounds)):
             for t, prefetch in variants:
                 torch.set_num_threads(t)
                 tracker = BodyTracker(body, camera, PosePriorEnergy.from_pose_prior(prior), TrackConfig())
-                runs[t, prefetch].append(dict(run(tracker, raws, camera, TrackConfig().depth, gt, prefetch=prefetch),
-                                              frames=len(raws), threads=t))
+                runs[t, prefetch].append(dict(run(tracker, raws, camera, TrackConfig().depth, gt, prefetch=prefetch,
+                                                  files=files), frames=len(raws), threads=t))
         if args.busy:
             # A second torch thread gains 1.05-1.2x on an idle machine; with the other core taken by
             # another program, torch's threads wait on each other.  One run per count beside a
@@ -186,11 +208,12 @@ def main() -> None:
                 report(f"{t} thr., core busy", results[f"chain_{t}_threads_other_core_busy"])
         for t, prefetch in variants:
             ordered = sorted(runs[t, prefetch], key=lambda r: r["mean_frame_ms"])
-            key = "chain_1_thread_depth_prefetched" if prefetch else f"chain_{t}_threads"
+            key = {None: f"chain_{t}_threads", "thread": "chain_1_thread_depth_prefetched",
+                   "process": "chain_1_thread_depth_in_a_process"}[prefetch]
             results[key] = dict(ordered[len(ordered) // 2], rounds=len(ordered),
                                 mean_fps_runs=[r["mean_fps"] for r in runs[t, prefetch]],
                                 fps_runs=[r["fps"] for r in runs[t, prefetch]])
-            report("chain, 1+prefetch" if prefetch else f"chain, {t} thread{'s' if t > 1 else ''}", results[key])
+            report(f"chain, 1+{prefetch}" if prefetch else f"chain, {t} thread{'s' if t > 1 else ''}", results[key])
         torch.set_num_threads(threads[0])
         cfg = TrackConfig(jacobian="autograd")
         tracker = BodyTracker(body, camera, PosePriorEnergy.from_pose_prior(prior), cfg)
