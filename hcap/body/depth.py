@@ -17,6 +17,10 @@ The pipeline for one frame (each step a plain function; :func:`segment_person` c
    and :func:`head_center` (the top of the person's segment), which gives the face fit's
    translation prior through :func:`face_translation_prior` (``T_g = M⁻¹ · P_depth``).
 
+A take's frames in order, as a tracker reads them: :func:`segment_take` (each frame cut with the
+previous frame's segment, the floor held once found) and :class:`SegmentWorker` (the same in a
+worker process, ahead of the caller: one core fits while the other segments).
+
 Conventions: camera space is OpenCV's (x right, y down, z forward, metres); pixels are (x, y), 0-based.
 
 Example:
