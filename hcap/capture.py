@@ -346,6 +346,20 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
     Raises:
         InputError: bad or missing inputs, or an upstream stage that is unavailable.
     """
+    cfg = config or CaptureConfig()
+    if not cfg.prefetch_depth:
+        return _capture(session, out, cfg, resume, progress, max_frames, detector, None)
+    from hcap.body.depth import SegmentWorker
+
+    # The depth worker's process starts now, its interpreter and imports (~0.5 s) beside the sync
+    # and calibration; it gets its take when pass 1 begins.
+    with SegmentWorker() as depth_worker:
+        return _capture(session, out, cfg, resume, progress, max_frames, detector, depth_worker)
+
+
+def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max_frames: int | None, detector,
+             depth_worker) -> CaptureResult:
+    """:func:`capture` with its depth worker (None: the depth segmented in turn)."""
     from tqdm import tqdm
 
     from hcap.io import open_depth, open_frames, save_npz_atomic
@@ -353,7 +367,6 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
     from hcap.session import Session, load_session
 
     t_start = time.perf_counter()
-    cfg = config or CaptureConfig()
     sess = session if isinstance(session, Session) else load_session(session)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -459,11 +472,11 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
     # process, ahead of the body fit on this one; the same segments either way (tested).  The
     # previous segment is not kept in the state (an image): a resumed run segments its last
     # finished frame again and drops it.
-    from hcap.body.depth import SegmentWorker, segment_take
+    from hcap.body.depth import segment_take
 
     first = len(states) - 1 if states else 0
-    depth_frames = (SegmentWorker if cfg.prefetch_depth else segment_take)(
-        depth_src.files, cam_d, tracker.config.depth, floor=floor, start=first, stop=n)
+    take = (depth_src.files, cam_d, tracker.config.depth, floor, None, first, n)
+    depth_frames = segment_take(*take) if depth_worker is None else depth_worker.submit(*take)
     if states:
         next(depth_frames)
     t_pass1 = time.perf_counter()
@@ -546,8 +559,8 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
             states.append(st)
     finally:
         bar.close()
-        if isinstance(depth_frames, SegmentWorker):
-            depth_frames.close()   # (also when a frame fails: the worker may be waiting to hand over more)
+        if depth_worker is not None:
+            depth_worker.close()   # (also when a frame fails: the worker may be waiting to hand over more)
     timer.add("pass 1 (wall)", time.perf_counter() - t_pass1)
     if not states:
         raise InputError(sess.depth, "no depth frames")

@@ -382,6 +382,19 @@ def test_segment_worker_gives_the_frames_of_segment_take(clip, tmp_path):
     assert all(_same_segment(a.segment, b.segment) for a, b in zip(part, in_turn[2:5]))
 
 
+def test_segment_worker_started_before_its_take_is_known(clip):
+    # hcap capture starts the worker's process first and hands it the take at pass 1.
+    cam = Camera.load(clip / "intrinsics.json")
+    files = sorted((clip / "depth").glob("*.png"))[:4]
+    with SegmentWorker() as worker:
+        with pytest.raises(RuntimeError, match="submit"):
+            next(worker)
+        got = list(worker.submit(files, cam))
+        with pytest.raises(RuntimeError, match="one take"):
+            worker.submit(files, cam)
+    assert all(_same_segment(a.segment, b.segment) for a, b in zip(got, segment_take(files, cam), strict=True))
+
+
 def test_segment_worker_raises_a_bad_frame_after_the_frames_before_it(clip, tmp_path):
     cam = Camera.load(clip / "intrinsics.json")
     files = sorted((clip / "depth").glob("*.png"))

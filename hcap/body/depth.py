@@ -897,12 +897,13 @@ def segment_take(files, camera: Camera, config: DepthConfig | None = None, floor
         yield TakeFrame(k, seg, time.perf_counter() - t0, why)
 
 
-def _segment_take_worker(out, files, camera, config, floor, previous, start, stop) -> None:
-    """:class:`SegmentWorker`'s process: :func:`segment_take` into the queue ``out``, then its error if any."""
+def _segment_take_worker(jobs, out) -> None:
+    """:class:`SegmentWorker`'s process: its take from ``jobs`` (the arguments of :func:`segment_take`),
+    the frames into the queue ``out``, then its error if any."""
     import pickle
 
     try:
-        for frame in segment_take(files, camera, config, floor, previous, start, stop):
+        for frame in segment_take(*jobs.get()):
             out.put(("frame", frame))
     except Exception as exc:   # reaches the caller, who raises it at that frame
         try:
@@ -921,29 +922,46 @@ class SegmentWorker:
     small torch ops hold the GIL between them (measured in session 11: a thread made the forward
     tracker's frames slower than segmenting in turn, the worker faster; see docs/body_tracking.md).
     The worker is spawned (a fresh interpreter: safe beside torch's and OpenCV's thread pools), so a
-    script using it needs the usual ``if __name__ == "__main__":`` guard.
+    script using it needs the usual ``if __name__ == "__main__":`` guard.  Its start (~0.3-0.6 s of
+    interpreter and imports) can be paid early: make it without ``files`` and :meth:`submit` the take
+    when it is known (``hcap capture`` does so before its sync and calibration).
 
     Iterate it for :class:`TakeFrame` s; a bad frame's :class:`~hcap.errors.InputError` is raised at that
     frame, after the frames before it.  Close it (or use ``with``) to stop the worker early.
 
     Args:
-        files: the take's depth image paths.
+        files: the take's depth image paths (or None: :meth:`submit` them later).
         camera, config, floor, previous, start, stop: as :func:`segment_take`.
         ahead: how many segmented frames may wait for the caller (each ~0.5 MB in the queue).
     """
 
-    def __init__(self, files, camera: Camera, config: DepthConfig | None = None, floor: FloorPlane | None = None,
-                 previous: PersonSegment | None = None, start: int = 0, stop: int | None = None, ahead: int = 2):
+    def __init__(self, files=None, camera: Camera | None = None, config: DepthConfig | None = None,
+                 floor: FloorPlane | None = None, previous: PersonSegment | None = None, start: int = 0,
+                 stop: int | None = None, ahead: int = 2):
         import multiprocessing
 
+        ctx = multiprocessing.get_context("spawn")
+        self._jobs = ctx.Queue(maxsize=1)
+        self._queue = ctx.Queue(maxsize=max(1, int(ahead)))
+        self._next = self._stop = 0
+        self._submitted = False
+        self._process = ctx.Process(target=_segment_take_worker, name="hcap-segment", daemon=True,
+                                    args=(self._jobs, self._queue))
+        self._process.start()
+        if files is not None:
+            self.submit(files, camera, config, floor, previous, start, stop)
+
+    def submit(self, files, camera: Camera, config: DepthConfig | None = None, floor: FloorPlane | None = None,
+               previous: PersonSegment | None = None, start: int = 0, stop: int | None = None) -> "SegmentWorker":
+        """Hand the worker its take (once): the arguments of :func:`segment_take`.  Returns the worker."""
+        if self._submitted:
+            raise RuntimeError("a SegmentWorker segments one take; make another for the next")
         files = [os.fspath(f) for f in files]
         self._next = int(start)
         self._stop = len(files) if stop is None else int(stop)
-        ctx = multiprocessing.get_context("spawn")
-        self._queue = ctx.Queue(maxsize=max(1, int(ahead)))
-        self._process = ctx.Process(target=_segment_take_worker, name="hcap-segment", daemon=True,
-                                    args=(self._queue, files, camera, config, floor, previous, self._next, self._stop))
-        self._process.start()
+        self._jobs.put((files, camera, config, floor, previous, self._next, self._stop))
+        self._submitted = True
+        return self
 
     def __iter__(self) -> "SegmentWorker":
         return self
@@ -951,6 +969,8 @@ class SegmentWorker:
     def __next__(self) -> TakeFrame:
         import queue
 
+        if not self._submitted:
+            raise RuntimeError("SegmentWorker: submit() a take before reading its frames")
         if self._next >= self._stop or getattr(self, "_process", None) is None:
             self.close()
             raise StopIteration
@@ -977,6 +997,8 @@ class SegmentWorker:
             self._process.join()
             self._process = None
             self._queue.close()
+            self._jobs.close()
+            self._jobs.cancel_join_thread()   # (a take the worker never read must not hold up the exit)
 
     def __enter__(self) -> "SegmentWorker":
         return self
