@@ -80,12 +80,14 @@ def main() -> None:
     body, prior = SkinnedBody.load("default"), PosePrior.load("default")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        synthesize(shared_data_dir() / args.clip, tmp, frames=args.frames, config=SynthConfig(size=(320, 240), start=args.start))
+        synthesize(shared_data_dir() / args.clip, tmp, frames=args.frames,
+                   config=SynthConfig(size=(320, 240), start=args.start))
         camera = Camera.load(tmp / "intrinsics.json")
         files = sorted((tmp / "depth").glob("*.png"))
 
         def run(tracking, energies, worker: bool):
-            tracker = tracking.BodyTracker(body, camera, energies.PosePriorEnergy.from_pose_prior(prior), tracking.TrackConfig())
+            prior_energy = energies.PosePriorEnergy.from_pose_prior(prior)
+            tracker = tracking.BodyTracker(body, camera, prior_energy, tracking.TrackConfig())
             sequence = tracking.BodySequence(tracker)
             frames = SegmentWorker(files, camera) if worker else segment_take(files, camera)
             times, poses, t_prev = [], [], None
@@ -98,7 +100,8 @@ def main() -> None:
             digest = hashlib.md5(np.stack(poses).astype(np.float32).tobytes()).hexdigest()[:8]
             return np.array(times) * 1000.0, digest
 
-        variants = {"old, in turn": (old_tracking, old_energies, False), "new, in turn": (new_tracking, new_energies, False),
+        variants = {"old, in turn": (old_tracking, old_energies, False),
+                    "new, in turn": (new_tracking, new_energies, False),
                     "new + SegmentWorker": (new_tracking, new_energies, True)}
         results = {name: [] for name in variants}
         for r in range(max(1, args.rounds)):

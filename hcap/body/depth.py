@@ -926,8 +926,9 @@ class SegmentWorker:
     interpreter and imports) can be paid early: make it without ``files`` and :meth:`submit` the take
     when it is known (``hcap capture`` does so before its sync and calibration).
 
-    Iterate it for :class:`TakeFrame` s; a bad frame's :class:`~hcap.errors.InputError` is raised at that
-    frame, after the frames before it.  Close it (or use ``with``) to stop the worker early.
+    Iterate it for the take's frames (:class:`TakeFrame`); a bad frame's :class:`~hcap.errors.InputError`
+    is raised at that frame, after the frames before it.  Close it (or use ``with``) to stop the worker
+    early.
 
     Args:
         files: the take's depth image paths (or None: :meth:`submit` them later).
@@ -956,6 +957,8 @@ class SegmentWorker:
         """Hand the worker its take (once): the arguments of :func:`segment_take`.  Returns the worker."""
         if self._submitted:
             raise RuntimeError("a SegmentWorker segments one take; make another for the next")
+        if not isinstance(camera, Camera):
+            raise TypeError(f"SegmentWorker.submit: camera must be a hcap.camera.Camera, got {type(camera).__name__}")
         files = [os.fspath(f) for f in files]
         self._next = int(start)
         self._stop = len(files) if stop is None else int(stop)

@@ -778,7 +778,8 @@ class BodyTracker:
         slot[self._vidx] = torch.arange(len(self._vidx))
         corner_slot = slot[body.faces]
         near = (corner_slot >= 0).any(1)
-        self._normal_corners = tuple(body.faces[near][:, i].contiguous() for i in range(3))   # (corner 0, 1, 2 of each face)
+        # the faces' first, second and third corners (three contiguous gathers)
+        self._normal_corners = tuple(body.faces[near][:, i].contiguous() for i in range(3))
         used = corner_slot[near] >= 0
         self._normal_corner_face = torch.nonzero(used)[:, 0]
         self._normal_corner_slot = corner_slot[near][used]
@@ -906,7 +907,14 @@ class BodyTracker:
         energy = torch.zeros(())
 
         def point_term(idx, r, dr_dv):
+            """Add the residuals r of the vertices idx (N,) with per-point Jacobians dr_dv (N, k, 3), or
+            (N,) scales s_i of point-to-point rows (D = s_i I: DᵀD = s_i² I, Dᵀr = s_i r_i)."""
             nonlocal energy
+            if dr_dv.ndim == 1:
+                Hv.diagonal(dim1=1, dim2=2).index_add_(0, idx, (dr_dv * dr_dv)[:, None].expand(-1, 3))
+                gv.index_add_(0, idx, dr_dv[:, None] * r.reshape(-1, 3))
+                energy = energy + r.square().sum()
+                return
             rk = r.reshape(dr_dv.shape[0], dr_dv.shape[1])                # (N, k)
             if dr_dv.shape[1] == 1:
                 # One row a point: DᵀD is an outer product and Dᵀr a scaling, single products each (the
@@ -925,15 +933,12 @@ class BodyTracker:
                     idx, p, n, c, tw = pairs
                     P = v.index_select(0, idx)
                     sw = math.sqrt(w.icp)
-                    r = sw * self.icp.residuals(P, p, n, c, tw)
+                    # Point-to-point rows (the default data->model half) pass their scales, not s_i I.
                     if n is None or tw >= 1:
-                        # Point-to-point: D = s_i I, so DᵀD = s_i² I and Dᵀr = s_i r_i.
-                        s_i = sw * self.icp.point_scale(P, c)
-                        Hv.diagonal(dim1=1, dim2=2).index_add_(0, idx, (s_i * s_i)[:, None].expand(-1, 3))
-                        gv.index_add_(0, idx, s_i[:, None] * r.reshape(-1, 3))
-                        energy = energy + r.square().sum()
+                        dr_dv = self.icp.point_scale(P, c)
                     else:
-                        point_term(idx, r, sw * self.icp.point_jacobian(P, n, c, tw))
+                        dr_dv = self.icp.point_jacobian(P, n, c, tw)
+                    point_term(idx, sw * self.icp.residuals(P, p, n, c, tw), sw * dr_dv)
             if sil is not None and len(sil_idx):
                 P = v.index_select(0, sil_idx)
                 sw = math.sqrt(w.silhouette)
@@ -1118,7 +1123,8 @@ class BodyTracker:
             vn = self._subset_normals(verts)
             vs = verts.index_select(0, vidx)
         vs_np, vn_np = vs.numpy(), vn.numpy()
-        vis = visible_vertices(vs_np, vn_np, self.camera, cfg.visibility_m, occluders=verts.numpy(), point_rows=self._vidx_np)
+        vis = visible_vertices(vs_np, vn_np, self.camera, cfg.visibility_m, occluders=verts.numpy(),
+                               point_rows=self._vidx_np)
         vis_idx = np.flatnonzero(vis)
         # Model vertices the preprocessing could not have kept: those within the floor's clearance.
         if seg.floor is not None and cfg.depth.floor:
