@@ -389,6 +389,8 @@ def test_segment_worker_started_before_its_take_is_known(clip):
     with SegmentWorker() as worker:
         with pytest.raises(RuntimeError, match="submit"):
             next(worker)
+        with pytest.raises(TypeError, match="camera"):
+            worker.submit(files, None)
         got = list(worker.submit(files, cam))
         with pytest.raises(RuntimeError, match="one take"):
             worker.submit(files, cam)
