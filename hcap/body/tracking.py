@@ -315,7 +315,7 @@ def forward_kinematics_by_doubling(rotations: torch.Tensor, rest_joints: torch.T
     # Slot J is the identity: the "ancestor" of the root and beyond.
     P = torch.cat([local, torch.eye(4, dtype=rotations.dtype).expand(B, 1, 4, 4)], 1)
     for anc in ancestors:
-        P = P[:, anc] @ P
+        P = P.index_select(1, anc) @ P   # (index_select: the same gather as P[:, anc], ~3x faster)
     return P[:, :J]
 
 
@@ -954,11 +954,11 @@ class BodyTracker:
             pose_rows, pose_jacs = [], []
             if q_prev2 is not None and w.smooth > 0:
                 pose_rows.append(math.sqrt(w.smooth) * self.smooth.residuals(q, q_prev, q_prev2))
-                pose_jacs.append((math.sqrt(w.smooth) * self.smooth.diagonal_jacobian())[free])
+                pose_jacs.append((math.sqrt(w.smooth) * self.smooth.diagonal_jacobian()).index_select(0, free))
             pose_rows.append(math.sqrt(w.bound) * self.bound.residuals(q))
-            pose_jacs.append((math.sqrt(w.bound) * self.bound.diagonal_jacobian(q))[free])
+            pose_jacs.append((math.sqrt(w.bound) * self.bound.diagonal_jacobian(q)).index_select(0, free))
             for r, dj in zip(pose_rows, pose_jacs):                        # diagonal Jacobians (D,) -> free
-                rf = r[free]
+                rf = r.index_select(0, free)
                 H = H + torch.diag(dj * dj)
                 g = g + dj * rf
                 energy = energy + r.square().sum()
@@ -1199,7 +1199,7 @@ class BodyTracker:
         """Subset vertices ``rows`` (L,) posed at poses Q (B, D): positions (B, L, 3) and the global
         joint transforms (B, J, 4, 4) (linear blend skinning of many poses at once)."""
         _, _, G, A = pose_transforms(self.body, Q)
-        return self._skin_jac.phi[rows] @ A.transpose(-1, -2).reshape(Q.shape[0], -1, 3), G
+        return self._skin_jac.phi.index_select(0, rows) @ A.transpose(-1, -2).reshape(Q.shape[0], -1, 3), G
 
     def directed_limb_candidates(self, frame: FrameData, q: np.ndarray, lost: np.ndarray,
                                  limb: LimbCandidates) -> torch.Tensor:
@@ -1260,7 +1260,8 @@ class BodyTracker:
         Q[1:, limb.columns] = angles
         with torch.no_grad():
             V, G = self._posed_batch(Q, limb.rows)                                   # (B, L, 3)
-            n = (G[:, limb.bones, :3, :3] @ self._rest_normals[limb.rows][..., None]).squeeze(-1)
+            rest_n = self._rest_normals.index_select(0, limb.rows)
+            n = (G.index_select(1, limb.bones)[:, :, :3, :3] @ rest_n[..., None]).squeeze(-1)
             facing = (n * V).sum(-1) < 0
             v_all = self.posed_subset(qt)
             # data -> model
@@ -1484,7 +1485,7 @@ class BodyTracker:
             last = (q, H, g)
             for _ in range(4):
                 q_new = q.clone()
-                q_new[free] += lm_solve(H, g, lam)
+                q_new.index_add_(0, free, lm_solve(H, g, lam))
                 e1 = float(fn(q_new).square().sum())
                 if e1 <= e0:
                     q = q_new
@@ -1500,7 +1501,7 @@ class BodyTracker:
             for pairs in (d2m, m2d):
                 if pairs is not None and len(pairs[0]):
                     idx, p, n, _, tw = pairs
-                    res.append(self.icp.distances(v[idx], p, n, tw))
+                    res.append(self.icp.distances(v.index_select(0, idx), p, n, tw))
             icp_rms = float(torch.cat(res).square().mean().sqrt()) if res else float("nan")
         q_out = q.double().numpy()
         q_out[3:6] = wrap_axis_angle(q_out[3:6])
@@ -1521,7 +1522,7 @@ class BodyTracker:
         cut = self.config.weights.prior - self.config.polish_prior_weight
         JtJ, g_p, _ = self._prior_normal_terms(q_lin, cut)
         q = q_lin.clone()
-        q[self._free] += lm_solve(H - JtJ, g - g_p, damping)
+        q.index_add_(0, self._free, lm_solve(H - JtJ, g - g_p, damping))
         q_out = q.double().numpy()
         q_out[3:6] = wrap_axis_angle(q_out[3:6])
         return q_out
