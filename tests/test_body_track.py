@@ -25,7 +25,7 @@ from hcap.body.prior import PosePrior
 from hcap.body.synth import SynthConfig, synthesize
 from hcap.body.tracking import (BodyTracker, SkinningJacobian, TrackConfig, choose_passes, facing_camera_rotation,
                                 forward_kinematics_by_doubling, pose_transforms, rotation_derivatives, so3_left_jacobian,
-                                sparse_design, track_folder, visible_vertices, world_from_camera)
+                                sparse_design, track_folder, vertex_normals, visible_vertices, world_from_camera)
 from hcap.camera import Camera
 from hcap.cli import main
 from hcap.config import load_config
@@ -289,6 +289,22 @@ def test_visibility_hides_an_arm_behind_the_torso():
     assert vis[:n_t].all() and not vis[n_t:n_t + n_b].any() and vis[n_t + n_b:].all()
     N[:n_t] *= -1                                # back-facing points are never visible
     assert not visible_vertices(P, N, cam)[:n_t].any()
+
+
+def test_visibility_of_occluder_rows_equals_visibility_of_those_points(body):
+    # The tracker passes its vertex subset as rows of the whole mesh (point_rows): the cells are then
+    # looked up, and the answer must be the one for the points themselves.
+    cam = Camera.from_focal(262.5, (320, 240))
+    q = torch.zeros(body.pose_dim)
+    q[:3] = torch.tensor([0.0, 0.0, 3.0]) - body.rest_joints[0]
+    q[3:6] = torch.tensor([0.0, 2.5, 0.0])                       # turned: one side hides the other
+    verts = body(q[None]).vertices[0].numpy().astype(np.float64)
+    normals = vertex_normals(torch.from_numpy(verts).float(), body.faces).numpy()
+    rows = np.arange(0, len(verts), 3)
+    plain = visible_vertices(verts[rows], normals[rows], cam, occluders=verts)
+    looked_up = visible_vertices(verts[rows], normals[rows], cam, occluders=verts, point_rows=rows)
+    assert 0.2 < plain.mean() < 0.8                              # some hidden, some seen
+    assert np.array_equal(plain, looked_up)
 
 
 def test_facing_rotation_and_world_frame():
