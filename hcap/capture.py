@@ -475,7 +475,7 @@ def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max
     from hcap.body.depth import segment_take
 
     first = len(states) - 1 if states else 0
-    take = (depth_src.files, cam_d, tracker.config.depth, floor, None, first, n)
+    take = (depth_src.files, cam_d, tracker.config.depth, floor, None, range(first, n))
     depth_frames = segment_take(*take) if depth_worker is None else depth_worker.submit(*take)
     if states:
         next(depth_frames)

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from hcap._shared import REPO_ROOT
-from hcap.body.depth import SegmentWorker, segment_person, segment_take
+from hcap.body.depth import NoPersonError, SegmentWorker, segment_person, segment_take
 from hcap.body.energies import (JointLimitEnergy, PointToPlaneEnergy, PosePriorEnergy,
                                 SilhouetteEnergy, SmoothnessEnergy)
 from hcap.body.evaluate import evaluate_files, mpjpe
@@ -388,14 +388,30 @@ def test_segment_worker_gives_the_frames_of_segment_take(clip, tmp_path):
     with SegmentWorker(take, cam, ahead=2) as worker:
         worked = list(worker)
     assert [f.index for f in worked] == [f.index for f in in_turn] == list(range(len(take)))
-    assert in_turn[5].segment is None and "no person" in in_turn[5].no_person
-    assert [f.no_person for f in worked] == [f.no_person for f in in_turn]
+    assert in_turn[5].segment is None and isinstance(in_turn[5].no_person, NoPersonError)
+    assert "no person" in str(in_turn[5].no_person) and "nobody.png" in str(in_turn[5].no_person)
+    assert [str(f.no_person) for f in worked] == [str(f.no_person) for f in in_turn]
+    assert type(worked[5].no_person) is NoPersonError                  # (it crossed the pipe as itself)
     assert all(_same_segment(a.segment, b.segment) for a, b in zip(worked, in_turn))
     assert in_turn[4].segment.floor is not None             # a floor was found (and then held)
-    # start/stop and a given floor and previous segment, as a resumed run passes them
-    part = list(SegmentWorker(take, cam, floor=in_turn[1].segment.floor, previous=in_turn[1].segment, start=2, stop=5))
+    # some frames, and a given floor and previous segment, as a resumed run passes them
+    part = list(SegmentWorker(take, cam, floor=in_turn[1].segment.floor, previous=in_turn[1].segment, frames=range(2, 5)))
     assert [f.index for f in part] == [2, 3, 4]
     assert all(_same_segment(a.segment, b.segment) for a, b in zip(part, in_turn[2:5]))
+
+
+def test_segment_take_reads_frames_in_the_order_given(clip):
+    # hcap body track's later passes read the take backwards and in other orders: each frame is cut
+    # with the segment of the frame read before it.
+    cam = Camera.load(clip / "intrinsics.json")
+    files = sorted((clip / "depth").glob("*.png"))[:5]
+    got = list(segment_take(files, cam, frames=[3, 1, 2]))
+    assert [f.index for f in got] == [3, 1, 2]
+    raw = lambda k: cv2.imread(str(files[k]), cv2.IMREAD_UNCHANGED)
+    s3 = segment_person(raw(3), cam)
+    s1 = segment_person(raw(1), cam, floor=s3.floor, previous=s3)
+    s2 = segment_person(raw(2), cam, floor=s3.floor, previous=s1)
+    assert all(_same_segment(a.segment, b) for a, b in zip(got, (s3, s1, s2)))
 
 
 def test_segment_worker_started_before_its_take_is_known(clip):

@@ -860,20 +860,21 @@ def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None =
 
 
 class TakeFrame(NamedTuple):
-    """One frame of :func:`segment_take`: its index, its person (None: none found, ``no_person`` says
-    why) and the seconds its segmentation took."""
+    """One frame of :func:`segment_take`: its index, its person (None: none found, and ``no_person`` is
+    the :class:`NoPersonError` that says why) and the seconds its segmentation took."""
 
     index: int
     segment: PersonSegment | None
     seconds: float
-    no_person: str = ""
+    no_person: NoPersonError | None = None
 
 
 def segment_take(files, camera: Camera, config: DepthConfig | None = None, floor: FloorPlane | None = None,
-                 previous: PersonSegment | None = None, start: int = 0, stop: int | None = None) -> Iterator[TakeFrame]:
-    """The person in each of a take's depth files (``files[start:stop]``, raw uint16 images), in order,
-    as a tracker reads them: each frame cut with the previous frame's segment (``previous`` before
-    the first; None after a frame without a person), and a floor, once found (or given), held fixed.
+                 previous: PersonSegment | None = None, frames=None) -> Iterator[TakeFrame]:
+    """The person in each of a take's depth files (raw uint16 images), frame after frame as a tracker
+    reads them: ``frames`` (indices into ``files``, in the order read; default all of them), each cut
+    with the previous one's segment (``previous`` before the first; None after a frame without a
+    person), and a floor, once found (or given), held fixed.
 
     A frame without a person comes out with ``segment`` None (a tracker skips it); any other bad
     frame raises :class:`~hcap.errors.InputError` naming its file.
@@ -882,19 +883,18 @@ def segment_take(files, camera: Camera, config: DepthConfig | None = None, floor
 
     from hcap.io.frames import read_raw_depth
 
-    stop = len(files) if stop is None else stop
-    for k in range(start, stop):
+    for k in range(len(files)) if frames is None else frames:
         t0 = time.perf_counter()
         try:
             seg = segment_person(read_raw_depth(files[k], k), camera, config, floor=floor, source=files[k],
                                  previous=previous)
-            why = ""
+            why = None
         except NoPersonError as exc:
-            seg, why = None, str(exc)
+            seg, why = None, exc
         if seg is not None and seg.floor is not None:
             floor = seg.floor
         previous = seg
-        yield TakeFrame(k, seg, time.perf_counter() - t0, why)
+        yield TakeFrame(int(k), seg, time.perf_counter() - t0, why)
 
 
 def _segment_take_worker(jobs, out) -> None:
@@ -932,37 +932,37 @@ class SegmentWorker:
 
     Args:
         files: the take's depth image paths (or None: :meth:`submit` them later).
-        camera, config, floor, previous, start, stop: as :func:`segment_take`.
+        camera, config, floor, previous, frames: as :func:`segment_take`.
         ahead: how many segmented frames may wait for the caller (each ~0.5 MB in the queue).
     """
 
     def __init__(self, files=None, camera: Camera | None = None, config: DepthConfig | None = None,
-                 floor: FloorPlane | None = None, previous: PersonSegment | None = None, start: int = 0,
-                 stop: int | None = None, ahead: int = 2):
+                 floor: FloorPlane | None = None, previous: PersonSegment | None = None, frames=None,
+                 ahead: int = 2):
         import multiprocessing
 
         ctx = multiprocessing.get_context("spawn")
         self._jobs = ctx.Queue(maxsize=1)
         self._queue = ctx.Queue(maxsize=max(1, int(ahead)))
-        self._next = self._stop = 0
+        self._left = 0                # frames still to come
         self._submitted = False
         self._process = ctx.Process(target=_segment_take_worker, name="hcap-segment", daemon=True,
                                     args=(self._jobs, self._queue))
         self._process.start()
         if files is not None:
-            self.submit(files, camera, config, floor, previous, start, stop)
+            self.submit(files, camera, config, floor, previous, frames)
 
     def submit(self, files, camera: Camera, config: DepthConfig | None = None, floor: FloorPlane | None = None,
-               previous: PersonSegment | None = None, start: int = 0, stop: int | None = None) -> "SegmentWorker":
+               previous: PersonSegment | None = None, frames=None) -> "SegmentWorker":
         """Hand the worker its take (once): the arguments of :func:`segment_take`.  Returns the worker."""
         if self._submitted:
             raise RuntimeError("a SegmentWorker segments one take; make another for the next")
         if not isinstance(camera, Camera):
             raise TypeError(f"SegmentWorker.submit: camera must be a hcap.camera.Camera, got {type(camera).__name__}")
         files = [os.fspath(f) for f in files]
-        self._next = int(start)
-        self._stop = len(files) if stop is None else int(stop)
-        self._jobs.put((files, camera, config, floor, previous, self._next, self._stop))
+        frames = range(len(files)) if frames is None else [int(k) for k in frames]
+        self._left = len(frames)
+        self._jobs.put((files, camera, config, floor, previous, frames))
         self._submitted = True
         return self
 
@@ -974,7 +974,7 @@ class SegmentWorker:
 
         if not self._submitted:
             raise RuntimeError("SegmentWorker: submit() a take before reading its frames")
-        if self._next >= self._stop or getattr(self, "_process", None) is None:
+        if self._left <= 0 or getattr(self, "_process", None) is None:
             self.close()
             raise StopIteration
         while True:
@@ -985,12 +985,12 @@ class SegmentWorker:
                 if not self._process.is_alive():
                     code = self._process.exitcode
                     self.close()
-                    raise RuntimeError(f"the depth segmentation worker stopped (exit code {code}) before "
-                                       f"frame {self._next}") from None
+                    raise RuntimeError(f"the depth segmentation worker stopped (exit code {code}) with "
+                                       f"{self._left} frames to go") from None
         if kind == "error":
             self.close()
             raise payload
-        self._next += 1
+        self._left -= 1
         return payload
 
     def close(self) -> None:

@@ -406,6 +406,11 @@ def skinning_design_matrix(skin_weights: torch.Tensor, rest_vertices: torch.Tens
     return (w[:, :, None] * vh[:, None, :]).reshape(len(rest_vertices), -1)
 
 
+def _is_plain(q: torch.Tensor) -> bool:
+    """Whether ``q`` is a plain tensor: no gradient wanted and not under ``torch.func.jacfwd``."""
+    return not q.requires_grad and not torch._C._functorch.is_functorch_wrapped_tensor(q)
+
+
 def sparse_design(skin_weights: torch.Tensor, rest_vertices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`skinning_design_matrix` (V, 4J) dense and as a sparse CSR tensor (what
     :meth:`SkinningJacobian.posed` takes for other vertices than its subset)."""
@@ -463,7 +468,7 @@ class SkinningJacobian:
         """(axis-angles (J, 3), rotations (J, 3, 3), global transforms (J, 4, 4), skinning transforms
         (J, 3, 4)) at pose ``q`` (D,).  The last pose's are kept: a Gauss–Newton iteration needs them
         for its correspondences and its normal equations at the same pose (plain tensors only)."""
-        plain = not q.requires_grad and not torch._C._functorch.is_functorch_wrapped_tensor(q)   # not under jacfwd
+        plain = _is_plain(q)
         key = q.numpy().tobytes() if plain else None
         if key is not None and self._last is not None and self._last[0] == key:
             return self._last[1]
@@ -518,9 +523,7 @@ class SkinningJacobian:
         benchmark's render here); autograd and ``jacfwd`` take the dense one."""
         dense, csr = (self.phi, self.phi_csr) if design is None else design
         A_flat = self.transforms(q)[3].transpose(-1, -2).reshape(-1, 3)
-        if q.requires_grad or torch._C._functorch.is_functorch_wrapped_tensor(q):
-            return dense @ A_flat
-        return csr @ A_flat
+        return (csr if _is_plain(q) else dense) @ A_flat
 
     def __call__(self, q: torch.Tensor, joints: torch.Tensor | None = None,
                  rows: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -1930,12 +1933,12 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
 
     from tqdm import tqdm
 
-    from hcap.body.depth import NoPersonError, segment_person
+    from hcap.body.depth import segment_take
     from hcap.body.model import SkinnedBody
     from hcap.config import load_config
     from hcap.errors import InputError
     from hcap.io.atomic import atomic_path, save_npz_atomic
-    from hcap.io.frames import DepthFolder, read_raw_depth
+    from hcap.io.frames import DepthFolder
 
     out = Path(out_dir)
     camera = Camera.load(intrinsics)
@@ -2023,7 +2026,6 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     tracked_poses = [q for q in q_track_done]
     seq = BodySequence(tracker, q_track_done if history is None else history,
                        last_estimate=q_done[-1] if len(q_done) else None)
-    prev_seg = None   # the last frame's person segment (see the loop)
 
     def save_checkpoint(sequence=None):
         extra = {"history": seq.history}
@@ -2039,32 +2041,24 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                         **{k: np.asarray(v, dtype=np.float64) for k, v in meta.items()}, **extra,
                         cand_q=cand_q[:, :n], **{"cand_" + k: v[:, :n] for k, v in cand.items()})
 
-    def segment(i: int, previous):
-        # The camera stands still: the floor found once serves every later frame.
-        # The previous frame's segment re-joins a person a depth jump cut in two.
-        return segment_person(read_raw_depth(files[i], i), camera, cfg.depth, floor=floor, source=files[i],
-                              previous=previous)
+    def take(order, done: int):
+        # The frames order[done:] as segment_take cuts them (the floor found once, each frame from the
+        # previous one's segment, None without a person).  The frame before them is not checkpointed
+        # (an image): a resumed stage segments it again, from no previous segment, and drops it.
+        frames = segment_take(files, camera, cfg.depth, floor, None, order[max(done - 1, 0):])
+        if done:
+            next(frames)
+        return frames
 
-    def segment_or_none(i: int | None, previous):
-        # None for a frame without a person (the first pass warned about it) or no frame (i None).
-        try:
-            return None if i is None else segment(i, previous)
-        except NoPersonError:
-            return None
-
-    if start > 0:
-        # Not checkpointed (an image): a resumed run segments its last finished frame again.
-        prev_seg = segment_or_none(start - 1, None)
-    for i in tqdm(range(start, len(files)), desc="track", unit="frame", initial=start, total=len(files), disable=None):
-        try:
-            seg = segment(i, prev_seg)
-            floor = seg.floor if floor is None else floor
-        except NoPersonError as exc:
+    for frame in tqdm(take(range(len(files)), start), desc="track", unit="frame", initial=start, total=len(files),
+                      disable=None):
+        i, seg = frame.index, frame.segment
+        if seg is None:
             if seq.q_prev is None:
-                raise
-            log.warning("%s; holding the previous pose", exc)
-            seg = None
-        prev_seg = seg
+                raise frame.no_person
+            log.warning("%s; holding the previous pose", frame.no_person)
+        elif floor is None:
+            floor = seg.floor   # (the camera stands still: the floor found once serves every later frame)
         fit = seq.step(seg)
         poses.append(fit.estimate)
         tracked_poses.append(fit.q)
@@ -2087,11 +2081,9 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
         later = TrackingPass(pass_tracker(tracker, seed), pass_q_track if resuming and len(pass_q_track) else None,
                              pass_last[-1] if resuming and len(pass_last) else None)
         pass_index, pass_done = p, pass_done if resuming else 0
-        # the frame before the first one to do, in this pass's order (it re-joins a cut person)
-        prev_seg = segment_or_none(order[pass_done - 1] if pass_done else None, None)
-        for i in tqdm(order[pass_done:], desc=f"track, pass {p + 1} of {cfg.passes}", unit="frame", initial=pass_done,
-                      total=len(order), disable=None):
-            seg = prev_seg = segment_or_none(i, prev_seg)
+        for frame in tqdm(take(order, pass_done), desc=f"track, pass {p + 1} of {cfg.passes}", unit="frame",
+                          initial=pass_done, total=len(order), disable=None):
+            i, seg = frame.index, frame.segment
             fit = later.step(i, seg, poses[i], meta["tracked"][i] > 0.5)
             cand["tracked"][p, i] = 0.0
             if later.last is not None:   # (fit, when not None, is later.last)
@@ -2112,10 +2104,9 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     if cfg.refine_iterations > 0 and pass_index <= refine_stage:
         pass_done = pass_done if pass_index == refine_stage else 0
         pass_index = refine_stage
-        prev_seg = segment_or_none(pass_done - 1 if pass_done else None, None)
-        for i in tqdm(range(pass_done, len(files)), desc="refine", unit="frame", initial=pass_done, total=len(files),
-                      disable=None):
-            seg = prev_seg = segment_or_none(i, prev_seg)
+        for frame in tqdm(take(range(len(files)), pass_done), desc="refine", unit="frame", initial=pass_done,
+                          total=len(files), disable=None):
+            i, seg = frame.index, frame.segment
             if seg is not None and meta["tracked"][i] > 0.5:
                 if every_pass:   # each pass's pose refined along its own pass, in place (cand_q)
                     seen = [p for p in range(n_passes) if cand["tracked"][p, i] > 0.5]
