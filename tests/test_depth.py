@@ -194,6 +194,30 @@ def test_previous_frame_rejoins_a_person_cut_by_a_depth_jump():
         segment_person(split[:, :100], Camera.from_focal(130.0, (100, 120)), cfg, previous=whole)
 
 
+def test_a_resumed_take_goes_on_from_the_saved_silhouette(tmp_path):
+    """A take cut off after a frame the previous frame re-joined goes on, from that frame's saved
+    silhouette (previous_person), as the uninterrupted take did; segmenting that frame again from
+    no previous one (what resumed runs did before) takes the legs alone and loses the torso after."""
+    from hcap.body.depth import previous_person, segment_take
+
+    cam = Camera.from_focal(130.0, (160, 120))
+    cfg = DepthConfig(floor=False)
+    files = []
+    for k, legs_z in enumerate([2.95, 2.75, 2.75]):
+        files.append(tmp_path / f"{k}.png")
+        cv2.imwrite(str(files[-1]), _split_person(cam, legs_z))
+    whole = [f.segment for f in segment_take(files, cam, cfg)]
+    assert all(s.mask[20:60, 70:90].all() for s in whole)          # the torso kept on every frame
+    previous = previous_person(files[1], cam, cfg, whole[1].mask, 1)
+    resumed = next(segment_take(files, cam, cfg, previous=previous, frames=[2])).segment
+    assert np.array_equal(resumed.mask, whole[2].mask) and np.array_equal(resumed.points, whole[2].points)
+    again = list(segment_take(files, cam, cfg, frames=[1, 2]))[1].segment
+    assert not again.mask[20:60, 70:90].any()
+    assert previous_person(files[1], cam, cfg, np.zeros((0, 0), bool)) is None   # the frame had no person
+    with pytest.raises(InputError, match="1.png.*saved silhouette"):
+        previous_person(files[1], cam, cfg, whole[1].mask[:60], 1)
+
+
 def test_floor_ransac_recovers_tilted_plane_with_outliers():
     rng = np.random.default_rng(3)
     n_true = np.array([0.0, -np.cos(np.radians(20)), -np.sin(np.radians(20))])  # camera pitched 20 deg down

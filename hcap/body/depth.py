@@ -769,7 +769,8 @@ def join_previous(labels: np.ndarray, mask: np.ndarray, depth_m: np.ndarray, pre
 
 def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None = None,
                    floor: FloorPlane | None = None, background: BackgroundModel | None = None,
-                   source: str | os.PathLike = "<depth>", previous: "PersonSegment | None" = None) -> PersonSegment:
+                   source: str | os.PathLike = "<depth>",
+                   previous: "PersonSegment | PreviousPerson | None" = None) -> PersonSegment:
     """Cut one raw depth frame (H, W) uint16 down to the person; see the module docstring.
 
     Whole-image work is kept to a few vectorised passes (range and floor test, the depth-aware
@@ -786,7 +787,7 @@ def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None =
             (a hand before the hips at 3.5 m parted the legs from the body, and the legs, nearer and
             tall enough, were taken for the person; a leg stretched back parted from the other);
             parts lying where the person was, at its depth then (:func:`join_previous`), join the
-            part picked.
+            part picked.  Only its ``mask`` and ``depth_m`` are read (:class:`PreviousPerson`).
 
     Raises:
         InputError: bad frame (see :func:`depth_to_metres`) or no person-sized part in it.
@@ -859,6 +860,36 @@ def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None =
                          depth_m=depth)
 
 
+class PreviousPerson(NamedTuple):
+    """What :func:`segment_person` reads of the previous frame's person (its ``previous``): the
+    silhouette and that frame's depth.  A :class:`PersonSegment` serves as it is; a resumed run
+    rebuilds this from the silhouette it saved (:func:`previous_person`), so that the frame it goes
+    on from is cut as the uninterrupted run cut it."""
+
+    mask: np.ndarray      # (H, W) bool
+    depth_m: np.ndarray   # (H, W) float32 metres, 0 = no reading
+
+
+def previous_person(file: str | os.PathLike, camera: Camera, config: DepthConfig | None, mask: np.ndarray,
+                    index: int | None = None) -> PreviousPerson | None:
+    """The person of depth ``file`` (frame ``index``) as :func:`segment_take`'s ``previous``, from its
+    saved silhouette ``mask`` ((H, W) bool; an empty array: the frame had no person, None).
+
+    Raises:
+        InputError: the file cannot be read as depth, or the mask is not of its size.
+    """
+    from hcap.io.frames import read_raw_depth
+
+    mask = np.asarray(mask)
+    if mask.size == 0:
+        return None
+    depth = depth_to_metres(read_raw_depth(file, index), camera, (config or DepthConfig()).scale_m, file)
+    if mask.shape != depth.shape or mask.dtype != bool:
+        raise InputError(file, f"the saved silhouette of this frame is {mask.dtype} {list(mask.shape)}, "
+                               f"the frame {list(depth.shape)}")
+    return PreviousPerson(mask, depth)
+
+
 class TakeFrame(NamedTuple):
     """One frame of :func:`segment_take`: its index, its person (None: none found, and ``no_person`` is
     the :class:`NoPersonError` that says why) and the seconds its segmentation took."""
@@ -870,7 +901,7 @@ class TakeFrame(NamedTuple):
 
 
 def segment_take(files, camera: Camera, config: DepthConfig | None = None, floor: FloorPlane | None = None,
-                 previous: PersonSegment | None = None, frames=None) -> Iterator[TakeFrame]:
+                 previous: PersonSegment | PreviousPerson | None = None, frames=None) -> Iterator[TakeFrame]:
     """The person in each of a take's depth files (raw uint16 images), frame after frame as a tracker
     reads them: ``frames`` (indices into ``files``, in the order read; default all of them), each cut
     with the previous one's segment (``previous`` before the first; None after a frame without a
@@ -937,7 +968,7 @@ class SegmentWorker:
     """
 
     def __init__(self, files=None, camera: Camera | None = None, config: DepthConfig | None = None,
-                 floor: FloorPlane | None = None, previous: PersonSegment | None = None, frames=None,
+                 floor: FloorPlane | None = None, previous: PersonSegment | PreviousPerson | None = None, frames=None,
                  ahead: int = 2):
         import multiprocessing
 
@@ -953,7 +984,7 @@ class SegmentWorker:
             self.submit(files, camera, config, floor, previous, frames)
 
     def submit(self, files, camera: Camera, config: DepthConfig | None = None, floor: FloorPlane | None = None,
-               previous: PersonSegment | None = None, frames=None) -> "SegmentWorker":
+               previous: PersonSegment | PreviousPerson | None = None, frames=None) -> "SegmentWorker":
         """Hand the worker its take (once): the arguments of :func:`segment_take`.  Returns the worker."""
         if self._submitted:
             raise RuntimeError("a SegmentWorker segments one take; make another for the next")
