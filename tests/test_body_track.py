@@ -455,10 +455,10 @@ def test_segment_worker_that_dies_is_an_error_not_a_hang(clip):
 
 
 # -- CLI ------------------------------------------------------------------------------------------
-def _small_clip(tmp_path, shared_data, frames=6):
+def _small_clip(tmp_path, shared_data, frames=6, size=(160, 120)):
     bvh = shared_data(HELD_OUT_3DSMAX)
     d = tmp_path / "clip"
-    synthesize(bvh, d, frames=frames, config=SynthConfig(size=(160, 120)))
+    synthesize(bvh, d, frames=frames, config=SynthConfig(size=size))
     cfg = tmp_path / "fast.toml"
     cfg.write_text("first_iterations = 12\n")
     return d, cfg
@@ -501,8 +501,18 @@ def test_cli_track_writes_outputs_and_eval_reads_them(tmp_path, shared_data, cap
     assert f"{direct.mean_mm:.1f}" in printed and len(res["per_joint_mm"]) == body.num_joints
 
 
+def _same_outputs(out_a, out_b):
+    """Two runs' outputs agree bit for bit: joints and every array of pose.npz."""
+    assert np.array_equal(np.load(out_a / "joints.npy"), np.load(out_b / "joints.npy"))
+    with np.load(out_a / "pose.npz") as a, np.load(out_b / "pose.npz") as b:
+        assert set(a.files) == set(b.files)
+        for k in a.files:
+            assert np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f"), k
+
+
 def test_cli_track_resumes_after_an_interruption(tmp_path, shared_data, caplog):
-    d, cfg = _small_clip(tmp_path, shared_data, frames=6)
+    # At 320x240 (the person has more points than TrackConfig.n_points: each frame's are drawn at random)
+    d, cfg = _small_clip(tmp_path, shared_data, frames=6, size=(320, 240))
     frames = sorted((d / "depth").glob("*.png"))
     good = frames[4].read_bytes()
     frames[4].write_bytes(b"not a png")           # the run stops here with a clear error ...
@@ -514,10 +524,10 @@ def test_cli_track_resumes_after_an_interruption(tmp_path, shared_data, caplog):
     with caplog.at_level(logging.INFO, logger="hcap.body.tracking"):
         track_folder(d / "depth", d / "intrinsics.json", out, config_path=cfg, checkpoint_every=2)
     assert any("resuming from frame 4 of 6" in r.getMessage() for r in caplog.records)
-    resumed = np.load(out / "joints.npy")
     track_folder(d / "depth", d / "intrinsics.json", tmp_path / "fresh", config_path=cfg)
-    fresh = np.load(tmp_path / "fresh" / "joints.npy")
-    assert np.allclose(resumed, fresh, atol=2e-3)   # the same result as an uninterrupted run
+    # the uninterrupted run's result exactly: the tracker's sampling, its re-seeding schedule and the
+    # previous frame's silhouette were saved with the poses
+    _same_outputs(out, tmp_path / "fresh")
 
 
 def test_cli_track_reports_per_frame_the_pass_that_explains_the_depth_better(tmp_path, shared_data, body, prior):
@@ -552,9 +562,8 @@ def test_cli_track_resumes_in_a_later_stage(stage, tmp_path, shared_data, caplog
     not from frame 0, and gives the uninterrupted run's result."""
     import hcap.body.tracking as tracking
 
-    d, cfg = _small_clip(tmp_path, shared_data, frames=6)
+    d, cfg = _small_clip(tmp_path, shared_data, frames=6, size=(320, 240))
     track_folder(d / "depth", d / "intrinsics.json", tmp_path / "whole", config_path=cfg)
-    whole = np.load(tmp_path / "whole" / "joints.npy")
     # (a frame's refinement refines every pass's pose: one refine_candidates call a frame)
     owner, name = (tracking.TrackingPass, "step") if stage == "pass" else (tracking.BodyTracker, "refine_candidates")
     original, calls = getattr(owner, name), []
@@ -587,7 +596,7 @@ def test_cli_track_resumes_in_a_later_stage(stage, tmp_path, shared_data, caplog
     # Only what was left is done again: pass 2's frames 2-0 and the six of each pass after it, or the
     # refinement's frames 3-5.
     assert len(resumed_calls) == (3 + 6 * (passes - 2) if stage == "pass" else 3), len(resumed_calls)
-    assert np.allclose(np.load(out / "joints.npy"), whole, atol=2e-3)
+    _same_outputs(out, tmp_path / "whole")
 
 
 def test_cli_track_restarts_from_an_unusable_checkpoint(tmp_path, shared_data, caplog):
@@ -608,12 +617,18 @@ def test_cli_track_restarts_from_an_unusable_checkpoint(tmp_path, shared_data, c
     real = tmp_path / "stopped" / "track_checkpoint.npz"
     with np.load(real, allow_pickle=False) as z:
         arrays = {k: z[k] for k in z.files}
-    assert len(arrays["q"]) == 3 and arrays["history"].shape == (2, arrays["q"].shape[1])
+    assert len(arrays["q"]) == 3 and arrays["sequence_history"].shape == (2, arrays["q"].shape[1])
+    assert arrays["previous_mask"].shape == (120, 160) and arrays["sequence_recent"].shape == (3, 4)
     broken = {
         "truncated": lambda p: p.write_bytes(real.read_bytes()[: real.stat().st_size // 2]),
         "incomplete": lambda p: np.savez(p, **{k: v for k, v in arrays.items() if k != "energy"}),
+        # (a checkpoint of session 11's version, before the sequence's state was saved)
+        "earlier version": lambda p: np.savez(p, **{k: v for k, v in arrays.items() if k != "sequence_recent"}),
         "ragged": lambda p: np.savez(p, **{**arrays, "q": arrays["q"][:2]}),
-        "bad history": lambda p: np.savez(p, **{**arrays, "history": arrays["history"][:, :5]}),
+        "bad history": lambda p: np.savez(p, **{**arrays, "sequence_history": arrays["sequence_history"][:, :5]}),
+        "bad recent": lambda p: np.savez(p, **{**arrays, "sequence_recent": arrays["sequence_recent"][:, :3]}),
+        "bad sampling": lambda p: np.savez(p, **{**arrays, "sequence_sampling": np.array('{"bit_generator": "MT"}')}),
+        "mask of another size": lambda p: np.savez(p, **{**arrays, "previous_mask": arrays["previous_mask"][:60]}),
     }
     for name, write in broken.items():
         out = tmp_path / name
@@ -910,6 +925,40 @@ def test_a_lost_body_is_found_again(body, prior, clip):
     assert np.linalg.norm(tr.joints(found.q[None])[0, 0] - gt[6, 0]) < 0.10
     off = BodyTracker(body, cam, pe, TrackConfig(relocate_unexplained=0.0)).track_frame(seg, q1, q2)
     assert not off.relocated and np.linalg.norm(tr.joints(off.q[None])[0, 0] - gt[6, 0]) > 0.5
+
+
+def test_body_sequence_state_goes_on_exactly_as_the_sequence(body, prior, clip, tmp_path):
+    """A sequence rebuilt from its saved state (npz, no pickle) on a fresh tracker has the same poses,
+    recent fits and point sampling, and fits the next frames bit for bit as the original does."""
+    from hcap.body.tracking import BodySequence, reseed_due
+
+    cam = Camera.load(clip / "intrinsics.json")
+    segs = [f.segment for f in segment_take(sorted((clip / "depth").glob("*.png"))[:6], cam, TrackConfig().depth)]
+    pe = PosePriorEnergy.from_pose_prior(prior)
+    seq = BodySequence(BodyTracker(body, cam, pe, TrackConfig()))
+    for seg in segs[:4]:
+        seq.step(seg)
+    np.savez(tmp_path / "state.npz", **seq.state())
+    with np.load(tmp_path / "state.npz", allow_pickle=False) as z:
+        state = {k: z[k] for k in z.files}
+    fresh = BodyTracker(body, cam, pe, TrackConfig())
+    assert fresh.sampling_state != seq.tracker.sampling_state       # (four frames' points were drawn)
+    resumed = BodySequence.from_state(fresh, state)
+    assert resumed.recent == seq.recent and len(seq.recent) == 4
+    assert np.array_equal(resumed.history, seq.history) and np.array_equal(resumed.last_estimate, seq.last_estimate)
+    assert fresh.sampling_state == seq.tracker.sampling_state
+    for seg in segs[4:]:
+        assert np.array_equal(resumed.step(seg).q, seq.step(seg).q)
+    # A re-seeding tried in vain on the last frame holds the next try off in the resumed run too.
+    vain = {**state, "recent": np.array([[1.0, 0.01, 1.0, 0.0]])}
+    assert reseed_due(BodySequence.from_state(fresh, state).recent, 3)
+    assert not reseed_due(BodySequence.from_state(fresh, vain).recent, 3)
+    with pytest.raises(ValueError, match="history has shape"):
+        BodySequence.from_state(fresh, {**state, "history": state["history"][:, :5]})
+    with pytest.raises(ValueError, match="lacks recent"):
+        BodySequence.from_state(fresh, {k: v for k, v in state.items() if k != "recent"})
+    with pytest.raises(ValueError, match="sampling"):
+        BodySequence.from_state(fresh, {**state, "sampling": np.array("[1, 2]")})
 
 
 def test_no_velocity_across_a_reseeded_limb_or_a_relocated_body(body, prior, arm_out_frame, clip):

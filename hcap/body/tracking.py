@@ -24,6 +24,7 @@ Poses are in the depth camera's frame: the root rotation and translation carry t
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 from dataclasses import dataclass, field, replace
@@ -997,6 +998,20 @@ class BodyTracker:
         q[3:6] = facing_camera_rotation(seg.up, c)
         return q
 
+    @property
+    def sampling_state(self) -> str:
+        """The state (JSON) of the generator each frame's depth points are drawn from: a resumed run
+        sets it back (:meth:`BodySequence.from_state`) and draws the points the uninterrupted run drew."""
+        return json.dumps(self._rng.bit_generator.state)
+
+    @sampling_state.setter
+    def sampling_state(self, state: str) -> None:
+        try:
+            self._rng.bit_generator.state = json.loads(str(state))
+        except (ValueError, TypeError, KeyError) as exc:
+            raise ValueError(f"not a state of the tracker's {type(self._rng.bit_generator).__name__} "
+                             f"generator: {exc}") from None
+
     def _sample_points(self, seg: PersonSegment, rng: np.random.Generator | None = None) -> np.ndarray:
         n = len(seg.points)
         if n > self.config.n_points:
@@ -1596,11 +1611,26 @@ class BodyTracker:
             return self.body(q).joints.double().numpy()
 
 
+class RecentFit(NamedTuple):
+    """What a :class:`BodySequence` keeps of each recent fit: limb re-seeding's retry schedule
+    (:func:`reseed_due`) and the recovery's reference ICP RMS read these."""
+
+    tracked: bool
+    icp_rms_m: float
+    reseed_tried: bool
+    reseeded: int
+
+    @classmethod
+    def of(cls, fit: FrameFit) -> "RecentFit":
+        return cls(bool(fit.tracked), float(fit.icp_rms_m), bool(fit.reseed_tried), int(fit.reseeded))
+
+
 class BodySequence:
     """What tracking one take carries from frame to frame: the two tracked poses (``FrameFit.q``) the
     next fit starts from, and the recent fits (limb re-seeding's retry schedule, :func:`reseed_due`,
     and the recovery's reference ICP RMS).  The one loop ``hcap body track``, ``hcap capture``,
-    :meth:`BodyTracker.fit` and the benchmark share.
+    :meth:`BodyTracker.fit` and the benchmark share.  :meth:`state` and :meth:`from_state` carry all
+    of it, with the tracker's point sampling, across an interrupted run.
 
     Args:
         tracker: the :class:`BodyTracker`.
@@ -1622,7 +1652,7 @@ class BodySequence:
         self.reseed = reseed
         self.q_prev = self.q_prev2 = None
         self.last_estimate = None if last_estimate is None else np.asarray(last_estimate, dtype=np.float64)
-        self.recent: list[FrameFit] = []
+        self.recent: list[RecentFit] = []
         if q_start is not None and len(q_start):
             q_start = np.asarray(q_start, dtype=np.float64)
             self.q_prev = q_start[-1]
@@ -1638,6 +1668,56 @@ class BodySequence:
         D = self.tracker.body.pose_dim
         return np.asarray([q for q in (self.q_prev2, self.q_prev) if q is not None], dtype=np.float64).reshape(-1, D)
 
+    STATE_KEYS = ("history", "last_estimate", "recent", "sampling")
+
+    def state(self) -> dict[str, np.ndarray]:
+        """What the next frames' fits depend on, as arrays (a checkpoint saves them;
+        :meth:`from_state` goes on exactly as this sequence would): ``history`` (K, D) (see
+        :attr:`history`), ``last_estimate`` (1 or 0, D), ``recent`` (R, 4) the recent fits'
+        :class:`RecentFit` fields, and ``sampling`` the tracker's :attr:`BodyTracker.sampling_state`
+        (a 0-d string array)."""
+        D = self.tracker.body.pose_dim
+        last = np.zeros((0, D)) if self.last_estimate is None else self.last_estimate.reshape(1, D)
+        recent = np.array([tuple(r) for r in self.recent], dtype=np.float64).reshape(-1, 4)
+        return {"history": self.history, "last_estimate": last, "recent": recent,
+                "sampling": np.array(self.tracker.sampling_state)}
+
+    @classmethod
+    def check_state(cls, state, pose_dim: int) -> str | None:
+        """Why ``state`` (the arrays of :meth:`state`) cannot be resumed from for a body of ``pose_dim``
+        pose entries, or None when it can."""
+        missing = [k for k in cls.STATE_KEYS if k not in state]
+        if missing:
+            return f"it lacks {', '.join(missing)}"
+        history, last, recent = (np.asarray(state[k]) for k in ("history", "last_estimate", "recent"))
+        if history.ndim != 2 or history.shape[1] != pose_dim or len(history) > 2:
+            return f"history has shape {list(history.shape)}, expected (K <= 2, {pose_dim})"
+        if last.ndim != 2 or last.shape[1] != pose_dim or len(last) > 1:
+            return f"last_estimate has shape {list(last.shape)}, expected (0 or 1, {pose_dim})"
+        if recent.ndim != 2 or recent.shape[1] != 4 or len(recent) > cls.window:
+            return f"recent has shape {list(recent.shape)}, expected (R <= {cls.window}, 4)"
+        try:
+            np.random.default_rng().bit_generator.state = json.loads(str(state["sampling"]))
+        except (ValueError, TypeError, KeyError):
+            return "sampling is not a generator's state"
+        return None
+
+    @classmethod
+    def from_state(cls, tracker: BodyTracker, state, reseed: bool = True) -> "BodySequence":
+        """The sequence :meth:`state` saved, on ``tracker`` (its point sampling set back too).  Raises
+        ValueError saying what does not fit (:meth:`check_state`)."""
+        why = cls.check_state(state, tracker.body.pose_dim)
+        if why is not None:
+            raise ValueError(f"not a body sequence's state: {why}")
+        last = np.asarray(state["last_estimate"], dtype=np.float64)
+        seq = cls(tracker, np.asarray(state["history"], dtype=np.float64), reseed=reseed,
+                  last_estimate=last[0] if len(last) else None)
+        if not len(last):
+            seq.last_estimate = None
+        seq.recent = [RecentFit(bool(t), float(r), bool(tried), int(limb)) for t, r, tried, limb in state["recent"]]
+        tracker.sampling_state = str(state["sampling"])
+        return seq
+
     def step(self, seg: PersonSegment | None) -> FrameFit:
         """Fit the next frame's person ``seg``; None (no person) holds the last pose (``tracked``
         False), which then counts as a still frame.  Raises ValueError when the first frame has none."""
@@ -1651,7 +1731,7 @@ class BodySequence:
             first = self.q_prev is None
             reseed = first or (self.reseed and reseed_due(self.recent, cfg.reseed_retry_every))
             fit = self.tracker.track_frame(seg, self.q_prev, self.q_prev2, _reference_rms(self.recent), reseed=reseed)
-        self.recent = self.recent[-(self.window - 1):] + [fit]
+        self.recent = self.recent[-(self.window - 1):] + [RecentFit.of(fit)]
         self.q_prev2, self.q_prev = self.q_prev, fit.q
         if self.q_prev2 is not None and (fit.relocated or fit.reseeded):
             # A limb re-seeding brought back (or the whole body, found again) jumped to its pose: the
@@ -1671,12 +1751,11 @@ class TrackingPass:
     order through a :class:`BodySequence` of its own, each frame's fit kept where it explains the
     depth better than the pose reported so far (:meth:`BodyTracker.choose_pose`).
 
-    ``q_start`` / ``last_estimate``: this pass's state when resuming it (as for BodySequence).
+    ``state``: this pass's sequence's :meth:`BodySequence.state` when resuming it.
     """
 
-    def __init__(self, tracker: "BodyTracker", q_start: np.ndarray | None = None,
-                 last_estimate: np.ndarray | None = None):
-        self.sequence = BodySequence(tracker, q_start, last_estimate=last_estimate)
+    def __init__(self, tracker: "BodyTracker", state: dict | None = None):
+        self.sequence = BodySequence(tracker) if state is None else BodySequence.from_state(tracker, state)
         self.last: FrameFit | None = None   # this pass's fit of the last frame stepped (None: no person)
 
     def step(self, index: int, seg: PersonSegment | None, reported_pose: np.ndarray,
@@ -1875,16 +1954,19 @@ def _fingerprint(files, camera: Camera, config: TrackConfig, body_name: str, pri
 
 
 def _read_checkpoint(path, fingerprint: str, pose_dim: int, n_files: int, meta_keys: tuple, n_passes: int,
-                     cand_keys: tuple) -> dict | None:
+                     cand_keys: tuple, image_hw: tuple) -> dict | None:
     """The arrays of ``track_folder``'s checkpoint when it can be resumed from, else None with a warning
-    saying why (another input or other settings, a truncated or incomplete file): the run then starts
-    from frame 0 and overwrites it, as an interrupted run must never stop a new one."""
+    saying why (another input or other settings, a truncated or incomplete file, one from an earlier
+    version): the run then starts from frame 0 and overwrites it, as an interrupted run must never
+    stop a new one."""
     from hcap.errors import InputError
     from hcap.io.arrays import read_npz
 
+    sequence_keys = tuple("sequence_" + k for k in BodySequence.STATE_KEYS)
     try:
         z = read_npz(path, "a body-tracking checkpoint",
-                     required=("fingerprint", "q", *meta_keys, "cand_q", *("cand_" + k for k in cand_keys)))
+                     required=("fingerprint", "q", "q_track", "previous_mask", *meta_keys, *sequence_keys, "cand_q",
+                               *("cand_" + k for k in cand_keys)))
     except InputError as exc:
         log.warning("%s; starting from frame 0", exc)
         return None
@@ -1893,20 +1975,28 @@ def _read_checkpoint(path, fingerprint: str, pose_dim: int, n_files: int, meta_k
         return None
     n = len(z["q"])
     shapes_ok = (z["q"].shape == (n, pose_dim) and n <= n_files and all(len(z[k]) == n for k in meta_keys)
-                 and ("q_track" not in z or z["q_track"].shape == (n, pose_dim))
+                 and z["q_track"].shape == (n, pose_dim)
                  and z["cand_q"].shape == (n_passes, n, pose_dim) and all(z["cand_" + k].shape == (n_passes, n)
                                                                           for k in cand_keys))
-    def last_poses_ok(a):   # at most two poses (a BodySequence's history, a last estimate)
-        return a.ndim == 2 and a.shape[1] == pose_dim and len(a) <= 2
-
-    if "history" in z:      # the first pass's BodySequence.history
-        shapes_ok = shapes_ok and last_poses_ok(z["history"])
-    if "pass_index" in z:   # a later pass's state (TrackConfig.passes)
-        rows = ("pass_q_track", "pass_last_estimate")
-        shapes_ok = (shapes_ok and n == n_files and all(k in z for k in ("pass_done", *rows))
-                     and 0 <= int(z["pass_done"]) <= n and all(last_poses_ok(z[k]) for k in rows))
+    if "pass_index" in z:   # a later stage under way: all frames were tracked once
+        shapes_ok = shapes_ok and n == n_files and "pass_done" in z and 0 <= int(z["pass_done"]) <= n
     if not shapes_ok:
         log.warning("%s: its arrays disagree in length (an incomplete write?); starting from frame 0", path)
+        return None
+
+    def state(prefix):
+        return {k: z[prefix + k] for k in BodySequence.STATE_KEYS if prefix + k in z}
+
+    # the first pass's sequence, and a later pass's (before the refinement: TrackConfig.passes)
+    why = BodySequence.check_state(state("sequence_"), pose_dim)
+    refine_stage = n_passes if n_files > 1 else 1
+    if why is None and "pass_index" in z and int(z["pass_index"]) < refine_stage:
+        why = BodySequence.check_state(state("pass_"), pose_dim)
+    mask = z["previous_mask"]
+    if why is None and mask.size and (mask.shape != tuple(image_hw) or mask.dtype != bool):
+        why = f"previous_mask is {mask.dtype} {list(mask.shape)}, the frames {list(image_hw)}"
+    if why is not None:
+        log.warning("%s: %s; starting from frame 0", path, why)
         return None
     return z
 
@@ -1933,7 +2023,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
 
     from tqdm import tqdm
 
-    from hcap.body.depth import segment_take
+    from hcap.body.depth import previous_person, segment_take
     from hcap.body.model import SkinnedBody
     from hcap.config import load_config
     from hcap.errors import InputError
@@ -1983,7 +2073,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     ckpt = out / "track_checkpoint.npz"
     q_done = np.zeros((0, D))
     q_track_done = q_done   # the tracked poses (FrameFit.q) behind the reported ones (see TrackConfig polish)
-    history = None          # the first pass's BodySequence.history when checkpointed
+    sequence_state = None   # the first pass's BodySequence.state when checkpointed
     meta = {"tracked": [], "energy": [], "icp_rms_m": [], "reseeded": [], "unexplained": [], "relocated": [], "head": [],
             "pass": []}   # per frame, of the fit reported: which pass it is from (TrackConfig.passes)
     # Each pass's pose and record of each frame: the refinement's candidates (TrackConfig.refine_every_pass).
@@ -1994,15 +2084,19 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     # ... and the refinement's score of each pass's refined pose (inf: not refined; choose_passes).
     cand["score"] = np.full((n_passes, len(files)), np.inf)
     floor = None
-    # The later passes (TrackConfig.passes): the one under way (1, 2, ...; 0 before them), the frames it
-    # finished, its last two tracked poses and its last estimate.
-    pass_index, pass_done, pass_q_track, pass_last = 0, 0, np.zeros((0, D)), np.zeros((0, D))
+    # The later stages (TrackConfig.passes, then the refinement): the one under way (1, 2, ...; 0 before
+    # them), the frames it finished and (a later pass) its BodySequence.state.
+    pass_index, pass_done, pass_state = 0, 0, None
+    # The silhouette of the last frame the stage under way read: a resumed stage cuts its next frame
+    # with it, as the uninterrupted run did (an empty array: that frame had no person).
+    previous_mask = np.zeros((0, 0), bool)
     if ckpt.is_file() and not restart:
-        z = _read_checkpoint(ckpt, fp, D, len(files), tuple(meta), n_passes, tuple(cand))
+        z = _read_checkpoint(ckpt, fp, D, len(files), tuple(meta), n_passes, tuple(cand), camera.size[::-1])
         if z is not None:
             q_done = z["q"]
-            q_track_done = z["q_track"] if "q_track" in z else q_done
-            history = z["history"] if "history" in z else None
+            q_track_done = z["q_track"]
+            sequence_state = {k: z["sequence_" + k] for k in BodySequence.STATE_KEYS}
+            previous_mask = z["previous_mask"]
             for k in meta:
                 meta[k] = list(z[k])
             if "floor" in z and z["floor"].size == 4:
@@ -2011,7 +2105,8 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                 floor = FloorPlane(z["floor"][:3].astype(float), float(z["floor"][3]))
             if "pass_index" in z:
                 pass_index, pass_done = int(z["pass_index"]), int(z["pass_done"])
-                pass_q_track, pass_last = z["pass_q_track"], z["pass_last_estimate"]
+                if "pass_history" in z:
+                    pass_state = {k: z["pass_" + k] for k in BodySequence.STATE_KEYS}
             n = len(q_done)
             cand_q[:, :n] = z["cand_q"]
             for k in cand:
@@ -2024,31 +2119,33 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     start = len(q_done)
     poses = [q for q in q_done]
     tracked_poses = [q for q in q_track_done]
-    seq = BodySequence(tracker, q_track_done if history is None else history,
-                       last_estimate=q_done[-1] if len(q_done) else None)
+    # (its sampling and re-seeding schedule too: a resumed run gives the uninterrupted one's poses)
+    seq = BodySequence(tracker) if sequence_state is None else BodySequence.from_state(tracker, sequence_state)
 
-    def save_checkpoint(sequence=None):
-        extra = {"history": seq.history}
+    def save_checkpoint(last_segment, sequence=None):
+        # last_segment: the last frame the stage under way read (PersonSegment or None); sequence: a
+        # later pass's BodySequence.
+        extra = {"sequence_" + k: v for k, v in seq.state().items()}
         if pass_index:   # a later stage's progress (what it changed is already in poses/meta)
-            rows = [] if sequence is None else sequence.history
-            last = [] if sequence is None or sequence.last_estimate is None else [sequence.last_estimate]
-            extra.update(pass_index=np.array(pass_index), pass_done=np.array(pass_done),
-                         pass_q_track=np.asarray(rows).reshape(-1, D), pass_last_estimate=np.asarray(last).reshape(-1, D))
+            extra.update(pass_index=np.array(pass_index), pass_done=np.array(pass_done))
+            if sequence is not None:
+                extra.update({"pass_" + k: v for k, v in sequence.state().items()})
         n = len(poses)
         save_npz_atomic(ckpt, fingerprint=np.array(fp), q=np.asarray(poses).reshape(-1, D),
                         q_track=np.asarray(tracked_poses).reshape(-1, D),
                         floor=np.array([] if floor is None else [*floor.normal, floor.offset]),
+                        previous_mask=np.zeros((0, 0), bool) if last_segment is None else last_segment.mask,
                         **{k: np.asarray(v, dtype=np.float64) for k, v in meta.items()}, **extra,
                         cand_q=cand_q[:, :n], **{"cand_" + k: v[:, :n] for k, v in cand.items()})
 
     def take(order, done: int):
         # The frames order[done:] as segment_take cuts them (the floor found once, each frame from the
-        # previous one's segment, None without a person).  The frame before them is not checkpointed
-        # (an image): a resumed stage segments it again, from no previous segment, and drops it.
-        frames = segment_take(files, camera, cfg.depth, floor, None, order[max(done - 1, 0):])
-        if done:
-            next(frames)
-        return frames
+        # previous one's segment, None without a person); a resumed stage goes on from the silhouette
+        # its checkpoint saved of the frame before them.
+        previous = None
+        if 0 < done < len(order):
+            previous = previous_person(files[order[done - 1]], camera, cfg.depth, previous_mask, order[done - 1])
+        return segment_take(files, camera, cfg.depth, floor, previous, order[done:])
 
     for frame in tqdm(take(range(len(files)), start), desc="track", unit="frame", initial=start, total=len(files),
                       disable=None):
@@ -2069,17 +2166,16 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
         for k in cand_keys:
             cand[k][0, i] = record[k]
         if (i + 1) % checkpoint_every == 0:
-            save_checkpoint()
+            save_checkpoint(seg)
     if not poses:
         raise InputError(depth_dir, "no frames to track")
-    save_checkpoint()
+    save_checkpoint(None)   # (a stage's end: the next starts from its first frame)
     plan = pass_plan(cfg.passes, len(files), cfg.seed) if len(files) > 1 else []
     for p, (order, seed) in enumerate(plan, start=1):
         if p < pass_index:
             continue
         resuming = p == pass_index
-        later = TrackingPass(pass_tracker(tracker, seed), pass_q_track if resuming and len(pass_q_track) else None,
-                             pass_last[-1] if resuming and len(pass_last) else None)
+        later = TrackingPass(pass_tracker(tracker, seed), pass_state if resuming else None)
         pass_index, pass_done = p, pass_done if resuming else 0
         for frame in tqdm(take(order, pass_done), desc=f"track, pass {p + 1} of {cfg.passes}", unit="frame",
                           initial=pass_done, total=len(order), disable=None):
@@ -2097,8 +2193,8 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                     meta[k][i] = v
             pass_done += 1
             if pass_done % checkpoint_every == 0:
-                save_checkpoint(later.sequence)
-        save_checkpoint(later.sequence)
+                save_checkpoint(seg, later.sequence)
+        save_checkpoint(None, later.sequence)
     refine_stage = len(plan) + 1   # its frames in order, each refined against its pass's refined frames before it
     every_pass = tracker._refines_every_pass(n_passes)
     if cfg.refine_iterations > 0 and pass_index <= refine_stage:
@@ -2118,7 +2214,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                     poses[i] = tracker.refine(seg, poses[i], poses[i - 1] if i else None, poses[i - 2] if i > 1 else None)
             pass_done += 1
             if pass_done % checkpoint_every == 0:
-                save_checkpoint()
+                save_checkpoint(seg)
         if every_pass:
             # The pass each frame reports, chosen over the whole take: its refined pose and its record.
             choice = tracker.choose_passes(cand_q, cand["score"])
