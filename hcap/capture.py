@@ -42,8 +42,11 @@ from hcap.errors import InputError
 
 log = logging.getLogger(__name__)
 
-STATE_VERSION = 3   # 2: a frame's state holds the tracked body pose q_track beside the reported q;
-#                     3: and the body sequence's history (BodySequence.history) after the frame
+STATE_VERSION = 4   # 2: a frame's state holds the tracked body pose q_track beside the reported q;
+#                     3: and the body sequence's history (BodySequence.history) after the frame;
+#                     4: the sequence's whole state instead (BodySequence.state: its recent fits and the
+#                        tracker's point sampling too) and the person's silhouette, so that a resumed
+#                        run gives the uninterrupted run's result
 #: The per-frame stages of pass 1, timed frame by frame (params.npz ``frame_seconds``).
 FRAME_STAGES = ("depth: person + head", "body fit", "decode face", "landmarks")
 
@@ -302,13 +305,16 @@ def _state_path(out: Path, k: int) -> Path:
 
 
 # The arrays pass 1 writes into each frame's state (and a resumed run reads back).
-STATE_KEYS = ("q", "q_track", "q_history", "body_ok", "icp_rms_m", "landmarks", "lm_ok", "track_conv", "redetected",
+# Beside them the body's BodySequence.state, its keys prefixed "body_".
+STATE_KEYS = ("q", "q_track", "previous_mask", "body_ok", "icp_rms_m", "landmarks", "lm_ok", "track_conv", "redetected",
               "P_depth", "T_g", "R_guess", "floor", "seconds")
 
 
-def _read_states(out: Path, n: int, signature: str) -> list[dict]:
+def _read_states(out: Path, n: int, signature: str, pose_dim: int, depth_hw: tuple) -> list[dict]:
     """The consecutive finished frames of an earlier run with the same inputs and settings (up to the
-    first missing or unusable one, which is warned about: the run restarts there)."""
+    first missing or unusable one, which is warned about: the run restarts there).  ``pose_dim``: the
+    body's; ``depth_hw``: the depth frames' (height, width)."""
+    from hcap.body.tracking import BodySequence
     from hcap.io.arrays import read_npz
 
     sig = out / ".state" / "run.json"
@@ -320,13 +326,17 @@ def _read_states(out: Path, n: int, signature: str) -> list[dict]:
         if not p.is_file():
             break
         try:
-            st = read_npz(p, "a capture frame's state", required=STATE_KEYS)
+            st = read_npz(p, "a capture frame's state",
+                          required=(*STATE_KEYS, *("body_" + k for k in BodySequence.STATE_KEYS)))
         except InputError as exc:   # truncated, corrupt or incomplete: that frame is done again
             log.warning("%s; resuming before it", exc)
             break
-        if st["q_history"].shape != (2,) + st["q"].shape:   # two body poses, as q
-            log.warning("%s: q_history has shape %s, expected %s; resuming before it", p, st["q_history"].shape,
-                        (2,) + st["q"].shape)
+        why = BodySequence.check_state({k: st["body_" + k] for k in BodySequence.STATE_KEYS}, pose_dim)
+        mask = st["previous_mask"]
+        if why is None and mask.size and (mask.shape != tuple(depth_hw) or mask.dtype != bool):
+            why = f"previous_mask is {mask.dtype} {list(mask.shape)}, the depth frames {list(depth_hw)}"
+        if why is not None:
+            log.warning("%s: the body's state: %s; resuming before it", p, why)
             break
         states.append(st)
     return states
@@ -433,7 +443,7 @@ def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max
     signature = json.dumps({"v": STATE_VERSION, "session": str(sess.root), "depth": str(sess.depth), "n": n,
                             "face": str(sess.face_video), "cfg": _cfg_dict(cfg),
                             "rig": np.round(rig.depth_from_color, 9).tolist(), "f_idx": f_idx.tolist()}, sort_keys=True)
-    states = _read_states(out, n, signature) if resume else []
+    states = _read_states(out, n, signature, body.pose_dim, cam_d.size[::-1]) if resume else []
     resumed_from = len(states)
     if states:
         log.info("resuming at frame %d of %d", len(states), n)
@@ -448,19 +458,18 @@ def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max
     floor = None
     pts_prev = None
     track_conv = np.full(3, np.nan)  # (offset x, offset y, scale) of the detector's box on this face
-    q_last = None
     for s in states:
         track_conv = s["track_conv"]
-        if bool(s["body_ok"]):
-            q_last = s["q"]
         pts_prev = s["landmarks"] if bool(s["lm_ok"]) else None
-    # The poses the next body fit starts from (NaN rows: none yet), as the last finished frame left them.
-    history = states[-1]["q_history"] if states else np.zeros((0, body.pose_dim))
-    history = history[np.all(np.isfinite(history), axis=1)]
     # The first body fit is re-seeded either way (once a take; from the rest pose a raised arm
-    # stays by the body); later frames when body_reseed is on.
-    body_seq = tracking.BodySequence(tracker, history, reseed=cfg.body_reseed,
-                                       last_estimate=q_last)
+    # stays by the body); later frames when body_reseed is on.  A resumed run goes on from the
+    # sequence's state as the last finished frame left it (the poses, the re-seeding schedule and
+    # the tracker's point sampling: the uninterrupted run's fits).
+    if states:
+        body_seq = tracking.BodySequence.from_state(
+            tracker, {k: states[-1]["body_" + k] for k in tracking.BodySequence.STATE_KEYS}, reseed=cfg.body_reseed)
+    else:
+        body_seq = tracking.BodySequence(tracker, reseed=cfg.body_reseed)
     if states and "floor" in states[-1] and np.all(np.isfinite(states[-1]["floor"])):
         from hcap.body.depth import FloorPlane
 
@@ -469,16 +478,16 @@ def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max
     # The depth frames in order, each cut with the previous frame's segment (a person cut in two by a
     # depth jump is re-joined) and the floor held once known, with the tracker's own preprocessing
     # settings (it reads no depth normals, so none are computed): with prefetch_depth in a worker
-    # process, ahead of the body fit on this one; the same segments either way (tested).  The
-    # previous segment is not kept in the state (an image): a resumed run segments its last
-    # finished frame again and drops it.
-    from hcap.body.depth import segment_take
+    # process, ahead of the body fit on this one; the same segments either way (tested).  A resumed
+    # run cuts its first frame with the silhouette its last finished frame saved.
+    from hcap.body.depth import previous_person, segment_take
 
-    first = len(states) - 1 if states else 0
-    take = (depth_src.files, cam_d, tracker.config.depth, floor, None, range(first, n))
-    depth_frames = segment_take(*take) if depth_worker is None else depth_worker.submit(*take)
+    previous = None
     if states:
-        next(depth_frames)
+        k = len(states) - 1
+        previous = previous_person(depth_src.files[k], cam_d, tracker.config.depth, states[-1]["previous_mask"], k)
+    take = (depth_src.files, cam_d, tracker.config.depth, floor, previous, range(len(states), n))
+    depth_frames = segment_take(*take) if depth_worker is None else depth_worker.submit(*take)
     t_pass1 = time.perf_counter()
     bar = tqdm(range(len(states), n), desc="capture", unit="frame", disable=not progress, initial=len(states), total=n)
     try:
@@ -500,8 +509,9 @@ def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max
                     st.update(q=nan if body_seq.last_estimate is None else body_seq.last_estimate,
                               q_track=nan if body_seq.q_prev is None else body_seq.q_prev, body_ok=np.array(False),
                               icp_rms_m=np.array(np.nan))
-                rows = body_seq.history   # (what a resumed run goes on from)
-                st["q_history"] = np.vstack([np.full((2 - len(rows), body.pose_dim), np.nan), rows])
+                # (what a resumed run goes on from)
+                st.update({"body_" + k: v for k, v in body_seq.state().items()})
+                st["previous_mask"] = seg.mask if seg is not None else np.zeros((0, 0), bool)
             P_depth = seg.head_center if seg is not None else np.full(3, np.nan)
             T_g = face_translation_prior(P_depth, rig) if seg is not None else np.full(3, np.nan)
             # The body's head orientation as the colour camera would see it: the ROI's guess of R.

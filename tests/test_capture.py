@@ -134,6 +134,31 @@ def test_resume_continues_from_the_last_finished_frame(session, captured, tmp_pa
     assert np.allclose(full.params["q_depth_body"], ref["q_depth_body"], atol=1e-5)
 
 
+def test_a_resumed_capture_gives_the_uninterrupted_result(tmp_path):
+    """A capture stopped mid-way (the states of its later frames gone) resumes after its last finished
+    frame and gives the uninterrupted run's parameters bit for bit.  At 320x240 each frame's depth
+    points are drawn at random: the body's point sampling, re-seeding schedule and silhouette are in
+    the frame's state (before, a resumed run's body differed by up to 0.2 rad)."""
+    from dataclasses import replace
+
+    from hcap.capture import _state_path
+
+    session = tmp_path / "session"
+    simulate(session, replace(SMALL, depth_size=(320, 240)), progress=False)
+    cfg = CaptureConfig(overlays=False)
+    whole = capture(session, tmp_path / "whole", cfg, resume=False, progress=False, max_frames=10)
+    shutil.copytree(tmp_path / "whole", tmp_path / "stopped")
+    for k in range(5, 10):
+        _state_path(tmp_path / "stopped", k).unlink()
+    res = capture(session, tmp_path / "stopped", cfg, resume=True, progress=False, max_frames=10)
+    assert res.summary["resumed_from"] == 5
+    assert set(res.params) == set(whole.params)
+    for k, v in whole.params.items():
+        v = np.asarray(v)
+        if k != "frame_seconds":   # (timings)
+            assert np.array_equal(np.asarray(res.params[k]), v, equal_nan=v.dtype.kind == "f"), k
+
+
 def test_depth_prefetch_gives_the_same_fits(session, captured, tmp_path):
     assert CaptureConfig().prefetch_depth            # the captured fixture ran with it
     res = capture(session, tmp_path / "out", CaptureConfig(overlays=False, prefetch_depth=False), resume=False,
@@ -261,20 +286,33 @@ def test_resume_stops_at_a_corrupt_or_incomplete_state_naming_it(tmp_path, caplo
 
     (tmp_path / ".state").mkdir()
     (tmp_path / ".state" / "run.json").write_text(json.dumps({"signature": "sig"}))
-    good = {k: np.zeros((2, 2) if k == "q_history" else 2) for k in STATE_KEYS}
+    good = {k: np.zeros(2) for k in STATE_KEYS}
+    # a body of 2 pose entries: its sequence's state (hcap.body.tracking.BodySequence.state) and no silhouette
+    good.update(body_history=np.zeros((2, 2)), body_last_estimate=np.zeros((1, 2)), body_recent=np.zeros((3, 4)),
+                body_sampling=np.array(json.dumps(np.random.default_rng(0).bit_generator.state)),
+                previous_mask=np.zeros((0, 0), bool))
     for k in range(3):
         np.savez(_state_path(tmp_path, k), **good)
-    assert len(_read_states(tmp_path, 3, "sig")) == 3
-    assert set(_read_states(tmp_path, 3, "sig")[0]) == set(STATE_KEYS)
+
+    def read():
+        return _read_states(tmp_path, 3, "sig", 2, (120, 160))
+
+    assert len(read()) == 3
+    assert set(read()[0]) == set(good)
     bad = _state_path(tmp_path, 1)
     truncated = _state_path(tmp_path, 0).read_bytes()[:60]
     incomplete = {k: v for k, v in good.items() if k != "q_track"}
     for write, problem in ((lambda: bad.write_bytes(truncated), "not a readable .npz"),
                            (lambda: np.savez(bad, **incomplete), "missing q_track"),
-                           (lambda: np.savez(bad, **{**good, "q_history": np.zeros(2)}), "q_history has shape")):
+                           (lambda: np.savez(bad, **{k: v for k, v in good.items() if k != "body_recent"}),
+                            "missing body_recent"),
+                           (lambda: np.savez(bad, **{**good, "body_history": np.zeros(2)}), "history has shape"),
+                           (lambda: np.savez(bad, **{**good, "body_sampling": np.array("{}")}), "sampling"),
+                           (lambda: np.savez(bad, **{**good, "previous_mask": np.zeros((60, 160), bool)}),
+                            "previous_mask is bool [60, 160]")):
         write()
         caplog.clear()
         with caplog.at_level(logging.WARNING, logger="hcap.capture"):
-            states = _read_states(tmp_path, 3, "sig")
+            states = read()
         assert len(states) == 1        # the frames from the unusable one on are done again
         assert any(str(bad) in r.getMessage() and problem in r.getMessage() for r in caplog.records)
