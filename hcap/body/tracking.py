@@ -1006,11 +1006,7 @@ class BodyTracker:
 
     @sampling_state.setter
     def sampling_state(self, state: str) -> None:
-        try:
-            self._rng.bit_generator.state = json.loads(str(state))
-        except (ValueError, TypeError, KeyError) as exc:
-            raise ValueError(f"not a state of the tracker's {type(self._rng.bit_generator).__name__} "
-                             f"generator: {exc}") from None
+        _set_generator_state(self._rng, state)
 
     def _sample_points(self, seg: PersonSegment, rng: np.random.Generator | None = None) -> np.ndarray:
         n = len(seg.points)
@@ -1611,6 +1607,14 @@ class BodyTracker:
             return self.body(q).joints.double().numpy()
 
 
+def _set_generator_state(rng: np.random.Generator, state: str) -> None:
+    """Set ``rng`` to ``state`` (JSON of a ``bit_generator.state``); ValueError when it is not one."""
+    try:
+        rng.bit_generator.state = json.loads(str(state))
+    except (ValueError, TypeError, KeyError) as exc:
+        raise ValueError(f"not a state of a {type(rng.bit_generator).__name__} generator: {exc}") from None
+
+
 class RecentFit(NamedTuple):
     """What a :class:`BodySequence` keeps of each recent fit: limb re-seeding's retry schedule
     (:func:`reseed_due`) and the recovery's reference ICP RMS read these."""
@@ -1697,9 +1701,9 @@ class BodySequence:
         if recent.ndim != 2 or recent.shape[1] != 4 or len(recent) > cls.window:
             return f"recent has shape {list(recent.shape)}, expected (R <= {cls.window}, 4)"
         try:
-            np.random.default_rng().bit_generator.state = json.loads(str(state["sampling"]))
-        except (ValueError, TypeError, KeyError):
-            return "sampling is not a generator's state"
+            _set_generator_state(np.random.default_rng(), state["sampling"])
+        except ValueError as exc:
+            return f"sampling: {exc}"
         return None
 
     @classmethod
@@ -1712,8 +1716,6 @@ class BodySequence:
         last = np.asarray(state["last_estimate"], dtype=np.float64)
         seq = cls(tracker, np.asarray(state["history"], dtype=np.float64), reseed=reseed,
                   last_estimate=last[0] if len(last) else None)
-        if not len(last):
-            seq.last_estimate = None
         seq.recent = [RecentFit(bool(t), float(r), bool(tried), int(limb)) for t, r, tried, limb in state["recent"]]
         tracker.sampling_state = str(state["sampling"])
         return seq
