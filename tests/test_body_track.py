@@ -644,6 +644,25 @@ def test_cli_track_restarts_from_an_unusable_checkpoint(tmp_path, shared_data, c
         assert not ckpt.exists()
 
 
+def test_passes_chosen_over_the_take_make_no_frame_by_frame_comparison(tmp_path, shared_data, monkeypatch):
+    """With every pass's pose refined and the passes chosen over the take (the defaults), a later
+    pass's fit is not compared with the pose reported so far (choose_pose): the choice over the take
+    replaces those poses.  The result is the one the comparisons gave."""
+    import hcap.body.tracking as tracking
+
+    d, cfg = _small_clip(tmp_path, shared_data, frames=6)
+    calls = []
+    choose = tracking.BodyTracker.choose_pose
+    monkeypatch.setattr(tracking.BodyTracker, "choose_pose", lambda self, *a, **k: calls.append(1) or choose(self, *a, **k))
+    track_folder(d / "depth", d / "intrinsics.json", tmp_path / "plain", config_path=cfg)
+    assert not calls
+    step = tracking.TrackingPass.step
+    monkeypatch.setattr(tracking.TrackingPass, "step", lambda self, *a: step(self, *a[:4], True))
+    track_folder(d / "depth", d / "intrinsics.json", tmp_path / "compared", config_path=cfg)
+    assert len(calls) == 6 * (TrackConfig().passes - 1)
+    _same_outputs(tmp_path / "plain", tmp_path / "compared")
+
+
 def test_track_folder_and_body_tracker_fit_report_the_same_poses(tmp_path, shared_data, body, prior):
     """The library's whole-take fit and ``hcap body track`` run the same passes and refinement (every
     pass's pose refined, the chosen pass recorded): the same poses and pass per frame."""

@@ -1107,6 +1107,11 @@ class BodyTracker:
         (``refine_every_pass`` with more than one pass), or refines the chosen pose only."""
         return bool(self.config.refine_every_pass) and n_passes > 1
 
+    def _chooses_over_take(self, n_passes: int) -> bool:
+        """Whether the pass each frame reports is chosen after the refinement, over the whole take
+        (:meth:`choose_passes`): the refinement on and every pass's pose refined."""
+        return self.config.refine_iterations > 0 and self._refines_every_pass(n_passes)
+
     def _weak_prior_weight(self) -> float | None:
         """The prior weight of the polish and the refinement: ``polish_prior_weight``, or None (the
         config's) when the polish is off."""
@@ -1565,16 +1570,17 @@ class BodyTracker:
         # Each pass's fit of each frame (None where it saw no person): the refinement's candidates.
         candidates = [[f if f.tracked else None for f in fits]]
         if q_start is None and len(fits) > 1:
+            compare = not self._chooses_over_take(self.config.passes)
             for p, (order, seed) in enumerate(pass_plan(self.config.passes, len(fits), self.config.seed), start=1):
                 other = TrackingPass(pass_tracker(self, seed))
                 candidates.append([None] * len(fits))
                 for i in order:
-                    fit = other.step(i, segments[i], fits[i].estimate, fits[i].tracked)
+                    fit = other.step(i, segments[i], fits[i].estimate, fits[i].tracked, compare)
                     if other.last is not None and other.last.tracked:
                         candidates[p][i] = other.last
                     if fit is not None:
                         fits[i], chosen[i] = fit, p
-        if q_start is None and self.config.refine_iterations > 0 and self._refines_every_pass(len(candidates)):
+        if q_start is None and self._chooses_over_take(len(candidates)):
             # Every pass's pose of each frame refined along its own pass, then the passes reported
             # chosen over the whole take (choose_passes), as track_folder does.
             P, F, D = len(candidates), len(fits), self.body.pose_dim
@@ -1761,10 +1767,12 @@ class TrackingPass:
         self.last: FrameFit | None = None   # this pass's fit of the last frame stepped (None: no person)
 
     def step(self, index: int, seg: PersonSegment | None, reported_pose: np.ndarray,
-             reported_tracked: bool = True) -> "FrameFit | None":
+             reported_tracked: bool = True, compare: bool = True) -> "FrameFit | None":
         """This pass's fit of frame ``index`` (person ``seg``, None for none) when it is the better
         one, else None (``reported_pose`` (D,), from the earlier passes, stays); ``last`` is the fit
-        either way."""
+        either way.  ``compare`` False: the passes are chosen later, over the whole take
+        (:func:`choose_passes` after the refinement), which replaces every reported pose it refines;
+        the fit is then returned only where the earlier passes held a pose (no comparison made)."""
         seq = self.sequence
         self.last = None
         if seg is None:
@@ -1774,6 +1782,8 @@ class TrackingPass:
         fit = self.last = seq.step(seg)
         if not reported_tracked:     # the earlier passes held a pose here; this one saw a person
             return fit
+        if not compare:
+            return None
         return fit if seq.tracker.choose_pose(seg, [reported_pose, fit.estimate], key=index) == 1 else None
 
 
@@ -2173,6 +2183,9 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
         raise InputError(depth_dir, "no frames to track")
     save_checkpoint(None)   # (a stage's end: the next starts from its first frame)
     plan = pass_plan(cfg.passes, len(files), cfg.seed) if len(files) > 1 else []
+    # (when the passes are chosen over the take after the refinement, comparing a later pass's fit
+    # with the pose reported so far would be overwritten: it is not made)
+    compare = not tracker._chooses_over_take(n_passes)
     for p, (order, seed) in enumerate(plan, start=1):
         if p < pass_index:
             continue
@@ -2182,7 +2195,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
         for frame in tqdm(take(order, pass_done), desc=f"track, pass {p + 1} of {cfg.passes}", unit="frame",
                           initial=pass_done, total=len(order), disable=None):
             i, seg = frame.index, frame.segment
-            fit = later.step(i, seg, poses[i], meta["tracked"][i] > 0.5)
+            fit = later.step(i, seg, poses[i], meta["tracked"][i] > 0.5, compare)
             cand["tracked"][p, i] = 0.0
             if later.last is not None:   # (fit, when not None, is later.last)
                 record = _fit_record(later.last, seg, p)
