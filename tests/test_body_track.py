@@ -449,7 +449,7 @@ def test_segment_worker_that_dies_is_an_error_not_a_hang(clip):
     worker = SegmentWorker(files, cam, ahead=1)
     next(worker)
     worker._process.kill()
-    with pytest.raises(RuntimeError, match="worker stopped"):
+    with pytest.raises(RuntimeError, match="worker stopped.*__main__"):
         for _ in files:
             next(worker)
 
