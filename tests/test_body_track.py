@@ -7,6 +7,7 @@ import dataclasses
 import json
 import logging
 import math
+import shutil
 import tomllib
 
 import cv2
@@ -702,6 +703,30 @@ def test_cli_track_runs_torch_on_the_threads_asked_and_restores_them(tmp_path, s
     finally:
         torch.set_num_threads(before)
     assert (tmp_path / "o1" / "joints.npy").is_file()
+
+
+@pytest.mark.parametrize("settings", ["", "refine_every_pass = false\n"])
+def test_cli_track_a_take_that_starts_before_the_person_is_in_view(settings, tmp_path, shared_data):
+    """Frames before the first person (a take started on the empty room) hold the pose its first
+    frame reports, not tracked; the frames from it on are those of the take started there (with the
+    refinement of every pass's pose and with that of the reported pose only)."""
+    d, cfg = _small_clip(tmp_path, shared_data, frames=6)
+    cfg.write_text(cfg.read_text() + settings)
+    files = sorted((d / "depth").glob("*.png"))
+    later = tmp_path / "from2"
+    later.mkdir()
+    for f in files[2:]:
+        shutil.copy(f, later / f.name)
+    for f in files[:2]:
+        cv2.imwrite(str(f), np.full((120, 160), 3000, np.uint16))   # a wall at 3 m, nobody
+    track_folder(d / "depth", d / "intrinsics.json", tmp_path / "all", config_path=cfg)
+    track_folder(later, d / "intrinsics.json", tmp_path / "late", config_path=cfg)
+    with np.load(tmp_path / "all" / "pose.npz") as a, np.load(tmp_path / "late" / "pose.npz") as b:
+        assert a["tracked"].tolist() == [False, False, True, True, True, True]
+        assert np.array_equal(a["q_per_frame"][2:], b["q_per_frame"])
+        assert np.array_equal(a["q_per_frame"][0], b["q_per_frame"][0]) and np.array_equal(a["q_per_frame"][1], b["q_per_frame"][0])
+        assert np.isnan(a["head_center"][:2]).all() and np.isfinite(a["q"]).all()
+    assert np.isfinite(np.load(tmp_path / "all" / "joints.npy")).all()
 
 
 def test_cli_bad_input(tmp_path, shared_data, capsys):

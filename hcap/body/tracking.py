@@ -2159,28 +2159,44 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
             previous = previous_person(files[order[done - 1]], camera, cfg.depth, previous_mask, order[done - 1])
         return segment_take(files, camera, cfg.depth, floor, previous, order[done:])
 
-    for frame in tqdm(take(range(len(files)), start), desc="track", unit="frame", initial=start, total=len(files),
-                      disable=None):
-        i, seg = frame.index, frame.segment
-        if seg is None:
-            if seq.q_prev is None:
-                raise frame.no_person
-            log.warning("%s; holding the previous pose", frame.no_person)
-        elif floor is None:
-            floor = seg.floor   # (the camera stands still: the floor found once serves every later frame)
-        fit = seq.step(seg)
-        poses.append(fit.estimate)
-        tracked_poses.append(fit.q)
-        record = _fit_record(fit, seg, 0)
-        for k, v in record.items():
-            meta[k].append(v)
-        cand_q[0, i] = fit.estimate
-        for k in cand_keys:
-            cand[k][0, i] = record[k]
-        if (i + 1) % checkpoint_every == 0:
-            save_checkpoint(seg)
+    first_missing = None   # why the first frame without a person had none
+    first_pass = take(range(len(files)), start)
+    try:
+        for frame in tqdm(first_pass, desc="track", unit="frame", initial=start, total=len(files),
+                          disable=None):
+            i, seg = frame.index, frame.segment
+            if seg is None:
+                log.warning("%s; %s", frame.no_person, "holding the previous pose" if seq.q_prev is not None
+                            else "the frame will hold the first pose found")
+                first_missing = first_missing or frame.no_person
+            elif floor is None:
+                floor = seg.floor   # (the camera stands still: the floor found once serves every later frame)
+            # (a take that starts before the person is in view: no pose yet, filled in after the pass)
+            fit = _no_pose(D) if seg is None and seq.q_prev is None else seq.step(seg)
+            poses.append(fit.estimate)
+            tracked_poses.append(fit.q)
+            record = _fit_record(fit, seg, 0)
+            for k, v in record.items():
+                meta[k].append(v)
+            cand_q[0, i] = fit.estimate
+            for k in cand_keys:
+                cand[k][0, i] = record[k]
+            if (i + 1) % checkpoint_every == 0:
+                save_checkpoint(seg)
+    finally:
+        first_pass.close()
     if not poses:
         raise InputError(depth_dir, "no frames to track")
+    # The frames before the first person hold its pose (tracked False; its first pass's until the
+    # reported one is known), as frames after it without one hold the pose before them.
+    lead = next((i for i, t in enumerate(meta["tracked"]) if t > 0.5), len(poses))
+    if lead == len(poses):
+        raise InputError(depth_dir, f"no person found in any of its {len(poses)} frames"
+                                    + (f" (the first: {first_missing})" if first_missing is not None else ""))
+    if lead and not np.isfinite(poses[0]).all():
+        log.info("frames 0-%d have no person: they hold the pose of frame %d", lead - 1, lead)
+        for i in range(lead):
+            poses[i], tracked_poses[i], cand_q[0, i] = poses[lead].copy(), tracked_poses[lead].copy(), poses[lead]
     save_checkpoint(None)   # (a stage's end: the next starts from its first frame)
     plan = pass_plan(cfg.passes, len(files), cfg.seed) if len(files) > 1 else []
     # (when the passes are chosen over the take after the refinement, comparing a later pass's fit
@@ -2226,7 +2242,9 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                                                        key=i)
                     cand_q[seen, i], cand["score"][seen, i] = qs, sc
                 else:
-                    poses[i] = tracker.refine(seg, poses[i], poses[i - 1] if i else None, poses[i - 2] if i > 1 else None)
+                    # (the frames before the first person are no motion to be smooth with)
+                    poses[i] = tracker.refine(seg, poses[i], poses[i - 1] if i > lead else None,
+                                              poses[i - 2] if i > lead + 1 else None)
             pass_done += 1
             if pass_done % checkpoint_every == 0:
                 save_checkpoint(seg)
@@ -2239,6 +2257,8 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                 for key in cand_keys:
                     meta[key][i] = float(cand[key][p, i])
                 meta["pass"][i] = float(p)
+    for i in range(lead):   # the pose the first frame with a person reports
+        poses[i] = poses[lead].copy()
     Q_frames = np.asarray(poses)
     Q = smooth_poses(Q_frames, cfg.output_smoothing_frames)
     joints = tracker.joints(Q).astype(np.float32)
@@ -2265,6 +2285,12 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
              "from the later passes: %s) into %s", len(Q), n_tracked, n_reseeded, n_relocated, from_later or "none", out)
     return {"frames": int(len(Q)), "tracked": n_tracked, "reseeded": n_reseeded, "relocated": n_relocated,
             "from_later_passes": from_later, "out": str(out)}
+
+
+def _no_pose(pose_dim: int) -> FrameFit:
+    """The fit of a take's frame without a person before any pose (NaN, not tracked)."""
+    nan = float("nan")
+    return FrameFit(q=np.full(pose_dim, np.nan), energy=nan, iterations=0, icp_rms_m=nan, tracked=False)
 
 
 def _fit_record(fit: FrameFit, seg: PersonSegment | None, pass_index: int) -> dict:
