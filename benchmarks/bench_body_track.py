@@ -229,6 +229,16 @@ def main() -> None:
         info = track_folder(tmp / "depth", tmp / "intrinsics.json", tmp / "out", restart=True)
         seconds = time.perf_counter() - t0
         offline_mm = evaluate_files(tmp / "out" / "joints.npy", tmp / "gt_joints.npy").mean_mm
+        # `hcap body track --realtime`: the forward tracker through the CLI's path (reading the files,
+        # the depth worker's start, the outputs), timed from the call to the written outputs.
+        t0 = time.perf_counter()
+        track_folder(tmp / "depth", tmp / "intrinsics.json", tmp / "rt", restart=True, realtime=True)
+        rt_seconds = time.perf_counter() - t0
+        rt_mm = evaluate_files(tmp / "rt" / "joints.npy", tmp / "gt_joints.npy").mean_mm
+    results["realtime_track_folder"] = {"seconds": rt_seconds, "frames": len(raws), "mean_fps": len(raws) / rt_seconds,
+                                        "mpjpe_mm": rt_mm, "threads": 1}
+    print(f"hcap body track --realtime, 1 thread, {len(raws)} frames: {rt_seconds:.2f} s -> "
+          f"{len(raws) / rt_seconds:.1f} frames/s (the whole call, loading and outputs included); MPJPE {rt_mm:.1f} mm")
     results["offline_track_folder"] = {"seconds": seconds, "frames": len(raws), "mean_frame_ms": 1000 * seconds / len(raws),
                                        "mean_fps": len(raws) / seconds, "frames_from_later_passes": info["from_later_passes"],
                                        "mpjpe_mm": offline_mm, "threads": 1}

@@ -729,6 +729,28 @@ def test_cli_track_a_take_that_starts_before_the_person_is_in_view(settings, tmp
     assert np.isfinite(np.load(tmp_path / "all" / "joints.npy")).all()
 
 
+def test_cli_track_realtime_gives_the_live_trackers_poses(tmp_path, clip, body, prior, capsys):
+    """--realtime: the forward tracker's own estimates, frame by frame (what hcap capture and the
+    frame-rate benchmark run), with no refinement and no smoothing; it takes no other pass count."""
+    from hcap.body.tracking import BodySequence
+
+    out = tmp_path / "rt"
+    assert main(["body", "track", str(clip / "depth"), "--intrinsics", str(clip / "intrinsics.json"), "--out", str(out),
+                 "--realtime"]) == 0
+    cam = Camera.load(clip / "intrinsics.json")
+    seq = BodySequence(BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior), TrackConfig()))
+    live = [seq.step(f.segment).estimate for f in segment_take(sorted((clip / "depth").glob("*.png")), cam,
+                                                                  TrackConfig().depth)]
+    with np.load(out / "pose.npz") as z:
+        assert np.array_equal(z["q_per_frame"], np.stack(live)) and np.array_equal(z["q"], z["q_per_frame"])
+        assert not z["pass_index"].any()
+    assert np.array_equal(np.load(out / "joints.npy"), seq.tracker.joints(np.stack(live)).astype(np.float32))
+    capsys.readouterr()
+    assert main(["body", "track", str(clip / "depth"), "--intrinsics", str(clip / "intrinsics.json"), "--out",
+                 str(tmp_path / "x"), "--realtime", "--passes", "3"]) == 1
+    assert "--realtime tracks in one forward pass" in capsys.readouterr().err
+
+
 def test_cli_bad_input(tmp_path, shared_data, capsys):
     d, cfg = _small_clip(tmp_path, shared_data, frames=2)
     wrong = tmp_path / "wrong.json"

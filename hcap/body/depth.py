@@ -1017,9 +1017,10 @@ class SegmentWorker:
                     code = self._process.exitcode
                     self.close()
                     raise RuntimeError(f"the depth segmentation worker stopped (exit code {code}) with "
-                                       f"{self._left} frames to go; its error is printed above (a script "
-                                       "that starts one, or calls hcap.capture.capture, must run under "
-                                       "if __name__ == '__main__': the worker is spawned)") from None
+                                       f"{self._left} frames to go; its error is printed above (the worker is "
+                                       "spawned: a script that starts one, as hcap.capture.capture and "
+                                       "track_folder(realtime=True) do, must run under "
+                                       "if __name__ == '__main__', and not from standard input)") from None
         if kind == "error":
             self.close()
             raise payload

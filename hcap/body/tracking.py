@@ -2016,7 +2016,7 @@ def _read_checkpoint(path, fingerprint: str, pose_dim: int, n_files: int, meta_k
 def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default", config_path=None,
                  scale_m: float | None = None, select: str | None = None, fps: float = 30.0,
                  max_frames: int | None = None, restart: bool = False, checkpoint_every: int = 25,
-                 passes: int | None = None) -> dict:
+                 passes: int | None = None, realtime: bool = False) -> dict:
     """Track a folder of uint16 depth frames; write ``joints.npy``, ``pose.npz``, ``motion.bvh`` to ``out_dir``.
 
     Offline: ``TrackConfig.passes`` passes over the frames (forward, backward, forward with another
@@ -2024,6 +2024,12 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     pose of a frame, along its pass, the pass each frame reports chosen over the take by
     :func:`choose_passes`) and the smoothing over time (``output_smoothing_frames``); ``passes``
     overrides the config's.
+
+    ``realtime``: the live tracker instead, what ``hcap capture`` runs and the frame-rate target is
+    measured on: one forward pass, no refinement and no smoothing over time, so each frame's pose
+    comes from that frame and the ones before it; a worker process segments the frames ahead of the
+    fit (:class:`~hcap.body.depth.SegmentWorker`).  It is ~20x faster and less accurate (see
+    docs/body_tracking.md, "Measured").
 
     A checkpoint (``out_dir/track_checkpoint.npz``, written atomically every ``checkpoint_every``
     frames) lets an interrupted run resume from its last finished frame, when the input, the
@@ -2035,7 +2041,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
 
     from tqdm import tqdm
 
-    from hcap.body.depth import previous_person, segment_take
+    from hcap.body.depth import SegmentWorker, previous_person, segment_take
     from hcap.body.model import SkinnedBody
     from hcap.config import load_config
     from hcap.errors import InputError
@@ -2059,6 +2065,10 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
         cfg.depth.select = select
     if passes is not None:
         cfg.passes = passes
+    if realtime:
+        if passes not in (None, 1):
+            raise InputError("--passes", f"--realtime tracks in one forward pass; got --passes {passes}")
+        cfg.passes, cfg.refine_iterations, cfg.output_smoothing_frames = 1, 0, 0.0
     if not (isinstance(cfg.passes, int) and cfg.passes >= 1):
         raise InputError("--passes" if passes is not None else (config_path or "passes"),
                          f"passes must be a whole number >= 1, got {cfg.passes!r}")
@@ -2157,6 +2167,8 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
         previous = None
         if 0 < done < len(order):
             previous = previous_person(files[order[done - 1]], camera, cfg.depth, previous_mask, order[done - 1])
+        if realtime and done < len(order):   # (its one stage: the frames segmented ahead, beside the fit)
+            return SegmentWorker(files, camera, cfg.depth, floor, previous, order[done:])
         return segment_take(files, camera, cfg.depth, floor, previous, order[done:])
 
     first_missing = None   # why the first frame without a person had none
@@ -2184,7 +2196,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
             if (i + 1) % checkpoint_every == 0:
                 save_checkpoint(seg)
     finally:
-        first_pass.close()
+        first_pass.close()   # (a worker process, or a generator: stopped either way)
     if not poses:
         raise InputError(depth_dir, "no frames to track")
     # The frames before the first person hold its pose (tracked False; its first pass's until the

@@ -27,6 +27,10 @@ def register(body_sub) -> None:
     p.add_argument("--passes", type=int, default=None,
                    help="passes over the recording (default: the config's, 5; 1 = forward only; the "
                         "refinement after them is the config's refine_iterations)")
+    p.add_argument("--realtime", action="store_true",
+                   help="the live tracker (what hcap capture runs): one forward pass, no refinement and no "
+                        "smoothing over time, so each frame's pose comes from it and the frames before; the "
+                        "depth segmented ahead in a worker process; ~20x faster, less accurate")
     p.add_argument("--restart", action="store_true", help="ignore a checkpoint in OUT and start from frame 0")
     # One thread by default: the per-frame problems are small, so a second torch thread gains 5-20 % on an
     # idle 2-core machine, and its threads wait on each other when another program keeps the other core
@@ -80,7 +84,8 @@ def run_track(args: argparse.Namespace) -> int:
     try:
         summary = tracking.track_folder(args.depth_dir, args.intrinsics, args.out, body=args.body, prior=args.prior,
                                         config_path=args.config, scale_m=args.scale_m, select=args.select, fps=args.fps,
-                                        max_frames=args.frames, restart=args.restart, passes=args.passes)
+                                        max_frames=args.frames, restart=args.restart, passes=args.passes,
+                                        realtime=args.realtime)
     finally:
         torch.set_num_threads(threads)   # (for a caller in the same process: tests, pipelines)
     print(f"tracked {summary['frames']} frames ({summary['tracked']} with a person; a lost limb re-seeded on "
