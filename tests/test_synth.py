@@ -233,3 +233,23 @@ def test_synth_stands_the_clip_on_the_floor(body, shared_data, tmp_path, clip):
     assert -1 < np.median(low_on) < 4 and low_on.min() > -3
     if np.median(low_raw) < 0:  # feet sunk into the floor are hidden by it; on it they are seen
         assert feet_pixels(tmp_path / "on") > 1.2 * feet_pixels(tmp_path / "raw")  # measured 1004 vs 793 px
+
+
+def test_synth_says_which_frames_leave_the_sensors_range(shared_data, tmp_path, caplog):
+    """The camera frames the whole clip's extent: bvh11_131_03 from source frame 120 walks ~4 m along
+    the view, and its first frames put the person beyond the sensor's 6 m.  The synth says how many
+    frames do (summary and a warning) rather than hand over frames without their person unsaid."""
+    import logging
+
+    from hcap.body.synth import SynthConfig, synthesize
+
+    with caplog.at_level(logging.WARNING, logger="hcap.body.synth"):
+        info = synthesize(shared_data("mocap/cmu_3dsmax/bvh11_131_03.bvh"), tmp_path / "far",
+                          config=SynthConfig(size=(80, 60), fps=5.0, start=120))
+    gt = np.load(tmp_path / "far" / "gt_joints.npy")
+    beyond = (gt[..., 2] > SensorModel().max_range_m).any(axis=1)
+    assert info["frames_beyond_range"] == beyond.sum() > 0 and beyond[0]
+    assert any("beyond the sensor's 6.0 m range" in r.getMessage() for r in caplog.records)
+    near = synthesize(shared_data("mocap/cmu_3dsmax/bvh11_131_03.bvh"), tmp_path / "near", frames=10,
+                      config=SynthConfig(size=(80, 60), start=120))
+    assert near["frames_beyond_range"] == 0

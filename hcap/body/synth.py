@@ -450,6 +450,14 @@ def synthesize(bvh_path: str | os.PathLike, out_dir: str | os.PathLike, frames: 
     eye = np.array([centre[0], config.camera_height_m, hi[2] + dist])
     M = look_at(eye, centre)
     room = Room(floor_y=0.0, wall_z=float(lo[2] - config.wall_behind_m))
+    # The camera frames the whole clip's extent; a clip that travels far along the view leaves the
+    # person beyond the sensor's range at one end: those frames show no person (said, not hidden).
+    gt_cam = P @ M[:3, :3].T + M[:3, 3]
+    beyond = np.flatnonzero((gt_cam[..., 2] > config.sensor.max_range_m).any(axis=1))
+    if len(beyond):
+        log.warning("%s: %d of %d frames put part of the person beyond the sensor's %.1f m range (frames %d-%d, "
+                    "joints up to %.2f m away): those frames show the person in part or not at all", bvh_path,
+                    len(beyond), len(q), config.sensor.max_range_m, beyond[0], beyond[-1], gt_cam[..., 2].max())
     out = Path(out_dir)
     (out / "depth").mkdir(parents=True, exist_ok=True)
     (out / "mask").mkdir(parents=True, exist_ok=True)
@@ -462,7 +470,6 @@ def synthesize(bvh_path: str | os.PathLike, out_dir: str | os.PathLike, frames: 
                 if not cv2.imwrite(str(tmp), img):
                     raise OSError(f"cannot write {out / sub / f'{f:06d}.png'}")
     camera.save(out / "intrinsics.json")
-    gt_cam = P @ M[:3, :3].T + M[:3, 3]
     with atomic_path(out / "gt_joints.npy", suffix=".npy") as tmp:
         np.save(tmp, gt_cam.astype(np.float32))
     save_npz_atomic(out / "gt_pose.npz", q=q, q_camera=pose_in_camera(q, rest_root, M), camera_from_model=M,
@@ -470,6 +477,6 @@ def synthesize(bvh_path: str | os.PathLike, out_dir: str | os.PathLike, frames: 
                     source_frames=np.arange(config.start, config.start + step * len(q), step),
                     fps=np.array(bvh.fps / step), source=np.array(str(bvh_path)))
     summary = {"frames": int(len(q)), "size": [W, H], "fps": bvh.fps / step, "distance_m": float(dist),
-               "out": str(out)}
+               "frames_beyond_range": int(len(beyond)), "out": str(out)}
     log.info("synth: %s", summary)
     return summary
