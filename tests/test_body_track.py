@@ -706,7 +706,7 @@ def test_cli_track_runs_torch_on_the_threads_asked_and_restores_them(tmp_path, s
 
 
 @pytest.mark.parametrize("settings", ["", "refine_every_pass = false\n"])
-def test_cli_track_a_take_that_starts_before_the_person_is_in_view(settings, tmp_path, shared_data):
+def test_cli_track_a_take_that_starts_before_the_person_is_in_view(settings, tmp_path, shared_data, body, prior):
     """Frames before the first person (a take started on the empty room) hold the pose its first
     frame reports, not tracked; the frames from it on are those of the take started there (with the
     refinement of every pass's pose and with that of the reported pose only)."""
@@ -726,7 +726,16 @@ def test_cli_track_a_take_that_starts_before_the_person_is_in_view(settings, tmp
         assert np.array_equal(a["q_per_frame"][2:], b["q_per_frame"])
         assert np.array_equal(a["q_per_frame"][0], b["q_per_frame"][0]) and np.array_equal(a["q_per_frame"][1], b["q_per_frame"][0])
         assert np.isnan(a["head_center"][:2]).all() and np.isfinite(a["q"]).all()
+        q_cli = a["q_per_frame"]
     assert np.isfinite(np.load(tmp_path / "all" / "joints.npy")).all()
+    # The library's whole-take fit holds them the same way.
+    cam = Camera.load(d / "intrinsics.json")
+    config = load_config(TrackConfig, cfg)
+    segs = [f.segment for f in segment_take(files, cam, config.depth)]
+    tr = BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior), config).fit(segs)
+    assert np.allclose(tr.poses_, q_cli, atol=1e-9) and [f.tracked for f in tr.fits_] == [False, False] + [True] * 4
+    with pytest.raises(ValueError, match="no frame has a person"):
+        BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior), config).fit([None, None])
 
 
 def test_cli_track_realtime_gives_the_live_trackers_poses(tmp_path, clip, body, prior, capsys):

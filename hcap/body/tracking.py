@@ -1548,7 +1548,8 @@ class BodyTracker:
 
     # -- a sequence ---------------------------------------------------------------------------
     def fit(self, segments, q_start: np.ndarray | None = None) -> "BodyTracker":
-        """Track an iterable of :class:`PersonSegment` (None for a frame without a person).
+        """Track an iterable of :class:`PersonSegment` (None for a frame without a person; frames
+        before the first person hold the pose it reports, as :func:`track_folder` holds them).
 
         ``q_start`` (K, D): poses of the frames just before (to resume a run), else None.  With
         ``passes`` > 1 (and no ``q_start``: a whole take) the take is tracked again, backwards first
@@ -1561,11 +1562,12 @@ class BodyTracker:
         """
         segments = list(segments)
         seq = BodySequence(self, q_start)
-        fits = []
-        for seg in segments:
-            if seg is None and seq.q_prev is None:
-                raise ValueError("the first frame has no person")
-            fits.append(seq.step(seg))
+        D = self.body.pose_dim
+        # (a take that starts before the person is in view: no pose yet, filled in at the end)
+        fits = [_no_pose(D) if seg is None and seq.q_prev is None else seq.step(seg) for seg in segments]
+        lead = next((i for i, f in enumerate(fits) if f.tracked), len(fits))
+        if fits and lead == len(fits):
+            raise ValueError("no frame has a person")
         chosen = np.zeros(len(fits), np.int64)
         # Each pass's fit of each frame (None where it saw no person): the refinement's candidates.
         candidates = [[f if f.tracked else None for f in fits]]
@@ -1599,8 +1601,10 @@ class BodyTracker:
         elif q_start is None and self.config.refine_iterations > 0:
             for i, seg in enumerate(segments):
                 if seg is not None and fits[i].tracked:
-                    prev = (fits[i - 1].estimate if i else None, fits[i - 2].estimate if i > 1 else None)
+                    prev = (fits[i - 1].estimate if i > lead else None, fits[i - 2].estimate if i > lead + 1 else None)
                     fits[i] = replace(fits[i], q_polished=self.refine(seg, fits[i].estimate, *prev))
+        for i in range(lead):
+            fits[i] = replace(fits[i], q=fits[lead].q.copy(), q_polished=fits[lead].estimate.copy())
         self.poses_ = np.stack([f.estimate for f in fits]) if fits else np.zeros((0, self.body.pose_dim))
         self.fits_ = fits
         self.pass_index_ = chosen
