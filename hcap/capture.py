@@ -314,6 +314,7 @@ def _read_states(out: Path, n: int, signature: str, pose_dim: int, depth_hw: tup
     """The consecutive finished frames of an earlier run with the same inputs and settings (up to the
     first missing or unusable one, which is warned about: the run restarts there).  ``pose_dim``: the
     body's; ``depth_hw``: the depth frames' (height, width)."""
+    from hcap.body.depth import saved_silhouette_problem
     from hcap.body.tracking import BodySequence
     from hcap.io.arrays import read_npz
 
@@ -331,10 +332,8 @@ def _read_states(out: Path, n: int, signature: str, pose_dim: int, depth_hw: tup
         except InputError as exc:   # truncated, corrupt or incomplete: that frame is done again
             log.warning("%s; resuming before it", exc)
             break
-        why = BodySequence.check_state({k: st["body_" + k] for k in BodySequence.STATE_KEYS}, pose_dim)
-        mask = st["previous_mask"]
-        if why is None and mask.size and (mask.shape != tuple(depth_hw) or mask.dtype != bool):
-            why = f"previous_mask is {mask.dtype} {list(mask.shape)}, the depth frames {list(depth_hw)}"
+        why = (BodySequence.check_state({k: st["body_" + k] for k in BodySequence.STATE_KEYS}, pose_dim)
+               or saved_silhouette_problem(st["previous_mask"], depth_hw))
         if why is not None:
             log.warning("%s: the body's state: %s; resuming before it", p, why)
             break

@@ -309,7 +309,7 @@ def test_resume_stops_at_a_corrupt_or_incomplete_state_naming_it(tmp_path, caplo
                            (lambda: np.savez(bad, **{**good, "body_history": np.zeros(2)}), "history has shape"),
                            (lambda: np.savez(bad, **{**good, "body_sampling": np.array("{}")}), "sampling"),
                            (lambda: np.savez(bad, **{**good, "previous_mask": np.zeros((60, 160), bool)}),
-                            "previous_mask is bool [60, 160]")):
+                            "the saved silhouette is bool [60, 160]")):
         write()
         caplog.clear()
         with caplog.at_level(logging.WARNING, logger="hcap.capture"):

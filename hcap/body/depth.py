@@ -870,6 +870,15 @@ class PreviousPerson(NamedTuple):
     depth_m: np.ndarray   # (H, W) float32 metres, 0 = no reading
 
 
+def saved_silhouette_problem(mask: np.ndarray, image_hw: tuple) -> str | None:
+    """Why ``mask`` cannot be a frame's saved silhouette (:func:`previous_person`) for frames of
+    ``image_hw`` (height, width), or None when it can (an empty array: the frame had no person)."""
+    mask = np.asarray(mask)
+    if mask.size and (mask.shape != tuple(image_hw) or mask.dtype != bool):
+        return f"the saved silhouette is {mask.dtype} {list(mask.shape)}, the frames {list(image_hw)}"
+    return None
+
+
 def previous_person(file: str | os.PathLike, camera: Camera, config: DepthConfig | None, mask: np.ndarray,
                     index: int | None = None) -> PreviousPerson | None:
     """The person of depth ``file`` (frame ``index``) as :func:`segment_take`'s ``previous``, from its
@@ -884,9 +893,9 @@ def previous_person(file: str | os.PathLike, camera: Camera, config: DepthConfig
     if mask.size == 0:
         return None
     depth = depth_to_metres(read_raw_depth(file, index), camera, (config or DepthConfig()).scale_m, file)
-    if mask.shape != depth.shape or mask.dtype != bool:
-        raise InputError(file, f"the saved silhouette of this frame is {mask.dtype} {list(mask.shape)}, "
-                               f"the frame {list(depth.shape)}")
+    why = saved_silhouette_problem(mask, depth.shape)
+    if why is not None:
+        raise InputError(file, why)
     return PreviousPerson(mask, depth)
 
 

@@ -2008,9 +2008,10 @@ def _read_checkpoint(path, fingerprint: str, pose_dim: int, n_files: int, meta_k
     refine_stage = n_passes if n_files > 1 else 1
     if why is None and "pass_index" in z and int(z["pass_index"]) < refine_stage:
         why = BodySequence.check_state(state("pass_"), pose_dim)
-    mask = z["previous_mask"]
-    if why is None and mask.size and (mask.shape != tuple(image_hw) or mask.dtype != bool):
-        why = f"previous_mask is {mask.dtype} {list(mask.shape)}, the frames {list(image_hw)}"
+    if why is None:
+        from hcap.body.depth import saved_silhouette_problem
+
+        why = saved_silhouette_problem(z["previous_mask"], image_hw)
     if why is not None:
         log.warning("%s: %s; starting from frame 0", path, why)
         return None
