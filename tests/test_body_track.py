@@ -760,6 +760,23 @@ def test_cli_track_realtime_gives_the_live_trackers_poses(tmp_path, clip, body, 
     assert "--realtime tracks in one forward pass" in capsys.readouterr().err
 
 
+def test_cli_track_picks_the_depth_files_of_a_real_kinect_folder(tmp_path, shared_data, capsys):
+    """The real Kinect v1 frame of five people sits beside its colour image: the whole folder is
+    refused naming the colour file, --pattern picks the depth, and the nearest person is posed (the
+    head joint by the head the segmentation found, the model within a few cm of the depth)."""
+    d = shared_data("depth/kinect_v1_five_people")
+    K = tmp_path / "kinect.json"
+    Camera(np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]]), size=(640, 480)).save(K)
+    assert main(["body", "track", str(d), "--intrinsics", str(K), "--out", str(tmp_path / "all")]) == 1
+    assert "five_people_rgb.png" in capsys.readouterr().err
+    out = tmp_path / "depth"
+    assert main(["body", "track", str(d), "--pattern", "*depth*", "--intrinsics", str(K), "--out", str(out)]) == 0
+    with np.load(out / "pose.npz") as z:
+        head = np.load(out / "joints.npy")[0, list(z["joint_names"]).index("Head")]
+        assert z["tracked"].all() and z["frames"].tolist() == ["five_people_depth_mm.png"]
+        assert np.linalg.norm(head - z["head_center"][0]) < 0.15 and z["icp_rms_m"][0] < 0.06
+
+
 def test_cli_bad_input(tmp_path, shared_data, capsys):
     d, cfg = _small_clip(tmp_path, shared_data, frames=2)
     wrong = tmp_path / "wrong.json"

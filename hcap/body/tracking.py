@@ -2021,14 +2021,15 @@ def _read_checkpoint(path, fingerprint: str, pose_dim: int, n_files: int, meta_k
 def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default", config_path=None,
                  scale_m: float | None = None, select: str | None = None, fps: float = 30.0,
                  max_frames: int | None = None, restart: bool = False, checkpoint_every: int = 25,
-                 passes: int | None = None, realtime: bool = False) -> dict:
+                 passes: int | None = None, realtime: bool = False, pattern: str = "*") -> dict:
     """Track a folder of uint16 depth frames; write ``joints.npy``, ``pose.npz``, ``motion.bvh`` to ``out_dir``.
 
     Offline: ``TrackConfig.passes`` passes over the frames (forward, backward, forward with another
     seed, ...), then the refinement (``refine_iterations``; with ``refine_every_pass`` of every pass's
     pose of a frame, along its pass, the pass each frame reports chosen over the take by
     :func:`choose_passes`) and the smoothing over time (``output_smoothing_frames``); ``passes``
-    overrides the config's.
+    overrides the config's; ``pattern`` picks the depth files of the folder (a glob, default all
+    images: a folder that also holds the colour images needs one).
 
     ``realtime``: the live tracker instead, what ``hcap capture`` runs and the frame-rate target is
     measured on: one forward pass, no refinement and no smoothing over time, so each frame's pose
@@ -2047,16 +2048,15 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     from tqdm import tqdm
 
     from hcap.body.depth import SegmentWorker, previous_person, segment_take
+    from hcap.body.fusion import list_depth_files
     from hcap.body.model import SkinnedBody
     from hcap.config import load_config
     from hcap.errors import InputError
     from hcap.io.atomic import atomic_path, save_npz_atomic
-    from hcap.io.frames import DepthFolder
 
     out = Path(out_dir)
     camera = Camera.load(intrinsics)
-    folder = DepthFolder(depth_dir)
-    files = list(folder.files)
+    files = list_depth_files(depth_dir, pattern)
     if max_frames is not None:
         if max_frames <= 0:
             raise InputError("--frames", f"must be positive, got {max_frames}")

@@ -23,6 +23,8 @@ def register(body_sub) -> None:
     p.add_argument("--scale-m", type=float, default=None, help="metres per depth unit (default 0.001: millimetres)")
     p.add_argument("--select", choices=["nearest", "largest"], default=None, help="which person when there are several")
     p.add_argument("--fps", type=float, default=30.0, help="frame rate of the recording, for motion.bvh (default 30)")
+    p.add_argument("--pattern", default="*",
+                   help="glob of the depth files in DEPTH_DIR (e.g. '*_depth.png'; default all images)")
     p.add_argument("--frames", type=int, default=None, help="track only the first N frames")
     p.add_argument("--passes", type=int, default=None,
                    help="passes over the recording (default: the config's, 5; 1 = forward only; the "
@@ -85,7 +87,7 @@ def run_track(args: argparse.Namespace) -> int:
         summary = tracking.track_folder(args.depth_dir, args.intrinsics, args.out, body=args.body, prior=args.prior,
                                         config_path=args.config, scale_m=args.scale_m, select=args.select, fps=args.fps,
                                         max_frames=args.frames, restart=args.restart, passes=args.passes,
-                                        realtime=args.realtime)
+                                        realtime=args.realtime, pattern=args.pattern)
     finally:
         torch.set_num_threads(threads)   # (for a caller in the same process: tests, pipelines)
     print(f"tracked {summary['frames']} frames ({summary['tracked']} with a person; a lost limb re-seeded on "
