@@ -511,7 +511,9 @@ def _same_outputs(out_a, out_b):
             assert np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f"), k
 
 
-def test_cli_track_resumes_after_an_interruption(tmp_path, shared_data, caplog):
+@pytest.mark.parametrize("realtime", [False, True])
+def test_cli_track_resumes_after_an_interruption(realtime, tmp_path, shared_data, caplog):
+    """In the default run and in --realtime (its depth read by a worker process, from the saved silhouette)."""
     # At 320x240 (the person has more points than TrackConfig.n_points: each frame's are drawn at random)
     d, cfg = _small_clip(tmp_path, shared_data, frames=6, size=(320, 240))
     frames = sorted((d / "depth").glob("*.png"))
@@ -519,13 +521,13 @@ def test_cli_track_resumes_after_an_interruption(tmp_path, shared_data, caplog):
     frames[4].write_bytes(b"not a png")           # the run stops here with a clear error ...
     out = tmp_path / "out"
     with pytest.raises(InputError, match="frame 4 could not be decoded"):
-        track_folder(d / "depth", d / "intrinsics.json", out, config_path=cfg, checkpoint_every=2)
+        track_folder(d / "depth", d / "intrinsics.json", out, config_path=cfg, checkpoint_every=2, realtime=realtime)
     assert (out / "track_checkpoint.npz").exists() and not (out / "joints.npy").exists()
     frames[4].write_bytes(good)                   # ... and, repaired, resumes from its last finished frame
     with caplog.at_level(logging.INFO, logger="hcap.body.tracking"):
-        track_folder(d / "depth", d / "intrinsics.json", out, config_path=cfg, checkpoint_every=2)
+        track_folder(d / "depth", d / "intrinsics.json", out, config_path=cfg, checkpoint_every=2, realtime=realtime)
     assert any("resuming from frame 4 of 6" in r.getMessage() for r in caplog.records)
-    track_folder(d / "depth", d / "intrinsics.json", tmp_path / "fresh", config_path=cfg)
+    track_folder(d / "depth", d / "intrinsics.json", tmp_path / "fresh", config_path=cfg, realtime=realtime)
     # the uninterrupted run's result exactly: the tracker's sampling, its re-seeding schedule and the
     # previous frame's silhouette were saved with the poses
     _same_outputs(out, tmp_path / "fresh")
