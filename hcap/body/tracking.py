@@ -1551,7 +1551,9 @@ class BodyTracker:
         """Track an iterable of :class:`PersonSegment` (None for a frame without a person; frames
         before the first person hold the pose it reports, as :func:`track_folder` holds them).
 
-        ``q_start`` (K, D): poses of the frames just before (to resume a run), else None.  With
+        ``q_start`` (K, D): poses of the frames just before (to resume a run, approximately: an exact
+        resume goes on from a :meth:`BodySequence.state` with :meth:`BodySequence.from_state`, as
+        :func:`track_folder` and ``hcap capture`` do), else None.  With
         ``passes`` > 1 (and no ``q_start``: a whole take) the take is tracked again, backwards first
         (:func:`pass_plan`), and each frame keeps the best pass's fit (:class:`TrackingPass`);
         ``pass_index_`` (F,) says which pass each frame's fit is from (0: the first, forward).  Then
