@@ -1567,7 +1567,7 @@ class BodyTracker:
         D = self.body.pose_dim
         # (a take that starts before the person is in view: no pose yet, filled in at the end)
         fits = [_no_pose(D) if seg is None and seq.q_prev is None else seq.step(seg) for seg in segments]
-        lead = next((i for i, f in enumerate(fits) if f.tracked), len(fits))
+        lead = _first_with_person([f.tracked for f in fits])
         if fits and lead == len(fits):
             raise ValueError("no frame has a person")
         chosen = np.zeros(len(fits), np.int64)
@@ -2208,7 +2208,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
         raise InputError(depth_dir, "no frames to track")
     # The frames before the first person hold its pose (tracked False; its first pass's until the
     # reported one is known), as frames after it without one hold the pose before them.
-    lead = next((i for i, t in enumerate(meta["tracked"]) if t > 0.5), len(poses))
+    lead = _first_with_person(meta["tracked"])
     if lead == len(poses):
         raise InputError(depth_dir, f"no person found in any of its {len(poses)} frames"
                                     + (f" (the first: {first_missing})" if first_missing is not None else ""))
@@ -2304,6 +2304,12 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
              "from the later passes: %s) into %s", len(Q), n_tracked, n_reseeded, n_relocated, from_later or "none", out)
     return {"frames": int(len(Q)), "tracked": n_tracked, "reseeded": n_reseeded, "relocated": n_relocated,
             "from_later_passes": from_later, "out": str(out)}
+
+
+def _first_with_person(tracked) -> int:
+    """The index of the first frame a person was tracked in (``tracked``: a flag per frame), or the
+    number of frames when none was: the frames before it hold the pose it reports."""
+    return next((i for i, t in enumerate(tracked) if t), len(tracked))
 
 
 def _no_pose(pose_dim: int) -> FrameFit:
