@@ -73,7 +73,7 @@ def main() -> None:
     from hcap.body.depth import SegmentWorker, segment_take
     from hcap.body.model import SkinnedBody
     from hcap.body.prior import PosePrior
-    from hcap.body.synth import SynthConfig, synthesize
+    from hcap.synthetic.depth import SynthConfig, synthesize
     from hcap.camera import Camera
 
     old_tracking, old_energies = _old_modules(args.old_root)

@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 
 from hcap.body.lbs import axis_angle_to_matrix, forward_kinematics, split_pose  # noqa: E402
 from hcap.body.model import SkinnedBody  # noqa: E402
-from hcap.body.synth import look_at, rasterize_depth, render_depth  # noqa: E402
+from hcap.synthetic.depth import look_at, rasterize_depth, render_depth  # noqa: E402
 from hcap.camera import Camera  # noqa: E402
 
 

@@ -35,7 +35,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from hcap.body.fusion import (ScanConfig, TSDFVolume, extract_mesh, integrate_tsdf, raycast_tsdf, render_turnaround,  # noqa: E402
+from hcap.synthetic.depth import render_turnaround
+from hcap.body.fusion import (ScanConfig, TSDFVolume, extract_mesh, integrate_tsdf, raycast_tsdf,   # noqa: E402
                               scan_frames, track_frame)
 from hcap.body.model import SkinnedBody  # noqa: E402
 from hcap.body.scan_rig import reshaped_body  # noqa: E402

@@ -150,7 +150,7 @@ def main() -> None:
     from hcap.body.energies import PosePriorEnergy
     from hcap.body.model import SkinnedBody
     from hcap.body.prior import PosePrior
-    from hcap.body.synth import SynthConfig, synthesize
+    from hcap.synthetic.depth import SynthConfig, synthesize
     from hcap.body.tracking import BodyTracker, TrackConfig
     from hcap.camera import Camera
 

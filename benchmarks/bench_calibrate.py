@@ -9,7 +9,7 @@ Speed, medians over repeats, on the 13 real pairs of ``calib/opencv_stereo``:
     11x11, calibrateCamera for each camera, stereoCalibrate with fixed intrinsics);
   * hcap: :func:`hcap.calib.calibrate_rig` on the same files (adds the partial-board check, the
     canonical corner order, per-view poses, spread and outlier flags); the ratio hcap / peer;
-  * render: :func:`hcap.calib.render.render_chessboard` per image, 960x540 and 640x576, 6x6 supersampling.
+  * render: :func:`hcap.synthetic.chessboard.render_chessboard` per image, 960x540 and 640x576, 6x6 supersampling.
 Accuracy: relative-pose errors (mm, degrees) of rendered rigs (960x540 colour, 640x576 depth, 12
 views, blur 0.6 px, noise 1 grey level) over several seeds, with the depth camera calibrated and
 with its intrinsics given.  Writes ``benchmarks/results/bench_calibrate.json``.
@@ -29,7 +29,7 @@ import numpy as np
 
 from hcap._shared import REPO_ROOT, shared_data_dir
 from hcap.calib import Chessboard, DetectionConfig, CalibrationConfig, calibrate_rig, rotation_angle_deg
-from hcap.calib.render import random_rig_poses, render_chessboard, rotation
+from hcap.synthetic.chessboard import random_rig_poses, render_chessboard, rotation
 from hcap.camera import Camera
 
 BOARD = Chessboard(9, 6, 0.025)

@@ -1,6 +1,6 @@
 """Pipeline speed of ``hcap capture`` at 640x480 colour and 320x240 depth (target: >= 15 frames/s on 2 cores).
 
-Renders a synthetic session (``hcap.simulate``, default sizes), captures it, and reports the median
+Renders a synthetic session (``hcap.synthetic.session``, default sizes), captures it, and reports the median
 time per frame of each per-frame stage (over all frames but the first, which starts the body fit from
 the rest pose), the face fit per frame, the one-time stages, and the frame rates:
 
@@ -38,7 +38,7 @@ def main() -> None:
     torch.set_num_threads(1)
 
     from hcap.capture import FRAME_STAGES, CaptureConfig, capture
-    from hcap.simulate import SimConfig, simulate
+    from hcap.synthetic.session import SimConfig, simulate
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

@@ -5,7 +5,7 @@ preprocessing should cost a few ms.  This benchmark times, frame by frame and in
 the current :func:`hcap.body.depth.segment_person` and a frozen copy of the implementation it replaced
 (``old_segment_person`` below, commit c0dc6df: full-image numpy passes per part), on
 
-- synthetic 320x240 renders of a held-out CMU clip (``hcap.body.synth``; the floor found on the first frame
+- synthetic 320x240 renders of a held-out CMU clip (``hcap.synthetic.depth``; the floor found on the first frame
   and then held, as the tracker and the capture do), with the tracker's config (``normals=False``) and the
   default config (``normals=True``, what ``hcap capture`` currently calls);
 - the real frames in ``../shared/data/depth`` (Kinect v1 640x480, RealSense D415 640x360; floor searched).
@@ -459,7 +459,7 @@ def main() -> None:
 
     cv2.setNumThreads(1)
     from hcap._shared import REPO_ROOT, shared_data_dir
-    from hcap.body.synth import SynthConfig, synthesize
+    from hcap.synthetic.depth import SynthConfig, synthesize
 
     data = shared_data_dir()
     with tempfile.TemporaryDirectory() as tmp:

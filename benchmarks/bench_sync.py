@@ -32,7 +32,7 @@ import numpy as np
 from hcap._shared import REPO_ROOT, shared_data_dir
 from hcap.io.frames import Frame, FrameSource
 from hcap.sync import MatchConfig, SyncConfig, count_bright, measure_stream, synchronize
-from hcap.sync.render import FlashScene, RenderedCamera, true_clock_map
+from hcap.synthetic.flashes import FlashScene, RenderedCamera, true_clock_map
 
 
 class MemorySource(FrameSource):

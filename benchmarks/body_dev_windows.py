@@ -46,7 +46,7 @@ def main() -> None:
 
     from hcap.body.bvh import read_bvh
     from hcap.body.evaluate import evaluate_files
-    from hcap.body.synth import SynthConfig, synthesize
+    from hcap.synthetic.depth import SynthConfig, synthesize
     from hcap.body.tracking import track_folder
 
     torch.set_num_threads(1)

@@ -145,7 +145,7 @@ def world_from_camera(up: np.ndarray, height_hint_m: float | None = None, floor=
 
 def world_poses(body, q_camera: np.ndarray, world_from_cam: np.ndarray) -> np.ndarray:
     """Poses (F, D) re-expressed from depth-camera space in the world frame (only the root changes)."""
-    from hcap.body.synth import pose_in_camera
+    from hcap.body.lbs import pose_in_camera
 
     return pose_in_camera(q_camera, body.rest_joints[0].double().numpy(), world_from_cam)
 
@@ -431,9 +431,8 @@ def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max
     f_idx = face_frame_index(t_k, clock, face_src)
 
     from hcap.merge import FACE_TO_HEAD
-    from hcap.simulate import face_head_centre
 
-    c_face = face_head_centre(face_model)  # the head centre in face-model coordinates (T_g's point)
+    c_face = face_model.head_centre()  # the head centre in face-model coordinates (T_g's point)
     with torch.no_grad():
         lm_mean3 = face_model.landmarks(face_model.id_mean[None], face_model.exp_mean[None])[0].double().numpy()
     R_cd = rig.depth_from_color[:3, :3]
@@ -860,13 +859,13 @@ def _write_overlays(out: Path, body, face_model, params: dict, faces: FaceFrames
     """face_overlay.avi (landmarks green, fitted model red) and depth_overlay.avi (body model on depth)."""
     import cv2
 
-    from hcap.simulate import _VideoOut
+    from hcap.io.video import AtomicVideoWriter
 
     F = len(params["times_s"])
     stills = {}
     faces = FaceFrames(face_src)  # a fresh reader from the start
     size_c = cam_c.size
-    vid_f = _VideoOut(out / "face_overlay.avi", fps, size_c, 90)
+    vid_f = AtomicVideoWriter(out / "face_overlay.avi", fps, size_c, 90)
     wid = torch.from_numpy(np.asarray(params["w_id"], np.float32))[None]
     from scipy.spatial.transform import Rotation
 
@@ -895,7 +894,7 @@ def _write_overlays(out: Path, body, face_model, params: dict, faces: FaceFrames
             stills["face overlay (middle frame)"] = img.copy()
     vid_f.close()
     size_d = cam_d.size
-    vid_d = _VideoOut(out / "depth_overlay.avi", fps, size_d, 90)
+    vid_d = AtomicVideoWriter(out / "depth_overlay.avi", fps, size_d, 90)
     with torch.no_grad():
         Vb = body(torch.from_numpy(params["q_depth"]).float()).vertices.double().numpy()
     for k in range(F):

@@ -13,8 +13,9 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from hcap.body import SkinnedBody
+from hcap.synthetic.depth import render_turnaround
 from hcap.body.fusion import (PointToPlaneEnergy, ScanConfig, TrackingLostError, TSDFVolume, body_frame,
-                              gauss_newton_step, integrate_tsdf, partial_paths, raycast_tsdf, render_turnaround,
+                              gauss_newton_step, integrate_tsdf, partial_paths, raycast_tsdf,
                               scan_depth, scan_frames, se3_exp, track_frame)
 from hcap.body.scan_rig import RigConfig, reshaped_body, rig_scan, shape_body
 from hcap.camera import Camera
@@ -145,7 +146,7 @@ def test_track_frame_recovers_known_body_turn():
     res0 = scan_frames([("f0", frames[0])], cam, cfg, progress=False)
     pose0 = res0.poses[0]
     # Frame 1 = the body turned by 6 degrees about its hips; move it 2 cm sideways as well.
-    from hcap.body.synth import render_depth
+    from hcap.synthetic.depth import render_depth
 
     q = body.zero_pose()[0].numpy().astype(np.float64)
     q[4] = math.radians(6.0)

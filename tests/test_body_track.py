@@ -23,7 +23,7 @@ from hcap.body.evaluate import evaluate_files, mpjpe
 from hcap.body.lbs import axis_angle_to_matrix
 from hcap.body.model import SkinnedBody
 from hcap.body.prior import PosePrior
-from hcap.body.synth import SynthConfig, synthesize
+from hcap.synthetic.depth import SynthConfig, synthesize
 from hcap.body.tracking import (BodyTracker, SkinningJacobian, TrackConfig, choose_passes, facing_camera_rotation,
                                 forward_kinematics_by_doubling, pose_transforms, rotation_derivatives, so3_left_jacobian,
                                 sparse_design, track_folder, vertex_normals, visible_vertices, world_from_camera)
@@ -1241,7 +1241,7 @@ def test_refinement_with_the_plane_weighted_data_term_stays_nearer_the_truth(bod
     """From the true poses of a noise-free render, the refinement's energy should keep the truth: the
     point-to-point data->model half (tangent weight 1) moves the limbs to line the sparse vertices up
     with the depth, the plane-weighted one (the refinement's 0.3) much less."""
-    from hcap.body.synth import SensorModel
+    from hcap.synthetic.depth import SensorModel
 
     clean = SensorModel(sigma0_m=0.0, sigma2_m=0.0, edge_drop=0.0, grazing_start_deg=89.0, grazing_end_deg=89.9,
                         projector_baseline_m=0.0)

@@ -19,7 +19,7 @@ from hcap.calib import (
     read_gray,
     rotation_angle_deg,
 )
-from hcap.calib.render import project_corners, random_rig_poses, render_chessboard, rotation
+from hcap.synthetic.chessboard import project_corners, random_rig_poses, render_chessboard, rotation
 from hcap.camera import Camera, Rig
 from hcap.cli import main
 from hcap.errors import InputError
@@ -204,7 +204,7 @@ def test_swapped_pair_is_flagged_and_dropped(rendered):
 
 def test_large_image_detected_downscaled_refined_at_full_size():
     cam = Camera.from_focal(2600.0, (2560, 1440))
-    from hcap.calib.render import board_facing_pose
+    from hcap.synthetic.chessboard import board_facing_pose
 
     P = board_facing_pose(BOARD, 0.9, (20, -15, 10))
     img = render_chessboard(cam, BOARD, P, supersample=4, blur_sigma_px=0.8, noise_std=1.0)

@@ -14,7 +14,7 @@ from hcap.capture import CaptureConfig, capture, face_frame_index, world_from_ca
 from hcap.cli import main
 from hcap.errors import InputError
 from hcap.session import load_session
-from hcap.simulate import SimConfig, simulate
+from hcap.synthetic.session import SimConfig, simulate
 
 SMALL = SimConfig(seconds=1.5, offset_s=0.2, color_size=(640, 480), color_focal_px=1800.0, depth_size=(160, 120),
                   n_boards=8)
@@ -70,7 +70,7 @@ def test_outputs_exist_and_agree(session, captured):
 
 
 def test_capture_recovers_the_truth(session, captured):
-    from hcap.demo import evaluate
+    from hcap.synthetic.demo import evaluate
 
     out, res = captured
     fig = evaluate(session, out)
@@ -254,7 +254,7 @@ def test_demo_reproduces_the_method(tmp_path):
     import time
 
     _need_parts()
-    from hcap.demo import SUMMARY_KEYS, run_demo
+    from hcap.synthetic.demo import SUMMARY_KEYS, run_demo
 
     t = time.perf_counter()
     summary = run_demo(tmp_path / "demo", progress=False)

@@ -2,7 +2,7 @@
 
 The reference is the frozen copy of the earlier ``segment_person`` kept in ``benchmarks/bench_depth.py``
 (the benchmark times the two side by side).  Compared on the real frames in ``../shared/data/depth``
-and on synthetic renders (``hcap.body.synth``): masks equal or IoU >= 0.995, the head centre within
+and on synthetic renders (``hcap.synthetic.depth``): masks equal or IoU >= 0.995, the head centre within
 1 mm, points, normals, contour and size identical where the masks agree.
 """
 
@@ -110,7 +110,7 @@ def test_real_frames_without_person_same_error(shared_data):
 def synth_frames(tmp_path_factory, shared_data):
     """``synth_frames(size)`` -> (camera, raw frames): renders of a held-out CMU clip (noise, holes, floor
     and wall): 24 at 320x240 (the tracker's size), 8 at 640x480; rendered once per size."""
-    from hcap.body.synth import SynthConfig, synthesize
+    from hcap.synthetic.depth import SynthConfig, synthesize
 
     bvh = shared_data("mocap/cmu_3dsmax/bvh11_131_03.bvh")
     cache = {}

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from hcap.simulate import SimConfig, board_image, flash_light, simulate
+from hcap.synthetic.session import SimConfig, board_image, flash_light, simulate
 
 SMALL = SimConfig(seconds=1.5, offset_s=0.2, color_size=(640, 480), color_focal_px=1800.0, depth_size=(160, 120),
                   n_boards=8)
@@ -110,7 +110,7 @@ def test_flashes_light_both_streams_at_the_true_times(session):
 
 def test_chessboards_are_found_where_the_truth_puts_them(session):
     from hcap.calib import Chessboard, find_corners
-    from hcap.calib.render import project_corners
+    from hcap.synthetic.chessboard import project_corners
     from hcap.camera import Camera
 
     out, _, truth, _ = session
@@ -129,7 +129,7 @@ def test_chessboards_are_found_where_the_truth_puts_them(session):
 def test_board_image_is_the_calibration_renderer(tmp_path):
     # Two independent renderers of one board pose agree to a fraction of a grey level on average.
     from hcap.calib import Chessboard
-    from hcap.calib.render import board_facing_pose, render_chessboard
+    from hcap.synthetic.chessboard import board_facing_pose, render_chessboard
     from hcap.camera import Camera
 
     cam = Camera.from_focal(500.0, (320, 240))

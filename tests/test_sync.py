@@ -1,6 +1,6 @@
 """hcap sync: bright-pixel counting, flash events with sub-frame onsets, matching, clock fit, CLI.
 
-Ground truth comes from the renderer (hcap.sync.render), whose frames integrate rectangular
+Ground truth comes from the renderer (hcap.synthetic.flashes), whose frames integrate rectangular
 flashes over each exposure in world time, and from the real videos in ../shared/data/video.
 """
 
@@ -23,7 +23,7 @@ from hcap.io.frames import Frame, FrameSource
 from hcap.sync import (BrightnessConfig, EventConfig, MatchConfig, MatchError, SyncConfig, count_bright, detect, fit_clock,
                        match_events, onset_from_lit_fractions, synchronize)
 from hcap.sync.events import lit_fractions
-from hcap.sync.render import FlashScene, RenderedCamera, true_clock_map, write_image_folder
+from hcap.synthetic.flashes import FlashScene, RenderedCamera, true_clock_map, write_image_folder
 
 
 # ---------------------------------------------------------------- bright pixels

@@ -10,7 +10,8 @@ import torch
 import trimesh
 
 from hcap.body.model import SkinnedBody
-from hcap.body.synth import (Room, SensorModel, apply_sensor_model, look_at, pixel_rays, pose_in_camera,
+from hcap.body.lbs import pose_in_camera
+from hcap.synthetic.depth import (Room, SensorModel, apply_sensor_model, look_at, pixel_rays,
                              rasterize_depth, render_depth)
 from hcap.camera import Camera
 from hcap.cli import main
@@ -167,7 +168,7 @@ def test_synth_bad_input(tmp_path, capsys):
 def test_synth_config_file(shared_data, tmp_path, capsys):
     from pathlib import Path
 
-    from hcap.body.synth import SynthConfig
+    from hcap.synthetic.depth import SynthConfig
     from hcap.config import load_config
 
     shipped = Path(__file__).resolve().parents[1] / "configs" / "synth.toml"
@@ -206,7 +207,7 @@ def test_projector_shadow_band_beside_the_person(body):
 
 @pytest.mark.parametrize("clip", ["mocap/cmu_daz/indian_14.bvh", "mocap/cmu_mb/fairmotion_01_01.bvh"])
 def test_synth_stands_the_clip_on_the_floor(body, shared_data, tmp_path, clip):
-    from hcap.body.synth import SynthConfig, synthesize
+    from hcap.synthetic.depth import SynthConfig, synthesize
 
     def lowest_skin_cm(out):
         q = np.load(out / "gt_pose.npz", allow_pickle=False)["q"]
@@ -241,9 +242,9 @@ def test_synth_says_which_frames_leave_the_sensors_range(shared_data, tmp_path, 
     frames do (summary and a warning) rather than hand over frames without their person unsaid."""
     import logging
 
-    from hcap.body.synth import SynthConfig, synthesize
+    from hcap.synthetic.depth import SynthConfig, synthesize
 
-    with caplog.at_level(logging.WARNING, logger="hcap.body.synth"):
+    with caplog.at_level(logging.WARNING, logger="hcap.synthetic.depth"):
         info = synthesize(shared_data("mocap/cmu_3dsmax/bvh11_131_03.bvh"), tmp_path / "far",
                           config=SynthConfig(size=(80, 60), fps=5.0, start=120))
     gt = np.load(tmp_path / "far" / "gt_joints.npy")

@@ -875,26 +875,3 @@ class _LazyFrames:
         return iter(self.it)
 
 
-# -- ground truth ------------------------------------------------------------------------------
-def render_turnaround(body, camera: Camera, frames: int = 60, turns: float = 1.0, distance_m: float = 2.6,
-                      camera_height_m: float = 1.0, seed: int = 0, sensor=None, room=None) -> tuple[list[np.ndarray], np.ndarray]:
-    """Kinect-like uint16 depth frames (mm) of ``body`` turning about its vertical axis in front of a static camera.
-
-    The body stands in its rest pose and turns by its root rotation (about the hips' vertical), so
-    the floor and the wall stay put; frame 0 faces the camera.  Returns the frames and the (4, 4)
-    camera_from_model of the camera.
-    """
-    from hcap.body.synth import Room, SensorModel, look_at, render_depth
-
-    sensor = SensorModel() if sensor is None else sensor
-    room = Room(floor_y=0.0, wall_z=-1.3) if room is None else room
-    hips = body.rest_joints[0].detach().double().numpy()
-    M = look_at(np.array([hips[0], camera_height_m, hips[2] + distance_m]), np.array([hips[0], 0.85, hips[2]]))
-    rng = np.random.default_rng(seed)
-    out = []
-    for f in range(frames):
-        q = body.zero_pose()[0].detach().numpy().astype(np.float64)
-        q[4] = 2 * math.pi * turns * f / frames
-        r = render_depth(body, q, camera, M, room, sensor, rng)
-        out.append(np.round(r.depth_m * 1000.0).clip(0, 65535).astype(np.uint16))
-    return out, M

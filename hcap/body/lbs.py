@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numpy as np
 import torch
 
 
@@ -206,3 +207,17 @@ def joint_positions(q: torch.Tensor, rest_joints: torch.Tensor, parents: torch.T
     """Posed joint positions (B, J, 3) for pose vectors ``q`` (B, 3 + 3J): FK without the mesh."""
     t, aa = split_pose(q, rest_joints.shape[0])
     return forward_kinematics(axis_angle_to_matrix(aa), rest_joints, parents, t)[..., :3, 3]
+
+def pose_in_camera(q: torch.Tensor | np.ndarray, rest_root: np.ndarray, camera_from_model: np.ndarray) -> np.ndarray:
+    """Re-express model-frame pose vectors (F, 3 + 3J) so the body comes out in camera space.
+
+    Only the root changes: its rotation becomes ``R_cm · R_root`` and its joint lands at
+    ``R_cm · (rest_root + t) + t_cm``.
+    """
+    q = np.array(q.detach().cpu().numpy() if isinstance(q, torch.Tensor) else q, dtype=np.float64)
+    M = np.asarray(camera_from_model, dtype=np.float64)
+    R_root = axis_angle_to_matrix(torch.from_numpy(q[:, 3:6])).numpy()
+    q[:, 3:6] = matrix_to_axis_angle(torch.from_numpy(M[:3, :3] @ R_root)).numpy()
+    p = (rest_root + q[:, :3]) @ M[:3, :3].T + M[:3, 3]
+    q[:, :3] = p - rest_root
+    return q

@@ -2329,7 +2329,7 @@ def _write_bvh(path, body, Q: np.ndarray, world_from_cam: np.ndarray, fps: float
     """The motion in the Y-up floor frame as BVH, with the body model engineer's writer."""
     from hcap.body.bvh import write_bvh
     from hcap.body.retarget import body_motion_to_bvh
-    from hcap.body.synth import pose_in_camera
+    from hcap.body.lbs import pose_in_camera
 
     rest_root = body.rest_joints[0].double().numpy()
     q_world = pose_in_camera(Q, rest_root, world_from_cam)

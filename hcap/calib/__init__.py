@@ -2,7 +2,7 @@
 
 Plain functions first - :func:`find_corners`, :func:`calibrate_camera`, :func:`stereo_calibrate`,
 :func:`pose_spread`, :func:`flag_outliers` - composed by :func:`calibrate_rig`, which turns paired
-chessboard views into a :class:`hcap.camera.Rig`.  :mod:`hcap.calib.render` draws synthetic views
+chessboard views into a :class:`hcap.camera.Rig`.  :mod:`hcap.synthetic.chessboard` draws synthetic views
 with known poses for tests.
 
 Example:

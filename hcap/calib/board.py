@@ -227,7 +227,7 @@ def detect_corners(
 
     Example:
         >>> from hcap.camera import Camera
-        >>> from hcap.calib.render import render_chessboard, board_facing_pose
+        >>> from hcap.synthetic.chessboard import render_chessboard, board_facing_pose
         >>> cam = Camera.from_focal(400.0, (320, 240))
         >>> board = Chessboard(5, 4, 0.03)
         >>> img = render_chessboard(cam, board, board_facing_pose(board, 0.6))

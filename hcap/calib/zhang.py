@@ -112,7 +112,7 @@ def calibrate_camera(
     ``flags`` are OpenCV ``CALIB_*`` flags; 0 estimates fx, fy, cx, cy and k1, k2, p1, p2, k3.
 
     Example:
-        >>> from hcap.calib.render import board_facing_pose, project_corners
+        >>> from hcap.synthetic.chessboard import board_facing_pose, project_corners
         >>> cam = Camera.from_focal(500.0, (640, 480))
         >>> board = Chessboard(6, 5, 0.03)
         >>> poses = [board_facing_pose(board, 0.6, (a, b, 0)) for a, b in [(-25, 0), (25, 5), (0, -25), (5, 25)]]
@@ -141,7 +141,7 @@ def pose_views(corners: Sequence[np.ndarray], board: Chessboard, camera: Camera)
     """Board poses and per-view RMS in a camera with known intrinsics (solvePnP per view).
 
     Example:
-        >>> from hcap.calib.render import board_facing_pose, project_corners
+        >>> from hcap.synthetic.chessboard import board_facing_pose, project_corners
         >>> cam = Camera.from_focal(500.0, (640, 480))
         >>> board = Chessboard(6, 5, 0.03)
         >>> P = board_facing_pose(board, 0.7, (10, -15, 5))
@@ -184,7 +184,7 @@ def stereo_calibrate(
     for its initial guess, which is not made.
 
     Example:
-        >>> from hcap.calib.render import board_facing_pose, project_corners, rotation
+        >>> from hcap.synthetic.chessboard import board_facing_pose, project_corners, rotation
         >>> c, d = Camera.from_focal(900.0, (1280, 720)), Camera.from_focal(500.0, (640, 576))
         >>> M = np.eye(4); M[:3, :3] = rotation([0, 1, 0], 2.0); M[:3, 3] = [-0.05, 0.0, 0.0]
         >>> board = Chessboard(6, 5, 0.03)
@@ -226,7 +226,7 @@ def rotation_angle_deg(R: np.ndarray) -> float:
     """Angle of a (3, 3) rotation in degrees.
 
     Example:
-        >>> from hcap.calib.render import rotation
+        >>> from hcap.synthetic.chessboard import rotation
         >>> round(rotation_angle_deg(rotation([1, 2, 3], 0.31)), 6)
         0.31
     """

@@ -75,7 +75,7 @@ def register(sub) -> None:
 def _synth(args) -> int:
     from dataclasses import replace
 
-    from hcap.body.synth import SynthConfig, synthesize
+    from hcap.synthetic.depth import SynthConfig, synthesize
     from hcap.config import load_config
 
     cfg = load_config(SynthConfig, args.config, section="synth") if args.config else SynthConfig()

@@ -82,7 +82,7 @@ def run_simulate(args) -> int:
     import json
 
     from hcap.errors import InputError
-    from hcap.simulate import SimConfig, simulate
+    from hcap.synthetic.session import SimConfig, simulate
 
     for name in ("seconds", "fps_face", "fps_kinect"):
         _positive("--" + name.replace("_", "-"), getattr(args, name))
@@ -97,7 +97,7 @@ def run_simulate(args) -> int:
 def run_demo(args) -> int:
     import json
 
-    from hcap.demo import run_demo as demo
+    from hcap.synthetic.demo import run_demo as demo
 
     _positive("--seconds", args.seconds)
     summary = demo(args.out, seconds=args.seconds, motion=args.motion)

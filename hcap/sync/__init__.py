@@ -3,7 +3,7 @@
 Pipeline: count bright pixels per frame (:mod:`hcap.sync.brightness`), detect flashes and time
 each onset to a fraction of a frame from the partially lit frames (:mod:`hcap.sync.events`),
 match the two event sequences and fit ``t_b = rate * t_a + offset_s``
-(:mod:`hcap.sync.matching`).  :func:`synchronize` runs it all; :mod:`hcap.sync.render` makes
+(:mod:`hcap.sync.matching`).  :func:`synchronize` runs it all; :mod:`hcap.synthetic.flashes` makes
 synthetic flash recordings with known truth for tests and benchmarks.
 """
 

@@ -41,10 +41,11 @@ import torch
 
 from hcap.camera import Camera, Rig, invert_rigid
 from hcap.errors import InputError
+from hcap.io.video import AtomicVideoWriter
 
 log = logging.getLogger(__name__)
 
-DEFAULT_MOTION = Path(__file__).resolve().parent / "assets" / "motion_demo.bvh"
+DEFAULT_MOTION = Path(__file__).resolve().parent.parent / "assets" / "motion_demo.bvh"
 FLASH_DURATION_S = 0.1  # a photographic flash or a switched lamp seen for ~0.1 s (issue 2)
 
 
@@ -207,18 +208,12 @@ def _heading_to_camera(body, q: np.ndarray) -> np.ndarray:
     return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
 
 
-def face_head_centre(face) -> np.ndarray:
-    """The head centre (3,) of the mean face in face-model coordinates (metres): the point the depth
-    camera's head centre refers to (:meth:`hcap.face.model.BilinearFaceModel.head_centre`)."""
-    return face.head_centre()
-
-
 def build_world(config: SimConfig, motion: str | os.PathLike | None = None, body=None, face=None) -> World:
     """Set up the world of a session: motion, cameras, the face on the head, flashes."""
     from hcap.body.bvh import read_bvh
     from hcap.body.model import SkinnedBody
     from hcap.body.retarget import retarget_to_body
-    from hcap.body.synth import look_at, rotate_motion, stand_on_floor
+    from hcap.synthetic.depth import look_at, rotate_motion, stand_on_floor
     from hcap.face.model import BilinearFaceModel
     from hcap.merge import FACE_TO_HEAD
 
@@ -256,7 +251,7 @@ def build_world(config: SimConfig, motion: str | os.PathLike | None = None, body
     w = body.skin_weights[:, h].numpy()
     hv = body.rest_vertices.numpy()[w > 0.5].astype(np.float64)
     body_head_centre = (hv.min(0) + hv.max(0)) / 2
-    fc = face_head_centre(face)
+    fc = face.head_centre()
     face_in_head = np.eye(4)
     face_in_head[:3, :3] = FACE_TO_HEAD
     face_in_head[:3, 3] = body_head_centre - body.rest_joints[h].double().numpy() - FACE_TO_HEAD @ fc
@@ -383,7 +378,7 @@ def render_face(world: World, texture: FaceTexture, R: np.ndarray, T: np.ndarray
     Returns the BGR float32 image (H, W, 3) in [0, 255] (before flash and noise) and the
     camera-space vertices (V, 3).
     """
-    from hcap.body.synth import rasterize_depth
+    from hcap.synthetic.depth import rasterize_depth
 
     face, cam = world.face, world.color_camera
     with torch.no_grad():
@@ -470,25 +465,6 @@ def _flash_map(size: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
     return (np.clip(g - 0.1, 0, None) / 0.9).astype(np.float32)
 
 
-class _VideoOut:
-    """An MJPG AVI written to a temporary name and renamed when complete (H.264 is unavailable)."""
-
-    def __init__(self, path: Path, fps: float, size: tuple[int, int], quality: int):
-        import cv2
-
-        self.path = path
-        self.tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
-        self.writer = cv2.VideoWriter(str(self.tmp), cv2.VideoWriter_fourcc(*"MJPG"), fps, size)
-        if not self.writer.isOpened():
-            raise OSError(f"cannot open a video writer for {path}")
-        self.writer.set(cv2.VIDEOWRITER_PROP_QUALITY, quality)
-
-    def write(self, img: np.ndarray) -> None:
-        self.writer.write(img)
-
-    def close(self) -> None:
-        self.writer.release()
-        os.replace(self.tmp, self.path)
 
 
 # -- chessboards -------------------------------------------------------------------------------
@@ -576,7 +552,7 @@ def simulate(out: str | os.PathLike, config: SimConfig | None = None, motion: st
     import cv2
     from tqdm import tqdm
 
-    from hcap.body.synth import Room, SensorModel, pose_in_camera, render_depth
+    from hcap.synthetic.depth import Room, SensorModel, pose_in_camera, render_depth
     from hcap.io.atomic import atomic_path, save_npz_atomic, write_text_atomic
 
     cfg = config or SimConfig()
@@ -596,7 +572,7 @@ def simulate(out: str | os.PathLike, config: SimConfig | None = None, motion: st
     room = Room(floor_y=0.0, wall_z=-1.5)
     flash_k = _flash_map(world.depth_camera.size, rng)
     noise_k = _NoiseBank(cfg.noise_std, 3 * int(np.prod(world.depth_camera.size)), rng)
-    vid_k = _VideoOut(out / "kinect_color.avi", cfg.fps_kinect, world.depth_camera.size, cfg.jpeg_quality)
+    vid_k = AtomicVideoWriter(out / "kinect_color.avi", cfg.fps_kinect, world.depth_camera.size, cfg.jpeg_quality)
     for k in tqdm(range(n_k), desc="simulate kinect", unit="frame", disable=not progress):
         r = render_depth(b, q_k[k], world.depth_camera, world.kinect_from_model, room, SensorModel(), rng)
         mm = np.round(r.depth_m * 1000.0).clip(0, 65535).astype(np.uint16)
@@ -623,7 +599,7 @@ def simulate(out: str | os.PathLike, config: SimConfig | None = None, motion: st
     noise_c = _NoiseBank(cfg.noise_std, 3 * W * H, rng)
     lm_f = np.zeros((n_f, 68, 2))
     visible = np.zeros(n_f, bool)
-    vid_f = _VideoOut(out / "face.avi", cfg.fps_face, cfg.color_size, cfg.jpeg_quality)
+    vid_f = AtomicVideoWriter(out / "face.avi", cfg.fps_face, cfg.color_size, cfg.jpeg_quality)
     wid_t = torch.from_numpy(world.w_id.astype(np.float32))[None]
     for f in tqdm(range(n_f), desc="simulate face", unit="frame", disable=not progress):
         img, _ = render_face(world, texture, R_f[f], T_f[f], wexp_f[f], bg)

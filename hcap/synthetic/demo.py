@@ -52,7 +52,6 @@ def evaluate(session_dir: str | os.PathLike, capture_dir: str | os.PathLike, fac
 
     from hcap.face.model import BilinearFaceModel
     from hcap.merge import rotation_error_deg
-    from hcap.simulate import face_head_centre
 
     sdir, cdir = Path(session_dir), Path(capture_dir)
     t = read_npz(sdir / "truth.npz", "a simulated session's ground truth")
@@ -97,7 +96,7 @@ def evaluate(session_dir: str | os.PathLike, capture_dir: str | os.PathLike, fac
         V_e = _face_vertices(model, p["w_id"], p["w_exp"][fit_ok], R_e, T_e)
         V_t = _face_vertices(model, t["w_id"], t["w_exp"][fi], R_t, T_t)
         out["face_vertex_error_mm"] = float(np.linalg.norm(V_e - V_t, axis=2).mean() * 1000)
-        c = face_head_centre(model)
+        c = model.head_centre()
         z_t = (R_t @ c + T_t)[:, 2]
         out["face_z_error_mm_depth_prior"] = float(np.mean(np.abs((R_e @ c + T_e)[:, 2] - z_t)) * 1000)
         if "face_T_color_only" in p:
@@ -139,7 +138,7 @@ def run_demo(out: str | os.PathLike = "hcap_demo", seconds: float = 3.0, motion:
     from hcap.capture import CaptureConfig, capture
     from hcap.face.model import BilinearFaceModel
     from hcap.io.atomic import write_text_atomic
-    from hcap.simulate import SimConfig, simulate
+    from hcap.synthetic.session import SimConfig, simulate
 
     t0 = time.perf_counter()
     out = Path(out)

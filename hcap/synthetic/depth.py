@@ -22,6 +22,7 @@ space) and ``gt_pose.npz``.
 from __future__ import annotations
 
 import logging
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +31,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from hcap.body.lbs import pose_in_camera
 from hcap.camera import Camera
 
 log = logging.getLogger(__name__)
@@ -179,21 +181,6 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0,
     return M
 
 
-def pose_in_camera(q: torch.Tensor | np.ndarray, rest_root: np.ndarray, camera_from_model: np.ndarray) -> np.ndarray:
-    """Re-express model-frame pose vectors (F, 3 + 3J) so the body comes out in camera space.
-
-    Only the root changes: its rotation becomes ``R_cm · R_root`` and its joint lands at
-    ``R_cm · (rest_root + t) + t_cm``.
-    """
-    from hcap.body.lbs import axis_angle_to_matrix, matrix_to_axis_angle
-
-    q = np.array(q.detach().cpu().numpy() if isinstance(q, torch.Tensor) else q, dtype=np.float64)
-    M = np.asarray(camera_from_model, dtype=np.float64)
-    R_root = axis_angle_to_matrix(torch.from_numpy(q[:, 3:6])).numpy()
-    q[:, 3:6] = matrix_to_axis_angle(torch.from_numpy(M[:3, :3] @ R_root)).numpy()
-    p = (rest_root + q[:, :3]) @ M[:3, :3].T + M[:3, 3]
-    q[:, :3] = p - rest_root
-    return q
 
 
 def _room_depth(camera: Camera, camera_from_model: np.ndarray, room: Room, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -480,3 +467,25 @@ def synthesize(bvh_path: str | os.PathLike, out_dir: str | os.PathLike, frames: 
                "frames_beyond_range": int(len(beyond)), "out": str(out)}
     log.info("synth: %s", summary)
     return summary
+
+# -- ground truth ------------------------------------------------------------------------------
+def render_turnaround(body, camera: Camera, frames: int = 60, turns: float = 1.0, distance_m: float = 2.6,
+                      camera_height_m: float = 1.0, seed: int = 0, sensor=None, room=None) -> tuple[list[np.ndarray], np.ndarray]:
+    """Kinect-like uint16 depth frames (mm) of ``body`` turning about its vertical axis in front of a static camera.
+
+    The body stands in its rest pose and turns by its root rotation (about the hips' vertical), so
+    the floor and the wall stay put; frame 0 faces the camera.  Returns the frames and the (4, 4)
+    camera_from_model of the camera.
+    """
+    sensor = SensorModel() if sensor is None else sensor
+    room = Room(floor_y=0.0, wall_z=-1.3) if room is None else room
+    hips = body.rest_joints[0].detach().double().numpy()
+    M = look_at(np.array([hips[0], camera_height_m, hips[2] + distance_m]), np.array([hips[0], 0.85, hips[2]]))
+    rng = np.random.default_rng(seed)
+    out = []
+    for f in range(frames):
+        q = body.zero_pose()[0].detach().numpy().astype(np.float64)
+        q[4] = 2 * math.pi * turns * f / frames
+        r = render_depth(body, q, camera, M, room, sensor, rng)
+        out.append(np.round(r.depth_m * 1000.0).clip(0, 65535).astype(np.uint16))
+    return out, M
