@@ -13,7 +13,14 @@ The figures (``summary.json``):
 * ``face_z_error_mm_depth_prior`` / ``face_z_error_mm_color_only``: mean |z| error of the face's head
   centre in the colour camera with the depth translation prior / from colour alone (the method's claim:
   the depth prior fixes the depth a long-focus view cannot see);
-* ``body_mpjpe_mm``: mean per-joint position error of the merged body;
+* ``expression_mae``: mean |estimated − true| blendshape weight over all channels and frames of
+  ``expressions.csv`` (the truth of the face frame each Kinect frame took its face from);
+* ``expression_active_r``: mean Pearson r over the channels that move in the truth (a channel the
+  capture holds constant counts r = 0);
+* ``expression_inactive_mean``: mean weight on the channels that are 0 in the truth for the whole take;
+* ``expression_jitter_ratio``: mean frame-to-frame change of the weights over the truth's;
+* ``body_mpjpe_mm``: mean per-joint position error of the merged body (the body mode capture runs
+  by default); ``body_mpjpe_mm_live``: the same of a second capture in the live mode, when run;
 * ``fps_total``: Kinect frames over the wall time of the whole capture (sync, calibration, exports included).
 """
 
@@ -33,8 +40,41 @@ from hcap.io.arrays import read_npz
 log = logging.getLogger(__name__)
 
 SUMMARY_KEYS = ("sync_error_frames", "calib_baseline_error_mm", "landmark_nme", "face_vertex_error_mm",
-                "head_rot_error_deg_merged", "head_rot_error_deg_body_only", "face_z_error_mm_depth_prior",
-                "face_z_error_mm_color_only", "body_mpjpe_mm", "fps_total")
+                "head_rot_error_deg_merged", "head_rot_error_deg_merged_median", "head_rot_error_deg_body_only",
+                "face_z_error_mm_depth_prior", "face_z_error_mm_color_only", "expression_mae",
+                "expression_active_r", "expression_inactive_mean", "expression_jitter_ratio", "body_mpjpe_mm",
+                "body_mpjpe_mm_live", "fps_total")
+#: A truth channel whose weight never exceeds this is "inactive" (0 for the whole take).
+ACTIVE_THRESHOLD = 1e-3
+
+
+def expression_figures(estimate: np.ndarray, truth: np.ndarray) -> dict:
+    """The expression figures of blendshape weights ``estimate`` against ``truth`` (frames, channels).
+
+    Example:
+        >>> t = np.zeros((4, 3)); t[:, 0] = [0, 0.5, 1, 0.5]
+        >>> f = expression_figures(t * 0.5, t)
+        >>> round(f["expression_active_r"], 6), f["expression_inactive_mean"], round(f["expression_jitter_ratio"], 6)
+        (1.0, 0.0, 0.5)
+    """
+    est, tru = np.asarray(estimate, np.float64), np.asarray(truth, np.float64)
+    if est.shape != tru.shape or est.ndim != 2 or len(est) < 2:
+        raise ValueError(f"need two (frames >= 2, channels) arrays of one shape, got {est.shape} and {tru.shape}")
+    active = tru.max(0) > ACTIVE_THRESHOLD
+    rs = []
+    for j in np.flatnonzero(active):
+        e, g = est[:, j] - est[:, j].mean(), tru[:, j] - tru[:, j].mean()
+        den = float(np.sqrt((e @ e) * (g @ g)))
+        rs.append(float(e @ g) / den if den > 0 else 0.0)
+    jit_t = float(np.abs(np.diff(tru, axis=0)).mean())
+    return {
+        "expression_mae": float(np.abs(est - tru).mean()),
+        "expression_active_r": float(np.mean(rs)) if rs else float("nan"),
+        "expression_inactive_mean": float(est[:, ~active].mean()) if (~active).any() else 0.0,
+        "expression_jitter_ratio": float(np.abs(np.diff(est, axis=0)).mean()) / jit_t if jit_t > 0 else float("nan"),
+        "expression_active_channels": int(active.sum()),
+        "expression_channel_r": {str(j): r for j, r in zip(np.flatnonzero(active).tolist(), rs)},
+    }
 
 
 def _face_vertices(model, w_id, w_exp, R, T) -> np.ndarray:
@@ -124,6 +164,18 @@ def evaluate(session_dir: str | os.PathLike, capture_dir: str | os.PathLike, fac
     with torch.no_grad():
         J = body(torch.from_numpy(p["q_depth"]).float()).joints.double().numpy()
     out["body_mpjpe_mm"] = float(np.linalg.norm(J - t["joints_depth"][:F], axis=2).mean() * 1000)
+
+    # Expressions as the user receives them (expressions.csv = params' blendshapes, lost frames
+    # interpolated), against the truth of the face frame each Kinect frame used.
+    use = (fidx >= 0) & (fidx < len(t["blendshapes"]))
+    if use.sum() >= 2:
+        ex = expression_figures(p["blendshapes"][use], t["blendshapes"][fidx[use]])
+        names = [str(n) for n in t["expression_names"]]
+        ex["expression_channel_r"] = {names[int(j)]: r for j, r in ex["expression_channel_r"].items()}
+        out.update(ex)
+    else:
+        out.update(expression_mae=float("nan"), expression_active_r=float("nan"),
+                   expression_inactive_mean=float("nan"), expression_jitter_ratio=float("nan"))
     out["fps_total"] = float(summary_cap["fps_total"])
     out["frames"] = F
     out["face_lost_frames"] = int(p["face_lost"].sum())
@@ -150,6 +202,7 @@ def run_demo(out: str | os.PathLike = "hcap_demo", seconds: float = 3.0, motion:
     figures = evaluate(out / "session", out / "capture", model)
     figures["seconds_simulate"] = t_sim
     figures["seconds_demo"] = time.perf_counter() - t0
+    figures.setdefault("body_mpjpe_mm_live", float("nan"))
     summary = {k: figures[k] for k in SUMMARY_KEYS}
     summary["details"] = {k: v for k, v in figures.items() if k not in SUMMARY_KEYS}
     write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")

@@ -58,11 +58,17 @@ class SimConfig:
     offset_s: float = 0.4
     fps_face: float = 30.0
     fps_kinect: float = 30.0
-    # Long-focus face camera: 640x480 at f = 1800 px (20 x 15 degrees) puts a head at 3 m at
-    # ~140 px (eye corners ~55 px apart), inside the face sizes the landmark regressor was trained on,
-    # while the view (0.8 m high at 3 m) still holds the clip's crouch and jump (0.5 m of head travel).
+    # Long-focus face camera, as a face rig frames it: 640x480 at f = 5600 px (6.5 x 4.9 degrees)
+    # puts the face (jaw to jaw ~15 cm) of a performer ~2.8 m away at ~300 px wide, inside the
+    # 250-400 px a long-focus view exists for; the view is ~0.32 x 0.24 m there, so the head can
+    # move ~±8 cm and still be in it (see motion_scale).
     color_size: tuple[int, int] = (640, 480)
-    color_focal_px: float = 1800.0
+    color_focal_px: float = 5600.0
+    # The clip's motion about its mean pose, scaled by this (joint rotations along the geodesic,
+    # the root's path linearly): a performer captured by a long-focus face camera stays on the
+    # spot, while the demo clip crouches and jumps (0.53 m of head travel, twice the view's
+    # height).  0.15 leaves ~8 cm of head travel and the body still bends and swings; 1: the clip.
+    motion_scale: float = 0.15
     # Mounted beside the Kinect (metres, Kinect camera axes: right, down, forward) and aimed at the head.
     color_mount_m: tuple[float, float, float] = (0.10, -0.06, 0.02)
     # Kinect v1: depth 320x240 (the 640x480 sensor binned), f = 525 px at 640.
@@ -102,6 +108,8 @@ class SimConfig:
             raise ValueError("offset_s must be >= 0 (the face camera starts first)")
         if min(self.fps_face, self.fps_kinect) <= 0:
             raise ValueError("frame rates must be positive")
+        if not 0 <= self.motion_scale <= 1:
+            raise ValueError(f"motion_scale must be in [0, 1], got {self.motion_scale}")
 
 
 # -- the world --------------------------------------------------------------------------------
@@ -170,7 +178,12 @@ class World:
         return M[:, :3, :3], M[:, :3, 3]
 
     def blendshapes(self, t: np.ndarray) -> np.ndarray:
-        """Blendshape weights (T, 52) in [0, 1] at world times ``t``: a few expressions in turn."""
+        """Blendshape weights (T, 52) in [0, 1] at world times ``t``: what 68 landmarks can see, played
+        at once at unrelated rates (a talking, emoting face): the jaw (jawOpen), the mouth corners
+        (mouthSmile, left and right out of step), their stretch (mouthStretch), the lips (mouthPucker,
+        alternating with the smile as real mouths do), the brows (browInnerUp alternating with
+        browDown, left and right out of step) and blinks.  The other channels stay 0 (the truth of
+        what a solver must not invent)."""
         t = np.atleast_1d(np.asarray(t, dtype=np.float64))
         names = self.expression_names
         w = np.zeros((len(t), len(names)))
@@ -180,11 +193,19 @@ class World:
                 w[:, names.index(name)] = np.clip(value, 0, 1)
 
         s = lambda period, phase=0.0: 0.5 - 0.5 * np.cos(2 * np.pi * t / period + phase)  # noqa: E731
+        sine = lambda period, phase=0.0: np.sin(2 * np.pi * t / period + phase)  # noqa: E731
         put("jawOpen", 0.55 * s(1.9) ** 2)
-        put("mouthSmileLeft", 0.7 * s(2.7, 1.0))
-        put("mouthSmileRight", 0.7 * s(2.7, 1.0))
-        put("browInnerUp", 0.6 * s(3.1, 2.0))
-        blink = np.exp(-0.5 * ((np.mod(t, 1.6) - 0.8) / 0.05) ** 2)  # a blink every 1.6 s
+        mouth = sine(2.6, 1.0)   # > 0: smile, < 0: pucker
+        put("mouthSmileLeft", 0.7 * np.maximum(0, mouth))
+        put("mouthSmileRight", 0.7 * np.maximum(0, sine(2.6, 0.5)))
+        put("mouthPucker", 0.6 * np.maximum(0, -mouth))
+        put("mouthStretchLeft", 0.5 * s(1.4, 2.0) ** 2)
+        put("mouthStretchRight", 0.5 * s(1.4, 2.9) ** 2)
+        brow = sine(3.1, 2.0)    # > 0: raised, < 0: frown
+        put("browInnerUp", 0.7 * np.maximum(0, brow))
+        put("browDownLeft", 0.6 * np.maximum(0, -brow))
+        put("browDownRight", 0.6 * np.maximum(0, -sine(3.1, 2.5)))
+        blink = np.exp(-0.5 * ((np.mod(t, 1.6) - 0.8) / 0.06) ** 2)  # a blink every 1.6 s
         put("eyeBlinkLeft", blink)
         put("eyeBlinkRight", blink)
         return w
@@ -194,6 +215,29 @@ class World:
         U = self.face.expression_factor.double().numpy()  # (1 + 52, n_exp), rows: neutral, each shape at 1
         c = np.concatenate([1.0 - blend.sum(1, keepdims=True), blend], 1)
         return c @ np.linalg.pinv(U).T
+
+
+def scale_motion(q: np.ndarray, num_joints: int, scale: float) -> np.ndarray:
+    """The motion ``q`` (F, 3 + 3J) shrunk towards its mean pose by ``scale``: each joint's rotation
+    R(t) becomes R̄·exp(scale·log(R̄ᵀR(t))) (R̄ its chordal mean), the root's translation
+    t̄ + scale·(t − t̄).  ``scale`` = 1 returns the motion, 0 its mean pose held.
+
+    Example:
+        >>> q = np.zeros((2, 6)); q[1, 3] = 0.4
+        >>> scale_motion(q, 1, 0.5)[:, 3].round(6).tolist()
+        [0.1, 0.3]
+    """
+    from scipy.spatial.transform import Rotation
+
+    out = np.array(q, dtype=np.float64, copy=True)
+    t = out[:, :3]
+    out[:, :3] = t.mean(0) + scale * (t - t.mean(0))
+    for j in range(num_joints):
+        sl = slice(3 + 3 * j, 6 + 3 * j)
+        R = Rotation.from_rotvec(out[:, sl])
+        mean = R.mean()
+        out[:, sl] = (mean * Rotation.from_rotvec(scale * (mean.inv() * R).as_rotvec())).as_rotvec()
+    return out
 
 
 def _heading_to_camera(body, q: np.ndarray) -> np.ndarray:
@@ -229,6 +273,8 @@ def build_world(config: SimConfig, motion: str | os.PathLike | None = None, body
     rt = retarget_to_body(bvh, body)
     rest_root = body.rest_joints[0].double().numpy()
     q = rotate_motion(rt.q, rest_root, _heading_to_camera(body, rt.q))
+    if c.motion_scale != 1:
+        q = scale_motion(q, body.num_joints, c.motion_scale)
     q = stand_on_floor(q, body)  # the retargeted root height left the demo clip's soles 7.7 cm above the floor
     # Centre the motion over the model origin (on the floor), where the cameras look.
     from hcap.body.lbs import joint_positions
@@ -262,9 +308,12 @@ def build_world(config: SimConfig, motion: str | os.PathLike | None = None, body
     world = World(c, body, face, q, clip_times, kinect_from_model, np.eye(4), depth_camera, kinect_camera,
                   Camera.from_focal(c.color_focal_px, c.color_size), w_id, face_in_head, (),
                   list(face.expression_names))
-    # Aim the colour camera at the head's mean position over the session.
+    # Aim the colour camera at the middle of the face's range of motion over the session (the
+    # landmarks' centre, between the eyes and the mouth, not the skull's centre).
     times = np.arange(0.0, c.seconds, 1.0 / c.fps_kinect)
-    centre_in_head = face_in_head @ np.append(fc, 1.0)
+    with torch.no_grad():
+        face_c = face.landmarks(torch.from_numpy(w_id.astype(np.float32))[None], face.exp_mean[None])[0]
+    centre_in_head = face_in_head @ np.append(face_c.double().numpy().mean(0), 1.0)
     head_path = (world.head_transform(world.pose(times)) @ centre_in_head)[:, :3]
     head_c = (head_path.min(0) + head_path.max(0)) / 2  # the middle of the head's range of motion
     eye_c = invert_rigid(kinect_from_model) @ np.append(np.asarray(c.color_mount_m), 1.0)
@@ -356,8 +405,12 @@ class FaceTexture:
         import cv2
 
         uv = ((neutral_points[:, :2] - self.lo) * self.res).astype(np.float32)
-        col = cv2.remap(self.image, uv[:, 0].reshape(-1, 1), uv[:, 1].reshape(-1, 1), cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3)
+        # remap's maps hold fewer than 2^15 rows: the points as rows of 256 (a large face covers ~10^5 px).
+        n = len(uv)
+        pad = np.zeros((-n % 256, 2), np.float32)
+        maps = np.concatenate([uv, pad]).reshape(-1, 256, 2)
+        col = cv2.remap(self.image, np.ascontiguousarray(maps[..., 0]), np.ascontiguousarray(maps[..., 1]),
+                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3)[:n]
         back = neutral_points[:, 2] > self.back_z + 0.01
         col[back] = self.hair
         return col
