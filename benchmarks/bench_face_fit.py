@@ -3,7 +3,9 @@
 Synthetic sequence with known truth: a random identity from the model's prior, a head turning and
 nodding (±20°) with expressions changing smoothly, seen by a long-focus camera (f = 3000 px,
 1920x1080, face at 1.2 m), landmarks with 0.5 px noise, the depth prior T_g = true T + 2 mm noise.
-One core (torch.set_num_threads(1)).  Peers in the same run, quoted as ratios: the same tracking loop
+One core (torch.set_num_threads(1)).  The default tracker solves blendshape weights
+(hcap.face.expressions); beside it, in the same run, the method's Gaussian w_exp block it replaced.
+Peers in the same run, quoted as ratios: the same tracking loop
 through the generic block solvers (solve_pose / solve_expression with closed-form Jacobians: what
 FaceTracker ran before its HeldIdentityProblem fast path) and the tracker with autograd Jacobians
 (torch.func.jacfwd).  Per-frame times are medians over the frames, then the median over repeats;
@@ -141,6 +143,17 @@ def main() -> int:
     results["tracking_rmse_px_median"] = statistics.median(f.rmse_px for f in fits)
     results["tracking_3d_error_mm_median"] = statistics.median(err)
 
+    # Side by side: the method's expression block (w_exp under the Gaussian prior, unbounded), which
+    # the blendshape solver replaced as the default; same frames, same identity learning, same run.
+    med_g, med_g_cpu, best_g, fits_g = time_tracking(model, cam, lms, priors, FitConfig(expressions="gaussian"),
+                                                     args.repeats)
+    results["tracking_frame_ms_gaussian_expressions"] = med_g * 1e3
+    results["tracking_frame_cpu_ms_gaussian_expressions"] = med_g_cpu * 1e3
+    results["tracking_frame_ms_best_repeat_gaussian_expressions"] = best_g * 1e3
+    results["ratio_blendshapes_vs_gaussian_expressions"] = med / med_g
+    results["tracking_3d_error_mm_median_gaussian_expressions"] = statistics.median(
+        np.linalg.norm(f.landmarks_3d - P, axis=1).mean() * 1e3 for f, P in zip(fits_g, truth[1:]))
+
     # The speed / accuracy trade-off of the method's 3 tracking rounds: 1 round.
     med1, med1_cpu, _, fits1 = time_tracking(model, cam, lms, priors, FitConfig(rounds=1), args.repeats)
     results["tracking_frame_ms_1_round"] = med1 * 1e3
@@ -150,12 +163,13 @@ def main() -> int:
 
     # Peer: the same loop through the generic block solvers (closed form, no reuse between blocks).
     w_id = FaceTracker(model, cam, cfg).fit(lms, priors).w_id_
-    med_gb, best_gb, pts_gb = time_generic_blocks(model, cam, lms, priors, cfg, w_id, args.repeats)
+    med_gb, best_gb, pts_gb = time_generic_blocks(model, cam, lms, priors, FitConfig(expressions="gaussian"), w_id,
+                                                  args.repeats)
     results["tracking_frame_ms_generic_blocks"] = med_gb * 1e3
     results["tracking_frame_ms_generic_blocks_best_repeat"] = best_gb * 1e3
     results["tracking_3d_error_mm_median_generic_blocks"] = statistics.median(
         np.linalg.norm(P3 - P, axis=1).mean() * 1e3 for P3, P in zip(pts_gb, truth[1:]))
-    results["speedup_fast_path_vs_generic_blocks"] = med_gb / med
+    results["speedup_fast_path_vs_generic_blocks"] = med_gb / med_g     # both with the Gaussian w_exp block
     results["load_average_1min_generic_blocks"] = os.getloadavg()[0]
 
     cfg_ad = FitConfig(jacobian="autograd")

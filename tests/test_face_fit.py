@@ -307,3 +307,124 @@ def test_cli_face_fit_writes_fit_json(shared_data, tmp_path):
     (bad / "a.npy").write_bytes(b"")
     np.save(bad / "a.npy", np.zeros((10, 2)))
     assert main(["face", "fit", "--landmarks", str(bad), "--focal", "1000", "--size", "640", "480", "--out", str(out)]) == 1
+
+
+# -- the blendshape expression solver ------------------------------------------------------------
+FACE_RIG = Camera.from_focal(5600.0, (640, 480))        # the demo's long-focus framing: a ~280 px face at 2.8 m
+
+
+@pytest.fixture(scope="module")
+def expression_take(default_model):
+    """90 frames of the simulated session's expressions (hcap.synthetic: jaw, mouth corners, stretch,
+    lips, brows, blinks; the other channels 0) on a turning head, 1 px landmark noise, and one landmark
+    per frame thrown 40 px off (a detector's outlier)."""
+    from hcap.synthetic.session import SimConfig, build_world
+
+    m = default_model
+    world = build_world(SimConfig(), face=m)
+    t = np.arange(90) / 30.0
+    truth = world.blendshapes(t)
+    w_exp = world.w_exp(truth)
+    w_id = torch.tensor(world.w_id, dtype=torch.float32)
+    rng = np.random.default_rng(3)
+    lms, priors = [], []
+    for i in range(len(t)):
+        r = torch.tensor([0.15 * np.sin(2 * t[i]), 0.3 * np.sin(2.7 * t[i]), 0.05 * np.sin(t[i])], dtype=torch.float32)
+        T = torch.tensor([0.01, -0.01, 2.8], dtype=torch.float32)
+        P = m.landmarks(w_id, torch.tensor(w_exp[i], dtype=torch.float32))[0] @ rodrigues(r).T + T
+        lm = FACE_RIG.project(P.double().numpy()) + rng.normal(0, 1.0, (68, 2))
+        lm[rng.integers(17, 68)] += rng.normal(0, 1, 2) / math.sqrt(2) * 40
+        lms.append(lm)
+        priors.append(T.double().numpy() + rng.normal(0, 0.002, 3))
+    return w_id, lms, priors, truth
+
+
+def _track_weights(m, take, config):
+    w_id, lms, priors, _ = take
+    fits = FaceTracker(m, FACE_RIG, config).hold_identity(w_id).track(lms, priors)
+    return np.array([[f.blendshapes[k] for k in m.expression_names] for f in fits])
+
+
+def test_blendshape_jacobian_matches_autograd(default_model):
+    from hcap.face.expressions import BlendshapeBasis, BlendshapeSolver, ExpressionConfig, ExpressionEnergy
+
+    m = default_model
+    w_id, _, r, T = sample_face(m, 5)
+    basis = BlendshapeBasis(m, w_id)
+    cfg = ExpressionConfig()
+    energy = ExpressionEnergy(basis, torch.tensor(LONG_FOCUS.K), cfg)
+    b = torch.rand(basis.k, generator=torch.Generator().manual_seed(1)) * 0.5
+    R = rodrigues(r)
+    lm = torch.rand(68, 2) * 200 + 800
+    w = torch.rand(68) + 0.2
+    ref = torch.func.jacfwd(lambda x: energy.residuals(x, R, T, lm, None, w)[:136])(b)
+    C = R @ (basis.X0 + torch.matmul(basis.D, b)) + T[:, None]
+    iz, xy = 1 / C[2], C[:2] / C[2]
+    f2w = energy.K.diagonal()[:2, None] * energy.rw * w.sqrt()
+    J, _ = BlendshapeSolver(basis, cfg).jacobian(R, iz, xy, f2w)
+    assert torch.allclose(J, ref, rtol=1e-4, atol=1e-4 * float(ref.abs().max()))
+
+
+def test_box_qp_matches_a_bounded_quasi_newton(default_model):
+    """solve_box_qp against scipy's L-BFGS-B on random strictly convex problems with active bounds."""
+    from scipy.optimize import minimize
+
+    from hcap.face.expressions import solve_box_qp
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        n = int(rng.integers(3, 40))
+        A = rng.normal(size=(n + 5, n))
+        H, q = A.T @ A + 0.01 * np.eye(n), rng.normal(size=n) * 3
+        x = solve_box_qp(torch.tensor(H), torch.tensor(q), torch.zeros(n), iterations=50).numpy()
+        ref = minimize(lambda v: 0.5 * v @ H @ v + q @ v, np.full(n, 0.5), jac=lambda v: H @ v + q,
+                       bounds=[(0, 1)] * n, method="L-BFGS-B", options=dict(ftol=1e-14, gtol=1e-10, maxiter=5000)).x
+        assert x.min() >= 0 and x.max() <= 1
+        f = lambda v: 0.5 * v @ H @ v + q @ v  # noqa: E731
+        assert f(x) <= f(ref) + 1e-7 * (1 + abs(f(ref)))
+
+
+def test_blendshape_solver_follows_the_truth_bounded_sparse_smooth(default_model, expression_take):
+    """Against the simulated truth: the default solver's weights are in [0, 1], the channels 68 landmarks
+    cannot see are exactly 0, and the issue's figures hold (r, inactive weight, jitter, MAE); the
+    method's unbounded Gaussian solver fails them on the same frames."""
+    from hcap.face.expressions import UNOBSERVABLE
+    from hcap.synthetic.demo import expression_figures
+
+    m = default_model
+    truth = expression_take[3]
+    est = _track_weights(m, expression_take, FitConfig())
+    assert est.min() >= 0.0 and est.max() <= 1.0
+    hidden = [m.expression_names.index(n) for n in UNOBSERVABLE]
+    assert np.all(est[:, hidden] == 0.0)
+    fig = expression_figures(est, truth)
+    assert fig["expression_active_r"] >= 0.8
+    assert fig["expression_inactive_mean"] <= 0.02
+    assert fig["expression_jitter_ratio"] <= 2.0
+    assert fig["expression_mae"] <= 0.05
+    gauss = expression_figures(_track_weights(m, expression_take, FitConfig(expressions="gaussian")), truth)
+    assert gauss["expression_inactive_mean"] > 0.02 or gauss["expression_jitter_ratio"] > 2.0
+
+
+def test_blendshape_solver_without_its_temporal_sparse_or_robust_terms_is_worse(default_model, expression_take):
+    """Each term earns its place: removing the temporal term raises the jitter, the L1 term the weight on
+    channels that are 0 in the truth, Huber's weights the error under the outlier landmark."""
+    from hcap.face.expressions import ExpressionConfig
+    from hcap.synthetic.demo import expression_figures
+
+    m = default_model
+    truth = expression_take[3]
+    base = ExpressionConfig()
+
+    def figures(**kw):
+        return expression_figures(_track_weights(m, expression_take, FitConfig(expression=dataclasses.replace(base, **kw))), truth)
+
+    ref = figures()
+    assert figures(lambda_smooth=0.0)["expression_jitter_ratio"] > 1.3 * ref["expression_jitter_ratio"]
+    assert figures(lambda_sparse=0.0)["expression_inactive_mean"] > 1.5 * ref["expression_inactive_mean"]
+    assert figures(huber_px=1e6)["expression_mae"] > ref["expression_mae"]
+    # Every channel solved (gaze, tongue, ... included): the hidden channels take up weight they do not have.
+    from hcap.face.expressions import UNOBSERVABLE
+
+    allc = figures(include=tuple(UNOBSERVABLE))
+    assert allc["expression_inactive_mean"] > ref["expression_inactive_mean"]

@@ -44,7 +44,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
@@ -53,6 +53,7 @@ from torch import Tensor, nn
 
 from hcap.camera import Camera
 from hcap.errors import InputError
+from hcap.face.expressions import BlendshapeBasis, BlendshapeSolver, ExpressionConfig, huber_weights, observable_channels
 from hcap.face.model import N_LANDMARKS, BilinearFaceModel
 
 log = logging.getLogger(__name__)
@@ -92,12 +93,20 @@ class FitConfig:
     n_keyframes: int = 5
     # "analytic" (closed-form Jacobians, fast) or "autograd" (torch.func.jacfwd, the reference).
     jacobian: str = "analytic"
+    # Tracked frames' expressions: "blendshapes" (hcap.face.expressions: weights in [0, 1], sparse,
+    # smooth in time, robust to bad landmarks, unobservable channels held at 0) or "gaussian" (the
+    # method's w_exp under λ_exp's Gaussian prior, unbounded: on the demo its 46 channels that are 0
+    # in the truth averaged 0.23).  Needs a model with named blendshapes; others fall back to "gaussian".
+    expressions: str = "blendshapes"
+    expression: ExpressionConfig = field(default_factory=ExpressionConfig)
 
     def __post_init__(self) -> None:
         if self.reprojection not in ("mean", "sum"):
             raise ValueError(f"reprojection must be 'mean' or 'sum', got {self.reprojection!r}")
         if self.jacobian not in ("analytic", "autograd"):
             raise ValueError(f"jacobian must be 'analytic' or 'autograd', got {self.jacobian!r}")
+        if self.expressions not in ("blendshapes", "gaussian"):
+            raise ValueError(f"expressions must be 'blendshapes' or 'gaussian', got {self.expressions!r}")
         if min(self.lambda_translation, self.lambda_id, self.lambda_exp) < 0:
             raise ValueError("the λ weights must be non-negative")
         if min(self.rounds, self.cold_start_rounds, self.iterations, self.tracking_iterations) < 1:
@@ -453,10 +462,11 @@ class HeldIdentityPoint:
     (68,) = 1 / C_z, ``xy`` (2, 68) = C_xy / C_z; ``r`` (136,) the weighted pixel residuals (u of the 68
     points, then v) and ``reproj`` = ‖r‖²; ``Pd`` = λ_exp Σ⁻¹ d; the prior costs ``c_t`` (translation)
     and ``c_exp`` (expression); costs are Python floats.  ``RB`` (3, 68, n_exp) = R·B is set by the
-    expression block's linearisation for its retraction.
+    expression block's linearisation for its retraction.  ``b`` (k,): the solved blendshape weights
+    when the problem has a :class:`hcap.face.expressions.BlendshapeSolver`.
     """
 
-    __slots__ = ("R", "T", "d", "RP", "C", "iz", "xy", "r", "reproj", "Pd", "c_t", "c_exp", "RB")
+    __slots__ = ("R", "T", "d", "RP", "C", "iz", "xy", "r", "reproj", "Pd", "c_t", "c_exp", "RB", "b")
 
     def pose_cost(self) -> float:
         return self.reproj + self.c_t
@@ -475,12 +485,17 @@ class HeldIdentityProblem:
     With w_id held the landmarks are linear in w_exp: X = B w, B = ``model.landmark_exp_basis(w_id)``,
     kept channel-major (3, 68, n_exp) so that R·B is one (3, 3) @ (3, 68·n_exp) product.
 
+    With ``expressions`` (a :class:`hcap.face.expressions.BlendshapeSolver` of the same identity) the
+    w_exp block is that solver's bounded, sparse, smooth step instead, and every round re-weights the
+    points by Huber's IRLS weights (both blocks then see the same robust reprojection term).
+
     Args:
         energy: the fit's energy (model, camera, weights).
         exp_basis: (68·3, n_exp) the identity-contracted landmark basis.
+        expressions: the blendshape solver, or None for the method's w_exp block.
     """
 
-    def __init__(self, energy: FaceFitEnergy, exp_basis: Tensor):
+    def __init__(self, energy: FaceFitEnergy, exp_basis: Tensor, expressions: BlendshapeSolver | None = None):
         m, n = energy.model, energy.model.n_exp
         self.energy, self.n = energy, n
         self.B = exp_basis.reshape(N_LANDMARKS, 3, n).transpose(0, 1).contiguous()      # (3, 68, n)
@@ -505,21 +520,32 @@ class HeldIdentityProblem:
         self.blend = None if m.expression_factor is None else m.expression_factor[1:].contiguous()
         self.names = m.expression_names if self.blend is not None else None
         self.damping = energy.config.damping
+        self.expressions = expressions
+        self.f2 = energy.f2[:, None]
 
     # -- frames and points ------------------------------------------------------------------------
     def frame(self, landmarks: Tensor, translation_prior: Tensor | None) -> tuple:
         """A frame's data: -(landmarks − c)·rw as (2, 68) (so r = xy·f·rw + that), T_g (None: no prior
-        term) and the prior's constant gradient part −λ_t S̄ T_g."""
+        term), the prior's constant gradient part −λ_t S̄ T_g, the per-point f·rw (2, 68 or 1) and
+        c − landmarks (2, 68) (unweighted, for the robust weights)."""
         e = self.energy
-        neg_lmw = ((e.c2 - landmarks) * e.rw).T.contiguous()
+        c_lm = (e.c2 - landmarks).T.contiguous()
+        neg_lmw = c_lm * e.rw
         if translation_prior is None or e.config.lambda_translation == 0:
-            return neg_lmw, None, None
-        return neg_lmw, translation_prior, torch.mv(self.S, translation_prior).neg_()
+            return neg_lmw, None, None, self.f2w, c_lm
+        return neg_lmw, translation_prior, torch.mv(self.S, translation_prior).neg_(), self.f2w, c_lm
+
+    def reweighted(self, frame: tuple, x: HeldIdentityPoint) -> tuple:
+        """The frame with its points weighted by Huber's IRLS weights at x (distances in pixels)."""
+        _, tg, g_prior, _, c_lm = frame
+        dist = torch.addcmul(c_lm, x.xy, self.f2).square_().sum(0).sqrt_()
+        sw = huber_weights(dist, self.expressions.config.huber_px).sqrt_()
+        return c_lm * (sw * self.energy.rw), tg, g_prior, self.f2w * sw, c_lm
 
     def point(self, R: Tensor, T: Tensor, w: Tensor, frame) -> HeldIdentityPoint:
         """Evaluate (R (3, 3), T (3,), w_exp (n,)) on a frame from scratch."""
         x = HeldIdentityPoint()
-        x.R, x.T, x.d = R, T, w - self.mean
+        x.R, x.T, x.d, x.b = R, T, w - self.mean, None
         x.RP = R @ torch.matmul(self.B, w)
         x.Pd = torch.mv(self.P, x.d)
         x.c_exp = float(x.d @ x.Pd)
@@ -529,6 +555,7 @@ class HeldIdentityProblem:
         """The same (R, T, w_exp) on another frame (a warm start): only the residual and T_g's term change."""
         y = HeldIdentityPoint()
         y.R, y.T, y.d, y.RP, y.C, y.iz, y.xy, y.Pd, y.c_exp = x.R, x.T, x.d, x.RP, x.C, x.iz, x.xy, x.Pd, x.c_exp
+        y.b = x.b
         return self._residual(y, frame)
 
     def _finish(self, x: HeldIdentityPoint, C: Tensor, frame) -> HeldIdentityPoint:
@@ -538,8 +565,8 @@ class HeldIdentityProblem:
         return self._residual(x, frame)
 
     def _residual(self, x: HeldIdentityPoint, frame) -> HeldIdentityPoint:
-        neg_lmw, tg, _ = frame
-        x.r = torch.addcmul(neg_lmw, x.xy, self.f2w).view(-1)
+        neg_lmw, tg, _, f2w, _ = frame
+        x.r = torch.addcmul(neg_lmw, x.xy, f2w).view(-1)
         x.reproj = float(x.r @ x.r)
         if tg is None:
             x.c_t = 0.0
@@ -554,11 +581,11 @@ class HeldIdentityProblem:
     # -- the (R, T) block -------------------------------------------------------------------------
     def pose_block(self, frame):
         """(linearize, cost, retract) for :func:`levenberg_marquardt` over x = :class:`HeldIdentityPoint`."""
-        _, tg, g_prior = frame
+        _, tg, g_prior, f2w, _ = frame
 
         def linearize(x: HeldIdentityPoint) -> Linearization:
             G = torch.addmm(self.G0, self.E, x.RP).view(6, 3, N_LANDMARKS)
-            J = ((self.f2w * x.iz) * torch.addcmul(G[:, :2], x.xy, G[:, 2:3], value=-1.0)).view(6, -1)  # Jᵀ (6, 136)
+            J = ((f2w * x.iz) * torch.addcmul(G[:, :2], x.xy, G[:, 2:3], value=-1.0)).view(6, -1)  # Jᵀ (6, 136)
             Jt = J.T
             if tg is None:
                 return Linearization(J @ Jt, torch.mv(J, x.r), x.reproj)
@@ -568,7 +595,7 @@ class HeldIdentityProblem:
         def retract(x: HeldIdentityPoint, s: Tensor) -> HeldIdentityPoint:
             dR = _rodrigues_fast(s[:3])
             y = HeldIdentityPoint()
-            y.R, y.T, y.d, y.Pd, y.c_exp = dR @ x.R, x.T + s[3:], x.d, x.Pd, x.c_exp
+            y.R, y.T, y.d, y.Pd, y.c_exp, y.b = dR @ x.R, x.T + s[3:], x.d, x.Pd, x.c_exp, x.b
             y.RP = dR @ x.RP
             return self._finish(y, y.RP + y.T[:, None], frame)
 
@@ -577,16 +604,17 @@ class HeldIdentityProblem:
     # -- the w_exp block --------------------------------------------------------------------------
     def exp_block(self, frame):
         """(linearize, cost, retract) of the expression block over x = :class:`HeldIdentityPoint`."""
+        f2w = frame[3]
 
         def linearize(x: HeldIdentityPoint) -> Linearization:
             RB = x.RB = torch.mm(x.R, self.B_flat).view(3, N_LANDMARKS, self.n)          # d C / d w_exp
-            fi = (self.f2w * x.iz).unsqueeze(-1)
+            fi = (f2w * x.iz).unsqueeze(-1)
             Jt = (fi * torch.addcmul(RB[:2], x.xy.unsqueeze(-1), RB[2:3], value=-1.0)).view(2 * N_LANDMARKS, -1).T
             return Linearization(torch.addmm(self.P, Jt, Jt.T), torch.addmv(x.Pd, Jt, x.r), x.exp_cost())
 
         def retract(x: HeldIdentityPoint, s: Tensor) -> HeldIdentityPoint:
             y = HeldIdentityPoint()
-            y.R, y.T, y.c_t = x.R, x.T, x.c_t
+            y.R, y.T, y.c_t, y.b = x.R, x.T, x.c_t, None
             y.d = x.d + s
             y.Pd = torch.addmv(x.Pd, self.P, s)
             y.c_exp = float(y.d @ y.Pd)
@@ -597,19 +625,52 @@ class HeldIdentityProblem:
         return linearize, HeldIdentityPoint.exp_cost, retract
 
     # -- the rounds -------------------------------------------------------------------------------
-    def solve(self, x: HeldIdentityPoint, frame, rounds: int, iterations: int) -> HeldIdentityPoint:
-        """``rounds`` of block coordinate descent (R, T) | w_exp from x, ``iterations`` LM steps per block."""
-        pose, exp = self.pose_block(frame), self.exp_block(frame)
+    def solve(self, x: HeldIdentityPoint, frame, rounds: int, iterations: int,
+              b_prev: Tensor | None = None) -> HeldIdentityPoint:
+        """``rounds`` of block coordinate descent (R, T) | w_exp from x, ``iterations`` LM steps per block.
+
+        With the blendshape solver: each round first re-weights the points (Huber, at x), then the
+        (R, T) block, then one bounded step of the weights b tied to ``b_prev`` (the previous frame's).
+        """
+        if self.expressions is None:
+            pose, exp = self.pose_block(frame), self.exp_block(frame)
+            for _ in range(rounds):
+                x = levenberg_marquardt(pose[0], pose[1], x, pose[2], iterations, self.damping)[0]
+                x = levenberg_marquardt(exp[0], exp[1], x, exp[2], iterations, self.damping)[0]
+            return x
         for _ in range(rounds):
+            fw = self.reweighted(frame, x)
+            x = self._residual(x, fw)
+            pose = self.pose_block(fw)
             x = levenberg_marquardt(pose[0], pose[1], x, pose[2], iterations, self.damping)[0]
-            x = levenberg_marquardt(exp[0], exp[1], x, exp[2], iterations, self.damping)[0]
+            x = self.blendshape_step(x, fw, b_prev)
+        return self._residual(x, frame)
+
+    def blendshape_point(self, R: Tensor, T: Tensor, b: Tensor, frame) -> HeldIdentityPoint:
+        """:meth:`point` of blendshape weights b (k,) of the solver's channels."""
+        x = self.point(R, T, self.expressions.basis.w_exp(b), frame)
+        x.b = b
         return x
+
+    def blendshape_step(self, x: HeldIdentityPoint, frame, b_prev: Tensor | None) -> HeldIdentityPoint:
+        """One Gauss–Newton step of the blendshape weights (a box QP) from x; the points move by R·D·Δb."""
+        solver = self.expressions
+        J, RD = solver.jacobian(x.R, x.iz, x.xy, frame[3])
+        b = solver.step(x.b, J, x.r, b_prev)
+        y = HeldIdentityPoint()
+        y.R, y.T, y.c_t, y.Pd, y.c_exp = x.R, x.T, x.c_t, x.Pd, x.c_exp
+        y.b = b
+        y.d = solver.basis.w_exp(b) - self.mean
+        y.RP = torch.addmv(x.RP.view(-1), RD.view(3 * N_LANDMARKS, -1), b - x.b).view(3, N_LANDMARKS)
+        return self._finish(y, y.RP + y.T[:, None], frame)
 
     def result(self, x: HeldIdentityPoint, w_id: np.ndarray, source: str) -> FaceFit:
         """The :class:`FaceFit` of a solved point (``w_id`` as the float64 array the fit reports)."""
         w = x.d + self.mean
         bs = None
-        if self.names is not None:
+        if self.expressions is not None:
+            bs = dict(zip(self.names, self.expressions.basis.full(x.b).tolist()))
+        elif self.names is not None:
             bs = dict(zip(self.names, torch.mv(self.blend, w).clamp_(0.0, 1.0).tolist()))
         n = self.n
         # One conversion to float64 numpy for T, w_exp and the landmarks (each is a tensor op otherwise).
@@ -664,6 +725,7 @@ class _FrameState:
     w_exp: Tensor
     landmarks: Tensor
     prior: Tensor | None
+    b: Tensor | None = None     # the blendshape solver's weights (its channels), when it is used
 
 
 def fit_frames(model: BilinearFaceModel, landmarks: Sequence, camera: Camera | None,
@@ -757,7 +819,15 @@ class FaceTracker:
         K = torch.as_tensor(self.camera.K, dtype=torch.float32)
         self._energy = FaceFitEnergy(self.model, K, self.config)
         self._exp_basis = self.model.landmark_exp_basis(self.w_id_)
-        self._problem = HeldIdentityProblem(self._energy, self._exp_basis)
+        self._blendshapes = None
+        m, ec = self.model, self.config.expression
+        if self.config.expressions == "blendshapes" and m.expression_names is not None and m.expression_factor is not None:
+            try:
+                active = observable_channels(m.expression_names, ec.include, ec.exclude)
+            except ValueError as exc:
+                raise InputError("expression channels", str(exc)) from None
+            self._blendshapes = BlendshapeSolver(BlendshapeBasis(m, self.w_id_, active), ec)
+        self._problem = HeldIdentityProblem(self._energy, self._exp_basis, self._blendshapes)
         self._w_id_np = self.w_id_.double().numpy()
         self._state: _FrameState | HeldIdentityPoint | None = None
         return self
@@ -775,6 +845,8 @@ class FaceTracker:
         cfg, m, e = self.config, self.model, self._energy
         if cfg.jacobian == "analytic":
             return self._track_frame_analytic(lm, tg, source)
+        if self._blendshapes is not None:
+            return self._track_frame_blendshapes_autograd(lm, tg, source)
         with torch.no_grad():  # forward-mode autograd (jacfwd) still works inside
             if self._state is None:
                 pts = (self._exp_basis @ m.exp_mean).reshape(N_LANDMARKS, 3)
@@ -800,14 +872,57 @@ class FaceTracker:
             if prev is None:
                 pts = (self._exp_basis @ self.model.exp_mean).reshape(N_LANDMARKS, 3)
                 T0 = tg.clone() if tg is not None else initial_translation(pts, lm, self._energy.K)
-                x = prob.point(torch.eye(3), T0, self.model.exp_mean.clone(), frame)
+                if self._blendshapes is None:
+                    x = prob.point(torch.eye(3), T0, self.model.exp_mean.clone(), frame)
+                else:   # from the neutral face: all weights 0
+                    x = prob.blendshape_point(torch.eye(3), T0, torch.zeros(self._blendshapes.basis.k), frame)
                 rounds, iters = cfg.cold_start_rounds, cfg.iterations
             else:
                 x = prob.moved_to(prev, frame)
                 rounds, iters = cfg.rounds, cfg.tracking_iterations
-            x = prob.solve(x, frame, rounds, iters)
+            x = prob.solve(x, frame, rounds, iters, None if prev is None else prev.b)
             self._state = x
             return prob.result(x, self._w_id_np.copy(), source)
+
+    def _track_frame_blendshapes_autograd(self, lm: Tensor, tg: Tensor | None, source: str) -> FaceFit:
+        """The blendshape tracker with autograd Jacobians: the reference of :meth:`_track_frame_analytic`
+        (same rounds: Huber weights at the current point, the (R, T) block by LM, one box-QP step of b)."""
+        from hcap.face.expressions import ExpressionEnergy
+
+        cfg, e, solver = self.config, self._energy, self._blendshapes
+        basis = solver.basis
+        energy_b = ExpressionEnergy(basis, e.K, cfg.expression, e.rw)
+        n2 = 2 * N_LANDMARKS
+        with torch.no_grad():
+            prev = self._state
+            if prev is None:
+                b = torch.zeros(basis.k)
+                pts = basis.X0.T
+                R, T = torch.eye(3), (tg.clone() if tg is not None else initial_translation(pts, lm, e.K))
+                rounds, iters, b_prev = cfg.cold_start_rounds, cfg.iterations, None
+            else:
+                R, T, b, b_prev = prev.R, prev.T, prev.b, prev.b
+                rounds, iters = cfg.rounds, cfg.tracking_iterations
+            for _ in range(rounds):
+                pts = (basis.X0 + torch.matmul(basis.D, b)).T
+                w = huber_weights((project(pts @ R.T + T, e.K) - lm).norm(dim=1), cfg.expression.huber_px)
+                sw = w.sqrt()[:, None]
+
+                def residual(x, pts=pts, sw=sw):
+                    r = (e.reprojection(x[0], x[1], pts, lm).view(N_LANDMARKS, 2) * sw).view(-1)
+                    return torch.cat([r, e.translation_prior(x[1], tg)])
+
+                (R, T), _ = levenberg_marquardt(lambda x: autograd_linearization(residual, _retract_pose, x, 6),
+                                                lambda x: (r := residual(x)) @ r, (R, T), _retract_pose, iters,
+                                                cfg.damping)
+                res_b = lambda bb: energy_b.residuals(bb, R, T, lm, None, w)[:n2]  # noqa: E731
+                J = torch.func.jacfwd(res_b)(b)
+                # The fast path orders the residual u of the 68 points, then v: the QP does not care.
+                b = solver.step(b, J, res_b(b), b_prev)
+            self._state = s = _FrameState(R, T, basis.w_exp(b), lm, tg, b)
+            fit = _result(self.model, e, self.w_id_, s, source, self._exp_basis)
+            fit.blendshapes = dict(zip(basis.names, basis.full(b).tolist()))
+            return fit
 
     def track(self, landmarks: Sequence, translation_priors: Sequence | None = None) -> list[FaceFit]:
         """Fit every frame in order (call :meth:`fit` first, or it is called on this sequence)."""

@@ -86,10 +86,12 @@ class SimConfig:
     # Flash light at the spot centre in units of the scene light: a fully lit frame saturates the
     # centre, a partially lit one does not (sub-frame timing needs unsaturated lit pixels).
     flash_strength: float = 1.5
-    # Chessboard: 9x6 inner corners of 60 mm squares (0.6 m x 0.42 m): big enough to be found by the
-    # Kinect's 640x480 camera at 3 m (10 px squares) and inside the long-focus view.
-    board: tuple[int, int] = (9, 6)
-    square_m: float = 0.06
+    # Chessboard: 5x4 inner corners of 50 mm squares (corners over 0.20 m x 0.15 m): inside the
+    # long-focus view at 2.2-3.4 m (0.25-0.39 m wide there), and big enough to be found by the Kinect's
+    # 640x480 camera (9 px squares at 3 m).  A board the Kinect reads well (9x6 of 60 mm) does not fit
+    # a face-framing view at any distance the Kinect still resolves it.
+    board: tuple[int, int] = (5, 4)
+    square_m: float = 0.05
     n_boards: int = 10
     # Give the calibration the Kinect's factory intrinsics (OpenNI's 525 px at 640x480), as Kinect
     # rigs do: from 10 px squares at 3 m its own Zhang fit is off by ~1 % in focal length, which
@@ -424,6 +426,27 @@ def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
+def _triangle_ids(uv: np.ndarray, z: np.ndarray, tri: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(H, W) int32 index of the triangle seen at each pixel (-1: none): the painter's algorithm,
+    triangles drawn far to near by their mean depth with OpenCV's filled polygons (1/16 px vertex
+    precision).  A long-focus face covers ~10^5 pixels, where the z-buffer rasteriser of
+    :func:`hcap.synthetic.depth.rasterize_depth` (per-pixel candidates in numpy) takes seconds a
+    frame; for one closed head whose triangles are small against its depth relief the draw order
+    by mean depth is what a z-buffer gives.  Triangles behind the camera are dropped."""
+    import cv2
+
+    W, H = size
+    ids = np.full((H, W), -1, np.int32)
+    ok = (z[tri] > 0.05).all(1)
+    pts = np.round(uv[tri] * 16).astype(np.int32)           # (F, 3, 2), 4 fractional bits
+    lo, hi = pts.min(1), pts.max(1)
+    ok &= (hi[:, 0] >= 0) & (hi[:, 1] >= 0) & (lo[:, 0] < W * 16) & (lo[:, 1] < H * 16)
+    order = np.flatnonzero(ok)[np.argsort(-z[tri[ok]].mean(1))]
+    for t in order.tolist():
+        cv2.fillConvexPoly(ids, pts[t], t, lineType=cv2.LINE_8, shift=4)
+    return ids
+
+
 def render_face(world: World, texture: FaceTexture, R: np.ndarray, T: np.ndarray, w_exp: np.ndarray,
                 background: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Render the face (pose R, T in colour-camera space, expression w_exp) over ``background``.
@@ -431,23 +454,21 @@ def render_face(world: World, texture: FaceTexture, R: np.ndarray, T: np.ndarray
     Returns the BGR float32 image (H, W, 3) in [0, 255] (before flash and noise) and the
     camera-space vertices (V, 3).
     """
-    from hcap.synthetic.depth import rasterize_depth
-
     face, cam = world.face, world.color_camera
     with torch.no_grad():
         v = face(torch.from_numpy(world.w_id.astype(np.float32))[None],
                  torch.from_numpy(np.asarray(w_exp, np.float32))[None])[0].double().numpy()
     vc = v @ R.T + T
     tri = face.triangles.numpy()
-    ras = rasterize_depth(vc, tri, cam)
-    img = background.copy()
-    ys, xs = np.nonzero(ras.face_id >= 0)
-    if len(ys) == 0:
-        return img, vc
-    fid = ras.face_id[ys, xs]
     uv = np.empty((len(vc), 2))
     uv[:, 0] = cam.fx * vc[:, 0] / vc[:, 2] + cam.cx
     uv[:, 1] = cam.fy * vc[:, 1] / vc[:, 2] + cam.cy
+    face_id = _triangle_ids(uv, vc[:, 2], tri, cam.size)
+    img = background.copy()
+    ys, xs = np.nonzero(face_id >= 0)
+    if len(ys) == 0:
+        return img, vc
+    fid = face_id[ys, xs]
     a, b, c = (uv[tri[fid, k]] for k in range(3))
     area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
     area = np.where(np.abs(area) > 1e-12, area, 1e-12)

@@ -1,0 +1,288 @@
+"""Blendshape weights from 68 landmarks: a bounded, sparse, smooth and robust expression solver.
+
+With the identity held, a face of the default model is its neutral plus a weighted sum of the
+ARKit blendshapes (the expression factor's rows are the neutral and each shape at weight 1), so the
+landmarks are affine in the blendshape weights b:
+
+    X(b) = X₀ + D b,        w_exp(b) = u₀ + Mᵀ b      (u₀ the neutral's row, M the shapes' rows − u₀)
+
+The energy of one frame (an ``nn.Module``, :class:`ExpressionEnergy`) over the *observable* channels:
+
+    E(b) = Σ_k ω_k ‖Π(R·X_k(b) + T) − p_k‖² / 68  +  λ_s ‖b − b_prev‖²  +  λ_2 ‖b‖²  +  λ_1 Σ b,
+    0 ≤ b ≤ 1
+
+* bounded: the weights are what rigs and ARKit consumers accept, [0, 1], as constraints (a box QP),
+  not a clamp after the fact;
+* sparse: λ_1 Σ b is the L1 norm on the box (b ≥ 0): a channel the landmarks do not ask for stays
+  exactly 0 instead of taking up noise;
+* smooth: λ_s ‖b − b_prev‖² ties a tracked frame to the previous one (the face's E_smooth, as the
+  body has one);
+* robust: the point weights ω_k are Huber's IRLS weights of the current point distances (1 within
+  ``huber_px``, ``huber_px / d`` beyond), recomputed every round, so one bad landmark pulls linearly,
+  not quadratically;
+* observable: channels 68 landmarks cannot see (:data:`UNOBSERVABLE`: gaze, cheek puff, tongue, ...)
+  are not unknowns at all and stay 0, unless :class:`ExpressionConfig` ``include`` names them.
+
+One Gauss–Newton step linearises the perspective division (the points are affine in b, only Π is
+not) and the box QP ``min ½ bᵀHb + qᵀb, 0 ≤ b ≤ 1`` is solved by :func:`solve_box_qp` (projected
+Newton on the free set, monotone by backtracking).  Its closed-form Jacobian is tested against
+``torch.func.jacfwd`` of :meth:`ExpressionEnergy.residuals`.  :class:`hcap.face.fitting.FaceTracker`
+composes it with the (R, T) block (``FitConfig.expressions = "blendshapes"``, the default).
+
+Example:
+    >>> from hcap.face.model import BilinearFaceModel
+    >>> m = BilinearFaceModel.load("default")
+    >>> mask = observable_channels(m.expression_names)
+    >>> int(mask.sum()), bool(mask[m.expression_names.index("tongueOut")])
+    (38, False)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+N_POINTS = 68
+
+#: ARKit channels the 68 iBUG landmarks cannot see, with the reason; they stay 0 by default.
+UNOBSERVABLE: dict[str, str] = {
+    **{f"eyeLook{d}{s}": "gaze: the 68 points have no pupils (the lids' share of it reads as blink/wide)"
+       for d in ("Down", "In", "Out", "Up") for s in ("Left", "Right")},
+    "cheekPuff": "bulges along the view axis; across the image it moves the lip corners by < 3 mm",
+    "cheekSquintLeft": "moves only jaw-line contour points, the detector's least certain ones, by < 4 mm",
+    "cheekSquintRight": "moves only jaw-line contour points, the detector's least certain ones, by < 4 mm",
+    "jawForward": "moves the chin along the view axis (1.5 mm across the image)",
+    "mouthClose": "a corrective for jawOpen (lips closed with the jaw open); alone it is jawOpen reversed",
+    "tongueOut": "no landmark is on the tongue",
+}
+
+
+def observable_channels(names: Sequence[str], include: Sequence[str] = (), exclude: Sequence[str] = ()) -> np.ndarray:
+    """(len(names),) bool: the channels solved for, i.e. all but :data:`UNOBSERVABLE`, plus ``include``,
+    minus ``exclude``.  Unknown names in ``include`` / ``exclude`` raise ValueError."""
+    names = list(names)
+    for n in (*include, *exclude):
+        if n not in names:
+            raise ValueError(f"unknown blendshape {n!r} (the model has {len(names)}: {', '.join(names[:4])}, ...)")
+    return np.array([(n not in UNOBSERVABLE or n in include) and n not in exclude for n in names])
+
+
+@dataclass
+class ExpressionConfig:
+    """Weights of the blendshape solver (relative to the mean squared pixel error over the 68 points)."""
+
+    # Temporal term λ_s ‖b − b_prev‖²: 0.1 change of a weight costs 0.1·(0.1)² = 1e-3 px², about what a
+    # 0.1 weight of a small channel (browDown: ~3 px rms at 300 px faces) explains; keeps the weights'
+    # frame-to-frame change within 2x the truth's on the demo with the detector's landmarks.
+    lambda_smooth: float = 3.0
+    # L1 (sparsity) λ_1 Σ b: a channel must lower the squared error by this much per unit weight to
+    # leave 0; set for detector noise of a few pixels at 250-400 px faces.
+    lambda_sparse: float = 1.0
+    # Ridge λ_2 ‖b‖²: keeps the QP strictly convex when channels are nearly collinear (smile vs dimple).
+    lambda_l2: float = 0.01
+    # Huber threshold of a landmark's distance (px): beyond it the point's weight falls as huber_px / d.
+    huber_px: float = 4.0
+    # Projected-Newton iterations of the box QP (the active set settles in 2-4).
+    qp_iterations: int = 8
+    # Channels solved in addition to / removed from the observable set (ARKit names).
+    include: tuple[str, ...] = ()
+    exclude: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if min(self.lambda_smooth, self.lambda_sparse, self.lambda_l2) < 0:
+            raise ValueError("the expression solver's λ weights must be non-negative")
+        if not self.huber_px > 0:
+            raise ValueError(f"huber_px must be positive, got {self.huber_px}")
+        if self.qp_iterations < 1:
+            raise ValueError("qp_iterations must be at least 1")
+        self.include, self.exclude = tuple(self.include), tuple(self.exclude)
+
+
+# -- the blendshape basis of one identity -----------------------------------------------------------
+class BlendshapeBasis:
+    """The landmarks of one identity as an affine function of the blendshape weights.
+
+    ``X0`` (3, 68) the neutral's landmarks (channel-major), ``D`` (3, 68, k) each solved channel's
+    landmark displacement at weight 1, ``active`` (n_names,) bool the solved channels, ``u0``
+    (n_exp,) and ``M`` (k, n_exp) with w_exp(b) = u0 + Mᵀ b.
+
+    Args:
+        model: a :class:`hcap.face.model.BilinearFaceModel` with named blendshapes.
+        w_id: (n_id,) the held identity.
+        active: (n_names,) bool mask of the channels to solve (default :func:`observable_channels`).
+    """
+
+    def __init__(self, model, w_id: Tensor, active: np.ndarray | None = None):
+        if model.expression_factor is None or model.expression_names is None:
+            raise ValueError("the blendshape solver needs a face model with named blendshapes")
+        U = model.expression_factor.double()                                      # (1 + n_names, n_exp)
+        self.names = list(model.expression_names)
+        self.active = observable_channels(self.names) if active is None else np.asarray(active, bool)
+        if self.active.shape != (len(self.names),):
+            raise ValueError(f"active must be ({len(self.names)},) bool, got {self.active.shape}")
+        idx = torch.from_numpy(np.flatnonzero(self.active))
+        self.index = idx
+        B = model.landmark_exp_basis(torch.as_tensor(w_id, dtype=torch.float32).reshape(-1)).double()  # (204, n_exp)
+        self.u0 = U[0].float()
+        self.M = (U[1:][idx] - U[0]).float()                                      # (k, n_exp)
+        X0 = (B @ U[0]).reshape(N_POINTS, 3)
+        D = (B @ (U[1:][idx] - U[0]).T).reshape(N_POINTS, 3, len(idx))
+        self.X0 = X0.T.float().contiguous()                                       # (3, 68)
+        self.D = D.permute(1, 0, 2).float().contiguous()                          # (3, 68, k)
+        self.D_flat = self.D.view(3, -1)
+        self.k = len(idx)
+
+    def w_exp(self, b: Tensor) -> Tensor:
+        """Expression weights (n_exp,) of the solved channels' weights b (k,)."""
+        return torch.addmv(self.u0, self.M.T, b)
+
+    def full(self, b: Tensor) -> Tensor:
+        """All channels' weights (n_names,): b at the solved ones, 0 elsewhere."""
+        out = torch.zeros(len(self.names), dtype=b.dtype)
+        out[self.index] = b
+        return out
+
+    def from_w_exp(self, w_exp: Tensor, factor: Tensor) -> Tensor:
+        """The solved channels' weights (k,) of a w_exp (its coefficients over the expression factor's
+        rows, clamped to [0, 1]): a warm start from a fit made without this solver."""
+        return (factor[1:] @ w_exp)[self.index].clamp(0.0, 1.0)
+
+
+# -- the energy ------------------------------------------------------------------------------------
+class ExpressionEnergy(nn.Module):
+    """E(b) of one frame as a module (the reference the closed-form solver is tested against).
+
+    ``residuals(b, R, T, landmarks, b_prev, point_weights)`` is the stacked vector of the smooth part
+    (reprojection, temporal, ridge) whose squared norm plus λ_1 Σ b is ``forward``.
+    """
+
+    def __init__(self, basis: BlendshapeBasis, K: Tensor, config: ExpressionConfig, rw: float = 1 / math.sqrt(N_POINTS)):
+        super().__init__()
+        self.basis, self.config, self.rw = basis, config, rw
+        self.register_buffer("K", torch.as_tensor(K, dtype=torch.float32).reshape(3, 3))
+
+    def residuals(self, b: Tensor, R: Tensor, T: Tensor, landmarks: Tensor, b_prev: Tensor | None = None,
+                  point_weights: Tensor | None = None) -> Tensor:
+        X = self.basis.X0 + torch.matmul(self.basis.D, b)             # (3, 68)
+        C = R @ X + T[:, None]
+        uv = C[:2] / C[2:3] * self.K.diagonal()[:2, None] + self.K[:2, 2:3]
+        r = (uv - landmarks.T) * self.rw                                          # (2, 68)
+        if point_weights is not None:
+            r = r * point_weights.sqrt()
+        parts = [r.reshape(-1), math.sqrt(self.config.lambda_l2) * b]
+        if b_prev is not None and self.config.lambda_smooth > 0:
+            parts.append(math.sqrt(self.config.lambda_smooth) * (b - b_prev))
+        return torch.cat(parts)
+
+    def forward(self, b: Tensor, R: Tensor, T: Tensor, landmarks: Tensor, b_prev: Tensor | None = None,
+                point_weights: Tensor | None = None) -> Tensor:
+        r = self.residuals(b, R, T, landmarks, b_prev, point_weights)
+        return r @ r + self.config.lambda_sparse * b.sum()
+
+
+def huber_weights(distances: Tensor, delta: float) -> Tensor:
+    """IRLS weights of Huber's loss for point distances (N,): 1 within ``delta``, delta / d beyond.
+
+    Example:
+        >>> huber_weights(torch.tensor([1.0, 8.0]), 4.0).tolist()
+        [1.0, 0.5]
+    """
+    return (delta / distances.clamp_min(1e-12)).clamp_(max=1.0)
+
+
+# -- the box QP ------------------------------------------------------------------------------------
+def solve_box_qp(H: Tensor, q: Tensor, x0: Tensor, lo: float = 0.0, hi: float = 1.0, iterations: int = 8) -> Tensor:
+    """argmin ½ xᵀHx + qᵀx subject to lo ≤ x ≤ hi (H (n, n) symmetric positive definite).
+
+    Projected Newton (Bertsekas): the variables at a bound whose gradient pushes outwards are held,
+    the Newton step is taken on the others, the result projected onto the box, halved until the
+    objective does not rise.  Exact once the active set is right (2-4 iterations here).  In float64
+    numpy: the problem is ~40 unknowns, where torch's per-op cost (masked indexing ~20 µs) dominates.
+
+    Example:
+        >>> H = torch.eye(2); q = torch.tensor([-2.0, 0.5])      # unconstrained optimum (2, -0.5)
+        >>> solve_box_qp(H, q, torch.zeros(2)).tolist()
+        [1.0, 0.0]
+    """
+    Hn, qn = H.detach().double().numpy(), q.detach().double().numpy()
+    x = np.minimum(np.maximum(x0.detach().double().numpy(), lo), hi)
+    grad = Hn @ x + qn
+    f = float(x @ (0.5 * (grad + qn)))
+    for _ in range(iterations):
+        held = ((x <= lo) & (grad > 0)) | ((x >= hi) & (grad < 0))
+        free = ~held
+        if not free.any():
+            break
+        try:
+            step_f = np.linalg.solve(Hn[free][:, free], -grad[free])
+        except np.linalg.LinAlgError:
+            break
+        step = np.zeros_like(x)
+        step[free] = step_f
+        xn = x + step
+        if lo <= xn.min() and xn.max() <= hi:     # inside the box: the exact minimiser with `held` fixed
+            gn = Hn @ xn + qn
+            if (gn[held & (x <= lo)] >= 0).all() and (gn[held & (x >= hi)] <= 0).all():
+                return torch.from_numpy(xn).to(q.dtype)   # KKT: every held gradient points outwards
+            x, grad, f = xn, gn, float(xn @ (0.5 * (gn + qn)))
+            continue
+        alpha, accepted = 1.0, False
+        for _try in range(6):
+            xn = np.minimum(np.maximum(x + alpha * step, lo), hi)
+            gn = Hn @ xn + qn
+            fn = float(xn @ (0.5 * (gn + qn)))
+            if fn <= f + 1e-15:
+                accepted = True
+                break
+            alpha *= 0.5
+        if not accepted:
+            break
+        x, grad, f = xn, gn, fn
+    return torch.from_numpy(x).to(q.dtype)
+
+
+# -- the solver ------------------------------------------------------------------------------------
+class BlendshapeSolver:
+    """One Gauss–Newton step of :class:`ExpressionEnergy` in closed form, solved as a box QP.
+
+    Works on camera-space quantities a tracker already has (channel-major, as in
+    :class:`hcap.face.fitting.HeldIdentityProblem`): the rotation R, ``iz`` (68,) = 1 / C_z, ``xy``
+    (2, 68) = C_xy / C_z and the weighted residual ``r`` (136,) = ω^½·rw·(Π(C) − p) (u of the 68 points,
+    then v), with ``f2w`` (2, 68) = ω^½·rw·(fx, fy) per point.
+
+    Args:
+        basis: the identity's :class:`BlendshapeBasis`.
+        config: the weights.
+    """
+
+    def __init__(self, basis: BlendshapeBasis, config: ExpressionConfig):
+        self.basis, self.config = basis, config
+        k = basis.k
+        self.ridge = config.lambda_l2 * torch.eye(k)
+        self.ridge_smooth = (config.lambda_l2 + config.lambda_smooth) * torch.eye(k)
+        self.half_l1 = torch.full((k,), 0.5 * config.lambda_sparse)
+
+    def jacobian(self, R: Tensor, iz: Tensor, xy: Tensor, f2w: Tensor) -> tuple[Tensor, Tensor]:
+        """(J (136, k), R·D (3, 68, k)): d r / d b of the reprojection rows."""
+        RD = torch.mm(R, self.basis.D_flat).view(3, N_POINTS, self.basis.k)
+        fi = (f2w * iz).unsqueeze(-1)
+        J = (fi * torch.addcmul(RD[:2], xy.unsqueeze(-1), RD[2:3], value=-1.0)).view(2 * N_POINTS, -1)
+        return J, RD
+
+    def step(self, b: Tensor, J: Tensor, r: Tensor, b_prev: Tensor | None) -> Tensor:
+        """The weights minimising the linearised energy at b (k,) with reprojection Jacobian J and residual r."""
+        Jt = J.T
+        JtJ = Jt @ J
+        # ‖r + J (x − b)‖² + λ_2‖x‖² + λ_s‖x − b_prev‖² + λ_1 Σx = xᵀHx + 2 qᵀx + const.
+        q = torch.addmv(self.half_l1, Jt, r) - JtJ @ b
+        if b_prev is not None and self.config.lambda_smooth > 0:
+            H = JtJ + self.ridge_smooth
+            q = q - self.config.lambda_smooth * b_prev
+        else:
+            H = JtJ + self.ridge
+        return solve_box_qp(H, q, b, 0.0, 1.0, self.config.qp_iterations)
