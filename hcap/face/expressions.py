@@ -76,12 +76,13 @@ def observable_channels(names: Sequence[str], include: Sequence[str] = (), exclu
 class ExpressionConfig:
     """Weights of the blendshape solver (relative to the mean squared pixel error over the 68 points)."""
 
-    # Temporal term λ_s ‖b − b_prev‖²: 0.1 change of a weight costs 0.1·(0.1)² = 1e-3 px², about what a
-    # 0.1 weight of a small channel (browDown: ~3 px rms at 300 px faces) explains; keeps the weights'
-    # frame-to-frame change within 2x the truth's on the demo with the detector's landmarks.
+    # Temporal term λ_s ‖b − b_prev‖²: on 90 simulated frames with 1 px landmark noise (tests), 0.1 / 1 / 3 / 10
+    # give a jitter of 12 / 3.4 / 1.9 / 1.4x the truth's and a mean r of 0.93 / 0.97 / 0.94 / 0.93 (a blink
+    # lasts ~4 frames: stronger smoothing starts to flatten it).
     lambda_smooth: float = 3.0
-    # L1 (sparsity) λ_1 Σ b: a channel must lower the squared error by this much per unit weight to
-    # leave 0; set for detector noise of a few pixels at 250-400 px faces.
+    # L1 (sparsity) λ_1 Σ b, in the mean squared pixel error: on the same frames 0.02 / 0.5 / 1 / 2 leave a
+    # mean weight of 0.048 / 0.012 / 0.006 / 0.004 on the channels that are 0 in the truth; at 2 the
+    # smallest true channels (mouthStretch) are shrunk to r 0.33.
     lambda_sparse: float = 1.0
     # Ridge λ_2 ‖b‖²: keeps the QP strictly convex when channels are nearly collinear (smile vs dimple).
     lambda_l2: float = 0.01
