@@ -221,3 +221,64 @@ def rotation_error_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
     Rb = np.asarray(Rb, dtype=np.float64)
     c = (np.trace(np.swapaxes(Ra, -1, -2) @ Rb, axis1=-2, axis2=-1) - 1.0) / 2.0
     return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+# -- the world frame and the face on the head --------------------------------------------------
+def world_from_camera(up: np.ndarray, height_hint_m: float | None = None, floor=None) -> np.ndarray:
+    """(4, 4) rigid map from depth-camera space to a Y-up world: y along the floor's normal, z
+    towards the camera (horizontal), the origin on the floor below the camera (or at the camera when
+    there is no floor).  BVH and glTF consumers expect Y up.
+
+    Example:
+        >>> M = world_from_camera(np.array([0.0, -1.0, 0.0]))
+        >>> (M[:3, :3] @ [0.0, -1.0, 0.0]).round(6).tolist(), (M[:3, :3] @ [0.0, 0.0, 1.0]).round(6).tolist()
+        ([0.0, 1.0, 0.0], [0.0, 0.0, -1.0])
+    """
+    y = np.asarray(up, dtype=np.float64)
+    y = y / np.linalg.norm(y)
+    fwd = np.array([0.0, 0.0, 1.0])
+    z = -(fwd - (fwd @ y) * y)
+    if np.linalg.norm(z) < 1e-6:
+        z = np.array([0.0, 1.0, 0.0]) - y[1] * y
+    z /= np.linalg.norm(z)
+    x = np.cross(y, z)
+    M = np.eye(4)
+    M[:3, :3] = np.stack([x, y, z])
+    if floor is not None:
+        # The camera centre (origin) is floor.offset above the plane n·x + d = 0.
+        M[:3, 3] = [0.0, float(floor.offset), 0.0]
+    elif height_hint_m is not None:
+        M[:3, 3] = [0.0, float(height_hint_m), 0.0]
+    return M
+
+
+def world_poses(body, q_camera: np.ndarray, world_from_cam: np.ndarray) -> np.ndarray:
+    """Poses (F, D) re-expressed from depth-camera space in the world frame (only the root changes)."""
+    from hcap.body.lbs import pose_in_camera
+
+    return pose_in_camera(q_camera, body.rest_joints[0].double().numpy(), world_from_cam)
+
+
+def face_in_head(body, q: np.ndarray, face_rotation: np.ndarray, face_translation: np.ndarray, valid: np.ndarray,
+                 depth_from_color: np.ndarray, head: str = "Head") -> np.ndarray:
+    """(4, 4) the face model's placement in the head joint's frame: the face axes turned by
+    :data:`FACE_TO_HEAD`, at the median over the ``valid`` frames of where the fitted face (colour
+    camera, axis-angle ``face_rotation`` (F, 3) and ``face_translation`` (F, 3)) sits in the head of
+    the body poses ``q`` (F, D) (depth-camera space)."""
+    from scipy.spatial.transform import Rotation
+
+    from hcap.body.lbs import axis_angle_to_matrix, forward_kinematics, split_pose
+
+    with torch.no_grad():
+        tq, aa = split_pose(torch.from_numpy(q), body.num_joints)
+        Gh = forward_kinematics(axis_angle_to_matrix(aa), body.rest_joints.double(), body.parents,
+                                tq)[:, body.joint_index(head)].numpy()
+    F = len(q)
+    M_color = np.tile(np.eye(4), (F, 1, 1))
+    M_color[:, :3, :3] = Rotation.from_rotvec(face_rotation).as_matrix()
+    M_color[:, :3, 3] = face_translation
+    fih = np.linalg.inv(Gh) @ depth_from_color @ M_color
+    out = np.eye(4)
+    out[:3, :3] = FACE_TO_HEAD
+    out[:3, 3] = np.median(fih[valid, :3, 3], axis=0)
+    return out

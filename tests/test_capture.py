@@ -10,7 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from hcap.capture import CaptureConfig, capture, face_frame_index, world_from_camera
+from hcap.capture import CaptureConfig, LandmarkTrackConfig, capture, face_frame_index
+from hcap.merge import world_from_camera
 from hcap.cli import main
 from hcap.errors import InputError
 from hcap.session import load_session
@@ -141,7 +142,7 @@ def test_a_resumed_capture_gives_the_uninterrupted_result(tmp_path):
     the frame's state (before, a resumed run's body differed by up to 0.2 rad)."""
     from dataclasses import replace
 
-    from hcap.capture import _state_path
+    from hcap.capture import state_path
 
     session = tmp_path / "session"
     simulate(session, replace(SMALL, depth_size=(320, 240)), progress=False)
@@ -149,7 +150,7 @@ def test_a_resumed_capture_gives_the_uninterrupted_result(tmp_path):
     whole = capture(session, tmp_path / "whole", cfg, resume=False, progress=False, max_frames=10)
     shutil.copytree(tmp_path / "whole", tmp_path / "stopped")
     for k in range(5, 10):
-        _state_path(tmp_path / "stopped", k).unlink()
+        state_path(tmp_path / "stopped", k).unlink()
     res = capture(session, tmp_path / "stopped", cfg, resume=True, progress=False, max_frames=10)
     assert res.summary["resumed_from"] == 5
     assert set(res.params) == set(whole.params)
@@ -172,18 +173,18 @@ def test_scaled_roi_search_finds_the_same_faces_and_boxes_that_fit_as_well(share
     """Re-detection searches a copy of the ROI scaled to the default face size (96 px): on real faces
     (300-W test) it finds the faces the full-resolution search finds, with boxes the landmarks fit
     from as well."""
-    from hcap.capture import _boxes_in_roi
+    from hcap.capture import boxes_in_roi
     from hcap.face.landmarks import LandmarkDetector
     from training.data import read_dataset
 
     det = LandmarkDetector("default")
-    px = CaptureConfig().roi_face_px
+    px = LandmarkTrackConfig().roi_face_px
     found, err, widths = {0: 0, px: 0}, {0: [], px: []}, []
     for a in read_dataset(shared_data("faces68/test"))[:60]:
         img = cv2.imread(str(a.image), cv2.IMREAD_GRAYSCALE)
         roi = det.box_from_points(a.points).astype(np.float32)
         widths.append(roi[2])
-        boxes = {px: _boxes_in_roi(det, img, roi, CaptureConfig(roi_face_px=px)) for px in found}
+        boxes = {px: boxes_in_roi(det, img, roi, LandmarkTrackConfig(roi_face_px=px)) for px in found}
         iod = np.linalg.norm(a.points[36:42].mean(0) - a.points[42:48].mean(0))
         for px, b in boxes.items():
             found[px] += bool(b)
@@ -282,7 +283,7 @@ def test_config_file_mirrors_the_defaults():
 def test_resume_stops_at_a_corrupt_or_incomplete_state_naming_it(tmp_path, caplog):
     import logging
 
-    from hcap.capture import STATE_KEYS, _read_states, _state_path
+    from hcap.capture import STATE_KEYS, read_states, state_path
 
     (tmp_path / ".state").mkdir()
     (tmp_path / ".state" / "run.json").write_text(json.dumps({"signature": "sig"}))
@@ -292,15 +293,15 @@ def test_resume_stops_at_a_corrupt_or_incomplete_state_naming_it(tmp_path, caplo
                 body_sampling=np.array(json.dumps(np.random.default_rng(0).bit_generator.state)),
                 previous_mask=np.zeros((0, 0), bool))
     for k in range(3):
-        np.savez(_state_path(tmp_path, k), **good)
+        np.savez(state_path(tmp_path, k), **good)
 
     def read():
-        return _read_states(tmp_path, 3, "sig", 2, (120, 160))
+        return read_states(tmp_path, 3, "sig", 2, (120, 160))
 
     assert len(read()) == 3
     assert set(read()[0]) == set(good)
-    bad = _state_path(tmp_path, 1)
-    truncated = _state_path(tmp_path, 0).read_bytes()[:60]
+    bad = state_path(tmp_path, 1)
+    truncated = state_path(tmp_path, 0).read_bytes()[:60]
     incomplete = {k: v for k, v in good.items() if k != "q_track"}
     for write, problem in ((lambda: bad.write_bytes(truncated), "not a readable .npz"),
                            (lambda: np.savez(bad, **incomplete), "missing q_track"),

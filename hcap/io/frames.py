@@ -277,3 +277,29 @@ def open_depth(path: str | os.PathLike, scale_m: float = 0.001, fps: float | Non
     """Open a folder of uint16 depth images (millimetres by default)."""
     ts = read_timestamps_csv(timestamps) if timestamps else None
     return DepthFolder(path, scale_m=scale_m, fps=fps, timestamps=ts)
+
+
+class FaceFrames:
+    """Random-ish access to a face recording for non-decreasing frame indices (decodes forward)."""
+
+    def __init__(self, source):
+        self.source = source
+        self._it = iter(source)
+        self._frame = None
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def get(self, index: int):
+        """The image of frame ``index`` (None outside the recording)."""
+        if index < 0 or index >= len(self.source):
+            return None
+        if self._frame is not None and self._frame.index > index:
+            self._it = iter(self.source)  # went back (resume): start again
+            self._frame = None
+        while self._frame is None or self._frame.index < index:
+            try:
+                self._frame = next(self._it)
+            except StopIteration:
+                return None
+        return self._frame.image

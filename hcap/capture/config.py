@@ -1,0 +1,67 @@
+"""Settings of ``hcap capture`` (``configs/capture.toml`` is generated from these defaults)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from hcap.body.tracking import TrackConfig
+from hcap.face.fitting import FitConfig
+
+
+@dataclass
+class LandmarkTrackConfig:
+    """How capture tracks the 68 landmarks through the face video, checked against the depth head."""
+
+    # A tracked shape is kept while its similarity-aligned residual to the mean shape stays below
+    # this: a correct shape of a head turned 30 degrees scores up to ~0.25 on simulated sessions.
+    max_residual: float = 0.25
+    # ... and while its centre stays within this many face sizes of the mean face placed at the depth
+    # head centre (good to a few cm, a fifth of a face) ...
+    max_offset: float = 0.35
+    # ... at a size within this factor of that face's: a shape that drifted off the head is lost.
+    max_scale: float = 1.4
+    # Grey-level standard deviation the landmarks' region must show: a blank wall has ~2, a face > 15.
+    min_face_contrast: float = 8.0
+    # Also re-detect every this many frames (0: only when the tracked shape is lost).
+    redetect_every: int = 0
+    # Re-detection runs the model's face detector in the ROI grown this many times (0: ROI box only).
+    roi_search: float = 3.0
+    # ... on a copy scaled so the expected face is this many pixels wide (0: full resolution): above
+    # the HOG detector's 80 px window, and a search costs a third of one at full size.
+    roi_face_px: float = 96.0
+
+
+@dataclass
+class CaptureConfig:
+    """Settings of ``hcap capture``; every stage's own settings are reachable as a nested table."""
+
+    face_model: str = "default"          # "default", "ict:PATH", "facewarehouse:PATH" or a model .npz
+    body_model: str = "default"          # "default" or a body .npz (hcap body import)
+    landmark_model: str = "default"      # "default" or an exported landmark .onnx
+    pose_prior: str = "default"          # the CMU pose prior of E_prior; "" for none
+    # The landmark tracking through the face video ([landmarks] in TOML).
+    landmarks: LandmarkTrackConfig = field(default_factory=LandmarkTrackConfig)
+    # A face fit whose reprojection RMSE exceeds this (pixels) is treated as lost.
+    face_max_rmse_px: float = 6.0
+    # Refits with the depth prior re-placed by the fitted rotation: the default model's origin lies
+    # far from its head centre, so the prior's point depends on R (3 refits: 11 -> 4.5 degrees).
+    prior_refits: int = 3
+    # Also fit every face without the depth prior (colour only), for the method's comparison.
+    compare_color_only: bool = False
+    # The face fit's weights and solver ([face_fit] in TOML: hcap.face.fitting.FitConfig).
+    face_fit: FitConfig = field(default_factory=FitConfig)
+    # The body tracker's weights, depth preprocessing and solver ([body] in TOML:
+    # hcap.body.tracking.TrackConfig).
+    body: TrackConfig = field(default_factory=TrackConfig)
+    # Segment the depth frames in a worker process ahead of the body fit (the same segments; ~10 %
+    # faster than a thread, whose segmenting holds the GIL against the fit's small torch ops).
+    prefetch_depth: bool = True
+    # Limb re-seeding on every frame (the first frame is always re-seeded): a better body (demo
+    # 57 -> 46 mm) at ~100 ms a try, ~30 % slower capture.
+    body_reseed: bool = False
+    # The take's body poses smoothed over time before the merge (Gaussian, frames; 0: off).
+    body_smoothing_frames: float = 1.0
+    # Write the overlay videos (face landmarks + model on the face video, body model on depth).
+    overlays: bool = True
+    # onnxruntime threads of the landmark detector.
+    threads: int = 1

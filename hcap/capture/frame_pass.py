@@ -1,0 +1,125 @@
+"""Capture's first pass, per depth frame: the person and head centre in depth, the body fit, and the
+landmarks of the face frame closest in time (checkpointed frame by frame in ``OUT/.state``)."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from hcap.body.depth import FloorPlane, face_translation_prior, previous_person, segment_take
+from hcap.camera import Camera, Rig
+from hcap.capture.landmarks import HeadGuidedLandmarks
+from hcap.capture.state import state_path
+from hcap.io.frames import FaceFrames
+from hcap.capture.timing import StageTimer
+from hcap.face.landmarks import to_gray_u8
+from hcap.io import save_npz_atomic
+from hcap.merge import FACE_TO_HEAD, global_rotations
+
+log = logging.getLogger(__name__)
+
+#: The per-frame stages of pass 1, timed frame by frame (params.npz ``frame_seconds``).
+FRAME_STAGES = ("depth: person + head", "body fit", "decode face", "landmarks")
+
+
+@dataclass
+class HeadInColor:
+    """What places the mean face at the depth head in the colour camera: the face model's head
+    centre ``c_face`` (3,) and mean landmarks ``landmarks3`` (68, 3), the rig, the body's head joint."""
+
+    c_face: np.ndarray
+    landmarks3: np.ndarray
+    rig: Rig
+    head_joint: int
+
+    def guess(self, body, q: np.ndarray, P_depth: np.ndarray, have_person: bool):
+        """(T_g, R_guess, expected landmarks or None) of a frame from its body pose and head centre."""
+        T_g = face_translation_prior(P_depth, self.rig) if have_person else np.full(3, np.nan)
+        # The body's head orientation as the colour camera would see it: the ROI's guess of R.
+        if np.all(np.isfinite(q)):
+            G = global_rotations(body, q[None])[0, self.head_joint]
+            R_guess = self.rig.depth_from_color[:3, :3].T @ G @ FACE_TO_HEAD
+        else:
+            R_guess = np.eye(3)
+        expected = None
+        if np.all(np.isfinite(T_g)) and T_g[2] > 0:
+            T_face_g = T_g - R_guess @ self.c_face
+            expected = self.rig.color.project(np.asarray(self.landmarks3) @ R_guess.T + T_face_g)
+        return T_g, R_guess, expected
+
+
+def _body_step(body, body_seq, seg) -> dict:
+    """The body's arrays of a frame's state: its fit, or the last pose held when there is no person."""
+    if seg is not None:
+        fit = body_seq.step(seg)
+        st = dict(q=fit.estimate, q_track=fit.q, body_ok=np.array(True), icp_rms_m=np.array(fit.icp_rms_m))
+    else:
+        # no person: the last pose held (NaN before the first), not counted as a frame
+        nan = np.full(body.pose_dim, np.nan)
+        st = dict(q=nan if body_seq.last_estimate is None else body_seq.last_estimate,
+                  q_track=nan if body_seq.q_prev is None else body_seq.q_prev, body_ok=np.array(False),
+                  icp_rms_m=np.array(np.nan))
+    # (what a resumed run goes on from)
+    st.update({"body_" + k: v for k, v in body_seq.state().items()})
+    st["previous_mask"] = seg.mask if seg is not None else np.zeros((0, 0), bool)
+    return st
+
+
+def depth_frames_of(depth_src, cam_d: Camera, depth_config, states: list[dict], n: int, worker):
+    """The take's depth frames from the first unfinished one, each cut with the previous frame's
+    segment and the floor held once known (in ``worker``'s process when given; the same segments
+    either way).  A resumed run cuts its first frame with the silhouette its last frame saved.
+    Returns the frames' iterator and the floor known so far."""
+    floor, previous = None, None
+    if states and "floor" in states[-1] and np.all(np.isfinite(states[-1]["floor"])):
+        fl = states[-1]["floor"]
+        floor = FloorPlane(fl[:3], float(fl[3]))
+    if states:
+        k = len(states) - 1
+        previous = previous_person(depth_src.files[k], cam_d, depth_config, states[-1]["previous_mask"], k)
+    take = (depth_src.files, cam_d, depth_config, floor, previous, range(len(states), n))
+    return (segment_take(*take) if worker is None else worker.submit(*take)), floor
+
+
+def frame_pass(out: Path, body, body_seq, depth_frames, floor, faces: FaceFrames, f_idx: np.ndarray,
+               head: HeadInColor, marks: HeadGuidedLandmarks, states: list[dict], n: int, timer: StageTimer,
+               progress: bool) -> list[dict]:
+    """Pass 1 from frame ``len(states)`` to ``n``: each frame's state appended to ``states`` and
+    written to ``OUT/.state`` as it finishes.  Returns ``states``."""
+    t0 = time.perf_counter()
+    bar = tqdm(range(len(states), n), desc="capture", unit="frame", disable=not progress, initial=len(states), total=n)
+    try:
+        for k in bar:
+            frame = next(depth_frames)
+            seg = frame.segment
+            if seg is None:
+                log.info("frame %d: %s", k, frame.no_person)
+            floor = seg.floor if seg is not None and seg.floor is not None else floor
+            timer.add("depth: person + head", frame.seconds)
+            with timer("body fit"):
+                st = _body_step(body, body_seq, seg)
+            P_depth = seg.head_center if seg is not None else np.full(3, np.nan)
+            T_g, R_guess, expected = head.guess(body, st["q"], P_depth, seg is not None)
+            with timer("decode face"):
+                img = faces.get(int(f_idx[k])) if f_idx[k] >= 0 else None
+            pts, lm_ok, redetected = None, False, False
+            with timer("landmarks"):
+                if img is not None:
+                    pts, lm_ok, redetected = marks.step(to_gray_u8(img), expected, k)
+                else:
+                    marks.previous = None
+            st.update(landmarks=pts if pts is not None else np.full((68, 2), np.nan), lm_ok=np.array(lm_ok),
+                      track_conv=marks.box_convention, redetected=np.array(redetected), P_depth=P_depth, T_g=T_g,
+                      R_guess=R_guess, floor=np.r_[floor.normal, floor.offset] if floor is not None else np.full(4, np.nan))
+            st["seconds"] = np.array([timer.last.get(name, 0.0) for name in FRAME_STAGES])
+            save_npz_atomic(state_path(out, k), compressed=False, **st)
+            states.append(st)
+    finally:
+        bar.close()
+    timer.add("pass 1 (wall)", time.perf_counter() - t0)
+    return states
