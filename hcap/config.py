@@ -74,3 +74,68 @@ def _build(cls: type[T], data: dict[str, Any], source: str, prefix: str = "") ->
 def to_dict(cfg: Any) -> dict[str, Any]:
     """A config dataclass as a plain dict (for writing next to results)."""
     return dataclasses.asdict(cfg)
+
+
+# -- the TOML files in configs/, generated from the dataclasses -----------------------------------
+def _field_comments(cls: type) -> dict[str, list[str]]:
+    """Each field's comment in the class's source: the ``#`` lines just above it, else its trailing
+    comment."""
+    import inspect
+    import io
+    import tokenize
+
+    src = inspect.getsource(cls)
+    lines = src.splitlines()
+    out: dict[str, list[str]] = {}
+    names = {f.name for f in dataclasses.fields(cls)}
+    trailing = {tok.start[0]: tok.string.lstrip("#").strip()
+                for tok in tokenize.generate_tokens(io.StringIO(src).readline) if tok.type == tokenize.COMMENT}
+    for i, line in enumerate(lines):
+        stripped = line.strip()
+        name = stripped.split(":", 1)[0].strip()
+        if name not in names or ":" not in stripped or stripped.startswith("#"):
+            continue
+        above = []
+        j = i - 1
+        while j >= 0 and lines[j].strip().startswith("#"):
+            above.insert(0, lines[j].strip().lstrip("#").strip())
+            j -= 1
+        if i + 1 in trailing and not lines[i].strip().startswith("#"):
+            above = above or [trailing[i + 1]]
+        out.setdefault(name, above)
+    return out
+
+
+def _toml_value(v: Any) -> str | None:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v) if not isinstance(v, float) or v == v else "nan"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (tuple, list)):
+        items = [_toml_value(x) for x in v]
+        return None if any(x is None for x in items) else "[" + ", ".join(items) + "]"
+    return None
+
+
+def config_toml(cfg: Any, table: str = "") -> str:
+    """A config dataclass instance as TOML: every field with its value and its comment from the
+    source, nested dataclasses as tables (``[table.sub]``).  Fields whose default is None (TOML has
+    no null) are listed commented out."""
+    comments = _field_comments(type(cfg))
+    plain, nested = [], []
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            nested.append((f.name, v))
+            continue
+        text = _toml_value(v)
+        for c in comments.get(f.name, []):
+            plain.append(f"# {c}" if c else "#")
+        plain.append(f"{f.name} = {text}" if text is not None else f"# {f.name} = (unset)")
+    out = ([f"[{table}]"] if table and plain else []) + plain
+    for name, sub in nested:
+        out += ["", *(f"# {c}" for c in comments.get(name, []))]
+        out.append(config_toml(sub, f"{table}.{name}" if table else name))
+    return "\n".join(out)

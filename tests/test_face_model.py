@@ -12,6 +12,7 @@ from hcap.errors import InputError
 from hcap.face.builders import (TuckerSizes, build_additive, build_facewarehouse, read_ict,
                                 read_shape_bs, remove_rigid_part)
 from hcap.face.model import DEFAULT_ASSET, BilinearFaceModel
+from hcap.face.sources import load_face_model
 from hcap.face.tucker import hosvd, unfold
 
 ICT_NPZ = "face_models/ict/ict_face_head_11248v_id100_expr53.npz"
@@ -107,7 +108,7 @@ def test_bad_model_files_are_input_errors(tmp_path):
     with pytest.raises(InputError, match="not a readable .npz"):   # object arrays need pickle: refused
         BilinearFaceModel.load(str(obj))
     with pytest.raises(InputError, match="Tester_"):
-        BilinearFaceModel.load(f"facewarehouse:{tmp_path}")
+        load_face_model(f"facewarehouse:{tmp_path}")
 
 
 def test_truncated_or_incomplete_model_and_ict_npz_are_input_errors_naming_the_file(tmp_path):

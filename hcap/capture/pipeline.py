@@ -29,6 +29,7 @@ from hcap.capture.upstream import rig_stage, sync_stage
 from hcap.errors import InputError
 from hcap.face.landmarks import LandmarkDetector
 from hcap.face.model import BilinearFaceModel
+from hcap.face.sources import load_face_model
 from hcap.io.atomic import write_text_atomic
 from hcap.io.frames import FaceFrames
 from hcap.merge import (face_in_head, fill_rotations, fill_vectors, merge_head_rotation, world_from_camera,
@@ -66,7 +67,7 @@ class Models:
             p = PosePrior.load(cfg.pose_prior)
             p.check_body(body)
             prior = PosePriorEnergy.from_pose_prior(p)
-        face = BilinearFaceModel.load(cfg.face_model)
+        face = load_face_model(cfg.face_model)
         if detector is None:
             detector = LandmarkDetector(cfg.landmark_model, threads=cfg.threads)
         return cls(body, prior, face, detector)

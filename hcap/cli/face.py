@@ -113,13 +113,13 @@ def run_fit(args) -> int:
     from hcap.camera import write_json
     from hcap.config import load_config, to_dict
     from hcap.face.fitting import FaceTracker, FitConfig, fit, read_landmarks
-    from hcap.face.model import BilinearFaceModel
+    from hcap.face.sources import load_face_model
 
     cfg = load_config(FitConfig, args.config)
     files = _landmark_files(Path(args.landmarks))
     landmarks = [read_landmarks(f) for f in files]
     priors = _translation_priors(args.translation_prior, files)
-    model = BilinearFaceModel.load(args.model)
+    model = load_face_model(args.model)
     if args.camera:
         cameras = [_read_camera(args.camera)] * len(files)
     else:

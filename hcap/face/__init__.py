@@ -11,6 +11,7 @@ import importlib
 _EXPORTS = {
     # model and builders (hcap.face.model, hcap.face.builders)
     "BilinearFaceModel": "hcap.face.model",
+    "load_face_model": "hcap.face.sources",
     # fitting (hcap.face.fitting)
     "fit": "hcap.face.fitting",
     # landmarks (hcap.face.landmarks)

@@ -184,21 +184,16 @@ class BilinearFaceModel(nn.Module):
 
     @classmethod
     def load(cls, spec: str | os.PathLike = "default") -> "BilinearFaceModel":
-        """Load ``"default"`` (the shipped MakeHuman model), ``"ict:PATH"`` (ICT-FaceKit folder or its compact
-        npz), ``"facewarehouse:PATH"`` (a FaceWarehouse-layout folder), or a model ``.npz`` saved by :meth:`save`."""
+        """Load ``"default"`` (the shipped MakeHuman model) or a model ``.npz`` saved by :meth:`save`.
+        Models built from face data sets (``"ict:PATH"``, ``"facewarehouse:PATH"``):
+        :func:`hcap.face.sources.load_face_model`."""
         s = os.fspath(spec)
         if s == "default":
             if not DEFAULT_ASSET.is_file():
                 raise InputError(DEFAULT_ASSET, "the default face model asset is missing (run scripts/build_face_default.py)")
             return cls.load_npz(DEFAULT_ASSET)
-        if s.startswith("ict:"):
-            from hcap.face.builders import build_ict
-
-            return build_ict(s[4:])
-        if s.startswith("facewarehouse:"):
-            from hcap.face.builders import build_facewarehouse
-
-            return build_facewarehouse(s[len("facewarehouse:"):])
+        if s.split(":", 1)[0] in ("ict", "facewarehouse"):
+            raise InputError(s, "a face data set, not a model file: load it with hcap.face.sources.load_face_model")
         return cls.load_npz(s)
 
     @classmethod
