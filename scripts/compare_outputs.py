@@ -83,9 +83,9 @@ def main() -> int:
         outs = []
         for rev in (args.rev_a, args.rev_b):
             code = _checkout(rev, tmp)
-            out = tmp / f"demo_{len(outs)}"
-            _run_demo(code, out, args.seconds)
-            outs.append(out)
+            # (both runs in one folder, moved away after: the files name their paths)
+            _run_demo(code, tmp / "demo", args.seconds)
+            outs.append((tmp / "demo").rename(tmp / f"demo_{len(outs)}"))
         diffs = compare(*outs)
     subprocess.run(["git", "-C", str(ROOT), "worktree", "prune"], check=False)
     label = f"{args.rev_a} vs {args.rev_b or 'working tree'}"
