@@ -41,8 +41,13 @@ class CaptureConfig:
     pose_prior: str = "default"          # the CMU pose prior of E_prior; "" for none
     # The landmark tracking through the face video ([landmarks] in TOML).
     landmarks: LandmarkTrackConfig = field(default_factory=LandmarkTrackConfig)
-    # A face fit whose reprojection RMSE exceeds this (pixels) is treated as lost.
-    face_max_rmse_px: float = 6.0
+    # 68 points per face frame from this file (the points JSON of hcap landmarks detect, entries with
+    # "frame" indices; hcap.capture.landmark_file) instead of the detector: your own face tracker's.
+    landmarks_file: str = ""
+    # A face fit whose reprojection RMSE exceeds this fraction of its landmarks' inter-ocular distance
+    # (outer eye corners) is treated as lost: the old 6 px at the 55 px eyes of a 140 px face; a
+    # size-free threshold holds for a 300 px face, where the same detector is ~10 px off.
+    face_max_rmse_iod: float = 0.11
     # Refits with the depth prior re-placed by the fitted rotation: the default model's origin lies
     # far from its head centre, so the prior's point depends on R (3 refits: 11 -> 4.5 degrees).
     prior_refits: int = 3

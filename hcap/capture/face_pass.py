@@ -53,9 +53,10 @@ def fit_faces(model, cam: Camera, landmarks: np.ndarray, lm_ok: np.ndarray, T_g:
                     moved = np.degrees(np.arccos(np.clip((np.trace(R0.T @ R1) - 1) / 2, -1, 1)))
                     if moved <= 0.25:
                         break
-                    fit = tracker.track_frame(landmarks[k], prior_of(k, R1), f"frame {k}")
+                    fit = tracker.track_frame(landmarks[k], prior_of(k, R1), f"frame {k}", refit=True)
                     R0 = R1
-            ok = bool(np.isfinite(fit.rmse_px) and fit.rmse_px <= cfg.face_max_rmse_px)
+            iod = float(np.linalg.norm(landmarks[k][36] - landmarks[k][45]))
+            ok = bool(np.isfinite(fit.rmse_px) and fit.rmse_px <= cfg.face_max_rmse_iod * iod)
             if not ok:
                 tracker.reset()
             R_prev = Rotation.from_rotvec(fit.rotation).as_matrix() if ok else None

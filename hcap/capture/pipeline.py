@@ -21,6 +21,7 @@ from hcap.body.tracking import BodySequence, BodyTracker, smooth_poses
 from hcap.capture.config import CaptureConfig
 from hcap.capture.face_pass import fit_faces
 from hcap.capture.frame_pass import FRAME_STAGES, HeadInColor, depth_frames_of, frame_pass
+from hcap.capture.landmark_file import FileLandmarks
 from hcap.capture.landmarks import HeadGuidedLandmarks
 from hcap.capture.state import STATE_VERSION, start_states
 from hcap.capture.streams import fit_rig_to_images, face_frame_index, open_streams, source_size
@@ -136,7 +137,10 @@ def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max
     states = start_states(out, n, run_signature(sess, n, cfg, rig, f_idx), body.pose_dim, rig.depth.size[::-1], resume)
     resumed_from = len(states)
     tracker = BodyTracker(body, rig.depth, prior=models.prior, config=cfg.body)
-    marks = HeadGuidedLandmarks(models.detector, cfg.landmarks)
+    if cfg.landmarks_file:
+        marks = FileLandmarks.read(cfg.landmarks_file, len(streams.face), f_idx)
+    else:
+        marks = HeadGuidedLandmarks(models.detector, cfg.landmarks)
     # The first body fit is re-seeded either way (once a take; from the rest pose a raised arm
     # stays by the body); later frames when body_reseed is on.  A resumed run goes on from the
     # sequence's state as the last finished frame left it (the uninterrupted run's fits).

@@ -18,6 +18,9 @@ def register(sub) -> None:
     p.add_argument("--kinect-color", help="the Kinect's colour/IR stream for the flash sync")
     p.add_argument("--depth", help="folder of uint16 depth images")
     p.add_argument("--rig", help="a ready rig.json (skips the chessboard calibration)")
+    p.add_argument("--landmarks", metavar="POINTS_JSON",
+                   help="68 points per face frame from your own tracker (hcap landmarks detect's points JSON with "
+                        "\"frame\" indices) instead of the detector")
     p.add_argument("--calib-color", nargs="+", help="colour-camera chessboard views")
     p.add_argument("--calib-depth", nargs="+", help="Kinect chessboard views (paired by sorted name)")
     p.add_argument("--face-fps", type=float, help="face camera frame rate")
@@ -49,6 +52,9 @@ def register(sub) -> None:
     d.add_argument("--out", default="hcap_demo", help="output folder (default ./hcap_demo)")
     d.add_argument("--seconds", type=float, default=3.0, help="length of the simulated session (default 3)")
     d.add_argument("--motion", help="BVH clip (default: the bundled CMU clip)")
+    d.add_argument("--landmarks", choices=("detector", "truth"), default="detector",
+                   help="capture's own landmarks (default) or the true ones with 1 px noise, given to capture as a "
+                        "landmark file: the solver's share of the error apart from the detector's")
     d.set_defaults(func=run_demo)
 
 
@@ -72,7 +78,8 @@ def run_capture(args) -> int:
     sess = load_session(args.session, face_video=args.face_video, kinect_color=args.kinect_color, depth=args.depth,
                         rig=args.rig, calib_color=args.calib_color, calib_depth=args.calib_depth,
                         face_fps=args.face_fps, kinect_fps=args.kinect_fps)
-    cfg = load_config(CaptureConfig, args.config, overlays=False if args.no_overlays else None)
+    cfg = load_config(CaptureConfig, args.config, overlays=False if args.no_overlays else None,
+                      landmarks_file=args.landmarks)
     res = capture(sess, args.out, cfg, resume=not args.no_resume, max_frames=args.max_frames)
     print(json.dumps({k: v for k, v in res.summary.items() if k != "stage_seconds"}, indent=2, default=float))
     return 0
@@ -100,6 +107,6 @@ def run_demo(args) -> int:
     from hcap.synthetic.demo import run_demo as demo
 
     _positive("--seconds", args.seconds)
-    summary = demo(args.out, seconds=args.seconds, motion=args.motion)
+    summary = demo(args.out, seconds=args.seconds, motion=args.motion, landmarks=args.landmarks)
     print(json.dumps(summary, indent=2))
     return 0

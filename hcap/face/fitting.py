@@ -830,19 +830,27 @@ class FaceTracker:
         self._problem = HeldIdentityProblem(self._energy, self._exp_basis, self._blendshapes)
         self._w_id_np = self.w_id_.double().numpy()
         self._state: _FrameState | HeldIdentityPoint | None = None
+        self._b_anchor: Tensor | None = None
         return self
 
     def reset(self) -> None:
         """Forget the previous frame (the next one starts cold, identity still held)."""
         self._state = None
+        self._b_anchor = None
 
-    def track_frame(self, landmarks, translation_prior=None, source: str = "frame") -> FaceFit:
-        """Fit one frame with the identity held, warm-started from the previous frame."""
+    def track_frame(self, landmarks, translation_prior=None, source: str = "frame", refit: bool = False) -> FaceFit:
+        """Fit one frame with the identity held, warm-started from the previous frame.
+
+        ``refit``: the same frame again (e.g. with a re-placed translation prior): warm-started from the
+        last fit, while the expression solver's temporal term still ties it to the frame before.
+        """
         if not hasattr(self, "w_id_"):
             raise RuntimeError("call fit() first (it learns the identity)")
         lm = _prepare(landmarks, self.camera, source)
         tg = None if translation_prior is None else _check_prior(translation_prior, source)
         cfg, m, e = self.config, self.model, self._energy
+        if not refit:
+            self._b_anchor = getattr(self._state, "b", None)
         if cfg.jacobian == "analytic":
             return self._track_frame_analytic(lm, tg, source)
         if self._blendshapes is not None:
@@ -880,7 +888,7 @@ class FaceTracker:
             else:
                 x = prob.moved_to(prev, frame)
                 rounds, iters = cfg.rounds, cfg.tracking_iterations
-            x = prob.solve(x, frame, rounds, iters, None if prev is None else prev.b)
+            x = prob.solve(x, frame, rounds, iters, self._b_anchor)
             self._state = x
             return prob.result(x, self._w_id_np.copy(), source)
 
@@ -901,7 +909,7 @@ class FaceTracker:
                 R, T = torch.eye(3), (tg.clone() if tg is not None else initial_translation(pts, lm, e.K))
                 rounds, iters, b_prev = cfg.cold_start_rounds, cfg.iterations, None
             else:
-                R, T, b, b_prev = prev.R, prev.T, prev.b, prev.b
+                R, T, b, b_prev = prev.R, prev.T, prev.b, self._b_anchor
                 rounds, iters = cfg.rounds, cfg.tracking_iterations
             for _ in range(rounds):
                 pts = (basis.X0 + torch.matmul(basis.D, b)).T

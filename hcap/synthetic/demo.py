@@ -184,22 +184,48 @@ def evaluate(session_dir: str | os.PathLike, capture_dir: str | os.PathLike, fac
     return out
 
 
+#: Standard deviation (px) of the noise added to the true landmarks of ``--landmarks truth``.
+TRUTH_LANDMARK_NOISE_PX = 1.0
+
+
+def write_truth_landmarks(session_dir: str | os.PathLike, path: str | os.PathLike, noise_px: float = TRUTH_LANDMARK_NOISE_PX,
+                          seed: int = 0) -> Path:
+    """The session's true 2D landmarks plus Gaussian noise of ``noise_px`` as a points JSON that
+    ``hcap capture --landmarks`` reads (frames where the face is not wholly in view have none)."""
+    from hcap.capture.landmark_file import write_landmark_track
+
+    t = read_npz(Path(session_dir) / "truth.npz", "a simulated session's ground truth")
+    lm = t["landmarks_2d"] + np.random.default_rng(seed).normal(0.0, noise_px, t["landmarks_2d"].shape)
+    lm[~t["face_visible"]] = np.nan
+    write_landmark_track(path, lm, source=f"truth.npz landmarks_2d + N(0, {noise_px} px)")
+    return Path(path)
+
+
 def run_demo(out: str | os.PathLike = "hcap_demo", seconds: float = 3.0, motion: str | None = None,
-             progress: bool = True, face_model: str = "default") -> dict:
-    """Simulate ``out/session``, capture it into ``out/capture``, evaluate; writes ``out/summary.json``."""
+             progress: bool = True, face_model: str = "default", landmarks: str = "detector") -> dict:
+    """Simulate ``out/session``, capture it into ``out/capture``, evaluate; writes ``out/summary.json``.
+
+    ``landmarks``: "detector" (capture's own) or "truth" (the true 2D landmarks with 1 px noise, through
+    ``--landmarks``: the same figures without the detector's error, so the solver's share is told apart).
+    """
     from hcap.capture import CaptureConfig, capture
     from hcap.face.model import BilinearFaceModel
     from hcap.io.atomic import write_text_atomic
     from hcap.synthetic.session import SimConfig, simulate
 
+    if landmarks not in ("detector", "truth"):
+        raise ValueError(f"landmarks must be 'detector' or 'truth', got {landmarks!r}")
     t0 = time.perf_counter()
     out = Path(out)
     model = BilinearFaceModel.load(face_model)
     simulate(out / "session", SimConfig(seconds=seconds), motion=motion, face=model, progress=progress)
     t_sim = time.perf_counter() - t0
-    capture(out / "session", out / "capture", CaptureConfig(face_model=face_model, compare_color_only=True),
+    lm_file = str(write_truth_landmarks(out / "session", out / "landmarks_truth.json")) if landmarks == "truth" else ""
+    capture(out / "session", out / "capture",
+            CaptureConfig(face_model=face_model, compare_color_only=True, landmarks_file=lm_file),
             resume=False, progress=progress)
     figures = evaluate(out / "session", out / "capture", model)
+    figures["landmarks"] = landmarks
     figures["seconds_simulate"] = t_sim
     figures["seconds_demo"] = time.perf_counter() - t0
     figures.setdefault("body_mpjpe_mm_live", float("nan"))

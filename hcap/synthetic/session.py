@@ -486,7 +486,10 @@ def render_face(world: World, texture: FaceTexture, R: np.ndarray, T: np.ndarray
     light = np.array([-0.3, -0.5, -1.0])
     light /= np.linalg.norm(light)
     lambert = np.clip(n_px @ light, 0, 1)  # outward normals (the model's triangles wind outwards)
-    shade = 0.35 + 0.75 * lambert
+    # At most 0.95 of the albedo: the brightest unlit skin (red 200 x 1.15 texture) stays under the
+    # sync's bright level (0.9 of white), so only flashes make bright pixels however much face the
+    # long-focus frame holds.
+    shade = 0.3 + 0.65 * lambert
     img[ys, xs] = albedo * shade[:, None]
     return img, vc
 
@@ -632,6 +635,8 @@ def simulate(out: str | os.PathLike, config: SimConfig | None = None, motion: st
     cfg = config or SimConfig()
     world = build_world(cfg, motion, body, face)
     out = Path(out)
+    for old in [*out.glob("depth/*.png"), *out.glob("calib/*/*.png")]:
+        old.unlink()    # a session written here before (another length) must not leave frames behind
     (out / "depth").mkdir(parents=True, exist_ok=True)
     (out / "calib" / "color").mkdir(parents=True, exist_ok=True)
     (out / "calib" / "kinect").mkdir(parents=True, exist_ok=True)
