@@ -287,3 +287,23 @@ class BlendshapeSolver:
         else:
             H = JtJ + self.ridge
         return solve_box_qp(H, q, b, 0.0, 1.0, self.config.qp_iterations)
+
+
+def fit_blendshapes(solver: BlendshapeSolver, R: Tensor, T: Tensor, landmarks: Tensor, b: Tensor, K: Tensor,
+                    rw: float, steps: int = 1, b_prev: Tensor | None = None) -> Tensor:
+    """``steps`` robust Gauss–Newton box-QP steps of the weights b (k,) of one frame with the pose
+    (R (3, 3), T (3,)) held, from scratch (no tracker state): the keyframes' expression block.
+
+    Each step re-weights the points by Huber's IRLS weights at the current b.
+    """
+    basis = solver.basis
+    f2, c2 = K.diagonal()[:2, None], K[:2, 2:3]
+    for _ in range(steps):
+        C = R @ (basis.X0 + torch.matmul(basis.D, b)) + T[:, None]
+        iz = C[2].reciprocal()
+        xy = C[:2] * iz
+        e = xy * f2 + c2 - landmarks.T                                            # (2, 68) pixels
+        sw = huber_weights(e.norm(dim=0), solver.config.huber_px).sqrt()
+        J, _ = solver.jacobian(R, iz, xy, f2 * (rw * sw))
+        b = solver.step(b, J, (e * (rw * sw)).reshape(-1), b_prev)
+    return b

@@ -53,7 +53,8 @@ from torch import Tensor, nn
 
 from hcap.camera import Camera
 from hcap.errors import InputError
-from hcap.face.expressions import BlendshapeBasis, BlendshapeSolver, ExpressionConfig, huber_weights, observable_channels
+from hcap.face.expressions import (BlendshapeBasis, BlendshapeSolver, ExpressionConfig, fit_blendshapes, huber_weights,
+                                   observable_channels)
 from hcap.face.model import N_LANDMARKS, BilinearFaceModel
 
 log = logging.getLogger(__name__)
@@ -760,16 +761,42 @@ def fit_frames(model: BilinearFaceModel, landmarks: Sequence, camera: Camera | N
         if T0[2] <= 0:
             raise InputError(src, f"the face would be behind the camera (T = {T0.tolist()})")
         states.append(_FrameState(torch.eye(3), T0, model.exp_mean.clone(), lm, tg))
+    active = _solved_channels(model, cfg)
+    if active is not None:          # the expressions as bounded, sparse blendshapes from the neutral
+        b0 = torch.zeros(int(active.sum()))
+        for s in states:
+            s.b = b0
+            s.w_exp = BlendshapeBasis(model, w_id, active).w_exp(b0)
     with torch.no_grad():  # forward-mode autograd (jacfwd) still works inside
         for _ in range(cfg.cold_start_rounds):
             for s in states:
                 pts = model.landmarks(w_id, s.w_exp)[0]
                 s.R, s.T = solve_pose(energy, s.R, s.T, pts, s.landmarks, s.prior, cfg.iterations)
             w_id = solve_identity(energy, [(s.R, s.T, s.w_exp, s.landmarks) for s in states], w_id, cfg.iterations)
-            exp_basis = model.landmark_exp_basis(w_id)
+            if active is None:
+                exp_basis = model.landmark_exp_basis(w_id)
+                for s in states:
+                    s.w_exp = solve_expression(energy, s.R, s.T, exp_basis, s.w_exp, s.landmarks, cfg.iterations)
+                continue
+            solver = BlendshapeSolver(BlendshapeBasis(model, w_id, active), cfg.expression)
             for s in states:
-                s.w_exp = solve_expression(energy, s.R, s.T, exp_basis, s.w_exp, s.landmarks, cfg.iterations)
-        return [_result(model, energy, w_id, s, src) for s, src in zip(states, sources)]
+                s.b = fit_blendshapes(solver, s.R, s.T, s.landmarks, s.b, energy.K, energy.rw, cfg.iterations)
+                s.w_exp = solver.basis.w_exp(s.b)
+        fits = [_result(model, energy, w_id, s, src) for s, src in zip(states, sources)]
+        if active is not None:
+            for f, s in zip(fits, states):
+                f.blendshapes = dict(zip(solver.basis.names, solver.basis.full(s.b).tolist()))
+        return fits
+
+
+def _solved_channels(model: BilinearFaceModel, cfg: FitConfig) -> np.ndarray | None:
+    """The blendshape solver's channels (a bool mask), or None when the fit uses the Gaussian w_exp."""
+    if cfg.expressions != "blendshapes" or model.expression_names is None or model.expression_factor is None:
+        return None
+    try:
+        return observable_channels(model.expression_names, cfg.expression.include, cfg.expression.exclude)
+    except ValueError as exc:
+        raise InputError("expression channels", str(exc)) from None
 
 
 def fit(landmarks, model: BilinearFaceModel, camera: Camera | None, translation_prior=None,
@@ -820,13 +847,9 @@ class FaceTracker:
         self._energy = FaceFitEnergy(self.model, K, self.config)
         self._exp_basis = self.model.landmark_exp_basis(self.w_id_)
         self._blendshapes = None
-        m, ec = self.model, self.config.expression
-        if self.config.expressions == "blendshapes" and m.expression_names is not None and m.expression_factor is not None:
-            try:
-                active = observable_channels(m.expression_names, ec.include, ec.exclude)
-            except ValueError as exc:
-                raise InputError("expression channels", str(exc)) from None
-            self._blendshapes = BlendshapeSolver(BlendshapeBasis(m, self.w_id_, active), ec)
+        active = _solved_channels(self.model, self.config)
+        if active is not None:
+            self._blendshapes = BlendshapeSolver(BlendshapeBasis(self.model, self.w_id_, active), self.config.expression)
         self._problem = HeldIdentityProblem(self._energy, self._exp_basis, self._blendshapes)
         self._w_id_np = self.w_id_.double().numpy()
         self._state: _FrameState | HeldIdentityPoint | None = None
