@@ -126,9 +126,11 @@ class DepthConfig:
     normal_smooth_px: int = 5
     # Head: the person's points within this of the top (a head is ~23 cm tall; the shoulders start lower).
     head_band_m: float = 0.20
-    # The visible points cover the front half of the head, whose centroid lies r/2 in front of the
-    # centre of a sphere of radius r ~ 9 cm: push the centroid back along the ray by this much.
-    head_depth_offset_m: float = 0.045
+    # The visible points cover the front of the head, whose centroid lies in front of its centre:
+    # push the centroid back along the ray by this much.  A sphere of radius 9 cm would give r/2 =
+    # 4.5 cm, but a head's face protrudes: on hcap demo's MakeHuman head 4.5 cm left P_depth 22 mm in
+    # front of the head's centre (the face fit's T_g with it), 6.7 cm leaves 2 mm.
+    head_depth_offset_m: float = 0.067
 
 
 @dataclass
