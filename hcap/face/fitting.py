@@ -70,6 +70,12 @@ class FitConfig:
     lambda_exp: float = 1e-3
     # The translation prior's residual is (T - T_g) / this: millimetres, so λ_t has an effect.
     translation_prior_unit_m: float = 1e-3
+    # Weight of the prior across the view (its x, y in the colour camera) relative to along it (z).
+    # The depth camera is there for the distance, which a long-focus view barely sees; across the
+    # view the landmarks place a 300 px face to ~0.5 mm while the depth head centre wanders by 3-4 mm,
+    # and an isotropic prior (1, the method's) turns that into head rotation: on 90 simulated frames
+    # with 1 px landmark noise and 2 mm prior noise, 1 / 0.01 gave 1.5 / 0.25 degrees of rotation error.
+    translation_prior_lateral: float = 0.01
     # The reprojection term is the mean over the 68 landmarks of the squared pixel error ("mean"), or
     # the method's plain sum ("sum").  With the sum, λ_id = λ_exp = 0.001 are ~250x weaker than the
     # Bayes weight for 0.5 px noise (σ² = 0.25 per Mahalanobis unit) and the shape's depth drifts
@@ -108,7 +114,7 @@ class FitConfig:
             raise ValueError(f"jacobian must be 'analytic' or 'autograd', got {self.jacobian!r}")
         if self.expressions not in ("blendshapes", "gaussian"):
             raise ValueError(f"expressions must be 'blendshapes' or 'gaussian', got {self.expressions!r}")
-        if min(self.lambda_translation, self.lambda_id, self.lambda_exp) < 0:
+        if min(self.lambda_translation, self.lambda_id, self.lambda_exp, self.translation_prior_lateral) < 0:
             raise ValueError("the λ weights must be non-negative")
         if min(self.rounds, self.cold_start_rounds, self.iterations, self.tracking_iterations) < 1:
             raise ValueError("rounds and iterations must be at least 1")
@@ -226,6 +232,9 @@ class FaceFitEnergy(nn.Module):
         self.rw = 1.0 / math.sqrt(N_LANDMARKS) if config.reprojection == "mean" else 1.0
         self.register_buffer("f2w", self.f2 * self.rw)
         self.sqrt_lt = math.sqrt(config.lambda_translation) / config.translation_prior_unit_m
+        # Per-axis square roots of the prior's weights (x, y across the view, z along it).
+        lat = math.sqrt(config.translation_prior_lateral)
+        self.register_buffer("prior_axes", torch.tensor([lat, lat, 1.0]))
         self.sqrt_lid = math.sqrt(config.lambda_id)
         self.sqrt_lexp = math.sqrt(config.lambda_exp)
         # Normal-equation form of the Mahalanobis priors: λ Σ⁻¹ (their JᵀJ) for the analytic solvers.
@@ -240,7 +249,7 @@ class FaceFitEnergy(nn.Module):
     def translation_prior(self, T: Tensor, translation_prior: Tensor | None) -> Tensor:
         if translation_prior is None or self.config.lambda_translation == 0:
             return T.new_zeros(0)
-        return self.sqrt_lt * (T - translation_prior)
+        return self.sqrt_lt * self.prior_axes * (T - translation_prior)
 
     def id_prior(self, w_id: Tensor) -> Tensor:
         return self.sqrt_lid * ((w_id - self.model.id_mean) @ self.model.id_prior_sqrt)
@@ -349,6 +358,7 @@ def pose_block(energy: FaceFitEnergy, points: Tensor, landmarks: Tensor, transla
     """(linearize, cost, retract) of the (R, T) block with the model points (68, 3) held; x = (R, T)."""
     use_prior = translation_prior is not None and energy.config.lambda_translation > 0
     lt = energy.sqrt_lt ** 2
+    a2 = energy.prior_axes ** 2
 
     def residual(x):
         return torch.cat([energy.reprojection(x[0], x[1], points, landmarks), energy.translation_prior(x[1], translation_prior)])
@@ -358,7 +368,7 @@ def pose_block(energy: FaceFitEnergy, points: Tensor, landmarks: Tensor, transla
         c = r @ r
         if use_prior:
             d = x[1] - translation_prior
-            c = c + lt * (d @ d)
+            c = c + lt * (d @ (a2 * d))
         return c
 
     if energy.config.jacobian == "autograd":
@@ -367,7 +377,7 @@ def pose_block(energy: FaceFitEnergy, points: Tensor, landmarks: Tensor, transla
     lm_flat = landmarks.reshape(-1)
     rw = energy.rw
     if use_prior:
-        J_prior = torch.cat([torch.zeros(3, 3), energy.sqrt_lt * _EYE3], dim=1)       # d prior / d (δ, t)
+        J_prior = torch.cat([torch.zeros(3, 3), energy.sqrt_lt * torch.diag(energy.prior_axes)], dim=1)  # d prior / d (δ, t)
 
     def linearize(x):
         R, T = x
@@ -382,7 +392,7 @@ def pose_block(energy: FaceFitEnergy, points: Tensor, landmarks: Tensor, transla
         J = torch.cat([torch.linalg.cross(rp[:, None, :].expand(-1, 2, -1), Dp), Dp], dim=2).view(-1, 6)
         if use_prior:
             J = torch.cat([J, J_prior])
-            r = torch.cat([r, energy.sqrt_lt * (T - translation_prior)])
+            r = torch.cat([r, energy.translation_prior(T, translation_prior)])
         Jt = J.T
         return Linearization(Jt @ J, Jt @ r, r @ r)
 
@@ -505,11 +515,13 @@ class HeldIdentityProblem:
         self.P = energy.exp_precision                                                   # λ_exp Σ⁻¹ (n, n)
         self.f2w = energy.f2w[:, None]                                                  # (2, 1) rw·(fx, fy)
         self.lt = energy.sqrt_lt ** 2
-        # The translation prior's rows: A += λ_t S̄ S̄ᵀ, g += λ_t S̄ (T − T_g), S̄ = [0; I] (6, 3).
+        # The translation prior's rows: A += λ_t S̄ S̄ᵀ, g += λ_t S̄ (T − T_g), S̄ = [0; diag(a)] (6, 3),
+        # a the per-axis weights (translation_prior_lateral across the view, 1 along it).
+        self.a2 = energy.prior_axes ** 2                                                  # per-axis weights
         self.S = torch.zeros(6, 3)
-        self.S[3:] = self.lt * _EYE3
+        self.S[3:] = self.lt * torch.diag(self.a2)
         self.A_prior = torch.zeros(6, 6)
-        self.A_prior[3:, 3:] = self.lt * _EYE3
+        self.A_prior[3:, 3:] = self.lt * torch.diag(self.a2)
         # d C / d (δ, t) at each point, (6, 3, 68) = E (18, 3) @ RP (3, 68) + G0: the rotation columns
         # are e_k × RP (the update is exp(δ)·R), the translation columns e_k.
         E = torch.zeros(6, 3, 3)
@@ -573,7 +585,7 @@ class HeldIdentityProblem:
             x.c_t = 0.0
         else:
             dt = x.T - tg
-            x.c_t = self.lt * float(dt @ dt)
+            x.c_t = self.lt * float(dt @ (self.a2 * dt))
         return x
 
     # Both blocks' Jacobians are rw · d project / d C applied to D = d C / d params: the row u of a
