@@ -181,8 +181,11 @@ def test_distorted_landmarks_are_undistorted_first(default_model):
     cam_d = Camera(K=LONG_FOCUS.K, dist=dist, size=LONG_FOCUS.size)
     uv_d = cv2.projectPoints(P, np.zeros(3), np.zeros(3), LONG_FOCUS.K, dist)[0].reshape(-1, 2)   # OpenCV distorts
     assert np.abs(uv_d - uv).max() > 3                      # distortion matters here
-    a = fit(uv, m, LONG_FOCUS, T.numpy())
-    b = fit(uv_d, m, cam_d, T.numpy())
+    # Exact recovery needs the unbiased expression block: sample_face draws any of the 52 channels (gaze
+    # and tongue too), which the default blendshape solver holds at 0 and shrinks by its L1 term.
+    cfg = FitConfig(expressions="gaussian")
+    a = fit(uv, m, LONG_FOCUS, T.numpy(), cfg)
+    b = fit(uv_d, m, cam_d, T.numpy(), cfg)
     assert np.abs(a.landmarks_3d - b.landmarks_3d).max() < 2e-4 and b.rmse_px < 0.3
 
 

@@ -75,6 +75,8 @@ class FitConfig:
     # view the landmarks place a 300 px face to ~0.5 mm while the depth head centre wanders by 3-4 mm,
     # and an isotropic prior (1, the method's) turns that into head rotation: on 90 simulated frames
     # with 1 px landmark noise and 2 mm prior noise, 1 / 0.01 gave 1.5 / 0.25 degrees of rotation error.
+    # Tracked frames only: a cold start (single images, keyframes) keeps the isotropic prior, with
+    # which its 10 rounds converge (with 0.01 an off-centre face needed ~30).
     translation_prior_lateral: float = 0.01
     # The reprojection term is the mean over the 68 landmarks of the squared pixel error ("mean"), or
     # the method's plain sum ("sum").  With the sum, λ_id = λ_exp = 0.001 are ~250x weaker than the
@@ -218,10 +220,12 @@ class FaceFitEnergy(nn.Module):
 
     ``forward(R, T, w_id, w_exp, landmarks, translation_prior)`` returns the scalar energy (R a (3, 3)
     matrix or a (3,) axis-angle); :meth:`residuals` the stacked residual vector whose squared norm it is.
-    The block solvers use the same terms (:meth:`reprojection` and the priors).
+    The block solvers use the same terms (:meth:`reprojection` and the priors).  ``tracking``: the
+    energy of warm-started frames, whose translation prior weighs ``translation_prior_lateral`` across
+    the view (cold starts keep it isotropic).
     """
 
-    def __init__(self, model: BilinearFaceModel, K: Tensor, config: FitConfig):
+    def __init__(self, model: BilinearFaceModel, K: Tensor, config: FitConfig, tracking: bool = False):
         super().__init__()
         self.model = model
         self.register_buffer("K", torch.as_tensor(K, dtype=torch.float32).reshape(3, 3))
@@ -233,7 +237,7 @@ class FaceFitEnergy(nn.Module):
         self.register_buffer("f2w", self.f2 * self.rw)
         self.sqrt_lt = math.sqrt(config.lambda_translation) / config.translation_prior_unit_m
         # Per-axis square roots of the prior's weights (x, y across the view, z along it).
-        lat = math.sqrt(config.translation_prior_lateral)
+        lat = math.sqrt(config.translation_prior_lateral) if tracking else 1.0
         self.register_buffer("prior_axes", torch.tensor([lat, lat, 1.0]))
         self.sqrt_lid = math.sqrt(config.lambda_id)
         self.sqrt_lexp = math.sqrt(config.lambda_exp)
@@ -856,7 +860,7 @@ class FaceTracker:
             raise InputError("w_id", f"need {self.model.n_id} finite identity weights, got {w.numel()}")
         self.w_id_ = w
         K = torch.as_tensor(self.camera.K, dtype=torch.float32)
-        self._energy = FaceFitEnergy(self.model, K, self.config)
+        self._energy = FaceFitEnergy(self.model, K, self.config, tracking=True)
         self._exp_basis = self.model.landmark_exp_basis(self.w_id_)
         self._blendshapes = None
         active = _solved_channels(self.model, self.config)
