@@ -68,7 +68,7 @@ def main() -> None:
 
     torch.set_num_threads(1)
     import hcap.body.energies as new_energies
-    import hcap.body.tracking as new_tracking
+    import hcap.body.track as new_tracking
     from hcap._shared import shared_data_dir
     from hcap.body.depth import SegmentWorker, segment_take
     from hcap.body.model import SkinnedBody

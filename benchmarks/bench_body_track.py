@@ -55,7 +55,7 @@ def run(tracker, segs_raw, camera, depth_cfg, gt, prefetch: str | None = None, f
 
     from hcap.body.depth import SegmentWorker, segment_person
 
-    from hcap.body.tracking import BodySequence
+    from hcap.body.track import BodySequence
 
     t_seg, t_fit, t_wall, poses, iters, fits = [], [], [], [], [], []
     seq = BodySequence(tracker)
@@ -151,11 +151,11 @@ def main() -> None:
     from hcap.body.model import SkinnedBody
     from hcap.body.prior import PosePrior
     from hcap.synthetic.depth import SynthConfig, synthesize
-    from hcap.body.tracking import BodyTracker, TrackConfig
+    from hcap.body.track import BodyTracker, TrackConfig
     from hcap.camera import Camera
 
     from hcap.body.evaluate import evaluate_files
-    from hcap.body.tracking import track_folder
+    from hcap.body.track import track_folder
 
     def report(name, r):
         print(f"{name:18s} {r['frames']:3d} frames: segment {r['segment_ms']:.1f} ms + fit {r['fit_ms']:.1f} ms = "

@@ -63,7 +63,7 @@ def main() -> None:
         from hcap.body.energies import PosePriorEnergy
         from hcap.body.model import SkinnedBody
         from hcap.body.prior import PosePrior
-        from hcap.body.tracking import BodyTracker
+        from hcap.body.track import BodyTracker
         from hcap.camera import Camera
 
         body = SkinnedBody.load("default")

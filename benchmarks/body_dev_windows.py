@@ -2,7 +2,7 @@
 
 The five CMU clips held out of the shipped prior (the slow test's clips), 90 frames (3 s) from
 source frames 300, 480, 740, 1000 and 1300 where the clip has room for 360 more, rendered at
-320x240 by ``hcap body synth`` and tracked by :func:`hcap.body.tracking.track_folder` with the
+320x240 by ``hcap body synth`` and tracked by :func:`hcap.body.track.track_folder` with the
 defaults or ``--config``.  The test windows (source frame 120, ``python -m pytest
 tests/test_body_track.py -m slow``) are not among them: they report progress, these choose.  The
 tracker is chaotic on these clips (float-level changes move single windows by +-20 mm), so compare
@@ -47,7 +47,7 @@ def main() -> None:
     from hcap.body.bvh import read_bvh
     from hcap.body.evaluate import evaluate_files
     from hcap.synthetic.depth import SynthConfig, synthesize
-    from hcap.body.tracking import track_folder
+    from hcap.body.track import track_folder
 
     torch.set_num_threads(1)
     logging.basicConfig(level=logging.WARNING)

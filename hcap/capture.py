@@ -315,7 +315,7 @@ def _read_states(out: Path, n: int, signature: str, pose_dim: int, depth_hw: tup
     first missing or unusable one, which is warned about: the run restarts there).  ``pose_dim``: the
     body's; ``depth_hw``: the depth frames' (height, width)."""
     from hcap.body.depth import saved_silhouette_problem
-    from hcap.body.tracking import BodySequence
+    from hcap.body.track import BodySequence
     from hcap.io.arrays import read_npz
 
     sig = out / ".state" / "run.json"
@@ -396,7 +396,7 @@ def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max
     lmk = _load_stage("landmarks (hcap.face.landmarks)", lambda: __import__("hcap.face.landmarks", fromlist=["x"]))
     if detector is None:
         detector = lmk.LandmarkDetector(cfg.landmark_model, threads=cfg.threads)
-    tracking = _load_stage("body tracking (hcap.body.tracking)", lambda: __import__("hcap.body.tracking", fromlist=["x"]))
+    tracking = _load_stage("body tracking (hcap.body.track)", lambda: __import__("hcap.body.track", fromlist=["x"]))
     prior = None
     if cfg.pose_prior:
         from hcap.body.energies import PosePriorEnergy

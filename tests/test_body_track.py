@@ -24,7 +24,7 @@ from hcap.body.lbs import axis_angle_to_matrix
 from hcap.body.model import SkinnedBody
 from hcap.body.prior import PosePrior
 from hcap.synthetic.depth import SynthConfig, synthesize
-from hcap.body.tracking import (BodyTracker, SkinningJacobian, TrackConfig, choose_passes, facing_camera_rotation,
+from hcap.body.track import (BodyTracker, SkinningJacobian, TrackConfig, choose_passes, facing_camera_rotation,
                                 forward_kinematics_by_doubling, pose_transforms, rotation_derivatives, so3_left_jacobian,
                                 sparse_design, track_folder, vertex_normals, visible_vertices, world_from_camera)
 from hcap.camera import Camera
@@ -524,7 +524,7 @@ def test_cli_track_resumes_after_an_interruption(realtime, tmp_path, shared_data
         track_folder(d / "depth", d / "intrinsics.json", out, config_path=cfg, checkpoint_every=2, realtime=realtime)
     assert (out / "track_checkpoint.npz").exists() and not (out / "joints.npy").exists()
     frames[4].write_bytes(good)                   # ... and, repaired, resumes from its last finished frame
-    with caplog.at_level(logging.INFO, logger="hcap.body.tracking"):
+    with caplog.at_level(logging.INFO, logger="hcap.body.track"):
         track_folder(d / "depth", d / "intrinsics.json", out, config_path=cfg, checkpoint_every=2, realtime=realtime)
     assert any("resuming from frame 4 of 6" in r.getMessage() for r in caplog.records)
     track_folder(d / "depth", d / "intrinsics.json", tmp_path / "fresh", config_path=cfg, realtime=realtime)
@@ -563,7 +563,7 @@ def test_cli_track_reports_per_frame_the_pass_that_explains_the_depth_better(tmp
 def test_cli_track_resumes_in_a_later_stage(stage, tmp_path, shared_data, caplog, monkeypatch):
     """A run interrupted (Ctrl-C) in its second, backward pass or in the refinement resumes there,
     not from frame 0, and gives the uninterrupted run's result."""
-    import hcap.body.tracking as tracking
+    import hcap.body.track as tracking
 
     d, cfg = _small_clip(tmp_path, shared_data, frames=6, size=(320, 240))
     track_folder(d / "depth", d / "intrinsics.json", tmp_path / "whole", config_path=cfg)
@@ -591,7 +591,7 @@ def test_cli_track_resumes_in_a_later_stage(stage, tmp_path, shared_data, caplog
     expected_index = 1 if stage == "pass" else TrackConfig().passes   # the refinement follows the passes
     with np.load(out / "track_checkpoint.npz") as z:
         assert int(z["pass_index"]) == expected_index and int(z["pass_done"]) == 3 and len(z["q"]) == 6
-    with caplog.at_level(logging.INFO, logger="hcap.body.tracking"):
+    with caplog.at_level(logging.INFO, logger="hcap.body.track"):
         track_folder(d / "depth", d / "intrinsics.json", out, config_path=cfg, checkpoint_every=1)
     passes = TrackConfig().passes
     message = f"resuming pass 2 of {passes} after 3 of its frames" if stage == "pass" else "resuming the refinement after 3"
@@ -639,7 +639,7 @@ def test_cli_track_restarts_from_an_unusable_checkpoint(tmp_path, shared_data, c
         ckpt = out / "track_checkpoint.npz"
         write(ckpt)
         caplog.clear()
-        with caplog.at_level(logging.WARNING, logger="hcap.body.tracking"):
+        with caplog.at_level(logging.WARNING, logger="hcap.body.track"):
             track_folder(d / "depth", d / "intrinsics.json", out, config_path=cfg)
         warned = [r.getMessage() for r in caplog.records if "starting from frame 0" in r.getMessage()]
         assert len(warned) == 1 and str(ckpt) in warned[0], (name, warned)
@@ -651,7 +651,7 @@ def test_passes_chosen_over_the_take_make_no_frame_by_frame_comparison(tmp_path,
     """With every pass's pose refined and the passes chosen over the take (the defaults), a later
     pass's fit is not compared with the pose reported so far (choose_pose): the choice over the take
     replaces those poses.  The result is the one the comparisons gave."""
-    import hcap.body.tracking as tracking
+    import hcap.body.track as tracking
 
     d, cfg = _small_clip(tmp_path, shared_data, frames=6)
     calls = []
@@ -680,12 +680,13 @@ def test_track_folder_and_body_tracker_fit_report_the_same_poses(tmp_path, share
         segs.append(seg)
     tr = BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior), config).fit(segs)
     with np.load(tmp_path / "out" / "pose.npz") as z:
-        assert np.allclose(z["q_per_frame"], tr.poses_, atol=1e-9)
+        assert np.allclose(z["q_per_frame"], tr.poses_per_frame_, atol=1e-9)
+        assert np.allclose(z["q"], tr.poses_, atol=1e-9)             # smoothed over time by both
         assert np.array_equal(z["pass_index"], tr.pass_index_) and len(set(tr.pass_index_.tolist())) > 1
 
 
 def test_cli_track_runs_torch_on_the_threads_asked_and_restores_them(tmp_path, shared_data, monkeypatch):
-    import hcap.body.tracking as tracking
+    import hcap.body.track as tracking
 
     d, cfg = _small_clip(tmp_path, shared_data, frames=2)
     seen, real = [], tracking.track_folder
@@ -735,7 +736,7 @@ def test_cli_track_a_take_that_starts_before_the_person_is_in_view(settings, tmp
     config = load_config(TrackConfig, cfg)
     segs = [f.segment for f in segment_take(files, cam, config.depth)]
     tr = BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior), config).fit(segs)
-    assert np.allclose(tr.poses_, q_cli, atol=1e-9) and [f.tracked for f in tr.fits_] == [False, False] + [True] * 4
+    assert np.allclose(tr.poses_per_frame_, q_cli, atol=1e-9) and [f.tracked for f in tr.fits_] == [False, False] + [True] * 4
     with pytest.raises(ValueError, match="no frame has a person"):
         BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior), config).fit([None, None])
 
@@ -743,7 +744,7 @@ def test_cli_track_a_take_that_starts_before_the_person_is_in_view(settings, tmp
 def test_cli_track_realtime_gives_the_live_trackers_poses(tmp_path, clip, body, prior, capsys):
     """--realtime: the forward tracker's own estimates, frame by frame (what hcap capture and the
     frame-rate benchmark run), with no refinement and no smoothing; it takes no other pass count."""
-    from hcap.body.tracking import BodySequence
+    from hcap.body.track import BodySequence
 
     out = tmp_path / "rt"
     assert main(["body", "track", str(clip / "depth"), "--intrinsics", str(clip / "intrinsics.json"), "--out", str(out),
@@ -830,22 +831,6 @@ def test_eval_bad_input(tmp_path, capsys):
     assert "NaN" in capsys.readouterr().err
     assert main(["body", "eval", str(a), str(tmp_path / "missing.npy")]) == 1
     assert "file not found" in capsys.readouterr().err
-
-
-def test_recovery_refit_keeps_the_better_fit(body, prior, clip):
-    cam = Camera.load(clip / "intrinsics.json")
-    q_gt = np.load(clip / "gt_pose.npz")["q_camera"]
-    seg = segment_person(cv2.imread(str(clip / "depth" / "000006.png"), cv2.IMREAD_UNCHANGED), cam)
-    tr = BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior), TrackConfig(recover_factor=1.0, recover_iterations=6))
-    # A bad warm start: both arms swung far off.
-    q_bad = q_gt[5].copy()
-    for name in ("LeftArm", "RightArm"):
-        j = body.joint_index(name)
-        q_bad[3 + 3 * j: 6 + 3 * j] += [0.0, 0.0, 1.2]
-    plain = tr.fit_frame(seg, q_bad, q_bad)
-    kept = tr.track_frame(seg, q_bad, q_bad, reference_rms_m=1e-3)      # forces the refit
-    assert kept.icp_rms_m <= plain.icp_rms_m + 1e-9
-    assert tr.track_frame(seg, q_gt[5], q_gt[4], reference_rms_m=None).iterations >= 2   # no reference: no refit
 
 
 # -- limb re-seeding ---------------------------------------------------------------------------------
@@ -958,7 +943,7 @@ def test_first_frame_reseeding_finds_the_limbs_the_rest_pose_left(body, prior, t
 
 
 def test_directed_candidates_aim_the_limb_at_the_unexplained_points(body, prior, arm_out_frame):
-    from hcap.body.tracking import FrameData
+    from hcap.body.track import FrameData
 
     cam = Camera.load(arm_out_frame / "intrinsics.json")
     q = np.load(arm_out_frame / "gt_pose.npz")["q_camera"][0]
@@ -983,7 +968,7 @@ def test_directed_candidates_aim_the_limb_at_the_unexplained_points(body, prior,
 
 
 def test_spinning_root_stays_wrapped_and_continuous():
-    from hcap.body.tracking import nearest_equivalent_axis_angle, wrap_axis_angle
+    from hcap.body.track import nearest_equivalent_axis_angle, wrap_axis_angle
 
     rng = np.random.default_rng(0)
     for _ in range(50):
@@ -1024,7 +1009,7 @@ def test_a_lost_body_is_found_again(body, prior, clip):
 def test_body_sequence_state_goes_on_exactly_as_the_sequence(body, prior, clip, tmp_path):
     """A sequence rebuilt from its saved state (npz, no pickle) on a fresh tracker has the same poses,
     recent fits and point sampling, and fits the next frames bit for bit as the original does."""
-    from hcap.body.tracking import BodySequence, reseed_due
+    from hcap.body.track import BodySequence, reseed_due
 
     cam = Camera.load(clip / "intrinsics.json")
     segs = [f.segment for f in segment_take(sorted((clip / "depth").glob("*.png"))[:6], cam, TrackConfig().depth)]
@@ -1058,7 +1043,7 @@ def test_body_sequence_state_goes_on_exactly_as_the_sequence(body, prior, clip, 
 def test_no_velocity_across_a_reseeded_limb_or_a_relocated_body(body, prior, arm_out_frame, clip):
     """After a frame re-seeds a limb, the next frame starts that limb where it was found (the last two
     poses agree on its angles; the rest keeps its velocity); after a relocation, the whole body."""
-    from hcap.body.tracking import BodySequence
+    from hcap.body.track import BodySequence
 
     cam = Camera.load(arm_out_frame / "intrinsics.json")
     q_gt = np.load(arm_out_frame / "gt_pose.npz")["q_camera"][0]
@@ -1091,7 +1076,7 @@ def test_no_velocity_across_a_reseeded_limb_or_a_relocated_body(body, prior, arm
 
 
 def test_reseed_schedule_retries_later():
-    from hcap.body.tracking import FrameFit, reseed_due
+    from hcap.body.track import FrameFit, reseed_due
 
     def fit(share=0.002, tried=False, kept=0):
         return FrameFit(q=np.zeros(3), energy=0.0, iterations=2, icp_rms_m=0.01, unexplained=share,
@@ -1120,7 +1105,7 @@ def test_polish_step_is_the_weak_prior_step_of_the_same_linearisation(body, prio
     sil = (frame.silhouette, sil_sub, lin)
     H, g, _ = tr._normal_equations(q, d2m, m2d, sil, qp, qp2)
     Hw, gw, _ = tr._normal_equations(q, d2m, m2d, sil, qp, qp2, prior_weight=tr.config.polish_prior_weight)
-    from hcap.body.tracking import lm_solve
+    from hcap.body.track import lm_solve
 
     want = q.clone()
     want[tr._free] += lm_solve(Hw, gw, 1e-3)
@@ -1162,7 +1147,7 @@ def test_refine_brings_tracked_poses_nearer_the_truth_and_zero_iterations_is_ide
                                    floor=floor))
         floor = segs[-1].floor
     tr = BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior), TrackConfig(passes=1, refine_iterations=0))
-    est = tr.fit(segs).poses_
+    est = tr.fit(segs).poses_per_frame_
     refiner = BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior), TrackConfig())
     refined = est.copy()
     for i, seg in enumerate(segs):
@@ -1177,7 +1162,7 @@ def test_smooth_poses_filters_rotations_as_rotations(clip):
     from scipy.ndimage import gaussian_filter1d
     from scipy.spatial.transform import Rotation
 
-    from hcap.body.tracking import smooth_poses
+    from hcap.body.track import smooth_poses
 
     # About one axis the quaternion filter is the plain filter of the angle.
     q = np.zeros((9, 9))

@@ -1,7 +1,7 @@
 """The tracking energy, one ``nn.Module`` per term (the method's E_icp, E_smooth, E_silhouette, E_bound, E_prior).
 
 Each term has ``residuals(...)`` returning the vector ``r`` whose squares it sums, and ``forward(...)``
-returning the weighted energy ``weight · Σ r²``; the Gauss–Newton solver in :mod:`hcap.body.tracking`
+returning the weighted energy ``weight · Σ r²``; the Gauss–Newton solver in :mod:`hcap.body.track`
 stacks ``sqrt(weight) · r`` of all terms and differentiates that vector with ``torch.func``.
 
 Units are chosen so that the method's weights (1, 0.01, 3, 20, 1) balance:

@@ -73,14 +73,30 @@ def run_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_track(args: argparse.Namespace) -> int:
-    import torch
-
-    from hcap.body import tracking
+def _check_track_flags(args: argparse.Namespace) -> None:
+    """InputError naming the flag of ``hcap body track`` whose value is out of range."""
     from hcap.errors import InputError
 
     if args.threads < 1:
         raise InputError("--threads", f"must be a whole number >= 1, got {args.threads}")
+    if args.frames is not None and args.frames <= 0:
+        raise InputError("--frames", f"must be positive, got {args.frames}")
+    if args.scale_m is not None and not args.scale_m > 0:
+        raise InputError("--scale-m", f"must be positive, got {args.scale_m}")
+    if args.realtime and args.passes not in (None, 1):
+        raise InputError("--passes", f"--realtime tracks in one forward pass; got --passes {args.passes}")
+    if args.passes is not None and args.passes < 1:
+        raise InputError("--passes", f"passes must be a whole number >= 1, got {args.passes!r}")
+    if not args.fps > 0:
+        raise InputError("--fps", f"must be positive, got {args.fps}")
+
+
+def run_track(args: argparse.Namespace) -> int:
+    import torch
+
+    from hcap.body import track as tracking
+
+    _check_track_flags(args)
     threads = torch.get_num_threads()
     torch.set_num_threads(args.threads)
     try:

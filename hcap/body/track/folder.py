@@ -1,0 +1,210 @@
+"""``hcap body track``'s library half: a folder of depth frames tracked into ``joints.npy``,
+``pose.npz`` and ``motion.bvh``, resumable from a checkpoint (:mod:`hcap.body.track.checkpoint`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from hcap.body.bvh import write_bvh
+from hcap.body.depth import SegmentWorker, previous_person, segment_take
+from hcap.body.energies import PosePriorEnergy
+from hcap.body.fusion import list_depth_files
+from hcap.body.lbs import pose_in_camera
+from hcap.body.model import SkinnedBody
+from hcap.body.prior import PosePrior
+from hcap.body.retarget import body_motion_to_bvh
+from hcap.body.track.checkpoint import resume, save_checkpoint, take_fingerprint
+from hcap.body.track.config import TrackConfig
+from hcap.body.track.frame_fit import BodyTracker
+from hcap.body.track.offline import NoPersonInTake, TakeProgress, run_passes
+from hcap.camera import Camera
+from hcap.config import load_config
+from hcap.errors import InputError
+from hcap.io.atomic import atomic_path, save_npz_atomic
+
+log = logging.getLogger("hcap.body.track")
+
+
+def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default", config_path=None,
+                 scale_m: float | None = None, select: str | None = None, fps: float = 30.0,
+                 max_frames: int | None = None, restart: bool = False, checkpoint_every: int = 25,
+                 passes: int | None = None, realtime: bool = False, pattern: str = "*") -> dict:
+    """Track a folder of uint16 depth frames; write ``joints.npy``, ``pose.npz``, ``motion.bvh`` to ``out_dir``.
+
+    Offline: ``TrackConfig.passes`` passes over the frames (forward, backward, forward with another
+    seed, ...), then the refinement (``refine_iterations``; with ``refine_every_pass`` of every pass's
+    pose of a frame, along its pass, the pass each frame reports chosen over the take by
+    :func:`~hcap.body.track.offline.choose_passes`) and the smoothing over time
+    (``output_smoothing_frames``), by :func:`~hcap.body.track.offline.run_passes` (as
+    :meth:`BodyTracker.fit`); ``passes`` overrides the config's; ``pattern`` picks the depth files of
+    the folder (a glob, default all images: a folder that also holds the colour images needs one).
+
+    ``realtime``: the live tracker instead, what ``hcap capture`` runs and the frame-rate target is
+    measured on: one forward pass, no refinement and no smoothing over time, so each frame's pose
+    comes from that frame and the ones before it; a worker process segments the frames ahead of the
+    fit (:class:`~hcap.body.depth.SegmentWorker`).  It is ~20x faster and less accurate (see
+    docs/body_tracking.md).
+
+    A checkpoint (``out_dir/track_checkpoint.npz``, written atomically every ``checkpoint_every``
+    frames) lets an interrupted run resume from its last finished frame, when the input, the
+    intrinsics, the body, the prior and the settings are the same.
+
+    Raises ValueError for arguments out of range (``max_frames``, ``scale_m``, ``passes``, ``fps``) and
+    :class:`~hcap.errors.InputError` naming the file for bad input.
+    """
+    _check_arguments(max_frames, scale_m, passes, realtime, fps)
+    out = Path(out_dir)
+    camera = Camera.load(intrinsics)
+    files = list_depth_files(depth_dir, pattern)
+    if max_frames is not None:
+        files = files[:max_frames]
+    cfg = _settings(config_path, scale_m, select, passes, realtime)
+    skinned = SkinnedBody.load(body)
+    tracker = _tracker(skinned, camera, prior, cfg, config_path)
+    fp = take_fingerprint(files, camera, cfg, str(body), str(prior))
+    ckpt = out / "track_checkpoint.npz"
+    resumed = resume(ckpt, fp, tracker, len(files), camera.size[::-1]) if ckpt.is_file() and not restart else None
+    progress, previous_mask = resumed if resumed is not None else (TakeProgress.start(tracker, len(files)), None)
+
+    def take(order, done: int):
+        # The frames order[done:] as segment_take cuts them (the floor found once, each frame from the
+        # previous one's segment, None without a person); a resumed stage goes on from the silhouette
+        # its checkpoint saved of the frame before them.
+        previous = None
+        if 0 < done < len(order):
+            previous = previous_person(files[order[done - 1]], camera, cfg.depth, previous_mask, order[done - 1])
+        if realtime and done < len(order):   # (its one stage: the frames segmented ahead, beside the fit)
+            return SegmentWorker(files, camera, cfg.depth, progress.floor, previous, order[done:])
+        return segment_take(files, camera, cfg.depth, progress.floor, previous, order[done:])
+
+    def checkpoint(progress, last_segment, sequence):
+        save_checkpoint(ckpt, fp, progress, last_segment, sequence)
+
+    try:
+        Q = run_passes(tracker, take, progress, checkpoint=checkpoint, checkpoint_every=checkpoint_every)
+    except NoPersonInTake as exc:
+        raise InputError(depth_dir, f"no person found in any of its {exc.n_frames} frames"
+                                    + (f" (the first: {exc.first_missing})" if exc.first_missing is not None else "")
+                         ) from None
+    if not len(Q):
+        raise InputError(depth_dir, "no frames to track")
+    _write_outputs(out, tracker, progress, Q, files, camera, cfg, fps)
+    ckpt.unlink(missing_ok=True)
+    meta = progress.records
+    n_tracked = int(sum(1 for t in meta["tracked"] if t > 0.5))
+    n_reseeded = int(sum(1 for r in meta["reseeded"] if r > 0))
+    n_relocated = int(sum(1 for r in meta["relocated"] if r > 0.5))
+    from_later = [int(sum(1 for x in meta["pass"] if int(x) == p)) for p in range(1, max(1, cfg.passes))]
+    log.info("tracked %d frames (%d with a person; a limb re-seeded on %d, the body found again on %d; "
+             "from the later passes: %s) into %s", len(Q), n_tracked, n_reseeded, n_relocated, from_later or "none", out)
+    return {"frames": int(len(Q)), "tracked": n_tracked, "reseeded": n_reseeded, "relocated": n_relocated,
+            "from_later_passes": from_later, "out": str(out)}
+
+
+def _check_arguments(max_frames, scale_m, passes, realtime: bool, fps) -> None:
+    """ValueError for an argument of :func:`track_folder` out of range (the CLI checks its flags first)."""
+    if max_frames is not None and max_frames <= 0:
+        raise ValueError(f"max_frames must be positive, got {max_frames}")
+    if scale_m is not None and not scale_m > 0:
+        raise ValueError(f"scale_m must be positive, got {scale_m}")
+    if passes is not None and not (isinstance(passes, int) and passes >= 1):
+        raise ValueError(f"passes must be a whole number >= 1, got {passes!r}")
+    if realtime and passes not in (None, 1):
+        raise ValueError(f"realtime tracks in one forward pass; got passes={passes}")
+    if not fps > 0:
+        raise ValueError(f"fps must be positive, got {fps}")
+
+
+def _settings(config_path, scale_m, select, passes, realtime: bool) -> TrackConfig:
+    """The config file's settings (InputError naming it for one out of range) with the arguments'."""
+    cfg = load_config(TrackConfig, config_path)
+    if scale_m is not None:
+        cfg.depth.scale_m = float(scale_m)
+    if select is not None:
+        cfg.depth.select = select
+    if passes is not None:
+        cfg.passes = passes
+    if realtime:
+        cfg.passes, cfg.refine_iterations, cfg.output_smoothing_frames = 1, 0, 0.0
+    if not (isinstance(cfg.passes, int) and cfg.passes >= 1):
+        raise InputError(config_path or "passes", f"passes must be a whole number >= 1, got {cfg.passes!r}")
+    if not (isinstance(cfg.refine_iterations, int) and cfg.refine_iterations >= 0):
+        raise InputError(config_path or "refine_iterations",
+                         f"refine_iterations must be a whole number >= 0, got {cfg.refine_iterations!r}")
+    return cfg
+
+
+def _tracker(skinned: SkinnedBody, camera: Camera, prior, cfg: TrackConfig, config_path) -> BodyTracker:
+    """The tracker of ``skinned`` with the prior named by ``prior`` ('none': without one)."""
+    prior_energy = None
+    if str(prior) != "none":
+        pp = PosePrior.load(prior)
+        pp.check_body(skinned)
+        prior_energy = PosePriorEnergy.from_pose_prior(pp)
+    try:
+        return BodyTracker(skinned, camera, prior_energy, cfg)
+    except ValueError as exc:   # settings the body cannot take (a re-seeding limb it does not have)
+        raise InputError(config_path if config_path is not None else "the tracker's settings", str(exc)) from None
+
+
+def _write_outputs(out: Path, tracker: BodyTracker, progress: TakeProgress, Q: np.ndarray, files, camera: Camera,
+                   cfg: TrackConfig, fps: float) -> None:
+    """``joints.npy``, ``pose.npz`` and ``motion.bvh`` of the reported poses Q (F, D), each written atomically."""
+    skinned, meta = tracker.body, progress.records
+    Q_frames = np.asarray(progress.poses)
+    joints = tracker.joints(Q).astype(np.float32)
+    with atomic_path(out / "joints.npy", suffix=".npy") as tmp:
+        np.save(tmp, joints)
+    M = world_from_camera(progress.floor)
+    save_npz_atomic(out / "pose.npz", q=Q, q_per_frame=Q_frames, tracked=np.asarray(meta["tracked"]) > 0.5,
+                    energy=np.asarray(meta["energy"]), icp_rms_m=np.asarray(meta["icp_rms_m"]),
+                    reseeded=np.asarray(meta["reseeded"], dtype=np.int64),
+                    unexplained=np.asarray(meta["unexplained"], dtype=np.float64),
+                    relocated=np.asarray(meta["relocated"]) > 0.5,
+                    pass_index=np.asarray(meta["pass"], dtype=np.int64),
+                    head_center=np.asarray(meta["head"]).reshape(-1, 3), world_from_camera=M,
+                    joint_names=np.array(skinned.joint_names), frames=np.array([f.name for f in files]),
+                    K=camera.K, size=np.array(camera.size), fps=np.array(fps),
+                    config=np.array(json.dumps(dataclasses.asdict(cfg), default=str)))
+    _write_bvh(out / "motion.bvh", skinned, Q, M, fps)
+
+
+def world_from_camera(floor) -> np.ndarray:
+    """4x4 transform from depth-camera space to a Y-up world on the floor (for BVH output).
+
+    The world's origin is the floor point below the camera, Y its normal, Z points from the scene
+    back to the camera (a person facing the camera faces +Z, as a BVH rest pose does).  Without a
+    floor, the camera's frame turned upright (Y = −y_cam).
+
+    Example:
+        >>> from hcap.body.depth import FloorPlane
+        >>> M = world_from_camera(FloorPlane(np.array([0.0, -1.0, 0.0]), 1.2))
+        >>> (M @ [0.0, 0.0, 3.0, 1.0]).round(3).tolist()       # 3 m in front, at camera height
+        [0.0, 1.2, -3.0, 1.0]
+    """
+    if floor is not None:
+        y = np.asarray(floor.normal, float)
+        origin = -float(floor.offset) * y
+    else:
+        y = np.array([0.0, -1.0, 0.0])
+        origin = np.zeros(3)
+    back = np.array([0.0, 0.0, -1.0])
+    z = back - (back @ y) * y
+    z /= np.linalg.norm(z)
+    x = np.cross(y, z)
+    M = np.eye(4)
+    M[:3, :3] = np.stack([x, y, z])
+    M[:3, 3] = -M[:3, :3] @ origin
+    return M
+
+
+def _write_bvh(path, body, Q: np.ndarray, world_from_cam: np.ndarray, fps: float) -> None:
+    """The motion in the Y-up floor frame as BVH, with the body model engineer's writer."""
+    rest_root = body.rest_joints[0].double().numpy()
+    q_world = pose_in_camera(Q, rest_root, world_from_cam)
+    write_bvh(path, body_motion_to_bvh(body, q_world, fps))
