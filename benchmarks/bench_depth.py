@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hcap.body.depth import (CAMERA_UP, BackgroundModel, DepthConfig, FloorPlane, NoPersonError, PersonSegment,
+from hcap.body.depth import (CAMERA_UP, DepthConfig, FloorPlane, NoPersonError, PersonSegment,
                              fit_floor_plane)
 from hcap.camera import Camera
 from hcap.errors import InputError
@@ -300,7 +300,7 @@ def old_head_center(points: np.ndarray, pixels: np.ndarray, up: np.ndarray, imag
 
 
 def old_segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None = None,
-                   floor: FloorPlane | None = None, background: BackgroundModel | None = None,
+                   floor: FloorPlane | None = None,
                    source: str | os.PathLike = "<depth>") -> PersonSegment:
     """Cut one raw depth frame (H, W) uint16 down to the person; see the module docstring.
 
@@ -308,7 +308,6 @@ def old_segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | No
         raw: (H, W) uint16 depth units (``config.scale_m`` metres each), 0 = no reading.
         camera: the depth camera's intrinsics at this image size.
         floor: a floor found earlier (a static camera); searched for when None and ``config.floor``.
-        background: the empty scene's depth, when recorded.
         source: the file name for error messages.
 
     Raises:
@@ -326,8 +325,6 @@ def old_segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | No
     fg = valid.copy()
     if floor is not None:
         fg &= (P.reshape(-1, 3) @ floor.normal + floor.offset).reshape(depth.shape) > cfg.floor_clearance_m
-    if background is not None:
-        fg &= background.foreground(depth)
     up = floor.normal if floor is not None else CAMERA_UP
     bridge = max(1, int(round(cfg.bridge_px * camera.size[0] / 640)))
     labels, n = old_depth_components(depth, fg, cfg.jump_rel, bridge, cfg.bridge_jump_rel)

@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from hcap.body.depth import (BackgroundModel, DepthConfig, backproject_depth, depth_components, depth_normals,
-                             depth_to_metres, face_translation_prior, fit_floor_plane, overlay_image, segment_person)
+from hcap.body.depth import (DepthConfig, backproject_depth, depth_components, depth_normals,
+                             face_translation_prior, fit_floor_plane, overlay_image, segment_person)
 from hcap.camera import Camera, Rig
 from hcap.errors import InputError
 
@@ -146,20 +146,6 @@ def test_synthetic_room_known_truth():
     assert np.median(np.abs(seg.normals[ok, 2])) > 0.99
     with pytest.raises(InputError, match="no person found"):
         segment_person(_room(cam, person=False, noise=0.002), cam)
-
-
-def test_background_model_separates_person_touching_furniture():
-    cam = Camera.from_focal(262.5, (320, 240))
-    empty = _room(cam, person=False)
-    with_person = _room(cam, person=True)
-    # Furniture right behind the person (3 cm) would join it by depth alone; the background does not.
-    empty[60:200, 120:200] = 2530
-    with_person = np.where((with_person == 2500) | (empty != 2530), with_person, 2530).astype(np.uint16)
-    bg = BackgroundModel().fit([depth_to_metres(empty)] * 3)
-    seg = segment_person(with_person, cam, background=bg)
-    assert abs(seg.width_m - 0.45) < 0.04
-    no_bg = segment_person(with_person, cam)
-    assert no_bg.width_m > seg.width_m + 0.05
 
 
 def _split_person(cam: Camera, legs_z: float) -> np.ndarray:

@@ -17,7 +17,6 @@ import pytest
 
 from hcap._shared import REPO_ROOT
 from hcap.body.depth import (
-    BackgroundModel,
     DepthConfig,
     NoPersonError,
     _depth_components,
@@ -142,12 +141,10 @@ def test_synthetic_frames_same_segmentation(synth_frames, size, normals):
 
 def test_synthetic_frames_other_configs_same_segmentation(synth_frames):
     cam, raws = synth_frames((320, 240))
-    bg = BackgroundModel().fit([np.full(raws[0].shape, 4.0, np.float32)])
-    for cfg, background in ((DepthConfig(floor=False), None), (DepthConfig(select="largest"), None),
-                            (DepthConfig(bridge_px=0), None), (DepthConfig(), bg)):
+    for cfg in (DepthConfig(floor=False), DepthConfig(select="largest"), DepthConfig(bridge_px=0)):
         for raw in raws[::6]:
-            old, err_old = _run(REF.old_segment_person, raw, cam, cfg, background=background)
-            new, err_new = _run(segment_person, raw, cam, cfg, background=background)
+            old, err_old = _run(REF.old_segment_person, raw, cam, cfg)
+            new, err_new = _run(segment_person, raw, cam, cfg)
             assert err_new == err_old
             if old is not None:
                 _assert_same(old, new)

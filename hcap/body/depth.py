@@ -7,8 +7,7 @@ The pipeline for one frame (each step a plain function; :func:`segment_person` c
 2. :func:`backproject_depth` lifts every pixel to camera space with the depth camera's intrinsics;
 3. :func:`fit_floor_plane` finds the floor by RANSAC among near-horizontal planes (the camera is
    assumed roughly upright, within ``floor_max_tilt_deg``);
-4. foreground = readings in the depth range, off the floor, and (when a :class:`BackgroundModel`
-   of the empty scene is given) in front of the background;
+4. foreground = readings in the depth range and off the floor;
 5. :func:`depth_components` splits the foreground at depth discontinuities into connected parts;
    the person is the nearest (or the largest) part of plausible human size, with its fragments
    (:func:`attach_fragments`) and, when tracking, the parts that lie where it was in the previous
@@ -115,9 +114,6 @@ class DepthConfig:
     # ... when, where they overlap it, their depth changed by less than this since (a limb moves
     # ~15 cm a frame; the wall seen between the legs where a leg was lies a metre behind it).
     previous_change_m: float = 0.3
-    # Background subtraction margin (when a background model is given): a pixel is foreground when
-    # it is this much (plus jump_rel of its depth) in front of the empty scene.
-    background_margin_m: float = 0.05
     # Compute the normals at all (a tracker that uses its model's normals can skip them).
     normals: bool = True
     # Normals from neighbours this many pixels apart on a box-smoothed point image: at 320x240 and
@@ -320,43 +316,6 @@ def fit_floor_plane(points: np.ndarray, inlier_m: float = 0.04, max_tilt_deg: fl
         normal, offset = cand, float(-cand @ c)
     frac = float(np.mean(np.abs(P @ normal + offset) < inlier_m))
     return FloorPlane(normal=normal.astype(np.float64), offset=float(offset), inlier_fraction=frac)
-
-
-# -- step 4: background --------------------------------------------------------------------
-class BackgroundModel:
-    """The empty scene's depth: the per-pixel median of frames recorded before the person entered.
-
-    Example:
-        >>> bg = BackgroundModel().fit([np.full((2, 2), 3.0, np.float32)] * 3)
-        >>> bg.foreground(np.array([[3.0, 2.0], [0.0, 3.1]], np.float32)).tolist()
-        [[False, True], [False, False]]
-    """
-
-    def __init__(self, margin_m: float = 0.05, jump_rel: float = 0.04):
-        self.margin_m = margin_m
-        self.jump_rel = jump_rel
-
-    def fit(self, depth_frames) -> "BackgroundModel":
-        stack = np.stack([np.asarray(f, dtype=np.float32) for f in depth_frames])
-        if stack.ndim != 3 or len(stack) == 0:
-            raise ValueError("background needs one or more (H, W) depth frames")
-        masked = np.where(stack > 0, stack, np.nan)
-        with np.errstate(all="ignore"):
-            import warnings
-
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                bg = np.nanmedian(masked, axis=0)
-        self.depth_m_ = np.nan_to_num(bg, nan=0.0).astype(np.float32)
-        return self
-
-    def foreground(self, depth_m: np.ndarray) -> np.ndarray:
-        """(H, W) bool: valid readings clearly in front of the background (or where it had none)."""
-        bg = self.depth_m_
-        if depth_m.shape != bg.shape:
-            raise ValueError(f"frame {depth_m.shape} and background {bg.shape} differ in size")
-        in_front = depth_m < bg - (self.margin_m + self.jump_rel * bg)
-        return (depth_m > 0) & ((bg == 0) | in_front)
 
 
 # -- step 5: connected parts ---------------------------------------------------------------
@@ -768,8 +727,7 @@ def join_previous(labels: np.ndarray, mask: np.ndarray, depth_m: np.ndarray, pre
 
 
 def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None = None,
-                   floor: FloorPlane | None = None, background: BackgroundModel | None = None,
-                   source: str | os.PathLike = "<depth>",
+                   floor: FloorPlane | None = None, source: str | os.PathLike = "<depth>",
                    previous: "PersonSegment | PreviousPerson | None" = None) -> PersonSegment:
     """Cut one raw depth frame (H, W) uint16 down to the person; see the module docstring.
 
@@ -781,7 +739,6 @@ def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None =
         raw: (H, W) uint16 depth units (``config.scale_m`` metres each), 0 = no reading.
         camera: the depth camera's intrinsics at this image size.
         floor: a floor found earlier (a static camera); searched for when None and ``config.floor``.
-        background: the empty scene's depth, when recorded.
         source: the file name for error messages.
         previous: the previous frame's segment (tracking).  A depth jump can cut the person in two
             (a hand before the hips at 3.5 m parted the legs from the body, and the legs, nearer and
@@ -805,8 +762,6 @@ def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None =
                                 cfg.floor_max_below)
     if floor is not None:
         fg &= depth * _floor_height_per_metre(rx, ry, floor) + floor.offset > cfg.floor_clearance_m
-    if background is not None:
-        fg &= background.foreground(depth)
     up = floor.normal if floor is not None else CAMERA_UP
     bridge = max(1, int(round(cfg.bridge_px * camera.size[0] / 640)))
     labels, n, boxes, counts = _depth_components(depth, fg, cfg.jump_rel, bridge, cfg.bridge_jump_rel)
