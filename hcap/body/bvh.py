@@ -50,6 +50,7 @@ from pathlib import Path
 import numpy as np
 
 from hcap.errors import InputError
+from hcap.so3 import euler_to_matrix
 
 ROTATION_CHANNELS = ("Xrotation", "Yrotation", "Zrotation")
 POSITION_CHANNELS = ("Xposition", "Yposition", "Zposition")
@@ -107,8 +108,6 @@ class Bvh:
     # -- kinematics -------------------------------------------------------------------------
     def local_rotations(self) -> np.ndarray:
         """(F, J, 3, 3) local rotation matrices from the Euler channels (identity where none)."""
-        from scipy.spatial.transform import Rotation
-
         F, J = self.num_frames, self.num_joints
         R = np.broadcast_to(np.eye(3), (F, J, 3, 3)).copy()
         for j, (ch, sl) in enumerate(zip(self.channels, self.channel_slices())):
@@ -117,7 +116,7 @@ class Bvh:
                 continue
             seq = "".join(c[0] for _, c in rot)  # e.g. "ZYX": upper case = intrinsic, in listed order
             angles = self.motion[:, [sl.start + k for k, _ in rot]]
-            R[:, j] = Rotation.from_euler(seq, angles, degrees=True).as_matrix().reshape(F, 3, 3)
+            R[:, j] = euler_to_matrix(angles, seq).reshape(F, 3, 3)
         return R
 
     def local_translations(self) -> np.ndarray:
@@ -394,11 +393,3 @@ def write_bvh(path: str | os.PathLike, bvh: Bvh) -> None:
     from hcap.io.atomic import write_text_atomic
 
     write_text_atomic(path, format_bvh(bvh))
-
-
-def euler_channels_from_matrices(R: np.ndarray, order: str = "ZYX") -> np.ndarray:
-    """Euler angles in degrees (..., 3), in the channel order ``order`` (e.g. "ZYX"), of rotations (..., 3, 3)."""
-    from scipy.spatial.transform import Rotation
-
-    shape = R.shape[:-2]
-    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_euler(order.upper(), degrees=True).reshape(shape + (3,))

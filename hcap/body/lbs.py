@@ -1,4 +1,4 @@
-"""Pure functions of the skinned body: rotations, forward kinematics, linear blend skinning.
+"""Pure functions of the skinned body: forward kinematics, linear blend skinning (rotations: :mod:`hcap.so3`).
 
 Kept apart from :class:`hcap.body.model.SkinnedBody` as smplx keeps ``lbs`` apart from its models,
 so energies, the renderer and the retargeting can call them on any skeleton.
@@ -23,76 +23,14 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from hcap.so3 import axis_angle_to_matrix, matrix_to_axis_angle
+
 
 def _check(name: str, x: torch.Tensor, shape: tuple) -> None:
     """Raise ValueError unless ``x`` has ``shape`` (``None`` matches any size)."""
     if x.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, x.shape)):
         want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
         raise ValueError(f"{name} must have shape {want}, got {tuple(x.shape)}")
-
-
-def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
-    """Rodrigues' formula: axis-angle vectors (..., 3) -> rotation matrices (..., 3, 3).
-
-    Smooth at zero (a Taylor expansion below 1e-4 rad), so autograd Jacobians are finite at the
-    rest pose, where every tracker starts.
-
-    Example:
-        >>> import math
-        >>> R = axis_angle_to_matrix(torch.tensor([[0.0, 0.0, math.pi / 2]]))
-        >>> (R[0] @ torch.tensor([1.0, 0.0, 0.0])).round(decimals=6).tolist()
-        [0.0, 1.0, 0.0]
-    """
-    if axis_angle.shape[-1] != 3:
-        raise ValueError(f"axis_angle must have shape (..., 3), got {tuple(axis_angle.shape)}")
-    theta2 = (axis_angle * axis_angle).sum(-1, keepdim=True)[..., None]  # (..., 1, 1)
-    small = theta2 < 1e-8
-    # Safe theta: the large-angle branch must not see 0 (its gradient would be NaN even when unused).
-    theta2_safe = torch.where(small, torch.ones_like(theta2), theta2)
-    theta = theta2_safe.sqrt()
-    a = torch.where(small, 1.0 - theta2 / 6.0, torch.sin(theta) / theta)  # sin(t)/t
-    b = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(theta)) / theta2_safe)  # (1-cos t)/t^2
-    x, y, z = axis_angle.unbind(-1)
-    zero = torch.zeros_like(x)
-    K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(axis_angle.shape[:-1] + (3, 3))
-    eye = torch.eye(3, dtype=axis_angle.dtype, device=axis_angle.device).expand_as(K)
-    return eye + a * K + b * (K @ K)
-
-
-def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
-    """Rotation matrices (..., 3, 3) -> axis-angle vectors (..., 3) with angle in [0, pi].
-
-    Uses the quaternion route, stable near 0 and pi.
-
-    Example:
-        >>> v = torch.tensor([[0.3, -0.2, 0.5]])
-        >>> torch.allclose(matrix_to_axis_angle(axis_angle_to_matrix(v)), v, atol=1e-6)
-        True
-    """
-    if R.shape[-2:] != (3, 3):
-        raise ValueError(f"R must have shape (..., 3, 3), got {tuple(R.shape)}")
-    m = R
-    tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
-    # Four candidate quaternions; pick the best-conditioned per matrix (Shepperd's method).
-    qw = torch.stack([1 + tr, 1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
-                      1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2], 1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2]], -1)
-    k = qw.argmax(-1)
-    c0 = torch.stack([1 + tr, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1)
-    c1 = torch.stack([m[..., 2, 1] - m[..., 1, 2], 1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
-                      m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0]], -1)
-    c2 = torch.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 0, 1] + m[..., 1, 0],
-                      1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2], m[..., 1, 2] + m[..., 2, 1]], -1)
-    c3 = torch.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1],
-                      1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2]], -1)
-    cand = torch.stack([c0, c1, c2, c3], -2)  # (..., 4, 4)
-    q = torch.gather(cand, -2, k[..., None, None].expand(k.shape + (1, 4))).squeeze(-2)
-    q = q / q.norm(dim=-1, keepdim=True)
-    q = torch.where(q[..., :1] < 0, -q, q)  # w >= 0 -> angle in [0, pi]
-    w, xyz = q[..., 0], q[..., 1:]
-    s = xyz.norm(dim=-1)
-    angle = 2 * torch.atan2(s, w)
-    scale = torch.where(s > 1e-8, angle / s.clamp_min(1e-12), 2.0 / w.clamp_min(1e-12))
-    return xyz * scale[..., None]
 
 
 def forward_kinematics(rotations: torch.Tensor, rest_joints: torch.Tensor, parents: torch.Tensor,

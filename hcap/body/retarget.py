@@ -27,8 +27,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hcap.body.bvh import Bvh, euler_channels_from_matrices
+from hcap.body.bvh import Bvh
 from hcap.errors import InputError
+from hcap.so3 import axis_angle_to_matrix, matrix_to_axis_angle, matrix_to_euler, unwrap_axis_angle
 
 CMU_MB_NAMES = [
     "Hips", "LHipJoint", "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase",
@@ -144,22 +145,6 @@ def rotation_aligning(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return Vt.T @ np.diag([1, 1, d]) @ U.T
 
 
-def unwrap_axis_angle(aa: np.ndarray) -> np.ndarray:
-    """Make axis-angle tracks (F, J, 3) continuous in time.
-
-    ``v`` and ``v − 2π·v/|v|`` are the same rotation; per frame the one nearer the previous frame is kept.
-    """
-    out = aa.copy()
-    for f in range(1, len(out)):
-        v = out[f]
-        n = np.linalg.norm(v, axis=-1, keepdims=True)
-        alt = v - 2 * np.pi * v / np.maximum(n, 1e-12)
-        prev = out[f - 1]
-        use = (np.linalg.norm(alt - prev, axis=-1) < np.linalg.norm(v - prev, axis=-1)) & (n[..., 0] > 1e-6)
-        out[f] = np.where(use[..., None], alt, v)
-    return out
-
-
 @dataclass
 class Retargeted:
     """A clip retargeted onto a body."""
@@ -244,7 +229,6 @@ def retarget_bvh(bvh: Bvh, rest_joints: np.ndarray, parents: np.ndarray, names: 
         R_loc[:, j] = np.swapaxes(Rg_t[:, parents[j]], -1, -2) @ Rg_t[:, j]
     import torch
 
-    from hcap.body.lbs import matrix_to_axis_angle
 
     aa = matrix_to_axis_angle(torch.from_numpy(R_loc)).numpy()
     # Only the root is unwrapped in time (a person may turn round and round); a joint's rotation
@@ -276,7 +260,6 @@ def pose_to_bvh(rest_joints: np.ndarray, parents: np.ndarray, names: list[str], 
     """
     import torch
 
-    from hcap.body.lbs import axis_angle_to_matrix
 
     rest_joints = np.asarray(rest_joints, dtype=np.float64)
     q = np.asarray(q, dtype=np.float64)
@@ -287,7 +270,7 @@ def pose_to_bvh(rest_joints: np.ndarray, parents: np.ndarray, names: list[str], 
     offsets = rest_joints.copy()
     offsets[1:] = rest_joints[1:] - rest_joints[parents[1:]]
     R = axis_angle_to_matrix(torch.from_numpy(q[:, 3:].reshape(F, J, 3))).numpy()
-    eul = euler_channels_from_matrices(R, "ZYX")  # (F, J, 3)
+    eul = matrix_to_euler(R, "ZYX")  # (F, J, 3)
     root_pos = (rest_joints[0] + q[:, :3]) * units_per_m
     motion = np.concatenate([root_pos, eul.reshape(F, 3 * J)], axis=1)
     channels = [("Xposition", "Yposition", "Zposition", "Zrotation", "Yrotation", "Xrotation")] + \

@@ -34,6 +34,7 @@ from torch import nn
 
 from hcap.body.lbs import axis_angle_to_matrix, forward_kinematics, linear_blend_skinning, skinning_transforms, split_pose
 from hcap.errors import InputError
+from hcap.optim.lm import Damping, Linearization, clamped_diagonal_solve_step, lm_iteration
 
 log = logging.getLogger(__name__)
 
@@ -255,15 +256,28 @@ def _barycentric(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
     return bc / np.maximum(bc.sum(1, keepdims=True), 1e-12)
 
 
-def lm_step(energy: ScanFitEnergy, theta: torch.Tensor, lam: float) -> tuple[torch.Tensor, float, float]:
-    """One damped Gauss-Newton (LM) step; returns the proposed theta, the current and the new cost."""
+def linearize(energy: ScanFitEnergy, theta: torch.Tensor) -> Linearization:
+    """The normal equations of the energy's residuals at ``theta`` (their Jacobian by ``torch.func.jacfwd``)."""
     r = energy.residuals(theta)
     J = torch.func.jacfwd(energy.residuals)(theta)
-    A = J.T @ J
-    A = A + lam * torch.diag(torch.diagonal(A).clamp_min(1e-9))
-    delta = -torch.linalg.solve(A, J.T @ r)
-    new = theta + delta
-    return new, float(r.pow(2).sum()), float(energy.residuals(new).pow(2).sum())
+    return Linearization(J.T @ J, J.T @ r, float(r.pow(2).sum()))
+
+
+def _third_down(lam: float) -> float:
+    return max(lam / 3, 1e-6)
+
+
+def _fourfold_up(lam: float) -> float:
+    return min(lam * 4, 1e4)
+
+
+# One step a linearisation (the correspondences are found again before the next): a third down (to
+# 1e-6) after a step that lowers the cost, fourfold up (to 1e4) after one that does not.
+SCAN_DAMPING = Damping(after_accept=_third_down, after_reject=_fourfold_up, tries=1)
+
+
+def _add(theta: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
+    return theta + step
 
 
 class RigFit(NamedTuple):
@@ -310,15 +324,17 @@ def fit_body_to_scan(scan_vertices: np.ndarray, scan_normals: np.ndarray, body=N
                                    "not a standing person in the body frame (Y up, floor at y=0)")
     nq = 3 + 3 * energy.num_joints
 
+    def cost(theta: torch.Tensor) -> float:
+        return float(energy.residuals(theta).pow(2).sum())
+
     def run(theta: torch.Tensor, iterations: int) -> tuple[torch.Tensor, float]:
         lam = 1e-3
         for it in range(iterations):
             energy.associate(theta, P, N, tree, faces, P_s)
-            new, c0, c1 = lm_step(energy, theta, lam)
-            if c1 < c0:
-                theta, lam = new, max(lam / 3, 1e-6)
-            else:
-                lam = min(lam * 4, 1e4)
+            lin = linearize(energy, theta)
+            step = lm_iteration(lin, theta, lam, cost, _add, clamped_diagonal_solve_step, SCAN_DAMPING,
+                                stop_when_converged=False)
+            theta, lam, c0, c1 = step.x, step.damping, lin.cost, step.tried_cost
             if abs(c0 - c1) < 1e-7 * max(c0, 1e-12) and it > 5:
                 break
         return theta, energy.associate(theta, P, N, tree, faces, P_s)

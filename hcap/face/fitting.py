@@ -41,11 +41,10 @@ Example:
 
 from __future__ import annotations
 
-import functools
 import logging
 import math
 from dataclasses import dataclass
-from typing import Callable, NamedTuple, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -54,6 +53,11 @@ from torch import Tensor, nn
 from hcap.camera import Camera
 from hcap.errors import InputError
 from hcap.face.model import N_LANDMARKS, BilinearFaceModel
+from hcap.optim.lm import Linearization, levenberg_marquardt
+from hcap.so3 import GENERATORS as _GEN
+from hcap.so3 import rodrigues, rodrigues_fast, rotation_to_axis_angle
+
+_EYE3 = torch.eye(3)
 
 log = logging.getLogger(__name__)
 
@@ -125,72 +129,6 @@ class FaceFit:
 
 
 # -- geometry ----------------------------------------------------------------------------------
-def rodrigues(v: Tensor) -> Tensor:
-    """Rotation matrix (3, 3) of an axis-angle vector (3,); smooth at 0 (safe under autograd)."""
-    t2 = v @ v
-    small = t2 < 1e-8
-    t2s = torch.where(small, torch.ones_like(t2), t2)
-    t = t2s.sqrt()
-    a = torch.where(small, 1 - t2 / 6, torch.sin(t) / t)
-    b = torch.where(small, 0.5 - t2 / 24, (1 - torch.cos(t)) / t2s)
-    z = torch.zeros_like(v[0])
-    K = torch.stack([torch.stack([z, -v[2], v[1]]), torch.stack([v[2], z, -v[0]]), torch.stack([-v[1], v[0], z])])
-    return torch.eye(3, dtype=v.dtype) + a * K + b * (K @ K)
-
-
-# so(3) generators: skew(v) = einsum("ijk,k->ij", _GEN, v).
-_GEN = torch.zeros(3, 3, 3)
-_GEN[2, 1, 0], _GEN[1, 2, 0], _GEN[0, 2, 1], _GEN[2, 0, 1], _GEN[1, 0, 2], _GEN[0, 1, 2] = 1, -1, 1, -1, 1, -1
-_GEN9 = _GEN.reshape(9, 3)
-_EYE3 = torch.eye(3)
-
-
-def _rodrigues_fast(v: Tensor) -> Tensor:
-    """:func:`rodrigues` in fewer tensor ops (the coefficients as Python floats): not for autograd."""
-    K = torch.mv(_GEN9, v).view(3, 3)
-    t2 = float(v @ v)
-    if t2 < 1e-8:
-        a, b = 1 - t2 / 6, 0.5 - t2 / 24
-    else:
-        t = math.sqrt(t2)
-        a, b = math.sin(t) / t, (1 - math.cos(t)) / t2
-    return torch.addmm(torch.add(_EYE3, K, alpha=a), K, K, alpha=b)      # I + a·K + b·K²
-
-
-def rotation_to_axis_angle(R) -> np.ndarray:
-    """Axis-angle (3,) of a rotation matrix (3, 3): the log map via the unit quaternion (robust near 0 and π).
-
-    Plain Python on the nine numbers: this runs once per tracked frame and numpy's per-call
-    overhead would cost more than the arithmetic.
-
-    Example:
-        >>> v = torch.tensor([0.3, -0.2, 0.1])
-        >>> bool(np.allclose(rotation_to_axis_angle(rodrigues(v)), v.numpy(), atol=1e-6))
-        True
-    """
-    m = R.tolist() if isinstance(R, Tensor) else np.asarray(R, dtype=np.float64).tolist()   # exact float32 -> float
-    tr = m[0][0] + m[1][1] + m[2][2]
-    # Shepperd: build the quaternion (w, x, y, z) from the largest of w², x², y², z² for accuracy.
-    diag = [tr, m[0][0], m[1][1], m[2][2]]
-    k = diag.index(max(diag))
-    if k == 0:
-        w = math.sqrt(max(1.0 + tr, 0.0)) / 2
-        q = [w, (m[2][1] - m[1][2]) / (4 * w), (m[0][2] - m[2][0]) / (4 * w), (m[1][0] - m[0][1]) / (4 * w)]
-    else:
-        i, j, l = k - 1, k % 3, (k + 1) % 3
-        x = math.sqrt(max(1.0 + m[i][i] - m[j][j] - m[l][l], 0.0)) / 2
-        q = [0.0] * 4
-        q[1 + i] = x
-        q[0] = (m[l][j] - m[j][l]) / (4 * x)
-        q[1 + j] = (m[j][i] + m[i][j]) / (4 * x)
-        q[1 + l] = (m[l][i] + m[i][l]) / (4 * x)
-    if q[0] < 0:
-        q = [-c for c in q]
-    s = math.sqrt(q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
-    scale = 2 * math.atan2(s, q[0]) / s if s > 1e-12 else 2.0
-    return np.array([q[1] * scale, q[2] * scale, q[3] * scale])
-
-
 def project(points: Tensor, K: Tensor) -> Tensor:
     """Pinhole projection (N, 3) -> (N, 2) with K (3, 3)."""
     return points[:, :2] / points[:, 2:3] * K.diagonal()[:2] + K[:2, 2]
@@ -253,67 +191,6 @@ class FaceFitEnergy(nn.Module):
 
 
 # -- the generic LM step -----------------------------------------------------------------------
-class Linearization(NamedTuple):
-    """Normal equations of a block at a point: A = JᵀJ (n, n), g = Jᵀr (n,), and the cost ‖r‖²."""
-
-    A: Tensor
-    g: Tensor
-    cost: Tensor
-
-
-def levenberg_marquardt(linearize: Callable, cost: Callable, x, retract: Callable, iterations: int,
-                        damping: float = 1e-3):
-    """Minimise a sum of squares by Levenberg–Marquardt; returns (x, cost).
-
-    ``linearize(x)`` gives the normal equations (:class:`Linearization`) of the increment s at s = 0,
-    ``cost(x)`` the energy, ``retract(x, s)`` applies an increment (x + s for vectors, exp(s)·R for a
-    rotation).  A step that does not lower the cost is rejected and the damping μ raised tenfold (at
-    most 4 tries); an accepted one lowers μ tenfold.
-    """
-    A, g, c = linearize(x)
-    mu = damping
-    for it in range(iterations):
-        accepted = False
-        for _try in range(4):
-            # H = A + μ·diag(A) + 1e-12·I in one op (A ∘ (1 + μI) + 1e-12·I); this loop runs ~6 times a
-            # tracked frame, where each extra tensor op is a measurable part of the 1 ms budget.
-            H = torch.addcmul(_eps_eye(A.shape[0], A.dtype), A, _damping_mask(A.shape[0], mu, A.dtype))
-            L, info = torch.linalg.cholesky_ex(H)
-            if int(info):   # not positive definite (should not happen with μ > 0): fall back to a general solve
-                step = torch.linalg.lstsq(H, -g[:, None]).solution[:, 0]
-            else:   # two triangular solves: cholesky_solve's own error check costs as much as they do
-                y = torch.linalg.solve_triangular(L, g[:, None], upper=False)
-                step = torch.linalg.solve_triangular(L.mT, y, upper=True).view(-1).neg_()
-            # Predicted decrease of the linearised cost, -2gᵀs - sᵀAs = -gᵀs (1 + ...) ≥ -gᵀs: when even that
-            # is below float32 resolution of the cost we are converged; trying would only be rejected.
-            if -float(g @ step) <= 1e-6 * float(c) + 1e-12:
-                break
-            x_new = retract(x, step)
-            c_new = cost(x_new)
-            if c_new < c:
-                x, c, accepted = x_new, c_new, True
-                mu = max(mu * 0.1, 1e-7)
-                break
-            mu *= 10.0
-        if not accepted:
-            break  # converged (or no descent within 4 damping increases)
-        if it + 1 < iterations:
-            A, g, c = linearize(x)
-    return x, c
-
-
-@functools.lru_cache(maxsize=64)
-def _damping_mask(n: int, mu: float, dtype: torch.dtype) -> Tensor:
-    """(n, n) ones with 1 + μ on the diagonal: A ∘ mask = A + μ·diag(A) (cached: μ takes few values)."""
-    return torch.ones(n, n, dtype=dtype) + mu * torch.eye(n, dtype=dtype)
-
-
-@functools.lru_cache(maxsize=16)
-def _eps_eye(n: int, dtype: torch.dtype) -> Tensor:
-    """1e-12·I (n, n): keeps H positive definite when a diagonal entry of A is exactly 0."""
-    return 1e-12 * torch.eye(n, dtype=dtype)
-
-
 def autograd_linearization(residual: Callable, retract: Callable, x, n: int) -> Linearization:
     """The reference: J = d residual(retract(x, s)) / d s at s = 0 by ``torch.func.jacfwd``."""
     zero = torch.zeros(n, dtype=torch.float32)
@@ -331,7 +208,7 @@ def _retract_pose(x, s):
 
 
 def _retract_pose_fast(x, s):
-    return _rodrigues_fast(s[:3]) @ x[0], x[1] + s[3:]
+    return rodrigues_fast(s[:3]) @ x[0], x[1] + s[3:]
 
 
 # -- the three blocks --------------------------------------------------------------------------
@@ -566,7 +443,7 @@ class HeldIdentityProblem:
             return Linearization(torch.addmm(self.A_prior, J, Jt), g, x.pose_cost())
 
         def retract(x: HeldIdentityPoint, s: Tensor) -> HeldIdentityPoint:
-            dR = _rodrigues_fast(s[:3])
+            dR = rodrigues_fast(s[:3])
             y = HeldIdentityPoint()
             y.R, y.T, y.d, y.Pd, y.c_exp = dR @ x.R, x.T + s[3:], x.d, x.Pd, x.c_exp
             y.RP = dR @ x.RP

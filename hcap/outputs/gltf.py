@@ -26,6 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from hcap.so3 import axis_angle_to_quaternion, quaternion_to_matrix
+
 MAX_INFLUENCES = 4
 
 
@@ -74,9 +76,7 @@ def top_influences(weights: np.ndarray, k: int = MAX_INFLUENCES) -> tuple[np.nda
 
 
 def _quat_xyzw(aa: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    q = Rotation.from_rotvec(aa.reshape(-1, 3)).as_quat()  # x, y, z, w
+    q = axis_angle_to_quaternion(aa.reshape(-1, 3))  # x, y, z, w
     # Keep consecutive keys in one hemisphere so LINEAR interpolation takes the short way.
     q = q.reshape(aa.shape[:-1] + (4,))
     if q.ndim == 3:
@@ -219,7 +219,6 @@ def posed_vertices_from_glb(path: str | os.PathLike, frame: int) -> np.ndarray:
     """Skin the body mesh of a glb written by :func:`write_glb` at key ``frame``, by glTF's rules
     (node TRS from the animation, joint matrix = global(joint) · inverseBind, v' = Σ w_i J_i v)."""
     import pygltflib as g
-    from scipy.spatial.transform import Rotation
 
     gltf = g.GLTF2().load(str(path))
     blob = gltf.binary_blob()
@@ -240,7 +239,7 @@ def posed_vertices_from_glb(path: str | os.PathLike, frame: int) -> np.ndarray:
         if n.matrix:
             M = np.array(n.matrix, dtype=np.float64).reshape(4, 4).T
         else:
-            M[:3, :3] = Rotation.from_quat(R[i]).as_matrix()
+            M[:3, :3] = quaternion_to_matrix(R[i])
             M[:3, 3] = T[i]
         local.append(M)
     parent = {c: i for i, n in enumerate(nodes) for c in (n.children or [])}

@@ -14,15 +14,16 @@ relocation), :mod:`~hcap.body.track.frame_fit` (:class:`BodyTracker`), :mod:`~hc
 from hcap.body.track.config import FrameData, FrameFit, TrackConfig
 from hcap.body.track.energy import FrameEnergy, vertex_normals, visible_vertices
 from hcap.body.track.folder import track_folder, world_from_camera
-from hcap.body.track.frame_fit import (BodyTracker, facing_camera_rotation, lm_solve, lm_step,
-                                       nearest_equivalent_axis_angle, predict_pose, wrap_axis_angle)
+from hcap.body.track.frame_fit import BodyTracker, facing_camera_rotation, predict_pose
 from hcap.body.track.offline import (TakeProgress, TrackingPass, choose_passes, pass_plan, pass_tracker, run_passes,
                                      smooth_poses)
 from hcap.body.track.recovery import (LimbCandidates, LimbRecovery, limb_chain, person_depth_image,
                                       prior_marginal_samples, robust_square_cm)
 from hcap.body.track.sequence import BodySequence, RecentFit, reseed_due
 from hcap.body.track.skinning import (SkinningJacobian, forward_kinematics_by_doubling, pose_transforms,
-                                      rotation_derivatives, skinning_design_matrix, so3_left_jacobian, sparse_design)
+                                      skinning_design_matrix, sparse_design)
+from hcap.optim.lm import lm_solve, lm_step
+from hcap.so3 import nearest_equivalent_axis_angle, rotation_derivatives, so3_left_jacobian, wrap_axis_angle
 
 __all__ = [
     "BodySequence", "BodyTracker", "FrameData", "FrameEnergy", "FrameFit", "LimbCandidates", "LimbRecovery",

@@ -11,7 +11,7 @@ One frame is fitted by a loop of small steps (each a plain function):
 3. the residual vector of all terms of :mod:`hcap.body.energies` (ICP, silhouette, smoothness,
    limits, prior) as a function of ``q`` only, and its Jacobian by ``torch.func.jacfwd``;
 4. a Levenberg–Marquardt step on the small normal equations (3 + 3J unknowns), accepted when
-   the energy drops (:func:`lm_solve`); the normal equations are accumulated per model vertex
+   the energy drops (:func:`hcap.optim.lm.lm_iteration`); the normal equations are accumulated per model vertex
    (:meth:`~hcap.body.track.energy.FrameEnergy._normal_equations`) without forming the residuals' Jacobian.
 
 The first frame starts from the rest pose with the root at the centroid of the person's points,
@@ -25,7 +25,6 @@ Poses are in the depth camera's frame: the root rotation and translation carry t
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import replace
 
 import numpy as np
@@ -33,33 +32,28 @@ import torch
 
 from hcap.body.depth import PersonSegment
 from hcap.body.energies import PosePriorEnergy
-from hcap.body.lbs import matrix_to_axis_angle
 from hcap.body.track.config import FrameData, FrameFit, TrackConfig
 from hcap.body.track.energy import FrameEnergy
 from hcap.body.track.offline import TakeProgress, choose_passes, in_memory_take, run_passes
 from hcap.body.track.recovery import LimbRecovery
 from hcap.camera import Camera
+from hcap.optim.lm import Damping, Linearization, lm_iteration, lm_solve
+from hcap.so3 import matrix_to_axis_angle, nearest_equivalent_axis_angle, wrap_axis_angle
 
 log = logging.getLogger("hcap.body.track")
 
 
-def lm_step(J: torch.Tensor, r: torch.Tensor, damping: float) -> torch.Tensor:
-    """The Levenberg–Marquardt step ``δ = −(JᵀJ + λ diag(JᵀJ) + εI)⁻¹ Jᵀ r`` (D,) for J (R, D), r (R,).
-
-    Example:
-        >>> J = torch.eye(2); r = torch.tensor([1.0, -2.0])
-        >>> lm_step(J, r, 0.0).round(decimals=4).tolist()
-        [-1.0, 2.0]
-    """
-    return lm_solve(J.T @ J, J.T @ r, damping)
+def _third_down(lam: float) -> float:
+    return max(lam / 3, 1e-6)
 
 
-def lm_solve(H: torch.Tensor, g: torch.Tensor, damping: float) -> torch.Tensor:
-    """:func:`lm_step` from the normal equations ``H = JᵀJ`` (D, D) and ``g = Jᵀr`` (D,)."""
-    diag = torch.diagonal(H)
-    # The epsilon keeps directions no term sees (an unseen finger) from blowing up.
-    A = H + torch.diag(damping * diag + 1e-6 * (1.0 + diag.mean()))
-    return -torch.linalg.solve(A.double(), g.double()).to(H.dtype)
+def _tenfold_up_capped(lam: float) -> float:
+    return min(lam * 10, 1e4)
+
+
+# The frame fit's damping rule: a third down (to 1e-6) after a step that does not raise the energy,
+# tenfold up (to 1e4) after one that does, 4 tries a linearisation.
+FRAME_DAMPING = Damping(after_accept=_third_down, after_reject=_tenfold_up_capped, tries=4, accept_equal=True)
 
 
 def facing_camera_rotation(up: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -94,38 +88,6 @@ def predict_pose(q_prev: np.ndarray, q_prev2: np.ndarray, max_root_step_m: float
     if speed > max_root_step_m:
         step[:3] *= max_root_step_m / speed
     return np.asarray(q_prev, float) + step
-
-
-def wrap_axis_angle(aa: np.ndarray) -> np.ndarray:
-    """The same rotation (3,) with angle at most π: a spinning root's axis-angle grows past 2π, where
-    its limits hold it and the parametrisation degenerates.
-
-    Example:
-        >>> wrap_axis_angle(np.array([0.0, 1.5 * np.pi, 0.0]))[1].round(4)
-        np.float64(-1.5708)
-    """
-    t = float(np.linalg.norm(aa))
-    if t <= math.pi:
-        return np.asarray(aa, float).copy()
-    k = math.floor((t + math.pi) / (2 * math.pi))
-    return np.asarray(aa, float) * (1.0 - 2 * math.pi * k / t)
-
-
-def nearest_equivalent_axis_angle(aa: np.ndarray, ref: np.ndarray) -> np.ndarray:
-    """Of the axis-angles ``aa + 2πk·axis`` (k integer, all one rotation), the one closest to ``ref``
-    (3,): keeps the previous poses continuous across a wrap (velocity prediction, E_smooth).
-
-    Example:
-        >>> nearest_equivalent_axis_angle(np.array([0.0, -3.0, 0.0]), np.array([0.0, 3.1, 0.0])).round(4).tolist()
-        [0.0, 3.2832, 0.0]
-    """
-    aa = np.asarray(aa, float)
-    t = float(np.linalg.norm(aa))
-    if t < 1e-9:
-        return aa.copy()
-    axis = aa / t
-    cands = [aa + 2 * math.pi * k * axis for k in range(-2, 3)]
-    return min(cands, key=lambda c: float(np.linalg.norm(c - ref)))
 
 
 class BodyTracker(LimbRecovery, FrameEnergy):
@@ -327,18 +289,8 @@ class BodyTracker(LimbRecovery, FrameEnergy):
             else:
                 H, g, e0 = self._normal_equations(q, d2m, m2d, (sil, sil_sub, lin), qp, qp2, prior_weight)
             last = (q, H, g)
-            for _ in range(4):
-                q_new = q.clone()
-                q_new.index_add_(0, free, lm_solve(H, g, lam))
-                e1 = float(fn(q_new).square().sum())
-                if e1 <= e0:
-                    q = q_new
-                    lam = max(lam / 3, 1e-6)
-                    energy = e1
-                    break
-                lam = min(lam * 10, 1e4)
-            else:
-                energy = e0
+            q, energy, lam, _, _ = lm_iteration(Linearization(H, g, e0), q, lam, lambda x: float(fn(x).square().sum()),
+                                                self._step_free, lm_solve, FRAME_DAMPING, stop_when_converged=False)
         with torch.no_grad():
             v = self.posed_subset(q)
             res = []
@@ -353,6 +305,12 @@ class BodyTracker(LimbRecovery, FrameEnergy):
         if it > 0 and prior_weight is None and self._polishes():
             q_pol = self._polish_step(*last, lam)
         return FrameFit(q=q_out, energy=energy, iterations=it, icp_rms_m=icp_rms, q_polished=q_pol)
+
+    def _step_free(self, q: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
+        """``q`` (D,) with ``step`` (F,) added to its free entries (the held joints stay put)."""
+        q_new = q.clone()
+        q_new.index_add_(0, self._free, step)
+        return q_new
 
     def _polishes(self) -> bool:
         """Whether fits get a ``q_polished``: a prior to weaken, and a polish weight below its weight."""

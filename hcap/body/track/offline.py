@@ -12,12 +12,12 @@ from typing import TYPE_CHECKING, Callable, Iterable
 
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
-from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from hcap.body.depth import FloorPlane, PersonSegment, TakeFrame
 from hcap.body.track.config import FrameFit
 from hcap.body.track.sequence import BodySequence, _first_with_person, _no_pose
+from hcap.so3 import axis_angle_to_quaternion, quaternion_to_axis_angle
 
 if TYPE_CHECKING:
     from hcap.body.track.frame_fit import BodyTracker
@@ -162,13 +162,13 @@ def smooth_poses(poses: np.ndarray, sigma_frames: float) -> np.ndarray:
     out = poses.copy()
     out[:, :3] = gaussian_filter1d(poses[:, :3], sigma_frames, axis=0, mode="nearest")
     aa = poses[:, 3:].reshape(F, -1, 3)
-    quat = Rotation.from_rotvec(aa.reshape(-1, 3)).as_quat().reshape(F, -1, 4)
+    quat = axis_angle_to_quaternion(aa.reshape(-1, 3)).reshape(F, -1, 4)
     flips = np.sign(np.einsum("fjk,fjk->fj", quat[1:], quat[:-1]))
     flips[flips == 0] = 1.0
     quat[1:] *= np.cumprod(flips, axis=0)[..., None]
     quat = gaussian_filter1d(quat, sigma_frames, axis=0, mode="nearest")
     quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
-    out[:, 3:] = Rotation.from_quat(quat.reshape(-1, 4)).as_rotvec().reshape(F, -1)
+    out[:, 3:] = quaternion_to_axis_angle(quat.reshape(-1, 4)).reshape(F, -1)
     return out
 
 

@@ -13,10 +13,10 @@ import torch
 
 from hcap.body.depth import PersonSegment
 from hcap.body.energies import CM_PER_M, PosePriorEnergy
-from hcap.body.lbs import axis_angle_to_matrix, matrix_to_axis_angle
 from hcap.body.track.config import FrameData, FrameFit
 from hcap.body.track.energy import vertex_normals
 from hcap.body.track.skinning import pose_transforms
+from hcap.so3 import axis_angle_to_matrix, matrix_to_axis_angle
 
 log = logging.getLogger("hcap.body.track")
 

@@ -9,7 +9,8 @@ import math
 import numpy as np
 import torch
 
-from hcap.body.lbs import axis_angle_to_matrix, skinning_transforms, split_pose
+from hcap.body.lbs import skinning_transforms, split_pose
+from hcap.so3 import axis_angle_to_matrix, so3_left_jacobian
 
 
 def forward_kinematics_by_doubling(rotations: torch.Tensor, rest_joints: torch.Tensor, parents: torch.Tensor,
@@ -61,50 +62,6 @@ def _doubling_plan(par: tuple) -> list[torch.Tensor]:
 
 
 _PLAN_CACHE: dict = {}
-
-
-def rotation_derivatives(axis_angles: torch.Tensor) -> torch.Tensor:
-    """dR/dθ (J, 3, 3, 3) of :func:`hcap.body.lbs.axis_angle_to_matrix` at axis-angles (J, 3), by
-    forward-mode autograd: one pass with the three unit tangents batched (``[j, r, c, a]`` = ∂R_j[r, c]/∂θ_ja).
-
-    Example:
-        >>> d = rotation_derivatives(torch.zeros(1, 3))          # at rest: the generators of so(3)
-        >>> d[0, :, :, 2].tolist()
-        [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
-    """
-    import torch.autograd.forward_ad as fwAD
-
-    J = axis_angles.shape[0]
-    x = axis_angles.detach()[None].expand(3, J, 3).contiguous()
-    tangent = torch.eye(3, dtype=x.dtype)[:, None, :].expand(3, J, 3).contiguous()
-    with fwAD.dual_level():
-        out = axis_angle_to_matrix(fwAD.make_dual(x, tangent))
-        d = fwAD.unpack_dual(out).tangent
-    return d.permute(1, 2, 3, 0)
-
-
-def so3_left_jacobian(axis_angles: torch.Tensor) -> torch.Tensor:
-    """The left Jacobian J_l (..., 3, 3) of SO(3) at axis-angles (..., 3): turning the axis-angle by
-    ``dθ`` turns its rotation by the global angular velocity ``J_l dθ``, i.e.
-    ``∂R/∂θ_a = [J_l e_a]× R`` — :func:`rotation_derivatives` in closed form, a handful of batched ops.
-
-    ``J_l = I + (1 − cos t)/t² K + (t − sin t)/t³ K²`` with ``K = [θ]×`` and ``t = |θ|``
-    (a Taylor expansion below 1e-4 rad).
-
-    Example:
-        >>> so3_left_jacobian(torch.zeros(1, 3))[0].tolist()
-        [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
-    """
-    t2 = (axis_angles * axis_angles).sum(-1, keepdim=True)[..., None]
-    small = t2 < 1e-8
-    t2s = torch.where(small, torch.ones_like(t2), t2)
-    t = t2s.sqrt()
-    b = torch.where(small, 0.5 - t2 / 24.0, (1.0 - torch.cos(t)) / t2s)
-    c = torch.where(small, 1.0 / 6.0 - t2 / 120.0, (t - torch.sin(t)) / (t2s * t))
-    x, y, z = axis_angles.unbind(-1)
-    zero = torch.zeros_like(x)
-    K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(axis_angles.shape[:-1] + (3, 3))
-    return torch.eye(3, dtype=axis_angles.dtype).expand_as(K) + b * K + c * (K @ K)
 
 
 def pose_transforms(body, Q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -209,9 +166,9 @@ class SkinningJacobian:
     def _plain_transforms(self, q: np.ndarray):
         """:meth:`_transforms` of one pose (D,) with no gradient, in float64 numpy (returned as
         float32 tensors): on 31 joints each torch op's dispatch costs more than its arithmetic, and
-        numpy's per-call cost is a fifth of it (0.16 against 0.73 ms a pose, measured in session 9;
-        tested equal to :func:`pose_transforms`).  Rodrigues' formula as
-        :func:`hcap.body.lbs.axis_angle_to_matrix`, the tree as :func:`forward_kinematics_by_doubling`."""
+        numpy's per-call cost is about a fifth of it (tested equal to :func:`pose_transforms`).
+        Rodrigues' formula as :func:`hcap.so3.axis_angle_to_matrix`, the tree as
+        :func:`forward_kinematics_by_doubling`."""
         J = len(self.parents)
         q = np.asarray(q, np.float64)
         aa = q[3:].reshape(J, 3)
