@@ -137,8 +137,7 @@ class BodySequence:
         if self.q_prev2 is not None and (fit.relocated or fit.reseeded):
             # A limb re-seeding brought back (or the whole body, found again) jumped to its pose: the
             # next frame's constant-velocity start and smoothness term would throw it on by as much
-            # again.  No velocity across the jump (on the 23 dev windows, session 10: 28.0 -> 27.9 mm,
-            # median 27.3 -> 26.6, 13 windows better).
+            # again.  No velocity across the jump.
             q2 = np.array(self.q_prev2, dtype=np.float64)
             cols = slice(None) if fit.relocated else self.tracker._limbs[fit.reseeded - 1].columns.numpy()
             q2[cols] = fit.q[cols]
