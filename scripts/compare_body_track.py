@@ -1,4 +1,4 @@
-"""Are ``hcap body track``'s outputs bit-identical between two git revisions?
+"""Are ``hcap body track``'s outputs bit-identical between two git revisions?  (The demo: compare_outputs.py.)
 
 Checks out each revision into a temporary git worktree, runs that revision's ``hcap body track`` (the
 offline default and ``--realtime``) on one fixed window of a held-out CMU clip rendered once by
@@ -7,7 +7,7 @@ offline default and ``--realtime``) on one fixed window of a held-out CMU clip r
 ``config`` entry of ``pose.npz`` (the settings as JSON) is compared key by key, and options one
 revision has and the other does not (removed or renamed) are listed apart from values that differ.
 
-    python scripts/compare_outputs.py a19974f HEAD            # exit 0: identical, 1: they differ
+    python scripts/compare_body_track.py a19974f HEAD         # exit 0: identical, 1: they differ
 
 The window is the first held-out clip of the slow accuracy test (``bvh11_131_03``, held out of the
 shipped prior), 30 frames from frame 120 at 320x240.

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Callable, Iterable
+from typing import Callable, Iterable
 
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
@@ -18,9 +18,6 @@ from hcap.body.depth import FloorPlane, PersonSegment, TakeFrame
 from hcap.body.track.config import FrameFit
 from hcap.body.track.sequence import BodySequence, _first_with_person, _no_pose
 from hcap.so3 import axis_angle_to_quaternion, quaternion_to_axis_angle
-
-if TYPE_CHECKING:
-    from hcap.body.track.frame_fit import BodyTracker
 
 log = logging.getLogger("hcap.body.track")
 
@@ -33,7 +30,7 @@ class TrackingPass:
     ``state``: this pass's sequence's :meth:`BodySequence.state` when resuming it.
     """
 
-    def __init__(self, tracker: "BodyTracker", state: dict | None = None):
+    def __init__(self, tracker, state: dict | None = None):
         self.sequence = BodySequence(tracker) if state is None else BodySequence.from_state(tracker, state)
         self.last: FrameFit | None = None   # this pass's fit of the last frame stepped (None: no person)
 
@@ -73,7 +70,7 @@ def pass_plan(passes: int, n_frames: int, seed: int) -> list[tuple[list[int], in
     return plan
 
 
-def pass_tracker(tracker: "BodyTracker", seed: int) -> "BodyTracker":
+def pass_tracker(tracker, seed: int):
     """``tracker`` itself for its own seed, else a tracker like it with that seed (its own point
     sampling and re-seeding draws: the diversity another pass needs)."""
     if seed == tracker.config.seed:

@@ -3,16 +3,13 @@ fit starts from and the recent fits, with a state that resumes it exactly."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
 from hcap.body.depth import PersonSegment
 from hcap.body.track.config import FrameFit
 from hcap.body.track.energy import _set_generator_state
-
-if TYPE_CHECKING:
-    from hcap.body.track.frame_fit import BodyTracker
 
 
 class RecentFit(NamedTuple):
@@ -49,7 +46,7 @@ class BodySequence:
 
     window = 30   # recent fits kept (and saved in the state; re-seeding looks at the last few)
 
-    def __init__(self, tracker: "BodyTracker", q_start: np.ndarray | None = None, reseed: bool = True,
+    def __init__(self, tracker, q_start: np.ndarray | None = None, reseed: bool = True,
                  last_estimate: np.ndarray | None = None):
         self.tracker = tracker
         self.reseed = reseed
@@ -106,7 +103,7 @@ class BodySequence:
         return None
 
     @classmethod
-    def from_state(cls, tracker: "BodyTracker", state, reseed: bool = True) -> "BodySequence":
+    def from_state(cls, tracker, state, reseed: bool = True) -> "BodySequence":
         """The sequence :meth:`state` saved, on ``tracker`` (its point sampling set back too).  Raises
         ValueError saying what does not fit (:meth:`check_state`)."""
         why = cls.check_state(state, tracker.body.pose_dim)
