@@ -13,13 +13,7 @@ import numpy as np
 import torch
 
 from hcap.body.depth import PersonSegment, _median
-from hcap.body.energies import (
-    JointLimitEnergy,
-    PointToPlaneEnergy,
-    PosePriorEnergy,
-    SilhouetteEnergy,
-    SmoothnessEnergy,
-)
+from hcap.body.energies import JointLimitEnergy, PointToPlaneEnergy, PosePriorEnergy, SilhouetteEnergy, SmoothnessEnergy
 from hcap.body.track.config import FrameData, TrackConfig
 from hcap.body.track.skinning import SkinningJacobian, sparse_design
 from hcap.camera import Camera

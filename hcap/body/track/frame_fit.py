@@ -34,20 +34,11 @@ from hcap.body.depth import PersonSegment
 from hcap.body.energies import PosePriorEnergy
 from hcap.body.track.config import FrameData, FrameFit, TrackConfig
 from hcap.body.track.energy import FrameEnergy
-from hcap.body.track.offline import (
-    TakeProgress,
-    choose_passes,
-    in_memory_take,
-    run_passes,
-)
+from hcap.body.track.offline import TakeProgress, choose_passes, in_memory_take, run_passes
 from hcap.body.track.recovery import LimbRecovery
 from hcap.camera import Camera
 from hcap.optim.lm import Damping, Linearization, lm_iteration, lm_solve
-from hcap.so3 import (
-    matrix_to_axis_angle,
-    nearest_equivalent_axis_angle,
-    wrap_axis_angle,
-)
+from hcap.so3 import matrix_to_axis_angle, nearest_equivalent_axis_angle, wrap_axis_angle
 
 log = logging.getLogger("hcap.body.track")
 
