@@ -8,7 +8,7 @@ The pipeline (each stage a plain function or a call into its part of hcap, compo
    the rig's cameras are rescaled to the recordings' image sizes when the views were taken at another;
 3. per depth frame (**pass 1**, checkpointed frame by frame): the person and the head centre
    P_depth (:func:`hcap.body.depth.segment_person`; the floor found once), the body fit
-   (:class:`hcap.body.tracking.BodyTracker`, warm-started), and the face frame closest in time: its
+   (:class:`hcap.body.track.BodyTracker`, warm-started), and the face frame closest in time: its
    68 landmarks (:class:`hcap.face.landmarks.LandmarkDetector`) tracked from the previous frame's
    shape, re-detected on loss in the region where the depth head centre projects into the colour
    camera (the mean face placed at T_g = M⁻¹ · P_depth, turned as the body's head);

@@ -17,7 +17,7 @@ from hcap.body.depth import FloorPlane, SegmentWorker
 from hcap.body.energies import PosePriorEnergy
 from hcap.body.model import SkinnedBody
 from hcap.body.prior import PosePrior
-from hcap.body.tracking import BodySequence, BodyTracker, smooth_poses
+from hcap.body.track import BodySequence, BodyTracker, smooth_poses
 from hcap.capture.config import CaptureConfig
 from hcap.capture.face_pass import fit_faces
 from hcap.capture.frame_pass import FRAME_STAGES, HeadInColor, depth_frames_of, frame_pass
