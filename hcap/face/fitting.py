@@ -76,12 +76,13 @@ class FitConfig:
     translation_prior_unit_m: float = 1e-3
     # Weight of the prior across the view (its x, y in the colour camera) relative to along it (z).
     # The depth camera is there for the distance, which a long-focus view barely sees; across the
-    # view the landmarks place a 300 px face to ~0.5 mm while the depth head centre wanders by 3-4 mm,
-    # and an isotropic prior (1, the method's) turns that into head rotation: on 90 simulated frames
-    # with 1 px landmark noise and 2 mm prior noise, 1 / 0.01 gave 1.5 / 0.25 degrees of rotation error.
+    # view the landmarks place a 300 px face better than the depth head centre (3-4 mm of wander),
+    # and an isotropic prior (1, the method's) turns that into head rotation.  Face rotation error on
+    # hcap demo with 1 / 0.1 / 0.01: 3.3 / 2.0 / 1.8 degrees from the true landmarks (+1 px), 4.5 /
+    # 4.3 / 5.9 from the detector's (whose correlated errors the depth prior then holds back).
     # Tracked frames only: a cold start (single images, keyframes) keeps the isotropic prior, with
-    # which its 10 rounds converge (with 0.01 an off-centre face needed ~30).
-    translation_prior_lateral: float = 0.01
+    # which its 10 rounds converge (with a weak lateral prior an off-centre face needed ~30).
+    translation_prior_lateral: float = 0.1
     # The reprojection term is the mean over the 68 landmarks of the squared pixel error ("mean"), or
     # the method's plain sum ("sum").  With the sum, λ_id = λ_exp = 0.001 are ~250x weaker than the
     # Bayes weight for 0.5 px noise (σ² = 0.25 per Mahalanobis unit) and the shape's depth drifts
