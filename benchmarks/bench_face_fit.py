@@ -32,8 +32,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from hcap.camera import Camera  # noqa: E402
-from hcap.face.fitting import (FaceFitEnergy, FaceTracker, FitConfig, _check_prior, _prepare, fit,  # noqa: E402
+from hcap.face.fitting import (FaceFitEnergy, FitConfig, _check_prior, _prepare, fit,  # noqa: E402
                                rodrigues, solve_expression, solve_pose)
+from hcap.face.tracker import FaceTracker  # noqa: E402
 from hcap.face.model import BilinearFaceModel  # noqa: E402
 
 

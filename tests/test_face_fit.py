@@ -16,8 +16,9 @@ import torch
 from hcap.camera import Camera, Rig
 from hcap.config import load_config
 from hcap.errors import InputError
-from hcap.face.fitting import (FaceFitEnergy, FaceTracker, FitConfig, crop_camera, fit, pose_block, read_landmarks,
-                               rodrigues, rotation_to_axis_angle, weight_block)
+from hcap.face.fitting import (FaceFitEnergy, FitConfig, crop_camera, fit, pose_block, read_landmarks, rodrigues,
+                               rotation_to_axis_angle, weight_block)
+from hcap.face.tracker import FaceTracker
 from hcap.face.model import BilinearFaceModel
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from hcap.camera import Camera
-from hcap.face.fitting import (FaceFitEnergy, FaceTracker, FitConfig, HeldIdentityProblem, autograd_linearization,
-                               rodrigues)
+from hcap.face.fitting import FaceFitEnergy, FitConfig, autograd_linearization, rodrigues
+from hcap.face.tracker import FaceTracker, HeldIdentityProblem
 from hcap.face.model import BilinearFaceModel
 
 LONG_FOCUS = Camera.from_focal(3000.0, (1920, 1080))

@@ -12,7 +12,7 @@ The pipeline (each stage a plain function or a call into its part of hcap, compo
    68 landmarks (:class:`hcap.face.landmarks.LandmarkDetector`) tracked from the previous frame's
    shape, re-detected on loss in the region where the depth head centre projects into the colour
    camera (the mean face placed at T_g = M⁻¹ · P_depth, turned as the body's head);
-4. **face fit** (pass 2, :class:`hcap.face.fitting.FaceTracker`): the identity from keyframes, then each
+4. **face fit** (pass 2, :class:`hcap.face.tracker.FaceTracker`): the identity from keyframes, then each
    frame warm-started with the depth translation prior T_g;
 5. lost frames (no person, no face, a failed fit) are **flagged and interpolated**
    (:mod:`hcap.merge`), never dropped;

@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 from hcap.camera import Camera
 from hcap.capture.config import CaptureConfig
 from hcap.capture.timing import StageTimer
-from hcap.face.fitting import FaceTracker
+from hcap.face.tracker import FaceTracker
 
 
 def fit_faces(model, cam: Camera, landmarks: np.ndarray, lm_ok: np.ndarray, T_g: np.ndarray, R_guess: np.ndarray,

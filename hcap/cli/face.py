@@ -112,7 +112,8 @@ def run_fit(args) -> int:
 
     from hcap.camera import write_json
     from hcap.config import load_config, to_dict
-    from hcap.face.fitting import FaceTracker, FitConfig, fit, read_landmarks
+    from hcap.face.fitting import FitConfig, fit, read_landmarks
+    from hcap.face.tracker import FaceTracker
     from hcap.face.sources import load_face_model
 
     cfg = load_config(FitConfig, args.config)

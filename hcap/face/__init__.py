@@ -14,6 +14,7 @@ _EXPORTS = {
     "load_face_model": "hcap.face.sources",
     # fitting (hcap.face.fitting)
     "fit": "hcap.face.fitting",
+    "FaceTracker": "hcap.face.tracker",
     # landmarks (hcap.face.landmarks)
     "LandmarkDetector": "hcap.face.landmarks",
 }

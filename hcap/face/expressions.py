@@ -26,7 +26,7 @@ The energy of one frame (an ``nn.Module``, :class:`ExpressionEnergy`) over the *
 One Gauss–Newton step linearises the perspective division (the points are affine in b, only Π is
 not) and the box QP ``min ½ bᵀHb + qᵀb, 0 ≤ b ≤ 1`` is solved by :func:`solve_box_qp` (projected
 Newton on the free set, monotone by backtracking).  Its closed-form Jacobian is tested against
-``torch.func.jacfwd`` of :meth:`ExpressionEnergy.residuals`.  :class:`hcap.face.fitting.FaceTracker`
+``torch.func.jacfwd`` of :meth:`ExpressionEnergy.residuals`.  :class:`hcap.face.tracker.FaceTracker`
 composes it with the (R, T) block (``FitConfig.expressions = "blendshapes"``, the default).
 
 Example:
@@ -252,7 +252,7 @@ class BlendshapeSolver:
     """One Gauss–Newton step of :class:`ExpressionEnergy` in closed form, solved as a box QP.
 
     Works on camera-space quantities a tracker already has (channel-major, as in
-    :class:`hcap.face.fitting.HeldIdentityProblem`): the rotation R, ``iz`` (68,) = 1 / C_z, ``xy``
+    :class:`hcap.face.tracker.HeldIdentityProblem`): the rotation R, ``iz`` (68,) = 1 / C_z, ``xy``
     (2, 68) = C_xy / C_z and the weighted residual ``r`` (136,) = ω^½·rw·(Π(C) − p) (u of the 68 points,
     then v), with ``f2w`` (2, 68) = ω^½·rw·(fx, fy) per point.
 
