@@ -88,8 +88,10 @@ class ExpressionConfig:
     lambda_l2: float = 0.01
     # Huber threshold of a landmark's distance (px): beyond it the point's weight falls as huber_px / d.
     huber_px: float = 4.0
-    # Projected-Newton iterations of the box QP (the active set settles in 2-4).
-    qp_iterations: int = 8
+    # Projected-Newton iterations of the box QP per Gauss–Newton step.  Warm-started from the last
+    # round's weights, 2 gave the figures of 8 on hcap demo (r, MAE, jitter to 0.001) at ~12 % less
+    # time a tracked frame; 1 as well, with occasional steps short of the optimum.
+    qp_iterations: int = 2
     # Channels solved in addition to / removed from the observable set (ARKit names).
     include: tuple[str, ...] = ()
     exclude: tuple[str, ...] = ()
@@ -202,49 +204,58 @@ def solve_box_qp(H: Tensor, q: Tensor, x0: Tensor, lo: float = 0.0, hi: float = 
 
     Projected Newton (Bertsekas): the variables at a bound whose gradient pushes outwards are held,
     the Newton step is taken on the others, the result projected onto the box, halved until the
-    objective does not rise.  Exact once the active set is right (2-4 iterations here).  In float64
-    numpy: the problem is ~40 unknowns, where torch's per-op cost (masked indexing ~20 µs) dominates.
+    objective does not rise.  Exact once the active set is right (2-4 iterations here).  In numpy, in
+    the inputs' precision: the problem is ~40 unknowns, where torch's per-op cost (masked indexing,
+    dtype conversions: ~20-30 µs each) would dominate.
 
     Example:
         >>> H = torch.eye(2); q = torch.tensor([-2.0, 0.5])      # unconstrained optimum (2, -0.5)
         >>> solve_box_qp(H, q, torch.zeros(2)).tolist()
         [1.0, 0.0]
     """
-    Hn, qn = H.detach().double().numpy(), q.detach().double().numpy()
-    x = np.minimum(np.maximum(x0.detach().double().numpy(), lo), hi)
+    Hn, qn = H.detach().numpy(), q.detach().numpy()
+    x = np.minimum(np.maximum(x0.detach().numpy().astype(Hn.dtype, copy=False), lo), hi)
+    tol = 1e-6 if Hn.dtype == np.float32 else 1e-13
+    solve = np.linalg.solve
     grad = Hn @ x + qn
-    f = float(x @ (0.5 * (grad + qn)))
+    f = None
     for _ in range(iterations):
-        held = ((x <= lo) & (grad > 0)) | ((x >= hi) & (grad < 0))
-        free = ~held
-        if not free.any():
+        at_lo, at_hi = x <= lo, x >= hi
+        free = ~((at_lo & (grad > 0)) | (at_hi & (grad < 0)))
+        idx = np.flatnonzero(free)
+        if len(idx) == 0:
             break
         try:
-            step_f = np.linalg.solve(Hn[free][:, free], -grad[free])
+            step_f = solve(Hn[np.ix_(idx, idx)], -grad[idx])
         except np.linalg.LinAlgError:
             break
-        step = np.zeros_like(x)
-        step[free] = step_f
-        xn = x + step
-        if lo <= xn.min() and xn.max() <= hi:     # inside the box: the exact minimiser with `held` fixed
+        xf = x[idx] + step_f
+        if xf.min() >= lo and xf.max() <= hi:     # inside the box: the exact minimiser with the rest held
+            xn = x.copy()
+            xn[idx] = xf
             gn = Hn @ xn + qn
-            if (gn[held & (x <= lo)] >= 0).all() and (gn[held & (x >= hi)] <= 0).all():
-                return torch.from_numpy(xn).to(q.dtype)   # KKT: every held gradient points outwards
-            x, grad, f = xn, gn, float(xn @ (0.5 * (gn + qn)))
+            held = ~free
+            if (gn[held & at_lo] >= 0).all() and (gn[held & at_hi] <= 0).all():
+                return torch.from_numpy(xn)      # KKT: every held gradient points outwards
+            x, grad, f = xn, gn, None
             continue
+        if f is None:
+            f = float(x @ (0.5 * (grad + qn)))
+        step = np.zeros_like(x)
+        step[idx] = step_f
         alpha, accepted = 1.0, False
         for _try in range(6):
             xn = np.minimum(np.maximum(x + alpha * step, lo), hi)
             gn = Hn @ xn + qn
             fn = float(xn @ (0.5 * (gn + qn)))
-            if fn <= f + 1e-15:
+            if fn <= f + tol * (1.0 + abs(f)):
                 accepted = True
                 break
             alpha *= 0.5
         if not accepted:
             break
         x, grad, f = xn, gn, fn
-    return torch.from_numpy(x).to(q.dtype)
+    return torch.from_numpy(x)
 
 
 # -- the solver ------------------------------------------------------------------------------------
