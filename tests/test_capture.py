@@ -17,8 +17,8 @@ from hcap.errors import InputError
 from hcap.session import load_session
 from hcap.synthetic.session import SimConfig, simulate
 
-SMALL = SimConfig(seconds=1.5, offset_s=0.2, color_size=(640, 480), color_focal_px=1800.0, depth_size=(160, 120),
-                  n_boards=8)
+# The default long-focus framing (the face ~250-300 px wide) with a short take and a small depth image.
+SMALL = SimConfig(seconds=1.5, offset_s=0.2, depth_size=(160, 120), n_boards=8)
 
 
 def _need_parts():

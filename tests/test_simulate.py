@@ -9,8 +9,8 @@ import torch
 
 from hcap.synthetic.session import SimConfig, board_image, flash_light, simulate
 
-SMALL = SimConfig(seconds=1.5, offset_s=0.2, color_size=(640, 480), color_focal_px=1800.0, depth_size=(160, 120),
-                  n_boards=8)
+# The default long-focus framing (the face ~250-300 px wide) with a short take and a small depth image.
+SMALL = SimConfig(seconds=1.5, offset_s=0.2, depth_size=(160, 120), n_boards=8)
 
 
 def face_model_or_skip():
