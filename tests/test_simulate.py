@@ -157,3 +157,31 @@ def test_shipped_landmark_detector_finds_the_simulated_face(session):
         errs.append(np.linalg.norm(pts - gt, axis=1).mean() / iod)
     assert len(errs) >= 5
     assert np.median(errs) < 0.10, errs
+
+
+def test_the_face_camera_frames_the_face_as_a_long_focus_rig_does(session):
+    """The face 250-400 px wide in the 640x480 view, wholly inside it, and moving within it as the head moves."""
+    _, _, truth, _ = session
+    lm = truth["landmarks_2d"]
+    width = np.linalg.norm(lm[:, 0] - lm[:, 16], axis=1)
+    assert width.min() >= 250 and width.max() <= 400
+    assert truth["face_visible"].all()
+    centre = lm.mean(1)
+    assert np.ptp(centre, axis=0).max() > 30          # it moves, not a face pinned to the centre
+
+
+def test_the_expressions_exercise_what_68_landmarks_can_see(session):
+    """Jaw, mouth corners (left and right apart), stretch, lips, brows and blinks all move in the truth;
+    the channels the landmarks cannot see (hcap.face.expressions.UNOBSERVABLE) stay 0."""
+    from hcap.face.expressions import UNOBSERVABLE
+
+    _, _, truth, _ = session
+    names = [str(n) for n in truth["expression_names"]]
+    b = truth["blendshapes"]
+    for n in ("jawOpen", "mouthSmileLeft", "mouthSmileRight", "mouthStretchLeft", "mouthStretchRight", "mouthPucker",
+              "browInnerUp", "browDownLeft", "browDownRight", "eyeBlinkLeft", "eyeBlinkRight"):
+        assert np.ptp(b[:, names.index(n)]) > 0.2, n
+    left, right = b[:, names.index("mouthSmileLeft")], b[:, names.index("mouthSmileRight")]
+    assert np.abs(left - right).max() > 0.1             # the corners move apart, not as one channel
+    assert np.all(b[:, [names.index(n) for n in UNOBSERVABLE]] == 0)
+    assert b.min() >= 0 and b.max() <= 1
