@@ -76,8 +76,8 @@ class FitConfig:
     # and an isotropic prior (1, the method's) turns that into head rotation.  Face rotation error on
     # hcap demo with 1 / 0.1 / 0.01: 3.3 / 2.0 / 1.8 degrees from the true landmarks (+1 px), 4.5 /
     # 4.3 / 5.9 from the detector's (whose correlated errors the depth prior then holds back).
-    # Tracked frames only: a cold start (single images, keyframes) keeps the isotropic prior, with
-    # which its 10 rounds converge (with a weak lateral prior an off-centre face needed ~30).
+    # Tracked frames and a sequence's keyframes; a single image keeps the isotropic prior, with which
+    # its 10 cold-start rounds converge (with a weak lateral prior an off-centre face needed ~30).
     translation_prior_lateral: float = 0.1
     # The reprojection term is the mean over the 68 landmarks of the squared pixel error ("mean"), or
     # the method's plain sum ("sum").  With the sum, λ_id = λ_exp = 0.001 are ~250x weaker than the
@@ -156,8 +156,8 @@ class FaceFitEnergy(nn.Module):
     ``forward(R, T, w_id, w_exp, landmarks, translation_prior)`` returns the scalar energy (R a (3, 3)
     matrix or a (3,) axis-angle); :meth:`residuals` the stacked residual vector whose squared norm it is.
     The block solvers use the same terms (:meth:`reprojection` and the priors).  ``tracking``: the
-    energy of warm-started frames, whose translation prior weighs ``translation_prior_lateral`` across
-    the view (cold starts keep it isotropic).
+    energy of a sequence (its keyframes and tracked frames), whose translation prior weighs
+    ``translation_prior_lateral`` across the view (a single image's keeps it isotropic).
     """
 
     def __init__(self, model: BilinearFaceModel, K: Tensor, config: FitConfig, tracking: bool = False):
@@ -390,8 +390,13 @@ class _FrameState:
 
 def fit_frames(model: BilinearFaceModel, landmarks: Sequence, camera: Camera | None,
                translation_priors: Sequence | None = None, config: FitConfig | None = None,
-               sources: Sequence[str] | None = None) -> list[FaceFit]:
+               sources: Sequence[str] | None = None, lateral_prior: bool = False) -> list[FaceFit]:
     """Fit frames of one person jointly: one w_id, each frame its own (R, T) and w_exp.
+
+    ``lateral_prior``: the translation prior weighs ``config.translation_prior_lateral`` across the
+    view, as when tracking (a sequence's keyframes: on hcap demo the identity so learnt cut the face
+    rotation error from 2.0 to 1.4 degrees with the true landmarks, 4.3 to 3.6 with the detector's);
+    off, it is isotropic, with which a single off-centre image converges in its 10 rounds.
 
     Block coordinate descent, ``config.cold_start_rounds`` rounds of: (R, T) per frame | w_id over all frames |
     w_exp per frame.  Starts at R = 0 (the face looking at the camera), T = T_g or the closed-form
@@ -409,7 +414,7 @@ def fit_frames(model: BilinearFaceModel, landmarks: Sequence, camera: Camera | N
     if len(priors) != n:
         raise InputError("translation prior", f"{len(priors)} translation priors for {n} frames")
     K = torch.as_tensor(camera.K if camera is not None else np.eye(3), dtype=torch.float32)
-    energy = FaceFitEnergy(model, K, cfg)
+    energy = FaceFitEnergy(model, K, cfg, tracking=lateral_prior)
     w_id = model.id_mean.clone()
     mean_pts = model.landmarks(w_id, model.exp_mean)[0]
     states = []

@@ -291,7 +291,7 @@ class FaceTracker:
         keys = np.unique(np.linspace(0, n - 1, k).round().astype(int))
         pri = [None] * n if translation_priors is None else list(translation_priors)
         fits = fit_frames(self.model, [landmarks[i] for i in keys], self.camera, [pri[i] for i in keys], self.config,
-                          [f"frame {i}" for i in keys])
+                          [f"frame {i}" for i in keys], lateral_prior=True)
         self.keyframes_ = keys
         return self.hold_identity(fits[0].w_id)
 
