@@ -84,6 +84,29 @@ def test_capture_recovers_the_truth(session, captured):
     assert fig["face_z_error_mm_depth_prior"] < fig["face_z_error_mm_color_only"]
 
 
+def test_capture_tracks_the_body_offline_by_default_and_live_with_realtime(session, captured, tmp_path):
+    """By default capture's body is what ``hcap body track`` (the offline passes, refinement, choice of
+    pass and smoothing) makes of the same depth frames, bit for bit; ``realtime`` keeps the live
+    forward tracker's poses of the first pass (stored in both modes as ``q_depth_body_live``)."""
+    from hcap.body.track import track_folder
+
+    assert not CaptureConfig().realtime
+    out, res = captured
+    from hcap.camera import Rig
+    from hcap.capture import fit_rig_to_images
+
+    # the depth camera as capture used it: the calibrated rig rescaled to the depth frames' size
+    rig = fit_rig_to_images(Rig.load(out / "rig.json"), SMALL.color_size, SMALL.depth_size, "rig")
+    rig.depth.save(tmp_path / "depth_camera.json")
+    track_folder(session / "depth", tmp_path / "depth_camera.json", tmp_path / "track")
+    tracked = np.load(tmp_path / "track" / "pose.npz")
+    assert np.array_equal(res.params["q_depth_body"], tracked["q"])
+    assert np.array_equal(res.params["q_depth_body_per_frame"], tracked["q_per_frame"])
+    live = capture(session, tmp_path / "live", CaptureConfig(overlays=False, realtime=True), resume=False, progress=False)
+    assert np.array_equal(live.params["q_depth_body"], res.params["q_depth_body_live"])
+    assert not np.allclose(live.params["q_depth_body"], res.params["q_depth_body"], atol=1e-3)
+
+
 def test_lost_face_frames_are_flagged_and_interpolated(session, tmp_path):
     from scipy.spatial.transform import Rotation, Slerp
 

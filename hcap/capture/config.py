@@ -50,6 +50,10 @@ class CaptureConfig:
     compare_color_only: bool = False
     # The face fit's weights and solver ([face_fit] in TOML: hcap.face.fitting.FitConfig).
     face_fit: FitConfig = field(default_factory=FitConfig)
+    # The body: false tracks it offline after the first pass, as hcap body track does (its passes
+    # over the take, the refinement and the choice of pass: the accurate mode); true keeps the live
+    # forward tracker's poses of the first pass (~5x faster, twice the joint error).
+    realtime: bool = False
     # The body tracker's weights, depth preprocessing and solver ([body] in TOML:
     # hcap.body.track.TrackConfig).
     body: TrackConfig = field(default_factory=TrackConfig)
@@ -59,7 +63,8 @@ class CaptureConfig:
     # Limb re-seeding on every frame (the first frame is always re-seeded): a better body (demo
     # 57 -> 46 mm) at ~100 ms a try, ~30 % slower capture.
     body_reseed: bool = False
-    # The take's body poses smoothed over time before the merge (Gaussian, frames; 0: off).
+    # The live (realtime) body poses smoothed over time before the merge (Gaussian, frames; 0: off);
+    # the offline tracker smooths its own ([body] output_smoothing_frames).
     body_smoothing_frames: float = 1.0
     # Write the overlay videos (face landmarks + model on the face video, body model on depth).
     overlays: bool = True

@@ -18,6 +18,7 @@ from hcap.body.energies import PosePriorEnergy
 from hcap.body.model import SkinnedBody
 from hcap.body.prior import PosePrior
 from hcap.body.track import BodySequence, BodyTracker, smooth_poses
+from hcap.capture.body_pass import offline_body
 from hcap.capture.config import CaptureConfig
 from hcap.capture.face_pass import fit_faces
 from hcap.capture.frame_pass import FRAME_STAGES, HeadInColor, depth_frames_of, frame_pass
@@ -100,8 +101,8 @@ def run_signature(sess, n: int, cfg: CaptureConfig, rig, f_idx: np.ndarray) -> s
     """What a run's frame states belong to: the inputs' paths, the frames, the settings that change
     pass 1 and the rig (a resumed run must have the same)."""
     d = dataclasses.asdict(cfg)
-    d.pop("overlays", None)
-    d.pop("compare_color_only", None)
+    for later_only in ("overlays", "compare_color_only", "realtime"):   # (settings of what comes after pass 1)
+        d.pop(later_only)
     return json.dumps({"v": STATE_VERSION, "session": str(sess.root), "depth": str(sess.depth), "n": n,
                        "face": str(sess.face_video), "cfg": d, "rig": np.round(rig.depth_from_color, 9).tolist(),
                        "f_idx": f_idx.tolist()}, sort_keys=True)
@@ -155,7 +156,11 @@ def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max
             depth_worker.close()   # (also when a frame fails: the worker may be waiting to hand over more)
     if not states:
         raise InputError(sess.depth, "no depth frames")
-    params, face_ok, body_ok = _fit_and_merge(sess, states, models, rig, cfg, head.c_face, timer, t_k, f_idx)
+    offline = None
+    if not cfg.realtime and any(bool(s["body_ok"]) for s in states):
+        with timer("body passes"):
+            offline = offline_body(out, streams.depth.files[:n], rig.depth, body, models.prior, cfg, str(sess.depth))
+    params, face_ok, body_ok = _fit_and_merge(sess, states, models, rig, cfg, head.c_face, timer, t_k, f_idx, offline)
     fps_k = float(streams.depth.measured_fps() or 30.0)
     with timer("exports"):
         write_capture_files(out, body, face_model, params, fps_k)
@@ -174,10 +179,12 @@ def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max
 
 
 def _fit_and_merge(sess, states: list[dict], models: Models, rig, cfg: CaptureConfig, c_face: np.ndarray,
-                   timer: StageTimer, t_k: np.ndarray, f_idx: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray]:
+                   timer: StageTimer, t_k: np.ndarray, f_idx: np.ndarray,
+                   offline: tuple[np.ndarray, np.ndarray] | None) -> tuple[dict, np.ndarray, np.ndarray]:
     """Pass 2 (the face fit over the take) and the merge: lost frames filled, the body smoothed, the
-    head rotation from the face, the world frame on the floor.  Returns ``params.npz``'s arrays and
-    the frames with a face fit and with a person."""
+    head rotation from the face, the world frame on the floor.  ``offline``: the body tracked offline
+    (its poses and the same before the smoothing; None: the first pass's live poses).  Returns
+    ``params.npz``'s arrays and the frames with a face fit and with a person."""
     body, face_model, cam_c = models.body, models.face, rig.color
     lm_ok = np.array([bool(s["lm_ok"]) for s in states])
     body_ok = np.array([bool(s["body_ok"]) for s in states])
@@ -195,8 +202,9 @@ def _fit_and_merge(sess, states: list[dict], models: Models, rig, cfg: CaptureCo
                                   use_prior=False, stage="face fit (colour only)")
     with timer("merge"):
         F = len(states)
-        q_body_frames, body_filled = fill_vectors(np.stack([s["q"] for s in states]), body_ok)
-        q_body = smooth_poses(q_body_frames, cfg.body_smoothing_frames)
+        q_live_frames, body_filled = fill_vectors(np.stack([s["q"] for s in states]), body_ok)
+        q_live = smooth_poses(q_live_frames, cfg.body_smoothing_frames)
+        q_body, q_body_frames = (q_live, q_live_frames) if offline is None else offline
         if not face_ok.any():
             raise InputError(sess.face_video, "no frame with a usable face fit")
         R_face, face_filled = fill_rotations(np.stack([f["R"] for f in face_fits]), face_ok)
@@ -217,7 +225,7 @@ def _fit_and_merge(sess, states: list[dict], models: Models, rig, cfg: CaptureCo
         fih = face_in_head(body, merged.q, R_face, T_face, face_ok, rig.depth_from_color)
     params = dict(
         times_s=t_k[:F], face_frame=f_idx[:F], q_depth=merged.q, q_depth_body=q_body, q_depth_body_per_frame=q_body_frames,
-        q_world=q_world, world_from_camera=W2C, head_global_depth=merged.head_global,
+        q_depth_body_live=q_live, q_world=q_world, world_from_camera=W2C, head_global_depth=merged.head_global,
         head_global_depth_body=merged.head_global_body, face_R=R_face, face_T=T_face, w_id=np.asarray(w_id), w_exp=W_exp,
         blendshapes=blend, expression_names=np.array(face_model.expression_names or []), landmarks=landmarks, T_g=T_g,
         P_depth=np.stack([s["P_depth"] for s in states]), face_lost=face_filled, body_lost=body_filled,
@@ -241,7 +249,7 @@ def _summary(params: dict, face_ok: np.ndarray, resumed_from: int, fps_k: float,
     """``summary.json``: the take's counts, clock, calibration, fit quality and speed."""
     F = len(params["times_s"])
     # The per-frame work: pass 1's wall time (its stages overlap) plus the face fit and the merge.
-    per_frame = sum(v for k, v in timer.seconds.items() if k in ("pass 1 (wall)", "face fit", "merge"))
+    per_frame = sum(v for k, v in timer.seconds.items() if k in ("pass 1 (wall)", "body passes", "face fit", "merge"))
     return {
         "frames": F, "resumed_from": resumed_from, "face_lost_frames": int(params["face_lost"].sum()),
         "body_lost_frames": int(params["body_lost"].sum()), "landmark_lost_frames": int(params["landmarks_lost"].sum()),

@@ -25,6 +25,9 @@ def register(sub) -> None:
     p.add_argument("--max-frames", type=int, help="only the first N depth frames")
     p.add_argument("--no-resume", action="store_true", help="start again instead of resuming an earlier run in OUT")
     p.add_argument("--no-overlays", action="store_true", help="skip the overlay videos")
+    p.add_argument("--realtime", action="store_true",
+                   help="the live body tracker's poses (one forward pass, ~5x faster) instead of the offline "
+                        "tracker's passes over the take (the default, as hcap body track)")
     p.set_defaults(func=run_capture)
 
     s = sub.add_parser(
@@ -72,7 +75,8 @@ def run_capture(args) -> int:
     sess = load_session(args.session, face_video=args.face_video, kinect_color=args.kinect_color, depth=args.depth,
                         rig=args.rig, calib_color=args.calib_color, calib_depth=args.calib_depth,
                         face_fps=args.face_fps, kinect_fps=args.kinect_fps)
-    cfg = load_config(CaptureConfig, args.config, overlays=False if args.no_overlays else None)
+    cfg = load_config(CaptureConfig, args.config, overlays=False if args.no_overlays else None,
+                      realtime=True if args.realtime else None)
     res = capture(sess, args.out, cfg, resume=not args.no_resume, max_frames=args.max_frames)
     print(json.dumps({k: v for k, v in res.summary.items() if k != "stage_seconds"}, indent=2, default=float))
     return 0

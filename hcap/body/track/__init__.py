@@ -13,7 +13,7 @@ relocation), :mod:`~hcap.body.track.frame_fit` (:class:`BodyTracker`), :mod:`~hc
 
 from hcap.body.track.config import FrameData, FrameFit, TrackConfig
 from hcap.body.track.energy import FrameEnergy, vertex_normals, visible_vertices
-from hcap.body.track.folder import track_folder, world_from_camera
+from hcap.body.track.folder import track_files, track_folder, world_from_camera
 from hcap.body.track.frame_fit import BodyTracker, facing_camera_rotation, predict_pose
 from hcap.body.track.offline import (TakeProgress, TrackingPass, choose_passes, pass_plan, pass_tracker, run_passes,
                                      smooth_poses)
@@ -31,6 +31,6 @@ __all__ = [
     "facing_camera_rotation", "forward_kinematics_by_doubling", "limb_chain", "lm_solve", "lm_step",
     "nearest_equivalent_axis_angle", "pass_plan", "pass_tracker", "person_depth_image", "pose_transforms",
     "predict_pose", "prior_marginal_samples", "reseed_due", "robust_square_cm", "rotation_derivatives", "run_passes",
-    "skinning_design_matrix", "smooth_poses", "so3_left_jacobian", "sparse_design", "track_folder",
+    "skinning_design_matrix", "smooth_poses", "so3_left_jacobian", "sparse_design", "track_files", "track_folder",
     "vertex_normals", "visible_vertices", "world_from_camera", "wrap_axis_angle",
 ]

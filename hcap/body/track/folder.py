@@ -68,25 +68,9 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     tracker = _tracker(skinned, camera, prior, cfg, config_path)
     fp = take_fingerprint(files, camera, cfg, str(body), str(prior))
     ckpt = out / "track_checkpoint.npz"
-    resumed = resume(ckpt, fp, tracker, len(files), camera.size[::-1]) if ckpt.is_file() and not restart else None
-    progress, previous_mask = resumed if resumed is not None else (TakeProgress.start(tracker, len(files)), None)
-
-    def take(order, done: int):
-        # The frames order[done:] as segment_take cuts them (the floor found once, each frame from the
-        # previous one's segment, None without a person); a resumed stage goes on from the silhouette
-        # its checkpoint saved of the frame before them.
-        previous = None
-        if 0 < done < len(order):
-            previous = previous_person(files[order[done - 1]], camera, cfg.depth, previous_mask, order[done - 1])
-        if realtime and done < len(order):   # (its one stage: the frames segmented ahead, beside the fit)
-            return SegmentWorker(files, camera, cfg.depth, progress.floor, previous, order[done:])
-        return segment_take(files, camera, cfg.depth, progress.floor, previous, order[done:])
-
-    def checkpoint(progress, last_segment, sequence):
-        save_checkpoint(ckpt, fp, progress, last_segment, sequence)
-
     try:
-        Q = run_passes(tracker, take, progress, checkpoint=checkpoint, checkpoint_every=checkpoint_every)
+        Q, progress = track_files(tracker, files, ckpt, fp, restart=restart, realtime=realtime,
+                                  checkpoint_every=checkpoint_every)
     except NoPersonInTake as exc:
         raise InputError(depth_dir, f"no person found in any of its {exc.n_frames} frames"
                                     + (f" (the first: {exc.first_missing})" if exc.first_missing is not None else "")
@@ -104,6 +88,36 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
              "from the later passes: %s) into %s", len(Q), n_tracked, n_reseeded, n_relocated, from_later or "none", out)
     return {"frames": int(len(Q)), "tracked": n_tracked, "reseeded": n_reseeded, "relocated": n_relocated,
             "from_later_passes": from_later, "out": str(out)}
+
+
+def track_files(tracker: BodyTracker, files: list, checkpoint_path: Path, fingerprint: str, restart: bool = False,
+                realtime: bool = False, checkpoint_every: int = 25) -> tuple[np.ndarray, TakeProgress]:
+    """Track the depth ``files`` by :func:`~hcap.body.track.offline.run_passes` (``realtime``: the one
+    forward pass, its frames segmented ahead in a worker process), checkpointed to ``checkpoint_path``
+    and resumed from it when its ``fingerprint`` (:func:`take_fingerprint`) matches (unless
+    ``restart``).  Returns the poses reported (F, D) and the take's :class:`TakeProgress`.  Raises
+    :class:`~hcap.body.track.offline.NoPersonInTake`."""
+    camera, depth_cfg = tracker.camera, tracker.config.depth
+    resumed = (resume(checkpoint_path, fingerprint, tracker, len(files), camera.size[::-1])
+               if checkpoint_path.is_file() and not restart else None)
+    progress, previous_mask = resumed if resumed is not None else (TakeProgress.start(tracker, len(files)), None)
+
+    def take(order, done: int):
+        # The frames order[done:] as segment_take cuts them (the floor found once, each frame from the
+        # previous one's segment, None without a person); a resumed stage goes on from the silhouette
+        # its checkpoint saved of the frame before them.
+        previous = None
+        if 0 < done < len(order):
+            previous = previous_person(files[order[done - 1]], camera, depth_cfg, previous_mask, order[done - 1])
+        if realtime and done < len(order):   # (its one stage: the frames segmented ahead, beside the fit)
+            return SegmentWorker(files, camera, depth_cfg, progress.floor, previous, order[done:])
+        return segment_take(files, camera, depth_cfg, progress.floor, previous, order[done:])
+
+    def checkpoint(progress, last_segment, sequence):
+        save_checkpoint(checkpoint_path, fingerprint, progress, last_segment, sequence)
+
+    Q = run_passes(tracker, take, progress, checkpoint=checkpoint, checkpoint_every=checkpoint_every)
+    return Q, progress
 
 
 def _check_arguments(max_frames, scale_m, passes, realtime: bool, fps) -> None:
