@@ -2,8 +2,10 @@
 
 Source: CMU Graphics Lab Motion Capture Database, subject 01 trial 01, on the 31-joint
 "MotionBuilder-friendly" skeleton (``../shared/data/mocap/cmu_mb/fairmotion_01_01.bvh``, 120 fps).
-CMU's terms: the data is free for any use.  We keep its first 3 s (source frames 0-360: the subject
-faces one way, turning less than 8 degrees, and steps 0.8 m forward) resampled to 30 fps by taking every 4th frame.
+CMU's terms: the data is free for any use.  We keep its first 3 s of motion (source frames 1-361: the
+subject faces one way, turning less than 8 degrees, and steps 0.8 m forward) resampled to 30 fps by
+taking every 4th frame.  Source frame 0 is the converter's T-pose, not motion: kept, it made the
+simulated person jump from a T-pose into the clip's first pose in 1/30 s (the hands 55-59 cm).
 
     python scripts/build_motion_demo.py [--src PATH] [--out hcap/assets/motion_demo.bvh]
 """
@@ -16,7 +18,7 @@ from pathlib import Path
 from hcap._shared import shared_data_dir
 from hcap.body.bvh import read_bvh, write_bvh
 
-START, STOP, STEP = 0, 360, 4  # the first 3 s of the source; 120 fps / 4 = 30 fps
+START, STOP, STEP = 1, 361, 4  # 3 s after the T-pose frame 0; 120 fps / 4 = 30 fps
 
 
 def main() -> None:

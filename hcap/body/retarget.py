@@ -271,8 +271,11 @@ def pose_to_bvh(rest_joints: np.ndarray, parents: np.ndarray, names: list[str], 
     """A BVH clip (centimetres by default) of a body's pose vectors ``q`` (F, 3 + 3J).
 
     The body's rest frames are axis aligned like BVH's, so the channels are the local rotations
-    themselves (Euler ZYX); the root's position channels carry ``rest_joints[0] + t``.  Reading it back
-    with the identity joint map gives the same joint positions.
+    themselves (Euler ZYX); the root's position channels carry ``rest_joints[0] + t`` and its OFFSET is
+    zero: readers disagree on the root's offset beside position channels (three.js's BVHLoader adds
+    it, Blender's importer and hcap's reader do not), and a zero offset puts the person in the same
+    place in all of them (as the CMU files do).  Reading it back with the identity joint map gives the
+    same joint positions.
     """
     import torch
 
@@ -286,6 +289,7 @@ def pose_to_bvh(rest_joints: np.ndarray, parents: np.ndarray, names: list[str], 
     F = len(q)
     offsets = rest_joints.copy()
     offsets[1:] = rest_joints[1:] - rest_joints[parents[1:]]
+    offsets[0] = 0.0  # the root's place is in its position channels alone
     R = axis_angle_to_matrix(torch.from_numpy(q[:, 3:].reshape(F, J, 3))).numpy()
     eul = euler_channels_from_matrices(R, "ZYX")  # (F, J, 3)
     root_pos = (rest_joints[0] + q[:, :3]) * units_per_m
