@@ -1,60 +1,41 @@
-"""``capture.glb``: the skinned body with its animation (and the face with its expressions), via pygltflib.
+"""``capture.glb``: one skinned, animated avatar (the body with the fitted face's head), via pygltflib.
 
-Layout of the file (glTF 2.0, binary):
+Layout of the file (glTF 2.0, binary; validated with 0 errors and 0 warnings by Khronos's glTF-Validator,
+see ``benchmarks/check_clients.py``):
 
-* node 0 ``body``: the skinned body mesh (skin 0);
+* node 0 ``avatar``: the skinned mesh (skin 0), one primitive: POSITION, NORMAL, JOINTS_0,
+  WEIGHTS_0, one skin material, and (with a face) one morph target per named blendshape (sparse
+  accessors: only the face's vertices move) whose weights are animated (``weights`` channel);
+  :func:`hcap.outputs.avatar.build_avatar` makes it (the face's head replaces the body's);
 * nodes 1..J: the joints, named as the body's, parented as its skeleton; a joint's translation is
   its rest offset from its parent (the root's: its rest position plus the animated root
   translation) and its rotation the animated local rotation.  hcap's rest frames are axis aligned,
   so the inverse bind matrices are the translations ``T(-rest_joint)``;
-* optionally node J+1 ``face``: the face model's mesh (the fitted identity) as a child of the head
-  joint, placed by ``face_in_head``, with one morph target per named blendshape and their weights
-  animated (glTF's ``weights`` channel);
-* one animation, ``capture``: LINEAR samplers at the frame times.
+* one animation, ``capture``: LINEAR samplers keyed at exactly ``k / fps`` (k = 0..F-1);
+* the scene's ``extras``: ``fps``, ``frames``, ``units`` ("metres"), ``up`` ("+Y").  glTF has no
+  frame rate field; Blender's importer places keys at ``t * scene fps`` and imports scene extras as
+  the scene's custom properties, so a scene set to ``scene["fps"]`` has a key on every frame.
 
-glTF allows 4 joint influences per vertex set; the body's strongest 4 weights are kept and
-renormalised (the error this costs is measured by the tests: a vertex with <= 4 influences is exact).
-The frame is glTF's: Y up, metres, which is the body's model frame, so poses must be given in a
-Y-up world frame (:func:`hcap.capture.world_poses`), not in depth-camera space.
+glTF allows 4 joint influences per vertex set; the strongest 4 weights are kept and renormalised
+(the error this costs is measured by the tests: a vertex with <= 4 influences is exact).  The frame
+is glTF's: Y up, metres, which is the body's model frame, so poses must be given in a Y-up world
+frame (:func:`hcap.capture.world_poses`), not in depth-camera space.
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
-
 import numpy as np
 import torch
 
+from hcap.outputs.avatar import Avatar, FaceMorphs, build_avatar, face_morphs
+
 MAX_INFLUENCES = 4
-
-
-@dataclass
-class FaceMorphs:
-    """The face part of the file: neutral mesh, blendshape deltas and their weights over time."""
-
-    vertices: np.ndarray      # (V, 3) neutral face of the fitted identity, face-model frame
-    triangles: np.ndarray     # (T, 3)
-    deltas: np.ndarray        # (E, V, 3) per blendshape at weight 1
-    names: list[str]
-    weights: np.ndarray       # (F, E) per frame, [0, 1]
-    face_in_head: np.ndarray  # (4, 4) face-model frame -> the head joint's frame
-
-
-def face_morphs(model, w_id: np.ndarray, weights: np.ndarray, face_in_head: np.ndarray) -> FaceMorphs:
-    """Morph targets of a :class:`hcap.face.BilinearFaceModel` with named blendshapes for identity ``w_id``.
-
-    The expression factor's rows are the training expressions (neutral, then each blendshape at
-    weight 1), so blendshape e's delta is ``face(w_id, U[1 + e]) - face(w_id, U[0])``.
-    """
-    if model.expression_names is None or model.expression_factor is None:
-        raise ValueError("the face model has no named blendshapes")
-    U = model.expression_factor
-    wid = torch.as_tensor(np.asarray(w_id, np.float32)).reshape(1, -1)
-    with torch.no_grad():
-        faces = model(wid.expand(U.shape[0], -1), U).double().numpy()  # (1 + E, V, 3)
-    return FaceMorphs(faces[0], model.triangles.numpy(), faces[1:] - faces[0], list(model.expression_names),
-                      np.clip(np.asarray(weights, np.float64), 0, 1), np.asarray(face_in_head, np.float64))
+#: The avatar's material: a skin tone (linear RGB, glTF's baseColorFactor), not metallic, fairly rough.
+SKIN_RGBA = (0.72, 0.46, 0.36, 1.0)
+SKIN_ROUGHNESS = 0.65
+#: Morph-target deltas below this (metres) are left out of the sparse accessors (0.01 mm).
+SPARSE_EPS_M = 1e-5
 
 
 def top_influences(weights: np.ndarray, k: int = MAX_INFLUENCES) -> tuple[np.ndarray, np.ndarray]:
@@ -113,16 +94,54 @@ class _Buffer:
         self.gltf.accessors.append(acc)
         return len(self.gltf.accessors) - 1
 
+    def add_sparse_vec3(self, deltas: np.ndarray, eps: float) -> int:
+        """A VEC3 float accessor of ``deltas`` (V, 3) stored sparse: zeros but for rows above ``eps``."""
+        import pygltflib as g
 
-def write_glb(path: str | os.PathLike, body, q_world: np.ndarray, fps: float, face: FaceMorphs | None = None,
-              head: str = "Head") -> None:
-    """Write the animated, skinned body (and face) as a binary glTF, atomically.
+        rows = np.flatnonzero(np.abs(deltas).max(1) > eps).astype(np.uint32)
+        if len(rows) == 0:
+            rows = np.array([0], np.uint32)  # a sparse accessor needs at least one entry
+        vals = np.ascontiguousarray(deltas[rows], dtype=np.float32)
+        full = np.zeros_like(deltas, dtype=np.float32)
+        full[rows] = vals
+
+        def view(arr):
+            while len(self.data) % 4:
+                self.data.append(0)
+            off = len(self.data)
+            self.data.extend(arr.tobytes())
+            self.gltf.bufferViews.append(g.BufferView(buffer=0, byteOffset=off, byteLength=arr.nbytes))
+            return len(self.gltf.bufferViews) - 1
+
+        sparse = g.Sparse(count=len(rows), indices=g.AccessorSparseIndices(bufferView=view(rows), componentType=g.UNSIGNED_INT),
+                          values=g.AccessorSparseValues(bufferView=view(vals)))
+        acc = g.Accessor(componentType=g.FLOAT, count=len(deltas), type=g.VEC3, sparse=sparse, byteOffset=None,
+                         min=full.min(0).astype(float).tolist(), max=full.max(0).astype(float).tolist())
+        self.gltf.accessors.append(acc)
+        return len(self.gltf.accessors) - 1
+
+
+def _mesh_and_skin(body, face: FaceMorphs | None):
+    """(vertices, triangles, normals, skin weights, face_start, deltas, names) of the avatar; the body
+    alone (with its normals) when there is no face."""
+    from hcap.outputs.avatar import vertex_normals
+
+    if face is None:
+        V = body.rest_vertices.double().numpy()
+        T = body.faces.numpy().astype(np.int64)
+        return V, T, vertex_normals(V, T), body.skin_weights.double().numpy(), len(V), None, []
+    av: Avatar = build_avatar(body, face)
+    return av.vertices, av.triangles, av.normals, av.skin_weights, av.face_start, av.deltas, av.names
+
+
+def write_glb(path: str | os.PathLike, body, q_world: np.ndarray, fps: float, face: FaceMorphs | None = None) -> None:
+    """Write the animated, skinned avatar (the body, with the face's head when ``face`` is given), atomically.
 
     Args:
         body: the :class:`hcap.body.SkinnedBody`.
-        q_world: (F, 3 + 3J) poses in a Y-up world frame (metres).
-        fps: frame rate of the animation.
-        face: optional :class:`FaceMorphs` (attached to joint ``head``).
+        q_world: (F, 3 + 3J) poses in a Y-up world frame (metres), the floor at y = 0.
+        fps: frame rate of the take (keys at k / fps; the scene's ``extras["fps"]``).
+        face: optional :class:`FaceMorphs` (its mesh replaces the body's head, its weights animate).
     """
     import pygltflib as g
 
@@ -133,6 +152,8 @@ def write_glb(path: str | os.PathLike, body, q_world: np.ndarray, fps: float, fa
     F = len(q)
     if q.ndim != 2 or q.shape[1] != body.pose_dim or F == 0:
         raise ValueError(f"q_world must be (F > 0, {body.pose_dim}), got {q.shape}")
+    if not fps > 0:
+        raise ValueError(f"fps must be positive, got {fps}")
     rest = body.rest_joints.double().numpy()
     parents = body.parents.numpy()
     gltf = g.GLTF2(asset=g.Asset(generator="hcap", version="2.0"))
@@ -141,14 +162,27 @@ def write_glb(path: str | os.PathLike, body, q_world: np.ndarray, fps: float, fa
     FLOAT, U16, U32 = g.FLOAT, g.UNSIGNED_SHORT, g.UNSIGNED_INT
     ARRAY, ELEMENT = g.ARRAY_BUFFER, g.ELEMENT_ARRAY_BUFFER
 
-    # Mesh and skin.
-    verts = body.rest_vertices.numpy().astype(np.float32)
-    faces = body.faces.numpy().astype(np.uint32)
-    jidx, jw = top_influences(body.skin_weights.numpy())
-    attrs = g.Attributes(POSITION=buf.add(verts, FLOAT, g.VEC3, ARRAY, minmax=True),
+    # Mesh, material and skin.
+    V, T, N, W, face_start, deltas, names = _mesh_and_skin(body, face)
+    jidx, jw = top_influences(W)
+    attrs = g.Attributes(POSITION=buf.add(V.astype(np.float32), FLOAT, g.VEC3, ARRAY, minmax=True),
+                         NORMAL=buf.add(N.astype(np.float32), FLOAT, g.VEC3, ARRAY),
                          JOINTS_0=buf.add(jidx, U16, g.VEC4, ARRAY), WEIGHTS_0=buf.add(jw, FLOAT, g.VEC4, ARRAY))
-    prim = g.Primitive(attributes=attrs, indices=buf.add(faces.reshape(-1), U32, g.SCALAR, ELEMENT))
-    gltf.meshes.append(g.Mesh(name="body", primitives=[prim]))
+    gltf.materials.append(g.Material(name="skin", pbrMetallicRoughness=g.PbrMetallicRoughness(
+        baseColorFactor=list(SKIN_RGBA), metallicFactor=0.0, roughnessFactor=SKIN_ROUGHNESS)))
+    prim = g.Primitive(attributes=attrs, indices=buf.add(T.astype(np.uint32).reshape(-1), U32, g.SCALAR, ELEMENT),
+                       material=0)
+    mesh = g.Mesh(name="avatar", primitives=[prim])
+    if deltas is not None:
+        full = np.zeros((len(V), 3))
+        targets = []
+        for d in deltas:
+            full[face_start:] = d
+            targets.append(g.Attributes(POSITION=buf.add_sparse_vec3(full, SPARSE_EPS_M)))
+        prim.targets = targets
+        mesh.weights = [0.0] * len(targets)
+        mesh.extras = {"targetNames": list(names)}
+    gltf.meshes.append(mesh)
     ibm = np.tile(np.eye(4, dtype=np.float32), (J, 1, 1))
     ibm[:, :3, 3] = -rest
     # glTF matrices are column-major: write the transposes' rows.
@@ -157,45 +191,36 @@ def write_glb(path: str | os.PathLike, body, q_world: np.ndarray, fps: float, fa
     # Nodes: 0 the mesh, 1..J the joints.
     offsets = rest.copy()
     offsets[1:] = rest[1:] - rest[parents[1:]]
-    gltf.nodes.append(g.Node(name="body", mesh=0, skin=0))
+    gltf.nodes.append(g.Node(name="avatar", mesh=0, skin=0))
     for j in range(J):
         gltf.nodes.append(g.Node(name=body.joint_names[j], translation=offsets[j].tolist(), rotation=[0.0, 0.0, 0.0, 1.0],
                                  children=[1 + c for c in range(J) if parents[c] == j]))
     gltf.skins.append(g.Skin(name="body", joints=list(range(1, J + 1)), skeleton=1, inverseBindMatrices=ibm_acc))
-    scene_nodes = [0, 1]
 
-    # Animation.
+    # Animation, keyed at k / fps.
     times = (np.arange(F) / float(fps)).astype(np.float32)
     t_acc = buf.add(times, FLOAT, g.SCALAR, minmax=True)
     aa = q[:, 3:].reshape(F, J, 3)
     quats = _quat_xyzw(aa).astype(np.float32)  # (F, J, 4)
+    quats /= np.linalg.norm(quats, axis=-1, keepdims=True)
     samplers, channels = [], []
     for j in range(J):
         samplers.append(g.AnimationSampler(input=t_acc, output=buf.add(quats[:, j], FLOAT, g.VEC4), interpolation="LINEAR"))
         channels.append(g.AnimationChannel(sampler=len(samplers) - 1, target=g.AnimationChannelTarget(node=1 + j, path="rotation")))
     root_t = (rest[0] + q[:, :3]).astype(np.float32)
-    gltf.nodes[1].translation = root_t[0].tolist()
+    # The nodes' own TRS are the first frame's pose (what a client shows without playing the animation).
+    gltf.nodes[1].translation = root_t[0].astype(float).tolist()
+    for j in range(J):
+        gltf.nodes[1 + j].rotation = quats[0, j].astype(float).tolist()
     samplers.append(g.AnimationSampler(input=t_acc, output=buf.add(root_t, FLOAT, g.VEC3), interpolation="LINEAR"))
     channels.append(g.AnimationChannel(sampler=len(samplers) - 1, target=g.AnimationChannelTarget(node=1, path="translation")))
-
-    if face is not None:
-        fv = face.vertices.astype(np.float32)
-        targets = [g.Attributes(POSITION=buf.add(d.astype(np.float32), FLOAT, g.VEC3, ARRAY, minmax=True)) for d in face.deltas]
-        fprim = g.Primitive(attributes=g.Attributes(POSITION=buf.add(fv, FLOAT, g.VEC3, ARRAY, minmax=True)),
-                            indices=buf.add(face.triangles.astype(np.uint32).reshape(-1), U32, g.SCALAR, ELEMENT),
-                            targets=targets)
-        gltf.meshes.append(g.Mesh(name="face", primitives=[fprim], weights=[0.0] * len(targets),
-                                  extras={"targetNames": list(face.names)}))
-        h = 1 + body.joint_index(head)
-        M = face.face_in_head
-        gltf.nodes.append(g.Node(name="face", mesh=1, matrix=M.T.reshape(-1).astype(float).tolist()))
-        gltf.nodes[h].children = list(gltf.nodes[h].children or []) + [len(gltf.nodes) - 1]
+    if deltas is not None:
         w = np.clip(face.weights, 0, 1).astype(np.float32).reshape(-1)  # (F * E,) frame-major, as glTF wants
         samplers.append(g.AnimationSampler(input=t_acc, output=buf.add(w, FLOAT, g.SCALAR), interpolation="LINEAR"))
-        channels.append(g.AnimationChannel(sampler=len(samplers) - 1,
-                                           target=g.AnimationChannelTarget(node=len(gltf.nodes) - 1, path="weights")))
+        channels.append(g.AnimationChannel(sampler=len(samplers) - 1, target=g.AnimationChannelTarget(node=0, path="weights")))
     gltf.animations.append(g.Animation(name="capture", samplers=samplers, channels=channels))
-    gltf.scenes.append(g.Scene(nodes=scene_nodes))
+    gltf.scenes.append(g.Scene(name="capture", nodes=[0, 1],
+                               extras={"fps": float(fps), "frames": int(F), "units": "metres", "up": "+Y"}))
     gltf.buffers.append(g.Buffer(byteLength=len(buf.data)))
     gltf.set_binary_blob(bytes(buf.data))
     with atomic_path(path, suffix=".glb") as tmp:

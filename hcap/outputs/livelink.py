@@ -6,8 +6,12 @@ Live Link Face (iOS) exports a take as a CSV with one row per frame::
     LeftEyeYaw,LeftEyePitch,LeftEyeRoll,RightEyeYaw,RightEyePitch,RightEyeRoll
     00:00:00:00.000,61,0.0123,...
 
-* ``Timecode`` is ``HH:MM:SS:FF.mmm``: hours, minutes, seconds, the frame within the second at the
-  take's frame rate, and the sub-frame part in thousandths;
+* ``Timecode`` is ``HH:MM:SS:FF.fff``: hours, minutes, seconds, then the frame within the second
+  counted at 60 a second (ARKit's face tracking rate; 00-59) whatever the take's own rate, with its
+  fraction in thousandths of a frame.  Epic's importer (Unreal's LiveLinkFaceImporter) reads
+  ``FF.fff`` as one number of frames: ``t = 3600 h + 60 m + s + FF.fff / 60`` (its newer version
+  takes 30 instead of 60 when no frame number in the file exceeds 30, i.e. for takes under half a
+  second); a 30 fps take therefore counts 00, 02, 04, ... 58.  :data:`TIMECODE_FRAMES_PER_SECOND`;
 * ``BlendShapeCount`` is 61: the 52 ARKit blendshapes plus 9 rotations (head, left eye, right eye);
 * the 52 blendshapes follow ARKit's ``ARFaceAnchor.BlendShapeLocation`` order as the app streams
   them (note JawRight before JawLeft and MouthRight before MouthLeft), names in PascalCase, values
@@ -16,13 +20,17 @@ Live Link Face (iOS) exports a take as a CSV with one row per frame::
 
 The column order was taken from open importers of the app's files (Blender, Unreal, Dart/Flutter
 and Python readers agree on it).  hcap estimates no eye rotation: those six columns are 0.
+
+The file cannot state its rate without breaking the app's layout, so :func:`write_expressions_csv`
+writes it beside the CSV in ``expressions.json`` (the take's frame rate, the timecode's 60 counts a
+second, the frame count and the start time).
 """
 
 from __future__ import annotations
 
 import io
-import math
 import os
+from pathlib import Path
 
 import numpy as np
 
@@ -42,25 +50,35 @@ ROTATION_COLUMNS = ("HeadYaw", "HeadPitch", "HeadRoll", "LeftEyeYaw", "LeftEyePi
                     "RightEyeYaw", "RightEyePitch", "RightEyeRoll")
 HEADER = ("Timecode", "BlendShapeCount") + LIVE_LINK_BLENDSHAPES + ROTATION_COLUMNS
 BLENDSHAPE_COUNT = len(LIVE_LINK_BLENDSHAPES) + len(ROTATION_COLUMNS)  # 61, as the app writes
+#: Live Link Face's timecode counts frames at this rate, whatever the take's (ARKit's 60 Hz).
+TIMECODE_FRAMES_PER_SECOND = 60
 
 
-def live_link_timecode(t_s: float, fps: float) -> str:
-    """``HH:MM:SS:FF.mmm`` of time ``t_s`` (seconds) at frame rate ``fps``.
+def live_link_timecode(t_s: float) -> str:
+    """``HH:MM:SS:FF.fff`` of time ``t_s`` (seconds) as Live Link Face writes it: FF counts 60ths of a
+    second, ``.fff`` the thousandths of that 60th.
 
     Example:
-        >>> live_link_timecode(0.0, 30), live_link_timecode(3661.5, 30), live_link_timecode(1 / 60, 30)
-        ('00:00:00:00.000', '01:01:01:15.000', '00:00:00:00.500')
+        >>> live_link_timecode(0.0), live_link_timecode(3661.5), live_link_timecode(1 / 30), live_link_timecode(0.1 / 60)
+        ('00:00:00:00.000', '01:01:01:30.000', '00:00:00:02.000', '00:00:00:00.100')
     """
-    frames_total = t_s * fps
-    whole = math.floor(frames_total + 1e-9)
-    sub = frames_total - whole
-    per_s = max(1, int(round(fps)))
-    ff = whole % per_s
-    secs = whole // per_s
-    h, rem = divmod(int(secs), 3600)
-    m, s = divmod(rem, 60)
-    ms = min(999, int(round(max(sub, 0.0) * 1000)))
-    return f"{h:02d}:{m:02d}:{s:02d}:{int(ff):02d}.{ms:03d}"
+    ticks = round(float(t_s) * TIMECODE_FRAMES_PER_SECOND * 1000)  # thousandths of a 60th
+    secs, rem = divmod(int(ticks), TIMECODE_FRAMES_PER_SECOND * 1000)
+    ff, frac = divmod(rem, 1000)
+    h, r = divmod(secs, 3600)
+    m, s = divmod(r, 60)
+    return f"{h:02d}:{m:02d}:{s:02d}:{ff:02d}.{frac:03d}"
+
+
+def timecode_seconds(timecode: str) -> float:
+    """Seconds of a Live Link Face timecode, read as Epic's importer reads it (``FF.fff`` / 60).
+
+    Example:
+        >>> timecode_seconds("00:00:01:30.000"), timecode_seconds("01:01:01:02.500")
+        (1.5, 3661.0416666666665)
+    """
+    h, m, s, ff = timecode.split(":")
+    return 3600 * int(h) + 60 * int(m) + int(s) + float(ff) / TIMECODE_FRAMES_PER_SECOND
 
 
 def arkit_to_live_link(name: str) -> str:
@@ -88,8 +106,11 @@ def write_expressions_csv(path: str | os.PathLike, times_s: np.ndarray, blendsha
         blendshapes: (F, N) weights in [0, 1] under ``names`` (ARKit camelCase; unknown names are
             skipped, missing ARKit names are written as 0).
         face_rotation: (F, 3, 3) the head's rotation in the face camera (for HeadYaw/Pitch/Roll), or None.
-        fps: the frame rate the timecode counts frames in.
+        fps: the take's frame rate (written to ``expressions.json`` beside the CSV; the timecode
+            itself counts 60ths of a second as the app's does).
     """
+    import json
+
     from hcap.io.atomic import write_text_atomic
 
     F = len(times_s)
@@ -102,8 +123,14 @@ def write_expressions_csv(path: str | os.PathLike, times_s: np.ndarray, blendsha
     for f in range(F):
         vals = [f"{bs[f, i]:.8f}" if i >= 0 else "0.00000000" for i in idx]
         rots = [f"{v:.8f}" for v in ypr[f]] + ["0.00000000"] * 6
-        buf.write(",".join([live_link_timecode(float(times_s[f]), fps), str(BLENDSHAPE_COUNT)] + vals + rots) + "\n")
+        buf.write(",".join([live_link_timecode(float(times_s[f])), str(BLENDSHAPE_COUNT)] + vals + rots) + "\n")
     write_text_atomic(path, buf.getvalue())
+    meta = {"format": "Live Link Face CSV", "csv": os.path.basename(path), "frame_rate_hz": float(fps),
+            "timecode": "HH:MM:SS:FF.fff, FF in 60ths of a second, fff thousandths of a 60th",
+            "timecode_frames_per_second": TIMECODE_FRAMES_PER_SECOND, "frames": int(F),
+            "start_s": float(times_s[0]) if F else 0.0, "blendshape_units": "weight in [0, 1]",
+            "rotation_units": "radians"}
+    write_text_atomic(Path(path).with_suffix(".json"), json.dumps(meta, indent=2) + "\n")
 
 
 def read_expressions_csv(path: str | os.PathLike) -> tuple[list[str], np.ndarray, list[str]]:
