@@ -34,6 +34,7 @@ from hcap.io.frames import FaceFrames
 from hcap.merge import (face_in_head, fill_rotations, fill_vectors, merge_head_rotation, world_from_camera,
                         world_poses)
 from hcap.outputs.capture_files import write_capture_files, write_overlays, write_take_report
+from hcap.outputs.placement import centre_on_origin, keep_feet_above_floor
 from hcap.session import Session, load_session
 
 log = logging.getLogger(__name__)
@@ -211,6 +212,9 @@ def _fit_and_merge(sess, states: list[dict], models: Models, rig, cfg: CaptureCo
         else:
             W2C = world_from_camera(np.array([0.0, -1.0, 0.0]), height_hint_m=1.0)
         q_world = world_poses(body, merged.q, W2C)
+        # The character at the world origin, its feet on or above the floor (hcap.outputs.placement).
+        W2C, q_world = centre_on_origin(W2C, body, q_world)
+        q_world, contact = keep_feet_above_floor(body, q_world)
         w_id = face_fits[int(np.flatnonzero(face_ok)[0])]["w_id"]
         # The face on the head (for the glb): the median placement of the face in the head's frame.
         fih = face_in_head(body, merged.q, R_face, T_face, face_ok, rig.depth_from_color)
@@ -224,6 +228,8 @@ def _fit_and_merge(sess, states: list[dict], models: Models, rig, cfg: CaptureCo
         body_icp_rms_m=np.array([float(s["icp_rms_m"]) for s in states]), depth_from_color=rig.depth_from_color,
         K_color=cam_c.K, K_depth=rig.depth.K, joint_names=np.array(body.joint_names), face_in_head=fih,
         frame_seconds=np.stack([s["seconds"] for s in states]), frame_stages=np.array(FRAME_STAGES),
+        floor_lowest_before_m=contact.lowest_before_m, floor_foot_turn_deg=contact.foot_turn_deg,
+        floor_lift_m=contact.lift_m,
     )
     if color_only is not None:
         params["face_R_color_only"] = np.stack([f["R"] for f in color_only])

@@ -19,7 +19,7 @@ see ``benchmarks/check_clients.py``):
 glTF allows 4 joint influences per vertex set; the strongest 4 weights are kept and renormalised
 (the error this costs is measured by the tests: a vertex with <= 4 influences is exact).  The frame
 is glTF's: Y up, metres, which is the body's model frame, so poses must be given in a Y-up world
-frame (:func:`hcap.capture.world_poses`), not in depth-camera space.
+frame (:func:`hcap.merge.world_poses`), not in depth-camera space.
 """
 
 from __future__ import annotations
