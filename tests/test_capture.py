@@ -51,7 +51,7 @@ def test_outputs_exist_and_agree(session, captured):
     out, res = captured
     n = int(round(SMALL.seconds * SMALL.fps_kinect))
     for name in ("capture.bvh", "expressions.csv", "params.npz", "capture.glb", "report.html", "frames.csv",
-                 "face_overlay.avi", "depth_overlay.avi", "sync.json", "rig.json", "summary.json"):
+                 "face_overlay.webm", "depth_overlay.webm", "expressions.json", "sync.json", "rig.json", "summary.json"):
         assert (out / name).is_file(), name
     p = res.params
     assert p["q_depth"].shape == (n, 3 + 3 * 31) and len(p["face_R"]) == n and p["blendshapes"].shape == (n, 52)

@@ -5,10 +5,10 @@ from hcap.outputs.avatar import FaceMorphs, build_avatar, face_morphs
 from hcap.outputs.gltf import posed_vertices_from_glb, write_glb
 from hcap.outputs.livelink import (HEADER, LIVE_LINK_BLENDSHAPES, live_link_timecode, read_expressions_csv, timecode_seconds,
                                    write_expressions_csv)
-from hcap.outputs.report import ReportData, write_report
+from hcap.outputs.report import truth_from_simulation, write_report
 
 __all__ = ["FaceMorphs", "build_avatar", "face_morphs", "posed_vertices_from_glb", "write_glb", "HEADER", "LIVE_LINK_BLENDSHAPES",
-           "live_link_timecode", "timecode_seconds", "read_expressions_csv", "write_expressions_csv", "ReportData", "write_report",
+           "live_link_timecode", "timecode_seconds", "read_expressions_csv", "write_expressions_csv", "truth_from_simulation", "write_report",
            "write_capture_bvh"]
 
 

@@ -15,7 +15,7 @@ from hcap.io.frames import FaceFrames
 from hcap.io import save_npz_atomic
 from hcap.io.atomic import write_text_atomic
 from hcap.io.video import AtomicVideoWriter
-from hcap.outputs import ReportData, face_morphs, write_capture_bvh, write_expressions_csv, write_glb, write_report
+from hcap.outputs import face_morphs, write_capture_bvh, write_expressions_csv, write_glb, write_report
 
 
 def write_frames_csv(path: Path, times, face_frame, face_lost, body_lost, lm_lost) -> None:
@@ -43,29 +43,29 @@ def write_capture_files(out: Path, body, face_model, params: dict, fps: float) -
 
 
 def write_overlays(out: Path, body, face_model, params: dict, face_src, depth_src, cam_c: Camera,
-                    cam_d: Camera, fps: float):
-    """face_overlay.avi (landmarks green, fitted model red) and depth_overlay.avi (body model on depth)."""
+                   cam_d: Camera, fps: float):
+    """``face_overlay.webm`` (the fitted face model shaded over the face video, landmarks green) and
+    ``depth_overlay.webm`` (the body model shaded over the depth, the head centre red); VP8 WebM,
+    which browsers play.  Returns (label -> file name, label -> middle-frame still)."""
+    from hcap.outputs.render import shade_mesh
+
     F = len(params["times_s"])
     stills = {}
     faces = FaceFrames(face_src)  # a reader from the start
     size_c = cam_c.size
-    vid_f = AtomicVideoWriter(out / "face_overlay.avi", fps, size_c, 90)
+    vid_f = AtomicVideoWriter(out / "face_overlay.webm", fps, size_c, 90)
     wid = torch.from_numpy(np.asarray(params["w_id"], np.float32))[None]
     R = Rotation.from_rotvec(params["face_R"]).as_matrix()
     with torch.no_grad():
         V = face_model(wid.expand(F, -1), torch.from_numpy(params["w_exp"]).float()).double().numpy()
-    sub = np.arange(0, V.shape[1], max(1, V.shape[1] // 600))
+    tris = face_model.triangles.numpy()
     for k in range(F):
         img = faces.get(int(params["face_frame"][k])) if params["face_frame"][k] >= 0 else None
         img = np.zeros((size_c[1], size_c[0], 3), np.uint8) if img is None else np.ascontiguousarray(img)
         if img.ndim == 2:
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-        P = V[k, sub] @ R[k].T + params["face_T"][k]
-        uv = cam_c.project(P[P[:, 2] > 0])
-        colour = (0, 0, 255) if not params["face_lost"][k] else (0, 165, 255)
-        for x, y in uv.astype(int):
-            if 0 <= x < size_c[0] and 0 <= y < size_c[1]:
-                img[y, x] = colour
+        colour = (60, 60, 230) if not params["face_lost"][k] else (0, 165, 255)
+        img = shade_mesh(img, V[k] @ R[k].T + params["face_T"][k], tris, cam_c, colour, alpha=0.45)
         if not params["landmarks_lost"][k]:
             for x, y in params["landmarks"][k].astype(int):
                 cv2.circle(img, (int(x), int(y)), 2, (0, 255, 0), -1)
@@ -76,18 +76,16 @@ def write_overlays(out: Path, body, face_model, params: dict, face_src, depth_sr
             stills["face overlay (middle frame)"] = img.copy()
     vid_f.close()
     size_d = cam_d.size
-    vid_d = AtomicVideoWriter(out / "depth_overlay.avi", fps, size_d, 90)
+    vid_d = AtomicVideoWriter(out / "depth_overlay.webm", fps, size_d, 90)
     with torch.no_grad():
         Vb = body(torch.from_numpy(params["q_depth"]).float()).vertices.double().numpy()
+    btris = body.faces.numpy()
     for k in range(F):
         raw = depth_src.read(k)
         g = np.where(raw > 0, 255 * (1 - np.clip(raw / max(float(raw.max()), 1e-6), 0, 1)), 0).astype(np.uint8)
         img = cv2.cvtColor(g, cv2.COLOR_GRAY2BGR)
-        uv = cam_d.project(Vb[k][Vb[k][:, 2] > 0])
-        colour = (255, 160, 0) if not params["body_lost"][k] else (0, 165, 255)
-        for x, y in uv.astype(int)[::2]:
-            if 0 <= x < size_d[0] and 0 <= y < size_d[1]:
-                img[y, x] = colour
+        colour = (230, 150, 40) if not params["body_lost"][k] else (0, 165, 255)
+        img = shade_mesh(img, Vb[k], btris, cam_d, colour, alpha=0.5)
         if np.all(np.isfinite(params["P_depth"][k])):
             x, y = cam_d.project(params["P_depth"][k][None])[0].astype(int)
             cv2.circle(img, (int(x), int(y)), 3, (0, 0, 255), -1)
@@ -95,19 +93,12 @@ def write_overlays(out: Path, body, face_model, params: dict, face_src, depth_sr
         if k == F // 2:
             stills["body model on depth (middle frame)"] = img.copy()
     vid_d.close()
-    return {"face: landmarks (green) and fitted model (red)": "face_overlay.avi",
-            "depth: body model (blue) and head centre (red)": "depth_overlay.avi"}, stills
+    return {"face: fitted model (red, shaded) and landmarks (green)": "face_overlay.webm",
+            "depth: body model (blue, shaded) and head centre (red)": "depth_overlay.webm"}, stills
 
 
 def write_take_report(out: Path, title: str, summary: dict, params: dict, face_ok: np.ndarray, body_ok: np.ndarray,
                       timer, videos: dict, stills: dict) -> None:
-    """``report.html`` of a take: its summary, the fits' residuals over time, the stages' seconds,
-    the sync plot and the overlays."""
-    times = params["times_s"] - params["times_s"][0]
-    report = ReportData(
-        title=title, summary={k: v for k, v in summary.items() if not isinstance(v, dict)},
-        times_s=times, face_rmse_px=np.where(face_ok, params["face_rmse_px"], np.nan),
-        body_icp_mm=np.where(body_ok, params["body_icp_rms_m"] * 1000, np.nan), face_lost=params["face_lost"],
-        body_lost=params["body_lost"], stage_seconds=timer.seconds,
-        sync_png=(out / "sync.png") if (out / "sync.png").is_file() else None, videos=videos, stills=stills)
-    write_report(out / "report.html", report)
+    """``report.html`` of a take, from the files just written into ``out`` (:func:`hcap.outputs.report.write_report`)."""
+    del summary, params, face_ok, body_ok, timer, stills  # the report reads them back from the folder
+    write_report(out, title=title, videos=videos)

@@ -148,6 +148,12 @@ def run_demo(out: str | os.PathLike = "hcap_demo", seconds: float = 3.0, motion:
     capture(out / "session", out / "capture", CaptureConfig(face_model=face_model, compare_color_only=True),
             resume=False, progress=progress)
     figures = evaluate(out / "session", out / "capture", model)
+    # The report again, with the truth drawn beside the estimates.
+    from hcap.body.model import SkinnedBody
+    from hcap.outputs.report import truth_from_simulation, write_report
+
+    world = read_npz(out / "capture" / "params.npz", "a capture's parameters")["world_from_camera"]
+    write_report(out / "capture", truth=truth_from_simulation(out / "session" / "truth.npz", SkinnedBody.load("default"), world))
     figures["seconds_simulate"] = t_sim
     figures["seconds_demo"] = time.perf_counter() - t0
     summary = {k: figures[k] for k in SUMMARY_KEYS}
