@@ -102,14 +102,15 @@ def _leg_ik(G: np.ndarray, P: np.ndarray, hip: int, knee: int, ankle: int, targe
 
 
 def keep_feet_above_floor(body, q_world: np.ndarray, floor_y: float = 0.0, max_turn_deg: float = 15.0,
-                          step_deg: float = 0.25) -> tuple[np.ndarray, FloorContact]:
+                          step_deg: float = 0.25, tol_m: float = 1e-4) -> tuple[np.ndarray, FloorContact]:
     """Poses (F, D) whose mesh stays on or above ``y = floor_y``, and what was changed.
 
     Per frame and foot whose vertices (those the foot and toe joints move most) go under the floor:
     the foot is turned rigidly about its ankle by the least angle (``step_deg`` steps, at most
     ``max_turn_deg``) that lifts them above it; what the turn leaves is taken off by raising the
     ankle (two-bone IK of hip, knee, ankle: the knee bends, the foot keeps its orientation).  The mesh
-    is then posed again and any remaining depth (a straight leg) lifts the whole body.
+    is then posed again and any remaining depth (a straight leg) lifts the whole body.  Depths under
+    ``tol_m`` (0.1 mm: the rest mesh's soles sit 0.06 mm under y = 0) are left alone.
 
     ``max_turn_deg`` 15: on the demo session's crouch (15 frames, toes to 92 mm under the floor) the
     changed frames' MPJPE against the truth goes 57.0 -> 54.0 mm with the IK alone, 53.9 with turns up
@@ -134,7 +135,7 @@ def keep_feet_above_floor(body, q_world: np.ndarray, floor_y: float = 0.0, max_t
         knee = int(parents[a])
         hip = int(parents[knee])
         verts = np.flatnonzero(np.isin(dominant, [a, t]))
-        for f in np.flatnonzero(V[:, verts, 1].min(1) < floor_y):
+        for f in np.flatnonzero(V[:, verts, 1].min(1) < floor_y - tol_m):
             P = V[f, verts] - Jp[f, a]                       # the foot about its ankle
             low = P[np.argmin(P[:, 1])]
             axis = np.cross(low, [0.0, 1.0, 0.0])            # turning about it raises the lowest vertex
@@ -156,7 +157,7 @@ def keep_feet_above_floor(body, q_world: np.ndarray, floor_y: float = 0.0, max_t
                 local = G[f, parents[j]].T @ G[f, j]
                 q[f, 3 + 3 * j:6 + 3 * j] = matrix_to_axis_angle(torch.from_numpy(local[None]))[0].numpy()
     V2 = _posed(body, q)[0] if changed else V
-    lift = np.maximum(0.0, floor_y - V2[..., 1].min(1))
+    lift = np.where(V2[..., 1].min(1) < floor_y - tol_m, floor_y - V2[..., 1].min(1), 0.0)
     q[:, 1] += lift
     after = V2[..., 1].min(1) + lift
     return q, FloorContact(before, after, turns, lift)
