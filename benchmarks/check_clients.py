@@ -41,14 +41,15 @@ clear()
 bpy.ops.import_anim.bvh(filepath=bvh, update_scene_fps=True, update_scene_duration=True, axis_forward="-Z", axis_up="Y")
 sc = bpy.context.scene
 arm = [o for o in sc.objects if o.type == "ARMATURE"][0]
+f0, f1 = (int(round(x)) for x in arm.animation_data.action.frame_range)
 low, root0 = [], None
-for f in range(sc.frame_start, sc.frame_end + 1):
+for f in range(f0, f1 + 1):
     sc.frame_set(f)
     heads = [arm.matrix_world @ b.head for b in arm.pose.bones]
     low.append(min(h.z for h in heads))
     if root0 is None:
         root0 = list(arm.matrix_world @ arm.pose.bones[0].head)
-res["bvh"] = {"bones": len(arm.pose.bones), "fps": sc.render.fps / sc.render.fps_base, "frames": sc.frame_end - sc.frame_start + 1,
+res["bvh"] = {"bones": len(arm.pose.bones), "fps": sc.render.fps / sc.render.fps_base, "frames": f1 - f0 + 1,
               "lowest_joint_m_min": min(low) / 100, "root_frame0_m": [v / 100 for v in root0]}
 clear()
 sc = bpy.context.scene

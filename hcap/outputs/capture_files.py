@@ -93,8 +93,9 @@ def write_overlays(out: Path, body, face_model, params: dict, face_src, depth_sr
         if k == F // 2:
             stills["body model on depth (middle frame)"] = img.copy()
     vid_d.close()
-    return {"face: fitted model (red, shaded) and landmarks (green)": "face_overlay.webm",
-            "depth: body model (blue, shaded) and head centre (red)": "depth_overlay.webm"}, stills
+    from hcap.outputs.report import OVERLAY_LABELS
+
+    return {OVERLAY_LABELS[n]: n for n in ("face_overlay.webm", "depth_overlay.webm")}, stills
 
 
 def write_take_report(out: Path, title: str, summary: dict, params: dict, face_ok: np.ndarray, body_ok: np.ndarray,

@@ -35,6 +35,8 @@ FIGURES = {
     "fps_per_frame_stages": ("capture speed, per-frame stages", "frames/s", 1, "{:.2f}"),
 }
 JOINT_CURVES = ("LeftHand", "RightHand", "LeftToeBase", "RightToeBase", "Head")
+OVERLAY_LABELS = {"face_overlay.webm": "face: the fitted model (red, shaded) and the landmarks (green)",
+                  "depth_overlay.webm": "depth: the body model (blue, shaded) and the head centre (red)"}
 
 
 def _figure():
@@ -324,7 +326,8 @@ def write_report(out: str | os.PathLike, title: str | None = None, videos: dict 
                             "floor contact"))
     if summary.get("stage_seconds"):
         parts.append("<h2>Time per stage</h2>" + _img(timing_plot(summary["stage_seconds"]), "timing"))
-    vids = videos if videos is not None else {f.stem.replace("_", " "): f.name for f in sorted(out.glob("*_overlay.webm"))}
+    vids = videos if videos is not None else {OVERLAY_LABELS.get(f.name, f.stem.replace("_", " ")): f.name
+                                              for f in sorted(out.glob("*_overlay.webm"))}
     if vids:
         parts.append("<h2>Overlays</h2>")
         for label, name in vids.items():
