@@ -132,7 +132,7 @@ try {
   res.videos = {};
   for (let i = 0; i < vids.length; i++) {
     const el = document.getElementById('v' + (i + 1));
-    await new Promise((ok) => { el.onloadeddata = ok; el.onerror = ok; el.src = '/out/' + vids[i]; });
+    await new Promise((ok) => { el.onloadedmetadata = ok; el.onerror = ok; setTimeout(ok, 20000); el.src = '/out/' + vids[i]; });
     res.videos[vids[i]] = {width: el.videoWidth, height: el.videoHeight, duration_s: el.duration, error: el.error && el.error.code};
   }
 } catch (e) { res.error = String(e && e.stack || e); }
@@ -199,11 +199,12 @@ def three_view(out: Path, npm: Path, fps: float, frames: int) -> dict:
         finally:
             httpd.shutdown()
         dom = p.stdout
-        if "RESULT" not in dom:
+        mark = '<pre id="out">RESULT'
+        if mark not in dom:
             return {"error": "no result from the page", "stderr": p.stderr[-500:]}
         import html
 
-        return json.loads(html.unescape(dom.split("RESULT", 1)[1].split("</pre>", 1)[0]))
+        return json.loads(html.unescape(dom.split(mark, 1)[1].split("</pre>", 1)[0]))
 
 
 def main() -> None:

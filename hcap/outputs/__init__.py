@@ -1,5 +1,7 @@
-"""What a capture writes: ``expressions.csv`` (Live Link Face), ``capture.bvh``, ``params.npz``,
-``capture.glb`` and ``report.html`` (each module one format; all writes atomic)."""
+"""What a capture writes (docs/outputs.md): ``expressions.csv`` (Live Link Face, :mod:`.livelink`),
+``capture.bvh``, ``capture.glb`` (:mod:`.gltf`, the avatar of :mod:`.avatar`), ``report.html``
+(:mod:`.report`, with the 3D view of :mod:`.viewer`), the overlays (:mod:`.render`,
+:mod:`.capture_files`); where the character stands: :mod:`.placement`.  All writes are atomic."""
 
 from hcap.outputs.avatar import FaceMorphs, build_avatar, face_morphs
 from hcap.outputs.gltf import posed_vertices_from_glb, write_glb
