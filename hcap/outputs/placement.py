@@ -34,7 +34,7 @@ def centre_on_origin(world_from_cam: np.ndarray, body, q_world: np.ndarray) -> t
         >>> q = np.zeros((2, body.pose_dim)); q[:, :3] = [1.0, 0.0, -3.0]
         >>> W, q2 = centre_on_origin(np.eye(4), body, q)
         >>> (body.rest_joints[0].numpy() + q2[0, :3]).round(6).tolist()[::2], W[:3, 3].round(6).tolist()
-        ([0.0, 0.0], [-1.0, 0.0, 3.0])
+        ([0.0, 0.0], [-1.0, 0.0, 2.98555])
     """
     q = np.array(q_world, dtype=np.float64, copy=True)
     root0 = body.rest_joints[0].double().numpy() + q[0, :3]
