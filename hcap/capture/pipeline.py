@@ -215,7 +215,8 @@ def _fit_and_merge(sess, states: list[dict], models: Models, rig, cfg: CaptureCo
         q_world = world_poses(body, merged.q, W2C)
         # The character at the world origin, its feet on or above the floor (hcap.outputs.placement).
         W2C, q_world = centre_on_origin(W2C, body, q_world)
-        q_world, contact = keep_feet_above_floor(body, q_world)
+        # (no floor seen in the depth: the height is a guess, and no floor is enforced)
+        q_world, contact = keep_feet_above_floor(body, q_world, floor_y=0.0 if floor_np is not None else -np.inf)
         w_id = face_fits[int(np.flatnonzero(face_ok)[0])]["w_id"]
         # The face on the head (for the glb): the median placement of the face in the head's frame.
         fih = face_in_head(body, merged.q, R_face, T_face, face_ok, rig.depth_from_color)
