@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from hcap.body.model import SkinnedBody
-from hcap.outputs import (HEADER, LIVE_LINK_BLENDSHAPES, FaceMorphs, build_avatar, face_morphs, live_link_timecode,
+from hcap.outputs import (HEADER, LIVE_LINK_BLENDSHAPES, build_avatar, face_morphs, live_link_timecode,
                           posed_vertices_from_glb, read_expressions_csv, timecode_seconds, write_capture_bvh,
                           write_expressions_csv, write_glb)
 from hcap.outputs.gltf import top_influences

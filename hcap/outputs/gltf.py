@@ -25,10 +25,10 @@ frame (:func:`hcap.merge.world_poses`), not in depth-camera space.
 from __future__ import annotations
 
 import os
-import numpy as np
-import torch
 
-from hcap.outputs.avatar import Avatar, FaceMorphs, build_avatar, face_morphs
+import numpy as np
+
+from hcap.outputs.avatar import Avatar, FaceMorphs, build_avatar
 from hcap.so3 import axis_angle_to_quaternion, quaternion_to_matrix
 
 MAX_INFLUENCES = 4
