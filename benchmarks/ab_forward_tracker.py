@@ -1,8 +1,9 @@
 """The real-time (forward) tracker against an older checkout's, interleaved in one process.
 
 The host's speed drifts by up to 2x within minutes on the shared machines, so frame rates measured in
-separate runs compare poorly; this loads ``hcap/body/tracking.py`` and ``hcap/body/energies.py`` of
-an older checkout (``git worktree add /tmp/old REV``) beside the working tree's, and tracks the same
+separate runs compare poorly; this loads the body tracker (``hcap/body/track/``, or
+``hcap/body/tracking.py`` in checkouts before the package) and ``hcap/body/energies.py`` of an older
+checkout (``git worktree add /tmp/old REV``), with the rest of its ``hcap``, beside the working tree's, and tracks the same
 rendered clip (``hcap body synth`` of a held-out CMU clip, 320x240) with each in turn, round after
 round, on one torch thread:
 
@@ -22,7 +23,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import importlib.util
+import importlib
 import statistics
 import sys
 import tempfile
@@ -32,23 +33,23 @@ from pathlib import Path
 import numpy as np
 
 
-def _load(name: str, path: Path):
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
 def _old_modules(root: Path):
-    """The old checkout's tracking module, importing the old energies module in place of this one's."""
-    energies = _load("old_hcap_body_energies", root / "hcap" / "body" / "energies.py")
-    saved = sys.modules["hcap.body.energies"]
-    sys.modules["hcap.body.energies"] = energies
+    """The old checkout's tracker and energies modules, imported from its own ``hcap`` (this
+    checkout's ``hcap`` modules are set aside meanwhile and put back after)."""
+    def ours():
+        return [k for k in sys.modules if k == "hcap" or k.startswith("hcap.")]
+
+    saved = {k: sys.modules.pop(k) for k in ours()}
+    sys.path.insert(0, str(root))
     try:
-        tracking = _load("old_hcap_body_tracking", root / "hcap" / "body" / "tracking.py")
+        energies = importlib.import_module("hcap.body.energies")
+        package = (root / "hcap" / "body" / "track" / "__init__.py").is_file()
+        tracking = importlib.import_module("hcap.body.track" if package else "hcap.body.tracking")
     finally:
-        sys.modules["hcap.body.energies"] = saved
+        sys.path.remove(str(root))
+        for k in ours():
+            del sys.modules[k]
+        sys.modules.update(saved)
     return tracking, energies
 
 
@@ -60,9 +61,10 @@ def main() -> None:
     ap.add_argument("--clip", default="mocap/cmu_3dsmax/bvh11_131_03.bvh")
     ap.add_argument("--start", type=int, default=120)
     args = ap.parse_args()
-    for rel in ("hcap/body/tracking.py", "hcap/body/energies.py"):
-        if not (args.old_root / rel).is_file():
-            ap.error(f"{args.old_root}: no {rel} (give the root of a checkout of this repository)")
+    tracker_files = ("hcap/body/track/__init__.py", "hcap/body/tracking.py")
+    if not (args.old_root / "hcap/body/energies.py").is_file() or not any((args.old_root / f).is_file()
+                                                                        for f in tracker_files):
+        ap.error(f"{args.old_root}: no body tracker (give the root of a checkout of this repository)")
 
     import torch
 
