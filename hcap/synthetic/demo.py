@@ -20,7 +20,8 @@ The figures (``summary.json``):
 * ``expression_inactive_mean``: mean weight on the channels that are 0 in the truth for the whole take;
 * ``expression_jitter_ratio``: mean frame-to-frame change of the weights over the truth's;
 * ``body_mpjpe_mm``: mean per-joint position error of the merged body (the body mode capture runs
-  by default); ``body_mpjpe_mm_live``: the same of a second capture in the live mode, when run;
+  by default, the offline tracker); ``body_mpjpe_mm_live``: the same of a second capture of the session
+  with ``--realtime`` (the live tracker), in ``capture_live``;
 * ``fps_total``: Kinect frames over the wall time of the whole capture (sync, calibration, exports included).
 """
 
@@ -226,9 +227,19 @@ def run_demo(out: str | os.PathLike = "hcap_demo", seconds: float = 3.0, motion:
             resume=False, progress=progress)
     figures = evaluate(out / "session", out / "capture", model)
     figures["landmarks"] = landmarks
+    # The report again, with the truth drawn beside the estimates.
+    from hcap.body.model import SkinnedBody
+    from hcap.outputs.report import truth_from_simulation, write_report
+
+    world = read_npz(out / "capture" / "params.npz", "a capture's parameters")["world_from_camera"]
+    write_report(out / "capture", truth=truth_from_simulation(out / "session" / "truth.npz", SkinnedBody.load("default"), world))
+    # The live body tracker (capture --realtime) on the same session, for its body error.
+    capture(out / "session", out / "capture_live",
+            CaptureConfig(face_model=face_model, landmarks_file=lm_file, realtime=True, overlays=False),
+            resume=False, progress=progress)
+    figures["body_mpjpe_mm_live"] = evaluate(out / "session", out / "capture_live", model)["body_mpjpe_mm"]
     figures["seconds_simulate"] = t_sim
     figures["seconds_demo"] = time.perf_counter() - t0
-    figures.setdefault("body_mpjpe_mm_live", float("nan"))
     summary = {k: figures[k] for k in SUMMARY_KEYS}
     summary["details"] = {k: v for k, v in figures.items() if k not in SUMMARY_KEYS}
     write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
