@@ -23,6 +23,7 @@ COMMAND_MODULES = [
     "hcap.cli.landmarks",
     "hcap.cli.body",
     "hcap.cli.capture",
+    "hcap.cli.batch",
 ]
 
 log = logging.getLogger("hcap")
