@@ -76,8 +76,10 @@ class TakeResult:
     sentence each; ``report``: the take's ``report.html`` relative to the batch folder (captures).
     ``attempts``: how many times a worker started the take in this fingerprint (a lost worker's
     retry counts); ``seconds``: this run's wall time of the take (0 when skipped);
-    ``peak_rss_mb``: the largest resident memory of the take's process and of its worker
-    processes (each measured alone).
+    ``cpu_seconds``: the CPU time the take used (its process and the processes it started, such as
+    a capture's depth worker); ``peak_rss_mb``: the take's process's largest resident memory (in a
+    process of its own, as the batch runs it: that take's), ``child_peak_rss_mb``: the largest of
+    its child processes'.
     """
 
     name: str
@@ -95,7 +97,9 @@ class TakeResult:
     flags: list[str] = field(default_factory=list)
     report: str | None = None
     host: str = ""
+    cpu_seconds: float | None = None
     peak_rss_mb: float | None = None
+    child_peak_rss_mb: float | None = None
 
     @property
     def ok(self) -> bool:
@@ -226,12 +230,20 @@ def _one_line(exc: BaseException) -> str:
     return " ".join(text.split()) or type(exc).__name__
 
 
-def _peak_rss_mb() -> float:
+def _usage() -> dict:
+    """CPU seconds so far and peak resident memory (MB) of this process and of its finished
+    children (the largest of them), from getrusage."""
     import resource
 
-    self_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    child_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return round(max(self_kb, child_kb) / 1024.0, 1)
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return {"cpu_s": me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime,
+            "peak_rss_mb": round(me.ru_maxrss / 1024.0, 1), "child_peak_rss_mb": round(kids.ru_maxrss / 1024.0, 1)}
+
+
+def _resources(before: dict) -> dict:
+    now = _usage()
+    return {"cpu_seconds": round(now["cpu_s"] - before["cpu_s"], 2), "peak_rss_mb": now["peak_rss_mb"],
+            "child_peak_rss_mb": now["child_peak_rss_mb"]}
 
 
 def _run_capture(spec: TakeSpec, resume: bool) -> int:
@@ -285,7 +297,7 @@ def run_take(spec: TakeSpec | dict, resume: bool = True) -> TakeResult:
     hcap_log.addHandler(handler)
     level = hcap_log.level
     hcap_log.setLevel(min(level or logging.INFO, logging.INFO))
-    t0 = time.perf_counter()
+    t0, usage = time.perf_counter(), _usage()
     marker: dict = {"fingerprint": ""}
     try:
         fp = fingerprint(spec)
@@ -305,7 +317,7 @@ def run_take(spec: TakeSpec | dict, resume: bool = True) -> TakeResult:
         frames = (_run_capture if spec.kind == "capture" else _run_track)(spec, resume_stage)
         figures, flags, report = take_figures(spec.kind, out)
         res = _result(spec, "done", marker, resumed=bool(resume_stage), seconds=time.perf_counter() - t0,
-                      frames=frames, figures=figures, flags=flags, report=report, peak_rss_mb=_peak_rss_mb())
+                      frames=frames, figures=figures, flags=flags, report=report, **_resources(usage))
         write_marker(out, {**marker, "status": "done", "finished": time.time(), "result": res.to_dict()})
         return res
     except Exception as exc:  # noqa: BLE001 - a take's failure is reported, the batch goes on
@@ -313,7 +325,8 @@ def run_take(spec: TakeSpec | dict, resume: bool = True) -> TakeResult:
             (out / "error.log").write_text(traceback.format_exc())
         error = _one_line(exc)
         log.error("take %s failed: %s", spec.name, error)
-        res = _result(spec, "failed", marker, error=error, seconds=time.perf_counter() - t0, peak_rss_mb=_peak_rss_mb())
+        res = _result(spec, "failed", marker, error=error, seconds=time.perf_counter() - t0,
+                      **_resources(usage))
         if marker.get("fingerprint"):
             write_marker(out, {**marker, "status": "failed", "finished": time.time(), "result": res.to_dict()})
         return res
