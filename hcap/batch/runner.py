@@ -149,7 +149,11 @@ def ray_session(address: str | None, workers: int, cpus_per_take: float, object_
     common = dict(log_to_driver=False, configure_logging=True, logging_level=logging.WARNING,
                   include_dashboard=False)
     if address:
-        ray.init(address=address, **common)
+        try:
+            ray.init(address=address, **common)
+        except (ConnectionError, RuntimeError, ValueError) as exc:
+            raise InputError("--address", f"no Ray cluster to join at {address!r} "
+                                          f"({' '.join(str(exc).split())[:160]})") from None
         session = RaySession(f"Ray cluster at {address}")
     else:
         # A local Ray serves this machine only: its servers on the loopback address (not the host's
