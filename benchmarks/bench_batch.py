@@ -47,32 +47,59 @@ def _same(a: Path, b: Path) -> bool:
     return all((a / n).read_bytes() == (b / n).read_bytes() for n in names)
 
 
-def _sequential(sessions: list[Path], out: Path) -> float:
-    t0 = time.perf_counter()
+def _children_cpu() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _sequential(sessions: list[Path], out: Path) -> tuple[float, float]:
+    """(wall, CPU seconds) of ``hcap capture`` on each session in turn (CPU: the processes and the
+    depth workers they waited for)."""
+    t0, c0 = time.perf_counter(), _children_cpu()
     for s in sessions:
         subprocess.run([sys.executable, "-m", "hcap", "-q", "capture", str(s), "--out", str(out / s.name)],
-                       check=True, stdout=subprocess.DEVNULL)
-    return time.perf_counter() - t0
+                       check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return time.perf_counter() - t0, _children_cpu() - c0
+
+
+def _ray_cpu(session) -> float:
+    """CPU seconds of the local Ray's processes so far, from /proc: each live process's own and what
+    it reaped (a worker's depth worker; the raylet's: its finished workers, one a take), so that every
+    process is counted once, alive or in its parent."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0
+    for pid in session.processes:
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += sum(int(fields[i]) for i in (11, 12, 13, 14))   # utime, stime, cutime, cstime
+    return total / tick
 
 
 def _batch(sessions: list[Path], out: Path, workers: int):
-    from hcap.batch import capture_many
+    """(wall, CPU seconds, result) of capture_many with a local Ray of ``workers``, its start and
+    shutdown included (CPU: the driver and every Ray process)."""
+    import resource
 
-    t0 = time.perf_counter()
-    res = capture_many(sessions, out, workers=workers, progress=False)
+    from hcap.batch import capture_many
+    from hcap.batch.runner import ray_session
+
+    def me() -> float:
+        r = resource.getrusage(resource.RUSAGE_SELF)
+        return r.ru_utime + r.ru_stime
+
+    t0, c0 = time.perf_counter(), me()
+    with ray_session(None, workers, 1.0) as session:
+        res = capture_many(sessions, out, workers=workers, progress=False)
+        session.note_processes()
+        cpu = _ray_cpu(session)
     wall = time.perf_counter() - t0
     if not res.ok:
         raise SystemExit(f"bench_batch: a take failed: {res.failed[0].error}")
-    return wall, res
-
-
-def _ray_start_stop() -> float:
-    from hcap.batch.runner import ray_session
-
-    t0 = time.perf_counter()
-    with ray_session(None, 2, 1.0):
-        pass
-    return time.perf_counter() - t0
+    return wall, cpu + me() - c0, res
 
 
 def main() -> None:
@@ -84,12 +111,13 @@ def main() -> None:
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "bench_batch.json"))
     args = ap.parse_args()
 
-    from hcap.simulate import SimConfig, simulate
+    from hcap.synthetic.session import SimConfig, simulate
 
     w, h = (int(v) for v in args.depth_size.split("x"))
     load_before = os.getloadavg()
     runs: dict[str, list[float]] = {"sequential": [], "batch, 1 worker": [], "batch, 2 workers": []}
     takes: dict[str, list[dict]] = {}
+    cpus: dict[str, list[float]] = {}
     identical = True
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -98,13 +126,16 @@ def main() -> None:
             s = tmp / "sessions" / f"take_{i:02d}"
             simulate(s, SimConfig(seconds=args.seconds, depth_size=(w, h), seed=i), progress=False)
             sessions.append(s)
-        ray_s = _ray_start_stop()
+        ray_s = _ray_start_stop()   # (also warms the file cache for the runs)
         for r in range(args.repeats):
             seq = tmp / f"seq_{r}"
-            runs["sequential"].append(_sequential(sessions, seq))
+            wall, cpu = _sequential(sessions, seq)
+            runs["sequential"].append(wall)
+            cpus.setdefault("sequential", []).append(cpu)
             for workers, key in ((1, "batch, 1 worker"), (2, "batch, 2 workers")):
-                wall, res = _batch(sessions, tmp / f"batch_{workers}_{r}", workers)
+                wall, cpu, res = _batch(sessions, tmp / f"batch_{workers}_{r}", workers)
                 runs[key].append(wall)
+                cpus.setdefault(key, []).append(cpu)
                 takes.setdefault(key, []).extend(t.to_dict() for t in res.takes)
                 identical &= all(_same(seq / s.name, tmp / f"batch_{workers}_{r}" / s.name) for s in sessions)
                 print(f"{key}: {wall:.1f} s", flush=True)
@@ -113,7 +144,12 @@ def main() -> None:
     med = {k: statistics.median(v) for k, v in runs.items()}
     table = {k: {"seconds_median": round(v, 2), "seconds": [round(x, 2) for x in runs[k]],
                  "takes_per_minute": round(60.0 * args.takes / v, 3),
-                 "ratio_to_sequential": round(med["sequential"] / v, 3)} for k, v in med.items()}
+                 "ratio_to_sequential": round(med["sequential"] / v, 3),
+                 "cpu_seconds_per_take": round(statistics.median(cpus[k]) / args.takes, 2),
+                 # What the machine would do if the takes had its cores to themselves: cores over the
+                 # CPU a take costs (an upper bound; the ratios above are what this run got).
+                 "takes_per_minute_cpu_bound": round(60.0 * (os.cpu_count() or 1) * args.takes / statistics.median(cpus[k]), 2)}
+             for k, v in med.items()}
 
     def per_take(key: str, field: str) -> float:
         return round(statistics.median(t[field] for t in takes[key]), 2)

@@ -12,6 +12,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +20,7 @@ import pytest
 
 from hcap.batch.takes import TakeSpec, fingerprint
 from hcap.cli import main
-from hcap.simulate import SimConfig, simulate
+from hcap.synthetic.session import SimConfig, simulate
 
 # Tiny sessions: 30 Kinect frames of 160x120 depth, 6 chessboard pairs (a capture takes ~6 s).
 TINY = SimConfig(seconds=1.0, offset_s=0.2, depth_size=(160, 120), n_boards=6)
@@ -42,7 +43,7 @@ def _need_ray():
 def sessions(tmp_path_factory):
     root = tmp_path_factory.mktemp("batch_sessions")
     for seed, name in enumerate(NAMES):
-        simulate(root / name, SimConfig(**{**TINY.__dict__, "seed": seed}), progress=False)
+        simulate(root / name, replace(TINY, seed=seed), progress=False)
     return root
 
 
@@ -75,6 +76,8 @@ def assert_same_outputs(a: Path, b: Path) -> None:
 
 
 def _descendants() -> set[int]:
+    """The processes under this one, but multiprocessing's resource tracker (started by the first
+    spawned process of an in-process ``hcap body track --realtime`` and kept for the interpreter's life)."""
     from hcap.batch.runner import _proc_stat
 
     pids = {int(d) for d in os.listdir("/proc") if d.isdigit()}
@@ -86,7 +89,13 @@ def _descendants() -> set[int]:
             if (pp == os.getpid() or pp in found) and p not in found:
                 found.add(p)
                 grew = True
-    return found
+
+    def tracker(pid: int) -> bool:
+        try:
+            return b"resource_tracker" in Path(f"/proc/{pid}/cmdline").read_bytes()
+        except OSError:
+            return True   # (gone)
+    return {p for p in found if not tracker(p)}
 
 
 @pytest.fixture(scope="module")
@@ -205,12 +214,13 @@ def test_a_corrupt_take_is_reported_and_a_killed_worker_is_retried(sessions, seq
     assert not [p for p in killed["children"] if _proc_stat(p) is not None]
 
 
+@pytest.mark.slow
 def test_batch_track_is_body_track_bit_for_bit(tmp_path):
     """``hcap batch --track`` over two depth recordings (the layout hcap body synth writes) gives
     what ``hcap body track`` gives on each."""
     _need_ray()
-    from hcap.body.synth import SynthConfig, synthesize
-    from hcap.simulate import DEFAULT_MOTION
+    from hcap.synthetic.depth import SynthConfig, synthesize
+    from hcap.synthetic.session import DEFAULT_MOTION
 
     clips = tmp_path / "clips"
     for i, name in enumerate(("clip_a", "clip_b")):

@@ -137,8 +137,8 @@ def _hash_path(h, path: Path, source: str) -> None:
 @functools.lru_cache(maxsize=1)
 def code_version() -> str:
     """What the outputs depend on besides the inputs and settings: hcap's version, the bytes of its
-    code and shipped assets (its command line and this batch package excluded: they do not change
-    a take's outputs) and the versions of the numeric libraries under it."""
+    code and shipped assets (its command line, the synthetic-data package and this batch package
+    excluded: they do not change a take's outputs) and the versions of the numeric libraries under it."""
     from importlib import metadata
 
     import hcap
@@ -147,7 +147,7 @@ def code_version() -> str:
     h = hashlib.sha256(f"hcap {hcap.__version__}\0".encode())
     for p in sorted(root.rglob("*")):
         rel = p.relative_to(root)
-        if not p.is_file() or rel.parts[0] in ("batch", "cli") or "__pycache__" in rel.parts:
+        if not p.is_file() or rel.parts[0] in ("batch", "cli", "synthetic") or "__pycache__" in rel.parts:
             continue
         if p.suffix == ".py" or rel.parts[0] == "assets":
             h.update(os.fsencode(rel))
@@ -248,11 +248,13 @@ def _resources(before: dict) -> dict:
 
 def _run_capture(spec: TakeSpec, resume: bool) -> int:
     from hcap.capture import CaptureConfig, capture
+    from hcap.config import load_config
 
     settings = dict(spec.settings)
     max_frames = settings.pop("max_frames", None)
-    res = capture(spec.source, spec.out, CaptureConfig(**settings), resume=resume, progress=False,
-                  max_frames=max_frames)
+    # (the settings as dataclasses.asdict gave them: nested tables rebuilt as config.py reads TOML)
+    cfg = load_config(CaptureConfig, None, **settings)
+    res = capture(spec.source, spec.out, cfg, resume=resume, progress=False, max_frames=max_frames)
     return int(res.summary["frames"])
 
 
