@@ -8,9 +8,10 @@ Renders ``--takes`` simulated sessions (``hcap.simulate``; not timed), then time
   from the call to its return (the local Ray's start and shutdown included).
 
 and checks that every batch take's outputs are the sequential run's bit for bit.  Per take it
-reports what the batch measured (``TakeResult``): wall seconds, CPU seconds (the take's process
-and its depth worker), peak resident memory of each, the figures a cluster is sized with
-(docs/batch.md).  The Ray start and shutdown alone are timed too.  ``--repeats`` alternates the
+reports what the batch measured (``TakeResult``): wall seconds, CPU seconds inside the task (the
+take's process after its start-up, and its depth worker), peak resident memory of each: the
+figures a cluster is sized with (docs/batch.md); and the CPU seconds of a whole ``hcap capture``
+process (start-up included) of the sequential run.  The Ray start and shutdown alone are timed too.  ``--repeats`` alternates the
 three runs that many times and reports medians.
 
     nice -n 10 python benchmarks/bench_batch.py [--takes 4] [--seconds 1] [--depth-size 320x240]
@@ -64,42 +65,26 @@ def _sequential(sessions: list[Path], out: Path) -> tuple[float, float]:
     return time.perf_counter() - t0, _children_cpu() - c0
 
 
-def _ray_cpu(session) -> float:
-    """CPU seconds of the local Ray's processes so far, from /proc: each live process's own and what
-    it reaped (a worker's depth worker; the raylet's: its finished workers, one a take), so that every
-    process is counted once, alive or in its parent."""
-    tick = os.sysconf("SC_CLK_TCK")
-    total = 0
-    for pid in session.processes:
-        try:
-            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        total += sum(int(fields[i]) for i in (11, 12, 13, 14))   # utime, stime, cutime, cstime
-    return total / tick
-
-
 def _batch(sessions: list[Path], out: Path, workers: int):
-    """(wall, CPU seconds, result) of capture_many with a local Ray of ``workers``, its start and
-    shutdown included (CPU: the driver and every Ray process)."""
-    import resource
-
+    """(wall, result) of capture_many with a local Ray of ``workers``, its start and shutdown
+    included."""
     from hcap.batch import capture_many
-    from hcap.batch.runner import ray_session
 
-    def me() -> float:
-        r = resource.getrusage(resource.RUSAGE_SELF)
-        return r.ru_utime + r.ru_stime
-
-    t0, c0 = time.perf_counter(), me()
-    with ray_session(None, workers, 1.0) as session:
-        res = capture_many(sessions, out, workers=workers, progress=False)
-        session.note_processes()
-        cpu = _ray_cpu(session)
+    t0 = time.perf_counter()
+    res = capture_many(sessions, out, workers=workers, progress=False)
     wall = time.perf_counter() - t0
     if not res.ok:
         raise SystemExit(f"bench_batch: a take failed: {res.failed[0].error}")
-    return wall, cpu + me() - c0, res
+    return wall, res
+
+
+def _ray_start_stop() -> float:
+    from hcap.batch.runner import ray_session
+
+    t0 = time.perf_counter()
+    with ray_session(None, 2, 1.0):
+        pass
+    return time.perf_counter() - t0
 
 
 def main() -> None:
@@ -117,7 +102,7 @@ def main() -> None:
     load_before = os.getloadavg()
     runs: dict[str, list[float]] = {"sequential": [], "batch, 1 worker": [], "batch, 2 workers": []}
     takes: dict[str, list[dict]] = {}
-    cpus: dict[str, list[float]] = {}
+    cpus: dict[str, list[float]] = {"sequential": []}
     identical = True
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -131,11 +116,10 @@ def main() -> None:
             seq = tmp / f"seq_{r}"
             wall, cpu = _sequential(sessions, seq)
             runs["sequential"].append(wall)
-            cpus.setdefault("sequential", []).append(cpu)
+            cpus["sequential"].append(cpu)
             for workers, key in ((1, "batch, 1 worker"), (2, "batch, 2 workers")):
-                wall, cpu, res = _batch(sessions, tmp / f"batch_{workers}_{r}", workers)
+                wall, res = _batch(sessions, tmp / f"batch_{workers}_{r}", workers)
                 runs[key].append(wall)
-                cpus.setdefault(key, []).append(cpu)
                 takes.setdefault(key, []).extend(t.to_dict() for t in res.takes)
                 identical &= all(_same(seq / s.name, tmp / f"batch_{workers}_{r}" / s.name) for s in sessions)
                 print(f"{key}: {wall:.1f} s", flush=True)
@@ -144,12 +128,12 @@ def main() -> None:
     med = {k: statistics.median(v) for k, v in runs.items()}
     table = {k: {"seconds_median": round(v, 2), "seconds": [round(x, 2) for x in runs[k]],
                  "takes_per_minute": round(60.0 * args.takes / v, 3),
-                 "ratio_to_sequential": round(med["sequential"] / v, 3),
-                 "cpu_seconds_per_take": round(statistics.median(cpus[k]) / args.takes, 2),
-                 # What the machine would do if the takes had its cores to themselves: cores over the
-                 # CPU a take costs (an upper bound; the ratios above are what this run got).
-                 "takes_per_minute_cpu_bound": round(60.0 * (os.cpu_count() or 1) * args.takes / statistics.median(cpus[k]), 2)}
-             for k, v in med.items()}
+                 "ratio_to_sequential": round(med["sequential"] / v, 3)} for k, v in med.items()}
+    # The CPU a take costs run by hcap capture (its process from start to exit, the depth worker
+    # included), and what the machine would do if the takes had its cores to themselves.
+    seq_cpu = statistics.median(cpus["sequential"]) / args.takes
+    table["sequential"].update(cpu_seconds_per_take=round(seq_cpu, 2),
+                               takes_per_minute_cpu_bound=round(60.0 * (os.cpu_count() or 1) / seq_cpu, 2))
 
     def per_take(key: str, field: str) -> float:
         return round(statistics.median(t[field] for t in takes[key]), 2)

@@ -177,7 +177,7 @@ def batch_html(summary: dict) -> str:
     title = f"hcap batch: {c['takes']} takes ({c['done']} done, {c['skipped']} skipped, {c['failed']} failed)"
     parts = ["<!doctype html><html><head><meta charset='utf-8'>", f"<title>{html.escape(title)}</title>",
              "<style>body{font-family:sans-serif;margin:1em 2em}td,th{padding:2px 8px;text-align:right}"
-             "td:first-child,th:first-child,td.l{text-align:left}table{border-collapse:collapse}"
+             "td:first-child,th:first-child,td.l,th.l{text-align:left}table{border-collapse:collapse}"
              "tr:nth-child(even){background:#f4f4f4}.failed{color:#b00}.flag{color:#a60}</style></head><body>",
              f"<h1>{html.escape(title)}</h1>",
              f"<p>Written {html.escape(summary['written'])}; {_cell(summary.get('seconds'))} s on "

@@ -29,12 +29,12 @@ RAY_REQUIREMENT = "ray==2.61.0"
 #: it (a few kB each), and Ray's default (30 % of the memory) would reserve ~7 GB of a 24 GB machine.
 OBJECT_STORE_MB = 200
 #: CPUs a take declares.  A capture runs its fit on one core (one torch thread: the per-frame problems
-#: are small) and segments the depth frames in a second process beside it, which keeps a second core
-#: ~30 % busy; a take that declared two cores would leave that second core mostly idle.
+#: are small) and segments the depth frames in a second process beside it, at about a third of the
+#: fit's time a frame; a take that declared two cores would leave the second mostly idle.
 CPUS_PER_TAKE = 1.0
-#: Memory a take declares (MB), for Ray's scheduling: a capture's process peaked at ~0.8 GB and its
-#: depth-segmentation process at ~0.3 GB on 320x240 simulated sessions (TakeResult.peak_rss_mb;
-#: docs/batch.md), so 1.5 GB leaves room for longer and larger takes.
+#: Memory a take declares (MB), for Ray's scheduling: a capture's process peaked at ~0.53 GB and its
+#: depth-segmentation process at ~0.3 GB on 320x240 simulated sessions (TakeResult.peak_rss_mb and
+#: child_peak_rss_mb; docs/batch.md), so 1.5 GB leaves room for longer and larger takes.
 MEMORY_PER_TAKE_MB = 1536
 #: Times a take is started again after its worker was lost (a killed process, a lost node).  A take's
 #: own failure (bad input, a failing stage) is not retried: it would fail the same way.

@@ -49,6 +49,8 @@ def run_batch(args) -> int:
 
     if args.max_frames is not None and args.max_frames < 1:
         raise InputError("--max-frames", f"must be positive, got {args.max_frames}")
+    if args.track and args.no_overlays:
+        raise InputError("--no-overlays", "only without --track (a tracked folder has no overlay videos)")
     if not args.track:
         for flag in ("intrinsics", "passes"):
             if getattr(args, flag) is not None:
