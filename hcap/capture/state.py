@@ -12,7 +12,7 @@ import logging
 from pathlib import Path
 
 from hcap.body.depth import saved_silhouette_problem
-from hcap.body.tracking import BodySequence
+from hcap.body.track import BodySequence
 from hcap.errors import InputError
 from hcap.io.arrays import read_npz
 from hcap.io.atomic import write_text_atomic
