@@ -10,7 +10,7 @@
             print(take.name, take.status, take.error or take.figures["face_lost_frames"])
 
 Each take is captured by :func:`hcap.capture.capture` (or tracked by
-:func:`hcap.body.tracking.track_folder`) into ``OUT/<take>/``, in its own Ray task; ``OUT/batch.json``
+:func:`hcap.body.track.track_folder`) into ``OUT/<take>/``, in its own Ray task; ``OUT/batch.json``
 and ``OUT/batch.html`` sum the takes up.  A rerun skips the takes finished with the same content
 fingerprint (inputs, settings, code) and resumes the interrupted ones.  Ray is the optional extra
 ``hcap[batch]``; see docs/batch.md.

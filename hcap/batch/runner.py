@@ -396,7 +396,7 @@ def track_many(folders, out: str | os.PathLike, intrinsics: str | os.PathLike | 
                fps: float = 30.0, max_frames: int | None = None, body: str = "default", prior: str = "default",
                cpus_per_take: float = CPUS_PER_TAKE, memory_per_take_mb: float = MEMORY_PER_TAKE_MB,
                max_retries: int = MAX_RETRIES, progress: bool = True) -> BatchResult:
-    """``hcap body track`` over many depth recordings on Ray (:func:`hcap.body.tracking.track_folder`
+    """``hcap body track`` over many depth recordings on Ray (:func:`hcap.body.track.track_folder`
     for each), each into ``OUT/<folder name>/``; as :func:`capture_many` otherwise.
 
     A folder is a recording's depth images, or holds them in ``depth/`` (the layout of

@@ -50,7 +50,7 @@ class TakeSpec:
 
     ``settings``: JSON values only; for a capture the fields of
     :class:`hcap.capture.CaptureConfig` plus ``max_frames``; for tracking the arguments of
-    :func:`hcap.body.tracking.track_folder`.  ``batch_id`` tells which batch run a ``running``
+    :func:`hcap.body.track.track_folder`.  ``batch_id`` tells which batch run a ``running``
     marker belongs to (the progress view counts only its own).
     """
 
@@ -261,7 +261,7 @@ def _run_capture(spec: TakeSpec, resume: bool) -> int:
 def _run_track(spec: TakeSpec, resume: bool) -> int:
     import torch
 
-    from hcap.body.tracking import track_folder
+    from hcap.body.track import track_folder
     from hcap.io.atomic import write_text_atomic
 
     s = spec.settings
