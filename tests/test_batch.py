@@ -57,13 +57,32 @@ def sequential(sessions, tmp_path_factory):
     return out
 
 
+def _frames(path: Path) -> list[bytes]:
+    import cv2
+
+    cap, out = cv2.VideoCapture(str(path)), []
+    while True:
+        ok, img = cap.read()
+        if not ok:
+            break
+        out.append(img.tobytes())
+    cap.release()
+    assert out, f"{path}: no frames decoded"
+    return out
+
+
 def assert_same_outputs(a: Path, b: Path) -> None:
     """Every output of capture ``a`` is in ``b`` with the same bytes (params.npz: the same arrays but
     the per-frame stage times; summary.json: the same figures but the times)."""
     files = {p.name for p in a.iterdir() if p.is_file()} - BATCH_FILES
     assert files == {p.name for p in b.iterdir() if p.is_file()} - BATCH_FILES
     for name in sorted(files - TIMED):
-        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+        if name.endswith(".webm"):
+            # FFmpeg's WebM muxer writes random track UIDs into every file (two hcap capture runs of a
+            # take differ there too): the videos are compared by their decoded frames.
+            assert _frames(a / name) == _frames(b / name), name
+        else:
+            assert (a / name).read_bytes() == (b / name).read_bytes(), name
     with np.load(a / "params.npz", allow_pickle=False) as za, np.load(b / "params.npz", allow_pickle=False) as zb:
         assert set(za.files) == set(zb.files)
         for k in za.files:
