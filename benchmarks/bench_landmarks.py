@@ -169,6 +169,63 @@ def bench_dlib(test_dir: Path, repeats: int) -> dict | None:
             "speed": {"single_ms_per_face_wall": 1000 * w / len(items), "single_ms_per_face_cpu": 1000 * c / len(items)}}
 
 
+# --------------------------------------------------------------------------- dlib's trainer, the fair peer
+
+# dlib's 68-point training example (python_examples/train_shape_predictor.py) sets oversampling 300,
+# nu 0.05, tree depth 2 over the library defaults (cascade 10, 500 trees a level, pool 400, 20 test
+# splits, lambda 0.1).  On 2 x 2012 faces (with mirrors, as hcap trains) oversampling 300 would be
+# 1.2 M samples; DLIB_PEER_OPTIONS are the largest that train within 60 min here (measured, stated in
+# the results JSON).
+DLIB_EXAMPLE_OPTIONS = {"oversampling_amount": 300, "nu": 0.05, "tree_depth": 2}
+
+
+def write_dlib_training_xml(ts, work: Path, perm, annotation_offset_x: float, box_offset_x: float) -> Path:
+    """hcap's training faces (and their mirrors, as hcap trains) as a dlib imglab XML with hcap's boxes."""
+    import cv2
+
+    from training.augment import mirror_faces
+
+    work.mkdir(parents=True, exist_ok=True)
+    widths = np.array([im.shape[1] for im in ts.images])
+    mshapes, mboxes = mirror_faces(ts.shapes, ts.boxes, widths, perm, annotation_offset_x, box_offset_x)
+    lines = ["<?xml version='1.0' encoding='ISO-8859-1'?>", "<dataset><images>"]
+
+    def entry(path, box, pts):
+        x, y, w, h = (int(round(v)) for v in box)
+        parts = "".join(f"<part name='{k:02d}' x='{int(round(px))}' y='{int(round(py))}'/>" for k, (px, py) in enumerate(pts))
+        lines.append(f"<image file='{path}'><box top='{y}' left='{x}' width='{w}' height='{h}'>{parts}</box></image>")
+
+    mdir = work / "mirrored"
+    mdir.mkdir(exist_ok=True)
+    for k, (img, path) in enumerate(zip(ts.images, ts.paths)):
+        entry(path, ts.boxes[k], ts.shapes[k])
+        mp = mdir / f"{k:05d}.png"
+        if not mp.is_file():
+            cv2.imwrite(str(mp), img[:, ::-1])
+        entry(mp, mboxes[k], mshapes[k])
+    lines.append("</images></dataset>")
+    xml = work / "train_dlib.xml"
+    xml.write_text("\n".join(lines))
+    return xml
+
+
+def train_dlib_peer(xml: Path, out: Path, options: dict, threads: int = 2) -> dict:
+    """Run ``dlib.train_shape_predictor`` on ``xml``; returns the options and the training minutes."""
+    import dlib
+
+    opts = dlib.shape_predictor_training_options()
+    for k, v in options.items():
+        setattr(opts, k, v)
+    opts.num_threads = threads
+    opts.be_verbose = True
+    t0 = time.perf_counter()
+    dlib.train_shape_predictor(str(xml), str(out), opts)
+    info = {"options": options, "threads": threads, "train_minutes": (time.perf_counter() - t0) / 60,
+            "model_mb": out.stat().st_size / 1e6}
+    Path(str(out) + ".json").write_text(json.dumps(info, indent=1))
+    return info
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="default")

@@ -3,7 +3,7 @@
     python benchmarks/landmarks_learning_curve.py [--sizes 125 250 500 1000 1500 2012] [--seeds 0 1]
         [--jobs 2] [--work build/lm_curve] [--plot benchmarks/results/landmarks_learning_curve.png]
 
-The shipped recipe (``configs/lbf.toml``, unchanged, model seed included) is trained on nested
+The LBF recipe (``configs/landmarks.toml``'s ``[lbf]``, unchanged, model seed included) is trained on nested
 random subsets of ``faces68/train`` (subset seed ``s``: the first N faces of one fixed permutation
 of the 2012, so each subset contains the smaller ones) and evaluated on ``faces68/test`` exactly
 as the benchmark does (:func:`hcap.cli.landmarks.evaluate`: the runtime's own HOG boxes, Haar
@@ -145,7 +145,7 @@ def subset(n_all: int, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
 def main() -> int:
     from tqdm.auto import tqdm
 
-    from export.onnx_lbf import export_onnx
+    from export.onnx_cascade import export_onnx
     from hcap._shared import shared_data_dir
     from hcap.cli.landmarks import evaluate
     from hcap.config import load_config, to_dict
@@ -159,7 +159,7 @@ def main() -> int:
     ap.add_argument("--seeds-upto", type=int, default=1000, help="sizes up to this get every seed, larger the first")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--work", default=str(ROOT / "build" / "lm_curve"))
-    ap.add_argument("--config", default=str(ROOT / "configs" / "lbf.toml"))
+    ap.add_argument("--config", default=str(ROOT / "configs" / "landmarks.toml"))
     ap.add_argument("--full-model", default=str(ROOT / "build" / "landmarks68" / "landmarks68_hog.npz"),
                     help="the shipped model's npz, reused for N = all faces when its parameters are the config's")
     ap.add_argument("--detections", default=str(ROOT / "build" / "lbf_hog" / "buildA" / "detections.json"),
@@ -338,7 +338,7 @@ def plot(doc: dict, runs: list[dict], path) -> None:
     ax.set_ylabel("NME inter-pupil (%)")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7)
-    ax.set_title("LBF 68-point learning curve (configs/lbf.toml)")
+    ax.set_title("LBF 68-point learning curve (configs/landmarks.toml)")
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110)

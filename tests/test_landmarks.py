@@ -218,7 +218,7 @@ def test_fit_is_reproducible_and_npz_round_trips(small_model):
 
 
 def test_onnx_matches_native_predictor(small_model, tmp_path):
-    from export.onnx_lbf import export_onnx
+    from export.onnx_cascade import export_onnx
     from hcap.face.landmarks import LandmarkDetector
 
     model, ts, _ = small_model
@@ -282,18 +282,17 @@ def test_float32_pool_geometry_rounds_as_onnxruntime():
     assert np.abs(x64 - xi).max() <= 1 and np.abs(y64 - yi).max() <= 1
 
 
-def test_lbf_config_file_is_the_dataclass_defaults():
+def test_landmarks_config_file_is_the_dataclass_defaults():
     from hcap.config import load_config
-    from training.cli import BoxesConfig, LBFConfig
+    from training.cli import LandmarksConfig
 
-    assert load_config(LBFConfig, ROOT / "configs" / "lbf.toml", section="lbf") == LBFConfig()
-    assert load_config(BoxesConfig, ROOT / "configs" / "lbf.toml", section="boxes") == BoxesConfig()
+    assert load_config(LandmarksConfig, ROOT / "configs" / "landmarks.toml") == LandmarksConfig()
 
 
 def test_hcap_train_cli_writes_a_model(tmp_path, shared_data):
     folder = shared_data("faces68/train")
     cfg = tmp_path / "lbf.toml"
-    cfg.write_text("[lbf]\nn_stages = 1\nn_trees = 2\ntree_depth = 3\nn_pool = 12\nn_candidates = 30\nradii = [0.3]\n"
+    cfg.write_text("regressor = \"lbf\"\n[lbf]\nn_stages = 1\nn_trees = 2\ntree_depth = 3\nn_pool = 12\nn_candidates = 30\nradii = [0.3]\n"
                    "n_init = 2\nn_components = 8\n")
     out = tmp_path / "m.npz"
     r = subprocess.run([sys.executable, "-m", "training.cli", "-q", "landmarks", str(folder), "--config", str(cfg),
@@ -305,14 +304,14 @@ def test_hcap_train_cli_writes_a_model(tmp_path, shared_data):
     bad.write_text("[lbf]\nn_stagez = 1\n")
     r = subprocess.run([sys.executable, "-m", "training.cli", "-q", "landmarks", str(folder), "--config", str(bad),
                         "--out", str(out)], capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode == 1 and "unknown option 'n_stagez'" in r.stderr
+    assert r.returncode == 1 and "unknown option 'lbf.n_stagez'" in r.stderr
 
 
 # --------------------------------------------------------------------------- runtime input handling
 
 @pytest.fixture(scope="module")
 def detector(small_model, tmp_path_factory):
-    from export.onnx_lbf import export_onnx
+    from export.onnx_cascade import export_onnx
     from hcap.face.landmarks import LandmarkDetector
 
     path = tmp_path_factory.mktemp("onnx") / "m.onnx"
@@ -366,7 +365,7 @@ def test_runtime_bad_inputs_are_input_errors(detector, tmp_path):
 
 def test_flip_average_is_mirror_symmetric(small_model, tmp_path, shared_data):
     """Averaging with the mirrored run makes the result exactly equivariant under mirroring."""
-    from export.onnx_lbf import export_onnx
+    from export.onnx_cascade import export_onnx
     from hcap.face.landmarks import FLIP_68, LandmarkDetector
 
     path = tmp_path / "m.onnx"
@@ -403,17 +402,17 @@ def test_tracker_follows_a_shifted_face_without_redetecting(default_detector, sh
     gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     tracker = LandmarkTracker(detector)
     first = tracker.update(gray)
-    assert first.redetected and first.points is not None
+    assert first.redetected and first.points is not None and not first.lost
     shifted = np.roll(gray, 4, axis=1)
     second = tracker.update(shifted)
     assert not second.redetected
-    # the face moved 4 px right: the tracked shape moves with it (mean over the 68 points)
-    shift = (second.points - first.points).mean(axis=0)
+    # the face moved 4 px right: the tracked (raw) shape moves with it (mean over the 68 points)
+    shift = (second.raw_points - first.raw_points).mean(axis=0)
     assert abs(shift[0] - 4.0) < 1.5 and abs(shift[1]) < 1.5, shift
     # periodic re-detection on a blank frame finds no face and drops the track
     tracker.redetect_every = 1
     lost = tracker.update(np.zeros_like(gray))
-    assert lost.redetected and lost.points is None
+    assert lost.redetected and lost.points is None and lost.lost and lost.reason
 
 
 def test_shape_residual_separates_faces_from_noise(shared_data):

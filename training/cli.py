@@ -1,11 +1,13 @@
 """``hcap-train``: train models from annotated data.
 
-    hcap-train landmarks DATA_DIR --config configs/lbf.toml --out model.npz [--onnx model.onnx]
+    hcap-train landmarks DATA_DIR --config configs/landmarks.toml --out model.npz [--onnx model.onnx]
+        [--regressor ert|lbf]
 
 DATA_DIR holds 300-W ``.pts`` files beside images, or one dlib imglab XML / JSON / CSV list
 (:mod:`training.data`).  Faces are boxed by the runtime's detector (:mod:`training.boxes`), the
-LBF cascade (:class:`training.lbf.LBFRegressor`) is fitted and saved as npz; ``--onnx`` also
-exports the graph the runtime loads (:func:`export.onnx_lbf.export_onnx`).
+cascade the config's ``regressor`` names (:class:`training.ert.ERTRegressor` or
+:class:`training.lbf.LBFRegressor`) is fitted and saved as npz; ``--onnx`` also exports the graph
+the runtime loads (:func:`export.onnx_cascade.export_onnx`, the same for both).
 """
 
 from __future__ import annotations
@@ -58,6 +60,34 @@ class LBFConfig:
 
 
 @dataclasses.dataclass
+class ERTConfig:
+    """The ``[ert]`` table of ``configs/landmarks.toml``: ERTRegressor parameters (see its docstring).
+
+    Defaults = the shipped configuration (``configs/landmarks.toml``, reasons there): Kazemi &
+    Sullivan's and dlib's cascade (10 stages x 500 trees of depth 4, nu 0.1, 400 pool pixels,
+    20 split tests, lambda 0.1) with hcap's augmentation (mirrors, jittered start shapes).
+    """
+
+    n_stages: int = 10
+    n_trees: int = 500
+    tree_depth: int = 4
+    nu: float = 0.1
+    n_pool: int = 400
+    n_test_splits: int = 20
+    lambda_prior: float = 0.1
+    pool_padding: float = 0.1
+    n_init: int = 10
+    flip: bool = True
+    annotation_offset_x: float = 1.06
+    jitter_scale: float = 0.08
+    jitter_shift: float = 0.05
+    jitter_rotation_deg: float = 10.0
+    n_components: int = 64
+    search_components: int = 32
+    seed: int = 0
+
+
+@dataclasses.dataclass
 class BoxesConfig:
     """The ``[boxes]`` table of ``configs/lbf.toml``: the face detector the model is trained for.
 
@@ -71,6 +101,35 @@ class BoxesConfig:
 
     detector: str = "dlib-hog"
     fallback: str = "opencv-haar"
+
+
+@dataclasses.dataclass
+class LandmarksConfig:
+    """``configs/landmarks.toml``: which cascade (``regressor``), the parameters of each, and the boxes."""
+
+    regressor: str = "ert"
+    lbf: LBFConfig = dataclasses.field(default_factory=LBFConfig)
+    ert: ERTConfig = dataclasses.field(default_factory=ERTConfig)
+    boxes: BoxesConfig = dataclasses.field(default_factory=BoxesConfig)
+
+    def __post_init__(self):
+        if self.regressor not in ("ert", "lbf"):
+            raise ValueError(f"regressor must be 'ert' or 'lbf', not {self.regressor!r}")
+
+
+def make_regressor(cfg: LandmarksConfig, n_jobs: int = 2, progress: bool = True):
+    """The unfitted cascade ``cfg.regressor`` names, with its table's parameters."""
+    from hcap.config import to_dict
+
+    if cfg.regressor == "lbf":
+        from training.lbf import LBFRegressor
+
+        params = to_dict(cfg.lbf)
+        params["radii"] = tuple(params["radii"])
+        return LBFRegressor(**params, n_jobs=n_jobs, progress=progress)
+    from training.ert import ERTRegressor
+
+    return ERTRegressor(**to_dict(cfg.ert), progress=progress)
 
 
 def detector_convention(kind: str):
@@ -165,16 +224,17 @@ def load_training_set(data_dir, n_jobs: int = 2, limit: int | None = None, progr
 
 
 def train_landmarks(args) -> int:
-    from hcap.config import load_config, to_dict
-    from training.lbf import LBFRegressor
+    from hcap.config import load_config
 
-    cfg = load_config(LBFConfig, args.config, section="lbf", seed=args.seed)
-    box_cfg = load_config(BoxesConfig, args.config, section="boxes", detector=args.detector)
+    cfg = load_config(LandmarksConfig, args.config, regressor=args.regressor)
+    if args.seed is not None:
+        cfg.lbf.seed = cfg.ert.seed = args.seed
+    if args.detector:
+        cfg.boxes.detector = args.detector
+    box_cfg = cfg.boxes
     t0 = time.perf_counter()
     ts = load_training_set(args.data_dir, n_jobs=args.jobs, limit=args.limit, progress=not args.quiet, boxes=box_cfg)
-    params = to_dict(cfg)
-    params["radii"] = tuple(params["radii"])
-    model = LBFRegressor(**params, n_jobs=args.jobs, progress=not args.quiet)
+    model = make_regressor(cfg, n_jobs=args.jobs, progress=not args.quiet)
     try:
         model.fit(ts.images, ts.boxes, ts.shapes, box_offset_x=ts.convention.offset[0])
     except ValueError as exc:
@@ -187,7 +247,7 @@ def train_landmarks(args) -> int:
     model.save(args.out, **meta)
     log.info("saved %s (%d faces, %.0f s total, %.0f s fitting)", args.out, len(ts.images), total, model.fit_seconds_)
     if args.onnx:
-        from export.onnx_lbf import export_onnx
+        from export.onnx_cascade import export_onnx
 
         model.metadata_ = meta
         export_onnx(model, args.onnx)
@@ -201,9 +261,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars, only warnings")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    p = sub.add_parser("landmarks", help="train the LBF landmark regressor")
+    p = sub.add_parser("landmarks", help="train the landmark regressor (ERT or LBF cascade)")
     p.add_argument("data_dir", metavar="DATA_DIR", help="folder of images + .pts, or an imglab XML / JSON / CSV list")
-    p.add_argument("--config", default=None, help="TOML with an [lbf] table (default: built-in defaults)")
+    p.add_argument("--config", default=None, help="TOML as configs/landmarks.toml (default: built-in defaults)")
+    p.add_argument("--regressor", choices=["ert", "lbf"], default=None, help="override the config's regressor")
     p.add_argument("--out", required=True, help="output model (.npz)")
     p.add_argument("--onnx", default=None, help="also export the ONNX graph the runtime loads")
     p.add_argument("--jobs", type=int, default=2, help="parallel landmarks / detection threads")

@@ -44,6 +44,7 @@ import numpy as np
 
 from hcap.errors import InputError
 from hcap.face.landmarks import FLIP_68  # noqa: F401  (re-exported: the trainer's default permutation)
+from training.augment import initial_shapes, mirror_faces, rotate
 
 log = logging.getLogger(__name__)
 
@@ -408,31 +409,20 @@ class LBFRegressor:
         t0 = time.perf_counter()
         packed = PackedImages.pack(images)
 
-        # Samples: (face, mirrored?) x n_init initial shapes.  Mirrored faces live in the mirrored
-        # image frame: x -> W - 1 - x, points permuted, the box mirrored.
+        # Samples: (face, mirrored?) x n_init initial shapes (training.augment, shared with ERT).
+        # Mirrored faces live in the mirrored image frame: x -> W - 1 - x, points permuted, the box mirrored.
         face = np.arange(n)
         flip = np.zeros(n, bool)
         gt_px, bx = shapes, boxes
         if perm is not None:
-            w = packed.width.astype(np.float64)
-            mshape = shapes[:, perm].copy()
-            # + 2 c: the annotators' horizontal offset, kept (not mirrored into its opposite)
-            mshape[..., 0] = (w[:, None] - 1) - mshape[..., 0] + 2.0 * self.annotation_offset_x
-            mbox = boxes.copy()
-            # A box (x, y, w, h) covers pixels x .. x + w - 1, i.e. [x - 0.5, x + w - 0.5] in pixel-centre
-            # coordinates; x -> W - 1 - x maps that to [W - x - w - 0.5, W - x - 0.5]: the box at W - x - w.
-            mbox[:, 0] = w - (boxes[:, 0] + boxes[:, 2]) + 2.0 * box_offset_x * boxes[:, 2]
+            mshape, mbox = mirror_faces(shapes, boxes, packed.width, perm, self.annotation_offset_x, box_offset_x)
             face, flip = np.concatenate([face, face]), np.concatenate([flip, ~flip])
             gt_px, bx = np.concatenate([shapes, mshape]), np.concatenate([boxes, mbox])
         gt = normalise_shapes(gt_px, bx)
         self.mean_shape_ = gt.mean(axis=0)
         m = len(gt)
-        init = np.empty((m, self.n_init, n_points, 2))
-        init[:, 0] = self.mean_shape_
-        for k in range(1, self.n_init):
-            donors = rng.integers(0, m, size=m)
-            donors = np.where(donors == np.arange(m), (donors + 1) % m, donors)
-            init[:, k] = self._jitter(gt[donors], rng)
+        init = initial_shapes(gt, self.mean_shape_, self.n_init, rng, self.jitter_scale, self.jitter_shift,
+                              self.jitter_rotation_deg)
         rep = lambda arr: np.repeat(arr, self.n_init, axis=0)  # noqa: E731
         s_face, s_flip, s_box, s_gt = rep(face), rep(flip), rep(bx), rep(gt)
         cur = init.reshape(m * self.n_init, n_points, 2)
@@ -523,23 +513,7 @@ class LBFRegressor:
         lo, hi = norm_shapes.min(axis=1), norm_shapes.max(axis=1)
         return np.sqrt(np.prod(hi - lo, axis=-1))
 
-    def _jitter(self, shapes: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        k = len(shapes)
-        scale = 1.0 + rng.uniform(-self.jitter_scale, self.jitter_scale, size=k)
-        ang = np.deg2rad(rng.uniform(-self.jitter_rotation_deg, self.jitter_rotation_deg, size=k))
-        shift = rng.uniform(-self.jitter_shift, self.jitter_shift, size=(k, 1, 2))
-        c = shapes.mean(axis=1, keepdims=True)
-        d = shapes - c
-        a, b = scale * np.cos(ang), scale * np.sin(ang)
-        rotated = self._rotate(d, a, b)
-        # Re-centre on the mean shape's centre: the donor's own offset in its box is not information
-        # about this face; the jitter models the detector's.
-        return rotated + self.mean_shape_.mean(axis=0) + shift
-
-    @staticmethod
-    def _rotate(v: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        a, b = a[:, None], b[:, None]
-        return np.stack([a * v[..., 0] - b * v[..., 1], b * v[..., 0] + a * v[..., 1]], axis=-1)
+    _rotate = staticmethod(rotate)
 
     def _sample_offsets(self, rng: np.random.Generator, n_points: int, radius: float) -> np.ndarray:
         # Uniform in the disc (sqrt for the radius), as in the paper.
@@ -626,6 +600,23 @@ class LBFRegressor:
         for k in range(leaves.shape[1]):  # loop keeps memory at (N, C), not (N, K, C)
             out += w_q[leaves[:, k]]
         return (out.astype(np.float64) * scale) @ basis
+
+    def stage_tables(self, s: int) -> dict:
+        """Stage ``s`` in the layout :mod:`export.onnx_cascade` writes, shared with ERT.
+
+        ``offsets`` (2, G, P): P pool points around each of G centres (mean-shape frame), the
+        centres the landmarks ``anchors`` (G,) (None: all L landmarks in order); ``pairs`` (K, I, 2)
+        indices into the flattened (G*P) pool values of the I internal nodes of K complete trees,
+        ``thresholds`` (K, I); ``weights`` (K * 2**depth, C) int16 over global leaf ids
+        (tree * 2**depth + leaf), ``scale``, ``basis`` (C, 2L) interleaved x, y.
+        """
+        self._fitted()
+        pairs = np.asarray(self.pairs_[s], np.int64)                       # (L, T, I, 2)
+        base = (np.arange(pairs.shape[0]) * self.n_pool)[:, None, None, None]
+        n_int = pairs.shape[2]
+        return {"anchors": None, "offsets": np.asarray(self.offsets_[s], np.float64),
+                "pairs": (pairs + base).reshape(-1, n_int, 2), "thresholds": np.asarray(self.thresholds_[s]).reshape(-1, n_int),
+                "weights": self.weights_[s], "scale": float(self.weight_scales_[s]), "basis": self.bases_[s]}
 
     def quantized_weights(self, stage: int) -> tuple[np.ndarray, float, np.ndarray]:
         """Global regression of ``stage``: int16 weights (D, C), their scale, and the basis (C, 2L)."""

@@ -26,7 +26,8 @@ def register(sub) -> None:
         description="Fit the bilinear face model to 68 iBUG landmarks (.pts 1-based, .npy/.json 0-based pixels) "
                     "in the colour camera; writes R (axis-angle), T (metres), w_id, w_exp, blendshape weights "
                     "and the reprojection RMSE per image or frame.")
-    f.add_argument("--landmarks", required=True, help="a landmark file or a folder of them")
+    f.add_argument("--landmarks", required=True, help="a landmark file or a folder of them, or the JSON of "
+                                                      "`hcap landmarks detect` / `track`")
     f.add_argument("--model", default="default", help="default | ict:PATH | facewarehouse:PATH | model.npz")
     cam = f.add_mutually_exclusive_group(required=True)
     cam.add_argument("--camera", help="rig.json (its colour camera) or a camera JSON")
@@ -116,14 +117,20 @@ def run_fit(args) -> int:
     from hcap.face.model import BilinearFaceModel
 
     cfg = load_config(FitConfig, args.config)
+    from hcap.face.landmarks import read_landmarks_output
+
     files = _landmark_files(Path(args.landmarks))
-    landmarks = [read_landmarks(f) for f in files]
+    # the JSON `hcap landmarks detect` / `track` writes: one face per image or frame, with its size
+    found = read_landmarks_output(files[0]) if len(files) == 1 and files[0].suffix.lower() == ".json" else None
+    files = [Path(e.name) for e in found] if found else files
+    landmarks = [e.points for e in found] if found else [read_landmarks(f) for f in files]
     priors = _translation_priors(args.translation_prior, files)
     model = BilinearFaceModel.load(args.model)
     if args.camera:
         cameras = [_read_camera(args.camera)] * len(files)
     else:
-        cameras = [_focal_camera(args.focal, f, args.size) for f in files]
+        sizes = [args.size or (e.width, e.height) for e in found] if found else [args.size] * len(files)
+        cameras = [_focal_camera(args.focal, f, size) for f, size in zip(files, sizes)]
     results = []
     if args.sequence:
         tracker = FaceTracker(model, cameras[0], cfg).fit(landmarks, priors)

@@ -1,7 +1,11 @@
-"""``hcap landmarks``: detect 2D facial landmarks, and evaluate a landmark model on annotated faces.
+"""``hcap landmarks``: detect 2D facial landmarks, track them through a video, evaluate a model on annotated faces.
 
     hcap landmarks detect IMAGES... --out points.json [--overlay DIR] [--model default|PATH]
+    hcap landmarks track VIDEO --out track.json [--frames N] [--no-smoothing] [--overlay OUT.avi]
     hcap landmarks eval DATA_DIR --model default|PATH --out eval.json [--plot ced.png]
+
+``detect`` and ``track`` write the same JSON (:data:`hcap.face.landmarks.LANDMARKS_FORMAT`), which
+``hcap face fit --landmarks`` reads.
 """
 
 from __future__ import annotations
@@ -31,6 +35,16 @@ def register(sub) -> None:
     d.add_argument("--skip-bad", action="store_true", help="warn and skip unreadable images instead of stopping")
     d.add_argument("--flip-average", action="store_true", help="average with the mirrored face (2x time, lower error)")
     d.set_defaults(func=_detect)
+
+    t = lsub.add_parser("track", help="track one face's landmarks through a video (the tracker capture uses)")
+    t.add_argument("video", metavar="VIDEO", help="a video file (anything OpenCV decodes)")
+    t.add_argument("--out", required=True, help="output JSON, one entry per frame")
+    t.add_argument("--model", default="default", help="'default' or an exported .onnx")
+    t.add_argument("--frames", type=int, default=0, help="track only the first N frames (0: all)")
+    t.add_argument("--no-smoothing", action="store_true", help="the cascade's raw points (no One Euro smoothing)")
+    t.add_argument("--redetect-every", type=int, default=0, help="also re-detect every N frames (0: only when lost)")
+    t.add_argument("--threads", type=int, default=1, help="onnxruntime threads")
+    t.set_defaults(func=_track)
 
     e = lsub.add_parser("eval", help="NME / CED / AUC of a model on annotated faces, with the runtime's own boxes")
     e.add_argument("data_dir", metavar="DATA_DIR", help="folder of images + .pts (or an imglab XML / JSON / CSV list)")
@@ -65,7 +79,7 @@ def _detect(args) -> int:
     from tqdm.auto import tqdm
 
     from hcap.errors import InputError
-    from hcap.face.landmarks import LandmarkDetector, to_gray_u8
+    from hcap.face.landmarks import LANDMARKS_FORMAT, LandmarkDetector, to_gray_u8
     from hcap.io import atomic_path, write_text_atomic
 
     det = LandmarkDetector(args.model, threads=args.threads, flip_average=args.flip_average)
@@ -73,7 +87,7 @@ def _detect(args) -> int:
     results = []
     for path in tqdm(paths, desc="landmarks", disable=args.quiet or len(paths) < 5, leave=False):
         try:
-            gray = to_gray_u8(path)
+            gray = to_gray_u8(read_photo(path))
         except InputError as exc:
             if not args.skip_bad:
                 raise
@@ -82,8 +96,7 @@ def _detect(args) -> int:
             continue
         faces = det.detect(gray)
         results.append({"image": str(path), "width": gray.shape[1], "height": gray.shape[0],
-                        "faces": [{"box": [round(float(v), 2) for v in b], "points": np.round(p.astype(float), 3).tolist()}
-                                  for b, p in zip(faces.boxes, faces.points)]})
+                        "faces": [face_entry(b, p, s) for b, p, s in zip(faces.boxes, faces.points, faces.scores)]})
         if args.overlay:
             img = cv2.imread(os.fspath(path), cv2.IMREAD_COLOR)
             for b, p in zip(faces.boxes, faces.points):
@@ -95,11 +108,81 @@ def _detect(args) -> int:
             with atomic_path(target) as tmp:
                 if not cv2.imwrite(os.fspath(tmp), img):
                     raise InputError(target, "cannot write the overlay image")
-    doc = {"model": str(det.path), "n_points": det.n_points, "box_convention": det.convention.to_dict(),
-           "coordinates": "0-based pixels", "images": results}
+    doc = {"format": LANDMARKS_FORMAT, "version": 1, "model": str(det.path), "n_points": det.n_points,
+           "box_convention": det.convention.to_dict(), "coordinates": "0-based pixels", "images": results}
     write_text_atomic(args.out, json.dumps(doc, indent=1))
     n_faces = sum(len(r["faces"]) for r in results)
     print(f"{n_faces} faces in {len(results)} images -> {args.out}")
+    return 0
+
+
+def read_photo(path):
+    """The image at ``path`` as decoded for the cascade, refusing what is not a photograph: a
+    16-bit single-channel file is a depth map (millimetres), where a face detector only finds
+    false faces."""
+    import cv2
+
+    from hcap.errors import InputError
+
+    arr = cv2.imread(os.fspath(path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_ANYDEPTH)
+    if arr is None:
+        raise InputError(path, "cannot decode the image (not an image file, or corrupt)")
+    if arr.dtype != "uint8":
+        raise InputError(path, f"a {arr.dtype} single-channel image (a depth map?): landmarks need a photograph "
+                               "(8-bit grey or colour)")
+    return arr
+
+
+def face_entry(box, points, score) -> dict:
+    """One face of the landmarks JSON."""
+    import numpy as np
+
+    return {"box": [round(float(v), 2) for v in box], "score": round(float(score), 4),
+            "points": np.round(np.asarray(points, float), 3).tolist()}
+
+
+def _track(args) -> int:
+    import cv2
+    from tqdm.auto import tqdm
+
+    from hcap.errors import InputError
+    from hcap.face.landmarks import LANDMARKS_FORMAT, LandmarkDetector
+    from hcap.face.tracking import LandmarkTracker
+    from hcap.io import write_text_atomic
+
+    det = LandmarkDetector(args.model, threads=args.threads)
+    tracker = LandmarkTracker(det, smoothing=not args.no_smoothing, redetect_every=args.redetect_every)
+    cap = cv2.VideoCapture(os.fspath(args.video))
+    if not Path(args.video).is_file() or not cap.isOpened():
+        raise InputError(args.video, "cannot open the video")
+    n_total = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or None
+    n = min(args.frames, n_total or args.frames) if args.frames else n_total
+    fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+    frames, t_track = [], 0.0
+    with tqdm(total=n, desc="track", unit="frame", disable=args.quiet) as bar:
+        while not args.frames or len(frames) < args.frames:
+            ok, img = cap.read()
+            if not ok:
+                break
+            t = time.perf_counter()
+            r = tracker.update(img)
+            t_track += time.perf_counter() - t
+            k = len(frames)
+            frames.append({"image": f"{args.video}#{k}", "frame": k, "width": img.shape[1], "height": img.shape[0],
+                           "lost": r.lost, "reason": r.reason, "redetected": r.redetected,
+                           "faces": [] if r.lost else [face_entry(r.box, r.points, r.score)]})
+            bar.update()
+    cap.release()
+    if not frames:
+        raise InputError(args.video, "no frame could be decoded")
+    tracked = sum(not f["lost"] for f in frames)
+    doc = {"format": LANDMARKS_FORMAT, "version": 1, "model": str(det.path), "n_points": det.n_points,
+           "box_convention": det.convention.to_dict(), "coordinates": "0-based pixels", "video": str(args.video),
+           "fps": fps, "smoothing": not args.no_smoothing, "frames_tracked": tracked,
+           "ms_per_frame": 1000 * t_track / len(frames), "images": frames}
+    write_text_atomic(args.out, json.dumps(doc))
+    print(f"face tracked on {tracked} of {len(frames)} frames ({100 * tracked / len(frames):.1f} %), "
+          f"{1000 * t_track / len(frames):.2f} ms a frame -> {args.out}")
     return 0
 
 

@@ -71,6 +71,10 @@ class BoxConvention:
         return self.detector.split(":", 1)[0]
 
 
+# Smallest face box kept when the HOG search upsamples (DlibHogFaceDetector.retry_upsample): a face
+# 20 px between the outer eye corners has a HOG box of ~45 px; one doubling finds boxes from ~40 px.
+SMALL_FACE_PX = 36.0
+
 HOG_CONVENTION = BoxConvention(detector=DLIB_HOG, scale_factor=0.0, min_neighbors=0, min_size=40)
 
 
@@ -176,14 +180,32 @@ def _load_cascade(name: str):
     return clf
 
 
+# Haar boxes whose pixels are more than this fraction flat (no grey-level step to a neighbour) are
+# dropped: depth maps shown as grey and bare floors are smooth where photographed faces are not
+# (histogram equalisation then turns their slow ramps into face-like blobs).  Measured in
+# docs/landmarks.md: real faces below ~0.3, the false boxes on depth images above 0.6.
+MAX_FLAT_FRACTION = 0.5
+
+
+def flat_fraction(gray: np.ndarray, box) -> float:
+    """Fraction of the pixels in ``box`` (x, y, w, h) of ``gray`` equal to both their right and lower neighbours."""
+    x, y, w, h = (int(round(v)) for v in box)
+    crop = gray[max(y, 0):max(y + h, 0), max(x, 0):max(x + w, 0)].astype(np.int16)
+    if crop.shape[0] < 2 or crop.shape[1] < 2:
+        return 1.0
+    flat = (crop[:-1, :-1] == crop[1:, :-1]) & (crop[:-1, :-1] == crop[:-1, 1:])
+    return float(flat.mean())
+
+
 class HaarFaceDetector:
     """OpenCV's frontal-face Haar cascade with the parameters of a :class:`BoxConvention`.
 
     ``detect(gray)`` returns boxes (K, 4) ``(x, y, w, h)`` float64, largest first.
     """
 
-    def __init__(self, conv: BoxConvention | None = None):
+    def __init__(self, conv: BoxConvention | None = None, max_flat_fraction: float = MAX_FLAT_FRACTION):
         self.conv = conv or BoxConvention()
+        self.max_flat_fraction = max_flat_fraction
         name = self.conv.detector.split(":", 1)[-1]
         self._name = name
         _cascade(name)  # fail early if the cascade cannot be loaded
@@ -195,12 +217,25 @@ class HaarFaceDetector:
             raise ValueError(f"expected a (H, W) uint8 image, got {gray.shape} {gray.dtype}")
         # Histogram equalisation as in OpenCV's face-detection sample: the cascade was trained on
         # equalised crops, and it makes detection less sensitive to exposure.
+        return self.detect_scored(gray)[0]
+
+    def detect_scored(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Boxes (K, 4) largest first and their scores (K,): the number of neighbouring raw detections merged."""
+        import cv2
+
+        if gray.ndim != 2 or gray.dtype != np.uint8:
+            raise ValueError(f"expected a (H, W) uint8 image, got {gray.shape} {gray.dtype}")
         eq = cv2.equalizeHist(gray)
-        found = _cascade(self._name).detectMultiScale(eq, scaleFactor=self.conv.scale_factor, minNeighbors=self.conv.min_neighbors,
-                                           minSize=(self.conv.min_size, self.conv.min_size))
+        found, counts = _cascade(self._name).detectMultiScale2(eq, scaleFactor=self.conv.scale_factor,
+                                                              minNeighbors=self.conv.min_neighbors,
+                                                              minSize=(self.conv.min_size, self.conv.min_size))
         boxes = np.asarray(found, dtype=np.float64).reshape(-1, 4)
+        scores = np.asarray(counts, dtype=np.float64).reshape(-1)
+        if self.max_flat_fraction < 1.0 and len(boxes):
+            keep = np.array([flat_fraction(gray, b) <= self.max_flat_fraction for b in boxes], bool)
+            boxes, scores = boxes[keep], scores[keep]
         order = np.argsort(-(boxes[:, 2] * boxes[:, 3]), kind="stable")
-        return boxes[order]
+        return boxes[order], scores[order]
 
 
 def dlib_available() -> bool:
@@ -219,21 +254,42 @@ class DlibHogFaceDetector:
     detector object is not documented as thread-safe).
     """
 
-    def __init__(self, conv: BoxConvention | None = None):
+    def __init__(self, conv: BoxConvention | None = None, retry_upsample: bool = True,
+                 max_upsample_pixels: int = 4 * 1280 * 720, min_size: float | None = None):
         import dlib  # noqa: F401  - fail early when dlib is missing
 
         self.conv = conv or HOG_CONVENTION
+        self.retry_upsample = retry_upsample
+        self.max_upsample_pixels = max_upsample_pixels
+        # with the upsampling retry, boxes down to SMALL_FACE_PX (20 px between the eyes) are kept
+        self.min_size = float(min_size if min_size is not None else (SMALL_FACE_PX if retry_upsample else self.conv.min_size))
         _hog()
 
     def detect(self, gray: np.ndarray) -> np.ndarray:
+        return self.detect_scored(gray)[0]
+
+    def detect_scored(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Boxes (K, 4) largest first and their SVM scores (K,) (dlib's detection confidence; > 0 = a face).
+
+        The search runs at ``conv.upsample`` doublings; when it finds nothing and ``retry_upsample``
+        is set, once more with one doubling more (dlib's own remedy for small faces: faces from ~40
+        px instead of ~80 px, at ~3.5x the cost, paid only on images without a larger face), as long
+        as the doubled image stays within ``max_upsample_pixels``.
+        """
         if gray.ndim != 2 or gray.dtype != np.uint8:
             raise ValueError(f"expected a (H, W) uint8 image, got {gray.shape} {gray.dtype}")
-        rects = _hog()(np.ascontiguousarray(gray), int(self.conv.upsample))
+        img = np.ascontiguousarray(gray)
+        up = int(self.conv.upsample)
+        rects, scores, _ = _hog().run(img, up, 0.0)
+        if not len(rects) and self.retry_upsample and gray.size * 4 ** (up + 1) <= self.max_upsample_pixels:
+            rects, scores, _ = _hog().run(img, up + 1, 0.0)
         boxes = np.array([[r.left(), r.top(), r.right() - r.left() + 1, r.bottom() - r.top() + 1] for r in rects],
                          dtype=np.float64).reshape(-1, 4)
-        boxes = boxes[np.sqrt(boxes[:, 2] * boxes[:, 3]) >= self.conv.min_size]
+        scores = np.asarray(scores, np.float64).reshape(-1)
+        keep = np.sqrt(boxes[:, 2] * boxes[:, 3]) >= self.min_size
+        boxes, scores = boxes[keep], scores[keep]
         order = np.argsort(-(boxes[:, 2] * boxes[:, 3]), kind="stable")
-        return boxes[order]
+        return boxes[order], scores[order]
 
 
 def _hog():
@@ -257,11 +313,15 @@ class FallbackFaceDetector:
         self.conv = primary.conv
 
     def detect(self, gray: np.ndarray) -> np.ndarray:
-        boxes = self.primary.detect(gray) if self.primary is not None else np.zeros((0, 4))
+        return self.detect_scored(gray)[0]
+
+    def detect_scored(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Boxes (K, 4) and scores (K,): the primary's, or where it finds nothing the fallback's (converted)."""
+        boxes, scores = self.primary.detect_scored(gray) if self.primary is not None else (np.zeros((0, 4)), np.zeros(0))
         if len(boxes) or self.fallback is None:
-            return boxes
-        found = self.fallback.detect(gray)
-        return np.array([convert_box(b, self.fallback.conv, self.conv) for b in found]).reshape(-1, 4)
+            return boxes, scores
+        found, scores = self.fallback.detect_scored(gray)
+        return np.array([convert_box(b, self.fallback.conv, self.conv) for b in found]).reshape(-1, 4), scores
 
 
 def make_face_detector(conv: BoxConvention, fallback: BoxConvention | None = None):
@@ -301,4 +361,8 @@ class _Converted:
         self.det, self.conv = det, conv
 
     def detect(self, gray: np.ndarray) -> np.ndarray:
-        return np.array([convert_box(b, self.det.conv, self.conv) for b in self.det.detect(gray)]).reshape(-1, 4)
+        return self.detect_scored(gray)[0]
+
+    def detect_scored(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        found, scores = self.det.detect_scored(gray)
+        return np.array([convert_box(b, self.det.conv, self.conv) for b in found]).reshape(-1, 4), scores

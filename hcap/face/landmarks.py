@@ -3,8 +3,8 @@
 :class:`LandmarkDetector` loads an ONNX cascade (``"default"`` is the shipped 68-point iBUG model,
 ``hcap/assets/landmarks68.onnx``), detects faces with the detector the model was trained with
 (its box convention is in the model's metadata) and returns 0-based pixel landmarks.
-:class:`LandmarkTracker` follows one face through a video, starting each frame from the previous
-shape and re-detecting when the fit degrades.  The metric functions (:func:`nme`, :func:`ced`,
+:class:`hcap.face.tracking.LandmarkTracker` (also importable from here) follows one face through
+a video.  The metric functions (:func:`nme`, :func:`ced`,
 :func:`auc`) follow the 300-W protocol.
 
 Example:
@@ -149,10 +149,17 @@ def check_boxes(boxes, image_shape: tuple[int, int], source: str = "boxes") -> n
 
 @dataclasses.dataclass
 class Faces:
-    """Landmarks of the faces in one image: boxes (B, 4) and points (B, L, 2), 0-based pixels."""
+    """Landmarks of the faces in one image: boxes (B, 4), points (B, L, 2), 0-based pixels, and the
+    detector's scores (B,) (dlib HOG: the SVM margin, > 0 for a face, ~0.5-3 on 300-W; the Haar
+    fallback: the number of merged raw detections, >= its min_neighbors)."""
 
     boxes: np.ndarray
     points: np.ndarray
+    scores: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.scores is None:
+            self.scores = np.full(len(self.boxes), np.nan)
 
     def __len__(self) -> int:
         return len(self.boxes)
@@ -244,7 +251,7 @@ class LandmarkDetector:
         if init is None:
             init = np.broadcast_to(self.mean_shape, (b, self.n_points, 2))
         images = np.ascontiguousarray(images, dtype=np.uint8)
-        if images.size >= 2 ** 31:  # the graph indexes the flat pixels in int32 (export.onnx_lbf)
+        if images.size >= 2 ** 31:  # the graph indexes the flat pixels in int32 (export.onnx_cascade)
             raise InputError("images", f"{images.shape} holds {images.size} pixels: a call takes fewer than 2^31 "
                                        "(split the batch)")
         boxes = np.ascontiguousarray(boxes, dtype=np.float32)
@@ -299,8 +306,9 @@ class LandmarkDetector:
     def detect(self, image) -> Faces:
         """Detect the faces of one image and fit their landmarks."""
         gray = to_gray_u8(image)
-        boxes = self.detector.detect(gray).astype(np.float32)
-        return Faces(boxes, self.run(gray[None], boxes, np.zeros(len(boxes), np.int64)))
+        boxes, scores = detect_scored(self.detector, gray)
+        boxes = boxes.astype(np.float32)
+        return Faces(boxes, self.fit(gray, boxes) if len(boxes) else np.zeros((0, self.n_points, 2), np.float32), scores)
 
     def fit_batch(self, images: Sequence, boxes: Sequence) -> list[np.ndarray]:
         """Landmarks for many images at once (one onnxruntime call): per image (B_i, L, 2).
@@ -337,6 +345,14 @@ class LandmarkDetector:
         return shape_residual(points, self.mean_shape)
 
 
+def detect_scored(detector, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(boxes, scores) of any face detector: its ``detect_scored`` or, for one with ``detect`` alone, NaN scores."""
+    if hasattr(detector, "detect_scored"):
+        return detector.detect_scored(gray)
+    boxes = np.asarray(detector.detect(gray), np.float64).reshape(-1, 4)
+    return boxes, np.full(len(boxes), np.nan)
+
+
 def shape_residual(points: np.ndarray, mean_shape: np.ndarray) -> np.ndarray:
     """RMS distance of shapes (B, L, 2) to the best similarity-aligned ``mean_shape`` (L, 2), relative to their spread (B,).
 
@@ -369,73 +385,62 @@ def pad_stack(grays: Sequence[np.ndarray]) -> np.ndarray:
     return out
 
 
+
+# --------------------------------------------------------------------------- the output format
+
+# ``hcap landmarks detect`` and ``hcap landmarks track`` write one JSON format:
+# {"format": "hcap-landmarks", "version": 1, "model", "n_points", "box_convention",
+#  "coordinates": "0-based pixels", "images": [{"image", "width", "height", "faces": [{"box", "score", "points"}]}]}
+# (track: each frame an entry, "image" = "VIDEO#FRAME", plus "frame", "lost", "reason").
+LANDMARKS_FORMAT = "hcap-landmarks"
+
+
 @dataclasses.dataclass
-class TrackState:
-    """Result of one tracked frame: points (L, 2) or None when no face, and whether it was re-detected."""
+class LandmarkEntry:
+    """The first (largest) face of one image or frame of a landmarks JSON: its name, points (L, 2), image size."""
 
-    points: np.ndarray | None
-    box: np.ndarray | None
-    redetected: bool
-    residual: float
+    name: str
+    points: np.ndarray
+    width: int
+    height: int
 
 
-class LandmarkTracker:
-    """Follows one face through frames: each frame starts from the previous frame's shape.
+def read_landmarks_output(path: str | os.PathLike) -> list[LandmarkEntry] | None:
+    """The faces of a JSON ``hcap landmarks detect``/``track`` wrote; None when the file is not one.
 
-    The box of a frame is the one the detector would give the previous shape (the model's box
-    convention), and the cascade starts from the previous shape in it, so small motions converge in
-    one pass without running the detector.  It re-detects when the fit degrades: the shape is
-    implausible (:func:`shape_residual` above ``max_residual``), has left the image, or shrank below
-    the smallest box; and every ``redetect_every`` frames (0: only on failure).
-
-    Args:
-        detector: a :class:`LandmarkDetector`.
-        max_residual: shape-plausibility limit (relative RMS to the similarity-aligned mean
-            shape).  Annotated 300-W training faces measure median 0.14, 99.9th percentile 0.35
-            (pose and expression); random point sets ~1.  0.45 flags only shapes no face has.
-        redetect_every: also re-detect periodically, picking up a face that re-entered the view.
+    One entry per image (or tracked frame) with a face: its first face (detect lists the largest
+    first).  Images without a face are left out (a warning counts them).
     """
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise InputError(p, f"cannot read JSON ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("format") != LANDMARKS_FORMAT:
+        return None
+    out, empty = [], 0
+    try:
+        for item in doc["images"]:
+            faces = item.get("faces") or []
+            if not faces:
+                empty += 1
+                continue
+            pts = np.asarray(faces[0]["points"], np.float64)
+            if pts.ndim != 2 or pts.shape[1] != 2:
+                raise InputError(p, f"{item['image']}: points must be [[x, y], ...]")
+            out.append(LandmarkEntry(str(item["image"]), pts, int(item["width"]), int(item["height"])))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(p, f"not a valid {LANDMARKS_FORMAT} file ({exc.__class__.__name__}: {exc})") from None
+    if empty:
+        log.warning("%s: %d of %d images have no face and are skipped", p, empty, empty + len(out))
+    if not out:
+        raise InputError(p, "no face in any image")
+    return out
 
-    def __init__(self, detector: LandmarkDetector, max_residual: float = 0.45, redetect_every: int = 0):
-        self.detector = detector
-        self.max_residual = max_residual
-        self.redetect_every = redetect_every
-        self.reset()
+def __getattr__(name: str):
+    # The tracker lives in hcap.face.tracking (it builds on this module); importable from here too.
+    if name in ("LandmarkTracker", "TrackResult"):
+        from hcap.face import tracking
 
-    def reset(self) -> None:
-        self._points: np.ndarray | None = None
-        self._frames_since_detect = 0
-
-    def _ok(self, pts: np.ndarray, shape: tuple[int, int]) -> tuple[bool, float]:
-        res = float(self.detector.shape_residual(pts[None])[0])
-        box = self.detector.box_from_points(pts)
-        h, w = shape
-        inside = box[0] < w and box[1] < h and box[0] + box[2] > 0 and box[1] + box[3] > 0
-        return (res <= self.max_residual and inside and box[2] >= MIN_BOX_PX), res
-
-    def update(self, image) -> TrackState:
-        gray = to_gray_u8(image)
-        periodic = self.redetect_every > 0 and self._frames_since_detect >= self.redetect_every
-        if self._points is not None and not periodic:
-            box = self.detector.box_from_points(self._points).astype(np.float32)
-            pts = self.detector.fit(gray, box[None], init=self._points[None])[0]
-            ok, res = self._ok(pts, gray.shape)
-            if ok:
-                self._points = pts
-                self._frames_since_detect += 1
-                return TrackState(pts, box, False, res)
-        # (re-)detect: the face nearest the last known position, else the largest
-        boxes = self.detector.detector.detect(gray)
-        self._frames_since_detect = 0
-        if len(boxes) == 0:
-            self._points = None
-            return TrackState(None, None, True, float("nan"))
-        k = 0
-        if self._points is not None:
-            c = self._points.mean(axis=0)
-            k = int(np.argmin(np.linalg.norm(boxes[:, :2] + boxes[:, 2:] / 2 - c, axis=1)))
-        box = boxes[k].astype(np.float32)
-        pts = self.detector.fit(gray, box[None])[0]
-        ok, res = self._ok(pts, gray.shape)
-        self._points = pts if ok else None
-        return TrackState(pts if ok else None, box, True, res)
+        return getattr(tracking, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -50,6 +50,8 @@ from onnx import TensorProto, helper, numpy_helper
 
 OPSET = 18
 ML_OPSET = 3
+DOC_STRINGS = {"lbf": "LBF face-landmark cascade (Ren et al. 2014)",
+               "ert": "ERT face-landmark cascade (Kazemi & Sullivan 2014)"}
 
 
 def _pool_index_nodes(t: str) -> list:
@@ -148,10 +150,11 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
     of ones) + one MatMul with the scaled basis, and the rotation of the increment is one batched MatMul.
     """
     if not hasattr(model, "weights_"):
-        raise ValueError("the LBF model is not fitted")
+        raise ValueError("the landmark model is not fitted")
+    regressor = "ert" if model.__class__.__name__ == "ERTRegressor" else "lbf"
     mean = np.asarray(model.mean_shape_, np.float64)  # (L, 2)
     n_points = mean.shape[0]
-    depth, p = model.tree_depth, model.n_pool
+    depth = model.tree_depth
     nodes: list = []
     inits: list = []
     N = helper.make_node
@@ -208,36 +211,44 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
     ]
     c("sim_rot", sim @ rot)   # state @ sim = [a, b]; [a, b] @ rot = [a, -b, b, a]: one MatMul
     c("s22", np.array([-1, 2, 2], np.int64))
-    c("s2lp", np.array([-1, 2, n_points, p], np.int64))
     c("s2l1", np.array([-1, 2, n_points, 1], np.int64))
     c("split11", np.array([1, 1], np.int64))
     c("s2l_planar", np.array([-1, 2, n_points], np.int64))
-    c("slp", np.array([-1, n_points * p], np.int64))
     c("zero_d", np.array(0.0, np.float32))
 
     cur = "cur_0"
     for s in range(model.n_stages):
         t = f"s{s}_"
-        offsets = np.asarray(model.offsets_[s], np.float64).reshape(2, -1)   # (2, L*P)
-        pairs = np.asarray(model.pairs_[s], np.int64)        # (L, T, I, 2) pool indices
-        thr = np.asarray(model.thresholds_[s], np.float32)    # (L, T, I)
-        w_q, w_scale, basis = model.quantized_weights(s)      # (D, C) int16, float, (C, 2L) interleaved
+        st = model.stage_tables(s)
+        offsets3 = np.asarray(st["offsets"], np.float64)             # (2, G, P): P points around each of G centres
+        n_groups, p = offsets3.shape[1:]
+        offsets = offsets3.reshape(2, -1)                            # (2, G*P)
+        anchors = st["anchors"]                                      # (G,) landmark of each centre, None: G = L
+        flat_pairs = np.asarray(st["pairs"], np.int64).reshape(-1, 2)   # into the (G*P) value vector
+        thr = np.asarray(st["thresholds"], np.float32)               # (K, I)
+        w_q, w_scale, basis = st["weights"], st["scale"], st["basis"]   # (D, C) int16, float, (C, 2L) interleaved
         # basis columns in planar order, scale folded in: step = sum_int @ (scale * basis)
         planar_basis = w_scale * np.concatenate([basis[:, 0::2], basis[:, 1::2]], axis=1)
-        n_trees = pairs.shape[1]
-        base = (np.arange(n_points) * p)[:, None, None]
-        flat_pairs = (pairs + base[..., None]).reshape(-1, 2)   # into the (L*P) value vector
+        n_trees_total = len(thr)
         uniq, inverse = np.unique(flat_pairs, axis=0, return_inverse=True)
-        feature_of_node = inverse.reshape(n_points * n_trees, -1)
+        feature_of_node = inverse.reshape(n_trees_total, -1)
+        gp = f"{n_groups}x{p}"
+        if not any(i.name == "s2gp_" + gp for i in inits):
+            c("s2gp_" + gp, np.array([-1, 2, n_groups, p], np.int64))
+            c("sgp_" + gp, np.array([-1, n_groups * p], np.int64))
         # float32 holding the int16 weights: a sum of K of them stays below 2^24 for K <= 512
         # trees, so it is exact in any order (the float ReduceSum is also 2-3x faster than int32's).
         # Gathering int16 and casting (half the file) was measured: the Cast of the (B, K, C)
         # gathered rows costs ~5 us a face a stage in batches (profiled, 32 faces), so not done.
-        w_dtype = np.float32 if n_points * n_trees * 32768 <= 2 ** 24 else np.int32
-        ones_k = f"ones_{n_points * n_trees}_{np.dtype(w_dtype).name}"   # (1, K), shared by the stages
+        w_dtype = np.float32 if n_trees_total * 32768 <= 2 ** 24 else np.int32
+        ones_k = f"ones_{n_trees_total}_{np.dtype(w_dtype).name}"   # (1, K), shared by the stages
         if not any(i.name == ones_k for i in inits):
-            c(ones_k, np.ones((1, n_points * n_trees), w_dtype))
-        attrs = _tree_ensemble_attrs(uniq, thr.reshape(n_points * n_trees, -1), depth, feature_of_node)
+            c(ones_k, np.ones((1, n_trees_total), w_dtype))
+        centre = [N("Reshape", [t + "cpx_f", "s2l1"], [t + "cpx4"])]
+        if anchors is not None:   # the centres are landmarks picked by the anchors: (B, 2, G, 1)
+            centre = [N("Reshape", [t + "cpx_f", "s2l1"], [t + "cpxl"]),
+                      N("Gather", [t + "cpxl", c(t + "anchors", np.asarray(anchors, np.int64))], [t + "cpx4"], axis=2)]
+        attrs = _tree_ensemble_attrs(uniq, thr, depth, feature_of_node)
         nodes += [
             # similarity R = [[a, -b], [b, a]] as [a, -b, b, a]  (B, 4)
             N("MatMul", [cur, "sim_rot"], [t + "r4"]),
@@ -249,18 +260,18 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
             # the same arithmetic): half the memory traffic of doubles, the per-face terms rounded
             N("Cast", [t + "Rs"], [t + "Rs_f"], to=TensorProto.FLOAT),
             N("MatMul", [t + "Rs_f", c(t + "off", offsets.astype(np.float32))], [t + "ro"]),   # (B, 2, L*P)
-            N("Reshape", [t + "ro", "s2lp"], [t + "ro4"]),
+            N("Reshape", [t + "ro", "s2gp_" + gp], [t + "ro4"]),
             N("Mul", [cur, "bscale"], [t + "cs"]),
             N("Add", [t + "cs", "borigin_r"], [t + "cpx"]),                             # (B, 2L)
             N("Cast", [t + "cpx"], [t + "cpx_f"], to=TensorProto.FLOAT),
-            N("Reshape", [t + "cpx_f", "s2l1"], [t + "cpx4"]),
+        ] + centre + [
             N("Add", [t + "cpx4", t + "ro4"], [t + "pxy"]),
         ] + _pool_index_nodes(t) + [
             # GatherElements, not Gather: onnxruntime's Gather copies one block per index (~6 ns
             # each), GatherElements runs a plain loop (measured 2-4x faster here)
             N("GatherElements", ["pixels", t + "idx_f"], [t + "val8"], axis=0),       # (B*L*P,) uint8
             N("Cast", [t + "val8"], [t + "valf"], to=TensorProto.FLOAT),
-            N("Reshape", [t + "valf", "slp"], [t + "vals"]),                           # (B, L*P)
+            N("Reshape", [t + "valf", "sgp_" + gp], [t + "vals"]),                     # (B, G*P)
         ] + _pair_difference_nodes(t, c, uniq) + [
             # the trees: the global id of the leaf each reaches (B, K)
             N("TreeEnsembleRegressor", [t + "feat"], [t + "leaf_f"], domain="ai.onnx.ml", **attrs),
@@ -297,9 +308,9 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
         outputs=[helper.make_tensor_value_info("points", TensorProto.FLOAT, ["B", n_points, 2])],
         initializer=inits)
     onnx_model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET), helper.make_opsetid("ai.onnx.ml", ML_OPSET)],
-                                   producer_name="hcap.export.onnx_lbf", doc_string="LBF face-landmark cascade (Ren et al. 2014)")
+                                   producer_name="hcap.export.onnx_cascade", doc_string=DOC_STRINGS[regressor])
     onnx_model.ir_version = 9
-    meta = {"format": "hcap-lbf-onnx", "version": 1, "n_points": n_points, "n_stages": model.n_stages,
+    meta = {"format": "hcap-lbf-onnx", "version": 1, "regressor": regressor, "n_points": n_points, "n_stages": model.n_stages,
             "mean_shape": mean.tolist(), **(getattr(model, "metadata_", {}) or {}), **(metadata or {})}
     meta["params"] = {k: v for k, v in model.get_params().items() if k not in ("n_jobs", "progress")}
     helper.set_model_props(onnx_model, {"hcap_lbf": json.dumps(meta)})

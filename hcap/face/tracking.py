@@ -1,0 +1,323 @@
+"""Landmark tracking through video: the one tracker of hcap (``hcap capture``, ``hcap landmarks track``, library users).
+
+Per frame, :meth:`LandmarkTracker.update` takes the grey (or colour) image and an optional *hint*,
+where the face should be (a box ``(x, y, w, h)`` or expected points (K, 2), e.g. the mean face
+projected from the depth camera's head centre), and returns a :class:`TrackResult`: points,
+box, score, whether the face is lost and why.
+
+1. **Track**: the cascade starts from the previous frame's shape in the box the detector would give
+   it (the box convention measured at the last detection, else the model's), so small motions
+   converge without running the face detector.
+2. **Check** (:meth:`LandmarkTracker.check`): the shape must be plausible (similarity-aligned
+   residual to the mean shape ``<= max_residual``), inside the image, at least ``MIN_BOX_PX`` wide,
+   show grey-level contrast ``>= min_contrast``, and, with a hint, lie within ``hint_max_offset``
+   face sizes of it at a size within ``hint_max_scale`` of it.
+3. **Re-detect** when the check fails (or every ``redetect_every`` frames): with a hint, the face
+   detector runs in the hint's region grown ``roi_search`` times, on a copy scaled so the face is
+   ``roi_face_px`` wide, and the hint box itself is tried last; without a hint (and with
+   ``detect_without_hint``) the whole image is searched and the face nearest the last one is taken.
+4. **Smooth** (``smoothing``): a One Euro filter (Casiez et al. 2012) on the shape's similarity
+   (position, scale, rotation) and, apart, on its non-rigid part in the mean-shape frame: still
+   faces stop jittering, fast motion passes with little lag (the cutoff rises with speed).  The
+   next frame still starts from the raw shape (the filter never feeds the cascade).
+
+Example:
+    >>> from hcap.face.landmarks import LandmarkDetector      # doctest: +SKIP
+    >>> tracker = LandmarkTracker(LandmarkDetector("default"))  # doctest: +SKIP
+    >>> r = tracker.update(frame)                             # doctest: +SKIP
+    >>> r.points.shape, r.lost, r.reason                      # doctest: +SKIP
+    ((68, 2), False, '')
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from hcap.errors import InputError
+from hcap.face.face_detect import BoxConvention, box_from_landmarks, box_relative_to_landmarks
+
+
+@dataclasses.dataclass
+class TrackResult:
+    """One frame of :class:`LandmarkTracker`.
+
+    ``points`` (L, 2) 0-based pixels (smoothed when smoothing is on) or None when lost;
+    ``raw_points`` the cascade's own output; ``box`` (4,) the box the cascade ran in; ``score``
+    in [0, 1], ``1 - residual / max_residual`` (0 when lost); ``lost`` and ``reason`` (``""``,
+    ``"no face found"``, ``"implausible shape"``, ``"left the image"``, ``"too small"``,
+    ``"low contrast"``, ``"away from the hint"``); ``redetected`` when the detector ran this frame.
+    """
+
+    points: np.ndarray | None
+    raw_points: np.ndarray | None
+    box: np.ndarray | None
+    score: float
+    lost: bool
+    reason: str
+    redetected: bool
+    residual: float
+
+
+class OneEuroFilter:
+    """One Euro filter (Casiez, Roussel & Vogel, CHI 2012) of arrays, one sample a frame.
+
+    Cutoff ``min_cutoff + beta * |speed|`` (cycles a frame), speed low-passed at ``d_cutoff``.
+
+    >>> f = OneEuroFilter(min_cutoff=0.05, beta=0.0)
+    >>> [round(float(f(np.array(v))), 3) for v in (0.0, 1.0, 1.0)]
+    [0.0, 0.239, 0.421]
+    """
+
+    def __init__(self, min_cutoff: float, beta: float, d_cutoff: float = 0.2):
+        self.min_cutoff, self.beta, self.d_cutoff = min_cutoff, beta, d_cutoff
+        self.reset()
+
+    def reset(self) -> None:
+        self._x = self._dx = None
+
+    @staticmethod
+    def _alpha(cutoff):
+        tau = 1.0 / (2 * math.pi * cutoff)
+        return 1.0 / (1.0 + tau)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, np.float64)
+        if self._x is None:
+            self._x, self._dx = x.copy(), np.zeros_like(x)
+            return x.copy()
+        a_d = self._alpha(self.d_cutoff)
+        self._dx = a_d * (x - self._x) + (1 - a_d) * self._dx
+        a = self._alpha(self.min_cutoff + self.beta * np.abs(self._dx))
+        self._x = a * x + (1 - a) * self._x
+        return self._x.copy()
+
+
+def similarity_to(mean: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """``[a, b, tx, ty]`` of the least-squares similarity taking ``mean`` (L, 2) onto ``pts`` (L, 2)."""
+    mc, pc = mean - mean.mean(0), pts - pts.mean(0)
+    n = float((mc * mc).sum())
+    a = float((pc * mc).sum() / n)
+    b = float((pc[:, 1] * mc[:, 0] - pc[:, 0] * mc[:, 1]).sum() / n)
+    return np.array([a, b, *pts.mean(0)])
+
+
+def apply_similarity(s: np.ndarray, mean_centred: np.ndarray) -> np.ndarray:
+    a, b, tx, ty = s
+    x, y = mean_centred[:, 0], mean_centred[:, 1]
+    return np.stack([a * x - b * y + tx, b * x + a * y + ty], axis=1)
+
+
+class ShapeSmoother:
+    """One Euro smoothing of a shape's similarity and, apart, of its non-rigid part (mean-shape frame).
+
+    ``rigid`` and ``local`` are the (min_cutoff, beta) of the two filters; speeds are in pixels
+    (similarity: translation, and scale/rotation times the face size) and mean-shape units times
+    the face size for the non-rigid part, so the settings do not depend on the face's size.
+    """
+
+    def __init__(self, mean_shape: np.ndarray, rigid=(0.08, 0.4), local=(0.03, 0.6)):
+        self.mean_c = np.asarray(mean_shape, np.float64) - np.asarray(mean_shape, np.float64).mean(0)
+        self.size = float(np.sqrt((self.mean_c ** 2).sum(1).mean()))
+        self.rigid = OneEuroFilter(*rigid)
+        self.local = OneEuroFilter(*local)
+
+    def reset(self) -> None:
+        self.rigid.reset()
+        self.local.reset()
+
+    def __call__(self, pts: np.ndarray) -> np.ndarray:
+        s = similarity_to(self.mean_c, pts)
+        scale = math.hypot(s[0], s[1])
+        # the non-rigid part: the shape brought back to the mean's frame, in face-size pixels
+        a, b = s[0] / scale ** 2, -s[1] / scale ** 2
+        d = pts - s[2:]
+        local = np.stack([a * d[:, 0] - b * d[:, 1], b * d[:, 0] + a * d[:, 1]], axis=1)
+        face_px = scale * self.size
+        local_f = self.local(local * face_px) / face_px
+        # similarity in pixels: (a, b) times the face size so rotation/scale speeds read as pixels
+        sf = self.rigid(np.r_[s[:2] * self.size, s[2:]])
+        sf[:2] /= self.size
+        return apply_similarity(sf, local_f)
+
+
+class LandmarkTracker:
+    """Follows one face through frames (see the module docstring for the steps).
+
+    Args:
+        detector: a :class:`hcap.face.landmarks.LandmarkDetector`.
+        max_residual: shape-plausibility limit (relative RMS to the similarity-aligned mean
+            shape).  Annotated 300-W faces: median 0.14, 99.9th percentile 0.35; random points ~1.
+            0.45 flags only shapes no face has; capture uses 0.25 (its hint catches the rest).
+        min_contrast: grey-level standard deviation the landmarks' region must show (a cascade
+            started on a blank wall keeps a plausible shape); 0 disables.  Capture: 8.
+        hint_max_offset, hint_max_scale: with a hint, the shape's centre must lie within
+            ``hint_max_offset`` hint sizes of the hint's and its size within this factor of the
+            hint's.  Capture: 0.35 and 1.4.
+        redetect_every: also re-detect every this many frames (0: only when lost).
+        roi_search: with a hint, the face detector searches the hint grown this many times (0: the
+            hint box alone is tried).
+        roi_face_px: ... on a copy scaled so the face is this wide (0: full resolution).
+        detect_without_hint: search the whole image when lost and no hint is given (capture: False;
+            it always has a hint when it re-detects).
+        track_box: ``"detection"`` tracks with the box convention measured on the face at its last
+            detection (capture's behaviour), ``"model"`` with the model's stored convention.
+        smoothing: One Euro smoothing of the output (:class:`ShapeSmoother`); the cascade still
+            starts from the raw shape.  ``hcap landmarks track``: on; capture: off.
+        smooth_rigid, smooth_local: (min_cutoff, beta) of the two filters, cycles a frame.
+            Defaults measured on the real talking-face video (docs/landmarks.md).
+    """
+
+    def __init__(self, detector, max_residual: float = 0.45, min_contrast: float = 0.0, hint_max_offset: float = 0.35,
+                 hint_max_scale: float = 1.4, redetect_every: int = 0, roi_search: float = 3.0, roi_face_px: float = 96.0,
+                 detect_without_hint: bool = True, track_box: str = "detection", smoothing: bool = True,
+                 smooth_rigid: tuple = (0.08, 0.4), smooth_local: tuple = (0.03, 0.6)):
+        if track_box not in ("detection", "model"):
+            raise ValueError(f"track_box must be 'detection' or 'model', not {track_box!r}")
+        self.detector = detector
+        self.max_residual = max_residual
+        self.min_contrast = min_contrast
+        self.hint_max_offset, self.hint_max_scale = hint_max_offset, hint_max_scale
+        self.redetect_every = redetect_every
+        self.roi_search, self.roi_face_px = roi_search, roi_face_px
+        self.detect_without_hint = detect_without_hint
+        self.track_box = track_box
+        self.smoothing = smoothing
+        self._smoother = ShapeSmoother(detector.mean_shape, smooth_rigid, smooth_local)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the face (the next frame re-detects)."""
+        self._points: np.ndarray | None = None
+        self._conv: BoxConvention | None = None
+        self._since_detect = 0
+        self._smoother.reset()
+
+    # ------------------------------------------------------------------------------- pieces
+    def tracking_box(self, points: np.ndarray) -> np.ndarray:
+        """The box (4,) float32 the cascade tracks ``points`` in."""
+        if self._conv is not None:
+            return box_from_landmarks(points, self._conv).astype(np.float32)
+        return self.detector.box_from_points(points).astype(np.float32)
+
+    def check(self, pts: np.ndarray | None, gray: np.ndarray, hint_pts: np.ndarray | None = None) -> tuple[str, float]:
+        """(reason, residual): ``""`` when ``pts`` is a face worth keeping, else why not."""
+        from hcap.face.landmarks import MIN_BOX_PX
+
+        if pts is None or not np.all(np.isfinite(pts)):
+            return "no face found", float("nan")
+        res = float(self.detector.shape_residual(np.asarray(pts)[None])[0])
+        h, w = gray.shape
+        if res > self.max_residual:
+            return "implausible shape", res
+        if not (np.all(pts >= 0) and np.all(pts[:, 0] < w) and np.all(pts[:, 1] < h)):
+            return "left the image", res
+        if self.detector.box_from_points(pts)[2] < MIN_BOX_PX:
+            return "too small", res
+        if self.min_contrast > 0:
+            x0, y0 = np.floor(pts.min(0)).astype(int)
+            x1, y1 = np.ceil(pts.max(0)).astype(int) + 1
+            if float(gray[y0:y1, x0:x1].std()) < self.min_contrast:
+                return "low contrast", res
+        if hint_pts is not None:
+            size = max(float(np.ptp(pts[:, 0])), float(np.ptp(pts[:, 1])), 1.0)
+            want = max(float(np.ptp(hint_pts[:, 0])), float(np.ptp(hint_pts[:, 1])), 1.0)
+            if (float(np.linalg.norm(pts.mean(0) - hint_pts.mean(0))) > self.hint_max_offset * want
+                    or not 1.0 / self.hint_max_scale <= size / want <= self.hint_max_scale):
+                return "away from the hint", res
+        return "", res
+
+    def _fit(self, gray, box, init):
+        try:
+            return self.detector.fit(gray, np.asarray(box, np.float32)[None], init=None if init is None else init[None])[0]
+        except InputError:
+            return None   # the box left the image or became too small
+
+    def boxes_in_roi(self, gray: np.ndarray, roi: np.ndarray) -> list[np.ndarray]:
+        """Face boxes (at most one) the model's face detector finds in ``roi`` grown ``roi_search`` times, nearest its centre."""
+        find = getattr(self.detector, "detect_faces", None)
+        if find is None or self.roi_search <= 0:
+            return []
+        h, w = gray.shape
+        c = roi[:2] + roi[2:] / 2
+        half = roi[2:] * self.roi_search / 2
+        x0, y0 = np.maximum(0, np.floor(c - half)).astype(int)
+        x1, y1 = np.minimum([w, h], np.ceil(c + half)).astype(int)
+        if x1 - x0 < 24 or y1 - y0 < 24:
+            return []
+        crop = gray[y0:y1, x0:x1]
+        scale = min(1.0, self.roi_face_px / max(float(roi[2]), 1.0)) if self.roi_face_px > 0 else 1.0
+        if scale < 1.0:
+            import cv2
+
+            crop = cv2.resize(crop, (max(24, round(crop.shape[1] * scale)), max(24, round(crop.shape[0] * scale))),
+                              interpolation=cv2.INTER_AREA)
+            scale = crop.shape[1] / (x1 - x0)
+        boxes = np.asarray(find(np.ascontiguousarray(crop)), dtype=np.float32).reshape(-1, 4)
+        if len(boxes) == 0:
+            return []
+        boxes /= scale
+        boxes[:, :2] += [x0, y0]
+        d = np.linalg.norm(boxes[:, :2] + boxes[:, 2:] / 2 - c, axis=1)
+        return [boxes[int(np.argmin(d))]]
+
+    def _hint(self, hint):
+        """(hint points (K, 2) or None, hint box (4,) or None) from a box (4,) or points (K, 2)."""
+        if hint is None:
+            return None, None
+        h = np.asarray(hint, np.float64)
+        if h.shape == (4,):   # a box: its corners stand for the face's extent
+            x, y, w, hh = h
+            return np.array([[x, y], [x + w, y], [x, y + hh], [x + w, y + hh]]), h.astype(np.float32)
+        if h.ndim == 2 and h.shape[1] == 2:
+            return h, self.detector.box_from_points(h).astype(np.float32)
+        raise ValueError(f"hint must be a box (4,) or points (K, 2), got {h.shape}")
+
+    # ------------------------------------------------------------------------------- per frame
+    def update(self, image, hint=None) -> TrackResult:
+        """Track one frame; ``hint``: where the face should be, a box (4,) or points (K, 2), or None."""
+        from hcap.face.landmarks import to_gray_u8
+
+        gray = to_gray_u8(image)
+        hint_pts, hint_box = self._hint(hint)
+        periodic = self.redetect_every > 0 and self._since_detect >= self.redetect_every
+        reason, res, box, pts = "no face found", float("nan"), None, None
+        if self._points is not None and not periodic:
+            box = self.tracking_box(self._points)
+            pts = self._fit(gray, box, self._points)
+            reason, res = self.check(pts, gray, hint_pts)
+            if not reason:
+                return self._keep(pts, box, res, redetected=False)
+        self._since_detect = 0
+        candidates: list[np.ndarray] = []
+        if hint_box is not None:
+            candidates = self.boxes_in_roi(gray, hint_box) + [hint_box]
+        elif self.detect_without_hint:
+            found = self.detector.detect_faces(gray)
+            if len(found) and self._points is not None:   # the face nearest the last one first
+                c = self._points.mean(axis=0)
+                found = found[np.argsort(np.linalg.norm(found[:, :2] + found[:, 2:] / 2 - c, axis=1), kind="stable")]
+            candidates = [b.astype(np.float32) for b in found[:3]]
+        for k, box in enumerate(candidates):
+            pts = self._fit(gray, box, None)
+            reason, res = self.check(pts, gray, hint_pts)
+            if not reason:
+                detected = hint_box is None or k < len(candidates) - 1   # a detector's box, not the hint itself
+                self._conv = self._measured_convention(box, pts) if detected and self.track_box == "detection" else None
+                return self._keep(pts, box, res, redetected=True)
+        self._points = None
+        self._smoother.reset()
+        return TrackResult(None, pts, box, 0.0, True, reason, True, res)
+
+    def _measured_convention(self, box, pts) -> BoxConvention:
+        off, sc = box_relative_to_landmarks(np.asarray(box, np.float64), pts)
+        return BoxConvention(offset=(float(off[0]), float(off[1])), scale=float(sc))
+
+    def _keep(self, pts, box, res, redetected: bool) -> TrackResult:
+        self._points = pts
+        self._since_detect += 1
+        out = self._smoother(pts) if self.smoothing else pts
+        score = float(max(0.0, 1.0 - res / self.max_residual))
+        return TrackResult(out.astype(np.float32), pts, np.asarray(box, np.float32), score, False, "", redetected, res)
