@@ -1,20 +1,26 @@
-"""Benchmark of the 2D landmark regressor: accuracy on the real 300-W LFPW test faces and speed,
-side by side with dlib's 68-point ERT model when it is installed.
+"""Benchmark of the 68-point landmark cascades against dlib, all on the same faces, boxes and run.
 
-    python benchmarks/bench_landmarks.py [--model default|PATH] [--repeats 5]
+    python benchmarks/bench_landmarks.py [--parts static small video] [--repeats 5]
+        [--ert build/landmarks68/landmarks68_ert.onnx] [--lbf build/landmarks68/landmarks68_lbf.onnx]
+        [--dlib-trained build/landmarks68/dlib_peer/dlib_trained_68.dat] [--train-dlib]
 
-Accuracy (faces68/test, 224 faces): each face boxed by the runtime's own detector (the model's box
-convention: dlib's HOG detector for the default model, the Haar cascade where HOG finds nothing);
-NME inter-pupil / inter-ocular in percent over the faces detected, AUC@0.08, failure rates at 8 %
-and 10 %, detection rate.  Face detection alone: ms per test image (median over 3 passes) of the
-HOG detector (no upsampling, as the model uses it) and the Haar cascade (equalised input).
-Speed (onnxruntime, ONE thread, after detection): ``single`` = one face per call, median ms over
-all detected test faces; ``batched`` = all detected faces in one call (images padded to a common
-size), faces/s.  Medians over ``--repeats``; each is given by wall clock and by this process's CPU
-time (on a shared machine the wall clock includes time other jobs held the core).
-Peer: dlib's ``shape_predictor_68_face_landmarks.dat`` (``pip install dlib-bin
-face-recognition-models``; not a project dependency) with dlib's HOG face boxes, the boxes it was
-trained with, on the same images in the same run.  Writes ``benchmarks/results/bench_landmarks.json``.
+``static`` (faces68/test, 224 LFPW test faces): every face gets ONE box, the runtime's detector
+chain (dlib HOG, no upsampling; the Haar cascade converted where HOG finds nothing) matched to the
+annotation, and every model runs in that box: hcap ERT and LBF (onnxruntime, one thread), dlib's
+shipped ``shape_predictor_68_face_landmarks.dat`` (Debian ``libdlib-data``) and dlib's own trainer
+(``dlib.train_shape_predictor``) trained on exactly hcap's training faces and boxes (with the
+mirrors hcap trains on), options in the JSON.  NME inter-pupil / inter-ocular (%), failure rate at
+8 % and 10 %, AUC@0.08, CED curves (PNG); ms a face single (median of ``--repeats`` passes over
+all faces, wall and CPU), faces/s batched (hcap: all faces in one call, onnxruntime 1 thread;
+dlib has no batch call: its single loop); training minutes and model MB.
+``small``: the test images shrunk so the annotated outer eye corners are 32 and 20 px apart, the
+runtime's detector (upsampling pass included) and the default cascade: share found, NME on found.
+``video`` (real/talking_face_video/franck.mp4): hcap's tracker (smoothed, and raw), dlib (HOG
+search + shipped model every frame) and MediaPipe Face Mesh video mode (mediapipe 0.10.14, its
+68-point subset) on the first 1200 frames: jitter (median over consecutive frame pairs of the mean
+point motion after removing the least-squares similarity between the frames, / inter-ocular
+distance), frames tracked, ms a frame; hcap's tracker also over all 4800 frames.
+Writes ``benchmarks/results/bench_landmarks.json`` and ``bench_landmarks_ced.png``.
 """
 
 from __future__ import annotations
@@ -32,6 +38,9 @@ import numpy as np
 
 from hcap._shared import REPO_ROOT, shared_data_dir
 
+BUILD = REPO_ROOT / "build" / "landmarks68"
+DLIB_SHIPPED = Path("/usr/share/dlib/shape_predictor_68_face_landmarks.dat")
+
 
 def _timed(fn, repeats):
     """(median wall s, median CPU s) of ``fn()`` over repeats."""
@@ -44,129 +53,159 @@ def _timed(fn, repeats):
     return statistics.median(wall), statistics.median(cpu)
 
 
-def bench_hcap(model: str, test_dir: Path, repeats: int) -> dict:
-    from hcap.cli.landmarks import evaluate
+def accuracy(pred: np.ndarray, gt: np.ndarray) -> dict:
+    from hcap.face.landmarks import auc, ced, nme
+
+    e_ip, e_io = nme(pred, gt, "interpupil"), nme(gt=gt, pred=pred, kind="interocular")
+    t, c = ced(e_ip, 0.10, 101)
+    return {"nme_interpupil": float(100 * e_ip.mean()), "nme_interocular": float(100 * e_io.mean()),
+            "median_nme_interpupil": float(100 * np.median(e_ip)), "failure_08": float((e_ip > 0.08).mean()),
+            "failure_10": float((e_ip > 0.10).mean()), "auc_08": auc(e_ip, 0.08),
+            "ced_interpupil": {"threshold": t.round(4).tolist(), "fraction": c.round(5).tolist()}}
+
+
+def test_faces(test_dir: Path, model: str):
+    """(greys, boxes (K, 4) float32, gts) of the test faces the runtime's detector chain boxes."""
     from hcap.face.face_detect import match_detection
     from hcap.face.landmarks import LandmarkDetector, to_gray_u8
     from training.data import read_dataset
 
-    acc = evaluate(test_dir, model, threads=1, progress=False)
-    det = LandmarkDetector(model, threads=1)
-    grays, boxes = [], []
-    for a in read_dataset(test_dir):
+    det = LandmarkDetector(model)
+    anns = read_dataset(test_dir)
+    grays, boxes, gts = [], [], []
+    for a in anns:
         g = to_gray_u8(a.image)
         b = det.detector.detect(g)
         k = match_detection(b, a.points, det.convention)
         if k is not None:
             grays.append(g)
-            boxes.append(b[k:k + 1].astype(np.float32))
-    n = len(grays)
+            boxes.append(b[k].astype(np.float32))
+            gts.append(a.points)
+    return grays, np.stack(boxes), np.stack(gts), len(anns)
+
+
+def bench_hcap_model(path: Path, grays, boxes, gts, repeats: int) -> dict:
+    from hcap.face.landmarks import LandmarkDetector, pad_stack
+
+    det = LandmarkDetector(path, threads=1)
+    feeds = [(g[None], b[None], np.zeros(1, np.int64)) for g, b in zip(grays, boxes)]
+    pred = np.concatenate([det.run(*f) for f in feeds])
+    stack, idx = pad_stack(grays), np.arange(len(grays), dtype=np.int64)
+    batch = det.run(stack, boxes, idx)
+    assert np.abs(batch - pred).max() < 1e-3
 
     def single():
-        for g, b in zip(grays, boxes):
-            det.fit(g, b)
+        for f in feeds:
+            det.run(*f)
 
-    # the raw session call, inputs prepared (what "after detection" costs a pipeline that has them)
-    from hcap.face.landmarks import pad_stack
-
-    stack = pad_stack(grays)
-    allb = np.concatenate(boxes)
-    idx = np.arange(n, dtype=np.int64)
-    feeds1 = [(g[None], b, np.zeros(1, np.int64)) for g, b in zip(grays, boxes)]
-
-    def single_raw():
-        for im, b, i in feeds1:
-            det.run(im, b, i)
-
-    def batched():
-        det.run(stack, allb, idx)
-
-    single(), batched()  # warm up
+    single()
     w1, c1 = _timed(single, repeats)
-    w1r, c1r = _timed(single_raw, repeats)
-    wb, cb = _timed(batched, repeats)
-    size_mb = det.path.stat().st_size / 1e6
-    return {
-        "model": str(det.path), "model_mb": round(size_mb, 2),
-        "accuracy": {k: acc[k] for k in ("faces", "detected", "detection_rate", "nme_interpupil", "nme_interocular",
-                                         "median_nme_interpupil", "auc_08", "failure_08", "failure_10",
-                                         "failure_08_all", "failure_10_all")},
-        "speed": {"faces": n,
-                  "single_ms_per_face_wall": 1000 * w1 / n, "single_ms_per_face_cpu": 1000 * c1 / n,
-                  "single_raw_ms_per_face_wall": 1000 * w1r / n, "single_raw_ms_per_face_cpu": 1000 * c1r / n,
-                  "batched_faces_per_s_wall": n / wb, "batched_faces_per_s_cpu": n / max(cb, 1e-9),
-                  "detect_ms_per_image": acc["ms_detect_per_image"]},
-    }
+    wb, cb = _timed(lambda: det.run(stack, boxes, idx), repeats)
+    n = len(grays)
+    meta = det.metadata
+    return {"model": str(path), "regressor": meta.get("regressor", "lbf"), "model_mb": round(path.stat().st_size / 1e6, 2),
+            "train_minutes": round((meta.get("train_seconds_fit") or meta.get("train_seconds_total") or np.nan) / 60, 1),
+            "accuracy": accuracy(pred, gts),
+            "speed": {"single_ms_per_face_wall": 1000 * w1 / n, "single_ms_per_face_cpu": 1000 * c1 / n,
+                      "batched_faces_per_s_wall": n / wb, "batched_faces_per_s_cpu": n / max(cb, 1e-9)}}
 
 
-def bench_detectors(test_dir: Path, repeats: int = 3) -> dict:
-    """ms per image of each face detector on the test images (median over ``repeats`` passes)."""
-    import cv2
+def bench_dlib_model(path: Path, grays, boxes, gts, repeats: int, info: dict | None = None) -> dict:
+    import dlib
 
-    from hcap.face.face_detect import DlibHogFaceDetector, HaarFaceDetector, dlib_available
-    from training.data import read_dataset
+    predictor = dlib.shape_predictor(os.fspath(path))
+    # dlib rectangles are inclusive: (x, y, w, h) -> left x, right x + w - 1 (the HOG convention)
+    rects = [dlib.rectangle(int(round(x)), int(round(y)), int(round(x + w - 1)), int(round(y + h - 1))) for x, y, w, h in boxes]
 
-    grays = [cv2.imread(str(a.image), cv2.IMREAD_GRAYSCALE) for a in read_dataset(test_dir)]
-    dets = {"opencv-haar": HaarFaceDetector()}
-    if dlib_available():
-        dets["dlib-hog"] = DlibHogFaceDetector()
-    out = {}
-    for name, det in dets.items():
-        def run(det=det):
-            for g in grays:
-                det.detect(g)
-        w, c = _timed(run, repeats)
-        out[name] = {"ms_per_image_wall": 1000 * w / len(grays), "ms_per_image_cpu": 1000 * c / len(grays)}
-    out["images"] = len(grays)
-    out["image_size"] = [int(np.median([g.shape[0] for g in grays])), int(np.median([g.shape[1] for g in grays]))]
+    def run():
+        return [predictor(g, r) for g, r in zip(grays, rects)]
+
+    pred = np.array([[[sp.part(k).x, sp.part(k).y] for k in range(68)] for sp in run()], float)
+    w, c = _timed(run, repeats)
+    n = len(grays)
+    out = {"model": str(path), "model_mb": round(path.stat().st_size / 1e6, 2), "dlib": dlib.__version__,
+           "accuracy": accuracy(pred, gts),
+           "speed": {"single_ms_per_face_wall": 1000 * w / n, "single_ms_per_face_cpu": 1000 * c / n,
+                     "batched_faces_per_s_wall": n / w, "batched_faces_per_s_cpu": n / max(c, 1e-9)}}
+    if info:
+        out.update({"train_minutes": round(info["train_minutes"], 1), "train_options": info["options"],
+                    "train_threads": info["threads"]})
     return out
 
 
-def bench_dlib(test_dir: Path, repeats: int) -> dict | None:
-    if importlib.util.find_spec("dlib") is None or importlib.util.find_spec("face_recognition_models") is None:
-        return None
-    import cv2
-    import dlib
+def plot_ced(static: dict, path: Path) -> None:
+    import matplotlib
 
-    from hcap.face.landmarks import nme
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for name, r in static["models"].items():
+        c, a = r["accuracy"]["ced_interpupil"], r["accuracy"]
+        ax.plot(100 * np.asarray(c["threshold"]), c["fraction"],
+                label=f"{name}: NME {a['nme_interpupil']:.2f} %, fail@8 {100 * a['failure_08']:.1f} %")
+    ax.set_xlabel("NME, inter-pupil (%)")
+    ax.set_ylabel("fraction of faces")
+    ax.set_xlim(0, 10)
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    ax.set_title(f"LFPW test, {static['faces_boxed']} of {static['faces']} faces, the same boxes for all")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def bench_static(args, test_dir: Path) -> dict:
+    models = {"hcap ERT": Path(args.ert), "hcap LBF": Path(args.lbf)}
+    models = {k: v for k, v in models.items() if v.is_file()}
+    grays, boxes, gts, n_all = test_faces(test_dir, str(next(iter(models.values()))))
+    out = {"faces": n_all, "faces_boxed": len(grays), "boxes": "dlib HOG (no upsampling), Haar converted where HOG "
+           "finds nothing, matched to each annotation; the same box for every model", "models": {}}
+    for name, path in models.items():
+        out["models"][name] = bench_hcap_model(path, grays, boxes, gts, args.repeats)
+    if importlib.util.find_spec("dlib") is not None:
+        if DLIB_SHIPPED.is_file():
+            out["models"]["dlib shipped"] = bench_dlib_model(DLIB_SHIPPED, grays, boxes, gts, args.repeats)
+        trained = Path(args.dlib_trained)
+        if trained.is_file():
+            info_path = Path(str(trained) + ".json")
+            info = json.loads(info_path.read_text()) if info_path.is_file() else None
+            out["models"]["dlib trainer, hcap's faces"] = bench_dlib_model(trained, grays, boxes, gts, args.repeats, info)
+    return out
+
+
+def bench_small(model: str, test_dir: Path, iods=(32, 20)) -> dict:
+    """The test images shrunk so the outer eye corners are ``iod`` px apart: detection share and NME."""
+    import cv2
+
+    from hcap.face.face_detect import match_detection
+    from hcap.face.landmarks import LandmarkDetector, nme, to_gray_u8
     from training.data import read_dataset
 
-    # face_recognition_models imports pkg_resources, gone from new setuptools: find the file directly
-    spec = importlib.util.find_spec("face_recognition_models")
-    model_path = Path(spec.origin).parent / "models" / "shape_predictor_68_face_landmarks.dat"
-    hog = dlib.get_frontal_face_detector()
-    predictor = dlib.shape_predictor(os.fspath(model_path))
+    det = LandmarkDetector(model)
     anns = read_dataset(test_dir)
-    items, gts, preds = [], [], []
-    for a in anns:
-        img = cv2.imread(str(a.image), cv2.IMREAD_GRAYSCALE)
-        rects = hog(img, 1)  # one upsampling, as in dlib's face_landmark_detection example
-        best = None
-        for r in rects:  # the detection containing the annotated face's centre, largest first
-            cx, cy = a.points.mean(axis=0)
-            if r.left() <= cx <= r.right() and r.top() <= cy <= r.bottom():
-                if best is None or r.area() > best.area():
-                    best = r
-        if best is None:
-            continue
-        sp = predictor(img, best)
-        items.append((img, best))
-        gts.append(a.points)
-        preds.append(np.array([[sp.part(k).x, sp.part(k).y] for k in range(68)], float))
-    gt, pr = np.stack(gts), np.stack(preds)
-    e_ip, e_io = nme(pr, gt, "interpupil"), nme(pr, gt, "interocular")
-
-    def run():
-        for img, r in items:
-            predictor(img, r)
-
-    w, c = _timed(run, repeats)
-    return {"model": "dlib shape_predictor_68_face_landmarks.dat (ERT, iBUG 300-W), dlib HOG boxes",
-            "dlib": dlib.__version__,
-            "accuracy": {"faces": len(anns), "detected": len(items), "detection_rate": len(items) / len(anns),
-                         "nme_interpupil": float(100 * e_ip.mean()), "nme_interocular": float(100 * e_io.mean()),
-                         "failure_08": float((e_ip > 0.08).mean()), "failure_10": float((e_ip > 0.10).mean())},
-            "speed": {"single_ms_per_face_wall": 1000 * w / len(items), "single_ms_per_face_cpu": 1000 * c / len(items)}}
+    out = {}
+    for iod in iods:
+        found, errs, t_det = 0, [], 0.0
+        for a in anns:
+            g = to_gray_u8(a.image)
+            s = iod / float(np.linalg.norm(a.points[36] - a.points[45]))
+            small = cv2.resize(g, (max(8, round(g.shape[1] * s)), max(8, round(g.shape[0] * s))), interpolation=cv2.INTER_AREA)
+            sx, sy = small.shape[1] / g.shape[1], small.shape[0] / g.shape[0]
+            pts = (a.points + 0.5) * [sx, sy] - 0.5
+            t = time.perf_counter()
+            faces = det.detect(small)
+            t_det += time.perf_counter() - t
+            k = match_detection(faces.boxes, pts, det.convention)
+            if k is not None:
+                found += 1
+                errs.append(float(nme(faces.points[k][None], pts[None], "interpupil")[0]))
+        out[f"iod_{iod}px"] = {"faces": len(anns), "found": found, "found_share": found / len(anns),
+                               "nme_interpupil_found": float(100 * np.mean(errs)) if errs else None,
+                               "failure_08_found": float(np.mean(np.array(errs) > 0.08)) if errs else None,
+                               "ms_per_image_detect_and_fit": 1000 * t_det / len(anns)}
+    return out
 
 
 # --------------------------------------------------------------------------- dlib's trainer, the fair peer
@@ -226,51 +265,165 @@ def train_dlib_peer(xml: Path, out: Path, options: dict, threads: int = 2) -> di
     return info
 
 
+
+
+# iBUG 68 points on MediaPipe's Face Mesh (468 vertices): jaw from the subject's right, brows, nose
+# bridge and base, eyes (outer corner first, clockwise), outer and inner lips.
+MEDIAPIPE_68 = [127, 234, 93, 132, 58, 172, 136, 150, 152, 377, 365, 397, 288, 361, 323, 454, 356,
+                70, 63, 105, 66, 107, 336, 296, 334, 293, 300,
+                168, 197, 5, 4, 75, 97, 2, 326, 305,
+                33, 160, 158, 133, 153, 144, 362, 385, 387, 263, 373, 380,
+                61, 39, 37, 0, 267, 269, 291, 405, 314, 17, 84, 181,
+                78, 82, 13, 312, 308, 317, 14, 87]
+
+
+def read_video(path: Path, n: int) -> list[np.ndarray]:
+    import cv2
+
+    cap = cv2.VideoCapture(os.fspath(path))
+    frames = []
+    while len(frames) < n:
+        ok, img = cap.read()
+        if not ok:
+            break
+        frames.append(img)
+    cap.release()
+    return frames
+
+
+def _track_summary(points: np.ndarray, seconds: float, extra: dict | None = None) -> dict:
+    from hcap.face.tracking import landmark_jitter
+
+    ok = np.all(np.isfinite(points), axis=(1, 2))
+    j = landmark_jitter(points, ok)
+    return {"frames": len(points), "frames_tracked": int(ok.sum()), "tracked_share": float(ok.mean()),
+            "jitter_median_interocular_pct": float(100 * np.median(j)) if len(j) else None,
+            "jitter_mean_interocular_pct": float(100 * np.mean(j)) if len(j) else None,
+            "ms_per_frame": 1000 * seconds / len(points), **(extra or {})}
+
+
+def bench_video(model: str, video: Path, n_jitter: int = 1200) -> dict:
+    from hcap.face.landmarks import LandmarkDetector, to_gray_u8
+    from hcap.face.tracking import LandmarkTracker
+
+    import cv2
+
+    frames = read_video(video, n_jitter)
+    det = LandmarkDetector(model, threads=1)
+    out = {"video": str(video), "jitter_frames": len(frames)}
+    for name, smooth in (("hcap tracker", True), ("hcap tracker, raw", False)):
+        tracker = LandmarkTracker(det, smoothing=smooth)
+        pts = np.full((len(frames), 68, 2), np.nan)
+        t0, redetect = time.perf_counter(), 0
+        for k, img in enumerate(frames):
+            r = tracker.update(img)
+            redetect += r.redetected
+            if not r.lost:
+                pts[k] = r.points
+        out[name] = _track_summary(pts, time.perf_counter() - t0, {"redetections": int(redetect)})
+    # the whole video, streamed: the share of frames with a tracked face
+    tracker, cap = LandmarkTracker(det), cv2.VideoCapture(os.fspath(video))
+    n, tracked, t_track = 0, 0, 0.0
+    while True:
+        ok, img = cap.read()
+        if not ok:
+            break
+        t = time.perf_counter()
+        tracked += not tracker.update(img).lost
+        t_track += time.perf_counter() - t
+        n += 1
+    cap.release()
+    out["hcap tracker"]["all_frames"] = {"frames": n, "tracked": tracked, "tracked_share": tracked / max(n, 1),
+                                         "ms_per_frame": 1000 * t_track / max(n, 1)}
+    sub = frames
+    if importlib.util.find_spec("dlib") is not None and DLIB_SHIPPED.is_file():
+        import dlib
+
+        hog, pred = dlib.get_frontal_face_detector(), dlib.shape_predictor(os.fspath(DLIB_SHIPPED))
+        pts = np.full((len(sub), 68, 2), np.nan)
+        t0 = time.perf_counter()
+        for k, img in enumerate(sub):
+            g = to_gray_u8(img)
+            rects = hog(g, 0) or hog(g, 1)
+            if rects:
+                r = max(rects, key=lambda q: q.area())
+                sp = pred(g, r)
+                pts[k] = [[sp.part(i).x, sp.part(i).y] for i in range(68)]
+        out["dlib (HOG + shipped model each frame)"] = _track_summary(pts, time.perf_counter() - t0)
+    if importlib.util.find_spec("mediapipe") is not None:
+        import cv2
+        import mediapipe as mp
+
+        mesh = mp.solutions.face_mesh.FaceMesh(static_image_mode=False, max_num_faces=1, refine_landmarks=False)
+        pts = np.full((len(sub), 68, 2), np.nan)
+        t0 = time.perf_counter()
+        for k, img in enumerate(sub):
+            res = mesh.process(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+            if res.multi_face_landmarks:
+                lm = res.multi_face_landmarks[0].landmark
+                h, w = img.shape[:2]
+                pts[k] = [[lm[i].x * w, lm[i].y * h] for i in MEDIAPIPE_68]
+        out["MediaPipe Face Mesh (video mode, 68 of 468)"] = _track_summary(pts, time.perf_counter() - t0,
+                                                                             {"mediapipe": mp.__version__})
+        mesh.close()
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", default="default")
+    ap.add_argument("--parts", nargs="+", default=["static", "small", "video"], choices=["static", "small", "video"])
+    ap.add_argument("--ert", default=str(BUILD / "landmarks68_ert.onnx"))
+    ap.add_argument("--lbf", default=str(BUILD / "landmarks68_lbf.onnx"))
+    ap.add_argument("--model", default="default", help="the model of the small-face and video parts")
+    ap.add_argument("--dlib-trained", default=str(BUILD / "dlib_peer" / "dlib_trained_68.dat"))
+    ap.add_argument("--train-dlib", default=None, metavar="JSON",
+                    help="first train dlib's peer on hcap's training faces with these options (JSON)")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--out", default=str(REPO_ROOT / "benchmarks" / "results" / "bench_landmarks.json"))
     args = ap.parse_args()
-    test_dir = shared_data_dir() / "faces68" / "test"
+    data = shared_data_dir()
+    test_dir = data / "faces68" / "test"
     if not test_dir.is_dir():
         raise SystemExit(f"{test_dir} not found (shared data)")
-    res = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
-           "load_average": os.getloadavg(), "repeats": args.repeats,
-           "hcap": bench_hcap(args.model, test_dir, args.repeats)}
-    res["detectors"] = bench_detectors(test_dir)
-    peer = bench_dlib(test_dir, args.repeats)
-    res["dlib"] = peer
-    res["load_average_end"] = os.getloadavg()  # a shared machine: the load before and after the run
-    h = res["hcap"]
-    print(f"hcap LBF ({h['model_mb']} MB): NME inter-pupil {h['accuracy']['nme_interpupil']:.2f} %, inter-ocular "
-          f"{h['accuracy']['nme_interocular']:.2f} %, AUC@0.08 {h['accuracy']['auc_08']:.3f}, failure@8 % "
-          f"{100 * h['accuracy']['failure_08']:.1f} %, detected {h['accuracy']['detected']}/{h['accuracy']['faces']}")
-    s = h["speed"]
-    print(f"  single: {s['single_ms_per_face_wall']:.3f} ms/face wall ({s['single_ms_per_face_cpu']:.3f} CPU); raw session "
-          f"{s['single_raw_ms_per_face_wall']:.3f} ms ({s['single_raw_ms_per_face_cpu']:.3f} CPU); batched: "
-          f"{s['batched_faces_per_s_wall']:.0f} faces/s wall ({s['batched_faces_per_s_cpu']:.0f} CPU)")
-    d = res["detectors"]
-    print("face detection: " + ", ".join(f"{k} {v['ms_per_image_wall']:.1f} ms/image ({v['ms_per_image_cpu']:.1f} CPU)"
-                                          for k, v in d.items() if isinstance(v, dict)) + f" (median image {d['image_size']})")
-    if peer:
-        pa, ps = peer["accuracy"], peer["speed"]
-        print(f"dlib ERT: NME inter-pupil {pa['nme_interpupil']:.2f} %, inter-ocular {pa['nme_interocular']:.2f} %, "
-              f"detected {pa['detected']}/{pa['faces']}; {ps['single_ms_per_face_wall']:.3f} ms/face wall "
-              f"({ps['single_ms_per_face_cpu']:.3f} CPU)")
-        res["ratios"] = {
-            "nme_interpupil_hcap_over_dlib": h["accuracy"]["nme_interpupil"] / pa["nme_interpupil"],
-            "single_speedup_cpu_dlib_over_hcap": ps["single_ms_per_face_cpu"] / s["single_ms_per_face_cpu"]}
-        print(f"  ratios: NME hcap/dlib {res['ratios']['nme_interpupil_hcap_over_dlib']:.2f}, "
-              f"speed (CPU time) hcap is {res['ratios']['single_speedup_cpu_dlib_over_hcap']:.1f}x dlib single")
-    else:
-        print("dlib not installed: no peer (pip install dlib-bin face-recognition-models)")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    if args.train_dlib:
+        from hcap.face.landmarks import FLIP_68
+        from training.cli import LandmarksConfig, load_training_set
+
+        cfg = LandmarksConfig()
+        ts = load_training_set(data / "faces68" / "train", n_jobs=2, detection_cache=BUILD / "detections.json",
+                               boxes=cfg.boxes)
+        xml = write_dlib_training_xml(ts, Path(args.dlib_trained).parent, FLIP_68, cfg.ert.annotation_offset_x,
+                                      ts.convention.offset[0])
+        train_dlib_peer(xml, Path(args.dlib_trained), json.loads(args.train_dlib))
+    out_path = Path(args.out)
+    res = json.loads(out_path.read_text()) if out_path.is_file() else {}
+    res.update({"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "machine": platform.processor() or platform.machine(),
+                "cpus": os.cpu_count(), "load_average": os.getloadavg(), "repeats": args.repeats,
+                "note": "a shared host (2 cores, several jobs): wall clock includes other jobs' time; CPU time is this process's"})
+    if "static" in args.parts:
+        res["static"] = bench_static(args, test_dir)
+        plot_ced(res["static"], out_path.with_name("bench_landmarks_ced.png"))
+        for name, r in res["static"]["models"].items():
+            a, sp = r["accuracy"], r["speed"]
+            print(f"{name:28s} NME ip {a['nme_interpupil']:.2f} % io {a['nme_interocular']:.2f} % fail@8 "
+                  f"{100 * a['failure_08']:.1f} % | single {sp['single_ms_per_face_cpu']:.3f} ms CPU "
+                  f"({sp['single_ms_per_face_wall']:.3f} wall) | batched {sp['batched_faces_per_s_cpu']:.0f} faces/s CPU | "
+                  f"{r['model_mb']} MB | train {r.get('train_minutes', 'n/a')} min")
+    if "small" in args.parts:
+        res["small_faces"] = bench_small(args.model, test_dir)
+        for k, v in res["small_faces"].items():
+            print(f"small faces {k}: found {100 * v['found_share']:.1f} %, NME on found {v['nme_interpupil_found']}")
+    if "video" in args.parts:
+        res["video"] = bench_video(args.model, data / "real" / "talking_face_video" / "franck.mp4")
+        for k, v in res["video"].items():
+            if isinstance(v, dict):
+                print(f"video {k}: tracked {100 * v['tracked_share']:.1f} %, jitter {v['jitter_median_interocular_pct']:.3f} %, "
+                      f"{v['ms_per_frame']:.2f} ms/frame")
+    res["load_average_end"] = os.getloadavg()
     from hcap.io import write_text_atomic
 
-    write_text_atomic(out, json.dumps(res, indent=1))
-    print(f"-> {out}")
+    write_text_atomic(out_path, json.dumps(res, indent=1))
+    print(f"-> {out_path}")
     return 0
 
 

@@ -234,8 +234,11 @@ def test_onnx_matches_native_predictor(small_model, tmp_path):
     assert det.metadata["box_convention"]["scale"] == pytest.approx(ts.convention.scale)
     # the model's detector is the one it was trained with (HOG), with the Haar fallback behind it
     assert ts.convention.kind == "dlib-hog" and ts.fallback_convention.kind == "opencv-haar"
-    assert isinstance(det.detector, FallbackFaceDetector) and det.detector.conv == ts.convention
-    assert det.detector.fallback.conv == ts.fallback_convention
+    assert isinstance(det.detector, DlibHogFaceDetector) and det.detector.conv == ts.convention
+    # the Haar fallback only when asked (it boxes textures as faces: test_landmark_tracking.py)
+    chained = LandmarkDetector(onnx_path, haar_fallback=True)
+    assert isinstance(chained.detector, FallbackFaceDetector) and chained.detector.conv == ts.convention
+    assert chained.detector.fallback.conv == ts.fallback_convention
 
 
 def test_float32_pool_geometry_rounds_as_onnxruntime():

@@ -39,6 +39,12 @@ def _detect_one(path: str, conv: BoxConvention) -> np.ndarray:
     gray = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
     if gray is None:
         return np.zeros((0, 4))
+    if conv.kind == "dlib-hog":
+        # one search at the convention's upsampling: the faces it misses take the fallback's box
+        # (the boxes the detection cache keys by the convention's parameters)
+        from hcap.face.face_detect import DlibHogFaceDetector
+
+        return DlibHogFaceDetector(conv, retry_upsample=False).detect(gray)
     return make_face_detector(conv).detect(gray)
 
 

@@ -44,6 +44,10 @@ FLIP_68 = np.array(
     + [45, 44, 43, 42, 47, 46, 39, 38, 37, 36, 41, 40]
     + [54, 53, 52, 51, 50, 49, 48, 59, 58, 57, 56, 55] + [64, 63, 62, 61, 60, 67, 66, 65])
 BATCH_CHUNK = 32
+# Faces in boxes narrower than this are fitted on an upscaled crop (LandmarkDetector.small_face_px):
+# measured on the LFPW test faces shrunk to 32 px between the outer eye corners (box ~70 px) in
+# docs/landmarks.md.
+SMALL_FIT_PX = 96.0
 
 
 # --------------------------------------------------------------------------- metrics
@@ -195,6 +199,11 @@ class LandmarkDetector:
             :func:`hcap.face.face_detect.make_face_detector`).
         flip_average: also run the cascade on the mirrored face and average the two (68-point
             models): twice the cost, lower error (the model was trained on mirrored faces too).
+        haar_fallback: where the HOG detector finds no face, try the model's fallback detector
+            (OpenCV's Haar cascade, boxes converted); off by default (false faces on textured
+            scenes); always used when dlib is missing.
+        small_face_px: boxes narrower than this are fitted on a bilinear upscale of the face to
+            this width (:meth:`_fit_upscaled`); 0 disables.
 
     Example:
         >>> import numpy as np
@@ -204,7 +213,8 @@ class LandmarkDetector:
         0
     """
 
-    def __init__(self, model: str | os.PathLike = "default", threads: int = 1, detector=None, flip_average: bool = False):
+    def __init__(self, model: str | os.PathLike = "default", threads: int = 1, detector=None, flip_average: bool = False,
+                 small_face_px: float = SMALL_FIT_PX, haar_fallback: bool = False):
         import onnxruntime as ort
 
         path = DEFAULT_MODEL if str(model) == "default" else Path(model)
@@ -229,10 +239,17 @@ class LandmarkDetector:
             self.session = ort.InferenceSession(os.fspath(path), opts, providers=["CPUExecutionProvider"])
         except Exception as exc:
             raise InputError(path, f"onnxruntime cannot load the model ({exc.__class__.__name__})") from None
-        self.detector = detector if detector is not None else make_face_detector(self.convention, self.fallback_convention)
+        # The Haar fallback runs only when asked (or when dlib is missing): it boxes textures of
+        # object scenes as faces (2 of the 3 Kinect object frames in shared; HOG with its
+        # upsampling pass finds none), and HOG's upsampling pass finds the small faces it used to.
+        from hcap.face.face_detect import dlib_available
+
+        fb = self.fallback_convention if (haar_fallback or not dlib_available()) else None
+        self.detector = detector if detector is not None else make_face_detector(self.convention, fb)
         if flip_average and self.n_points != 68:
             raise InputError(path, "flip_average needs a 68-point model (the iBUG mirror permutation)")
         self.flip_average = flip_average
+        self.small_face_px = float(small_face_px)
 
     # ----------------------------------------------------------------------------------------
     def detect_faces(self, image) -> np.ndarray:
@@ -297,11 +314,42 @@ class LandmarkDetector:
         """
         gray = to_gray_u8(image)
         b = check_boxes(boxes, gray.shape)
-        init_n = None
         if init is not None:
             init = np.asarray(init, np.float64).reshape(len(b), self.n_points, 2)
-            init_n = (init - b[:, None, :2]) / b[:, None, 2:4]
-        return self.run(gray[None], b, np.zeros(len(b), np.int64), init_n)
+        small = b[:, 2] < self.small_face_px
+        out = np.empty((len(b), self.n_points, 2), np.float32)
+        if (~small).any():
+            big = ~small
+            init_n = None if init is None else (init[big] - b[big, None, :2]) / b[big, None, 2:4]
+            out[big] = self.run(gray[None], b[big], np.zeros(int(big.sum()), np.int64), init_n)
+        for k in np.flatnonzero(small):
+            out[k] = self._fit_upscaled(gray, b[k], None if init is None else init[k])
+        return out
+
+    def _fit_upscaled(self, gray: np.ndarray, box: np.ndarray, init: np.ndarray | None) -> np.ndarray:
+        """One face whose box is narrower than ``small_face_px``: fitted on a bilinear upscale of its surroundings.
+
+        The cascade reads single pixels; on a face a few dozen pixels wide neighbouring pool
+        points read the same pixel, and an upscaled crop gives them interpolated values instead.
+        Pixel centres map as ``p' = (p - origin + 0.5) s - 0.5``.
+        """
+        import cv2
+
+        x, y, w, h = (float(v) for v in box)
+        hh, ww = gray.shape
+        x0, y0 = max(0, int(np.floor(x - w))), max(0, int(np.floor(y - h)))
+        x1, y1 = min(ww, int(np.ceil(x + 2 * w))), min(hh, int(np.ceil(y + 2 * h)))
+        s = self.small_face_px / w
+        crop = cv2.resize(gray[y0:y1, x0:x1], (max(1, round((x1 - x0) * s)), max(1, round((y1 - y0) * s))),
+                          interpolation=cv2.INTER_LINEAR)
+        sx, sy = crop.shape[1] / (x1 - x0), crop.shape[0] / (y1 - y0)
+        to_crop = lambda p: (p - [x0, y0] + 0.5) * [sx, sy] - 0.5  # noqa: E731
+        b2 = np.array([[*to_crop(np.array([x, y])), w * sx, h * sy]], np.float32)
+        init_n = None
+        if init is not None:
+            init_n = ((to_crop(init) - b2[:, :2]) / b2[:, 2:4])[None]
+        pts = self.run(crop[None], b2, np.zeros(1, np.int64), init_n)[0]
+        return ((pts + 0.5) / [sx, sy] - 0.5 + [x0, y0]).astype(np.float32)
 
     def detect(self, image) -> Faces:
         """Detect the faces of one image and fit their landmarks."""

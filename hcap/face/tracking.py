@@ -321,3 +321,30 @@ class LandmarkTracker:
         out = self._smoother(pts) if self.smoothing else pts
         score = float(max(0.0, 1.0 - res / self.max_residual))
         return TrackResult(out.astype(np.float32), pts, np.asarray(box, np.float32), score, False, "", redetected, res)
+
+
+def landmark_jitter(points: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    """Frame-to-frame jitter (P,) of a landmark track (T, L, 2) of 68-point shapes, as fractions of the inter-ocular distance.
+
+    For each consecutive pair of valid frames: the least-squares similarity taking frame t onto
+    frame t + 1 is removed (head motion), and the mean remaining point motion is divided by the
+    inter-ocular distance (outer eye corners, points 37 and 46) of frame t.  Its median is the
+    usual figure; a still, perfect track scores 0.
+
+    >>> rng = np.random.default_rng(0); base = rng.uniform(0, 100, (68, 2))
+    >>> moving = np.stack([base + [k, 0] for k in range(5)])     # pure translation
+    >>> float(landmark_jitter(moving).max()) < 1e-12
+    True
+    """
+    pts = np.asarray(points, np.float64)
+    ok = np.all(np.isfinite(pts), axis=(1, 2)) if valid is None else np.asarray(valid, bool)
+    out = []
+    for t in range(len(pts) - 1):
+        if not (ok[t] and ok[t + 1]):
+            continue
+        a, b = pts[t], pts[t + 1]
+        s = similarity_to(a, b)
+        moved = apply_similarity(s, a - a.mean(0))
+        iod = float(np.linalg.norm(a[36] - a[45]))
+        out.append(float(np.linalg.norm(b - moved, axis=1).mean()) / max(iod, 1e-9))
+    return np.asarray(out)
