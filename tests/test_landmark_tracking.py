@@ -69,12 +69,24 @@ def test_tracker_hint_accepts_the_right_place_and_rejects_a_wrong_one(detector, 
     assert np.linalg.norm(r.points.mean(0) - first.raw_points.mean(0)) < 5
     r2 = tracker.update(video_frames[2], hint=good)
     assert not r2.lost and not r2.redetected
-    far = good + np.array([good[2] * 1.5, 0, 0, 0], np.float32)
-    far[0] = min(far[0], video_frames[0].shape[1] - far[2] - 1)
+    far = np.array([2.0, 2.0, 0.6 * good[2], 0.6 * good[3]], np.float32)   # top-left corner, smaller
     r3 = tracker.update(video_frames[3], hint=far)
-    assert r3.lost and r3.reason == "away from the hint"
-    # without a hint and without the whole-image search, a lost face stays lost
-    assert tracker.update(np.zeros_like(video_frames[4])).reason == "no face found"
+    # the real face is not where the hint says: never returned (capture then tries the hint box itself)
+    assert r3.redetected
+    assert r3.lost or np.linalg.norm(r3.raw_points.mean(0) - first.raw_points.mean(0)) > good[2] / 2
+    _, res = tracker.check(first.raw_points, cv2.cvtColor(video_frames[0], cv2.COLOR_BGR2GRAY),
+                           np.array([[far[0], far[1]], [far[0] + far[2], far[1] + far[3]]]))
+    assert _ == "away from the hint"
+    # a resumed tracker goes on exactly as the running one
+    again = LandmarkTracker(detector, max_residual=0.25, min_contrast=8.0, detect_without_hint=False, smoothing=False)
+    tracker.reset()
+    tracker.update(video_frames[1], hint=good)
+    again.set_state(tracker.state())
+    np.testing.assert_array_equal(again.update(video_frames[2]).raw_points, tracker.update(video_frames[2]).raw_points)
+    # a tracked face on a blank frame is lost for its contrast; then, without a hint and without
+    # the whole-image search, it stays lost
+    assert tracker.update(np.zeros_like(video_frames[4])).reason == "low contrast"
+    assert tracker.update(video_frames[4]).reason == "no face found"
 
 
 def test_small_faces_are_found_with_the_upsampling_pass(detector, shared_data):

@@ -195,6 +195,23 @@ class LandmarkTracker:
         self._since_detect = 0
         self._smoother.reset()
 
+    def state(self) -> dict:
+        """What a resumed run needs (npz-friendly arrays): the last raw shape (L, 2) and the
+        tracking box convention ``[offset_x, offset_y, scale]``, NaN where there is none."""
+        n = self.detector.n_points
+        conv = np.full(3, np.nan) if self._conv is None else np.array([*self._conv.offset, self._conv.scale])
+        return {"points": np.full((n, 2), np.nan) if self._points is None else np.asarray(self._points, np.float64),
+                "track_conv": conv, "since_detect": np.array(self._since_detect)}
+
+    def set_state(self, state: dict) -> None:
+        """Resume from :meth:`state` (the smoother restarts)."""
+        pts, conv = np.asarray(state["points"], np.float64), np.asarray(state["track_conv"], np.float64)
+        self._points = pts if np.all(np.isfinite(pts)) else None
+        self._conv = BoxConvention(offset=(float(conv[0]), float(conv[1])), scale=float(conv[2])) \
+            if np.all(np.isfinite(conv)) else None
+        self._since_detect = int(state.get("since_detect", 0))
+        self._smoother.reset()
+
     # ------------------------------------------------------------------------------- pieces
     def tracking_box(self, points: np.ndarray) -> np.ndarray:
         """The box (4,) float32 the cascade tracks ``points`` in."""
