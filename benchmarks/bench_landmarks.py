@@ -277,6 +277,47 @@ MEDIAPIPE_68 = [127, 234, 93, 132, 58, 172, 136, 150, 152, 377, 365, 397, 288, 3
                 78, 82, 13, 312, 308, 317, 14, 87]
 
 
+# MediaPipe 0.10.14 needs protobuf < 5 and onnx >= 6.31: it runs in its own interpreter
+# (HCAP_MEDIAPIPE_PYTHON, default build/mp_venv/bin/python: `python3.11 -m venv build/mp_venv &&
+# build/mp_venv/bin/pip install mediapipe==0.10.14`), which writes its points to an npz.
+MEDIAPIPE_SCRIPT = """
+import sys, time, cv2, numpy as np, mediapipe as mp
+video, n, out, idx = sys.argv[1], int(sys.argv[2]), sys.argv[3], [int(v) for v in sys.argv[4].split(",")]
+cap = cv2.VideoCapture(video)
+mesh = mp.solutions.face_mesh.FaceMesh(static_image_mode=False, max_num_faces=1, refine_landmarks=False)
+pts = np.full((n, len(idx), 2), np.nan); spent = 0.0
+for k in range(n):
+    ok, img = cap.read()
+    if not ok:
+        break
+    t = time.perf_counter()
+    res = mesh.process(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+    spent += time.perf_counter() - t
+    if res.multi_face_landmarks:
+        lm = res.multi_face_landmarks[0].landmark
+        h, w = img.shape[:2]
+        pts[k] = [[lm[i].x * w, lm[i].y * h] for i in idx]
+np.savez(out, points=pts, seconds=spent, version=mp.__version__)
+"""
+
+
+def mediapipe_python() -> str | None:
+    p = os.environ.get("HCAP_MEDIAPIPE_PYTHON", str(BUILD.parent / "mp_venv" / "bin" / "python"))
+    return p if Path(p).is_file() else None
+
+
+def run_mediapipe(python: str, video: Path, n: int) -> dict:
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "mp.npz"
+        subprocess.run([python, "-c", MEDIAPIPE_SCRIPT, os.fspath(video), str(n), os.fspath(out),
+                        ",".join(map(str, MEDIAPIPE_68))], check=True, capture_output=True)
+        with np.load(out, allow_pickle=False) as z:
+            return _track_summary(z["points"], float(z["seconds"]), {"mediapipe": str(z["version"])})
+
+
 def read_video(path: Path, n: int) -> list[np.ndarray]:
     import cv2
 
@@ -350,22 +391,8 @@ def bench_video(model: str, video: Path, n_jitter: int = 1200) -> dict:
                 sp = pred(g, r)
                 pts[k] = [[sp.part(i).x, sp.part(i).y] for i in range(68)]
         out["dlib (HOG + shipped model each frame)"] = _track_summary(pts, time.perf_counter() - t0)
-    if importlib.util.find_spec("mediapipe") is not None:
-        import cv2
-        import mediapipe as mp
-
-        mesh = mp.solutions.face_mesh.FaceMesh(static_image_mode=False, max_num_faces=1, refine_landmarks=False)
-        pts = np.full((len(sub), 68, 2), np.nan)
-        t0 = time.perf_counter()
-        for k, img in enumerate(sub):
-            res = mesh.process(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
-            if res.multi_face_landmarks:
-                lm = res.multi_face_landmarks[0].landmark
-                h, w = img.shape[:2]
-                pts[k] = [[lm[i].x * w, lm[i].y * h] for i in MEDIAPIPE_68]
-        out["MediaPipe Face Mesh (video mode, 68 of 468)"] = _track_summary(pts, time.perf_counter() - t0,
-                                                                             {"mediapipe": mp.__version__})
-        mesh.close()
+    if args_mp_python := mediapipe_python():
+        out["MediaPipe Face Mesh (video mode, 68 of 468)"] = run_mediapipe(args_mp_python, video, len(sub))
     return out
 
 

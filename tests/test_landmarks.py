@@ -134,7 +134,7 @@ def test_convert_box_maps_haar_boxes_onto_hog_boxes(shared_data):
 
 
 def test_fallback_detector_takes_over_where_hog_finds_nothing(shared_data, monkeypatch):
-    """A face too small for HOG (no upsampling: faces below ~80 px) is found by the Haar fallback, boxed in HOG's convention."""
+    """A face HOG does not find (here: no upsampling, faces below ~80 px) is found by the Haar fallback, boxed in HOG's convention."""
     import hcap.face.face_detect as fd
 
     haar_conv = dataclasses_replace(BoxConvention(), offset=(-0.004, -0.149), scale=1.188)
@@ -143,9 +143,12 @@ def test_fallback_detector_takes_over_where_hog_finds_nothing(shared_data, monke
     gray = cv2.imread(str(a.image), cv2.IMREAD_GRAYSCALE)
     small = cv2.resize(gray, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA)
     pts = a.points * 0.25
-    assert len(DlibHogFaceDetector(hog_conv).detect(small)) == 0
+    assert len(DlibHogFaceDetector(hog_conv, retry_upsample=False).detect(small)) == 0
+    # (with its upsampling pass HOG finds this face itself: test_landmark_tracking.py)
+    assert len(DlibHogFaceDetector(hog_conv).detect(small)) == 1
     det = make_face_detector(hog_conv, haar_conv)
     assert isinstance(det, FallbackFaceDetector)
+    det.primary.retry_upsample = False        # the case of a face HOG does not find
     boxes = det.detect(small)
     raw = HaarFaceDetector(haar_conv).detect(small)
     assert len(boxes) == len(raw) >= 1

@@ -107,7 +107,7 @@ class BoxesConfig:
 class LandmarksConfig:
     """``configs/landmarks.toml``: which cascade (``regressor``), the parameters of each, and the boxes."""
 
-    regressor: str = "ert"
+    regressor: str = "lbf"
     lbf: LBFConfig = dataclasses.field(default_factory=LBFConfig)
     ert: ERTConfig = dataclasses.field(default_factory=ERTConfig)
     boxes: BoxesConfig = dataclasses.field(default_factory=BoxesConfig)

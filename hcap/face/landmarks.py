@@ -44,10 +44,10 @@ FLIP_68 = np.array(
     + [45, 44, 43, 42, 47, 46, 39, 38, 37, 36, 41, 40]
     + [54, 53, 52, 51, 50, 49, 48, 59, 58, 57, 56, 55] + [64, 63, 62, 61, 60, 67, 66, 65])
 BATCH_CHUNK = 32
-# Faces in boxes narrower than this are fitted on an upscaled crop (LandmarkDetector.small_face_px):
-# measured on the LFPW test faces shrunk to 32 px between the outer eye corners (box ~70 px) in
-# docs/landmarks.md.
-SMALL_FIT_PX = 96.0
+# Faces in boxes narrower than this are fitted on an upscaled crop (LandmarkDetector.small_face_px).
+# Off (0) by default: measured on 80 LFPW test faces shrunk to 32 / 20 px between the outer eye
+# corners, upscaling to 96 px gave 8.62 / 5.60 % NME against 8.94 / 5.44 % without: no clear gain.
+SMALL_FIT_PX = 0.0
 
 
 # --------------------------------------------------------------------------- metrics

@@ -118,7 +118,7 @@ class ShapeSmoother:
     the face size for the non-rigid part, so the settings do not depend on the face's size.
     """
 
-    def __init__(self, mean_shape: np.ndarray, rigid=(0.08, 0.4), local=(0.03, 0.6)):
+    def __init__(self, mean_shape: np.ndarray, rigid=(0.08, 0.4), local=(0.03, 0.05)):
         self.mean_c = np.asarray(mean_shape, np.float64) - np.asarray(mean_shape, np.float64).mean(0)
         self.size = float(np.sqrt((self.mean_c ** 2).sum(1).mean()))
         self.rigid = OneEuroFilter(*rigid)
@@ -167,13 +167,16 @@ class LandmarkTracker:
         smoothing: One Euro smoothing of the output (:class:`ShapeSmoother`); the cascade still
             starts from the raw shape.  ``hcap landmarks track``: on; capture: off.
         smooth_rigid, smooth_local: (min_cutoff, beta) of the two filters, cycles a frame.
-            Defaults measured on the real talking-face video (docs/landmarks.md).
+            Measured offline on the raw track of the real talking-face video's first 1200 frames
+            (jitter / median lag behind the raw points, % of the eye distance): local (0.03, 0.6)
+            0.62 / 0.74, (0.03, 0.05) 0.33 / 1.19, (0.05, 0.0) 0.34 / 1.21; raw 1.22.  The
+            default trades jitter for lag at ~1 % of the eye distance.
     """
 
     def __init__(self, detector, max_residual: float = 0.45, min_contrast: float = 0.0, hint_max_offset: float = 0.35,
                  hint_max_scale: float = 1.4, redetect_every: int = 0, roi_search: float = 3.0, roi_face_px: float = 96.0,
                  detect_without_hint: bool = True, track_box: str = "detection", smoothing: bool = True,
-                 smooth_rigid: tuple = (0.08, 0.4), smooth_local: tuple = (0.03, 0.6)):
+                 smooth_rigid: tuple = (0.08, 0.4), smooth_local: tuple = (0.03, 0.05)):
         if track_box not in ("detection", "model"):
             raise ValueError(f"track_box must be 'detection' or 'model', not {track_box!r}")
         self.detector = detector
