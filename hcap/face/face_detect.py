@@ -75,6 +75,11 @@ class BoxConvention:
 # 20 px between the outer eye corners has a HOG box of ~45 px; one doubling finds boxes from ~40 px.
 SMALL_FACE_PX = 36.0
 
+# The upsampled search also runs when every face found is narrower than this: HOG's 80 px window at
+# its limit places boxes worse than the doubled image does (100 LFPW test faces shrunk to 32 px
+# between the outer eye corners: NME 8.41 % -> 5.02 %; at 45 px 5.02 -> 5.07 %, within noise).
+RETRY_BELOW_PX = 100.0
+
 HOG_CONVENTION = BoxConvention(detector=DLIB_HOG, scale_factor=0.0, min_neighbors=0, min_size=40)
 
 
@@ -255,11 +260,13 @@ class DlibHogFaceDetector:
     """
 
     def __init__(self, conv: BoxConvention | None = None, retry_upsample: bool = True,
-                 max_upsample_pixels: int = 4 * 1280 * 720, min_size: float | None = None):
+                 max_upsample_pixels: int = 4 * 1280 * 720, min_size: float | None = None,
+                 retry_below_px: float = RETRY_BELOW_PX):
         import dlib  # noqa: F401  - fail early when dlib is missing
 
         self.conv = conv or HOG_CONVENTION
         self.retry_upsample = retry_upsample
+        self.retry_below_px = float(retry_below_px)
         self.max_upsample_pixels = max_upsample_pixels
         # with the upsampling retry, boxes down to SMALL_FACE_PX (20 px between the eyes) are kept
         self.min_size = float(min_size if min_size is not None else (SMALL_FACE_PX if retry_upsample else self.conv.min_size))
@@ -281,8 +288,11 @@ class DlibHogFaceDetector:
         img = np.ascontiguousarray(gray)
         up = int(self.conv.upsample)
         rects, scores, _ = _hog().run(img, up, 0.0)
-        if not len(rects) and self.retry_upsample and gray.size * 4 ** (up + 1) <= self.max_upsample_pixels:
-            rects, scores, _ = _hog().run(img, up + 1, 0.0)
+        near_limit = all(r.width() < self.retry_below_px * 2 ** up for r in rects)   # (also: nothing found)
+        if near_limit and self.retry_upsample and gray.size * 4 ** (up + 1) <= self.max_upsample_pixels:
+            more, more_scores, _ = _hog().run(img, up + 1, 0.0)
+            if len(more):
+                rects, scores = more, more_scores
         boxes = np.array([[r.left(), r.top(), r.right() - r.left() + 1, r.bottom() - r.top() + 1] for r in rects],
                          dtype=np.float64).reshape(-1, 4)
         scores = np.asarray(scores, np.float64).reshape(-1)
