@@ -355,13 +355,15 @@ def bench_video(model: str, video: Path, n_jitter: int = 1200) -> dict:
     for name, smooth in (("hcap tracker", True), ("hcap tracker, raw", False)):
         tracker = LandmarkTracker(det, smoothing=smooth)
         pts = np.full((len(frames), 68, 2), np.nan)
-        t0, redetect = time.perf_counter(), 0
+        t0, c0, redetect = time.perf_counter(), time.process_time(), 0
         for k, img in enumerate(frames):
             r = tracker.update(img)
             redetect += r.redetected
             if not r.lost:
                 pts[k] = r.points
-        out[name] = _track_summary(pts, time.perf_counter() - t0, {"redetections": int(redetect)})
+        cpu = time.process_time() - c0
+        out[name] = _track_summary(pts, time.perf_counter() - t0, {"redetections": int(redetect),
+                                                                   "cpu_ms_per_frame": 1000 * cpu / len(frames)})
     # the whole video, streamed: the share of frames with a tracked face
     tracker, cap = LandmarkTracker(det), cv2.VideoCapture(os.fspath(video))
     n, tracked, t_track = 0, 0, 0.0
@@ -445,7 +447,7 @@ def main() -> int:
         for k, v in res["video"].items():
             if isinstance(v, dict):
                 print(f"video {k}: tracked {100 * v['tracked_share']:.1f} %, jitter {v['jitter_median_interocular_pct']:.3f} %, "
-                      f"{v['ms_per_frame']:.2f} ms/frame")
+                      f"{v['ms_per_frame']:.2f} ms/frame wall" + (f", {v['cpu_ms_per_frame']:.2f} CPU" if "cpu_ms_per_frame" in v else ""))
     res["load_average_end"] = os.getloadavg()
     from hcap.io import write_text_atomic
 

@@ -15,6 +15,8 @@ _EXPORTS = {
     "fit": "hcap.face.fitting",
     # landmarks (hcap.face.landmarks)
     "LandmarkDetector": "hcap.face.landmarks",
+    # tracking (hcap.face.tracking)
+    "LandmarkTracker": "hcap.face.tracking",
 }
 
 
