@@ -68,12 +68,12 @@ def main() -> None:
 
     torch.set_num_threads(1)
     import hcap.body.energies as new_energies
-    import hcap.body.tracking as new_tracking
+    import hcap.body.track as new_tracking
     from hcap._shared import shared_data_dir
     from hcap.body.depth import SegmentWorker, segment_take
     from hcap.body.model import SkinnedBody
     from hcap.body.prior import PosePrior
-    from hcap.body.synth import SynthConfig, synthesize
+    from hcap.synthetic.depth import SynthConfig, synthesize
     from hcap.camera import Camera
 
     old_tracking, old_energies = _old_modules(args.old_root)

@@ -5,7 +5,7 @@ preprocessing should cost a few ms.  This benchmark times, frame by frame and in
 the current :func:`hcap.body.depth.segment_person` and a frozen copy of the implementation it replaced
 (``old_segment_person`` below, commit c0dc6df: full-image numpy passes per part), on
 
-- synthetic 320x240 renders of a held-out CMU clip (``hcap.body.synth``; the floor found on the first frame
+- synthetic 320x240 renders of a held-out CMU clip (``hcap.synthetic.depth``; the floor found on the first frame
   and then held, as the tracker and the capture do), with the tracker's config (``normals=False``) and the
   default config (``normals=True``, what ``hcap capture`` currently calls);
 - the real frames in ``../shared/data/depth`` (Kinect v1 640x480, RealSense D415 640x360; floor searched).
@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hcap.body.depth import (CAMERA_UP, BackgroundModel, DepthConfig, FloorPlane, NoPersonError, PersonSegment,
+from hcap.body.depth import (CAMERA_UP, DepthConfig, FloorPlane, NoPersonError, PersonSegment,
                              fit_floor_plane)
 from hcap.camera import Camera
 from hcap.errors import InputError
@@ -300,7 +300,7 @@ def old_head_center(points: np.ndarray, pixels: np.ndarray, up: np.ndarray, imag
 
 
 def old_segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None = None,
-                   floor: FloorPlane | None = None, background: BackgroundModel | None = None,
+                   floor: FloorPlane | None = None,
                    source: str | os.PathLike = "<depth>") -> PersonSegment:
     """Cut one raw depth frame (H, W) uint16 down to the person; see the module docstring.
 
@@ -308,7 +308,6 @@ def old_segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | No
         raw: (H, W) uint16 depth units (``config.scale_m`` metres each), 0 = no reading.
         camera: the depth camera's intrinsics at this image size.
         floor: a floor found earlier (a static camera); searched for when None and ``config.floor``.
-        background: the empty scene's depth, when recorded.
         source: the file name for error messages.
 
     Raises:
@@ -326,8 +325,6 @@ def old_segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | No
     fg = valid.copy()
     if floor is not None:
         fg &= (P.reshape(-1, 3) @ floor.normal + floor.offset).reshape(depth.shape) > cfg.floor_clearance_m
-    if background is not None:
-        fg &= background.foreground(depth)
     up = floor.normal if floor is not None else CAMERA_UP
     bridge = max(1, int(round(cfg.bridge_px * camera.size[0] / 640)))
     labels, n = old_depth_components(depth, fg, cfg.jump_rel, bridge, cfg.bridge_jump_rel)
@@ -459,7 +456,7 @@ def main() -> None:
 
     cv2.setNumThreads(1)
     from hcap._shared import REPO_ROOT, shared_data_dir
-    from hcap.body.synth import SynthConfig, synthesize
+    from hcap.synthetic.depth import SynthConfig, synthesize
 
     data = shared_data_dir()
     with tempfile.TemporaryDirectory() as tmp:

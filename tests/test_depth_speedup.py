@@ -2,7 +2,7 @@
 
 The reference is the frozen copy of the earlier ``segment_person`` kept in ``benchmarks/bench_depth.py``
 (the benchmark times the two side by side).  Compared on the real frames in ``../shared/data/depth``
-and on synthetic renders (``hcap.body.synth``): masks equal or IoU >= 0.995, the head centre within
+and on synthetic renders (``hcap.synthetic.depth``): masks equal or IoU >= 0.995, the head centre within
 1 mm, points, normals, contour and size identical where the masks agree.
 """
 
@@ -17,7 +17,6 @@ import pytest
 
 from hcap._shared import REPO_ROOT
 from hcap.body.depth import (
-    BackgroundModel,
     DepthConfig,
     NoPersonError,
     _depth_components,
@@ -110,7 +109,7 @@ def test_real_frames_without_person_same_error(shared_data):
 def synth_frames(tmp_path_factory, shared_data):
     """``synth_frames(size)`` -> (camera, raw frames): renders of a held-out CMU clip (noise, holes, floor
     and wall): 24 at 320x240 (the tracker's size), 8 at 640x480; rendered once per size."""
-    from hcap.body.synth import SynthConfig, synthesize
+    from hcap.synthetic.depth import SynthConfig, synthesize
 
     bvh = shared_data("mocap/cmu_3dsmax/bvh11_131_03.bvh")
     cache = {}
@@ -142,12 +141,10 @@ def test_synthetic_frames_same_segmentation(synth_frames, size, normals):
 
 def test_synthetic_frames_other_configs_same_segmentation(synth_frames):
     cam, raws = synth_frames((320, 240))
-    bg = BackgroundModel().fit([np.full(raws[0].shape, 4.0, np.float32)])
-    for cfg, background in ((DepthConfig(floor=False), None), (DepthConfig(select="largest"), None),
-                            (DepthConfig(bridge_px=0), None), (DepthConfig(), bg)):
+    for cfg in (DepthConfig(floor=False), DepthConfig(select="largest"), DepthConfig(bridge_px=0)):
         for raw in raws[::6]:
-            old, err_old = _run(REF.old_segment_person, raw, cam, cfg, background=background)
-            new, err_new = _run(segment_person, raw, cam, cfg, background=background)
+            old, err_old = _run(REF.old_segment_person, raw, cam, cfg)
+            new, err_new = _run(segment_person, raw, cam, cfg)
             assert err_new == err_old
             if old is not None:
                 _assert_same(old, new)
