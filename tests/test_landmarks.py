@@ -400,7 +400,7 @@ def default_detector():
 
 
 def test_tracker_follows_a_shifted_face_without_redetecting(default_detector, shared_data):
-    from hcap.face.landmarks import LandmarkTracker
+    from hcap.face.tracking import LandmarkTracker
 
     detector = default_detector
 

@@ -29,9 +29,9 @@ log = logging.getLogger("hcap.train")
 
 @dataclasses.dataclass
 class LBFConfig:
-    """The ``[lbf]`` table of ``configs/lbf.toml``: LBFRegressor parameters (see its docstring).
+    """The ``[lbf]`` table of ``configs/landmarks.toml``: LBFRegressor parameters (see its docstring).
 
-    Defaults = the shipped default model's configuration (``configs/lbf.toml``, reasons there;
+    Defaults = the shipped default model's configuration (``configs/landmarks.toml``, reasons there;
     ``annotation_offset_x`` is a property of the 300-W annotations: set 0 for other data unless
     measured, see :class:`training.lbf.LBFRegressor`).
     """
@@ -89,7 +89,7 @@ class ERTConfig:
 
 @dataclasses.dataclass
 class BoxesConfig:
-    """The ``[boxes]`` table of ``configs/lbf.toml``: the face detector the model is trained for.
+    """The ``[boxes]`` table of ``configs/landmarks.toml``: the face detector the model is trained for.
 
     ``detector``: ``"dlib-hog"`` (dlib's HOG frontal-face detector, in the ``dlib-bin`` wheel) or
     ``"opencv-haar"`` (OpenCV's Haar cascade, inside opencv-python).  HOG is the default: measured

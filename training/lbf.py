@@ -306,7 +306,7 @@ class LBFRegressor:
             it, mirrored points are placed at ``W - 1 - x + 2c`` (the annotators' convention
             applied to the mirrored image).  Measure it as minus the mean horizontal residual
             that a fit with 0 leaves on its training faces (``horizontal_bias_px_`` after
-            ``fit``; the 300-W crops here: +1.06 px, see configs/lbf.toml).
+            ``fit``; the 300-W crops here: +1.06 px, see configs/landmarks.toml).
         jitter_scale, jitter_shift, jitter_rotation_deg: random similarity applied to the extra
             initial shapes, so the cascade learns to recover from detector box noise.
         subsample: fraction of the training samples each tree sees (forest diversity).

@@ -3,8 +3,8 @@
 :class:`LandmarkDetector` loads an ONNX cascade (``"default"`` is the shipped 68-point iBUG model,
 ``hcap/assets/landmarks68.onnx``), detects faces with the detector the model was trained with
 (its box convention is in the model's metadata) and returns 0-based pixel landmarks.
-:class:`hcap.face.tracking.LandmarkTracker` (also importable from here) follows one face through
-a video.  The metric functions (:func:`nme`, :func:`ced`,
+:class:`hcap.face.tracking.LandmarkTracker` (``hcap.face.LandmarkTracker``) follows one face
+through a video.  The metric functions (:func:`nme`, :func:`ced`,
 :func:`auc`) follow the 300-W protocol.
 
 Example:
@@ -485,10 +485,3 @@ def read_landmarks_output(path: str | os.PathLike) -> list[LandmarkEntry] | None
         raise InputError(p, "no face in any image")
     return out
 
-def __getattr__(name: str):
-    # The tracker lives in hcap.face.tracking (it builds on this module); importable from here too.
-    if name in ("LandmarkTracker", "TrackResult"):
-        from hcap.face import tracking
-
-        return getattr(tracking, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -296,13 +296,21 @@ class LandmarkTracker:
         raise ValueError(f"hint must be a box (4,) or points (K, 2), got {h.shape}")
 
     # ------------------------------------------------------------------------------- per frame
-    def update(self, image, hint=None) -> TrackResult:
-        """Track one frame; ``hint``: where the face should be, a box (4,) or points (K, 2), or None."""
+    def update(self, image, hint=None, frame: int | None = None) -> TrackResult:
+        """Track one frame; ``hint``: where the face should be, a box (4,) or points (K, 2), or None.
+
+        ``frame``: the frame's index; with it the periodic re-detection runs on frames
+        ``frame % redetect_every == 0`` (capture's schedule), without it every ``redetect_every``
+        frames since the last detection.
+        """
         from hcap.face.landmarks import to_gray_u8
 
         gray = to_gray_u8(image)
         hint_pts, hint_box = self._hint(hint)
-        periodic = self.redetect_every > 0 and self._since_detect >= self.redetect_every
+        if frame is not None:
+            periodic = self.redetect_every > 0 and frame % self.redetect_every == 0
+        else:
+            periodic = self.redetect_every > 0 and self._since_detect >= self.redetect_every
         reason, res, box, pts = "no face found", float("nan"), None, None
         if self._points is not None and not periodic:
             box = self.tracking_box(self._points)
