@@ -110,6 +110,30 @@ def model_conv(model, key: str = "box_convention"):
     return BoxConvention.from_dict(d) if d else None
 
 
+def remeasure(path: Path, test_dir: Path, work: Path) -> int:
+    """Rewrite the ``test_set`` figures of the exported model ``path`` from a new evaluation (the graph unchanged)."""
+    import onnx
+
+    from hcap.cli.landmarks import evaluate
+    from hcap.io import write_bytes_atomic, write_text_atomic
+
+    result = evaluate(test_dir, path)
+    m = onnx.load(str(path))
+    props = {p.key: p.value for p in m.metadata_props}
+    meta = json.loads(props["hcap_lbf"])
+    meta["test_set"] = {"name": "faces68/test (300-W LFPW test)",
+                        **{k: result[k] for k in ("nme_interpupil", "nme_interocular", "auc_08", "failure_08", "failure_10",
+                                                  "faces", "detected", "ms_per_face")}}
+    for p in m.metadata_props:
+        if p.key == "hcap_lbf":
+            p.value = json.dumps(meta)
+    write_bytes_atomic(path, m.SerializeToString())
+    write_text_atomic(work / "eval_remeasured.json", json.dumps(result, indent=1))
+    log.info("%s: test NME inter-pupil %.3f %%, detected %d of %d (metadata rewritten)", path, result["nme_interpupil"],
+             result["detected"], result["faces"])
+    return 0
+
+
 def main() -> int:
     from export.onnx_cascade import export_onnx
     from hcap._shared import shared_data_dir
@@ -125,11 +149,16 @@ def main() -> int:
     ap.add_argument("--config", default=str(ROOT / "configs" / "landmarks.toml"))
     ap.add_argument("--regressor", choices=["ert", "lbf"], default=None, help="override the config's regressor")
     ap.add_argument("--retrain", action="store_true", help="fit even when a matching model is in --work")
+    ap.add_argument("--remeasure", action="store_true",
+                    help="no training: re-evaluate the model at --out with the current runtime (detector) and "
+                         "rewrite the test figures in its metadata")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     data = shared_data_dir() / "faces68"
+    if args.remeasure:
+        return remeasure(Path(args.out), data / "test", work)
 
     t0 = time.perf_counter()
     cfg = load_config(LandmarksConfig, args.config, regressor=args.regressor)
