@@ -76,9 +76,10 @@ class BoxConvention:
 SMALL_FACE_PX = 36.0
 
 # The upsampled search also runs when every face found is narrower than this: HOG's 80 px window at
-# its limit places boxes worse than the doubled image does (100 LFPW test faces shrunk to 32 px
-# between the outer eye corners: NME 8.41 % -> 5.02 %; at 45 px 5.02 -> 5.07 %, within noise).
-RETRY_BELOW_PX = 100.0
+# its limit places boxes worse than the doubled image does (LFPW test faces shrunk to 32 px between
+# the outer eye corners, boxes ~73 px: NME 8.41 % -> 5.02 % on 100 faces with a 100 px rule).  90 px
+# leaves faces scaled to 96 px (capture's ROI search) to one pass.
+RETRY_BELOW_PX = 90.0
 
 HOG_CONVENTION = BoxConvention(detector=DLIB_HOG, scale_factor=0.0, min_neighbors=0, min_size=40)
 
