@@ -183,20 +183,21 @@ def test_a_resumed_capture_gives_the_uninterrupted_result(tmp_path):
             assert np.array_equal(np.asarray(res.params[k]), v, equal_nan=v.dtype.kind == "f"), k
 
 
-def test_depth_prefetch_gives_the_same_fits(session, captured, tmp_path):
-    assert CaptureConfig().prefetch_depth            # the captured fixture ran with it
-    res = capture(session, tmp_path / "out", CaptureConfig(overlays=False, prefetch_depth=False), resume=False,
-                  progress=False, max_frames=12)
-    ref = captured[1].params
-    # the per-frame fits (the smoothed take differs at its end: 12 frames against the whole take)
-    assert np.array_equal(res.params["q_depth_body_per_frame"], ref["q_depth_body_per_frame"][:12])
+def test_depth_prefetch_gives_the_same_fits(session, tmp_path):
+    assert CaptureConfig().prefetch_depth
+    # the first pass's per-frame fits (realtime: capture reports them), the depth segmented in the
+    # worker process or in turn
+    res = {prefetch: capture(session, tmp_path / f"out{prefetch}", CaptureConfig(overlays=False, prefetch_depth=prefetch,
+                                                                             realtime=True),
+                             resume=False, progress=False, max_frames=12) for prefetch in (True, False)}
+    assert np.array_equal(res[False].params["q_depth_body_per_frame"], res[True].params["q_depth_body_per_frame"])
 
 
 def test_scaled_roi_search_finds_the_same_faces_and_boxes_that_fit_as_well(shared_data):
     """Re-detection searches a copy of the ROI scaled to the default face size (96 px): on real faces
     (300-W test) it finds the faces the full-resolution search finds, with boxes the landmarks fit
     from as well."""
-    from hcap.capture import boxes_in_roi
+    from hcap.capture import head_guided_tracker
     from hcap.face.landmarks import LandmarkDetector
     from training.data import read_dataset
 
@@ -207,7 +208,7 @@ def test_scaled_roi_search_finds_the_same_faces_and_boxes_that_fit_as_well(share
         img = cv2.imread(str(a.image), cv2.IMREAD_GRAYSCALE)
         roi = det.box_from_points(a.points).astype(np.float32)
         widths.append(roi[2])
-        boxes = {px: boxes_in_roi(det, img, roi, LandmarkTrackConfig(roi_face_px=px)) for px in found}
+        boxes = {px: head_guided_tracker(det, LandmarkTrackConfig(roi_face_px=px)).boxes_in_roi(img, roi) for px in found}
         iod = np.linalg.norm(a.points[36:42].mean(0) - a.points[42:48].mean(0))
         for px, b in boxes.items():
             found[px] += bool(b)

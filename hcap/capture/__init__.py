@@ -27,11 +27,11 @@ are cheap and are redone.
 
 from hcap.capture.config import CaptureConfig, LandmarkTrackConfig
 from hcap.capture.frame_pass import FRAME_STAGES
-from hcap.capture.landmarks import HeadGuidedLandmarks, boxes_in_roi
+from hcap.capture.landmarks import head_guided_tracker
 from hcap.capture.pipeline import CaptureResult, capture
 from hcap.capture.state import STATE_KEYS, STATE_VERSION, read_states, state_path
 from hcap.capture.streams import KnownClock, face_frame_index, fit_rig_to_images
 
-__all__ = ["CaptureConfig", "LandmarkTrackConfig", "FRAME_STAGES", "HeadGuidedLandmarks", "boxes_in_roi",
+__all__ = ["CaptureConfig", "LandmarkTrackConfig", "FRAME_STAGES", "head_guided_tracker",
            "CaptureResult", "capture", "STATE_KEYS", "STATE_VERSION", "read_states", "state_path", "KnownClock",
            "face_frame_index", "fit_rig_to_images"]

@@ -13,11 +13,11 @@ from tqdm import tqdm
 
 from hcap.body.depth import FloorPlane, face_translation_prior, previous_person, segment_take
 from hcap.camera import Camera, Rig
-from hcap.capture.landmarks import HeadGuidedLandmarks
 from hcap.capture.state import state_path
 from hcap.io.frames import FaceFrames
 from hcap.capture.timing import StageTimer
 from hcap.face.landmarks import to_gray_u8
+from hcap.face.tracking import LandmarkTracker
 from hcap.io import save_npz_atomic
 from hcap.merge import FACE_TO_HEAD, global_rotations
 
@@ -87,7 +87,7 @@ def depth_frames_of(depth_src, cam_d: Camera, depth_config, states: list[dict], 
 
 
 def frame_pass(out: Path, body, body_seq, depth_frames, floor, faces: FaceFrames, f_idx: np.ndarray,
-               head: HeadInColor, marks: HeadGuidedLandmarks, states: list[dict], n: int, timer: StageTimer,
+               head: HeadInColor, marks: LandmarkTracker, states: list[dict], n: int, timer: StageTimer,
                progress: bool) -> list[dict]:
     """Pass 1 from frame ``len(states)`` to ``n``: each frame's state appended to ``states`` and
     written to ``OUT/.state`` as it finishes.  Returns ``states``."""
@@ -110,11 +110,12 @@ def frame_pass(out: Path, body, body_seq, depth_frames, floor, faces: FaceFrames
             pts, lm_ok, redetected = None, False, False
             with timer("landmarks"):
                 if img is not None:
-                    pts, lm_ok, redetected = marks.step(to_gray_u8(img), expected, k)
+                    r = marks.update(to_gray_u8(img), hint=expected, frame=k)
+                    pts, lm_ok, redetected = r.points, not r.lost, r.redetected
                 else:
-                    marks.previous = None
+                    marks.set_state({**marks.state(), "points": np.full((68, 2), np.nan)})
             st.update(landmarks=pts if pts is not None else np.full((68, 2), np.nan), lm_ok=np.array(lm_ok),
-                      track_conv=marks.box_convention, redetected=np.array(redetected), P_depth=P_depth, T_g=T_g,
+                      track_conv=marks.state()["track_conv"], redetected=np.array(redetected), P_depth=P_depth, T_g=T_g,
                       R_guess=R_guess, floor=np.r_[floor.normal, floor.offset] if floor is not None else np.full(4, np.nan))
             st["seconds"] = np.array([timer.last.get(name, 0.0) for name in FRAME_STAGES])
             save_npz_atomic(state_path(out, k), compressed=False, **st)

@@ -22,7 +22,7 @@ from hcap.capture.body_pass import offline_body
 from hcap.capture.config import CaptureConfig
 from hcap.capture.face_pass import fit_faces
 from hcap.capture.frame_pass import FRAME_STAGES, HeadInColor, depth_frames_of, frame_pass
-from hcap.capture.landmarks import HeadGuidedLandmarks
+from hcap.capture.landmarks import head_guided_tracker
 from hcap.capture.state import STATE_VERSION, start_states
 from hcap.capture.streams import fit_rig_to_images, face_frame_index, open_streams, source_size
 from hcap.capture.timing import StageTimer
@@ -138,12 +138,14 @@ def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max
     states = start_states(out, n, run_signature(sess, n, cfg, rig, f_idx), body.pose_dim, rig.depth.size[::-1], resume)
     resumed_from = len(states)
     tracker = BodyTracker(body, rig.depth, prior=models.prior, config=cfg.body)
-    marks = HeadGuidedLandmarks(models.detector, cfg.landmarks)
+    marks = head_guided_tracker(models.detector, cfg.landmarks)
     # The first body fit is re-seeded either way (once a take; from the rest pose a raised arm
     # stays by the body); later frames when body_reseed is on.  A resumed run goes on from the
     # sequence's state as the last finished frame left it (the uninterrupted run's fits).
     if states:
-        marks.restore(states[-1]["landmarks"], bool(states[-1]["lm_ok"]), states[-1]["track_conv"])
+        last = states[-1]
+        marks.set_state({"points": last["landmarks"] if bool(last["lm_ok"]) else np.full((68, 2), np.nan),
+                         "track_conv": last["track_conv"]})
         body_seq = BodySequence.from_state(tracker, {k: states[-1]["body_" + k] for k in BodySequence.STATE_KEYS},
                                            reseed=cfg.body_reseed)
     else:
