@@ -134,7 +134,7 @@ def test_convert_box_maps_haar_boxes_onto_hog_boxes(shared_data):
 
 
 def test_fallback_detector_takes_over_where_hog_finds_nothing(shared_data, monkeypatch):
-    """A face too small for HOG (no upsampling: faces below ~80 px) is found by the Haar fallback, boxed in HOG's convention."""
+    """A face HOG does not find (here: no upsampling, faces below ~80 px) is found by the Haar fallback, boxed in HOG's convention."""
     import hcap.face.face_detect as fd
 
     haar_conv = dataclasses_replace(BoxConvention(), offset=(-0.004, -0.149), scale=1.188)
@@ -143,9 +143,12 @@ def test_fallback_detector_takes_over_where_hog_finds_nothing(shared_data, monke
     gray = cv2.imread(str(a.image), cv2.IMREAD_GRAYSCALE)
     small = cv2.resize(gray, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA)
     pts = a.points * 0.25
-    assert len(DlibHogFaceDetector(hog_conv).detect(small)) == 0
+    assert len(DlibHogFaceDetector(hog_conv, retry_upsample=False).detect(small)) == 0
+    # (with its upsampling pass HOG finds this face itself: test_landmark_tracking.py)
+    assert len(DlibHogFaceDetector(hog_conv).detect(small)) == 1
     det = make_face_detector(hog_conv, haar_conv)
     assert isinstance(det, FallbackFaceDetector)
+    det.primary.retry_upsample = False        # the case of a face HOG does not find
     boxes = det.detect(small)
     raw = HaarFaceDetector(haar_conv).detect(small)
     assert len(boxes) == len(raw) >= 1
@@ -218,7 +221,7 @@ def test_fit_is_reproducible_and_npz_round_trips(small_model):
 
 
 def test_onnx_matches_native_predictor(small_model, tmp_path):
-    from export.onnx_lbf import export_onnx
+    from export.onnx_cascade import export_onnx
     from hcap.face.landmarks import LandmarkDetector
 
     model, ts, _ = small_model
@@ -234,8 +237,11 @@ def test_onnx_matches_native_predictor(small_model, tmp_path):
     assert det.metadata["box_convention"]["scale"] == pytest.approx(ts.convention.scale)
     # the model's detector is the one it was trained with (HOG), with the Haar fallback behind it
     assert ts.convention.kind == "dlib-hog" and ts.fallback_convention.kind == "opencv-haar"
-    assert isinstance(det.detector, FallbackFaceDetector) and det.detector.conv == ts.convention
-    assert det.detector.fallback.conv == ts.fallback_convention
+    assert isinstance(det.detector, DlibHogFaceDetector) and det.detector.conv == ts.convention
+    # the Haar fallback only when asked (it boxes textures as faces: test_landmark_tracking.py)
+    chained = LandmarkDetector(onnx_path, haar_fallback=True)
+    assert isinstance(chained.detector, FallbackFaceDetector) and chained.detector.conv == ts.convention
+    assert chained.detector.fallback.conv == ts.fallback_convention
 
 
 def test_float32_pool_geometry_rounds_as_onnxruntime():
@@ -282,18 +288,17 @@ def test_float32_pool_geometry_rounds_as_onnxruntime():
     assert np.abs(x64 - xi).max() <= 1 and np.abs(y64 - yi).max() <= 1
 
 
-def test_lbf_config_file_is_the_dataclass_defaults():
+def test_landmarks_config_file_is_the_dataclass_defaults():
     from hcap.config import load_config
-    from training.cli import BoxesConfig, LBFConfig
+    from training.cli import LandmarksConfig
 
-    assert load_config(LBFConfig, ROOT / "configs" / "lbf.toml", section="lbf") == LBFConfig()
-    assert load_config(BoxesConfig, ROOT / "configs" / "lbf.toml", section="boxes") == BoxesConfig()
+    assert load_config(LandmarksConfig, ROOT / "configs" / "landmarks.toml") == LandmarksConfig()
 
 
 def test_hcap_train_cli_writes_a_model(tmp_path, shared_data):
     folder = shared_data("faces68/train")
     cfg = tmp_path / "lbf.toml"
-    cfg.write_text("[lbf]\nn_stages = 1\nn_trees = 2\ntree_depth = 3\nn_pool = 12\nn_candidates = 30\nradii = [0.3]\n"
+    cfg.write_text("regressor = \"lbf\"\n[lbf]\nn_stages = 1\nn_trees = 2\ntree_depth = 3\nn_pool = 12\nn_candidates = 30\nradii = [0.3]\n"
                    "n_init = 2\nn_components = 8\n")
     out = tmp_path / "m.npz"
     r = subprocess.run([sys.executable, "-m", "training.cli", "-q", "landmarks", str(folder), "--config", str(cfg),
@@ -305,14 +310,14 @@ def test_hcap_train_cli_writes_a_model(tmp_path, shared_data):
     bad.write_text("[lbf]\nn_stagez = 1\n")
     r = subprocess.run([sys.executable, "-m", "training.cli", "-q", "landmarks", str(folder), "--config", str(bad),
                         "--out", str(out)], capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode == 1 and "unknown option 'n_stagez'" in r.stderr
+    assert r.returncode == 1 and "unknown option 'lbf.n_stagez'" in r.stderr
 
 
 # --------------------------------------------------------------------------- runtime input handling
 
 @pytest.fixture(scope="module")
 def detector(small_model, tmp_path_factory):
-    from export.onnx_lbf import export_onnx
+    from export.onnx_cascade import export_onnx
     from hcap.face.landmarks import LandmarkDetector
 
     path = tmp_path_factory.mktemp("onnx") / "m.onnx"
@@ -366,7 +371,7 @@ def test_runtime_bad_inputs_are_input_errors(detector, tmp_path):
 
 def test_flip_average_is_mirror_symmetric(small_model, tmp_path, shared_data):
     """Averaging with the mirrored run makes the result exactly equivariant under mirroring."""
-    from export.onnx_lbf import export_onnx
+    from export.onnx_cascade import export_onnx
     from hcap.face.landmarks import FLIP_68, LandmarkDetector
 
     path = tmp_path / "m.onnx"
@@ -395,7 +400,7 @@ def default_detector():
 
 
 def test_tracker_follows_a_shifted_face_without_redetecting(default_detector, shared_data):
-    from hcap.face.landmarks import LandmarkTracker
+    from hcap.face.tracking import LandmarkTracker
 
     detector = default_detector
 
@@ -403,17 +408,17 @@ def test_tracker_follows_a_shifted_face_without_redetecting(default_detector, sh
     gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     tracker = LandmarkTracker(detector)
     first = tracker.update(gray)
-    assert first.redetected and first.points is not None
+    assert first.redetected and first.points is not None and not first.lost
     shifted = np.roll(gray, 4, axis=1)
     second = tracker.update(shifted)
     assert not second.redetected
-    # the face moved 4 px right: the tracked shape moves with it (mean over the 68 points)
-    shift = (second.points - first.points).mean(axis=0)
+    # the face moved 4 px right: the tracked (raw) shape moves with it (mean over the 68 points)
+    shift = (second.raw_points - first.raw_points).mean(axis=0)
     assert abs(shift[0] - 4.0) < 1.5 and abs(shift[1]) < 1.5, shift
     # periodic re-detection on a blank frame finds no face and drops the track
     tracker.redetect_every = 1
     lost = tracker.update(np.zeros_like(gray))
-    assert lost.redetected and lost.points is None
+    assert lost.redetected and lost.points is None and lost.lost and lost.reason
 
 
 def test_shape_residual_separates_faces_from_noise(shared_data):
