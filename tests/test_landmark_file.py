@@ -21,9 +21,10 @@ def test_round_trip_with_missing_frames(tmp_path):
     assert np.allclose(back[[0, 1, 3, 4]], lm[[0, 1, 3, 4]], atol=1e-3)
     assert np.isnan(back[2]).all()
     marks = FileLandmarks(back, np.array([0, 2, 4, -1]))       # depth frame -> face frame
-    assert marks.step(None, None, 0)[1] and np.allclose(marks.step(None, None, 0)[0], lm[0], atol=1e-3)
-    assert marks.step(None, None, 1) == (None, False, False)    # a face frame without points
-    assert marks.step(None, None, 3) == (None, False, False)    # outside the face recording
+    r = marks.update(None, frame=0)
+    assert not r.lost and np.allclose(r.points, lm[0], atol=1e-3)
+    assert marks.update(None, frame=1).lost                     # a face frame without points
+    assert marks.update(None, frame=3).lost                     # outside the face recording
 
 
 def test_the_detect_commands_layout_is_read_by_position(tmp_path):

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -76,27 +77,40 @@ def write_landmark_track(path, landmarks: np.ndarray, source: str = "") -> None:
     write_text_atomic(path, json.dumps(doc) + "\n")
 
 
+class FileFrame(NamedTuple):
+    """One frame's landmarks from the file: ``points`` (68, 2) or None, ``lost``, ``redetected`` (False)."""
+
+    points: np.ndarray | None
+    lost: bool
+    redetected: bool = False
+
+
 class FileLandmarks:
-    """Capture's landmark step (the interface of :class:`hcap.capture.landmarks.HeadGuidedLandmarks`)
-    reading a file's points: depth frame k gets the points of its face frame ``face_index[k]``."""
+    """Capture's landmark step (the interface of :class:`hcap.face.tracking.LandmarkTracker` that
+    capture uses: ``update``, ``state``, ``set_state``) reading a file's points: depth frame ``frame``
+    gets the points of its face frame ``face_index[frame]``."""
 
     def __init__(self, landmarks: np.ndarray, face_index: np.ndarray):
         self.landmarks = landmarks
         self.face_index = np.asarray(face_index)
-        self.previous = None
-        self.box_convention = np.full(3, np.nan)
+        self._state = {"points": np.full((N_POINTS, 2), np.nan), "track_conv": np.full(3, np.nan)}
 
     @classmethod
     def read(cls, path, n_face_frames: int, face_index: np.ndarray) -> "FileLandmarks":
         return cls(read_landmark_track(path, n_face_frames), face_index)
 
-    def restore(self, landmarks: np.ndarray, ok: bool, box_convention: np.ndarray) -> None:
-        """Nothing to go on from: every frame is read."""
+    def state(self) -> dict:
+        return dict(self._state)
 
-    def step(self, gray, expected, k: int) -> tuple[np.ndarray | None, bool, bool]:
-        """The file's landmarks (68, 2) of depth frame ``k`` (None: none), whether there are any, False."""
-        fi = int(self.face_index[k])
+    def set_state(self, state: dict) -> None:
+        """Nothing to go on from (every frame is read); kept so a resumed run can hand its state over."""
+        self._state = {**self._state, **state}
+
+    def update(self, gray=None, hint=None, frame: int = 0) -> FileFrame:
+        """The file's landmarks of depth frame ``frame`` (lost where the file has none)."""
+        fi = int(self.face_index[frame])
         pts = self.landmarks[fi] if 0 <= fi < len(self.landmarks) else None
         if pts is None or not np.all(np.isfinite(pts)):
-            return None, False, False
-        return pts.copy(), True, False
+            return FileFrame(None, True)
+        self._state["points"] = pts.copy()
+        return FileFrame(pts.copy(), False)

@@ -17,6 +17,8 @@ _EXPORTS = {
     "FaceTracker": "hcap.face.tracker",
     # landmarks (hcap.face.landmarks)
     "LandmarkDetector": "hcap.face.landmarks",
+    # tracking (hcap.face.tracking)
+    "LandmarkTracker": "hcap.face.tracking",
 }
 
 
