@@ -129,8 +129,8 @@ def main() -> None:
     ap.add_argument("--clip", default="mocap/cmu_3dsmax/bvh11_131_03.bvh", help="held out from the prior")
     ap.add_argument("--start", type=int, default=120, help="first source frame (skips the T-pose frames)")
     # The target is on 2 cores; 1 thread (what hcap capture and hcap body track use by default)
-    # is timed beside it.  Session 8: 2 threads 1.05-1.2x faster on an idle host, 5-8x slower by the mean
-    # with the other core busy (--busy; session 4, on a loaded host: ~7x slower).
+    # is timed beside it: 2 threads gain little on an idle host and lose several times over with
+    # the other core busy (--busy).
     ap.add_argument("--threads", default="2,1", help="torch thread counts timed in turn, e.g. 2,1")
     ap.add_argument("--rounds", type=int, default=3, help="runs of each thread count, interleaved (the median is kept)")
     ap.add_argument("--peer-frames", type=int, default=15, help="frames for the slow autograd peer")

@@ -914,8 +914,8 @@ class SegmentWorker:
 
     The frames are those :func:`segment_take` gives in the caller's process, in the same order (the
     same floor and previous segments: the same arrays).  A thread does not serve here: the fit's many
-    small torch ops hold the GIL between them (measured in session 11: a thread made the forward
-    tracker's frames slower than segmenting in turn, the worker faster; see docs/body_tracking.md).
+    small torch ops hold the GIL between them (a thread made the forward tracker's frames slower
+    than segmenting in turn, the worker faster; benchmarks/bench_body_track.py).
     The worker is spawned (a fresh interpreter: safe beside torch's and OpenCV's thread pools), so a
     script using it needs the usual ``if __name__ == "__main__":`` guard.  Its start (~0.3-0.6 s of
     interpreter and imports) can be paid early: make it without ``files`` and :meth:`submit` the take
