@@ -33,10 +33,14 @@ def read_toml(path: str | os.PathLike) -> dict[str, Any]:
         raise InputError(p, f"invalid TOML ({exc})") from None
 
 
-def load_config(cls: type[T], path: str | os.PathLike | None, section: str | None = None, **overrides: Any) -> T:
+def load_config(cls: type[T], path: str | os.PathLike | None, section: str | None = None,
+                ranges: dict[str, tuple[float | None, float | None]] | None = None, **overrides: Any) -> T:
     """Build config dataclass ``cls`` from its defaults, a TOML file (optionally one table of it), and overrides.
 
     Unknown keys are an error naming the file and the key: a misspelt option must not be ignored.
+    Each value must be of its field's type (an int, a float, a bool, a string, a list for a tuple,
+    None where the field allows it; a float must be finite), and within ``ranges`` (key ->
+    inclusive (low, high), None for no bound; nested keys dotted, ``"depth.scale_m"``).
     Nested dataclass fields are read from nested TOML tables.
     """
     data: dict[str, Any] = {}
@@ -45,12 +49,69 @@ def load_config(cls: type[T], path: str | os.PathLike | None, section: str | Non
         data = read_toml(path)
         if section:
             data = data.get(section, {})
+            if not isinstance(data, dict):
+                raise InputError(source, f"'{section}' must be a table")
     data = {**data, **{k: v for k, v in overrides.items() if v is not None}}
-    return _build(cls, data, source)
+    cfg = _build(cls, data, source)
+    for key, (low, high) in (ranges or {}).items():
+        v: Any = cfg
+        for part in key.split("."):
+            v = getattr(v, part)
+        if (low is not None and v < low) or (high is not None and v > high):
+            bounds = f">= {low}" if high is None else (f"<= {high}" if low is None else f"in [{low}, {high}]")
+            raise InputError(source, f"option '{key}' must be {bounds}, got {v!r}")
+    return cfg
+
+
+_TYPE_NAMES = {bool: "true or false", int: "a whole number", float: "a number", str: "a string",
+               tuple: "a list", list: "a list", dict: "a table"}
+
+
+def _check_type(value: Any, hint: Any) -> str | None:
+    """Why ``value`` (from TOML) is not of type ``hint`` (None: it is, or the hint is not checked)."""
+    import math
+    import types
+    import typing
+
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(hint)
+        if value is None and type(None) in args:
+            return None
+        whys = [_check_type(value, a) for a in args if a is not type(None)]
+        return None if any(w is None for w in whys) else whys[0]
+    if origin is typing.Literal:
+        allowed = typing.get_args(hint)
+        return None if value in allowed else f"one of {', '.join(map(repr, allowed))}"
+    base = origin or hint
+    if base is bool:
+        return None if isinstance(value, bool) else _TYPE_NAMES[bool]
+    if base is int:
+        return None if isinstance(value, int) and not isinstance(value, bool) else _TYPE_NAMES[int]
+    if base is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            return _TYPE_NAMES[float]
+        return None if math.isfinite(value) else "a finite number"
+    if base is str:
+        return None if isinstance(value, str) else _TYPE_NAMES[str]
+    if base in (tuple, list):
+        return None if isinstance(value, (list, tuple)) else _TYPE_NAMES[base]
+    return None
+
+
+def _short(value: Any, limit: int = 40) -> str:
+    r = repr(value)
+    return r if len(r) <= limit else r[:limit] + "..."
 
 
 def _build(cls: type[T], data: dict[str, Any], source: str, prefix: str = "") -> T:
+    import typing
+
     fields = {f.name: f for f in dataclasses.fields(cls)}
+    try:
+        hints = typing.get_type_hints(cls)
+    except Exception:   # noqa: BLE001 - an annotation that cannot be resolved is not checked
+        hints = {}
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise InputError(source, f"unknown option '{prefix}{unknown[0]}' (known: {', '.join(sorted(fields))})")
@@ -61,14 +122,21 @@ def _build(cls: type[T], data: dict[str, Any], source: str, prefix: str = "") ->
             f.default_factory() if f.default_factory is not dataclasses.MISSING else None)  # type: ignore[misc]
         if dataclasses.is_dataclass(default) and isinstance(value, dict):
             kwargs[name] = _build(type(default), value, source, prefix=f"{prefix}{name}.")
+        elif dataclasses.is_dataclass(default):
+            raise InputError(source, f"option '{prefix}{name}' must be a table")
         else:
+            want = _check_type(value, hints.get(name)) if name in hints else None
+            if want is not None:
+                raise InputError(source, f"option '{prefix}{name}' must be {want}, got {_short(value)}")
+            if hints.get(name) is float and isinstance(value, int):
+                value = float(value)
             if isinstance(default, tuple) and isinstance(value, list):
                 value = tuple(value)
             kwargs[name] = value
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as exc:
-        raise InputError(source, f"invalid option: {exc}") from None
+        raise InputError(source, f"invalid option{' in ' + prefix.rstrip('.') if prefix else ''}: {str(exc)[:160]}") from None
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:

@@ -35,3 +35,26 @@ class InputError(HcapError):
         # Pickled with its two arguments (the message alone would not rebuild it): a worker
         # process's error reaches the caller as itself (hcap.body.depth.SegmentWorker).
         return type(self), (self.source, self.problem)
+
+
+def user_error_line(exc: BaseException) -> str | None:
+    """The one line to print for an error that is the user's input or the machine's (a file that cannot
+    be written, a full disk, too little memory), or None for a bug in hcap (whose traceback is kept).
+
+    >>> user_error_line(IsADirectoryError(21, "Is a directory", "out.json"))
+    'out.json: Is a directory'
+    >>> user_error_line(ZeroDivisionError()) is None
+    True
+    """
+    if isinstance(exc, InputError):
+        return str(exc)
+    if isinstance(exc, OSError):
+        name = exc.filename if exc.filename is not None else None
+        what = exc.strerror or str(exc) or type(exc).__name__
+        if name is None:
+            return what
+        extra = f" -> {exc.filename2}" if getattr(exc, "filename2", None) else ""
+        return f"{name}{extra}: {what}"
+    if isinstance(exc, MemoryError):
+        return "out of memory (the input is larger than this machine can hold)"
+    return None

@@ -82,6 +82,8 @@ class Session:
         for p, what in ((self.face_video, "face video"), (self.depth, "depth folder")):
             if not p.exists():
                 raise InputError(p, f"{what} not found")
+        if not self.depth.is_dir():
+            raise InputError(self.depth, "the depth recording must be a folder of depth images, not a file")
         if self.sync_offset_s is None and (self.kinect_color is None or not self.kinect_color.exists()):
             raise InputError(self.kinect_color or self.root / "session.toml",
                              "the Kinect colour/IR stream (for the flash sync) not found; give it or [sync] offset_s")
@@ -104,14 +106,14 @@ def _paths(value: Any, root: Path, source: Path, key: str) -> list[Path]:
     """A folder of images, one file, or a list of files -> sorted list of paths."""
     from hcap.io.frames import IMAGE_SUFFIXES
 
-    if isinstance(value, str):
+    if isinstance(value, str) and value.strip():
         p = (root / value).resolve()
         if p.is_dir():
             return sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES)
         return [p]
-    if isinstance(value, list) and all(isinstance(v, str) for v in value):
+    if isinstance(value, list) and value and all(isinstance(v, str) and v.strip() for v in value):
         return [(root / v).resolve() for v in value]
-    raise InputError(source, f"'{key}' must be a folder, a file or a list of files")
+    raise InputError(source, f"[calibration] {key} must be a folder, a file or a list of files")
 
 
 def parse_board(text: str, source: str) -> tuple[int, int]:
@@ -122,9 +124,12 @@ def parse_board(text: str, source: str) -> tuple[int, int]:
     """
     try:
         a, b = str(text).lower().split("x")
-        return int(a), int(b)
+        cols, rows = int(a), int(b)
     except ValueError:
-        raise InputError(source, f"board must look like '9x6' (inner corners), got {text!r}") from None
+        raise InputError(source, f"board must look like '9x6' (inner corners), got {_short(text)}") from None
+    if cols < 2 or rows < 2 or cols > 100 or rows > 100:
+        raise InputError(source, f"board must have 2 to 100 inner corners a side, got {cols}x{rows}")
+    return cols, rows
 
 
 def load_session(path: str | os.PathLike, **overrides: Any) -> Session:
@@ -151,41 +156,51 @@ def load_session(path: str | os.PathLike, **overrides: Any) -> Session:
         if bad:
             raise InputError(toml, f"unknown key '{bad[0]}' in [{table}] (known: {', '.join(sorted(_KNOWN[table]))})")
     s = d.get("session", {})
-    if s.get("format", SESSION_FORMAT) != SESSION_FORMAT:
-        raise InputError(toml, f"not an hcap session (format {s.get('format')!r})")
-    if int(s.get("version", SESSION_VERSION)) > SESSION_VERSION:
-        raise InputError(toml, f"session version {s['version']} is newer than this hcap reads ({SESSION_VERSION})")
+    fmt = _value(s, "format", "session", toml, str, SESSION_FORMAT)
+    if fmt != SESSION_FORMAT:
+        raise InputError(toml, f"[session] format: not an hcap session (format {_short(fmt)})")
+    version = _value(s, "version", "session", toml, int, SESSION_VERSION)
+    if version < 1:
+        raise InputError(toml, f"[session] version must be a whole number >= 1, got {version}")
+    if version > SESSION_VERSION:
+        raise InputError(toml, f"session version {version} is newer than this hcap reads ({SESSION_VERSION})")
+    _value(s, "name", "session", toml, str, None)
     face, kin, cal, syn = (d.get(k, {}) for k in ("face", "kinect", "calibration", "sync"))
     if "video" not in face:
         raise InputError(toml, "[face] needs 'video'")
     if "depth" not in kin:
         raise InputError(toml, "[kinect] needs 'depth' (a folder of uint16 depth images)")
 
-    def rel(v):
+    def rel(table, key):
+        v = _value(d.get(table, {}), key, table, toml, str, None)
         return None if v is None else (root / v).resolve()
 
-    try:
-        sess = Session(
-            root=root,
-            face_video=rel(face["video"]),
-            kinect_color=rel(kin.get("color")),
-            depth=rel(kin["depth"]),
-            face_fps=float(face["fps"]) if "fps" in face else None,
-            kinect_fps=float(kin["fps"]) if "fps" in kin else None,
-            depth_scale_m=float(kin.get("depth_scale_m", 0.001)),
-            face_timestamps=rel(face.get("timestamps")),
-            kinect_timestamps=rel(kin.get("timestamps")),
-            calib_color=_paths(cal["color"], root, toml, "color") if "color" in cal else [],
-            calib_depth=_paths(cal["depth"], root, toml, "depth") if "depth" in cal else [],
-            board=parse_board(cal.get("board", "9x6"), str(toml)),
-            square_m=float(cal.get("square_m", 0.025)),
-            depth_intrinsics=rel(cal.get("depth_intrinsics")),
-            rig=rel(cal.get("rig")),
-            sync_offset_s=float(syn["offset_s"]) if "offset_s" in syn else None,
-            sync_rate=float(syn.get("rate", 1.0)),
-        )
-    except (TypeError, ValueError) as exc:
-        raise InputError(toml, f"invalid value: {exc}") from None
+    def num(table, key, default=None, positive=True):
+        return _value(d.get(table, {}), key, table, toml, float, default, positive=positive)
+
+    board = cal.get("board", "9x6")
+    if not isinstance(board, str):
+        raise InputError(toml, f"[calibration] board must be a string such as \"9x6\", got a {_type_name(board)}")
+    sess = Session(
+        root=root,
+        face_video=rel("face", "video"),
+        kinect_color=rel("kinect", "color"),
+        depth=rel("kinect", "depth"),
+        face_fps=num("face", "fps"),
+        kinect_fps=num("kinect", "fps"),
+        depth_scale_m=num("kinect", "depth_scale_m", 0.001),
+        face_timestamps=rel("face", "timestamps"),
+        kinect_timestamps=rel("kinect", "timestamps"),
+        calib_color=_paths(cal["color"], root, toml, "color") if "color" in cal else [],
+        calib_depth=_paths(cal["depth"], root, toml, "depth") if "depth" in cal else [],
+        board=parse_board(board, str(toml)),
+        square_m=num("calibration", "square_m", 0.025),
+        depth_intrinsics=rel("calibration", "depth_intrinsics"),
+        rig=rel("calibration", "rig"),
+        sync_offset_s=num("sync", "offset_s", positive=False),
+        sync_rate=num("sync", "rate", 1.0),
+    )
+    rel("kinect", "depth_timestamps")
     for k, v in overrides.items():
         if v is None:
             continue
@@ -196,6 +211,45 @@ def load_session(path: str | os.PathLike, **overrides: Any) -> Session:
         elif isinstance(v, (str, os.PathLike)) and k not in ("board",):
             v = Path(v).resolve()
         setattr(sess, k, v)
-    if not sess.depth_scale_m > 0:
-        raise InputError(toml, f"depth_scale_m must be positive, got {sess.depth_scale_m}")
     return sess.check()
+
+
+def _type_name(v: Any) -> str:
+    return {bool: "boolean", int: "whole number", float: "number", str: "string", list: "list",
+            dict: "table"}.get(type(v), type(v).__name__)
+
+
+def _short(v: Any, limit: int = 40) -> str:
+    r = repr(v)
+    return r if len(r) <= limit else r[:limit] + "..."
+
+
+def _value(table: dict, key: str, name: str, source: Path, kind: type, default: Any, positive: bool = False) -> Any:
+    """``table[key]`` checked to be of ``kind`` (str, int or float: an int is taken as a float;
+    ``positive``: > 0, and a float must be finite), else ``default``; InputError naming the key."""
+    import math
+
+    if key not in table:
+        return default
+    v = table[key]
+    where = f"[{name}] {key}"
+    if kind is float:
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool)
+        want = "a number"
+    elif kind is int:
+        ok = isinstance(v, int) and not isinstance(v, bool)
+        want = "a whole number"
+    else:
+        ok = isinstance(v, kind)
+        want = "a string" if kind is str else kind.__name__
+    if not ok:
+        raise InputError(source, f"{where} must be {want}, got a {_type_name(v)}")
+    if kind is float:
+        v = float(v)
+        if not math.isfinite(v):
+            raise InputError(source, f"{where} must be a finite number, got {v}")
+    if positive and not v > 0:
+        raise InputError(source, f"{where} must be positive, got {v}")
+    if kind is str and not v.strip():
+        raise InputError(source, f"{where} is empty")
+    return v

@@ -20,7 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hcap.errors import InputError
+from hcap.cli._outputs import writes
+from hcap.cli._types import positive_int
+from hcap.errors import InputError, user_error_line
 
 log = logging.getLogger("hcap.train")
 
@@ -143,8 +145,10 @@ def load_training_set(data_dir, n_jobs: int = 2, limit: int | None = None, progr
     if conv.kind == "dlib-hog" and not dlib_available():
         raise InputError("[boxes] detector", "dlib-hog needs dlib (pip install dlib-bin), or set detector = \"opencv-haar\"")
 
+    if limit is not None and not (isinstance(limit, int) and limit >= 1):
+        raise InputError("--limit", f"must be a whole number >= 1, got {limit!r}")
     anns = read_dataset(data_dir)
-    if limit:
+    if limit is not None:
         anns = anns[:limit]
     images = []
     for a in anns:
@@ -164,6 +168,7 @@ def load_training_set(data_dir, n_jobs: int = 2, limit: int | None = None, progr
     return TrainingSet(images, shapes, tb.boxes, tb.detected, tb.convention, paths, fb_measured)
 
 
+@writes(files=("out", "onnx"))
 def train_landmarks(args) -> int:
     from hcap.config import load_config, to_dict
     from training.lbf import LBFRegressor
@@ -206,8 +211,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default=None, help="TOML with an [lbf] table (default: built-in defaults)")
     p.add_argument("--out", required=True, help="output model (.npz)")
     p.add_argument("--onnx", default=None, help="also export the ONNX graph the runtime loads")
-    p.add_argument("--jobs", type=int, default=2, help="parallel landmarks / detection threads")
-    p.add_argument("--limit", type=int, default=None, help="use only the first N faces (quick experiments)")
+    p.add_argument("--jobs", type=positive_int, default=2, help="parallel landmarks / detection threads")
+    p.add_argument("--limit", type=positive_int, default=None, help="use only the first N faces (quick experiments)")
     p.add_argument("--seed", type=int, default=None, help="override the config's seed")
     p.add_argument("--detector", choices=["dlib-hog", "opencv-haar"], default=None,
                    help="face detector of the training boxes (default: the config's [boxes] detector, dlib-hog)")
@@ -223,8 +228,14 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     try:
         return int(args.func(args) or 0)
-    except InputError as exc:
-        print(f"hcap-train {args.command}: error: {exc}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print(f"hcap-train {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except BaseException as exc:   # noqa: BLE001 - bugs re-raised
+        line = user_error_line(exc)
+        if line is None:
+            raise
+        print(f"hcap-train {args.command}: error: {line}", file=sys.stderr)
         return 1
 
 

@@ -69,6 +69,8 @@ def read_pts(path: str | os.PathLike) -> np.ndarray:
         raise InputError(p, "non-numeric coordinate in the point block") from None
     if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) == 0:
         raise InputError(p, "point block must hold 'x y' pairs")
+    if not np.all(np.isfinite(pts)):
+        raise InputError(p, f"{int((~np.isfinite(pts)).any(1).sum())} point(s) are NaN or infinite")
     if n is not None and n != len(pts):
         raise InputError(p, f"n_points says {n} but the block has {len(pts)} points")
     return pts - 1.0  # 300-W is 1-based

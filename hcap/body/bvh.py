@@ -218,7 +218,7 @@ def parse_bvh(text: str, source: str = "<bvh>") -> Bvh:
 
     ln, toks = next_tokens()
     if toks[0].upper() != "HIERARCHY":
-        raise err(ln, f"expected HIERARCHY, got {toks[0]!r} (not a BVH file?)")
+        raise err(ln, "expected HIERARCHY on its first line (not a BVH file?)")
     names: list[str] = []
     parents: list[int] = []
     offsets: list[list[float]] = []
@@ -227,7 +227,7 @@ def parse_bvh(text: str, source: str = "<bvh>") -> Bvh:
     stack: list[int] = []  # joint indices whose braces are open; -2 marks an End Site
     ln, toks = next_tokens()
     if toks[0] != "ROOT" or len(toks) < 2:
-        raise err(ln, f"expected 'ROOT name', got {' '.join(toks)!r}")
+        raise err(ln, "expected 'ROOT name' after HIERARCHY")
 
     def floats(ln: int, toks: list[str], n: int, what: str) -> list[float]:
         if len(toks) != n + 1:

@@ -13,7 +13,7 @@ import logging
 import sys
 
 from hcap import __version__
-from hcap.errors import InputError
+from hcap.errors import user_error_line
 
 # One module per command group; each registers its parsers and sets ``func`` to its handler.
 COMMAND_MODULES = [
@@ -54,12 +54,15 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(args.verbose, args.quiet)
     try:
         rc = args.func(args)
-    except InputError as exc:
-        print(f"hcap {args.command}: error: {exc}", file=sys.stderr)
-        return 1
     except KeyboardInterrupt:
         print(f"hcap {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BaseException as exc:   # noqa: BLE001 - bugs re-raised by user_error_line
+        line = user_error_line(exc)
+        if line is None:
+            raise
+        print(f"hcap {args.command}: error: {line}", file=sys.stderr)
+        return 1
     return int(rc or 0)
 
 

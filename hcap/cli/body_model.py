@@ -6,6 +6,7 @@ import argparse
 import json
 import logging
 
+from hcap.cli._outputs import writes
 from hcap.cli._types import positive_int
 
 log = logging.getLogger("hcap.body")
@@ -72,6 +73,7 @@ def register(sub) -> None:
     p.set_defaults(func=_import)
 
 
+@writes(dirs=("out",))
 def _synth(args) -> int:
     from dataclasses import replace
 
@@ -91,6 +93,7 @@ def _synth(args) -> int:
     return 0
 
 
+@writes(files=("out",))
 def _fit_prior(args) -> int:
     from hcap.body.prior import fit_prior_from_bvh
 
@@ -100,6 +103,7 @@ def _fit_prior(args) -> int:
     return 0
 
 
+@writes(files=("out",))
 def _import(args) -> int:
     from hcap.body.skinning import import_body
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 
+from hcap.cli._outputs import writes
 from hcap.cli._types import positive_float, positive_int
 
 log = logging.getLogger("hcap.body")
@@ -43,6 +44,7 @@ def register(sub) -> None:
     p.set_defaults(func=_rig)
 
 
+@writes(files=("out",))
 def _scan(args) -> int:
     from dataclasses import replace
 
@@ -64,6 +66,7 @@ def _scan(args) -> int:
     return 0
 
 
+@writes(files=("out",))
 def _rig(args) -> int:
     from dataclasses import replace
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import logging
 
+from hcap.cli._outputs import writes
+
 log = logging.getLogger("hcap.body.track")
 
 
@@ -51,6 +53,7 @@ def register(body_sub) -> None:
     e.set_defaults(func=run_eval)
 
 
+@writes(files=("out",))
 def run_eval(args: argparse.Namespace) -> int:
     from hcap.body.evaluate import evaluate_files
     from hcap.body.model import SkinnedBody
@@ -73,6 +76,7 @@ def run_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+@writes(dirs=("out",), lock="out", keep=("track_checkpoint.npz",))
 def run_track(args: argparse.Namespace) -> int:
     import torch
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 
+from hcap.cli._outputs import writes
 from hcap.cli._types import positive_float
 
 log = logging.getLogger(__name__)
@@ -53,6 +54,7 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+@writes(files=("out", "report"))
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 

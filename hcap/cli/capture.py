@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from hcap.cli._outputs import writes
+
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -25,6 +27,9 @@ def register(sub) -> None:
     p.add_argument("--max-frames", type=int, help="only the first N depth frames")
     p.add_argument("--no-resume", action="store_true", help="start again instead of resuming an earlier run in OUT")
     p.add_argument("--no-overlays", action="store_true", help="skip the overlay videos")
+    p.add_argument("--keep-state", action="store_true",
+                   help="keep OUT/.state (the per-frame checkpoints) after a successful run; by default it is "
+                        "removed then, and kept only by a run that stopped, to resume from")
     p.set_defaults(func=run_capture)
 
     s = sub.add_parser(
@@ -52,6 +57,13 @@ def register(sub) -> None:
     d.set_defaults(func=run_demo)
 
 
+# Bounds of the capture settings a TOML file may set (the dataclass gives the types).
+CAPTURE_RANGES = {"threads": (1, 256), "redetect_every": (0, None), "prior_refits": (0, 100), "roi_search": (0, None),
+                  "roi_face_px": (0, None), "landmark_max_residual": (0, None), "landmark_max_offset": (0, None),
+                  "landmark_max_scale": (1, None), "min_face_contrast": (0, None), "face_max_rmse_px": (0, None),
+                  "body_smoothing_frames": (0, None)}
+
+
 def _positive(name: str, value):
     from hcap.errors import InputError
 
@@ -59,11 +71,13 @@ def _positive(name: str, value):
         raise InputError(name, f"must be positive, got {value}")
 
 
+@writes(dirs=("out",), lock="out", keep=(".state",))
 def run_capture(args) -> int:
     import json
 
     from hcap.capture import CaptureConfig, capture
     from hcap.config import load_config
+    from hcap.io.run_dir import StateDir
     from hcap.session import load_session
 
     _positive("--face-fps", args.face_fps)
@@ -72,12 +86,15 @@ def run_capture(args) -> int:
     sess = load_session(args.session, face_video=args.face_video, kinect_color=args.kinect_color, depth=args.depth,
                         rig=args.rig, calib_color=args.calib_color, calib_depth=args.calib_depth,
                         face_fps=args.face_fps, kinect_fps=args.kinect_fps)
-    cfg = load_config(CaptureConfig, args.config, overlays=False if args.no_overlays else None)
+    cfg = load_config(CaptureConfig, args.config, overlays=False if args.no_overlays else None,
+                      ranges=CAPTURE_RANGES)
     res = capture(sess, args.out, cfg, resume=not args.no_resume, max_frames=args.max_frames)
+    StateDir(args.out).finish(keep=args.keep_state)
     print(json.dumps({k: v for k, v in res.summary.items() if k != "stage_seconds"}, indent=2, default=float))
     return 0
 
 
+@writes(dirs=("out",), lock="out")
 def run_simulate(args) -> int:
     import json
 
@@ -94,6 +111,7 @@ def run_simulate(args) -> int:
     return 0
 
 
+@writes(dirs=("out",), lock="out")
 def run_demo(args) -> int:
     import json
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+from hcap.cli._outputs import writes
+
 log = logging.getLogger(__name__)
 
 LANDMARK_SUFFIXES = (".pts", ".npy", ".json")
@@ -107,6 +109,7 @@ def _translation_priors(path: str | None, files: list[Path]):
     return [np.asarray(d[f.stem], dtype=np.float64) for f in files]
 
 
+@writes(files=("out",))
 def run_fit(args) -> int:
     from tqdm import tqdm
 

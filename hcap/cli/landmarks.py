@@ -12,6 +12,8 @@ import os
 import time
 from pathlib import Path
 
+from hcap.cli._outputs import writes
+
 log = logging.getLogger("hcap.landmarks")
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm"}
@@ -59,6 +61,7 @@ def _collect_images(items) -> list[Path]:
     return out
 
 
+@writes(files=("out",), dirs=("overlay",))
 def _detect(args) -> int:
     import cv2
     import numpy as np
@@ -173,6 +176,7 @@ def evaluate(data_dir, model="default", threads: int = 1, progress: bool = True,
     return res
 
 
+@writes(files=("out", "plot"))
 def _eval(args) -> int:
     from hcap.io import write_text_atomic
 
@@ -180,6 +184,9 @@ def _eval(args) -> int:
     write_text_atomic(args.out, json.dumps(res, indent=1))
     if args.plot:
         plot_ced(res, args.plot)
+    if not res["detected"]:   # (no face found: no NME to give, the failure rates say so)
+        print(f"no face detected in {res['faces']} annotated faces -> {args.out}")
+        return 0
     print(f"NME inter-pupil {res['nme_interpupil']:.2f} %, inter-ocular {res['nme_interocular']:.2f} %, "
           f"AUC@0.08 {res['auc_08']:.3f}, failure@8% {100 * res['failure_08']:.1f} %, "
           f"detected {res['detected']}/{res['faces']}, {res['ms_per_face']:.2f} ms/face -> {args.out}")
@@ -198,7 +205,8 @@ def plot_ced(res: dict, path) -> None:
     c = res["ced_interpupil"]
     fig, ax = plt.subplots(figsize=(5, 4))
     ax.plot(100 * __import__("numpy").asarray(c["threshold"]), c["fraction"],
-            label=f"{Path(res['model']).name}: NME {res['nme_interpupil']:.2f} %, AUC@8 {res['auc_08']:.3f}")
+            label=f"{Path(res['model']).name}: " + (f"NME {res['nme_interpupil']:.2f} %, AUC@8 {res['auc_08']:.3f}"
+                                                     if res["detected"] else "no face detected"))
     ax.set_xlabel("NME, inter-pupil (%)")
     ax.set_ylabel("fraction of faces")
     ax.set_xlim(0, 10)

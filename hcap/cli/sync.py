@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from hcap.cli._outputs import writes
+
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -29,6 +31,7 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+@writes(files=("out", "plot"))
 def run(args) -> int:
     import dataclasses
     import logging
@@ -39,6 +42,11 @@ def run(args) -> int:
     from hcap.sync import SyncConfig, synchronize
 
     log = logging.getLogger("hcap.sync")
+    if args.plot:
+        try:
+            import matplotlib  # noqa: F401  (optional dependency: hcap[plot])
+        except ImportError:
+            raise InputError("--plot", "needs matplotlib (pip install 'hcap[plot]')") from None
     cfg = load_config(SyncConfig, args.config)
     if args.min_rise is not None:
         if not 0.0 < args.min_rise < 1.0:
@@ -58,10 +66,6 @@ def run(args) -> int:
     result = synchronize(a, b, cfg, progress=log.isEnabledFor(logging.INFO))
     result.save(args.out)
     if args.plot:
-        try:
-            import matplotlib  # noqa: F401  (optional dependency: hcap[plot])
-        except ImportError:
-            raise InputError("--plot", "needs matplotlib (pip install 'hcap[plot]'); sync.json was written") from None
         from hcap.sync.plot import plot_sync
 
         plot_sync(result, args.plot)

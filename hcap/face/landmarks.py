@@ -172,7 +172,21 @@ def read_model_metadata(path: str | os.PathLike) -> dict:
     props = {q.key: q.value for q in m.metadata_props}
     if "hcap_lbf" not in props:
         raise InputError(p, "not an hcap landmark model (no 'hcap_lbf' metadata)")
-    return json.loads(props["hcap_lbf"])
+    try:
+        meta = json.loads(props["hcap_lbf"])
+    except ValueError as exc:
+        raise InputError(p, f"its 'hcap_lbf' metadata is not JSON ({type(exc).__name__} at char {getattr(exc, 'pos', '?')})") from None
+    if not isinstance(meta, dict):
+        raise InputError(p, "its 'hcap_lbf' metadata is not a JSON object")
+    try:
+        mean = np.asarray(meta["mean_shape"], dtype=np.float64)
+    except KeyError:
+        raise InputError(p, "its 'hcap_lbf' metadata has no mean_shape") from None
+    except (TypeError, ValueError):
+        raise InputError(p, "its 'hcap_lbf' mean_shape is not an array of numbers") from None
+    if mean.ndim != 2 or mean.shape[1] != 2 or len(mean) < 3 or not np.all(np.isfinite(mean)):
+        raise InputError(p, f"its 'hcap_lbf' mean_shape must be (L, 2) finite points, got shape {list(mean.shape)}")
+    return meta
 
 
 class LandmarkDetector:

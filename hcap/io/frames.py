@@ -34,6 +34,9 @@ class Frame:
     image: np.ndarray
 
 
+MAX_TIMESTAMPS_BYTES = 64 * 1024 * 1024   # ~3 million rows: days of frames
+
+
 def read_timestamps_csv(path: str | os.PathLike) -> np.ndarray:
     """Read per-frame timestamps (seconds) from a CSV file.
 
@@ -44,7 +47,12 @@ def read_timestamps_csv(path: str | os.PathLike) -> np.ndarray:
     p = Path(path)
     if not p.is_file():
         raise InputError(p, "timestamp file not found")
-    rows = [r for r in csv.reader(p.read_text().splitlines()) if r and any(c.strip() for c in r)]
+    if p.stat().st_size > MAX_TIMESTAMPS_BYTES:
+        raise InputError(p, f"too large for a timestamp file ({p.stat().st_size / 2**20:.0f} MiB)")
+    try:
+        rows = [r for r in csv.reader(p.read_text().splitlines()) if r and any(c.strip() for c in r)]
+    except (UnicodeDecodeError, csv.Error):
+        raise InputError(p, "not a timestamp CSV (not text, or not CSV)") from None
     if not rows:
         raise InputError(p, "timestamp file is empty")
     scale = {"t_s": 1.0, "time_s": 1.0, "timestamp_s": 1.0, "timestamp": 1.0, "time": 1.0,
@@ -54,7 +62,9 @@ def read_timestamps_csv(path: str | os.PathLike) -> np.ndarray:
     if not _is_number(header[0]) or len(header) > 1 and not _is_number(header[-1]):
         names = [h for h in header if h in scale]
         if not names:
-            raise InputError(p, f"no time column in header {rows[0]} (expected one of {sorted(scale)})")
+            # (the header is not echoed: a path given by mistake must not print that file's first line)
+            raise InputError(p, f"no time column in its first line (expected numbers or a header naming one of "
+                                f"{', '.join(sorted(scale))})")
         col, factor = header.index(names[0]), scale[names[0]]
         rows = rows[1:]
     try:
