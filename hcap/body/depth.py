@@ -939,9 +939,11 @@ def segment_take(files, camera: Camera, config: DepthConfig | None = None, floor
 
 def _segment_take_worker(jobs, out) -> None:
     """:class:`SegmentWorker`'s process: its take from ``jobs`` (the arguments of :func:`segment_take`),
-    the frames into the queue ``out``, then its error if any."""
+    the frames into the queue ``out``, then its error if any.  It ends with its parent, however the
+    parent ends (SIGKILL too: :func:`_exit_with_parent`)."""
     import pickle
 
+    _exit_with_parent()
     try:
         for frame in segment_take(*jobs.get()):
             out.put(("frame", frame))
@@ -951,6 +953,26 @@ def _segment_take_worker(jobs, out) -> None:
         except Exception:
             exc = RuntimeError(f"{type(exc).__name__}: {exc}")
         out.put(("error", exc))
+
+
+def _exit_with_parent() -> None:
+    """End this (spawned) process when its parent ends: a daemon thread waits on the parent's
+    sentinel (a pipe the parent holds open, which closes with it however it ends, SIGKILL too) and
+    exits at once.  Without it a killed ``hcap capture`` left its worker (~100 MB) blocked on a full
+    queue for good, and with it the multiprocessing resource tracker, whose pipe the worker holds."""
+    import multiprocessing
+    import multiprocessing.connection
+    import threading
+
+    parent = multiprocessing.parent_process()
+    if parent is None or getattr(parent, "sentinel", None) is None:
+        return
+
+    def watch() -> None:
+        multiprocessing.connection.wait([parent.sentinel])
+        os._exit(0)
+
+    threading.Thread(target=watch, name="hcap-parent-watch", daemon=True).start()
 
 
 class SegmentWorker:

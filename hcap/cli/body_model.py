@@ -7,7 +7,7 @@ import json
 import logging
 
 from hcap.cli._outputs import writes
-from hcap.cli._types import positive_int
+from hcap.cli._types import non_negative_int, positive_float, positive_int
 
 log = logging.getLogger("hcap.body")
 
@@ -47,7 +47,7 @@ def register(sub) -> None:
     p.add_argument("--frames", type=positive_int, default=None, help="number of frames (default: the whole clip)")
     p.add_argument("--size", type=_size, default=None, help="image size WIDTHxHEIGHT (default 320x240)")
     p.add_argument("--fps", type=float, default=None, help="frame rate of the renders (default 30; the clip is subsampled)")
-    p.add_argument("--start", type=int, default=None, help="first frame of the clip (default 0)")
+    p.add_argument("--start", type=non_negative_int, default=None, help="first frame of the clip (default 0)")
     p.add_argument("--seed", type=int, default=None, help="noise seed (default 0)")
     p.add_argument("--joint-map", default=None, help="JSON {body joint: BVH joint} for other skeletons")
     p.add_argument("--config", default=None, help="TOML overriding the synth settings (see configs/synth.toml)")
@@ -59,7 +59,7 @@ def register(sub) -> None:
     p.add_argument("bvh", nargs="+", help="BVH clips")
     p.add_argument("--out", required=True, help="output prior .npz")
     p.add_argument("--body", default="default", help="body the clips are retargeted onto (default|body.npz)")
-    p.add_argument("--fps", type=float, default=30.0, help="subsample the clips to this rate (default 30)")
+    p.add_argument("--fps", type=positive_float, default=30.0, help="subsample the clips to this rate (default 30)")
     p.set_defaults(func=_fit_prior)
 
     p = sub.add_parser("import", help="import a mesh with a skeleton, computing skin weights automatically",
@@ -69,7 +69,7 @@ def register(sub) -> None:
     p.add_argument("mesh", help="mesh file, metres, Y up, facing +Z")
     p.add_argument("--skeleton", required=True, help='skeleton JSON {"joints": [{"name", "parent", "position"}, ...]}')
     p.add_argument("--out", required=True, help="output body .npz")
-    p.add_argument("--scale", type=float, default=1.0, help="multiply mesh and skeleton coordinates (e.g. 0.01 for cm)")
+    p.add_argument("--scale", type=positive_float, default=1.0, help="multiply mesh and skeleton coordinates (e.g. 0.01 for cm)")
     p.set_defaults(func=_import)
 
 

@@ -64,11 +64,26 @@ CAPTURE_RANGES = {"threads": (1, 256), "redetect_every": (0, None), "prior_refit
                   "body_smoothing_frames": (0, None)}
 
 
-def _positive(name: str, value):
+# A simulated session's arrays are made whole in memory: 10 minutes bounds it (the demo uses 3 s),
+# and no camera here runs above 240 frames a second.
+MAX_SIM_SECONDS = 600.0
+MAX_SIM_FPS = 240.0
+
+
+def _at_most(name: str, value, bound: float):
     from hcap.errors import InputError
 
-    if value is not None and not value > 0:
-        raise InputError(name, f"must be positive, got {value}")
+    if value is not None and value > bound:
+        raise InputError(name, f"must be at most {bound:g}, got {value:g}")
+
+
+def _positive(name: str, value):
+    import math
+
+    from hcap.errors import InputError
+
+    if value is not None and not (value > 0 and math.isfinite(value)):
+        raise InputError(name, f"must be a positive finite number, got {value}")
 
 
 @writes(dirs=("out",), lock="out", keep=(".state",))
@@ -103,6 +118,10 @@ def run_simulate(args) -> int:
 
     for name in ("seconds", "fps_face", "fps_kinect"):
         _positive("--" + name.replace("_", "-"), getattr(args, name))
+    _at_most("--seconds", args.seconds, MAX_SIM_SECONDS)
+    _at_most("--fps-face", args.fps_face, MAX_SIM_FPS)
+    _at_most("--fps-kinect", args.fps_kinect, MAX_SIM_FPS)
+    _at_most("--offset-s", args.offset_s, MAX_SIM_SECONDS)
     if args.offset_s < 0:
         raise InputError("--offset-s", f"must be >= 0 (the face camera starts first), got {args.offset_s}")
     cfg = SimConfig(seconds=args.seconds, offset_s=args.offset_s, fps_face=args.fps_face, fps_kinect=args.fps_kinect,
@@ -118,6 +137,7 @@ def run_demo(args) -> int:
     from hcap.synthetic.demo import run_demo as demo
 
     _positive("--seconds", args.seconds)
+    _at_most("--seconds", args.seconds, MAX_SIM_SECONDS)
     summary = demo(args.out, seconds=args.seconds, motion=args.motion)
     print(json.dumps(summary, indent=2))
     return 0

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from hcap.cli._outputs import writes
+from hcap.cli._types import positive_int
 
 log = logging.getLogger("hcap.landmarks")
 
@@ -29,7 +30,7 @@ def register(sub) -> None:
     d.add_argument("--out", required=True, help="output JSON with boxes and points per image")
     d.add_argument("--overlay", default=None, metavar="DIR", help="also write each image with its points drawn")
     d.add_argument("--model", default="default", help="'default' or an exported .onnx")
-    d.add_argument("--threads", type=int, default=1, help="onnxruntime threads")
+    d.add_argument("--threads", type=positive_int, default=1, help="onnxruntime threads")
     d.add_argument("--skip-bad", action="store_true", help="warn and skip unreadable images instead of stopping")
     d.add_argument("--flip-average", action="store_true", help="average with the mirrored face (2x time, lower error)")
     d.set_defaults(func=_detect)
@@ -39,7 +40,7 @@ def register(sub) -> None:
     e.add_argument("--model", default="default", help="'default' or an exported .onnx")
     e.add_argument("--out", required=True, help="output eval.json")
     e.add_argument("--plot", default=None, help="also plot the CED curve (PNG)")
-    e.add_argument("--threads", type=int, default=1, help="onnxruntime threads")
+    e.add_argument("--threads", type=positive_int, default=1, help="onnxruntime threads")
     e.add_argument("--flip-average", action="store_true", help="average with the mirrored face (2x time, lower error)")
     e.set_defaults(func=_eval)
 
