@@ -23,12 +23,21 @@ from hcap.errors import InputError
 T = TypeVar("T")
 
 
+MAX_TOML_BYTES = 4 * 1024 * 1024   # a settings file is a few kB
+
+
 def read_toml(path: str | os.PathLike) -> dict[str, Any]:
+    """The tables of a TOML file; InputError naming it when it is missing, too large, not text or not
+    TOML (the parser's message says where, never what the file holds)."""
     p = Path(path)
     if not p.is_file():
-        raise InputError(p, "config file not found")
+        raise InputError(p, "config file not found" if not p.is_dir() else "is a folder, not a TOML file")
+    if p.stat().st_size > MAX_TOML_BYTES:
+        raise InputError(p, f"too large for a TOML settings file ({p.stat().st_size / 2**20:.0f} MiB)")
     try:
-        return tomllib.loads(p.read_text())
+        return tomllib.loads(p.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise InputError(p, "not a TOML file (not UTF-8 text)") from None
     except tomllib.TOMLDecodeError as exc:
         raise InputError(p, f"invalid TOML ({exc})") from None
 
