@@ -222,9 +222,12 @@ class LandmarkDetector:
         self.metadata = read_model_metadata(path)
         self.mean_shape = np.asarray(self.metadata["mean_shape"], dtype=np.float32)
         self.n_points = self.mean_shape.shape[0]
-        self.convention = BoxConvention.from_dict(self.metadata.get("box_convention", {}))
-        fb = self.metadata.get("fallback_box_convention")
-        self.fallback_convention = BoxConvention.from_dict(fb) if fb else None
+        try:
+            self.convention = BoxConvention.from_dict(self.metadata.get("box_convention", {}))
+            fb = self.metadata.get("fallback_box_convention")
+            self.fallback_convention = BoxConvention.from_dict(fb) if fb else None
+        except (TypeError, ValueError, AttributeError) as exc:
+            raise InputError(path, f"its 'hcap_lbf' box convention is malformed ({type(exc).__name__})") from None
         # The annotations' horizontal offset the model was trained to keep under mirroring
         # (training.lbf.LBFRegressor annotation_offset_x): the mirror of x is W - 1 - x + 2c.
         self.annotation_offset_x = float((self.metadata.get("params") or {}).get("annotation_offset_x", 0.0))

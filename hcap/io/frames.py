@@ -8,6 +8,7 @@ file and the frame index: a capture with a silently missing frame would drift ou
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import logging
 import os
@@ -109,7 +110,7 @@ class FrameSource:
 
     def _check_timestamps(self, n: int) -> None:
         if self.timestamps is not None and len(self.timestamps) < n:
-            raise InputError(self.path, f"{n} frames but only {len(self.timestamps)} timestamps")
+            raise _TooFewTimestamps(self.path, f"{n} frames but only {len(self.timestamps)} timestamps")
 
     def measured_fps(self) -> float | None:
         """Frame rate from the timestamps (median interval), else the declared rate."""
@@ -274,16 +275,31 @@ def open_frames(path: str | os.PathLike, fps: float | None = None, timestamps: s
 
     p = Path(path)
     ts = read_timestamps_csv(timestamps) if timestamps else None
-    if p.is_dir():
-        return ImageFolder(p, fps=fps, timestamps=ts, flags=cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR)
-    if not p.exists():
-        raise InputError(p, "not found")
-    if p.suffix.lower() in IMAGE_SUFFIXES:
-        raise InputError(p, "is a single image; give a video file or a folder of images")
-    return VideoFile(p, fps=fps, timestamps=ts, gray=gray)
+    with _naming_timestamps(timestamps):
+        if p.is_dir():
+            return ImageFolder(p, fps=fps, timestamps=ts, flags=cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR)
+        if not p.exists():
+            raise InputError(p, "not found")
+        if p.suffix.lower() in IMAGE_SUFFIXES:
+            raise InputError(p, "is a single image; give a video file or a folder of images")
+        return VideoFile(p, fps=fps, timestamps=ts, gray=gray)
 
 
 def open_depth(path: str | os.PathLike, scale_m: float = 0.001, fps: float | None = None, timestamps: str | os.PathLike | None = None) -> DepthFolder:
     """Open a folder of uint16 depth images (millimetres by default)."""
     ts = read_timestamps_csv(timestamps) if timestamps else None
-    return DepthFolder(path, scale_m=scale_m, fps=fps, timestamps=ts)
+    with _naming_timestamps(timestamps):
+        return DepthFolder(path, scale_m=scale_m, fps=fps, timestamps=ts)
+
+
+class _TooFewTimestamps(InputError):
+    """A timestamp file with fewer rows than its recording has frames."""
+
+
+@contextlib.contextmanager
+def _naming_timestamps(timestamps):
+    """Too few timestamps are the timestamp file's fault: the error names it (and the recording)."""
+    try:
+        yield
+    except _TooFewTimestamps as exc:
+        raise InputError(timestamps, f"{exc.problem} in {exc.source}") from None
