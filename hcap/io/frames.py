@@ -72,6 +72,8 @@ def read_timestamps_csv(path: str | os.PathLike) -> np.ndarray:
         t = np.array([float(r[col]) for r in rows], dtype=np.float64) * factor
     except (ValueError, IndexError):
         raise InputError(p, "timestamps must be numbers, one row per frame") from None
+    if not len(t):
+        raise InputError(p, "no timestamps after its header")
     if not np.all(np.isfinite(t)):
         raise InputError(p, "timestamps contain NaN or infinity")
     bad = np.flatnonzero(np.diff(t) <= 0)

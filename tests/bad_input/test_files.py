@@ -53,7 +53,7 @@ def _npz_variant(kind: str, path: Path, good: dict) -> str:
     if kind == "damaged_stream":
         np.savez_compressed(path, **good)
         _damaged_stream(path)
-        return "damaged member" if True else ""
+        return "damaged member"
     if kind == "pickled":
         np.savez(path, **{k: np.array([{"x": 1}], dtype=object) for k in good})
         return "Python objects"
@@ -300,7 +300,7 @@ TS_CASES = [
     ("binary", b"\xff\xfe\x00\x01" * 64, "not a timestamp CSV"),
     ("nul", b"0.0\n\x000.1\n", None),
     ("secret", "root:$6$TOPSECRET:19000:0:99999:7:::\n", "no time column"),
-    ("header_only", "t_s\n", None),
+    ("header_only", "t_s\n", "no timestamps after its header"),
     ("short_rows", "t_ms,frame\n1\n", None),
 ]
 
