@@ -305,3 +305,29 @@ def _naming_timestamps(timestamps):
         yield
     except _TooFewTimestamps as exc:
         raise InputError(timestamps, f"{exc.problem} in {exc.source}") from None
+
+
+class FaceFrames:
+    """Random-ish access to a face recording for non-decreasing frame indices (decodes forward)."""
+
+    def __init__(self, source):
+        self.source = source
+        self._it = iter(source)
+        self._frame = None
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def get(self, index: int):
+        """The image of frame ``index`` (None outside the recording)."""
+        if index < 0 or index >= len(self.source):
+            return None
+        if self._frame is not None and self._frame.index > index:
+            self._it = iter(self.source)  # went back (resume): start again
+            self._frame = None
+        while self._frame is None or self._frame.index < index:
+            try:
+                self._frame = next(self._it)
+            except StopIteration:
+                return None
+        return self._frame.image
