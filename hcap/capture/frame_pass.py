@@ -19,6 +19,7 @@ from hcap.io.frames import FaceFrames
 from hcap.capture.timing import StageTimer
 from hcap.face.landmarks import to_gray_u8
 from hcap.io import save_npz_atomic
+from hcap.io.fingerprint import hash_file
 from hcap.merge import FACE_TO_HEAD, global_rotations
 
 log = logging.getLogger(__name__)
@@ -88,9 +89,10 @@ def depth_frames_of(depth_src, cam_d: Camera, depth_config, states: list[dict], 
 
 def frame_pass(out: Path, body, body_seq, depth_frames, floor, faces: FaceFrames, f_idx: np.ndarray,
                head: HeadInColor, marks: HeadGuidedLandmarks, states: list[dict], n: int, timer: StageTimer,
-               progress: bool) -> list[dict]:
+               progress: bool, depth_files=None) -> list[dict]:
     """Pass 1 from frame ``len(states)`` to ``n``: each frame's state appended to ``states`` and
-    written to ``OUT/.state`` as it finishes.  Returns ``states``."""
+    written to ``OUT/.state`` as it finishes (with the content hash of its depth image, from
+    ``depth_files``, that a resumed run checks).  Returns ``states``."""
     t0 = time.perf_counter()
     bar = tqdm(range(len(states), n), desc="capture", unit="frame", disable=not progress, initial=len(states), total=n)
     try:
@@ -117,7 +119,9 @@ def frame_pass(out: Path, body, body_seq, depth_frames, floor, faces: FaceFrames
                       track_conv=marks.box_convention, redetected=np.array(redetected), P_depth=P_depth, T_g=T_g,
                       R_guess=R_guess, floor=np.r_[floor.normal, floor.offset] if floor is not None else np.full(4, np.nan))
             st["seconds"] = np.array([timer.last.get(name, 0.0) for name in FRAME_STAGES])
-            save_npz_atomic(state_path(out, k), compressed=False, **st)
+            if depth_files is not None:
+                st["depth_blake2b"] = np.array(hash_file(depth_files[k]))
+            save_npz_atomic(state_path(out, k), **st)
             states.append(st)
     finally:
         bar.close()

@@ -107,6 +107,19 @@ def run_signature(sess, n: int, cfg: CaptureConfig, rig, f_idx: np.ndarray) -> s
                        "f_idx": f_idx.tolist()}, sort_keys=True)
 
 
+def input_fingerprint(sess, depth_files) -> dict:
+    """The contents of a session's inputs other than its depth frames (each frame's state holds its
+    depth image's hash): a resumed run must read the same bytes (hcap.io.fingerprint)."""
+    from hcap.io.fingerprint import run_fingerprint
+
+    inputs = {"face_video": sess.face_video, "kinect_color": sess.kinect_color, "rig": sess.rig,
+              "face_timestamps": sess.face_timestamps, "kinect_timestamps": sess.kinect_timestamps,
+              "depth_intrinsics": sess.depth_intrinsics}
+    inputs.update({f"calib_color/{i}": p for i, p in enumerate(sess.calib_color)})
+    inputs.update({f"calib_depth/{i}": p for i, p in enumerate(sess.calib_depth)})
+    return run_fingerprint(inputs, {"state_version": STATE_VERSION}, lazy={"depth": depth_files})
+
+
 def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max_frames: int | None, detector,
              depth_worker) -> CaptureResult:
     """:func:`capture` with its depth worker (None: the depth segmented in turn)."""
@@ -133,7 +146,8 @@ def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max
         lm_mean3 = face_model.landmarks(face_model.id_mean[None], face_model.exp_mean[None])[0].double().numpy()
     head = HeadInColor(face_model.head_centre(), lm_mean3, rig, body.joint_index("Head"))
 
-    states = start_states(out, n, run_signature(sess, n, cfg, rig, f_idx), body.pose_dim, rig.depth.size[::-1], resume)
+    states = start_states(out, n, run_signature(sess, n, cfg, rig, f_idx), body.pose_dim, rig.depth.size[::-1], resume,
+                          fingerprint=input_fingerprint(sess, streams.depth.files[:n]), depth_files=streams.depth.files)
     resumed_from = len(states)
     tracker = BodyTracker(body, rig.depth, prior=models.prior, config=cfg.body)
     marks = HeadGuidedLandmarks(models.detector, cfg.landmarks)
@@ -149,7 +163,7 @@ def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max
     try:
         depth_frames, floor = depth_frames_of(streams.depth, rig.depth, tracker.config.depth, states, n, depth_worker)
         frame_pass(out, body, body_seq, depth_frames, floor, FaceFrames(streams.face), f_idx, head, marks, states, n,
-                   timer, progress)
+                   timer, progress, depth_files=streams.depth.files)
     finally:
         if depth_worker is not None:
             depth_worker.close()   # (also when a frame fails: the worker may be waiting to hand over more)

@@ -58,10 +58,11 @@ def register(sub) -> None:
 
 
 # Bounds of the capture settings a TOML file may set (the dataclass gives the types).
-CAPTURE_RANGES = {"threads": (1, 256), "redetect_every": (0, None), "prior_refits": (0, 100), "roi_search": (0, None),
-                  "roi_face_px": (0, None), "landmark_max_residual": (0, None), "landmark_max_offset": (0, None),
-                  "landmark_max_scale": (1, None), "min_face_contrast": (0, None), "face_max_rmse_px": (0, None),
-                  "body_smoothing_frames": (0, None)}
+CAPTURE_RANGES = {"threads": (1, 256), "prior_refits": (0, 100), "face_max_rmse_px": (0, None),
+                  "body_smoothing_frames": (0, None), "landmarks.redetect_every": (0, None),
+                  "landmarks.roi_search": (0, None), "landmarks.roi_face_px": (0, None),
+                  "landmarks.max_residual": (0, None), "landmarks.max_offset": (0, None),
+                  "landmarks.max_scale": (1, None), "landmarks.min_face_contrast": (0, None)}
 
 
 # A simulated session's arrays are made whole in memory: 10 minutes bounds it (the demo uses 3 s),

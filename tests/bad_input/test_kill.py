@@ -203,3 +203,108 @@ def test_damaged_track_checkpoint_never_blocks(damage, depth_clip, quick, tmp_pa
         track_folder(depth, depth_clip / "intrinsics.json", out, **kw)
     assert "starting from frame 0" in caplog.text
     assert np.all(np.isfinite(np.load(out / "joints.npy")))
+
+
+# -- capture -------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def small_session(tmp_path_factory):
+    from hcap.synthetic.session import SimConfig, simulate
+
+    out = tmp_path_factory.mktemp("kill_capture") / "session"
+    simulate(out, SimConfig(seconds=1.0, offset_s=0.2, color_size=(640, 480), color_focal_px=1800.0,
+                            depth_size=(160, 120), n_boards=6), progress=False)
+    return out
+
+
+def _stopped_capture(session, out, frames=6, keep=3):
+    """A capture of ``frames`` frames whose states after the first ``keep`` are gone (a run stopped there)."""
+    from hcap.capture import CaptureConfig, capture, state_path
+
+    capture(session, out, CaptureConfig(overlays=False), resume=False, progress=False, max_frames=frames)
+    for k in range(keep, frames):
+        state_path(out, k).unlink()
+
+
+@pytest.mark.slow
+def test_capture_resume_after_a_change_of_recording_starts_afresh(small_session, tmp_path, caplog):
+    """The issue's case: a session's depth frames replaced by another take under the same names, the
+    capture rerun into the same --out: a warning and a fresh start, the new take's results."""
+    from hcap.capture import CaptureConfig, capture
+
+    session = tmp_path / "session"
+    shutil.copytree(small_session, session)
+    out = tmp_path / "out"
+    _stopped_capture(session, out)
+    _replace_take(session / "depth", session, 300)
+    with caplog.at_level(logging.WARNING):
+        res = capture(session, out, CaptureConfig(overlays=False), resume=True, progress=False, max_frames=6)
+    assert res.summary["resumed_from"] == 0
+    assert "depth image 000000.png has changed" in caplog.text or "has changed" in caplog.text
+    fresh = capture(session, tmp_path / "fresh", CaptureConfig(overlays=False), resume=False, progress=False, max_frames=6)
+    assert np.allclose(res.params["q_depth_body"], fresh.params["q_depth_body"], atol=1e-6, equal_nan=True)
+
+
+@pytest.mark.slow
+def test_capture_resume_after_a_change_of_face_video_starts_afresh(small_session, tmp_path, caplog):
+    from hcap.capture import CaptureConfig, capture
+
+    session = tmp_path / "session"
+    shutil.copytree(small_session, session)
+    out = tmp_path / "out"
+    _stopped_capture(session, out)
+    video = next(p for p in session.iterdir() if p.name.startswith("face."))
+    data = bytearray(video.read_bytes())
+    data[-100:] = bytes(100)
+    video.write_bytes(bytes(data))
+    with caplog.at_level(logging.WARNING):
+        res = capture(session, out, CaptureConfig(overlays=False), resume=True, progress=False, max_frames=6)
+    assert res.summary["resumed_from"] == 0 and "input 'face_video'" in caplog.text
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("damage", ["garbage_run_json", "nan_pose", "damaged_stream"])
+def test_damaged_capture_state_never_blocks(damage, small_session, tmp_path, caplog):
+    from hcap.capture import CaptureConfig, capture, state_path
+
+    from .test_files import _damaged_stream
+
+    out = tmp_path / "out"
+    _stopped_capture(small_session, out)
+    if damage == "garbage_run_json":
+        (out / ".state" / "run.json").write_bytes(b"\x00{garbage")
+        resumed = 0
+    else:
+        p = state_path(out, 1)
+        with np.load(p, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        if damage == "nan_pose":
+            arrays["q"] = np.full_like(arrays["q"], np.nan)
+            arrays["body_ok"] = np.array(True)
+            np.savez(p, **arrays)
+        else:
+            np.savez_compressed(p, **arrays)   # (its biggest member, a required one, damaged)
+            _damaged_stream(p)
+        resumed = 1
+    with caplog.at_level(logging.WARNING):
+        res = capture(small_session, out, CaptureConfig(overlays=False), resume=True, progress=False, max_frames=6)
+    assert res.summary["resumed_from"] == resumed, caplog.text
+    assert "not resuming" in caplog.text or "resuming before it" in caplog.text
+
+
+@pytest.mark.slow
+def test_sigkill_of_capture_leaves_no_process(small_session, tmp_path):
+    """``hcap capture`` killed mid pass 1: its depth worker and the resource tracker end with it, and the
+    next run into the same --out resumes (the stale lock taken over), then removes .state."""
+    from hcap.capture import state_path
+    from hcap.cli import main
+
+    out = tmp_path / "out"
+
+    def working(pid):
+        return len(descendants(pid)) >= 2 and state_path(out, 2).exists()
+
+    kids = _kill_when_working(["capture", small_session, "--out", out, "--no-overlays"], working, timeout=300)
+    assert not _wait_gone(kids), "a process of the killed capture is still running"
+    assert (out / ".state").is_dir()
+    assert main(["capture", str(small_session), "--out", str(out), "--no-overlays"]) == 0
+    assert (out / "capture.bvh").is_file() and not (out / ".state").exists() and not (out / ".hcap.lock").exists()
