@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from hcap.body.tracking import TrackConfig
+from hcap.body.track import TrackConfig
 from hcap.face.fitting import FitConfig
 
 
@@ -51,7 +51,7 @@ class CaptureConfig:
     # The face fit's weights and solver ([face_fit] in TOML: hcap.face.fitting.FitConfig).
     face_fit: FitConfig = field(default_factory=FitConfig)
     # The body tracker's weights, depth preprocessing and solver ([body] in TOML:
-    # hcap.body.tracking.TrackConfig).
+    # hcap.body.track.TrackConfig).
     body: TrackConfig = field(default_factory=TrackConfig)
     # Segment the depth frames in a worker process ahead of the body fit (the same segments; ~10 %
     # faster than a thread, whose segmenting holds the GIL against the fit's small torch ops).

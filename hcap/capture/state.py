@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from hcap.body.depth import saved_silhouette_problem
-from hcap.body.tracking import BodySequence
+from hcap.body.track import BodySequence
 from hcap.errors import InputError
 from hcap.io.arrays import read_npz
 from hcap.io.atomic import write_text_atomic

@@ -97,7 +97,7 @@ def _replace_take(depth: Path, clip: Path, shift_mm: int) -> None:
 def test_track_resume_after_a_change_of_recording_starts_afresh(depth_clip, quick, tmp_path, caplog):
     """A stopped run's checkpoint, then the take replaced by another under the same names: the next run
     warns and tracks the new take from frame 0, giving the fresh run's outputs."""
-    from hcap.body.tracking import track_folder
+    from hcap.body.track import track_folder
     from hcap.errors import InputError
 
     depth = _long_take(depth_clip, tmp_path / "depth", 6)
@@ -121,7 +121,7 @@ def test_track_resume_after_a_change_of_recording_starts_afresh(depth_clip, quic
 
 def test_track_resume_with_the_same_recording_still_resumes(depth_clip, quick, tmp_path, caplog):
     """(The fingerprint must not make every resume a fresh start: same bytes, new times, resumes.)"""
-    from hcap.body.tracking import track_folder
+    from hcap.body.track import track_folder
     from hcap.errors import InputError
 
     depth = _long_take(depth_clip, tmp_path / "depth", 6)
@@ -142,8 +142,8 @@ def test_track_resume_with_the_same_recording_still_resumes(depth_clip, quick, t
 def test_track_checkpoint_with_a_doctored_pass_index_starts_afresh(depth_clip, quick, tmp_path, caplog, monkeypatch):
     """A run stopped (Ctrl-C) in its second pass leaves a later-stage checkpoint; with its pass index set
     to 99 the next run warns and starts afresh (before: resumed, and the output was 0.61 m off)."""
-    import hcap.body.tracking as tracking
-    from hcap.body.tracking import track_folder
+    import hcap.body.track as tracking
+    from hcap.body.track import track_folder
 
     depth = _long_take(depth_clip, tmp_path / "depth", 6)
     out = tmp_path / "out"
@@ -175,7 +175,7 @@ def test_track_checkpoint_with_a_doctored_pass_index_starts_afresh(depth_clip, q
 
 @pytest.mark.parametrize("damage", ["stream", "garbage", "nan_poses"])
 def test_damaged_track_checkpoint_never_blocks(damage, depth_clip, quick, tmp_path, caplog):
-    from hcap.body.tracking import track_folder
+    from hcap.body.track import track_folder
     from hcap.errors import InputError
 
     from .test_files import _damaged_stream

@@ -199,7 +199,7 @@ def test_capture_settings_checked_with_the_key_named(text, says, session, tmp_pa
 def _config_classes():
     from hcap.body.fusion import ScanConfig
     from hcap.body.scan_rig import RigConfig
-    from hcap.body.tracking import TrackConfig
+    from hcap.body.track import TrackConfig
     from hcap.calib import CalibrationConfig
     from hcap.capture import CaptureConfig
     from hcap.face.fitting import FitConfig
