@@ -64,12 +64,13 @@ def file_fingerprint(path: str | os.PathLike) -> dict[str, Any]:
 
 @functools.lru_cache(maxsize=1)
 def code_version() -> str:
-    """hcap's version and a hash of its Python sources: a checkpoint from other code is not resumed."""
+    """hcap's version and a hash of its Python sources and shipped assets (models, priors): a checkpoint
+    from other code or other default models is not resumed."""
     import hcap
 
     root = Path(hcap.__file__).parent
     h = hashlib.blake2b(digest_size=8)
-    for p in sorted(root.rglob("*.py")):
+    for p in sorted([*root.rglob("*.py"), *(q for q in (root / "assets").rglob("*") if q.is_file())]):
         h.update(p.relative_to(root).as_posix().encode())
         h.update(p.read_bytes())
     return f"{hcap.__version__}+{h.hexdigest()}"

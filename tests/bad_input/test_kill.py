@@ -84,14 +84,12 @@ def test_sigkill_of_realtime_track_leaves_no_process(depth_clip, fast_track_conf
     assert (out / "joints.npy").is_file() and not (out / ".hcap.lock").exists()
 
 
-def _replace_take(depth: Path, clip: Path, shift_mm: int) -> None:
-    """Another take under the same names: every frame's person moved back by ``shift_mm``."""
-    import cv2
-
-    for f in sorted(depth.glob("*.png")):
-        d = cv2.imread(str(f), cv2.IMREAD_UNCHANGED).astype(np.int32)
-        d[d > 0] += shift_mm
-        cv2.imwrite(str(f), np.clip(d, 0, 65535).astype(np.uint16))
+def _replace_take(depth: Path) -> None:
+    """Another take under the same names: the frames in reverse order (the same person, moving back)."""
+    files = sorted(depth.glob("*.png"))
+    data = [f.read_bytes() for f in files]
+    for f, d in zip(files, reversed(data)):
+        f.write_bytes(d)
 
 
 def test_track_resume_after_a_change_of_recording_starts_afresh(depth_clip, quick, tmp_path, caplog):
@@ -104,12 +102,12 @@ def test_track_resume_after_a_change_of_recording_starts_afresh(depth_clip, quic
     good = (depth / "000004.png").read_bytes()
     (depth / "000004.png").write_bytes(b"broken")
     out = tmp_path / "out"
-    kw = dict(config_path=quick, checkpoint_every=2, passes=1)
+    kw = dict(config_path=quick, checkpoint_every=2, realtime=True)
     with pytest.raises(InputError):
         track_folder(depth, depth_clip / "intrinsics.json", out, **kw)
     assert (out / "track_checkpoint.npz").exists()
     (depth / "000004.png").write_bytes(good)
-    _replace_take(depth, depth_clip, 400)           # another take, same names, same sizes of files or not
+    _replace_take(depth)                            # another take under the same names
     with caplog.at_level(logging.INFO):
         track_folder(depth, depth_clip / "intrinsics.json", out, **kw)
     text = caplog.text
@@ -119,6 +117,7 @@ def test_track_resume_after_a_change_of_recording_starts_afresh(depth_clip, quic
     assert np.array_equal(np.load(out / "joints.npy"), np.load(tmp_path / "fresh" / "joints.npy"))
 
 
+@pytest.mark.slow
 def test_track_resume_with_the_same_recording_still_resumes(depth_clip, quick, tmp_path, caplog):
     """(The fingerprint must not make every resume a fresh start: same bytes, new times, resumes.)"""
     from hcap.body.track import track_folder
@@ -128,7 +127,7 @@ def test_track_resume_with_the_same_recording_still_resumes(depth_clip, quick, t
     good = (depth / "000004.png").read_bytes()
     (depth / "000004.png").write_bytes(b"broken")
     out = tmp_path / "out"
-    kw = dict(config_path=quick, checkpoint_every=2, passes=1)
+    kw = dict(config_path=quick, checkpoint_every=2, realtime=True)
     with pytest.raises(InputError):
         track_folder(depth, depth_clip / "intrinsics.json", out, **kw)
     (depth / "000004.png").write_bytes(good)
@@ -139,6 +138,7 @@ def test_track_resume_with_the_same_recording_still_resumes(depth_clip, quick, t
     assert "resuming from frame 4 of 6" in caplog.text
 
 
+@pytest.mark.slow
 def test_track_checkpoint_with_a_doctored_pass_index_starts_afresh(depth_clip, quick, tmp_path, caplog, monkeypatch):
     """A run stopped (Ctrl-C) in its second pass leaves a later-stage checkpoint; with its pass index set
     to 99 the next run warns and starts afresh (before: resumed, and the output was 0.61 m off)."""
@@ -173,7 +173,8 @@ def test_track_checkpoint_with_a_doctored_pass_index_starts_afresh(depth_clip, q
     assert np.array_equal(np.load(out / "joints.npy"), np.load(tmp_path / "fresh" / "joints.npy"))
 
 
-@pytest.mark.parametrize("damage", ["stream", "garbage", "nan_poses"])
+@pytest.mark.parametrize("damage", [pytest.param("stream", marks=pytest.mark.slow),
+                                    pytest.param("garbage", marks=pytest.mark.slow), "nan_poses"])
 def test_damaged_track_checkpoint_never_blocks(damage, depth_clip, quick, tmp_path, caplog):
     from hcap.body.track import track_folder
     from hcap.errors import InputError
@@ -184,7 +185,7 @@ def test_damaged_track_checkpoint_never_blocks(damage, depth_clip, quick, tmp_pa
     good = (depth / "000004.png").read_bytes()
     (depth / "000004.png").write_bytes(b"broken")
     out = tmp_path / "out"
-    kw = dict(config_path=quick, checkpoint_every=2, passes=1)
+    kw = dict(config_path=quick, checkpoint_every=2, realtime=True)
     with pytest.raises(InputError):
         track_folder(depth, depth_clip / "intrinsics.json", out, **kw)
     (depth / "000004.png").write_bytes(good)
@@ -235,7 +236,7 @@ def test_capture_resume_after_a_change_of_recording_starts_afresh(small_session,
     shutil.copytree(small_session, session)
     out = tmp_path / "out"
     _stopped_capture(session, out)
-    _replace_take(session / "depth", session, 300)
+    _replace_take(session / "depth")
     with caplog.at_level(logging.WARNING):
         res = capture(session, out, CaptureConfig(overlays=False), resume=True, progress=False, max_frames=6)
     assert res.summary["resumed_from"] == 0

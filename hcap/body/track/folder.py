@@ -68,7 +68,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     tracker = _tracker(skinned, camera, prior, cfg, config_path)
     fp = take_fingerprint(files, camera, cfg, str(body), str(prior))
     ckpt = out / "track_checkpoint.npz"
-    resumed = resume(ckpt, fp, tracker, len(files), camera.size[::-1]) if ckpt.is_file() and not restart else None
+    resumed = resume(ckpt, fp, tracker, len(files), camera.size[::-1], files) if ckpt.is_file() and not restart else None
     progress, previous_mask = resumed if resumed is not None else (TakeProgress.start(tracker, len(files)), None)
 
     def take(order, done: int):
@@ -83,7 +83,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
         return segment_take(files, camera, cfg.depth, progress.floor, previous, order[done:])
 
     def checkpoint(progress, last_segment, sequence):
-        save_checkpoint(ckpt, fp, progress, last_segment, sequence)
+        save_checkpoint(ckpt, fp, progress, last_segment, sequence, files)
 
     try:
         Q = run_passes(tracker, take, progress, checkpoint=checkpoint, checkpoint_every=checkpoint_every)
