@@ -30,6 +30,9 @@ def register(sub) -> None:
     p.add_argument("--keep-state", action="store_true",
                    help="keep OUT/.state (the per-frame checkpoints) after a successful run; by default it is "
                         "removed then, and kept only by a run that stopped, to resume from")
+    p.add_argument("--realtime", action="store_true",
+                   help="the live body tracker's poses (one forward pass, ~5x faster) instead of the offline "
+                        "tracker's passes over the take (the default, as hcap body track)")
     p.set_defaults(func=run_capture)
 
     s = sub.add_parser(
@@ -103,7 +106,7 @@ def run_capture(args) -> int:
                         rig=args.rig, calib_color=args.calib_color, calib_depth=args.calib_depth,
                         face_fps=args.face_fps, kinect_fps=args.kinect_fps)
     cfg = load_config(CaptureConfig, args.config, overlays=False if args.no_overlays else None,
-                      ranges=CAPTURE_RANGES)
+                      ranges=CAPTURE_RANGES, realtime=True if args.realtime else None)
     res = capture(sess, args.out, cfg, resume=not args.no_resume, max_frames=args.max_frames)
     StateDir(args.out).finish(keep=args.keep_state)
     print(json.dumps({k: v for k, v in res.summary.items() if k != "stage_seconds"}, indent=2, default=float))
