@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import logging
 
+from hcap.cli._outputs import writes
+
 log = logging.getLogger("hcap.body.track")
 
 
@@ -51,6 +53,7 @@ def register(body_sub) -> None:
     e.set_defaults(func=run_eval)
 
 
+@writes(files=("out",))
 def run_eval(args: argparse.Namespace) -> int:
     from hcap.body.evaluate import evaluate_files
     from hcap.body.model import SkinnedBody
@@ -91,6 +94,7 @@ def _check_track_flags(args: argparse.Namespace) -> None:
         raise InputError("--fps", f"must be positive, got {args.fps}")
 
 
+@writes(dirs=("out",), lock="out", keep=("track_checkpoint.npz",))
 def run_track(args: argparse.Namespace) -> int:
     import torch
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from hcap.cli._outputs import writes
+
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -25,6 +27,9 @@ def register(sub) -> None:
     p.add_argument("--max-frames", type=int, help="only the first N depth frames")
     p.add_argument("--no-resume", action="store_true", help="start again instead of resuming an earlier run in OUT")
     p.add_argument("--no-overlays", action="store_true", help="skip the overlay videos")
+    p.add_argument("--keep-state", action="store_true",
+                   help="keep OUT/.state (the per-frame checkpoints) after a successful run; by default it is "
+                        "removed then, and kept only by a run that stopped, to resume from")
     p.add_argument("--realtime", action="store_true",
                    help="the live body tracker's poses (one forward pass, ~5x faster) instead of the offline "
                         "tracker's passes over the take (the default, as hcap body track)")
@@ -55,18 +60,43 @@ def register(sub) -> None:
     d.set_defaults(func=run_demo)
 
 
-def _positive(name: str, value):
+# Bounds of the capture settings a TOML file may set (the dataclass gives the types).
+CAPTURE_RANGES = {"threads": (1, 256), "prior_refits": (0, 100), "face_max_rmse_px": (0, None),
+                  "body_smoothing_frames": (0, None), "landmarks.redetect_every": (0, None),
+                  "landmarks.roi_search": (0, None), "landmarks.roi_face_px": (0, None),
+                  "landmarks.max_residual": (0, None), "landmarks.max_offset": (0, None),
+                  "landmarks.max_scale": (1, None), "landmarks.min_face_contrast": (0, None)}
+
+
+# A simulated session's arrays are made whole in memory: 10 minutes bounds it (the demo uses 3 s),
+# and no camera here runs above 240 frames a second.
+MAX_SIM_SECONDS = 600.0
+MAX_SIM_FPS = 240.0
+
+
+def _at_most(name: str, value, bound: float):
     from hcap.errors import InputError
 
-    if value is not None and not value > 0:
-        raise InputError(name, f"must be positive, got {value}")
+    if value is not None and value > bound:
+        raise InputError(name, f"must be at most {bound:g}, got {value:g}")
 
 
+def _positive(name: str, value):
+    import math
+
+    from hcap.errors import InputError
+
+    if value is not None and not (value > 0 and math.isfinite(value)):
+        raise InputError(name, f"must be a positive finite number, got {value}")
+
+
+@writes(dirs=("out",), lock="out", keep=(".state",))
 def run_capture(args) -> int:
     import json
 
     from hcap.capture import CaptureConfig, capture
     from hcap.config import load_config
+    from hcap.io.run_dir import StateDir
     from hcap.session import load_session
 
     _positive("--face-fps", args.face_fps)
@@ -76,12 +106,14 @@ def run_capture(args) -> int:
                         rig=args.rig, calib_color=args.calib_color, calib_depth=args.calib_depth,
                         face_fps=args.face_fps, kinect_fps=args.kinect_fps)
     cfg = load_config(CaptureConfig, args.config, overlays=False if args.no_overlays else None,
-                      realtime=True if args.realtime else None)
+                      ranges=CAPTURE_RANGES, realtime=True if args.realtime else None)
     res = capture(sess, args.out, cfg, resume=not args.no_resume, max_frames=args.max_frames)
+    StateDir(args.out).finish(keep=args.keep_state)
     print(json.dumps({k: v for k, v in res.summary.items() if k != "stage_seconds"}, indent=2, default=float))
     return 0
 
 
+@writes(dirs=("out",), lock="out")
 def run_simulate(args) -> int:
     import json
 
@@ -90,6 +122,10 @@ def run_simulate(args) -> int:
 
     for name in ("seconds", "fps_face", "fps_kinect"):
         _positive("--" + name.replace("_", "-"), getattr(args, name))
+    _at_most("--seconds", args.seconds, MAX_SIM_SECONDS)
+    _at_most("--fps-face", args.fps_face, MAX_SIM_FPS)
+    _at_most("--fps-kinect", args.fps_kinect, MAX_SIM_FPS)
+    _at_most("--offset-s", args.offset_s, MAX_SIM_SECONDS)
     if args.offset_s < 0:
         raise InputError("--offset-s", f"must be >= 0 (the face camera starts first), got {args.offset_s}")
     cfg = SimConfig(seconds=args.seconds, offset_s=args.offset_s, fps_face=args.fps_face, fps_kinect=args.fps_kinect,
@@ -98,12 +134,14 @@ def run_simulate(args) -> int:
     return 0
 
 
+@writes(dirs=("out",), lock="out")
 def run_demo(args) -> int:
     import json
 
     from hcap.synthetic.demo import run_demo as demo
 
     _positive("--seconds", args.seconds)
+    _at_most("--seconds", args.seconds, MAX_SIM_SECONDS)
     summary = demo(args.out, seconds=args.seconds, motion=args.motion)
     print(json.dumps(summary, indent=2))
     return 0
