@@ -198,23 +198,41 @@ def read_bvh(path: str | os.PathLike) -> Bvh:
     return parse_bvh(text, source=str(p))
 
 
+class _Lines:
+    """BVH text read a line of tokens at a time, errors naming ``source`` and the line number."""
+
+    def __init__(self, text: str, source: str):
+        self.lines = text.splitlines()
+        self.pos = 0
+        self.source = source
+
+    def err(self, lineno: int, msg: str) -> InputError:
+        return InputError(f"{self.source}:{lineno}", msg)
+
+    def next_tokens(self) -> tuple[int, list[str]]:
+        while self.pos < len(self.lines):
+            toks = self.lines[self.pos].split()
+            self.pos += 1
+            if toks:
+                return self.pos, toks
+        raise self.err(len(self.lines), "unexpected end of file in HIERARCHY")
+
+
 def parse_bvh(text: str, source: str = "<bvh>") -> Bvh:
     """Parse BVH text (see :func:`read_bvh`)."""
-    lines = text.splitlines()
-    pos = 0
+    reader = _Lines(text, source)
+    names, parents, offsets, channels, end_sites = _read_hierarchy(reader)
+    n_ch = sum(len(c) for c in channels)
+    n_frames, frame_time, motion = _read_motion(reader, n_ch)
+    return Bvh(names, np.asarray(parents, dtype=np.int64), np.asarray(offsets, dtype=np.float64), channels,
+               end_sites, frame_time, motion.reshape(n_frames, n_ch), source)
 
-    def err(lineno: int, msg: str) -> InputError:
-        return InputError(f"{source}:{lineno}", msg)
 
-    def next_tokens() -> tuple[int, list[str]]:
-        nonlocal pos
-        while pos < len(lines):
-            toks = lines[pos].split()
-            pos += 1
-            if toks:
-                return pos, toks
-        raise err(len(lines), "unexpected end of file in HIERARCHY")
 
+
+def _read_hierarchy(reader: _Lines):
+    """The HIERARCHY section: joint names, parents, offsets, channels and End Sites."""
+    err, next_tokens = reader.err, reader.next_tokens
     ln, toks = next_tokens()
     if toks[0].upper() != "HIERARCHY":
         raise err(ln, "expected HIERARCHY on its first line (not a BVH file?)")
@@ -291,6 +309,12 @@ def parse_bvh(text: str, source: str = "<bvh>") -> Bvh:
             stack.pop()
         else:
             raise err(ln, f"unexpected {kw!r} in HIERARCHY")
+    return names, parents, offsets, channels, end_sites
+
+
+def _read_motion(reader: _Lines, n_ch: int):
+    """The MOTION section: the frame count, the frame time and the (F, n_ch) channel values."""
+    err, next_tokens, lines = reader.err, reader.next_tokens, reader.lines
     ln, toks = next_tokens()
     if toks[0].upper() != "MOTION":
         raise err(ln, f"expected MOTION, got {toks[0]!r}")
@@ -310,8 +334,7 @@ def parse_bvh(text: str, source: str = "<bvh>") -> Bvh:
         raise err(ln, f"frame time {toks[2]!r} is not a number") from None
     if not frame_time > 0:
         raise err(ln, f"frame time must be positive, got {frame_time}")
-    n_ch = sum(len(c) for c in channels)
-    rows = [(i + 1, l) for i, l in enumerate(lines[pos:], start=pos) if l.strip()]
+    rows = [(i + 1, l) for i, l in enumerate(lines[reader.pos:], start=reader.pos) if l.strip()]
     if len(rows) < n_frames:
         raise err(len(lines), f"'Frames: {n_frames}' but only {len(rows)} frame lines")
     if len(rows) > n_frames:
@@ -336,8 +359,7 @@ def parse_bvh(text: str, source: str = "<bvh>") -> Bvh:
     if not np.all(np.isfinite(motion)):
         bad = int(np.argwhere(~np.isfinite(motion))[0, 0])
         raise err(rows[bad][0], "frame line has NaN or infinity")
-    return Bvh(names, np.asarray(parents, dtype=np.int64), np.asarray(offsets, dtype=np.float64), channels,
-               end_sites, frame_time, motion.reshape(n_frames, n_ch), source)
+    return n_frames, frame_time, motion
 
 
 # -- writing ------------------------------------------------------------------------------------
