@@ -1,8 +1,10 @@
-"""Pipeline speed of ``hcap capture`` at 640x480 colour and 320x240 depth (target: >= 15 frames/s on 2 cores).
+"""Pipeline speed of ``hcap capture`` at 640x480 colour and 320x240 depth, in both body modes: the
+default (the body tracked offline, target >= 5 frames/s whole) and ``--realtime`` (the live tracker,
+target >= 15 frames/s per frame), on 2 cores.
 
-Renders a synthetic session (``hcap.synthetic.session``, default sizes), captures it, and reports the median
-time per frame of each per-frame stage (over all frames but the first, which starts the body fit from
-the rest pose), the face fit per frame, the one-time stages, and the frame rates:
+Renders a synthetic session (``hcap.synthetic.session``, default sizes), captures it in each mode, and
+reports the median time per frame of each per-frame stage (over all frames but the first, which starts
+the body fit from the rest pose), the face fit per frame, the one-time stages, and the frame rates:
 
 * ``fps_per_frame``: frames / (pass 1's wall time + face fit + merge): the per-frame work, with
   the depth segmentation of the next frames overlapping the body fit of this one (capture's
@@ -37,22 +39,18 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
 
-    from hcap.capture import FRAME_STAGES, CaptureConfig, capture
     from hcap.synthetic.session import SimConfig, simulate
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         cfg = SimConfig(seconds=args.seconds)
         simulate(tmp / "session", cfg, progress=False)
-        t0 = time.perf_counter()
-        res = capture(tmp / "session", tmp / "out", CaptureConfig(overlays=False, landmark_model=args.landmark_model), resume=False, progress=False)
-        wall = time.perf_counter() - t0
+        modes = {name: _capture_mode(tmp, name, realtime, args.landmark_model)
+                 for name, realtime in (("offline", False), ("realtime", True))}
+        res = modes["realtime"]["result"]
         p = res.params
-        secs = p["frame_seconds"][1:]
-        med = {name: float(np.median(secs[:, i])) for i, name in enumerate(FRAME_STAGES)}
         F = len(p["times_s"])
-        face_per_frame = res.summary["stage_seconds"].get("face fit", 0.0) / F
-        med["face fit"] = face_per_frame
+        med = modes["realtime"]["median_seconds_per_frame"]
         per_frame = 1.0 / res.summary["fps_per_frame_stages"]
         serial = sum(med.values())
 
@@ -84,23 +82,44 @@ def main() -> None:
             q2, q1 = q1, fit.q
         body_fps = 1.0 / float(np.median(body_times[1:]))
 
+    modes = {k: {kk: vv for kk, vv in v.items() if kk != "result"} for k, v in modes.items()}
     result = {
-        "what": "hcap capture per-frame pipeline, 640x480 colour + 320x240 depth, synthetic session",
-        "frames": F, "median_seconds_per_frame": med, "fps_per_frame": 1.0 / per_frame,
+        "what": "hcap capture, 640x480 colour + 320x240 depth, synthetic session, both body modes",
+        "frames": F, "modes": modes, "median_seconds_per_frame": med, "fps_per_frame": 1.0 / per_frame,
         "fps_if_serial": 1.0 / serial,
-        "fps_total": F / wall, "wall_seconds": wall, "one_time_seconds": {k: v for k, v in res.summary["stage_seconds"].items()
-                                                                          if k in ("sync", "calibration", "exports")},
         "peer_body_tracker_fps": body_fps, "ratio_pipeline_to_body_alone": (1.0 / per_frame) / body_fps,
-        "method_body_fps": 3.0, "target_fps": 15.0, "meets_target": bool(1.0 / per_frame >= 15.0),
+        "method_body_fps": 3.0, "target_fps_realtime_per_frame": 15.0, "target_fps_offline_whole": 5.0,
+        "meets_target": bool(1.0 / per_frame >= 15.0 and modes["offline"]["fps_total"] >= 5.0),
         "torch_threads": 1, "machine": platform.platform(), "load_average": list(os.getloadavg()),
         "note": "with prefetch_depth the depth stage is timed in its worker process, overlapping the body fit",
     }
     for k, v in med.items():
         print(f"{k:>22s}: {v * 1000:8.2f} ms/frame (median)")
-    print(f"pipeline: {result['fps_per_frame']:.2f} frames/s per frame (target 15), {result['fps_total']:.2f} frames/s "
-          f"overall; body tracker alone {body_fps:.2f} frames/s (ratio {result['ratio_pipeline_to_body_alone']:.2f})")
+    for name, m in modes.items():
+        print(f"{name}: {m['fps_per_frame']:.2f} frames/s per frame, {m['fps_total']:.2f} frames/s whole "
+              f"({m['wall_seconds']:.1f} s for {F} frames)")
+    print(f"realtime per frame {result['fps_per_frame']:.2f} (target 15), offline whole {modes['offline']['fps_total']:.2f} "
+          f"(target 5); body tracker alone {body_fps:.2f} frames/s (ratio {result['ratio_pipeline_to_body_alone']:.2f})")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+
+
+def _capture_mode(tmp: Path, name: str, realtime: bool, landmark_model: str) -> dict:
+    """One capture of the session in ``tmp`` in a body mode, and its figures."""
+    from hcap.capture import FRAME_STAGES, CaptureConfig, capture
+
+    t0 = time.perf_counter()
+    res = capture(tmp / "session", tmp / f"out_{name}", CaptureConfig(overlays=False, landmark_model=landmark_model,
+                                                                    realtime=realtime), resume=False, progress=False)
+    wall = time.perf_counter() - t0
+    p = res.params
+    secs = p["frame_seconds"][1:]
+    med = {stage: float(np.median(secs[:, i])) for i, stage in enumerate(FRAME_STAGES)}
+    F = len(p["times_s"])
+    med["face fit"] = res.summary["stage_seconds"].get("face fit", 0.0) / F
+    return {"result": res, "median_seconds_per_frame": med, "fps_per_frame": res.summary["fps_per_frame_stages"],
+            "fps_total": F / wall, "wall_seconds": wall,
+            "stage_seconds": {k: round(v, 3) for k, v in res.summary["stage_seconds"].items()}}
 
 
 if __name__ == "__main__":
