@@ -896,9 +896,11 @@ def segment_take(files, camera: Camera, config: DepthConfig | None = None, floor
 
 def _segment_take_worker(jobs, out) -> None:
     """:class:`SegmentWorker`'s process: its take from ``jobs`` (the arguments of :func:`segment_take`),
-    the frames into the queue ``out``, then its error if any."""
+    the frames into the queue ``out``, then its error if any.  It ends with its parent, however the
+    parent ends (SIGKILL too: :func:`_exit_with_parent`)."""
     import pickle
 
+    _exit_with_parent()
     try:
         for frame in segment_take(*jobs.get()):
             out.put(("frame", frame))
@@ -910,14 +912,34 @@ def _segment_take_worker(jobs, out) -> None:
         out.put(("error", exc))
 
 
+def _exit_with_parent() -> None:
+    """End this (spawned) process when its parent ends: a daemon thread waits on the parent's
+    sentinel (a pipe the parent holds open, which closes with it however it ends, SIGKILL too) and
+    exits at once.  Without it a killed ``hcap capture`` left its worker (~100 MB) blocked on a full
+    queue for good, and with it the multiprocessing resource tracker, whose pipe the worker holds."""
+    import multiprocessing
+    import multiprocessing.connection
+    import threading
+
+    parent = multiprocessing.parent_process()
+    if parent is None or getattr(parent, "sentinel", None) is None:
+        return
+
+    def watch() -> None:
+        multiprocessing.connection.wait([parent.sentinel])
+        os._exit(0)
+
+    threading.Thread(target=watch, name="hcap-parent-watch", daemon=True).start()
+
+
 class SegmentWorker:
     """:func:`segment_take` in a worker process, up to ``ahead`` frames ahead of the caller: the two
     cores of a live rig, one fitting the body while the other cuts the next frames' person out.
 
     The frames are those :func:`segment_take` gives in the caller's process, in the same order (the
     same floor and previous segments: the same arrays).  A thread does not serve here: the fit's many
-    small torch ops hold the GIL between them (measured in session 11: a thread made the forward
-    tracker's frames slower than segmenting in turn, the worker faster; see docs/body_tracking.md).
+    small torch ops hold the GIL between them (a thread made the forward tracker's frames slower
+    than segmenting in turn, the worker faster; benchmarks/bench_body_track.py).
     The worker is spawned (a fresh interpreter: safe beside torch's and OpenCV's thread pools), so a
     script using it needs the usual ``if __name__ == "__main__":`` guard.  Its start (~0.3-0.6 s of
     interpreter and imports) can be paid early: make it without ``files`` and :meth:`submit` the take

@@ -60,6 +60,20 @@ def run_batch(args) -> int:
     from hcap.batch.runner import import_ray
 
     import_ray()   # (before any work: a missing Ray is one line)
+    from hcap.io.outputs import check_outputs
+    from hcap.io.run_dir import RunLock
+
+    # The folder checked writable and held by this run alone; a failed batch keeps every take it
+    # finished (no rollback: each take's own capture cleans up after itself).
+    check_outputs(dirs={"--out": args.out})
+    lock = RunLock(args.out).acquire()
+    try:
+        return _run(args)
+    finally:
+        lock.release()
+
+
+def _run(args) -> int:
     common = dict(address=args.address, workers=args.workers, resume=not args.no_resume, max_frames=args.max_frames,
                   cpus_per_take=args.cpus_per_take, memory_per_take_mb=args.memory_per_take * 1024,
                   max_retries=args.retries)

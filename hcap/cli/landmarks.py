@@ -16,6 +16,9 @@ import os
 import time
 from pathlib import Path
 
+from hcap.cli._outputs import writes
+from hcap.cli._types import positive_int
+
 log = logging.getLogger("hcap.landmarks")
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm"}
@@ -31,7 +34,7 @@ def register(sub) -> None:
     d.add_argument("--out", required=True, help="output JSON with boxes and points per image")
     d.add_argument("--overlay", default=None, metavar="DIR", help="also write each image with its points drawn")
     d.add_argument("--model", default="default", help="'default' or an exported .onnx")
-    d.add_argument("--threads", type=int, default=1, help="onnxruntime threads")
+    d.add_argument("--threads", type=positive_int, default=1, help="onnxruntime threads")
     d.add_argument("--skip-bad", action="store_true", help="warn and skip unreadable images instead of stopping")
     d.add_argument("--flip-average", action="store_true", help="average with the mirrored face (2x time, lower error)")
     d.set_defaults(func=_detect)
@@ -51,7 +54,7 @@ def register(sub) -> None:
     e.add_argument("--model", default="default", help="'default' or an exported .onnx")
     e.add_argument("--out", required=True, help="output eval.json")
     e.add_argument("--plot", default=None, help="also plot the CED curve (PNG)")
-    e.add_argument("--threads", type=int, default=1, help="onnxruntime threads")
+    e.add_argument("--threads", type=positive_int, default=1, help="onnxruntime threads")
     e.add_argument("--flip-average", action="store_true", help="average with the mirrored face (2x time, lower error)")
     e.set_defaults(func=_eval)
 
@@ -73,9 +76,9 @@ def _collect_images(items) -> list[Path]:
     return out
 
 
+@writes(files=("out",), dirs=("overlay",))
 def _detect(args) -> int:
     import cv2
-    import numpy as np
     from tqdm.auto import tqdm
 
     from hcap.errors import InputError
@@ -256,6 +259,7 @@ def evaluate(data_dir, model="default", threads: int = 1, progress: bool = True,
     return res
 
 
+@writes(files=("out", "plot"))
 def _eval(args) -> int:
     from hcap.io import write_text_atomic
 
@@ -263,6 +267,9 @@ def _eval(args) -> int:
     write_text_atomic(args.out, json.dumps(res, indent=1))
     if args.plot:
         plot_ced(res, args.plot)
+    if not res["detected"]:   # (no face found: no NME to give, the failure rates say so)
+        print(f"no face detected in {res['faces']} annotated faces -> {args.out}")
+        return 0
     print(f"NME inter-pupil {res['nme_interpupil']:.2f} %, inter-ocular {res['nme_interocular']:.2f} %, "
           f"AUC@0.08 {res['auc_08']:.3f}, failure@8% {100 * res['failure_08']:.1f} %, "
           f"detected {res['detected']}/{res['faces']}, {res['ms_per_face']:.2f} ms/face -> {args.out}")
@@ -281,7 +288,8 @@ def plot_ced(res: dict, path) -> None:
     c = res["ced_interpupil"]
     fig, ax = plt.subplots(figsize=(5, 4))
     ax.plot(100 * __import__("numpy").asarray(c["threshold"]), c["fraction"],
-            label=f"{Path(res['model']).name}: NME {res['nme_interpupil']:.2f} %, AUC@8 {res['auc_08']:.3f}")
+            label=f"{Path(res['model']).name}: " + (f"NME {res['nme_interpupil']:.2f} %, AUC@8 {res['auc_08']:.3f}"
+                                                     if res["detected"] else "no face detected"))
     ax.set_xlabel("NME, inter-pupil (%)")
     ax.set_ylabel("fraction of faces")
     ax.set_xlim(0, 10)

@@ -8,6 +8,7 @@ file and the frame index: a capture with a silently missing frame would drift ou
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import logging
 import os
@@ -34,6 +35,9 @@ class Frame:
     image: np.ndarray
 
 
+MAX_TIMESTAMPS_BYTES = 64 * 1024 * 1024   # ~3 million rows: days of frames
+
+
 def read_timestamps_csv(path: str | os.PathLike) -> np.ndarray:
     """Read per-frame timestamps (seconds) from a CSV file.
 
@@ -44,7 +48,12 @@ def read_timestamps_csv(path: str | os.PathLike) -> np.ndarray:
     p = Path(path)
     if not p.is_file():
         raise InputError(p, "timestamp file not found")
-    rows = [r for r in csv.reader(p.read_text().splitlines()) if r and any(c.strip() for c in r)]
+    if p.stat().st_size > MAX_TIMESTAMPS_BYTES:
+        raise InputError(p, f"too large for a timestamp file ({p.stat().st_size / 2**20:.0f} MiB)")
+    try:
+        rows = [r for r in csv.reader(p.read_text().splitlines()) if r and any(c.strip() for c in r)]
+    except (UnicodeDecodeError, csv.Error):
+        raise InputError(p, "not a timestamp CSV (not text, or not CSV)") from None
     if not rows:
         raise InputError(p, "timestamp file is empty")
     scale = {"t_s": 1.0, "time_s": 1.0, "timestamp_s": 1.0, "timestamp": 1.0, "time": 1.0,
@@ -54,13 +63,17 @@ def read_timestamps_csv(path: str | os.PathLike) -> np.ndarray:
     if not _is_number(header[0]) or len(header) > 1 and not _is_number(header[-1]):
         names = [h for h in header if h in scale]
         if not names:
-            raise InputError(p, f"no time column in header {rows[0]} (expected one of {sorted(scale)})")
+            # (the header is not echoed: a path given by mistake must not print that file's first line)
+            raise InputError(p, f"no time column in its first line (expected numbers or a header naming one of "
+                                f"{', '.join(sorted(scale))})")
         col, factor = header.index(names[0]), scale[names[0]]
         rows = rows[1:]
     try:
         t = np.array([float(r[col]) for r in rows], dtype=np.float64) * factor
     except (ValueError, IndexError):
         raise InputError(p, "timestamps must be numbers, one row per frame") from None
+    if not len(t):
+        raise InputError(p, "no timestamps after its header")
     if not np.all(np.isfinite(t)):
         raise InputError(p, "timestamps contain NaN or infinity")
     bad = np.flatnonzero(np.diff(t) <= 0)
@@ -99,7 +112,7 @@ class FrameSource:
 
     def _check_timestamps(self, n: int) -> None:
         if self.timestamps is not None and len(self.timestamps) < n:
-            raise InputError(self.path, f"{n} frames but only {len(self.timestamps)} timestamps")
+            raise _TooFewTimestamps(self.path, f"{n} frames but only {len(self.timestamps)} timestamps")
 
     def measured_fps(self) -> float | None:
         """Frame rate from the timestamps (median interval), else the declared rate."""
@@ -264,19 +277,34 @@ def open_frames(path: str | os.PathLike, fps: float | None = None, timestamps: s
 
     p = Path(path)
     ts = read_timestamps_csv(timestamps) if timestamps else None
-    if p.is_dir():
-        return ImageFolder(p, fps=fps, timestamps=ts, flags=cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR)
-    if not p.exists():
-        raise InputError(p, "not found")
-    if p.suffix.lower() in IMAGE_SUFFIXES:
-        raise InputError(p, "is a single image; give a video file or a folder of images")
-    return VideoFile(p, fps=fps, timestamps=ts, gray=gray)
+    with _naming_timestamps(timestamps):
+        if p.is_dir():
+            return ImageFolder(p, fps=fps, timestamps=ts, flags=cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR)
+        if not p.exists():
+            raise InputError(p, "not found")
+        if p.suffix.lower() in IMAGE_SUFFIXES:
+            raise InputError(p, "is a single image; give a video file or a folder of images")
+        return VideoFile(p, fps=fps, timestamps=ts, gray=gray)
 
 
 def open_depth(path: str | os.PathLike, scale_m: float = 0.001, fps: float | None = None, timestamps: str | os.PathLike | None = None) -> DepthFolder:
     """Open a folder of uint16 depth images (millimetres by default)."""
     ts = read_timestamps_csv(timestamps) if timestamps else None
-    return DepthFolder(path, scale_m=scale_m, fps=fps, timestamps=ts)
+    with _naming_timestamps(timestamps):
+        return DepthFolder(path, scale_m=scale_m, fps=fps, timestamps=ts)
+
+
+class _TooFewTimestamps(InputError):
+    """A timestamp file with fewer rows than its recording has frames."""
+
+
+@contextlib.contextmanager
+def _naming_timestamps(timestamps):
+    """Too few timestamps are the timestamp file's fault: the error names it (and the recording)."""
+    try:
+        yield
+    except _TooFewTimestamps as exc:
+        raise InputError(timestamps, f"{exc.problem} in {exc.source}") from None
 
 
 class FaceFrames:

@@ -98,7 +98,7 @@ def track_files(tracker: BodyTracker, files: list, checkpoint_path: Path, finger
     ``restart``).  Returns the poses reported (F, D) and the take's :class:`TakeProgress`.  Raises
     :class:`~hcap.body.track.offline.NoPersonInTake`."""
     camera, depth_cfg = tracker.camera, tracker.config.depth
-    resumed = (resume(checkpoint_path, fingerprint, tracker, len(files), camera.size[::-1])
+    resumed = (resume(checkpoint_path, fingerprint, tracker, len(files), camera.size[::-1], files)
                if checkpoint_path.is_file() and not restart else None)
     progress, previous_mask = resumed if resumed is not None else (TakeProgress.start(tracker, len(files)), None)
 
@@ -114,7 +114,7 @@ def track_files(tracker: BodyTracker, files: list, checkpoint_path: Path, finger
         return segment_take(files, camera, depth_cfg, progress.floor, previous, order[done:])
 
     def checkpoint(progress, last_segment, sequence):
-        save_checkpoint(checkpoint_path, fingerprint, progress, last_segment, sequence)
+        save_checkpoint(checkpoint_path, fingerprint, progress, last_segment, sequence, files)
 
     Q = run_passes(tracker, take, progress, checkpoint=checkpoint, checkpoint_every=checkpoint_every)
     return Q, progress
