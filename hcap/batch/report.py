@@ -25,7 +25,7 @@ LOST_FRACTION = 0.10
 #: further than a straight or slerped line between its ends follows.
 LONGEST_GAP_S = 0.5
 #: The median face-fit reprojection RMSE above this (pixels): on simulated sessions correct fits
-#: score 2-3 px, and fits are rejected as lost at the capture's face_max_rmse_px (6 px by default).
+#: score 2-3 px, and fits are rejected as lost at the capture's face_max_rmse_iod (0.11 of the inter-ocular distance by default).
 FACE_RMSE_PX = 4.0
 #: The stereo calibration's RMS reprojection error above this (pixels): a good Zhang calibration is
 #: under half a pixel; over one the boards were blurred, moved or mis-detected.

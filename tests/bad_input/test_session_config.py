@@ -175,7 +175,7 @@ CAPTURE_CONFIG = [
     ("threads = 1.5", "option 'threads' must be a whole number"),
     ("[landmarks]\nredetect_every = -1", "option 'landmarks.redetect_every' must be >= 0"),
     ('overlays = "yes"', "option 'overlays' must be true or false"),
-    ("face_max_rmse_px = nan", "option 'face_max_rmse_px' must be a finite number"),
+    ("face_max_rmse_iod = nan", "option 'face_max_rmse_iod' must be a finite number"),
     ("[landmarks]\nmax_scale = 0.5", "option 'landmarks.max_scale' must be >= 1"),
     ("[body]\npasses = \"five\"", "option 'body.passes' must be a whole number"),
     ("landmarks = 3", "option 'landmarks' must be a table"),
