@@ -670,7 +670,8 @@ def _first_frame(raw: np.ndarray, camera: Camera, config: ScanConfig, source) ->
     if not valid.any():
         raise InputError(source, f"nothing in the depth range {dc.min_depth_m}-{dc.max_depth_m} m")
     floor = fit_floor_plane(P[valid], dc.floor_inlier_m, dc.floor_max_tilt_deg, dc.floor_ransac_iters,
-                            dc.floor_ransac_points, dc.floor_min_fraction, dc.floor_max_below) if dc.floor else None
+                            dc.floor_ransac_points, dc.floor_min_fraction, dc.floor_max_below,
+                            min_depth_spread_m=dc.floor_min_depth_spread_m) if dc.floor else None
     mask = valid
     if floor is not None:
         mask = mask & ((P.reshape(-1, 3) @ floor.normal + floor.offset).reshape(depth.shape) > config.floor_clearance_m)
