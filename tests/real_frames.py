@@ -72,3 +72,23 @@ def turntable_reference_yaw_deg(depth_file) -> float:
 def objects(shared_data):
     files = sorted(shared_data("depth/kinect_v1_objects").glob("*_depth.tiff"))
     return [cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in files], kinect(525.0, 320.0, 240.0)
+
+
+def torso_yaw_deg(joints: np.ndarray, joint_names, up=(0.0, -1.0, 0.0)) -> np.ndarray:
+    """(F,) yaw of the tracked torso about ``up`` (camera space), degrees: 0 facing the camera,
+    +-180 its back to it.  The torso's left-right axis is the mean of the shoulders' and the hips'
+    (LeftArm - RightArm, LeftUpLeg - RightUpLeg); forward is that axis crossed with up."""
+    names = list(map(str, joint_names))
+    J = np.asarray(joints, dtype=np.float64)
+    lat = (J[:, names.index("LeftArm")] - J[:, names.index("RightArm")]
+           + J[:, names.index("LeftUpLeg")] - J[:, names.index("RightUpLeg")])
+    u = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+    fwd = np.cross(lat, u)
+    fwd -= (fwd @ u)[:, None] * u
+    toward = np.array([0.0, 0.0, -1.0]) - (np.array([0.0, 0.0, -1.0]) @ u) * u
+    side = np.cross(u, toward)
+    return np.degrees(np.arctan2(fwd @ side, fwd @ toward))
+
+
+def wrap_deg(a):
+    return (np.asarray(a, dtype=np.float64) + 180.0) % 360.0 - 180.0

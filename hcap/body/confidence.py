@@ -115,9 +115,13 @@ def model_silhouette(vertices: np.ndarray, faces: np.ndarray, camera, shape: tup
     front = np.all(v[f][..., 2] > 0.05, axis=1)
     uv = camera.project(v)
     tri = np.round(uv[f[front]] * 4).astype(np.int32)       # 2 bits of sub-pixel precision
+    h, w = shape
+    lim = 4 * max(h, w) * 4
+    tri = tri[np.all(np.abs(tri) < lim, axis=(1, 2))]        # far outside the image: no pixel of it
     out = np.zeros(shape, np.uint8)
-    if len(tri):
-        cv2.fillPoly(out, list(tri), 1, lineType=cv2.LINE_8, shift=2)
+    # One triangle at a time: fillPoly over many overlapping polygons fills by the even-odd rule.
+    for t in tri:
+        cv2.fillConvexPoly(out, t, 1, lineType=cv2.LINE_8, shift=2)
     return out.astype(bool)
 
 
@@ -163,3 +167,29 @@ def pose_confidence(model_mask: np.ndarray, person_mask: np.ndarray, depth_m: np
         problems.append(f"confidence {conf:.2f} < {cfg.min_confidence:g}: the model covers {coverage:.0%} of the "
                         f"person, {overreach:.0%} of it lies off the person, {un:.0%} of the depth is unexplained")
     return PoseConfidence(coverage, overreach, un, float(conf), problems)
+
+
+def pose_confidences(tracker, segments, poses: np.ndarray, config: ConfidenceConfig | None = None,
+                     seed: int = 0) -> list[PoseConfidence | None]:
+    """:func:`pose_confidence` of each reported pose ``poses`` (F, D) against its frame's segment
+    (``segments``: F :class:`~hcap.body.depth.PersonSegment` or None; None gives None), with the
+    tracker's body, camera and unexplained-depth measure (its points drawn with ``seed``: the same
+    frames give the same figures)."""
+    import torch
+
+    body = tracker.body
+    faces = body.faces.numpy() if hasattr(body.faces, "numpy") else np.asarray(body.faces)
+    rng = np.random.default_rng(seed)
+    out: list[PoseConfidence | None] = []
+    for seg, q in zip(segments, np.asarray(poses, dtype=np.float64)):
+        if seg is None or not np.all(np.isfinite(q)):
+            out.append(None)
+            continue
+        with torch.no_grad():
+            verts = body.forward(torch.from_numpy(q[None]).to(body.rest_vertices.dtype)).vertices[0].numpy()
+        model = model_silhouette(verts, faces, tracker.camera, seg.mask.shape)
+        frame = tracker.frame_data(seg, rng=rng)
+        un = float(tracker.unexplained_points(frame, q).mean())
+        check = SegmentCheck(0.0, 0.0, list(seg.problems))
+        out.append(pose_confidence(model, seg.mask, seg.depth_m, un, check, config))
+    return out

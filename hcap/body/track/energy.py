@@ -307,9 +307,19 @@ class FrameEnergy:
         _set_generator_state(self._rng, state)
 
     def _sample_points(self, seg: PersonSegment, rng: np.random.Generator | None = None) -> np.ndarray:
+        """The frame's ``n_points`` depth points for the data->model half, drawn with ``rng``; by
+        default with a generator seeded by the config's seed and the points themselves: the same
+        depth gives the same draw, so a still scene gives a still pose (a fresh draw each frame
+        moved the joints of a repeated real frame by 8 mm a frame), and a resumed run draws what
+        the uninterrupted one did."""
         n = len(seg.points)
         if n > self.config.n_points:
-            return seg.points[np.sort((rng or self._rng).choice(n, self.config.n_points, replace=False))]
+            if rng is None:
+                import zlib
+
+                pts = np.ascontiguousarray(seg.points)
+                rng = np.random.default_rng([int(self.config.seed), zlib.crc32(pts.view(np.uint8))])
+            return seg.points[np.sort(rng.choice(n, self.config.n_points, replace=False))]
         return seg.points
 
     def frame_data(self, seg: PersonSegment, rng: np.random.Generator | None = None) -> "FrameData":

@@ -1,0 +1,74 @@
+"""The body tracker on real depth: facing, an upper body cut by the frame, still input, non-persons.
+
+Slow cases (a take of frames) are marked ``slow``; the single-frame ones run in the default suite.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+import real_frames as rf
+from hcap.body.confidence import pose_confidences
+from hcap.body.depth import segment_person
+from hcap.body.energies import PosePriorEnergy
+from hcap.body.model import SkinnedBody
+from hcap.body.prior import PosePrior
+from hcap.body.track import BodySequence, BodyTracker, TrackConfig
+
+
+@pytest.fixture(scope="module")
+def body_and_prior():
+    torch.set_num_threads(1)
+    body = SkinnedBody.load("default")
+    return body, PosePriorEnergy.from_pose_prior(PosePrior.load("default"))
+
+
+def _tracker(body_and_prior, camera, **cfg):
+    body, prior = body_and_prior
+    return BodyTracker(body, camera, prior, TrackConfig(**cfg))
+
+
+@pytest.mark.parametrize("k", range(5))
+def test_five_kinect_people_walking_away_are_tracked_facing_away(shared_data, body_and_prior, k):
+    raw, _, cam = rf.five_people(shared_data)
+    seg = segment_person(rf.one_of_five(raw, k), cam)
+    tr = _tracker(body_and_prior, cam)
+    fit = tr.track_frame(seg)
+    yaw = rf.torso_yaw_deg(tr.joints(fit.estimate[None]), tr.body.joint_names)[0]
+    assert fit.facing == "away", (fit.facing, fit.facing_margin)
+    assert abs(yaw) > 120, yaw                      # the torso's back to the camera
+    # Asked to face the camera, it does (the setting is obeyed, not second-guessed).
+    forced = _tracker(body_and_prior, cam, facing="toward").track_frame(seg)
+    assert forced.facing == "toward"
+
+
+def test_turntable_upper_body_front_and_back_and_legs_out_of_view(shared_data, body_and_prior):
+    cam = rf.turntable_camera()
+    files = rf.turntable_files(shared_data)
+    tr = _tracker(body_and_prior, cam)
+    for i, expect in ((0, 0.0), (50, 180.0)):
+        seg = segment_person(cv2.imread(str(files[i]), cv2.IMREAD_UNCHANGED), cam)
+        fit = tr.track_frame(seg)
+        J = tr.joints(fit.estimate[None])
+        yaw = rf.torso_yaw_deg(J, tr.body.joint_names)[0]
+        ref = rf.turntable_reference_yaw_deg(files[i])
+        assert abs(rf.wrap_deg(yaw - expect)) < 30 and abs(rf.wrap_deg(ref - expect)) < 30, (i, yaw, ref)
+        # The legs hang below the frame (out of view), not folded into the torso's depth.
+        names = list(map(str, tr.body.joint_names))
+        knees = cam.project(J[0, [names.index("LeftLeg"), names.index("RightLeg")]])
+        assert np.all(knees[:, 1] > cam.size[1]), knees
+        conf = pose_confidences(tr, [seg], fit.estimate[None])[0]
+        assert conf.confidence > 0.8 and not conf.flagged, conf
+
+
+def test_same_real_frame_repeated_gives_the_same_pose(shared_data, body_and_prior):
+    raw, _, cam = rf.five_people(shared_data)
+    seg = segment_person(rf.one_of_five(raw, 3), cam)
+    tr = _tracker(body_and_prior, cam)
+    seq = BodySequence(tr)
+    J = tr.joints(np.array([seq.step(seg).estimate for _ in range(30)]))
+    motion = np.linalg.norm(np.diff(J, axis=0), axis=-1).mean(axis=-1)
+    assert motion.mean() < 0.005, motion.round(4)
