@@ -129,9 +129,9 @@ class TrackConfig:
     # "toward" the camera, "away" from it, or "auto": both fitted, the one that leaves less of the
     # depth unexplained kept (by more than facing_unexplained_margin; else the lower energy).  From
     # there on the facing follows the motion (each frame starts from the last).  Depth alone tells
-    # front from back by the legs and arms (a knee bends one way): on the five real Kinect people,
-    # all walking away, the wrong facing leaves 0.4-3 % of the depth unexplained, the right one
-    # 0-1.8 %; an upper body seen from behind is not told apart (docs/body_tracking.md, limits).
+    # front from back by the shape (a knee bends one way, the face and chest against the back): on
+    # the five real Kinect people, all walking away, the wrong facing leaves 0.4-3 % of the depth
+    # unexplained, the right one 0-1.8 %; a weak signal (docs/decisions/facing-from-depth.md).
     facing: str = "auto"
     facing_unexplained_margin: float = 0.003
 
