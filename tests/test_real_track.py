@@ -69,8 +69,6 @@ def test_turntable_upper_body_front_and_back_and_legs_out_of_view(shared_data, b
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="the issue's target (<= 5 mm) is not met: 6.9 mm a frame measured on this frame "
-                          "(8.0 mm before the depth points were drawn from the frame's own seed)", strict=False)
 def test_same_real_frame_repeated_gives_the_same_pose(shared_data, body_and_prior):
     raw, _, cam = rf.five_people(shared_data)
     seg = segment_person(rf.one_of_five(raw, 3), cam)
