@@ -217,12 +217,7 @@ class HaarFaceDetector:
         _cascade(name)  # fail early if the cascade cannot be loaded
 
     def detect(self, gray: np.ndarray) -> np.ndarray:
-        import cv2
-
-        if gray.ndim != 2 or gray.dtype != np.uint8:
-            raise ValueError(f"expected a (H, W) uint8 image, got {gray.shape} {gray.dtype}")
-        # Histogram equalisation as in OpenCV's face-detection sample: the cascade was trained on
-        # equalised crops, and it makes detection less sensitive to exposure.
+        """Boxes (K, 4) largest first (:meth:`detect_scored` without the scores)."""
         return self.detect_scored(gray)[0]
 
     def detect_scored(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -231,6 +226,8 @@ class HaarFaceDetector:
 
         if gray.ndim != 2 or gray.dtype != np.uint8:
             raise ValueError(f"expected a (H, W) uint8 image, got {gray.shape} {gray.dtype}")
+        # Histogram equalisation as in OpenCV's face-detection sample: the cascade was trained on
+        # equalised crops, and it makes detection less sensitive to exposure.
         eq = cv2.equalizeHist(gray)
         found, counts = _cascade(self._name).detectMultiScale2(eq, scaleFactor=self.conv.scale_factor,
                                                               minNeighbors=self.conv.min_neighbors,
