@@ -16,6 +16,14 @@ from hcap.config import config_toml  # noqa: E402
 # file -> (what reads it, [(TOML table or "", "module:Class")])
 CONFIGS = {
     "capture.toml": ("hcap capture --config", [("", "hcap.capture.config:CaptureConfig")]),
+    "body_track.toml": ("hcap body track --config", [("", "hcap.body.track.config:TrackConfig")]),
+    "body_scan.toml": ("hcap body scan / rig --config", [("scan", "hcap.body.fusion:ScanConfig"),
+                                                          ("rig", "hcap.body.scan_rig:RigConfig")]),
+    "calibrate.toml": ("hcap calibrate --config", [("", "hcap.calib.rig:CalibrationConfig")]),
+    "face_fit.toml": ("hcap face fit --config", [("", "hcap.face.fitting:FitConfig")]),
+    "landmarks.toml": ("hcap-train landmarks --config", [("", "training.cli:LandmarksConfig")]),
+    "sync.toml": ("hcap sync --config", [("", "hcap.sync.api:SyncConfig")]),
+    "synth.toml": ("hcap body synth --config", [("synth", "hcap.synthetic.depth:SynthConfig")]),
 }
 
 
