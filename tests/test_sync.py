@@ -356,3 +356,49 @@ def test_config_file_mirrors_defaults():
     for section in ("brightness", "events", "matching"):
         names = {f.name for f in dataclasses.fields(getattr(defaults, section))}
         assert set(data[section]) == names, section
+
+
+# ---------------------------------------------------------------- flashes short of white, short shutters
+
+
+def _grey_scene_pair(exposure_a: float, exposure_b: float):
+    # A mid-grey wall (mean ~100 levels, little texture, no bright object) that the flash lifts by
+    # ~110 levels at its centre: almost no pixel reaches 0.9 of white, so only the rise against
+    # the scene finds the flash.  Auto exposure, room-light swing and sensor noise as usual.
+    scene = FlashScene(tuple(2.0 + t for t in FLASHES), flash_strength=1.1)
+    kw = dict(texture=0.1, motion=False)
+    a = RenderedCamera(scene, 30.0, 0.0, duration_s=18.0, seed=11, exposure_fraction=exposure_a, **kw)
+    b = RenderedCamera(scene, 25.0, 2.0, duration_s=16.0, seed=12, exposure_fraction=exposure_b, **kw)
+    return a, b
+
+
+def test_flash_short_of_white_with_half_frame_exposure_syncs_within_a_tenth_of_a_frame():
+    a, b = _grey_scene_pair(0.5, 1.0)
+    first = next(iter(a)).image
+    assert 90 < first.mean() < 110
+    # Near-white pixels alone (the old detector) find nothing.
+    _, det_white = detect(a, SyncConfig(brightness=BrightnessConfig(rise_fraction=0.0)))
+    assert det_white.events == []
+    res = synchronize(a, b)
+    rate, off = true_clock_map(a, b)
+    assert len(res.matched) == len(FLASHES)
+    assert all(e.timing == "unsaturated" for e in res.events_a + res.events_b)
+    # Each camera's exposure measured from the flashes (A's shutter is open half the frame).
+    assert res.exposure_source == "measured"
+    assert abs(res.exposure_a_s * 30.0 - 0.5) < 0.1 and abs(res.exposure_b_s * 25.0 - 1.0) < 0.1
+    t = np.array(a.flash_onsets_stream_s())
+    assert np.max(np.abs(res.a_to_b(t) - (rate * t + off))) < 0.1 / 30.0
+    # Assuming the shutter open all frame long (the old default) is a quarter frame off.
+    given = synchronize(a, b, SyncConfig(events=EventConfig(exposure_fraction=1.0)))
+    assert np.max(np.abs(given.a_to_b(t) - (rate * t + off))) > 0.2 / 30.0
+
+
+def test_equal_short_exposures_sync_within_a_tenth_of_a_frame():
+    # Both cameras at half-frame exposure: when the flashes do not pin the exposures down, the
+    # frame period is assumed, and the common bias cancels in the clock map.
+    a, b = _grey_scene_pair(0.5, 0.5)
+    res = synchronize(a, b)
+    rate, off = true_clock_map(a, b)
+    t = np.array(a.flash_onsets_stream_s())
+    assert res.exposure_source in ("measured", "assumed")
+    assert np.max(np.abs(res.a_to_b(t) - (rate * t + off))) < 0.1 / 30.0

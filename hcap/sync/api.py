@@ -13,6 +13,7 @@ import numpy as np
 from hcap.errors import InputError
 from hcap.sync.brightness import BrightnessConfig, BrightnessTrace, measure_stream
 from hcap.sync.events import EventConfig, EventDetection, FlashEvent, find_events
+from hcap.sync.exposure import estimate_exposures
 from hcap.sync.matching import MatchConfig, MatchError, match_events
 
 log = logging.getLogger(__name__)
@@ -54,6 +55,9 @@ class SyncResult:
     max_residual_s: float
     runner_up_pairs: int
     event_time: str = "onset"  # the event time the clock was fitted on ("midpoint" or "onset")
+    exposure_a_s: float = 0.0  # exposure times the events were timed with
+    exposure_b_s: float = 0.0
+    exposure_source: str = "given"  # "given" (config), "measured" (from the flashes) or "assumed" (frame period)
     traces: tuple = field(default=(), repr=False, compare=False)  # ((trace, detection) of A, of B) for plots
 
     @property
@@ -121,6 +125,9 @@ class SyncResult:
             "events_b_frames": [e.first_frame for e in self.events_b],
             "matched": [list(p) for p in self.matched],
             "event_time": self.event_time,
+            "exposure_a_s": self.exposure_a_s,
+            "exposure_b_s": self.exposure_b_s,
+            "exposure_source": self.exposure_source,
             "matched_s": [[self.fit_times_a[i], self.fit_times_b[j]] for i, j in self.matched],
             "unmatched_a": [i for i in range(len(self.events_a)) if i not in {p[0] for p in self.matched}],
             "unmatched_b": [j for j in range(len(self.events_b)) if j not in {p[1] for p in self.matched}],
@@ -146,7 +153,8 @@ def detect(source, config: SyncConfig | None = None, progress: bool = False) -> 
     """Bright-pixel trace and flash events of one recording (a path or a FrameSource)."""
     cfg = config or SyncConfig()
     src = _open(source)
-    trace = measure_stream(src, cfg.brightness, keep_rise_fraction=cfg.events.min_rise_fraction / 2, progress=progress)
+    trace = measure_stream(src, cfg.brightness, keep_rise_fraction=cfg.events.min_rise_fraction / 2, progress=progress,
+                           keep_risen_fraction=cfg.events.min_risen_fraction / 2)
     return trace, find_events(trace, cfg.events)
 
 
@@ -175,13 +183,36 @@ def synchronize(source_a, source_b, config: SyncConfig | None = None, progress: 
         log.info("%s: %d flash(es) at %s s", trace.path, len(det.events), ", ".join(f"{e.onset_s:.3f}" for e in det.events))
         detections.append((trace, det))
     (ta, da), (tb, db) = detections
+    events_a, events_b = da.events, db.events
+    fit = _match(events_a, events_b, cfg, ta, tb)
+    source = "given"
+    if cfg.events.exposure_fraction == 0:
+        source = "assumed"
+        for _ in range(2):  # the exposures from the matched flashes, then the match with them
+            ex = estimate_exposures(events_a, events_b, fit.pairs, fit.rate, ta.frame_period_s, tb.frame_period_s)
+            if not ex.determined:
+                break
+            source = "measured"
+            events_a = [e.retimed(ex.exposure_a_s) for e in da.events]
+            events_b = [e.retimed(ex.exposure_b_s) for e in db.events]
+            fit = _match(events_a, events_b, cfg, ta, tb)
+        if source == "assumed":
+            log.info("exposure not measurable from %d matched flash(es): taken as the frame period "
+                     "(set [events] exposure_fraction if the shutter is shorter)", len(fit.pairs))
+        else:
+            log.info("exposure measured: A %.1f%%, B %.1f%% of the frame", 100 * ex.exposure_a_s / ta.frame_period_s,
+                     100 * ex.exposure_b_s / tb.frame_period_s)
+    return SyncResult(ta.path, tb.path, fit.offset_s, fit.rate, fit.rate_fitted, ta.fps, tb.fps, len(ta), len(tb),
+                      events_a, events_b, fit.pairs, fit.residual_s, fit.max_residual_s, fit.runner_up_pairs,
+                      event_time=cfg.matching.event_time, exposure_a_s=events_a[0].exposure_s,
+                      exposure_b_s=events_b[0].exposure_s, exposure_source=source, traces=((ta, da), (tb, db)))
+
+
+def _match(events_a, events_b, cfg: SyncConfig, ta: BrightnessTrace, tb: BrightnessTrace):
     try:
-        fit = match_events(event_times(da.events, cfg.matching), event_times(db.events, cfg.matching), cfg.matching)
+        return match_events(event_times(events_a, cfg.matching), event_times(events_b, cfg.matching), cfg.matching)
     except MatchError as exc:
         raise InputError(f"{ta.path} + {tb.path}", f"flashes cannot be matched: {exc}") from None
-    return SyncResult(ta.path, tb.path, fit.offset_s, fit.rate, fit.rate_fitted, ta.fps, tb.fps, len(ta), len(tb),
-                      da.events, db.events, fit.pairs, fit.residual_s, fit.max_residual_s, fit.runner_up_pairs,
-                      event_time=cfg.matching.event_time, traces=((ta, da), (tb, db)))
 
 
 def event_times(events: list[FlashEvent], config: MatchConfig | None = None) -> np.ndarray:
@@ -205,6 +236,9 @@ def _no_flash_message(trace: BrightnessTrace, det: EventDetection, cfg: SyncConf
     msg = (f"no flash found: the fraction of bright pixels (a channel >= {trace.level:g}) never rises "
            f"{det.threshold:.1%} of the frame above its running median (largest rise {largest:.2%} "
            f"in {len(trace)} frames)")
+    if trace.risen is not None and np.any(trace.risen > 0):
+        msg += (f", nor do {cfg.events.min_risen_fraction:.0%} of the pixels rise "
+                f"{cfg.brightness.rise_fraction * trace.white:g} above the frames around them")
     if det.rejected_long:
         a, b = det.rejected_long[0]
         msg += f"; frames {a}-{b} were bright for longer than a flash ({cfg.events.max_duration_s:g} s)"

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import asdict, dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from scipy.ndimage import median_filter
@@ -43,6 +44,12 @@ class EventConfig:
     # glints (the one-line injections in Megamind_bugy.avi light 1.5 to 2.9 %) while any flash that
     # lights a face or a room passes by far.
     min_rise_fraction: float = 0.05
+    # A flash seen only by its rise (pixels lifted well above the frames around them but short of
+    # white, see hcap.sync.brightness) must lift at least this fraction of the frame: three times
+    # the near-white threshold, because motion also lifts pixels more than it lowers them (a
+    # turning face in Megamind_bugy.avi: up to 6 % of the frame) while a flash that does not
+    # saturate still lights a face or a room (a 110-level lift of a grey scene: 50 % and more).
+    min_risen_fraction: float = 0.15
     # ... and rises this many robust standard deviations (1.4826 MAD) above the baseline noise.
     noise_sigmas: float = 8.0
     # A bright run longer than this is a light switched on, not a flash.
@@ -65,15 +72,19 @@ class EventConfig:
     lit_min: float = 0.03
     # Unlit frames before the flash whose median is the reference image.
     reference_frames: int = 3
-    # Exposure time as a fraction of the frame period (1.0: the shutter is open all frame long,
-    # usual for video under indoor light).  Set it if the camera's shutter time is known.
-    exposure_fraction: float = 1.0
+    # Exposure time as a fraction of the frame period.  0: measured from the flashes by
+    # hcap.sync.exposure (each camera its own; needs 3 flashes matched in both streams, else 1.0,
+    # the shutter open all frame long as usual for video under indoor light).  Set it when the
+    # camera's shutter time is known (it then applies to both streams).
+    exposure_fraction: float = 0.0
 
     def __post_init__(self):
-        if not 0.0 < self.exposure_fraction <= 1.0:
-            raise ValueError(f"exposure_fraction must be in (0, 1], got {self.exposure_fraction}")
+        if not 0.0 <= self.exposure_fraction <= 1.0:
+            raise ValueError(f"exposure_fraction must be in [0, 1] (0: measured), got {self.exposure_fraction}")
         if not 0.0 < self.min_rise_fraction < 1.0:
             raise ValueError(f"min_rise_fraction must be in (0, 1), got {self.min_rise_fraction}")
+        if not 0.0 < self.min_risen_fraction < 1.0:
+            raise ValueError(f"min_risen_fraction must be in (0, 1), got {self.min_risen_fraction}")
 
 
 @dataclass
@@ -101,6 +112,16 @@ class FlashEvent:
     snr: float
     timing: str
     lit_fractions: dict[int, float] = field(default_factory=dict)
+    edges: FlashEdges | None = field(default=None, repr=False, compare=False)  # onset/end as functions of E
+    exposure_s: float = 0.0   # the exposure time the onset and end were computed with
+
+    def retimed(self, exposure_s: float) -> "FlashEvent":
+        """The same event timed with another exposure time."""
+        import dataclasses
+
+        e = self.edges
+        return dataclasses.replace(self, onset_s=e.onset_a + e.onset_b * exposure_s, end_s=e.end_a + e.end_b * exposure_s,
+                                   exposure_s=float(exposure_s))
 
     @property
     def duration_s(self) -> float:
@@ -108,6 +129,7 @@ class FlashEvent:
 
     def to_dict(self) -> dict:
         d = asdict(self)
+        d.pop("edges")
         d["lit_fractions"] = {str(k): round(v, 4) for k, v in self.lit_fractions.items()}
         d["duration_s"] = self.duration_s
         d["snr"] = float(min(self.snr, 1e6))
@@ -124,18 +146,26 @@ class EventDetection:
     threshold: float
     noise: float
     rejected_long: list[tuple[int, int]]
+    risen_excess: np.ndarray | None = None   # the part of ``excess`` from risen (not bright) pixels
 
 
-def detect_flash_runs(fraction: np.ndarray, fps: float, config: EventConfig | None = None):
-    """Runs of frames lit by flashes, from the bright fraction per frame.
+def detect_flash_runs(fraction: np.ndarray, fps: float, config: EventConfig | None = None,
+                      risen: np.ndarray | None = None):
+    """Runs of frames lit by flashes, from the bright (and risen) fraction per frame.
 
     Args:
         fraction: (N,) bright-pixel fraction per frame.
         fps: frame rate (sets the baseline window and the longest flash in frames).
+        risen: (N,) risen fraction per frame (optional): a frame is hot when either signal rises
+            above its baseline by its threshold (``min_rise_fraction``, ``min_risen_fraction``).
+            The returned excess, threshold and noise are then of their sum, scaled so that
+            either threshold maps to the returned one.
 
     Returns:
-        (runs, baseline, excess, threshold, noise, rejected): ``runs`` a list of inclusive
-        (first, last) frame indices, ``rejected`` the runs too long for a flash.
+        (runs, baseline, excess, threshold, noise, rejected, risen_part): ``runs`` a list of
+        inclusive (first, last) frame indices, ``rejected`` the runs too long for a flash,
+        ``risen_part`` the share of ``excess`` from the risen signal (zeros without it).
+
 
     >>> f = np.full(60, 0.01); f[20:23] = 0.4; f[40] = 0.0   # a 3-frame flash and a black frame
     >>> detect_flash_runs(f, 30.0)[0]
@@ -147,11 +177,24 @@ def detect_flash_runs(fraction: np.ndarray, fps: float, config: EventConfig | No
         raise ValueError(f"fraction must be (N,), got {fraction.shape}")
     window = max(5, int(round(cfg.baseline_s * fps)))
     window += 1 - window % 2
-    baseline = median_filter(fraction, size=window, mode="nearest")
-    excess = fraction - baseline
-    noise = 1.4826 * float(np.median(np.abs(excess - np.median(excess))))
-    threshold = max(cfg.min_rise_fraction, cfg.noise_sigmas * noise)
+
+    def signal(x, floor):
+        base = median_filter(x, size=window, mode="nearest")
+        ex = x - base
+        nz = 1.4826 * float(np.median(np.abs(ex - np.median(ex))))
+        return base, ex, nz, max(floor, cfg.noise_sigmas * nz)
+
+    baseline, excess, noise, threshold = signal(fraction, cfg.min_rise_fraction)
     hot = excess > threshold
+    risen_part = np.zeros_like(excess)
+    if risen is not None and np.any(risen > 0):
+        base_r, ex_r, _, thr_r = signal(np.asarray(risen, dtype=np.float64), cfg.min_risen_fraction)
+        hot |= ex_r > thr_r
+        # One excess for peaks, plots and messages: the risen part scaled to the bright threshold.
+        scale = threshold / thr_r
+        risen_part = np.clip(ex_r, 0.0, None) * scale
+        excess = excess + risen_part
+        baseline = baseline + base_r * scale
     runs, rejected = [], []
     max_len = max(1, int(np.ceil(cfg.max_duration_s * fps)) + 1)
     i, n = 0, len(hot)
@@ -166,41 +209,86 @@ def detect_flash_runs(fraction: np.ndarray, fps: float, config: EventConfig | No
         i = j + 1
     for a, b in rejected:
         log.warning("frames %d-%d stay bright for %d frames: longer than a flash (%.2f s), not used", a, b, b - a + 1, cfg.max_duration_s)
-    return runs, baseline, excess, threshold, noise, rejected
+    return runs, baseline, excess, threshold, noise, rejected, risen_part
 
 
-def onset_from_lit_fractions(times_s: np.ndarray, lit: np.ndarray, exposure_s, lit_min: float = 0.03) -> tuple[float, float]:
-    """Flash start and end from the lit fraction of consecutive frames.
+class FlashEdges(NamedTuple):
+    """A flash's onset and end as linear functions of the exposure time ``E``:
+    ``onset = onset_a + onset_b * E``, ``end = end_a + end_b * E``.  ``onset_kind``, ``end_kind``:
+    "partial" (a partly lit frame pins the edge exactly), "gap" (the edge fell in the shutter
+    gap between two exposures: its middle, uncertain by +-(T - E) / 2) or "single" (the flash lit
+    one frame only: where within it is unknown)."""
 
-    Args:
-        times_s: (K,) exposure start of each frame.
-        lit: (K,) fraction of a fully lit frame's flash light each frame received.
-        exposure_s: exposure time, a scalar or (K,) per frame.
-        lit_min: fractions below this count as unlit.
+    onset_a: float
+    onset_b: float
+    onset_kind: str
+    end_a: float
+    end_b: float
+    end_kind: str
+
+
+def flash_edges(times_s: np.ndarray, lit: np.ndarray, lit_min: float = 0.03, period_s: float | None = None) -> FlashEdges:
+    """The edges of one flash from the lit fraction of consecutive frames (see :class:`FlashEdges`).
 
     Frame ``i`` exposed over ``[t_i, t_i + E]`` sees the part of the flash inside that window,
-    so the first lit frame gives the onset ``t_f + E (1 - o_f)`` and the last one the end
-    ``t_g + E o_g``.  A flash inside a single frame cannot be placed within it: the middle of the
-    possible placements is returned.
+    so a partly lit first frame gives the onset ``t_f + E (1 - o_f)`` and a partly lit last one
+    the end ``t_g + E o_g``.  A fully lit first frame after an unlit one means the flash began in
+    the shutter gap ``[t_{f-1} + E, t_f]``: its middle ``t_f - (T - E) / 2`` is returned (T the
+    interval to the previous frame, or ``period_s``; no gap when neither is known).  A flash inside
+    a single frame cannot be placed within it: the middle of the possible placements is returned.
+    """
+    times_s = np.asarray(times_s, dtype=np.float64)
+    lit = np.clip(np.asarray(lit, dtype=np.float64), 0.0, 1.0)
+    on = np.flatnonzero(lit > lit_min)
+    if on.size == 0:
+        raise ValueError("no lit frame")
+    f, g = int(on[0]), int(on[-1])
+    full = 1.0 - lit_min
+
+    def interval(i, j):
+        if 0 <= j < len(times_s):
+            return abs(float(times_s[j] - times_s[i]))
+        return period_s
+
+    t_prev, t_next = interval(f, f - 1), interval(g, g + 1)
+    if f == g:
+        if lit[f] >= full:
+            # Lit all the exposure long: from the previous gap's middle to the next one's.
+            oa, ob = (times_s[f] - t_prev / 2, 0.5) if t_prev else (times_s[f], 0.0)
+            ea, eb = (times_s[f] + t_next / 2, 0.5) if t_next else (times_s[f], 1.0)
+            return FlashEdges(float(oa), ob, "single", float(ea), eb, "single")
+        return FlashEdges(float(times_s[f]), (1.0 - lit[f]) / 2.0, "single", float(times_s[f]), (1.0 + lit[f]) / 2.0, "single")
+    if lit[f] < full or not t_prev:
+        oa, ob, ok = times_s[f], 1.0 - lit[f], "partial"
+    else:
+        oa, ob, ok = times_s[f] - t_prev / 2, 0.5, "gap"
+    if lit[g] < full or not t_next:
+        ea, eb, ek = times_s[g], lit[g], "partial"
+    else:
+        ea, eb, ek = times_s[g] + t_next / 2, 0.5, "gap"
+    return FlashEdges(float(oa), float(ob), ok, float(ea), float(eb), ek)
+
+
+def onset_from_lit_fractions(times_s: np.ndarray, lit: np.ndarray, exposure_s, lit_min: float = 0.03,
+                             period_s: float | None = None) -> tuple[float, float]:
+    """Flash start and end from the lit fraction of consecutive frames (:func:`flash_edges` at
+    the exposure time ``exposure_s``, a scalar or (K,) per frame).
 
     >>> t = np.arange(5) / 30.0
     >>> on, end = onset_from_lit_fractions(t, np.array([0, 0.4, 1, 1, 0.3]), 1 / 30.0)
     >>> round(on * 30, 3), round(end * 30, 3)
     (1.6, 4.3)
+    >>> on, end = onset_from_lit_fractions(t, np.array([0, 1, 1, 0.5, 0]), 0.5 / 30.0)  # half-frame shutter
+    >>> round(on * 30, 3), round(end * 30, 3)                                          # onset in the gap
+    (0.75, 3.25)
     """
     times_s = np.asarray(times_s, dtype=np.float64)
-    lit = np.clip(np.asarray(lit, dtype=np.float64), 0.0, 1.0)
     e = np.broadcast_to(np.asarray(exposure_s, dtype=np.float64), times_s.shape)
-    on = np.flatnonzero(lit > lit_min)
-    if on.size == 0:
-        raise ValueError("no lit frame")
-    f, g = int(on[0]), int(on[-1])
-    if f == g:
-        if lit[f] >= 1.0 - lit_min:
-            return float(times_s[f]), float(times_s[f] + e[f])
-        start = times_s[f] + e[f] * (1.0 - lit[f]) / 2.0
-        return float(start), float(start + e[f] * lit[f])
-    return float(times_s[f] + e[f] * (1.0 - lit[f])), float(times_s[g] + e[g] * lit[g])
+    lit_arr = np.asarray(lit, dtype=np.float64)
+    on = np.flatnonzero(np.clip(lit_arr, 0, 1) > lit_min)
+    edges = flash_edges(times_s, lit_arr, lit_min, period_s)
+    ef, eg = (float(e[on[0]]), float(e[on[-1]])) if on.size else (float(e[0]), float(e[0]))
+    return edges.onset_a + edges.onset_b * ef, edges.end_a + edges.end_b * eg
 
 
 def lit_fractions(window: list[np.ndarray], reference: list[np.ndarray], peak: int, white: float,
@@ -330,12 +418,14 @@ def _causal_gain(ratios: list[np.ndarray], peak: int) -> float:
 def find_events(trace: BrightnessTrace, config: EventConfig | None = None) -> EventDetection:
     """Detect the flashes of one stream and time each to a fraction of a frame."""
     cfg = config or EventConfig()
-    runs, baseline, excess, threshold, noise, rejected = detect_flash_runs(trace.fraction, trace.fps, cfg)
+    runs, baseline, excess, threshold, noise, rejected, risen_part = detect_flash_runs(trace.fraction, trace.fps, cfg,
+                                                                                        trace.risen)
+    bright_excess = excess - risen_part
     n = len(trace)
     t = trace.time_s
     # The exposure time is a camera setting, the same for every frame even when frame starts
     # jitter (timestamps): the nominal (median) period, not each frame's interval.
-    exposure = cfg.exposure_fraction * trace.frame_period_s
+    exposure = (cfg.exposure_fraction or 1.0) * trace.frame_period_s
     events = []
     for first, last in runs:
         peak = count_peak = first + int(np.argmax(excess[first:last + 1]))
@@ -366,15 +456,20 @@ def find_events(trace: BrightnessTrace, config: EventConfig | None = None) -> Ev
                 lit = None
         if lit is None:
             method, peak = "count", count_peak
-            lit = np.clip(excess[idx] / max(excess[peak], 1e-12), 0.0, 1.0)
-            lit[excess[idx] < 3.0 * noise] = 0.0  # count changes within the noise are no light
+            # The counts of the signal that found the flash: near-white ones when they did (the
+            # risen fraction is the noisier of the two).
+            ex = bright_excess if bright_excess[peak] > threshold else excess
+            lit = np.clip(ex[idx] / max(ex[peak], 1e-12), 0.0, 1.0)
+            lit[ex[idx] < 3.0 * noise] = 0.0  # count changes within the noise are no light
         lit = np.clip(lit, 0.0, 1.0)
         lit[idx.index(peak)] = max(lit[idx.index(peak)], 1.0 - cfg.lit_min)  # the peak is lit by definition
-        onset, end = onset_from_lit_fractions(t[idx], lit, exposure, cfg.lit_min)
+        edges = flash_edges(t[idx], lit, cfg.lit_min, trace.frame_period_s)
+        onset, end = edges.onset_a + edges.onset_b * exposure, edges.end_a + edges.end_b * exposure
         on = [j for j, o in zip(idx, lit) if o > cfg.lit_min]
         events.append(FlashEvent(
             onset_s=onset, end_s=end, first_frame=on[0], last_frame=on[-1], peak_frame=peak,
             rise_fraction=float(excess[peak]), snr=float(excess[peak] / max(noise, 1.0 / trace.n_pixels)),
-            timing=method, lit_fractions={j: float(o) for j, o in zip(idx, lit)}))
+            timing=method, lit_fractions={j: float(o) for j, o in zip(idx, lit)}, edges=edges,
+            exposure_s=float(exposure)))
         log.debug("%s: flash frames %d-%d onset %.4f s (%s)", trace.path, on[0], on[-1], onset, method)
-    return EventDetection(events, baseline, excess, threshold, noise, rejected)
+    return EventDetection(events, baseline, excess, threshold, noise, rejected, risen_part)

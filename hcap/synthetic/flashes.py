@@ -75,13 +75,15 @@ class RenderedCamera(FrameSource):
         seed: texture and noise seed.
         jitter_s: frames start up to this much early or late (uniform); the stream then carries
             per-frame ``timestamps`` (its clock), as a camera with measured frame times does.
+        texture: spread of the scene's albedo around its mean 0.45 (0.6: from 0.15 to 0.75; 0: a
+            flat grey wall).
     """
 
     def __init__(self, scene: FlashScene, fps: float, start_s: float = 0.0, duration_s: float | None = None,
                  n_frames: int | None = None, size: tuple[int, int] = (160, 120), clock_rate: float = 1.0,
                  exposure_fraction: float = 1.0, noise_std: float = 2.0, auto_exposure: bool = True,
                  motion: bool = True, missed: tuple[int, ...] = (), seed: int = 0, name: str | None = None,
-                 jitter_s: float = 0.0):
+                 jitter_s: float = 0.0, texture: float = 0.6):
         from scipy.ndimage import gaussian_filter
 
         if n_frames is None:
@@ -104,7 +106,9 @@ class RenderedCamera(FrameSource):
         self.timestamps = np.arange(self.n_frames) / self.fps + self._jitter if jitter_s else None
         tex = gaussian_filter(rng.standard_normal((h, w)), sigma=max(1.0, w / 40))
         tex = (tex - tex.min()) / (np.ptp(tex) + 1e-12)
-        self.albedo = (0.15 + 0.6 * tex).astype(np.float32)
+        if not 0.0 <= texture <= 0.9:
+            raise ValueError(f"texture must be in [0, 0.9], got {texture}")
+        self.albedo = (0.45 + texture * (tex - 0.5)).astype(np.float32)
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
         cx, cy = w * rng.uniform(0.4, 0.6), h * rng.uniform(0.4, 0.6)
         g = np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * (scene.flash_radius * w) ** 2))
