@@ -140,6 +140,85 @@ def _tree_ensemble_attrs(pairs_used: np.ndarray, thr: np.ndarray, depth: int, fe
         target_weights=target_weight.tolist(), n_targets=n_trees, aggregate_function="SUM", post_transform="NONE")
 
 
+def _stage_nodes(model, s: int, cur: str, c, inits: list, depth: int) -> tuple[list, str]:
+    """The nodes of cascade stage ``s`` from the planar state ``cur`` (B, 2L): its pool pixels, trees
+    and regression; returns them and the name of the next state.  ``c`` makes a named constant."""
+    N = helper.make_node
+    t = f"s{s}_"
+    st = model.stage_tables(s)
+    offsets3 = np.asarray(st["offsets"], np.float64)             # (2, G, P): P points around each of G centres
+    n_groups, p = offsets3.shape[1:]
+    offsets = offsets3.reshape(2, -1)                            # (2, G*P)
+    anchors = st["anchors"]                                      # (G,) landmark of each centre, None: G = L
+    flat_pairs = np.asarray(st["pairs"], np.int64).reshape(-1, 2)   # into the (G*P) value vector
+    thr = np.asarray(st["thresholds"], np.float32)               # (K, I)
+    w_q, w_scale, basis = st["weights"], st["scale"], st["basis"]   # (D, C) int16, float, (C, 2L) interleaved
+    # basis columns in planar order, scale folded in: step = sum_int @ (scale * basis)
+    planar_basis = w_scale * np.concatenate([basis[:, 0::2], basis[:, 1::2]], axis=1)
+    n_trees_total = len(thr)
+    uniq, inverse = np.unique(flat_pairs, axis=0, return_inverse=True)
+    feature_of_node = inverse.reshape(n_trees_total, -1)
+    gp = f"{n_groups}x{p}"
+    if not any(i.name == "s2gp_" + gp for i in inits):
+        c("s2gp_" + gp, np.array([-1, 2, n_groups, p], np.int64))
+        c("sgp_" + gp, np.array([-1, n_groups * p], np.int64))
+    # float32 holding the int16 weights: a sum of K of them stays below 2^24 for K <= 512
+    # trees, so it is exact in any order (the float ReduceSum is also 2-3x faster than int32's).
+    # Gathering int16 and casting (half the file) was measured: the Cast of the (B, K, C)
+    # gathered rows costs ~5 us a face a stage in batches (profiled, 32 faces), so not done.
+    w_dtype = np.float32 if n_trees_total * 32768 <= 2 ** 24 else np.int32
+    ones_k = f"ones_{n_trees_total}_{np.dtype(w_dtype).name}"   # (1, K), shared by the stages
+    if not any(i.name == ones_k for i in inits):
+        c(ones_k, np.ones((1, n_trees_total), w_dtype))
+    centre = [N("Reshape", [t + "cpx_f", "s2l1"], [t + "cpx4"])]
+    if anchors is not None:   # the centres are landmarks picked by the anchors: (B, 2, G, 1)
+        centre = [N("Reshape", [t + "cpx_f", "s2l1"], [t + "cpxl"]),
+                  N("Gather", [t + "cpxl", c(t + "anchors", np.asarray(anchors, np.int64))], [t + "cpx4"], axis=2)]
+    attrs = _tree_ensemble_attrs(uniq, thr, depth, feature_of_node)
+    nodes = [
+        # similarity R = [[a, -b], [b, a]] as [a, -b, b, a]  (B, 4)
+        N("MatMul", [cur, "sim_rot"], [t + "r4"]),
+        # pool points (B, 2, L, P) in pixels: (box origin + 0.5 + size * shape) + (size * R) offsets,
+        # then the nearest pixel, clamped, as a linear index y * W + x + image * H * W
+        N("Mul", [t + "r4", "bwh4"], [t + "rs4"]),                                  # rows scaled by w, h
+        N("Reshape", [t + "rs4", "s22"], [t + "Rs"]),
+        # the (B, 2, L, P) pool coordinates in float32 (training.lbf.pool_pixel_index_f32 is
+        # the same arithmetic): half the memory traffic of doubles, the per-face terms rounded
+        N("Cast", [t + "Rs"], [t + "Rs_f"], to=TensorProto.FLOAT),
+        N("MatMul", [t + "Rs_f", c(t + "off", offsets.astype(np.float32))], [t + "ro"]),   # (B, 2, L*P)
+        N("Reshape", [t + "ro", "s2gp_" + gp], [t + "ro4"]),
+        N("Mul", [cur, "bscale"], [t + "cs"]),
+        N("Add", [t + "cs", "borigin_r"], [t + "cpx"]),                             # (B, 2L)
+        N("Cast", [t + "cpx"], [t + "cpx_f"], to=TensorProto.FLOAT),
+    ] + centre + [
+        N("Add", [t + "cpx4", t + "ro4"], [t + "pxy"]),
+    ] + _pool_index_nodes(t) + [
+        # GatherElements, not Gather: onnxruntime's Gather copies one block per index (~6 ns
+        # each), GatherElements runs a plain loop (measured 2-4x faster here)
+        N("GatherElements", ["pixels", t + "idx_f"], [t + "val8"], axis=0),       # (B*L*P,) uint8
+        N("Cast", [t + "val8"], [t + "valf"], to=TensorProto.FLOAT),
+        N("Reshape", [t + "valf", "sgp_" + gp], [t + "vals"]),                     # (B, G*P)
+    ] + _pair_difference_nodes(t, c, uniq) + [
+        # the trees: the global id of the leaf each reaches (B, K)
+        N("TreeEnsembleRegressor", [t + "feat"], [t + "leaf_f"], domain="ai.onnx.ml", **attrs),
+        N("Cast", [t + "leaf_f"], [t + "leaf"], to=TensorProto.INT32),
+        # global regression: exact integer sum of the quantised weights, then the basis; the sum
+        # over the K trees as a (1, K) x (B, K, C) MatMul of ones rather than a ReduceSum (exact
+        # either way, see w_dtype; one face 6-8 % faster overall, batches the same: module docstring)
+        N("Gather", [c(t + "W", w_q.astype(w_dtype)), t + "leaf"], [t + "wg"], axis=0),   # (B, K, C)
+        N("MatMul", [ones_k, t + "wg"], [t + "wsum"]),                                      # (B, 1, C)
+        N("Cast", [t + "wsum"], [t + "wsum_d"], to=TensorProto.DOUBLE),
+        N("MatMul", [t + "wsum_d", c(t + "basis", planar_basis)], [t + "step0"]),         # (B, 2L)
+        N("Reshape", [t + "step0", "s2l_planar"], [t + "step"]),                           # (B, 2, L)
+        # rotate the increment into the box frame and add
+        N("Reshape", [t + "r4", "s22"], [t + "R"]),
+        N("MatMul", [t + "R", t + "step"], [t + "upd"]),
+        N("Reshape", [t + "upd", "s2l"], [t + "upd2"]),
+        N("Add", [cur, t + "upd2"], [t + "next"]),
+    ]
+    return nodes, t + "next"
+
+
 def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
     """The ONNX model of fitted LBF ``model`` (a :class:`training.lbf.LBFRegressor`).
 
@@ -218,79 +297,8 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
 
     cur = "cur_0"
     for s in range(model.n_stages):
-        t = f"s{s}_"
-        st = model.stage_tables(s)
-        offsets3 = np.asarray(st["offsets"], np.float64)             # (2, G, P): P points around each of G centres
-        n_groups, p = offsets3.shape[1:]
-        offsets = offsets3.reshape(2, -1)                            # (2, G*P)
-        anchors = st["anchors"]                                      # (G,) landmark of each centre, None: G = L
-        flat_pairs = np.asarray(st["pairs"], np.int64).reshape(-1, 2)   # into the (G*P) value vector
-        thr = np.asarray(st["thresholds"], np.float32)               # (K, I)
-        w_q, w_scale, basis = st["weights"], st["scale"], st["basis"]   # (D, C) int16, float, (C, 2L) interleaved
-        # basis columns in planar order, scale folded in: step = sum_int @ (scale * basis)
-        planar_basis = w_scale * np.concatenate([basis[:, 0::2], basis[:, 1::2]], axis=1)
-        n_trees_total = len(thr)
-        uniq, inverse = np.unique(flat_pairs, axis=0, return_inverse=True)
-        feature_of_node = inverse.reshape(n_trees_total, -1)
-        gp = f"{n_groups}x{p}"
-        if not any(i.name == "s2gp_" + gp for i in inits):
-            c("s2gp_" + gp, np.array([-1, 2, n_groups, p], np.int64))
-            c("sgp_" + gp, np.array([-1, n_groups * p], np.int64))
-        # float32 holding the int16 weights: a sum of K of them stays below 2^24 for K <= 512
-        # trees, so it is exact in any order (the float ReduceSum is also 2-3x faster than int32's).
-        # Gathering int16 and casting (half the file) was measured: the Cast of the (B, K, C)
-        # gathered rows costs ~5 us a face a stage in batches (profiled, 32 faces), so not done.
-        w_dtype = np.float32 if n_trees_total * 32768 <= 2 ** 24 else np.int32
-        ones_k = f"ones_{n_trees_total}_{np.dtype(w_dtype).name}"   # (1, K), shared by the stages
-        if not any(i.name == ones_k for i in inits):
-            c(ones_k, np.ones((1, n_trees_total), w_dtype))
-        centre = [N("Reshape", [t + "cpx_f", "s2l1"], [t + "cpx4"])]
-        if anchors is not None:   # the centres are landmarks picked by the anchors: (B, 2, G, 1)
-            centre = [N("Reshape", [t + "cpx_f", "s2l1"], [t + "cpxl"]),
-                      N("Gather", [t + "cpxl", c(t + "anchors", np.asarray(anchors, np.int64))], [t + "cpx4"], axis=2)]
-        attrs = _tree_ensemble_attrs(uniq, thr, depth, feature_of_node)
-        nodes += [
-            # similarity R = [[a, -b], [b, a]] as [a, -b, b, a]  (B, 4)
-            N("MatMul", [cur, "sim_rot"], [t + "r4"]),
-            # pool points (B, 2, L, P) in pixels: (box origin + 0.5 + size * shape) + (size * R) offsets,
-            # then the nearest pixel, clamped, as a linear index y * W + x + image * H * W
-            N("Mul", [t + "r4", "bwh4"], [t + "rs4"]),                                  # rows scaled by w, h
-            N("Reshape", [t + "rs4", "s22"], [t + "Rs"]),
-            # the (B, 2, L, P) pool coordinates in float32 (training.lbf.pool_pixel_index_f32 is
-            # the same arithmetic): half the memory traffic of doubles, the per-face terms rounded
-            N("Cast", [t + "Rs"], [t + "Rs_f"], to=TensorProto.FLOAT),
-            N("MatMul", [t + "Rs_f", c(t + "off", offsets.astype(np.float32))], [t + "ro"]),   # (B, 2, L*P)
-            N("Reshape", [t + "ro", "s2gp_" + gp], [t + "ro4"]),
-            N("Mul", [cur, "bscale"], [t + "cs"]),
-            N("Add", [t + "cs", "borigin_r"], [t + "cpx"]),                             # (B, 2L)
-            N("Cast", [t + "cpx"], [t + "cpx_f"], to=TensorProto.FLOAT),
-        ] + centre + [
-            N("Add", [t + "cpx4", t + "ro4"], [t + "pxy"]),
-        ] + _pool_index_nodes(t) + [
-            # GatherElements, not Gather: onnxruntime's Gather copies one block per index (~6 ns
-            # each), GatherElements runs a plain loop (measured 2-4x faster here)
-            N("GatherElements", ["pixels", t + "idx_f"], [t + "val8"], axis=0),       # (B*L*P,) uint8
-            N("Cast", [t + "val8"], [t + "valf"], to=TensorProto.FLOAT),
-            N("Reshape", [t + "valf", "sgp_" + gp], [t + "vals"]),                     # (B, G*P)
-        ] + _pair_difference_nodes(t, c, uniq) + [
-            # the trees: the global id of the leaf each reaches (B, K)
-            N("TreeEnsembleRegressor", [t + "feat"], [t + "leaf_f"], domain="ai.onnx.ml", **attrs),
-            N("Cast", [t + "leaf_f"], [t + "leaf"], to=TensorProto.INT32),
-            # global regression: exact integer sum of the quantised weights, then the basis; the sum
-            # over the K trees as a (1, K) x (B, K, C) MatMul of ones rather than a ReduceSum (exact
-            # either way, see w_dtype; one face 6-8 % faster overall, batches the same: module docstring)
-            N("Gather", [c(t + "W", w_q.astype(w_dtype)), t + "leaf"], [t + "wg"], axis=0),   # (B, K, C)
-            N("MatMul", [ones_k, t + "wg"], [t + "wsum"]),                                      # (B, 1, C)
-            N("Cast", [t + "wsum"], [t + "wsum_d"], to=TensorProto.DOUBLE),
-            N("MatMul", [t + "wsum_d", c(t + "basis", planar_basis)], [t + "step0"]),         # (B, 2L)
-            N("Reshape", [t + "step0", "s2l_planar"], [t + "step"]),                           # (B, 2, L)
-            # rotate the increment into the box frame and add
-            N("Reshape", [t + "r4", "s22"], [t + "R"]),
-            N("MatMul", [t + "R", t + "step"], [t + "upd"]),
-            N("Reshape", [t + "upd", "s2l"], [t + "upd2"]),
-            N("Add", [cur, t + "upd2"], [t + "next"]),
-        ]
-        cur = t + "next"
+        stage, cur = _stage_nodes(model, s, cur, c, inits, depth)
+        nodes += stage
     nodes += [
         N("Mul", [cur, "bscale"], ["outs"]),
         N("MatMul", ["boxes_d", c("sel_origin_out", sel_origin)], ["borigin_o"]),

@@ -392,9 +392,7 @@ class LBFRegressor:
         centre, in box widths; :class:`hcap.face.face_detect.BoxConvention`).  A detector is not
         mirror-symmetric: on a mirrored image it would put its box at the same offset, not at the
         mirrored one.  Mirrored samples get their box moved by ``2 * box_offset_x`` widths so
-        they see boxes of the detector's kind (the mean shape then fits both).  (The default
-        model's remaining horizontal bias of ~1.5 % inter-pupil is not this: it stayed when
-        this was added; see docs/landmarks.md.)
+        they see boxes of the detector's kind (the mean shape then fits both).
         """
         from joblib import Parallel, delayed
         from tqdm.auto import tqdm
