@@ -198,8 +198,7 @@ def test_a_resumed_take_goes_on_from_the_saved_silhouette(tmp_path):
     resumed = next(segment_take(files, cam, cfg, previous=previous, frames=[2])).segment
     assert np.array_equal(resumed.mask, whole[2].mask) and np.array_equal(resumed.points, whole[2].points)
     again = list(segment_take(files, cam, cfg, frames=[1, 2]))[1].segment
-    # (the legs alone, or nothing: too short a part to be a person either way the torso is lost)
-    assert again is None or not again.mask[20:60, 70:90].any()
+    assert not again.mask[20:60, 70:90].any()
     assert previous_person(files[1], cam, cfg, np.zeros((0, 0), bool)) is None   # the frame had no person
     with pytest.raises(InputError, match="1.png.*saved silhouette"):
         previous_person(files[1], cam, cfg, whole[1].mask[:60], 1)

@@ -16,13 +16,12 @@ import numpy as np
 import pytest
 
 from hcap._shared import REPO_ROOT
+from hcap.body.depth.components import _depth_components, _median
+from hcap.body.depth.features import _percentiles
+from hcap.body.depth.segment import _part_area
 from hcap.body.depth import (
     DepthConfig,
     NoPersonError,
-    _depth_components,
-    _median,
-    _part_area,
-    _percentiles,
     attach_fragments,
     depth_components,
     head_center,
@@ -200,7 +199,7 @@ def test_subset_bound_never_rules_out_a_part_the_percentiles_keep():
     # The wall short-cut in _pick_person: from a grid subset it may only reject parts whose full
     # 0.5-99.5 percentile extent exceeds the limits.  Parts straddling the limit (2.0-2.6 m wide
     # against max_width 2.2 m, heavy tails) exercise both answers.
-    from hcap.body.depth import _points_at, _surely_too_big
+    from hcap.body.depth.segment import _points_at, _surely_too_big
 
     rng = np.random.default_rng(4)
     cfg = DepthConfig()

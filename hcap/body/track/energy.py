@@ -12,7 +12,8 @@ from dataclasses import replace
 import numpy as np
 import torch
 
-from hcap.body.depth import PersonSegment, _median
+from hcap.body.depth import PersonSegment
+from hcap.body.depth.components import _median
 from hcap.body.energies import JointLimitEnergy, PointToPlaneEnergy, PosePriorEnergy, SilhouetteEnergy, SmoothnessEnergy
 from hcap.body.track.config import FrameData, TrackConfig
 from hcap.body.track.skinning import SkinningJacobian, sparse_design
