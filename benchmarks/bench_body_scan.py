@@ -71,7 +71,7 @@ def numpy_integrate(tsdf, weight, origin, voxel, trunc, depth, camera, body_from
     w[upd] += 1
 
 
-# The known shape change of the accuracy run (the same as tests/test_body_scan.py).
+# The known shape change of the accuracy run (the same as tests/body/test_scan.py).
 LENGTH = {"LeftUpLeg": 1.06, "RightUpLeg": 1.06, "LeftLeg": 1.06, "RightLeg": 1.06,
           "LeftArm": 0.95, "RightArm": 0.95, "LeftForeArm": 0.95, "RightForeArm": 0.95}
 GIRTH = {"Spine": 1.12, "Spine1": 1.12, "LowerBack": 1.12, "LeftUpLeg": 1.08, "RightUpLeg": 1.08}

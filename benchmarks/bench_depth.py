@@ -10,7 +10,7 @@ the current :func:`hcap.body.depth.segment_person` and a frozen copy of the impl
   default config (``normals=True``, what ``hcap capture`` currently calls);
 - the real frames in ``../shared/data/depth`` (Kinect v1 640x480, RealSense D415 640x360; floor searched).
 
-Single thread (OpenCV, BLAS), medians over frames x repeats, ratio old/new.  ``tests/test_depth_speedup.py``
+Single thread (OpenCV, BLAS), medians over frames x repeats, ratio old/new.  ``tests/body/test_depth_speedup.py``
 checks that the two give the same segmentation.
 
 Run: ``python benchmarks/bench_depth.py [--frames 60] [--repeats 5] [--profile]``

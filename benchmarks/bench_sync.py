@@ -11,7 +11,7 @@ Speed, on one core (OpenCV single-threaded), medians over repeats:
     (BGR, and grey), the operation the issue targets at >= 1000 frames/s;
   * stream: frames/s of :func:`hcap.sync.measure_stream` (counting plus its per-frame
     bookkeeping) over an in-memory 640x480 source.
-Accuracy: the rendered scenarios of tests/test_sync.py (30/25/23.976 fps, minutes apart, a missed
+Accuracy: the rendered scenarios of tests/sync/test_sync.py (30/25/23.976 fps, minutes apart, a missed
 flash), errors in frames; and onset errors of single rendered streams under harder conditions
 (noise, flash strength and spread, no auto exposure, shutter, flashes shorter than a frame).  Writes ``benchmarks/results/bench_sync.json``.
 """
@@ -109,7 +109,7 @@ def bench_speed(repeats: int) -> dict:
 
 
 FLASHES = (4.31, 6.137, 9.912, 11.05, 13.48)
-SCENARIOS = [  # (fps_a, fps_b, start_a, start_b, missed_a, missed_b), as in tests/test_sync.py
+SCENARIOS = [  # (fps_a, fps_b, start_a, start_b, missed_a, missed_b), as in tests/sync/test_sync.py
     (30.0, 25.0, 0.0, 120.0, (), (2,)),
     (25.0, 23.976, 95.5, 0.0, (1,), ()),
     (23.976, 30.0, 0.0, 150.3, (), (4,)),

@@ -4,7 +4,7 @@ The five CMU clips held out of the shipped prior (the slow test's clips), 90 fra
 source frames 300, 480, 740, 1000 and 1300 where the clip has room for 360 more, rendered at
 320x240 by ``hcap body synth`` and tracked by :func:`hcap.body.track.track_folder` with the
 defaults or ``--config``.  The test windows (source frame 120, ``python -m pytest
-tests/test_body_track.py -m slow``) are not among them: they report progress, these choose.  The
+tests/body/track/ -m slow``) are not among them: they report progress, these choose.  The
 tracker is chaotic on these clips (float-level changes move single windows by +-20 mm), so compare
 means over all 23, one torch thread (the thread count changes the order of float sums).
 

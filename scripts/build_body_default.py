@@ -45,7 +45,7 @@ RENAME = {"LeftHandFinger1": "LFingers", "RightHandFinger1": "RFingers"}
 # +X the body's left).  Generous on purpose: they stop impossible bends (the knee forwards, the spine
 # folding double), not real motion: every CMU clip in the shared data, retargeted, stays inside them in
 # at least 99 % of its frames for every joint, frames with a joint turned more than 150 degrees (capture
-# glitches: DAZ salsa_06 has the head turned backwards) left out (tests/test_bvh.py checks it).  The A-pose rest
+# glitches: DAZ salsa_06 has the head turned backwards) left out (tests/body/test_bvh.py checks it).  The A-pose rest
 # means the shoulders need wide ranges to reach a T-pose or arms overhead, so those stay near ±pi.
 # Root: unbounded (±2pi).
 FULL = (-2 * np.pi, 2 * np.pi)

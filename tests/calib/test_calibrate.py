@@ -382,5 +382,5 @@ def test_shipped_config_loads():
 
     from hcap.config import load_config
 
-    cfg = load_config(CalibrationConfig, Path(__file__).resolve().parents[1] / "configs" / "calibrate.toml")
+    cfg = load_config(CalibrationConfig, Path(__file__).resolve().parents[2] / "configs" / "calibrate.toml")
     assert cfg == CalibrationConfig()

@@ -18,7 +18,9 @@ from hcap.session import load_session
 from hcap.synthetic.session import SimConfig, simulate
 
 # The default long-focus framing (the face ~250-300 px wide) with a short take and a small depth image.
-SMALL = SimConfig(seconds=1.5, offset_s=0.2, depth_size=(160, 120), n_boards=8)
+# 16 chessboard views: the long-focus framing's small board (5x4 corners) calibrates to ~1 mm from
+# 16 views, ~4-6 mm from 8.
+SMALL = SimConfig(seconds=1.5, offset_s=0.2, depth_size=(160, 120), n_boards=16)
 
 
 def _need_parts():
@@ -298,7 +300,7 @@ def test_config_file_mirrors_the_defaults():
 
     from hcap.config import load_config
 
-    path = Path(__file__).resolve().parents[1] / "configs" / "capture.toml"
+    path = Path(__file__).resolve().parents[2] / "configs" / "capture.toml"
     assert load_config(CaptureConfig, path) == CaptureConfig()
     with pytest.raises(InputError, match="unknown option"):
         load_config(CaptureConfig, None, not_an_option=1)

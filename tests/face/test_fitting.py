@@ -21,7 +21,7 @@ from hcap.face.fitting import (FaceFitEnergy, FitConfig, crop_camera, fit, pose_
 from hcap.face.tracker import FaceTracker
 from hcap.face.model import BilinearFaceModel
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 LONG_FOCUS = Camera.from_focal(3000.0, (1920, 1080))     # a long-focus colour camera, face at ~1.2 m
 
 
@@ -121,14 +121,18 @@ def _recover(m, seeds, prior_noise_m, cfg=None):
 
 
 def test_recovery_ict_under_2mm_and_depth_prior_cuts_z_error(ict_model):
+    """The method's fit (its Gaussian w_exp block, which can express any expression the model has) to
+    one image's landmarks recovers the face to the landmarks' noise level.  (The blendshape solver
+    holds channels 68 landmarks cannot see at 0 and is sparse: it is tested on sequences.)"""
     seeds = range(3)
-    with_prior = _recover(ict_model, seeds, 0.0)
+    method = FitConfig(expressions="gaussian")
+    with_prior = _recover(ict_model, seeds, 0.0, method)
     print("ICT recovery with exact depth prior: 3D mm", (with_prior[:, 0] * 1e3).round(2), "z mm", (with_prior[:, 1] * 1e3).round(3))
     assert with_prior[:, 0].mean() < 2e-3
     assert with_prior[:, 2].max() < 1.0                    # fitted to the noise level (0.5 px), not beyond
     # A realistic depth prior (2 mm of noise) against none: the z error at least 5x smaller.
-    noisy = _recover(ict_model, seeds, 0.002)
-    none = _recover(ict_model, seeds, None)
+    noisy = _recover(ict_model, seeds, 0.002, method)
+    none = _recover(ict_model, seeds, None, method)
     print("z error mm, prior (2 mm noise):", (noisy[:, 1] * 1e3).round(2), "no prior:", (none[:, 1] * 1e3).round(2))
     assert none[:, 1].mean() > 5 * noisy[:, 1].mean()
 

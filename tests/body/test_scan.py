@@ -309,7 +309,7 @@ def test_config_file_matches_defaults():
 
     from hcap.config import load_config
 
-    toml = Path(__file__).resolve().parent.parent / "configs" / "body_scan.toml"
+    toml = Path(__file__).resolve().parents[2] / "configs" / "body_scan.toml"
     assert load_config(ScanConfig, toml, section="scan") == ScanConfig()
     assert load_config(RigConfig, toml, section="rig") == RigConfig()
 

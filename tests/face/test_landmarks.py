@@ -21,7 +21,7 @@ from hcap.face.face_detect import (HOG_CONVENTION, BoxConvention, DlibHogFaceDet
                                    match_detection)
 from training.data import read_dataset, read_pts
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_MODEL = ROOT / "hcap" / "assets" / "landmarks68.onnx"
 
 

@@ -171,7 +171,7 @@ def test_synth_config_file(shared_data, tmp_path, capsys):
     from hcap.synthetic.depth import SynthConfig
     from hcap.config import load_config
 
-    shipped = Path(__file__).resolve().parents[1] / "configs" / "synth.toml"
+    shipped = Path(__file__).resolve().parents[2] / "configs" / "synth.toml"
     assert load_config(SynthConfig, shipped, section="synth") == SynthConfig()  # the file states the defaults
     cfg = tmp_path / "s.toml"
     cfg.write_text("[synth]\nsize = [96, 72]\n[synth.sensor]\nsigma2_m = 0.0\nsigma0_m = 0.0\n")
