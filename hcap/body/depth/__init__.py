@@ -23,6 +23,8 @@ worker process, ahead of the caller: one core fits while the other segments).
 Conventions: camera space is OpenCV's (x right, y down, z forward, metres); pixels are (x, y), 0-based.
 
 Example:
+    >>> import numpy as np
+    >>> from hcap.camera import Camera
     >>> cam = Camera.from_focal(50.0, (64, 48))
     >>> raw = np.zeros((48, 64), np.uint16); raw[:] = 4000      # a wall 4 m away
     >>> raw[4:44, 28:36] = 2000                                  # a 1.6 m x 0.32 m "person" at 2 m

@@ -22,6 +22,8 @@ def depth_normals(points_img: np.ndarray, mask: np.ndarray, step: int = 2, smoot
     mask on the same surface get NaN.
 
     Example:
+        >>> from hcap.body.depth import backproject_depth
+        >>> from hcap.camera import Camera
         >>> cam = Camera.from_focal(100.0, (9, 9))
         >>> P = backproject_depth(np.full((9, 9), 2.0, np.float32), cam)
         >>> (depth_normals(P, np.ones((9, 9), bool))[4, 4].astype(float).round(3) + 0.0).tolist()
@@ -138,6 +140,7 @@ def face_translation_prior(p_depth: np.ndarray, rig: Rig) -> np.ndarray:
     depth camera found the head.
 
     Example:
+        >>> from hcap.camera import Camera, Rig
         >>> M = np.eye(4); M[:3, 3] = [0.05, 0.0, 0.0]                  # colour camera 5 cm to the left
         >>> rig = Rig(Camera.from_focal(1800, (1280, 720)), Camera.from_focal(525, (640, 480)), M)
         >>> face_translation_prior(np.array([0.0, -0.5, 2.0]), rig).round(3).tolist()
