@@ -136,23 +136,16 @@ def _hash_path(h, path: Path, source: str) -> None:
 
 @functools.lru_cache(maxsize=1)
 def code_version() -> str:
-    """What the outputs depend on besides the inputs and settings: hcap's version, the bytes of its
-    code and shipped assets (its command line, the synthetic-data package and this batch package
-    excluded: they do not change a take's outputs) and the versions of the numeric libraries under it."""
+    """What the outputs depend on besides the inputs and settings: hcap's code and shipped assets
+    (:func:`hcap.io.fingerprint.code_version`, its command line, the synthetic-data package and this
+    batch package excluded: they do not change a take's outputs) and the versions of the numeric
+    libraries under it."""
     from importlib import metadata
 
-    import hcap
+    from hcap.io.fingerprint import code_version as hcap_code_version
 
-    root = Path(hcap.__file__).resolve().parent
-    h = hashlib.sha256(f"hcap {hcap.__version__}\0".encode())
-    for p in sorted(root.rglob("*")):
-        rel = p.relative_to(root)
-        if not p.is_file() or rel.parts[0] in ("batch", "cli", "synthetic") or "__pycache__" in rel.parts:
-            continue
-        if p.suffix == ".py" or rel.parts[0] == "assets":
-            h.update(os.fsencode(rel))
-            _hash_file(h, p)
-    for dist in ("torch", "numpy", "opencv-contrib-python-headless", "onnxruntime", "scipy", "kornia"):
+    h = hashlib.sha256(hcap_code_version(exclude=("batch", "cli", "synthetic")).encode())
+    for dist in ("torch", "numpy", "opencv-contrib-python-headless", "onnxruntime", "scipy"):
         try:
             h.update(f"{dist} {metadata.version(dist)}\0".encode())
         except metadata.PackageNotFoundError:

@@ -62,15 +62,18 @@ def file_fingerprint(path: str | os.PathLike) -> dict[str, Any]:
     return {"name": p.name, "size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns), "blake2b": hash_file(p)}
 
 
-@functools.lru_cache(maxsize=1)
-def code_version() -> str:
+@functools.lru_cache(maxsize=4)
+def code_version(exclude: tuple[str, ...] = ()) -> str:
     """hcap's version and a hash of its Python sources and shipped assets (models, priors): a checkpoint
-    from other code or other default models is not resumed."""
+    from other code or other default models is not resumed.  ``exclude``: top-level subpackages of
+    hcap left out (code that cannot change the outputs in question)."""
     import hcap
 
     root = Path(hcap.__file__).parent
     h = hashlib.blake2b(digest_size=8)
     for p in sorted([*root.rglob("*.py"), *(q for q in (root / "assets").rglob("*") if q.is_file())]):
+        if p.relative_to(root).parts[0] in exclude:
+            continue
         h.update(p.relative_to(root).as_posix().encode())
         h.update(p.read_bytes())
     return f"{hcap.__version__}+{h.hexdigest()}"
