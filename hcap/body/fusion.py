@@ -411,7 +411,8 @@ def _first_frame(raw: np.ndarray, camera: Camera, config: ScanConfig, source) ->
     if not valid.any():
         raise InputError(source, f"nothing in the depth range {dc.min_depth_m}-{dc.max_depth_m} m")
     floor = fit_floor_plane(P[valid], dc.floor_inlier_m, dc.floor_max_tilt_deg, dc.floor_ransac_iters,
-                            dc.floor_ransac_points, dc.floor_min_fraction, dc.floor_max_below) if dc.floor else None
+                            dc.floor_ransac_points, dc.floor_min_fraction, dc.floor_max_below,
+                            min_depth_spread_m=dc.floor_min_depth_spread_m) if dc.floor else None
     mask = valid
     if floor is not None:
         mask = mask & ((P.reshape(-1, 3) @ floor.normal + floor.offset).reshape(depth.shape) > config.floor_clearance_m)
@@ -547,6 +548,34 @@ def partial_paths(out: str | os.PathLike) -> tuple[Path, Path]:
     return out.with_name(out.stem + ".partial.ply"), out.with_name(out.stem + ".partial.tsdf.npz")
 
 
+def turn_coverage_deg(body_from_camera: np.ndarray) -> float:
+    """How much of a full turn around the body's vertical axis (body frame, Y up) the camera saw it
+    from, degrees: 360 minus the largest gap between the cameras' azimuths (each frame's camera
+    centre seen from the body's axis).  A scan of a person turning once covers ~360; one that never
+    saw the back, 180 or less.
+
+    Example:
+        >>> def at(deg):
+        ...     M = np.eye(4); a = np.radians(deg); M[:3, 3] = [np.sin(a), 1.0, np.cos(a)]; return M
+        >>> round(turn_coverage_deg(np.stack([at(d) for d in range(0, 360, 10)])))
+        350
+        >>> round(turn_coverage_deg(np.stack([at(d) for d in range(-40, 41, 10)])))
+        80
+    """
+    P = np.asarray(body_from_camera, dtype=np.float64)
+    if len(P) < 2:
+        return 0.0
+    c = P[:, :3, 3]                         # the camera centres in the body frame
+    az = np.sort(np.degrees(np.arctan2(c[:, 0], c[:, 2])) % 360.0)
+    gaps = np.diff(np.concatenate([az, az[:1] + 360.0]))
+    return float(360.0 - gaps.max())
+
+
+# A scan saw the back when its views span at least this much of the turn: the largest unseen arc
+# (< 90 degrees) then lies beside the person, where the front and back views overlap.
+BACK_SEEN_DEG = 270.0
+
+
 def write_scan(result: ScanResult, out: str | os.PathLike, extra: dict | None = None) -> dict:
     """Write the mesh (PLY, atomically) and a JSON beside it (``X.json``: poses, volume, counts)."""
     from hcap.camera import write_json
@@ -569,9 +598,20 @@ def write_scan(result: ScanResult, out: str | os.PathLike, extra: dict | None = 
         "track_rms_m": [float(b) for _, b in result.track],
         **(extra or {}),
     }
+    covered = turn_coverage_deg(result.poses)
+    info["turn_covered_deg"] = round(covered, 1)
+    info["back_seen"] = bool(covered >= BACK_SEEN_DEG)
+    if not info["back_seen"]:
+        info["warning"] = (f"the back was never seen: the views cover {covered:.0f} of 360 degrees of the turn, so the "
+                           "unseen side is the volume's guess (a slab behind the front surface); turn once fully")
+        log.warning("%s: %s", out, info["warning"])
     write_json(out.with_suffix(".json"), info)
-    return {"out": str(out), "frames": info["frames"], "vertices": info["vertices"], "faces": info["faces"],
-            "watertight": info["watertight"]}
+    summary = {"out": str(out), "frames": info["frames"], "vertices": info["vertices"], "faces": info["faces"],
+               "watertight": info["watertight"], "turn_covered_deg": info["turn_covered_deg"],
+               "back_seen": info["back_seen"]}
+    if "warning" in info:
+        summary["warning"] = info["warning"]
+    return summary
 
 
 def scan_depth(depth_dir: str | os.PathLike, camera: Camera, out: str | os.PathLike, config: ScanConfig | None = None,

@@ -67,6 +67,16 @@ class RigConfig:
     # Transfer from this many nearest model vertices (inverse-distance), then this many smoothing passes.
     transfer_neighbours: int = 4
     smooth_iterations: int = 3
+    # Plausibility (warned about with the numbers; outside the refuse range the rig is refused):
+    # adult heights 1.2-2.1 m; a bone 25 % shorter or longer than the template's is not a person's
+    # proportion (CMU subjects' bone ratios stay within ~15 %).
+    height_range_m: tuple[float, float] = (1.2, 2.1)
+    refuse_height_range_m: tuple[float, float] = (0.9, 2.4)
+    length_scale_range: tuple[float, float] = (0.75, 1.33)
+    # A bone was seen when this share of its skin (the fitted template's vertices it mostly drives)
+    # lies within seen_distance_m of the scan.
+    seen_share: float = 0.3
+    seen_distance_m: float = 0.03
 
     def __post_init__(self):
         if self.weights not in ("transfer", "heat"):
@@ -289,6 +299,8 @@ class RigFit(NamedTuple):
     joints: np.ndarray  # (J, 3) posed joints in the scan's frame
     vertices: np.ndarray  # (V, 3) the fitted default's posed vertices
     mean_distance_m: float  # mean point-to-plane distance at the end
+    heading_deg: float = 0.0  # the start heading that won (0: facing +Z, 180: the back)
+    heading_margin_mm: float = float("nan")  # the other headings' best distance minus the winner's, mm
 
 
 def fit_body_to_scan(scan_vertices: np.ndarray, scan_normals: np.ndarray, body=None, config: RigConfig | None = None,
@@ -340,6 +352,7 @@ def fit_body_to_scan(scan_vertices: np.ndarray, scan_normals: np.ndarray, body=N
         return theta, energy.associate(theta, P, N, tree, faces, P_s)
 
     best = None
+    tried = []
     for heading in cfg.headings_deg:
         theta = torch.zeros(energy.dim, dtype=torch.float64)
         theta[nq:] = math.log(ratio)
@@ -352,6 +365,7 @@ def fit_body_to_scan(scan_vertices: np.ndarray, scan_normals: np.ndarray, body=N
         n_it = cfg.heading_iterations if len(cfg.headings_deg) > 1 else cfg.iterations
         theta, dist = run(theta, min(n_it, cfg.iterations))
         log.info("rig: heading %.0f deg -> mean distance %.1f mm", heading, dist * 1000)
+        tried.append((dist, heading))
         if best is None or dist < best[1]:
             best = (theta.clone(), dist)
     if len(cfg.headings_deg) > 1 and cfg.iterations > cfg.heading_iterations:
@@ -360,7 +374,10 @@ def fit_body_to_scan(scan_vertices: np.ndarray, scan_normals: np.ndarray, body=N
     with torch.no_grad():
         V, Jp, Jr, _ = energy.posed(theta)
         q, length, girth = energy.split(theta)
-    return RigFit(theta, q.numpy(), length.numpy(), girth.numpy(), Jr.numpy(), Jp.numpy(), V.numpy(), dist)
+    tried.sort()
+    margin = (tried[1][0] - tried[0][0]) * 1000 if len(tried) > 1 else float("nan")
+    return RigFit(theta, q.numpy(), length.numpy(), girth.numpy(), Jr.numpy(), Jp.numpy(), V.numpy(), dist,
+                  float(tried[0][1]), float(margin))
 
 
 def _s2m_associate(energy: ScanFitEnergy, P_s: np.ndarray, V: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -482,8 +499,55 @@ def rig_scan(mesh_vertices: np.ndarray, mesh_faces: np.ndarray, body=None, confi
     report = {"vertices": int(len(rest_v)), "mean_distance_mm": round(fit.mean_distance_m * 1000, 2),
               "height_m": round(float(rest_v[:, 1].max() - rest_v[:, 1].min()), 3),
               "length_scale": {n: round(float(x), 3) for n, x in zip(body.joint_names, fit.length)},
-              "girth_scale": {n: round(float(x), 3) for n, x in zip(body.joint_names, fit.girth)}}
+              "girth_scale": {n: round(float(x), 3) for n, x in zip(body.joint_names, fit.girth)},
+              "heading_deg": fit.heading_deg, "heading_margin_mm": round(fit.heading_margin_mm, 2)}
+    report.update(rig_plausibility(mesh.vertices, fit, body, cfg, source))
     return RiggedScan(scanned, fit._replace(q=q_body), report)
+
+
+def rig_plausibility(scan_vertices: np.ndarray, fit: RigFit, body, config: RigConfig | None = None,
+                     source: str | os.PathLike = "<scan>") -> dict:
+    """Which bones the scan saw, and whether the fitted height and bone scales are a person's.
+
+    Returns ``{"not_seen": [...], "legs_seen": bool, "warnings": [...]}``; a warning names the
+    numbers (and is logged).  A height outside ``refuse_height_range_m`` is an
+    :class:`~hcap.errors.InputError`: no person's proportions.  Bones not seen keep the scales
+    the fit gave them from the rest of the body; they are left out of the scale checks.
+    """
+    from scipy.spatial import cKDTree
+
+    cfg = config or RigConfig()
+    names = list(body.joint_names)
+    d, _ = cKDTree(np.asarray(scan_vertices, dtype=np.float64)).query(fit.vertices, k=1)
+    owner = body.skin_weights.numpy().argmax(axis=1)
+    near = d < cfg.seen_distance_m
+    not_seen = [n for j, n in enumerate(names) if (owner == j).any() and near[owner == j].mean() < cfg.seen_share]
+    legs = [n for n in names if any(k in n for k in ("UpLeg", "Leg", "Foot", "Toe"))]
+    legs_seen = not any(n in not_seen for n in legs)
+    warnings = []
+    if not legs_seen:
+        warnings.append("the legs were not seen (" + ", ".join(n for n in legs if n in not_seen) + "): their length "
+                        "and the height are the template's scaled with the rest, not measured")
+    height = float(np.ptp(fit.vertices[:, 1]))
+    lo, hi = cfg.height_range_m
+    rlo, rhi = cfg.refuse_height_range_m
+    if not rlo <= height <= rhi and legs_seen:
+        raise InputError(source, f"the fitted body is {height:.2f} m tall: outside any person's {rlo}-{rhi} m")
+    if not lo <= height <= hi:
+        warnings.append(f"height {height:.2f} m is outside the adult range {lo}-{hi} m"
+                        + ("" if legs_seen else " (the legs were not seen: the height is a guess)"))
+    slo, shi = cfg.length_scale_range
+    odd = [(n, float(x)) for n, x in zip(names, fit.length) if n not in not_seen and not slo <= x <= shi
+           and (owner == names.index(n)).any()]
+    if odd:
+        warnings.append(f"bone length scales outside x{slo}-x{shi} of the template: "
+                        + ", ".join(f"{n} x{x:.2f}" for n, x in odd))
+    if np.isfinite(fit.heading_margin_mm) and fit.heading_margin_mm < 1.0:
+        warnings.append(f"front and back fit almost equally ({fit.heading_margin_mm:.2f} mm apart): the facing "
+                        f"({fit.heading_deg:.0f} deg) is uncertain")
+    for w in warnings:
+        log.warning("%s: %s", source, w)
+    return {"not_seen": not_seen, "legs_seen": bool(legs_seen), "warnings": warnings}
 
 
 def save_rigged(path: str | os.PathLike, rigged: RiggedScan) -> None:

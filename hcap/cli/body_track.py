@@ -24,6 +24,9 @@ def register(body_sub) -> None:
     p.add_argument("--config", help="TOML overriding the tracking settings (see configs/body_track.toml)")
     p.add_argument("--scale-m", type=float, default=None, help="metres per depth unit (default 0.001: millimetres)")
     p.add_argument("--select", choices=["nearest", "largest"], default=None, help="which person when there are several")
+    p.add_argument("--facing", choices=["toward", "away", "auto"], default=None,
+                   help="which way the person faces at the start: toward the camera, away from it, or auto "
+                        "(default, the config's: both fitted, the one that explains the depth better kept)")
     p.add_argument("--fps", type=float, default=30.0, help="frame rate of the recording, for motion.bvh (default 30)")
     p.add_argument("--pattern", default="*",
                    help="glob of the depth files in DEPTH_DIR (e.g. '*_depth.png'; default all images)")
@@ -107,10 +110,11 @@ def run_track(args: argparse.Namespace) -> int:
         summary = tracking.track_folder(args.depth_dir, args.intrinsics, args.out, body=args.body, prior=args.prior,
                                         config_path=args.config, scale_m=args.scale_m, select=args.select, fps=args.fps,
                                         max_frames=args.frames, restart=args.restart, passes=args.passes,
-                                        realtime=args.realtime, pattern=args.pattern)
+                                        realtime=args.realtime, pattern=args.pattern, facing=args.facing)
     finally:
         torch.set_num_threads(threads)   # (for a caller in the same process: tests, pipelines)
     print(f"tracked {summary['frames']} frames ({summary['tracked']} with a person; a lost limb re-seeded on "
           f"{summary['reseeded']}, the body found again on {summary['relocated']}; frames taken from later passes: "
-          f"{summary['from_later_passes'] or 'none'}) -> {summary['out']}")
+          f"{summary['from_later_passes'] or 'none'}; flagged: {summary['flagged']}, median confidence "
+          f"{summary['confidence_median']:.2f}) -> {summary['out']}")
     return 0

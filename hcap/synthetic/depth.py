@@ -12,7 +12,21 @@ model of :class:`SensorModel`:
   (pixels beside a depth jump of 5 cm are lost with probability 0.5) and in the projector's shadow
   (the IR projector 7.5 cm to the camera's +x cannot light the band of wall or body just left of a
   nearer surface, :func:`projector_shadow`);
+* flying pixels: of the edge pixels that keep a reading, 30 % read a depth between the near and the
+  far side (the correlation window straddles the edge).  Measured on the real Kinect v1
+  five-people frame: 5.0 % of the readings at a > 30 cm depth jump lie more than 5 % of their depth
+  from both sides (RealSense D415: 3.2 %); the body rendered at 2.7 m with this model: 5.2 %
+  (tests/test_real_sensor.py);
+* Kinect v1 disparity quantisation: depth comes from disparity in 1/8-pixel steps, so readings
+  take values ``c z²`` apart, ``c = 2.85e-3 /m`` (measured on the same frame: steps of 9, 13, 20,
+  28, 38, 50 mm at 1.65, 2.15, 2.65, 3.15, 3.65, 4.15 m against 7.8, 13.2, 20.0, 28.3, 38.0,
+  49.1 predicted; the Skeltrack and turntable frames agree at 0.9-2.5 m);
 * the working range 0.5–6 m (nothing outside it) and quantisation to whole millimetres (uint16 PNGs).
+
+:meth:`SensorModel.realsense_d415` is the stereo camera instead: finer disparity steps
+(``c = 6.2e-4 /m``: 1 mm at 1-1.5 m, 4 mm at 2.5 m, 10 mm at 4 m on the real D415 frame), no
+projector shadow of the Kinect kind, and speckle: holes in small blobs where the stereo match
+fails (10.7 % of the real person's interior, blobs of median 3.5 px; Kinect v1: 2-4 %).
 
 :func:`synthesize` renders a retargeted BVH clip into a folder with ``depth/*.png`` (uint16 mm),
 ``mask/*.png`` (person pixels), ``intrinsics.json``, ``gt_joints.npy`` (F, J, 3, metres, depth-camera
@@ -58,10 +72,49 @@ class SensorModel:
     # it cannot light behind a near object give no reading (the shadow band left of a person).
     projector_baseline_m: float = 0.075
     shadow_margin_m: float = 0.02
+    # Edge pixels that keep a reading read a depth mixed between the two sides this often
+    # (kinect_v1(): 0.3).
+    flying_share: float = 0.0
+    # Readings come in steps of disparity_step_per_m2 * z^2 (0: none beyond quantum_m;
+    # kinect_v1(): 2.85e-3).
+    disparity_step_per_m2: float = 0.0
+    # Speckle (stereo cameras): holes seeded at this rate per pixel, grown by speckle_grow_px.
+    speckle_rate: float = 0.0
+    speckle_grow_px: int = 1
 
     def sigma(self, z: np.ndarray) -> np.ndarray:
         """Axial noise standard deviation (metres) at depth ``z`` (metres)."""
         return self.sigma0_m + self.sigma2_m * (z - self.z0_m) ** 2
+
+    @classmethod
+    def kinect_v1(cls) -> "SensorModel":
+        """A Kinect v1 as measured on the real frames (module doc): the axial noise, holes and
+        shadow of the plain model plus flying pixels and disparity steps.  ``hcap body synth``'s default."""
+        return cls(flying_share=0.3, disparity_step_per_m2=2.85e-3)
+
+    @classmethod
+    def realsense_d415(cls) -> "SensorModel":
+        """An Intel RealSense D415 (active stereo): see the module doc for the figures."""
+        return cls(sigma0_m=0.0008, sigma2_m=0.0012, projector_baseline_m=0.0, flying_share=0.2,
+                   disparity_step_per_m2=6.2e-4, speckle_rate=0.012, speckle_grow_px=1, edge_drop=0.6,
+                   min_range_m=0.3, max_range_m=10.0)
+
+    def quantise(self, z: np.ndarray) -> np.ndarray:
+        """Depth ``z`` (metres) snapped to the sensor's disparity steps (inverse depth in steps of
+        ``disparity_step_per_m2``), then to ``quantum_m``.
+
+        >>> s = SensorModel.kinect_v1()
+        >>> z = s.quantise(np.array([3.0, 3.01, 3.02]))
+        >>> bool(np.ptp(z) == 0 or np.min(np.diff(np.unique(z))) > 0.02)
+        True
+        """
+        z = np.asarray(z, dtype=np.float64)
+        if self.disparity_step_per_m2 > 0:
+            c = self.disparity_step_per_m2
+            with np.errstate(divide="ignore"):
+                inv = np.where(z > 0, np.round(1.0 / np.where(z > 0, z, 1.0) / c) * c, 0.0)
+            z = np.where(inv > 0, 1.0 / np.where(inv > 0, inv, 1.0), 0.0)
+        return np.round(z / self.quantum_m) * self.quantum_m
 
 
 @dataclass(frozen=True)
@@ -229,9 +282,30 @@ def apply_sensor_model(clean: np.ndarray, normals: np.ndarray, rays: np.ndarray,
         jump[: zf.shape[0] - dy, : zf.shape[1] - dx] |= j
         jump[dy:, dx:] |= j
     valid &= ~(jump & (rng.random(z.shape) < sensor.edge_drop))
+    if sensor.flying_share > 0:
+        # Flying pixels: an edge pixel's reading mixes its surface with the other side of the jump.
+        near = -_max_filter3(np.where(clean > 0, -clean, -np.inf))
+        far = _max_filter3(np.where(clean > 0, clean, -np.inf))
+        fly = jump & valid & (rng.random(z.shape) < sensor.flying_share) & np.isfinite(near) & np.isfinite(far)
+        t = rng.random(z.shape)
+        z = np.where(fly, near + t * (far - near), z)
+    if sensor.speckle_rate > 0:
+        import cv2
+
+        seeds = (rng.random(z.shape) < sensor.speckle_rate).astype(np.uint8)
+        k = 2 * sensor.speckle_grow_px + 1
+        holes = cv2.dilate(seeds, np.ones((k, k), np.uint8)).astype(bool) & (rng.random(z.shape) < 0.8)
+        valid &= ~holes
     noisy = z + rng.normal(size=z.shape) * sensor.sigma(z)
-    noisy = np.round(noisy / sensor.quantum_m) * sensor.quantum_m
+    noisy = sensor.quantise(noisy)
     return np.where(valid & (noisy > 0), noisy, 0.0)
+
+
+def _max_filter3(a: np.ndarray) -> np.ndarray:
+    """3x3 maximum of ``a`` (edge pixels see their in-image neighbours)."""
+    from scipy.ndimage import maximum_filter
+
+    return maximum_filter(a, size=3, mode="nearest")
 
 
 def projector_shadow(clean: np.ndarray, rays: np.ndarray, occluder_vertices: np.ndarray, occluder_faces: np.ndarray,
@@ -333,7 +407,7 @@ class SynthConfig:
     # clips they floated 7-9 cm above it.  False keeps the retargeted height.
     ground: bool = True
     seed: int = 0
-    sensor: SensorModel = field(default_factory=SensorModel)
+    sensor: SensorModel = field(default_factory=SensorModel.kinect_v1)
 
 
 def _heading_rotation(q: np.ndarray, body) -> np.ndarray:

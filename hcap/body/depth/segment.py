@@ -55,6 +55,11 @@ class DepthConfig:
     # lowest surface: at most this share of the points may lie below it.
     floor_min_fraction: float = 0.03
     floor_max_below: float = 0.02
+    # ... and its inliers spread over at least this much depth (5-95 percentile): a floor recedes
+    # from the camera.  Real floors: 0.8-2.3 m (Kinect five people, RealSense, the object scans);
+    # the foot of the wall behind the turntable person and the Skeltrack people: 0.1-0.17 m, tilted
+    # 50-60 degrees, and taken for the floor they cut the person in two.
+    floor_min_depth_spread_m: float = 0.3
     # Neighbouring pixels belong to one surface when their depths differ by less than this share
     # of the depth: both a pixel's footprint and the sensor's depth step grow with distance.
     jump_rel: float = 0.04
@@ -132,6 +137,8 @@ class PersonSegment:
         height_m: extent of the person along ``up``.
         width_m: horizontal extent of the person (perpendicular to ``up``, along the camera's x).
         depth_m: (H, W) float32 depth image in metres (0 = no reading).
+        problems: why the segment is not a person (:func:`hcap.body.confidence.check_segment`: a
+            flat board, cluttered furniture); empty for a plausible person.
     """
 
     mask: np.ndarray
@@ -145,6 +152,12 @@ class PersonSegment:
     height_m: float
     width_m: float
     depth_m: np.ndarray = field(repr=False)
+    problems: list = field(default_factory=list)
+
+    @property
+    def is_person(self) -> bool:
+        """False when the segment is surely no person (see ``problems``)."""
+        return not self.problems
 
 
 # -- step 1: checking and scaling ------------------------------------------------------------
@@ -217,7 +230,8 @@ def backproject_depth(depth_m: np.ndarray, camera: Camera) -> np.ndarray:
 # -- step 3: floor -------------------------------------------------------------------------
 def fit_floor_plane(points: np.ndarray, inlier_m: float = 0.04, max_tilt_deg: float = 60.0,
                     iters: int = 200, n_score: int = 4000, min_fraction: float = 0.03,
-                    max_below: float = 0.02, min_height_m: float = 0.3, seed: int = 0) -> FloorPlane | None:
+                    max_below: float = 0.02, min_height_m: float = 0.3, seed: int = 0,
+                    min_depth_spread_m: float = 0.0) -> FloorPlane | None:
     """RANSAC for the floor: the near-horizontal plane below the camera with the most inliers.
 
     Args:
@@ -229,6 +243,10 @@ def fit_floor_plane(points: np.ndarray, inlier_m: float = 0.04, max_tilt_deg: fl
         max_below: at most this share of the points may lie below the plane (it is the lowest surface).
         min_height_m: the camera stands at least this high above the floor (a plane closer under
             it is a seat or a lap; body-tracking cameras stand at 0.5-2 m).
+        min_depth_spread_m: the plane's inliers must spread over at least this much depth (5-95
+            percentile): a floor recedes from the camera, while a steep plane whose inliers form a
+            band at one depth is the foot of a wall or a bench, and extended towards the camera it
+            cuts through the person.
 
     Returns:
         The plane refined by least squares on its inliers (normal pointing up), or None.
@@ -276,6 +294,17 @@ def fit_floor_plane(points: np.ndarray, inlier_m: float = 0.04, max_tilt_deg: fl
     below = (signed < -3 * inlier_m).sum(axis=0)
     counts = np.where(below <= max_below * len(score_pts), counts, 0)
     best = int(np.argmax(counts))
+    if min_depth_spread_m > 0:
+        # The best hypotheses in turn until one recedes from the camera (few are ever looked at).
+        for cand in np.argsort(-counts, kind="stable")[:20]:
+            if counts[cand] < min_fraction * len(score_pts):
+                break
+            z = score_pts[np.abs(signed[:, cand]) < inlier_m, 2]
+            if np.subtract(*np.percentile(z, [95, 5])) >= min_depth_spread_m:
+                best = int(cand)
+                break
+        else:
+            return None
     if counts[best] < min_fraction * len(score_pts):
         return None
     # Least-squares refinement (two rounds) on all inliers of the best hypothesis.
@@ -290,7 +319,10 @@ def fit_floor_plane(points: np.ndarray, inlier_m: float = 0.04, max_tilt_deg: fl
         if cand @ CAMERA_UP < math.cos(math.radians(max_tilt_deg)):
             break
         normal, offset = cand, float(-cand @ c)
-    frac = float(np.mean(np.abs(P @ normal + offset) < inlier_m))
+    inl = np.abs(P @ normal + offset) < inlier_m
+    frac = float(np.mean(inl))
+    if min_depth_spread_m > 0 and np.subtract(*np.percentile(P[inl, 2], [95, 5])) < min_depth_spread_m:
+        return None   # the refinement slid onto a band at one depth (see min_depth_spread_m)
     return FloorPlane(normal=normal.astype(np.float64), offset=float(offset), inlier_fraction=frac)
 
 
@@ -384,7 +416,7 @@ def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None =
     if floor is None and cfg.floor:
         floor = fit_floor_plane(backproject_depth(depth, camera)[fg], cfg.floor_inlier_m, cfg.floor_max_tilt_deg,
                                 cfg.floor_ransac_iters, cfg.floor_ransac_points, cfg.floor_min_fraction,
-                                cfg.floor_max_below)
+                                cfg.floor_max_below, min_depth_spread_m=cfg.floor_min_depth_spread_m)
     if floor is not None:
         fg &= depth * _floor_height_per_metre(rx, ry, floor) + floor.offset > cfg.floor_clearance_m
     up = floor.normal if floor is not None else CAMERA_UP
@@ -435,9 +467,14 @@ def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None =
     height, width = _extents(points, up, horiz)
     head = head_center(points, pixels, up, camera.size, cfg.head_band_m, cfg.head_depth_offset_m)
     log.debug("person: %d px, %.2f m tall, %.2f m wide, %s %.3f", len(points), height, width, cfg.select, best_key)
+    from hcap.body.confidence import check_segment
+
+    problems = check_segment(points, mask).problems
+    if problems:
+        log.warning("%s: the segment picked as the person (%s) is not one: %s", source, cfg.select, "; ".join(problems))
     return PersonSegment(mask=mask, points=points, pixels=pixels, normals=normals, contour=silhouette_contour(mask),
                          head_center=head, floor=floor, up=np.asarray(up, float), height_m=height, width_m=width,
-                         depth_m=depth)
+                         depth_m=depth, problems=problems)
 
 
 def _pixel_rays(camera: Camera, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:

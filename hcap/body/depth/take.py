@@ -64,8 +64,10 @@ def segment_take(files, camera: Camera, config: DepthConfig | None = None, floor
     with the previous one's segment (``previous`` before the first; None after a frame without a
     person), and a floor, once found (or given), held fixed.
 
-    A frame without a person comes out with ``segment`` None (a tracker skips it); any other bad
-    frame raises :class:`~hcap.errors.InputError` naming its file.
+    A frame without a person comes out with ``segment`` None (a tracker skips it: it holds the last
+    pose, not tracked), and so does one whose segment is surely no person (``PersonSegment.problems``:
+    a board held before the body, furniture); any other bad frame raises
+    :class:`~hcap.errors.InputError` naming its file.
     """
     import time
 
@@ -81,6 +83,8 @@ def segment_take(files, camera: Camera, config: DepthConfig | None = None, floor
             seg, why = None, exc
         if seg is not None and seg.floor is not None:
             floor = seg.floor
+        if seg is not None and not seg.is_person:
+            seg, why = None, NoPersonError(files[k], "the segment is no person: " + "; ".join(seg.problems))
         previous = seg
         yield TakeFrame(int(k), seg, time.perf_counter() - t0, why)
 

@@ -125,6 +125,15 @@ class TrackConfig:
     max_root_step_m: float = 0.15
     # Seed of the point subsampling (fixed: a run is reproducible).
     seed: int = 0
+    # Which way the person faces where a take starts and where the body is found again (relocate):
+    # "toward" the camera, "away" from it, or "auto": both fitted, the one that leaves less of the
+    # depth unexplained kept (by more than facing_unexplained_margin; else the lower energy).  From
+    # there on the facing follows the motion (each frame starts from the last).  Depth alone tells
+    # front from back by the shape (a knee bends one way, the face and chest against the back): on
+    # the five real Kinect people, all walking away, the wrong facing leaves 0.4-3 % of the depth
+    # unexplained, the right one 0-1.8 %; a weak signal (docs/decisions/facing-from-depth.md).
+    facing: str = "auto"
+    facing_unexplained_margin: float = 0.003
 
 
 class FrameData(NamedTuple):
@@ -152,6 +161,8 @@ class FrameFit:
     reseed_tried: bool = False          # limb re-seeding was tried on this frame
     relocated: bool = False             # the body was lost and found again from a fresh start (relocate)
     q_polished: np.ndarray | None = None   # (D,) q moved to the weak-prior optimum (TrackConfig.polish_prior_weight)
+    facing: str = ""                    # "toward"/"away" where the fit started afresh (a take's start, relocate)
+    facing_margin: float = float("nan")  # the other facing's unexplained share minus this one's (auto)
 
     @property
     def estimate(self) -> np.ndarray:

@@ -84,6 +84,30 @@ def _set_generator_state(rng: np.random.Generator, state: str) -> None:
         raise ValueError(f"not a state of a {type(rng.bit_generator).__name__} generator: {exc}") from None
 
 
+def in_sensor_view(points: np.ndarray, camera: Camera, depth_m: np.ndarray) -> np.ndarray:
+    """(N,) bool: which camera-space ``points`` (N, 3) project inside the part of the image where the
+    sensor gives readings at all (the bounding box of the rows and columns of ``depth_m`` with one;
+    a Kinect leaves its last rows and columns blank).
+
+    Example:
+        >>> cam = Camera.from_focal(100.0, (64, 48))
+        >>> d = np.zeros((48, 64), np.float32); d[:40] = 2.0          # the last 8 rows blank
+        >>> in_sensor_view(np.array([[0.0, 0.0, 2.0], [0.0, 0.9, 2.0], [0.0, 0.0, -1.0]]), cam, d).tolist()
+        [True, False, False]
+    """
+    rows = np.flatnonzero((depth_m > 0).any(axis=1))
+    cols = np.flatnonzero((depth_m > 0).any(axis=0))
+    p = np.asarray(points, dtype=np.float64)
+    if not len(rows):
+        return np.zeros(len(p), bool)
+    z = p[:, 2]
+    ok = z > 1e-6
+    zs = np.where(ok, z, 1.0)
+    u = camera.fx * p[:, 0] / zs + camera.cx
+    v = camera.fy * p[:, 1] / zs + camera.cy
+    return ok & (u >= cols[0] - 0.5) & (u <= cols[-1] + 0.5) & (v >= rows[0] - 0.5) & (v <= rows[-1] + 0.5)
+
+
 class FrameEnergy:
     """The energy of a body's pose on one depth frame, and its normal equations (the half of
     :class:`~hcap.body.track.frame_fit.BodyTracker` that evaluates; the tracker iterates it).
@@ -308,9 +332,19 @@ class FrameEnergy:
         _set_generator_state(self._rng, state)
 
     def _sample_points(self, seg: PersonSegment, rng: np.random.Generator | None = None) -> np.ndarray:
+        """The frame's ``n_points`` depth points for the data->model half, drawn with ``rng``; by
+        default with a generator seeded by the config's seed and the points themselves: the same
+        depth gives the same draw, so a still scene gives a still pose (a fresh draw each frame
+        moved the joints of a repeated real frame by 8 mm a frame), and a resumed run draws what
+        the uninterrupted one did."""
         n = len(seg.points)
         if n > self.config.n_points:
-            return seg.points[np.sort((rng or self._rng).choice(n, self.config.n_points, replace=False))]
+            if rng is None:
+                import zlib
+
+                pts = np.ascontiguousarray(seg.points)
+                rng = np.random.default_rng([int(self.config.seed), zlib.crc32(pts.view(np.uint8))])
+            return seg.points[np.sort(rng.choice(n, self.config.n_points, replace=False))]
         return seg.points
 
     def frame_data(self, seg: PersonSegment, rng: np.random.Generator | None = None) -> "FrameData":
@@ -346,6 +380,10 @@ class FrameEnergy:
             observable = seg.floor.distance(vs_np) > cfg.depth.floor_clearance_m + cfg.floor_margin_m
         else:
             observable = np.ones(len(vs_np), bool)
+        # ... and those outside the sensor's view (below the frame, or in the blank rows and columns
+        # at its edges): an upper body's legs hang there, and pulled into the silhouette they folded
+        # back behind the torso.
+        observable &= in_sensor_view(vs_np, self.camera, seg.depth_m)
         # data -> model: each sampled depth point to its closest visible model vertex.
         d2m = m2d = None
         if len(vis_idx):

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from hcap.body.bvh import write_bvh
+from hcap.body.confidence import ConfidenceConfig, pose_confidences
 from hcap.body.depth import SegmentWorker, previous_person, segment_take
 from hcap.body.energies import PosePriorEnergy
 from hcap.body.fusion import list_depth_files
@@ -33,7 +34,8 @@ log = logging.getLogger("hcap.body.track")
 def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default", config_path=None,
                  scale_m: float | None = None, select: str | None = None, fps: float = 30.0,
                  max_frames: int | None = None, restart: bool = False, checkpoint_every: int = 25,
-                 passes: int | None = None, realtime: bool = False, pattern: str = "*") -> dict:
+                 passes: int | None = None, realtime: bool = False, pattern: str = "*",
+                 facing: str | None = None) -> dict:
     """Track a folder of uint16 depth frames; write ``joints.npy``, ``pose.npz``, ``motion.bvh`` to ``out_dir``.
 
     Offline: ``TrackConfig.passes`` passes over the frames (forward, backward, forward with another
@@ -64,6 +66,10 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     if max_frames is not None:
         files = files[:max_frames]
     cfg = _settings(config_path, scale_m, select, passes, realtime)
+    if facing is not None:
+        if facing not in ("toward", "away", "auto"):
+            raise InputError("--facing", f"must be 'toward', 'away' or 'auto', got {facing!r}")
+        cfg.facing = facing
     skinned = SkinnedBody.load(body)
     tracker = _tracker(skinned, camera, prior, cfg, config_path)
     fp = take_fingerprint(files, camera, cfg, str(body), str(prior))
@@ -77,7 +83,8 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                          ) from None
     if not len(Q):
         raise InputError(depth_dir, "no frames to track")
-    _write_outputs(out, tracker, progress, Q, files, camera, cfg, fps)
+    quality = _reported_quality(tracker, files, camera, cfg, progress, Q)
+    _write_outputs(out, tracker, progress, Q, files, camera, cfg, fps, quality)
     ckpt.unlink(missing_ok=True)
     meta = progress.records
     n_tracked = int(sum(1 for t in meta["tracked"] if t > 0.5))
@@ -86,8 +93,48 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     from_later = [int(sum(1 for x in meta["pass"] if int(x) == p)) for p in range(1, max(1, cfg.passes))]
     log.info("tracked %d frames (%d with a person; a limb re-seeded on %d, the body found again on %d; "
              "from the later passes: %s) into %s", len(Q), n_tracked, n_reseeded, n_relocated, from_later or "none", out)
+    n_flagged = int(quality["flagged"].sum())
+    if n_flagged:
+        log.warning("%d of %d frames flagged: the reported pose's confidence is below %.2f or the segment is no "
+                    "person (see frames.csv: %s)", n_flagged, len(Q), ConfidenceConfig().min_confidence,
+                    "; ".join(sorted(set(r for r in quality["reason"] if r)))[:300])
     return {"frames": int(len(Q)), "tracked": n_tracked, "reseeded": n_reseeded, "relocated": n_relocated,
-            "from_later_passes": from_later, "out": str(out)}
+            "from_later_passes": from_later, "flagged": n_flagged,
+            "confidence_median": float(np.nanmedian(quality["confidence"])) if np.isfinite(quality["confidence"]).any()
+            else float("nan"), "out": str(out)}
+
+
+def _reported_quality(tracker: BodyTracker, files, camera: Camera, cfg: TrackConfig, progress: TakeProgress,
+                      Q: np.ndarray) -> dict:
+    """Per frame, the quality of the REPORTED pose Q[i] (after the passes, the refinement and the
+    smoothing): its confidence against the frame's person (:func:`hcap.body.confidence.pose_confidences`),
+    the shares behind it, whether it is flagged and why.  A frame whose segment is no person (a
+    board, furniture) is flagged with the segment's problems and never counts as tracked."""
+    from hcap.body.depth import NoPersonError, segment_person
+    from hcap.io.frames import read_raw_depth
+
+    segs, reasons_seg = [], []
+    for k, f in enumerate(files):
+        try:
+            seg = segment_person(read_raw_depth(f, k), camera, cfg.depth, floor=progress.floor, source=f)
+        except NoPersonError:
+            seg = None
+        segs.append(seg)
+        reasons_seg.append("" if seg is None or seg.is_person else "; ".join(seg.problems))
+    conf = pose_confidences(tracker, [s if s is not None and s.is_person else None for s in segs], Q)
+    n = len(Q)
+    out = {"confidence": np.full(n, np.nan), "coverage": np.full(n, np.nan), "overreach": np.full(n, np.nan),
+           "unexplained": np.full(n, np.nan), "flagged": np.zeros(n, bool), "reason": [""] * n}
+    tracked = np.asarray(progress.records["tracked"]) > 0.5
+    for i, c in enumerate(conf):
+        if reasons_seg[i]:
+            out["flagged"][i], out["reason"][i] = True, "no person: " + reasons_seg[i]
+        elif c is not None:
+            out["confidence"][i], out["coverage"][i] = c.confidence, c.coverage
+            out["overreach"][i], out["unexplained"][i] = c.overreach, c.unexplained
+            if c.flagged and tracked[i]:
+                out["flagged"][i], out["reason"][i] = True, "; ".join(c.problems)
+    return out
 
 
 def track_files(tracker: BodyTracker, files: list, checkpoint_path: Path, fingerprint: str, restart: bool = False,
@@ -167,15 +214,20 @@ def _tracker(skinned: SkinnedBody, camera: Camera, prior, cfg: TrackConfig, conf
 
 
 def _write_outputs(out: Path, tracker: BodyTracker, progress: TakeProgress, Q: np.ndarray, files, camera: Camera,
-                   cfg: TrackConfig, fps: float) -> None:
-    """``joints.npy``, ``pose.npz`` and ``motion.bvh`` of the reported poses Q (F, D), each written atomically."""
+                   cfg: TrackConfig, fps: float, quality: dict) -> None:
+    """``joints.npy``, ``pose.npz``, ``frames.csv`` and ``motion.bvh`` of the reported poses Q (F, D),
+    each written atomically; ``quality`` (:func:`_reported_quality`) describes those poses."""
     skinned, meta = tracker.body, progress.records
     Q_frames = np.asarray(progress.poses)
     joints = tracker.joints(Q).astype(np.float32)
     with atomic_path(out / "joints.npy", suffix=".npy") as tmp:
         np.save(tmp, joints)
     M = world_from_camera(progress.floor)
-    save_npz_atomic(out / "pose.npz", q=Q, q_per_frame=Q_frames, tracked=np.asarray(meta["tracked"]) > 0.5,
+    tracked = (np.asarray(meta["tracked"]) > 0.5) & ~np.array([r.startswith("no person") for r in quality["reason"]])
+    save_npz_atomic(out / "pose.npz", q=Q, q_per_frame=Q_frames, tracked=tracked,
+                    confidence=quality["confidence"], coverage=quality["coverage"], overreach=quality["overreach"],
+                    unexplained_reported=quality["unexplained"], flagged=quality["flagged"],
+                    flag_reason=np.array(quality["reason"]),
                     energy=np.asarray(meta["energy"]), icp_rms_m=np.asarray(meta["icp_rms_m"]),
                     reseeded=np.asarray(meta["reseeded"], dtype=np.int64),
                     unexplained=np.asarray(meta["unexplained"], dtype=np.float64),
@@ -185,7 +237,25 @@ def _write_outputs(out: Path, tracker: BodyTracker, progress: TakeProgress, Q: n
                     joint_names=np.array(skinned.joint_names), frames=np.array([f.name for f in files]),
                     K=camera.K, size=np.array(camera.size), fps=np.array(fps),
                     config=np.array(json.dumps(dataclasses.asdict(cfg), default=str)))
+    _write_frames_csv(out / "frames.csv", files, tracked, quality)
     _write_bvh(out / "motion.bvh", skinned, Q, M, fps)
+
+
+def _write_frames_csv(path: Path, files, tracked: np.ndarray, quality: dict) -> None:
+    """``frames.csv``: a row a frame: its file, tracked, the reported pose's confidence and shares, flagged, why."""
+    import csv
+    import io
+
+    from hcap.io import write_text_atomic
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["frame", "file", "tracked", "confidence", "coverage", "overreach", "unexplained", "flagged", "reason"])
+    for i, f in enumerate(files):
+        vals = [quality[k][i] for k in ("confidence", "coverage", "overreach", "unexplained")]
+        w.writerow([i, Path(f).name, int(tracked[i])] + ["" if not np.isfinite(v) else f"{v:.4f}" for v in vals]
+                   + [int(quality["flagged"][i]), quality["reason"][i]])
+    write_text_atomic(path, buf.getvalue())
 
 
 def world_from_camera(floor) -> np.ndarray:

@@ -15,7 +15,8 @@ One frame is fitted by a loop of small steps (each a plain function):
    (:meth:`~hcap.body.track.energy.FrameEnergy._normal_equations`) without forming the residuals' Jacobian.
 
 The first frame starts from the rest pose with the root at the centroid of the person's points,
-upright on the floor normal and facing the camera; every later frame starts from the previous
+upright on the floor normal, facing the camera or turned away from it (``TrackConfig.facing``;
+"auto" fits both and keeps the one that explains the depth better); every later frame starts from the previous
 poses (constant-velocity prediction, which is also where E_smooth is zero).
 
 Poses are in the depth camera's frame: the root rotation and translation carry the model frame
@@ -56,16 +57,18 @@ def _tenfold_up_capped(lam: float) -> float:
 FRAME_DAMPING = Damping(after_accept=_third_down, after_reject=_tenfold_up_capped, tries=4, accept_equal=True)
 
 
-def facing_camera_rotation(up: np.ndarray, centre: np.ndarray) -> np.ndarray:
+def facing_camera_rotation(up: np.ndarray, centre: np.ndarray, away: bool = False) -> np.ndarray:
     """Axis-angle (3,) turning the model (Y up, facing +Z) upright along ``up`` and facing the camera
-    from ``centre`` (camera-space points).
+    from ``centre`` (camera-space points); ``away``: its back to the camera.
 
     Example:
         >>> facing_camera_rotation(np.array([0.0, -1, 0]), np.array([0.0, 0, 3])).round(4).tolist()
         [3.1416, 0.0, 0.0]
+        >>> facing_camera_rotation(np.array([0.0, -1, 0]), np.array([0.0, 0, 3]), away=True).round(4).tolist()
+        [0.0, 0.0, 3.1416]
     """
     y = np.asarray(up, float) / np.linalg.norm(up)
-    towards_camera = -np.asarray(centre, float)
+    towards_camera = -np.asarray(centre, float) * (-1.0 if away else 1.0)
     z = towards_camera - (towards_camera @ y) * y
     if np.linalg.norm(z) < 1e-9:
         z = np.array([0.0, 0.0, -1.0])
@@ -90,6 +93,14 @@ def predict_pose(q_prev: np.ndarray, q_prev2: np.ndarray, max_root_step_m: float
     return np.asarray(q_prev, float) + step
 
 
+def cut_at_bottom(seg: PersonSegment, rows: int = 4) -> bool:
+    """Whether the person runs off the bottom of the view: the silhouette reaches within ``rows``
+    of the lowest image row that has depth readings (a Kinect leaves the last rows blank)."""
+    valid_rows = np.flatnonzero((seg.depth_m > 0).any(axis=1))
+    mask_rows = np.flatnonzero(seg.mask.any(axis=1))
+    return bool(len(valid_rows) and len(mask_rows) and mask_rows[-1] >= valid_rows[-1] - rows)
+
+
 class BodyTracker(LimbRecovery, FrameEnergy):
     """Track a skinned body through depth frames (an estimator: configure, then :meth:`fit`).
 
@@ -105,19 +116,67 @@ class BodyTracker(LimbRecovery, FrameEnergy):
 
     def __init__(self, body, camera: Camera, prior: PosePriorEnergy | None = None, config: TrackConfig | None = None):
         super().__init__(body, camera, prior, config)
+        if self.config.facing not in ("toward", "away", "auto"):
+            raise ValueError(f"facing must be 'toward', 'away' or 'auto', got {self.config.facing!r}")
         self._limbs = self._limb_candidates() if prior is not None and self.config.reseed_unexplained > 0 else []
 
-    def initial_pose(self, seg: PersonSegment) -> np.ndarray:
+    def initial_pose(self, seg: PersonSegment, facing: str = "toward") -> np.ndarray:
         """Rest pose with the root at the points' centroid (pushed back ~10 cm, the body's half
-        depth behind its visible front), upright on ``seg.up`` and facing the camera."""
+        depth behind its visible front), upright on ``seg.up``, facing the camera ("toward") or
+        turned away from it ("away")."""
+        if facing not in ("toward", "away"):
+            raise ValueError(f"facing must be 'toward' or 'away', got {facing!r}")
         b = self.body
         q = np.zeros(b.pose_dim)
         c = seg.points.mean(axis=0).astype(np.float64)
         ray = c / np.linalg.norm(c)
         root = c + 0.10 * ray
+        if cut_at_bottom(seg):
+            # Only the upper body in view (the legs below the frame): the model hangs from the head,
+            # its legs out of view, instead of standing in the middle of the torso, where the fit
+            # would fold the legs into the data.
+            names = list(b.joint_names)
+            if "Head" in names:
+                up = np.asarray(seg.up, float) / np.linalg.norm(seg.up)
+                rest = b.rest_joints.double().numpy()
+                head_above_root = float(rest[names.index("Head"), 1] - rest[0, 1])   # model Y up
+                root = root + ((seg.head_center - root) @ up - head_above_root) * up
         q[:3] = root - b.rest_joints[0].numpy()
-        q[3:6] = facing_camera_rotation(seg.up, c)
+        q[3:6] = facing_camera_rotation(seg.up, c, away=facing == "away")
         return q
+
+    def fresh_fit(self, seg: PersonSegment, frame: FrameData, reseed_rounds: int = 0) -> FrameFit:
+        """A fit from the rest pose (a take's first frame, a body found again): from each facing
+        ``TrackConfig.facing`` allows, each with up to ``reseed_rounds`` rounds of limb re-seeding;
+        with "auto" the fit leaving less of the depth unexplained (by more than
+        ``facing_unexplained_margin``, else the lower energy) is kept, its ``facing_margin`` the
+        other's unexplained share minus its own."""
+        cfg = self.config
+        facings = ("toward", "away") if cfg.facing == "auto" else (cfg.facing,)
+        fits = []
+        for facing in facings:
+            fit = self.fit_frame(seg, q_init=self.initial_pose(seg, facing), frame=frame)
+            for _ in range(reseed_rounds):
+                new = self.reseed_limbs(seg, fit, None, None, frame)
+                if new is fit:
+                    break
+                fit = new
+            fit.unexplained = float(self.unexplained_points(frame, fit.q).mean())
+            fit.facing = facing
+            fits.append(fit)
+        if len(fits) == 1:
+            return fits[0]
+        a, b = fits
+        d = b.unexplained - a.unexplained
+        if abs(d) > cfg.facing_unexplained_margin:
+            best, other = (a, b) if d > 0 else (b, a)
+        else:
+            ea, eb = self.frame_energy(frame, a.q), self.frame_energy(frame, b.q)
+            best, other = (a, b) if ea <= eb else (b, a)
+        best.facing_margin = float(other.unexplained - best.unexplained)
+        log.info("facing %s (unexplained depth %.1f %% against %.1f %% facing %s)", best.facing,
+                 100 * best.unexplained, 100 * other.unexplained, other.facing)
+        return best
 
     def track_frame(self, seg: PersonSegment, q_prev: np.ndarray | None = None, q_prev2: np.ndarray | None = None,
                     reseed: bool = True) -> FrameFit:
@@ -127,14 +186,13 @@ class BodyTracker(LimbRecovery, FrameEnergy):
         :meth:`relocate` when the fit lost the body; then :meth:`polish`."""
         cfg = self.config
         frame = self.frame_data(seg)
+        if q_prev is None:
+            fit = self.fresh_fit(seg, frame, cfg.first_reseed_rounds if reseed else 0)
+            return self.polish(seg, fit, q_prev, q_prev2, frame)
         fit = self.fit_frame(seg, q_prev, q_prev2, frame=frame)
         if reseed:
-            for _ in range(1 if q_prev is not None else cfg.first_reseed_rounds):
-                new = self.reseed_limbs(seg, fit, q_prev, q_prev2, frame)
-                if new is fit:
-                    break
-                fit = new
-        if q_prev is not None and cfg.relocate_unexplained > 0:
+            fit = self.reseed_limbs(seg, fit, q_prev, q_prev2, frame)
+        if cfg.relocate_unexplained > 0:
             fit = self.relocate(seg, fit, frame)
         return self.polish(seg, fit, q_prev, q_prev2, frame)
 

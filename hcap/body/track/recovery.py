@@ -273,14 +273,13 @@ class LimbRecovery:
     def relocate(self, seg: PersonSegment, fit: FrameFit, frame: FrameData) -> FrameFit:
         """The body found again when the fit lost it (more than ``relocate_unexplained`` of the
         depth unexplained: the correspondences' gates then see no data, and nothing pulls the body
-        back): a fresh fit as on a first frame — the rest pose at the points' centroid, facing the
-        camera — kept when it leaves less of the depth unexplained."""
+        back): a fresh fit as on a first frame (:meth:`fresh_fit`: the rest pose at the points'
+        centroid, from each facing allowed) — kept when it leaves less of the depth unexplained."""
         share = fit.unexplained if np.isfinite(fit.unexplained) else float(self.unexplained_points(frame, fit.q).mean())
         fit.unexplained = share
         if share <= self.config.relocate_unexplained:
             return fit
-        fresh = self.fit_frame(seg, q_init=self.initial_pose(seg), frame=frame)
-        fresh.unexplained = float(self.unexplained_points(frame, fresh.q).mean())
+        fresh = self.fresh_fit(seg, frame)
         log.info("body lost (%.0f %% of the depth unexplained): found again from a fresh start (%.0f %%)%s",
                  100 * share, 100 * fresh.unexplained, "" if fresh.unexplained < share else " - not better, kept")
         if fresh.unexplained < share:
