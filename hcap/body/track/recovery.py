@@ -163,8 +163,11 @@ class LimbRecovery:
         """(M, k) angle vectors of ``limb`` aimed at the unexplained depth points ``lost`` (N,) within
         its reach: the limb's upper segment turned (the least rotation, twist kept) towards the
         farthest of them (their 90th percentile of distance from the ball joint; with the limb
-        straightened, and with its lower joint as it is) and towards their centre (straightened).  A lost limb's data usually stick out of the body where the
-        limb is, which samples of the prior rarely hit; empty when no such points are in reach."""
+        straightened, and with its lower joint as it is) and towards their centre (straightened);
+        then, when some lie within the lower segment's reach of its joint, that segment alone turned
+        towards the farthest of those and towards their centre.  A lost limb's data usually stick
+        out of the body where the limb is, which samples of the prior rarely hit; empty when no such
+        points are in reach."""
         b = self.body
         ball, child, end = limb.joints
         qt = torch.from_numpy(np.asarray(q, np.float32))
@@ -191,6 +194,20 @@ class LimbRecovery:
             angles[ball] = matrix_to_axis_angle(R_parent.T @ turn @ R_ball)
             angles[child] = lower
             out.append(angles.reshape(-1)[limb.columns - 3])
+        # The upper segment on its data and only the lower one lost (a forearm folded across the
+        # chest while the hand is raised): the lower segment turned at the elbow towards the points
+        # within its reach (the farthest, their centre); the upper one as it is.
+        elbow = G[child, :3, 3]
+        P_low = P[(P - elbow).norm(dim=1) < 1.15 * float(o_f.norm())]
+        if len(P_low) >= 5:
+            d_low = (P_low - elbow).norm(dim=1)
+            far_low = P_low[int(torch.argsort(d_low)[int(0.9 * (len(P_low) - 1))])]
+            R_child = G[child, :3, :3]
+            for target in (far_low, P_low.mean(0)):
+                turn = _rotation_between(R_child @ o_f, target - elbow)
+                angles = aa.clone()
+                angles[child] = matrix_to_axis_angle(R_ball.T @ turn @ R_child)
+                out.append(angles.reshape(-1)[limb.columns - 3])
         return torch.stack(out)
 
     def limb_candidate_scores(self, frame: FrameData, q: np.ndarray, limb: LimbCandidates,

@@ -135,6 +135,19 @@ def test_directed_candidates_aim_the_limb_at_the_unexplained_points(body, prior,
         assert np.linalg.norm(J2[ball] - J[ball]) < 1e-5
         far = FrameData(None, pts + 5.0, torch.from_numpy(pts + 5.0), pts, None, None)
         assert tr.directed_limb_candidates(far, q, np.ones(20, bool), limb).shape[0] == 0   # out of reach
+        # Points within the lower segment's reach: that segment alone turned at its joint onto them.
+        _, child, _ = limb.joints
+        low = J[child] + 0.8 * np.linalg.norm(J[end] - J[child]) * np.array([0.6, -0.48, -0.64])
+        pts = (low + np.random.default_rng(1).normal(0, 0.005, (20, 3))).astype(np.float32)
+        near = FrameData(None, pts, torch.from_numpy(pts), pts, None, None)
+        angles = tr.directed_limb_candidates(near, q, np.ones(20, bool), limb)
+        assert angles.shape == (5, 9)
+        moved = q.copy()
+        moved[limb.columns.numpy()] = angles[3].numpy()
+        J2 = tr.joints(moved[None])[0]
+        d = J2[end] - J2[child]
+        assert np.dot(d, low - J[child]) / np.linalg.norm(d) / np.linalg.norm(low - J[child]) > 0.99
+        assert np.linalg.norm(J2[child] - J[child]) < 1e-5   # the upper segment as it was
 
 
 def test_a_lost_body_is_found_again(body, prior, clip):
@@ -159,9 +172,13 @@ def test_a_lost_body_is_found_again(body, prior, clip):
     assert not off.relocated and np.linalg.norm(tr.joints(off.q[None])[0, 0] - gt[6, 0]) > 0.5
 
 
-def test_first_frame_draws_find_a_limb_one_draw_misses(body, prior, tmp_path, shared_data):
-    """salsa_27 from source frame 740: the approximate score ranks the raised limb's right angles
-    below wrong ones, so one draw a limb refits the wrong start; three find it."""
+def test_first_frame_finds_a_raised_forearm_whatever_points_are_drawn(body, prior, tmp_path, shared_data):
+    """salsa_27 from source frame 740: fitted from the rest pose, the left upper arm lies on its data
+    but the forearm folds across the chest under the raised hand (~67 mm).  Re-seeding aimed by the
+    lower segment brings it up for any draw of the frame's points (seeds) and of the prior's; aimed
+    by the upper segment alone it hung on the draw (3 of 8 point draws kept the fold)."""
+    import dataclasses
+
     # the whole window (the camera is placed for its motion), its first frame fitted
     synthesize(shared_data("mocap/cmu_daz/salsa_27.bvh"), tmp_path, frames=90, config=SynthConfig(size=(320, 240), start=740))
     cam = Camera.load(tmp_path / "intrinsics.json")
@@ -169,11 +186,14 @@ def test_first_frame_draws_find_a_limb_one_draw_misses(body, prior, tmp_path, sh
     seg = segment_person(cv2.imread(str(tmp_path / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED), cam,
                          TrackConfig().depth)
     pe = PosePriorEnergy.from_pose_prior(prior)
+    hand = body.joint_index("LeftHand")
 
-    def mpjpe(draws):
-        tr = BodyTracker(body, cam, pe, TrackConfig(first_reseed_draws=draws))
-        fit = tr.track_frame(seg)
-        return float(np.linalg.norm(tr.joints(fit.estimate[None])[0] - gt, axis=-1).mean())
+    def fit(**cfg):
+        tr = BodyTracker(body, cam, pe, dataclasses.replace(TrackConfig(), **cfg))
+        j = tr.joints(tr.track_frame(seg).estimate[None])[0]
+        return float(np.linalg.norm(j - gt, axis=-1).mean()), float(np.linalg.norm(j[hand] - gt[hand]))
 
-    one, three = mpjpe(1), mpjpe(TrackConfig().first_reseed_draws)
-    assert one > 0.05 and three < 0.03, (one, three)   # measured 71 and 18 mm
+    folded, folded_hand = fit(first_reseed_rounds=0)
+    assert folded > 0.05 and folded_hand > 0.2, (folded, folded_hand)   # measured 67 mm, the hand 30 cm off
+    errs = [fit(seed=s) for s in range(4)]
+    assert max(e for e, _ in errs) < 0.03 and max(h for _, h in errs) < 0.08, errs   # measured 17-21 mm
