@@ -34,6 +34,7 @@ from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 
 from hcap.errors import InputError
+from hcap.io.run_dir import LOCK_NAME, MANIFEST_NAME, RunLock
 
 PathLike = str | os.PathLike
 
@@ -133,15 +134,22 @@ def check_outputs(files: Mapping[str, PathLike | None] | None = None,
             seen[key] = flag
 
 
-class OutputGuard:
-    """Remove what a failed run created among its outputs, so that ``--out`` is left as it was found.
+BACKUP_NAME = ".hcap-backup"
 
-    ``paths`` are the run's output files and folders.  On entry each is recorded (did it exist;
-    for a folder, its entries); when the block raises, new files are deleted, a new folder's new
-    entries are deleted (all but ``keep``: the names of a resumable state, e.g. ``.state``), and a
-    folder the run made is removed when nothing is left in it.  Files the run replaced are not
-    restored: commands check their inputs before they write, and write each output atomically.
-    A kept folder holding nothing but its manifest (``run.json``: no progress) is removed too.
+
+class OutputGuard:
+    """Leave a failed run's outputs as the run found them: what it made is removed, what it replaced
+    is put back.
+
+    ``paths`` are the run's output files and folders.  On entry every existing output file, and
+    every file under an existing output folder, is snapshotted by a hard link in a hidden
+    ``.hcap-backup`` folder beside it (no copy: hcap writes every output atomically, by a rename
+    over the old file, so the link keeps the old content).  When the block raises, each file the
+    run replaced or deleted is restored from its link, files and folders the run made are deleted
+    (all but ``keep``: the names of a resumable state, e.g. ``.state``), and a folder the run made
+    is removed when nothing is left in it.  On success the snapshot is dropped.  A kept folder
+    holding nothing but its manifest (``run.json``: no progress) is removed too.  A snapshot left
+    by a killed run (a kill skips the rollback) is dropped by the next run into the folder.
 
     Example:
         >>> import tempfile
@@ -158,24 +166,59 @@ class OutputGuard:
 
     def __init__(self, paths: Iterable[PathLike | None], keep: Iterable[str] = ()):
         self.paths = [Path(p) for p in paths if p is not None]
-        self.keep = set(keep)
-        self._before: dict[Path, set[str] | None | bool] = {}
+        self.keep = set(keep) | {BACKUP_NAME, LOCK_NAME}
+        self._before: dict[Path, set[str] | bool] = {}
+        self._saved: dict[Path, Path] = {}      # output file -> its hard-link snapshot
+        self._backups: list[Path] = []
 
     def __enter__(self) -> "OutputGuard":
         for p in self.paths:
-            if p.is_dir():
-                self._before[p] = set(os.listdir(p))
+            if p.is_dir() and not p.is_symlink():
+                self._before[p] = set(_tree(p, self.keep))
+                self._snapshot(p, sorted(self._before[p]), p / BACKUP_NAME)
             else:
                 self._before[p] = p.exists() or p.is_symlink()
+                if p.is_file() and not p.is_symlink():
+                    self._snapshot(p.parent, [p.name], p.parent / f".{p.name}{BACKUP_NAME}")
         return self
 
     def __exit__(self, exc_type, exc, tb) -> bool:
         if exc_type is not None:
             self.rollback()
+        self._drop_snapshots()
         return False
 
+    def _snapshot(self, root: Path, names: list[str], backup: Path) -> None:
+        shutil.rmtree(backup, ignore_errors=True)      # (a killed run's snapshot)
+        self._backups.append(backup)
+        for name in names:
+            src = root / name
+            if not src.is_file() or src.is_symlink():
+                continue
+            dst = backup / name
+            try:
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                os.link(src, dst)
+            except OSError:          # (no hard links on this file system: that file is not restorable)
+                continue
+            self._saved[src] = dst
+
+    def _drop_snapshots(self) -> None:
+        for b in self._backups:
+            shutil.rmtree(b, ignore_errors=True)
+        self._backups.clear()
+        self._saved.clear()
+
     def rollback(self) -> None:
-        """Delete what was created since entry (never raises: the run's own error is what matters)."""
+        """Remove what was created since entry and put back what was replaced (never raises: the
+        run's own error is what matters)."""
+        for src, dst in self._saved.items():
+            try:
+                if not _same_file(src, dst):
+                    src.parent.mkdir(parents=True, exist_ok=True)
+                    os.replace(dst, src)
+            except OSError:
+                pass
         for p, before in self._before.items():
             try:
                 if isinstance(before, set):          # a folder that was there: its new entries
@@ -190,9 +233,10 @@ class OutputGuard:
                 pass
 
     def _remove_new_entries(self, folder: Path, before: set[str]) -> None:
+        """Delete what is under ``folder`` now and was not at entry (deepest first), but ``keep``."""
         if not folder.is_dir():
             return
-        for name in set(os.listdir(folder)) - before:
+        for name in set(os.listdir(folder)) - {n.split("/")[0] for n in before}:
             q = folder / name
             if name in self.keep and not _only_manifest(q):
                 continue
@@ -200,12 +244,37 @@ class OutputGuard:
                 shutil.rmtree(q, ignore_errors=True)
             else:
                 q.unlink(missing_ok=True)
+        for rel in sorted(set(_tree(folder, self.keep)) - before, key=lambda r: -r.count("/")):
+            q = folder / rel
+            if q.is_dir() and not q.is_symlink():
+                if not any(q.iterdir()):
+                    q.rmdir()
+            else:
+                q.unlink(missing_ok=True)
+
+
+def _tree(folder: Path, skip: set[str]) -> Iterator[str]:
+    """The paths under ``folder`` relative to it ("a", "a/b"), not descending into the ``skip`` names
+    at its top (the resumable state, the snapshot) nor into symlinked folders."""
+    for dirpath, dirnames, filenames in os.walk(folder):
+        rel = os.path.relpath(dirpath, folder)
+        if rel == ".":
+            dirnames[:] = [d for d in dirnames if d not in skip]
+            filenames = [f for f in filenames if f not in skip]
+        prefix = "" if rel == "." else rel + "/"
+        for name in dirnames + filenames:
+            yield prefix + name
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
 
 
 def _only_manifest(path: Path) -> bool:
     """A kept state folder with no progress in it: empty, or only its manifest."""
-    from hcap.io.run_dir import MANIFEST_NAME
-
     return path.is_dir() and set(os.listdir(path)) <= {MANIFEST_NAME}
 
 
@@ -225,8 +294,6 @@ def writing_outputs(files: Mapping[str, PathLike | None] | None = None,
         >>> sorted(p.name for p in out.iterdir())
         ['joints.npy']
     """
-    from hcap.io.run_dir import RunLock
-
     check_outputs(files, dirs)
     paths = [Path(p) for g in (files or {}, dirs or {}) for p in g.values() if p is not None]
     run_lock = None

@@ -278,3 +278,73 @@ def test_segment_worker_ends_with_a_killed_parent():
     for k in left:
         os.kill(k, signal.SIGKILL)
     assert not left, f"left running after the parent's SIGKILL: {left}"
+
+
+def test_guard_puts_back_what_a_failed_run_replaced(tmp_path):
+    """Outputs of an earlier run, replaced (atomically, as hcap writes) or deleted by a run that then
+    fails, come back byte for byte; what the failed run made is gone, and so is the snapshot."""
+    from hcap.io.atomic import save_npz_atomic, write_text_atomic
+
+    from .conftest import snapshot
+
+    out = tmp_path / "out"
+    (out / "overlays").mkdir(parents=True)
+    write_text_atomic(out / "sync.json", '{"offset": 1}')
+    save_npz_atomic(out / "params.npz", q=np.arange(4.0))
+    write_text_atomic(out / "overlays" / "a.txt", "old")
+    write_text_atomic(tmp_path / "report.html", "<old>")
+    before = snapshot(out), snapshot(tmp_path / "report.html")
+    with pytest.raises(RuntimeError):
+        with OutputGuard([out, tmp_path / "report.html"], keep=(".state",)):
+            write_text_atomic(out / "sync.json", '{"offset": 2}')
+            save_npz_atomic(out / "params.npz", q=np.zeros(9))
+            (out / "overlays" / "a.txt").unlink()
+            write_text_atomic(out / "overlays" / "b.txt", "new")
+            write_text_atomic(tmp_path / "report.html", "<new>")
+            raise RuntimeError("stopped")
+    assert (snapshot(out), snapshot(tmp_path / "report.html")) == before
+    assert not any(p.name.endswith(".hcap-backup") for p in tmp_path.rglob("*"))
+
+
+def test_guard_drops_its_snapshot_on_success_and_a_killed_runs_snapshot(tmp_path):
+    from hcap.io.atomic import write_text_atomic
+
+    out = tmp_path / "out"
+    out.mkdir()
+    write_text_atomic(out / "a.json", "1")
+    (out / ".hcap-backup").mkdir()                      # left by a killed run
+    (out / ".hcap-backup" / "stale.json").write_text("x")
+    with OutputGuard([out]):
+        write_text_atomic(out / "a.json", "2")
+    assert sorted(p.name for p in out.iterdir()) == ["a.json"]
+    assert (out / "a.json").read_text() == "2"
+
+
+@pytest.mark.slow
+def test_failed_capture_leaves_the_earlier_run_as_it_was(tmp_path, bad):
+    """``hcap capture`` rerun into the folder of a finished capture, on a take whose fifth depth frame
+    is damaged and one chessboard pair fewer: the run fails after rewriting rig.json, and every earlier output is
+    back, byte for byte."""
+    from hcap.synthetic.session import SimConfig, simulate
+
+    session = tmp_path / "session"
+    simulate(session, SimConfig(seconds=1.0, offset_s=0.2, color_size=(640, 480), color_focal_px=1800.0,
+                                depth_size=(160, 120), n_boards=6), progress=False)
+    out = tmp_path / "out"
+    from hcap.cli import main
+
+    assert main(["-q", "capture", str(session), "--out", str(out), "--max-frames", "6", "--no-overlays"]) == 0
+    frames = sorted((session / "depth").glob("*.png"))
+    frames[4].write_bytes(frames[4].read_bytes()[:200])
+    from .conftest import snapshot
+
+    def outputs():   # (the resumable state a failed run may keep, clearly named, aside)
+        return {k: v for k, v in snapshot(out).items() if not k.startswith(".state")}
+
+    before = outputs()
+    for cam in ("color", "kinect"):   # (a chessboard pair fewer: the failed run's rig.json differs)
+        sorted((session / "calib" / cam).glob("*.png"))[-1].unlink()
+    bad(["-q", "capture", session, "--out", out, "--max-frames", "6", "--no-overlays", "--no-resume"],
+        [frames[4].name])
+    assert outputs() == before
+    assert {"sync.json", "rig.json", "params.npz", "capture.bvh"} <= set(before)
