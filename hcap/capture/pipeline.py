@@ -34,6 +34,7 @@ from hcap.face.model import BilinearFaceModel
 from hcap.face.sources import load_face_model
 from hcap.io.atomic import write_text_atomic
 from hcap.io.frames import FaceFrames
+from hcap.io.run_dir import holds_run_lock
 from hcap.merge import (face_in_head, fill_rotations, fill_vectors, merge_head_rotation, world_from_camera,
                         world_poses)
 from hcap.outputs.capture_files import write_capture_files, write_overlays, write_take_report
@@ -76,6 +77,7 @@ class Models:
         return cls(body, prior, face, detector)
 
 
+@holds_run_lock("out")
 def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None, resume: bool = True,
             progress: bool = True, max_frames: int | None = None, detector=None) -> CaptureResult:
     """Run the whole pipeline on a session (a :class:`hcap.session.Session` or its folder) into ``out``.
@@ -89,6 +91,7 @@ def capture(session, out: str | os.PathLike, config: CaptureConfig | None = None
 
     Raises:
         InputError: bad or missing inputs.
+        RunLockedError: another run is writing into ``out`` (:class:`hcap.io.run_dir.RunLock`).
     """
     cfg = config or CaptureConfig()
     if not cfg.prefetch_depth:

@@ -14,22 +14,29 @@ foreign state is warned about and cleared, never a reason to stop.
 Example:
     >>> import tempfile
     >>> out = Path(tempfile.mkdtemp())
-    >>> with RunLock(out):
+    >>> from concurrent.futures import ThreadPoolExecutor
+    >>> def second_run():
     ...     try:
     ...         RunLock(out).acquire()
     ...     except RunLockedError as exc:
-    ...         print("refused:", exc.problem.split(";")[0])
+    ...         return "refused: " + exc.problem.split(";")[0]
+    >>> with RunLock(out):
+    ...     print(ThreadPoolExecutor(1).submit(second_run).result())
     refused: another hcap run (process ...) is writing into this folder
 """
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
+import functools
+import inspect
 import json
 import logging
 import os
 import shutil
 import socket
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -48,20 +55,36 @@ class RunLockedError(InputError):
     """Another live run holds the output folder's lock."""
 
 
+_HELD: dict[tuple[str, int, int], list[int]] = {}   # (folder, process, thread) -> [fd, depth] of the locks held here
+
+
 class RunLock:
     """An exclusive lock on the output folder ``out`` (made if missing) for the life of one run.
 
     Use it as a context manager or call :meth:`acquire` / :meth:`release`.  The lock file records
     the holder's pid, host and start time (for the refusal message); it is removed on release.
+    The lock is re-entrant within one thread: the CLI holds it around a command and the library
+    function the command calls (:func:`hcap.capture.capture`, :func:`hcap.body.track.track_folder`)
+    takes it again, so a library caller is protected as well; another thread or process is refused.
     """
 
     def __init__(self, out: str | os.PathLike):
         self.out = Path(out)
         self.path = self.out / LOCK_NAME
         self._fd: int | None = None
+        self._made = False
+
+    def _key(self) -> tuple[str, int, int]:
+        return os.path.realpath(self.out), os.getpid(), threading.get_ident()
 
     def acquire(self) -> "RunLock":
+        self._made = not self.out.exists()
         self.out.mkdir(parents=True, exist_ok=True)
+        held = _HELD.get(self._key())
+        if held is not None:            # this thread holds it already (the CLI around the library call)
+            held[1] += 1
+            self._fd = held[0]
+            return self
         for _ in range(10):   # (another run may remove the file between our open and our flock)
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
             try:
@@ -82,18 +105,29 @@ class RunLock:
             os.write(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
                                      "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}).encode())
             self._fd = fd
+            _HELD[self._key()] = [fd, 1]
             return self
         raise RunLockedError(self.out, "the lock file keeps being replaced by other runs")
 
     def release(self) -> None:
         if self._fd is None:
             return
+        held = _HELD.get(self._key())
+        if held is not None:
+            held[1] -= 1
+            if held[1] > 0:
+                self._fd = None
+                return
+            del _HELD[self._key()]
         try:
             self.path.unlink(missing_ok=True)
         except OSError:
             pass
         os.close(self._fd)   # (closing drops the flock)
         self._fd = None
+        if self._made:        # (a folder the lock made and nothing else used: gone again)
+            with contextlib.suppress(OSError):
+                self.out.rmdir()
 
     @property
     def held(self) -> bool:
@@ -104,6 +138,21 @@ class RunLock:
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+def holds_run_lock(argument: str):
+    """Decorate a library function that writes into the folder given as its ``argument``: it runs
+    holding that folder's :class:`RunLock` (re-entrant, so the CLI's own lock around it is shared)."""
+    def decorate(func):
+        signature = inspect.signature(func)
+
+        @functools.wraps(func)
+        def run(*args, **kwargs):
+            out = signature.bind(*args, **kwargs).arguments[argument]
+            with RunLock(out):
+                return func(*args, **kwargs)
+        return run
+    return decorate
 
 
 def _read_holder(fd: int) -> str:

@@ -77,11 +77,15 @@ def test_second_cli_run_into_one_out_is_refused(depth_clip, tmp_path, bad):
 @pytest.mark.parametrize("command", ["capture", "simulate", "demo"])
 def test_second_run_refused_for_every_locked_command(command, tmp_path, bad):
     out = tmp_path / "out"
-    with RunLock(out):
+    p = _holder(out)
+    try:
         argv = {"capture": ["capture", tmp_path / "sess", "--out", out], "simulate": ["simulate", "--out", out],
                 "demo": ["demo", "--out", out]}[command]
         line = bad(argv, [out], outputs=[out])
         assert "another hcap run" in line
+    finally:
+        p.kill()
+        p.wait()
 
 
 # -- the state folder -------------------------------------------------------------------------------
@@ -348,3 +352,34 @@ def test_failed_capture_leaves_the_earlier_run_as_it_was(tmp_path, bad):
         [frames[4].name])
     assert outputs() == before
     assert {"sync.json", "rig.json", "params.npz", "capture.bvh"} <= set(before)
+
+
+def test_library_calls_hold_the_lock_too(depth_clip, tmp_path):
+    """``track_folder`` and ``capture`` called from Python refuse a folder another process writes into,
+    and leave it as it was; called inside the CLI's own lock (same thread) they share it."""
+    from hcap.body.track import track_folder
+    from hcap.capture import capture
+
+    out = tmp_path / "out"
+    p = _holder(out)
+    try:
+        with pytest.raises(RunLockedError, match=f"process {p.pid}"):
+            track_folder(depth_clip / "depth", depth_clip / "intrinsics.json", out, max_frames=2)
+        with pytest.raises(RunLockedError, match=f"process {p.pid}"):
+            capture(tmp_path / "no_session", out)
+        assert sorted(x.name for x in out.iterdir()) == [LOCK_NAME]
+    finally:
+        p.kill()
+        p.wait()
+    new = tmp_path / "new"
+    with RunLock(new):
+        with RunLock(new) as inner:            # re-entrant in this thread
+            assert inner.held
+        assert (new / LOCK_NAME).exists()      # the inner release keeps the outer lock
+    assert not new.exists()                    # the folder the lock made is gone with it
+
+
+def test_lock_on_a_new_folder_leaves_nothing(tmp_path):
+    with RunLock(tmp_path / "new"):
+        pass
+    assert not (tmp_path / "new").exists()

@@ -26,10 +26,12 @@ from hcap.camera import Camera
 from hcap.config import load_config
 from hcap.errors import InputError
 from hcap.io.atomic import atomic_path, save_npz_atomic
+from hcap.io.run_dir import holds_run_lock
 
 log = logging.getLogger("hcap.body.track")
 
 
+@holds_run_lock("out_dir")
 def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default", config_path=None,
                  scale_m: float | None = None, select: str | None = None, fps: float = 30.0,
                  max_frames: int | None = None, restart: bool = False, checkpoint_every: int = 25,
