@@ -219,3 +219,11 @@ class SkinnedBody(nn.Module):
         G = forward_kinematics(axis_angle_to_matrix(aa), self.rest_joints, self.parents, t)
         verts = linear_blend_skinning(self.rest_vertices, self.skin_weights, G, self.rest_joints)
         return BodyOutput(vertices=verts, joints=G[..., :3, 3], transforms=G)
+
+    def joints(self, q: torch.Tensor) -> torch.Tensor:
+        """The joint positions (B, J, 3) of poses ``q`` (B, 3 + 3J): :meth:`forward`'s ``joints``
+        without skinning the vertices (a take's poses at once cost no memory for meshes)."""
+        if q.ndim != 2 or q.shape[1] != self.pose_dim:
+            raise ValueError(f"q must have shape (B, {self.pose_dim}), got {tuple(q.shape)}")
+        t, aa = split_pose(q, self.num_joints)
+        return forward_kinematics(axis_angle_to_matrix(aa), self.rest_joints, self.parents, t)[..., :3, 3]

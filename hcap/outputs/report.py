@@ -254,7 +254,7 @@ def _joints_world(body, q_world) -> np.ndarray:
     import torch
 
     with torch.no_grad():
-        return body(torch.from_numpy(np.asarray(q_world)).float()).joints.double().numpy()
+        return body.joints(torch.from_numpy(np.asarray(q_world)).float()).double().numpy()
 
 
 def _curves(p: dict, truth: dict | None, parts: list) -> None:

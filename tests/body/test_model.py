@@ -194,3 +194,11 @@ def test_vertex_areas_match_trimesh(body):
     np.add.at(ref, m.faces.ravel(), np.repeat(m.area_faces / 3, 3))
     np.testing.assert_allclose(body.vertex_areas().numpy(), ref, rtol=1e-5, atol=1e-10)
     assert abs(float(body.vertex_areas().sum()) - m.area) < 1e-4
+
+
+def test_joints_without_skinning_equal_forward_joints(body):
+    g = torch.Generator().manual_seed(3)
+    q = 0.4 * torch.randn(7, body.pose_dim, generator=g)
+    assert torch.equal(body.joints(q), body(q).joints)
+    with pytest.raises(ValueError, match="q must have shape"):
+        body.joints(q[:, :-1])

@@ -361,4 +361,4 @@ class BodyTracker(LimbRecovery, FrameEnergy):
         """Joint positions (F, J, 3), depth-camera frame, of poses (F, D)."""
         with torch.no_grad():
             q = torch.from_numpy(np.asarray(poses, np.float32))
-            return self.body(q).joints.double().numpy()
+            return self.body.joints(q).double().numpy()
