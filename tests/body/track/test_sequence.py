@@ -27,7 +27,11 @@ def test_body_sequence_state_goes_on_exactly_as_the_sequence(body, prior, clip, 
     with np.load(tmp_path / "state.npz", allow_pickle=False) as z:
         state = {k: z[k] for k in z.files}
     fresh = BodyTracker(body, cam, pe, TrackConfig())
-    assert fresh.sampling_state != seq.tracker.sampling_state       # (four frames' points were drawn)
+    # Each frame's points are drawn by a generator seeded with those points (the same depth, the same
+    # draw), not by the tracker's running one: four frames drawn leave it as a fresh tracker's.
+    assert fresh.sampling_state == seq.tracker.sampling_state
+    assert np.array_equal(fresh.frame_data(segs[4]).points_np, seq.tracker.frame_data(segs[4]).points_np)
+    assert not np.array_equal(fresh.frame_data(segs[4]).points_np, fresh.frame_data(segs[3]).points_np)
     resumed = BodySequence.from_state(fresh, state)
     assert resumed.recent == seq.recent and len(seq.recent) == 4
     assert np.array_equal(resumed.history, seq.history) and np.array_equal(resumed.last_estimate, seq.last_estimate)
