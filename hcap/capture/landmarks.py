@@ -15,10 +15,11 @@ from hcap.face.tracking import LandmarkTracker
 
 def head_guided_tracker(detector, config: LandmarkTrackConfig) -> LandmarkTracker:
     """The landmark tracker capture runs: re-detection only where the depth head projects (a hint is
-    always given), boxes placed by the convention measured on this face, no smoothing (the face fit
-    and its temporal term smooth)."""
+    always given), each frame's cascade started from the mean shape in the box the model's detector
+    would give the previous frame's shape (a detection without the detector: no drift), no smoothing
+    (the face fit and its temporal term smooth)."""
     c = config
     return LandmarkTracker(detector, max_residual=c.max_residual, min_contrast=c.min_face_contrast,
                            hint_max_offset=c.max_offset, hint_max_scale=c.max_scale, redetect_every=c.redetect_every,
                            roi_search=c.roi_search, roi_face_px=c.roi_face_px, detect_without_hint=False,
-                           track_box="detection", smoothing=False)
+                           track_box="model", track_start="mean", smoothing=False)

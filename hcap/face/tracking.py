@@ -163,7 +163,11 @@ class LandmarkTracker:
         detect_without_hint: search the whole image when lost and no hint is given (capture: False;
             it always has a hint when it re-detects).
         track_box: ``"detection"`` tracks with the box convention measured on the face at its last
-            detection (capture's behaviour), ``"model"`` with the model's stored convention.
+            detection, ``"model"`` with the model's stored convention (capture's behaviour).
+        track_start: ``"previous"`` starts the cascade from the previous frame's shape,
+            ``"mean"`` from the mean shape in the tracking box, as a detection does (the cascade
+            was trained from mean-shape starts; started from its own output it drifts: on the
+            simulated long-focus face 8.7 % inter-ocular against 5.9 %, in the model's boxes).
         smoothing: One Euro smoothing of the output (:class:`ShapeSmoother`); the cascade still
             starts from the raw shape.  ``hcap landmarks track``: on; capture: off.
         smooth_rigid, smooth_local: (min_cutoff, beta) of the two filters, cycles a frame.
@@ -176,7 +180,10 @@ class LandmarkTracker:
     def __init__(self, detector, max_residual: float = 0.45, min_contrast: float = 0.0, hint_max_offset: float = 0.35,
                  hint_max_scale: float = 1.4, redetect_every: int = 0, roi_search: float = 3.0, roi_face_px: float = 96.0,
                  detect_without_hint: bool = True, track_box: str = "detection", smoothing: bool = True,
-                 smooth_rigid: tuple = (0.08, 0.4), smooth_local: tuple = (0.03, 0.05)):
+                 smooth_rigid: tuple = (0.08, 0.4), smooth_local: tuple = (0.03, 0.05), track_start: str = "previous"):
+        if track_start not in ("previous", "mean"):
+            raise ValueError(f"track_start must be 'previous' or 'mean', not {track_start!r}")
+        self.track_start = track_start
         if track_box not in ("detection", "model"):
             raise ValueError(f"track_box must be 'detection' or 'model', not {track_box!r}")
         self.detector = detector
@@ -314,7 +321,7 @@ class LandmarkTracker:
         reason, res, box, pts = "no face found", float("nan"), None, None
         if self._points is not None and not periodic:
             box = self.tracking_box(self._points)
-            pts = self._fit(gray, box, self._points)
+            pts = self._fit(gray, box, self._points if self.track_start == "previous" else None)
             reason, res = self.check(pts, gray, hint_pts)
             if not reason:
                 return self._keep(pts, box, res, redetected=False)
