@@ -309,12 +309,20 @@ def lit_fractions(window: list[np.ndarray], reference: list[np.ndarray], peak: i
     """
     cfg = config or EventConfig()
     step = max(1, window[0].shape[1] // 320)  # a 320-px-wide grid has thousands of lit pixels; keeps this cheap
-    ref = np.median(np.stack([brightness_image(r[::step, ::step]) for r in reference]), axis=0)
+    pre = np.stack([brightness_image(r[::step, ::step]) for r in reference])
+    ref = np.median(pre, axis=0)
     frames = [brightness_image(w[::step, ::step]) for w in window]
     sat, delta = cfg.saturation_fraction * white, cfg.lit_delta_fraction * white
+    # Pixels that change within the unlit frames before (or after) the flash are moving (a head
+    # turning in a long-focus view changes 15-20 % of the pixels a frame); they would change during
+    # the flash too and read as light (or as gain), so only pixels steady over those frames count.
+    post_frames = np.stack([brightness_image(r[::step, ::step]) for r in after]) if after else None
+    steady = _steady(pre, ref, white, delta / 2)
+    if post_frames is not None:
+        steady &= _steady(post_frames, ref, white, delta / 2)
     # Auto exposure: the camera's gain in each frame relative to the reference, from pixels the
     # flash did not reach (well exposed in the reference, not brightened in the peak frame).
-    usable = (ref > 0.05 * white) & (ref < 0.85 * white)
+    usable = (ref > 0.05 * white) & (ref < 0.85 * white) & steady
     unlit = usable & (frames[peak] - ref < delta / 2)
     gains = np.ones(len(frames))
     # Only where a real part of the view is unlit: if the flash lit nearly everything, the few
@@ -325,9 +333,9 @@ def lit_fractions(window: list[np.ndarray], reference: list[np.ndarray], peak: i
         gains = np.array([np.median(v[unlit] / r) for v in frames])
     gains = np.clip(gains, 0.2, 5.0)
     excess = [v / g - ref for v, g in zip(frames, gains)]
-    lit = (excess[peak] >= delta) & (ref < sat)
-    if after:
-        post = np.median(np.stack([brightness_image(r[::step, ::step]) for r in after]), axis=0)
+    lit = (excess[peak] >= delta) & (ref < sat) & steady
+    if post_frames is not None:
+        post = np.median(post_frames, axis=0)
         # The frames after the flash are unlit, so their gain change shows on every usable pixel.
         g_post = float(np.median(post[usable] / ref[usable])) if np.count_nonzero(usable) >= cfg.min_pixels else 1.0
         static = np.abs(post / np.clip(g_post, 0.2, 5.0) - ref) < delta / 2
@@ -358,6 +366,23 @@ def lit_fractions(window: list[np.ndarray], reference: list[np.ndarray], peak: i
         total = float(excess[peak][lit].sum())
         return np.array([float(x[lit].sum()) / total for x in excess]), "clipped"
     return np.zeros(len(frames)), "none"
+
+
+def _steady(frames: np.ndarray, ref: np.ndarray, white: float, tol: float) -> np.ndarray:
+    """(H, W) pixels of unlit ``frames`` (K, H, W) that vary by less than ``tol`` over them once each
+    frame's overall gain against ``ref`` is taken out (auto exposure changes every pixel alike;
+    motion changes some).
+
+    >>> ref = np.full((4, 4), 100.0); f = np.stack([ref, 1.2 * ref, ref]); f[1, 0, 0] = 40.0
+    >>> int(_steady(f, ref, 255.0, 10.0).sum())
+    15
+    """
+    mid = (ref > 0.05 * white) & (ref < 0.85 * white)
+    if np.count_nonzero(mid) == 0:
+        return np.ptp(frames, axis=0) < tol
+    g = np.array([np.median(f[mid] / ref[mid]) for f in frames])
+    g = np.clip(g, 0.2, 5.0)
+    return np.ptp(frames / g[:, None, None], axis=0) < tol
 
 
 def _lit_by_line_fits(frames, ratios, m, peak, sat, cfg) -> np.ndarray:

@@ -9,8 +9,10 @@ import torch
 
 from hcap.synthetic.session import SimConfig, board_image, flash_light, simulate
 
-# The default long-focus framing (the face ~250-300 px wide) with a short take and a small depth image.
-SMALL = SimConfig(seconds=1.5, offset_s=0.2, depth_size=(160, 120), n_boards=8)
+# The default long-focus framing (the face ~250-300 px wide) with a short take and a small depth image;
+# the head turns faster than the demo's (yaw period 1.2 s), so the flashes light a moving face.
+SMALL = SimConfig(seconds=1.5, offset_s=0.2, depth_size=(160, 120), n_boards=8, head_yaw_period_s=1.2,
+                  flashes_s=(0.25, 1.1))
 
 
 def face_model_or_skip():
@@ -138,6 +140,19 @@ def test_board_image_is_the_calibration_renderer(tmp_path):
     ours = board_image(cam, 5, 4, 0.04, pose, supersample=4).astype(float)
     ref = render_chessboard(cam, board, pose, dark=25.0, light=235.0, background=110.0).astype(float)
     assert np.mean(np.abs(ours - ref)) < 6.0
+
+
+def test_flash_sync_of_the_two_streams_is_within_a_tenth_of_a_frame(session):
+    """hcap sync on the session's two colour streams: each flash's onset within 0.1 frame of the truth
+    (the head turning in the long-focus view moves a fifth of its pixels a frame, during the flashes too)."""
+    from hcap.sync import synchronize
+
+    out, _, truth, _ = session
+    res = synchronize(out / "face.avi", out / "kinect_color.avi")
+    err_face = np.abs(np.asarray(res.events_a_s) - truth["flashes_face_s"]) * SMALL.fps_face
+    err_kinect = np.abs(np.asarray(res.events_b_s) - truth["flashes_kinect_s"]) * SMALL.fps_kinect
+    assert err_face.max() < 0.1 and err_kinect.max() < 0.1, (err_face, err_kinect)
+    assert res.offset_s == pytest.approx(float(truth["sync_offset_s"]), abs=0.1 / SMALL.fps_kinect)
 
 
 def test_shipped_landmark_detector_finds_the_simulated_face(session):
