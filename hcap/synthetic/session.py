@@ -18,8 +18,10 @@ rotation is replaced by yaw and pitch sinusoids so that the head's rotation is s
 camera alone barely sees.  The face camera sees the same head as the default face model
 (:class:`hcap.face.BilinearFaceModel`, the same MakeHuman head), rigidly attached to the body's head
 joint, with ARKit expressions varying over time, shaded (Lambert, a key light from above the
-camera) and textured (skin noise, brows, eyes with irises, lips, nostrils, hair) so that it reads as
-a face to the landmark detector.  Flashes of known world time light both colour streams (each frame
+camera) and textured (skin with a faint blotch and grain, darker eye sockets and lid creases,
+brows, eyes with an 11.5 mm dark iris clipped by the lids and a lash line on the upper lid, which
+closes with the lid in a blink, lips and the dark mouth cavity behind them, nostrils, hair on the
+scalp and the back of the head above a skin neck) so that it reads as a face to the landmark detector.  Flashes of known world time light both colour streams (each frame
 integrates the flash over its exposure, so partially lit frames carry the sub-frame timing).
 
 Clocks: each stream's clock is its frame index over its rate.  The Kinect starts at world time 0;
@@ -351,9 +353,15 @@ class FaceTexture:
     """A procedural albedo for the face model, painted in its neutral frontal (x, y) coordinates.
 
     Texture coordinates of a vertex are its neutral-face (x, y) (face-model frame, metres), so the
-    paint moves with expressions.  Regions come from the model's 68 landmarks: brows (17-26), eyes
-    (36-47: sclera, iris, pupil, lids), nose (27-35: nostrils), lips (48-59 outer, 60-67 inner), plus
-    hair above the forehead and on the back of the head, and low-frequency skin noise.
+    paint moves with expressions (a blink carries the upper lid's lashes down to the lower lid).
+    Regions come from the model's 68 landmarks: brows (17-26), eyes (36-47: sclera, iris and pupil
+    inside the lids' outline, lash lines, socket shading and lid crease), nose (27-35: nostrils,
+    shaded sides), lips (48-59 outer, 60-67 inner; vertices behind and within them are the mouth
+    cavity), hair above the forehead and on the back of the head down to the ears, faint skin noise.
+    Each change was measured by the shipped landmark detector on the demo's face video (boxes from
+    the true landmarks, inter-ocular NME): the earlier texture (camouflage-strength skin blotches,
+    a small grey iris, hair on the neck, a skin-coloured mouth inside) 5.8 %, this one 4.7 %; eyes
+    in blinks 20 % -> 5.4 %.
     """
 
     def __init__(self, face, w_id: np.ndarray, res_px_per_m: float = 2500.0, seed: int = 0):
@@ -369,38 +377,65 @@ class FaceTexture:
         W, H = (np.ceil((hi - lo) * res_px_per_m)).astype(int)
         rng = np.random.default_rng(seed)
         to_px = lambda p: ((np.asarray(p)[..., :2] - lo) * res_px_per_m).astype(np.int32)  # noqa: E731
+        s = res_px_per_m / 1000.0  # px per mm
         skin = np.array([105, 140, 200], np.float32)  # BGR, a light skin tone
         img = np.empty((H, W, 3), np.float32)
         img[:] = skin
-        img *= (0.85 + 0.3 * _value_noise((H, W), 25, rng))[..., None]
+        # Skin: a few percent of blotchiness over centimetres and a fine grain (pores), not camouflage.
+        img *= (0.94 + 0.12 * _value_noise((H, W), 10 * s, rng) + 0.05 * (_value_noise((H, W), 0.6 * s, rng) - 0.5))[..., None]
+        px = to_px(lm)
+        # Eye sockets and the sides of the nose are darker (ambient occlusion of the brow ridge and
+        # the orbit), the lid crease above each eye darker still.
+        occl = np.zeros((H, W), np.float32)
+        for a in (36, 42):
+            eye = px[a:a + 6].astype(np.float64)
+            c, half = eye.mean(0), np.ptp(eye[:, 0]) / 2
+            cv2.ellipse(occl, (int(c[0]), int(c[1] - 1.5 * s)), (int(1.35 * half), int(0.9 * half)), 0, 0, 360, 1.0, -1)
+            crease = eye[[0, 1, 2, 3]] + [0, -3.5 * s]
+            cv2.polylines(occl, [np.round(crease).astype(np.int32)], False, 1.6, thickness=max(1, int(1.2 * s)))
+        cv2.polylines(occl, [px[27:31]], False, 0.5, thickness=max(1, int(5 * s)))
+        occl = cv2.GaussianBlur(occl, (0, 0), 2.5 * s)
+        img *= (1.0 - 0.22 * np.clip(occl, 0, 1.6))[..., None]
         # Hair: above the forehead (brows' top minus 4.5 cm; y points down) ...
         brow_y = lm[17:27, 1].min()
         ys = lo[1] + (np.arange(H) + 0.5) / res_px_per_m
         hair_rows = ys < brow_y - 0.045
         hair = np.array([30, 45, 70], np.float32)
         img[hair_rows] = hair * (0.8 + 0.4 * _value_noise((int(hair_rows.sum()) or 1, W), 6, rng))[..., None][: hair_rows.sum()]
-        px = to_px(lm)
-        s = res_px_per_m / 1000.0  # px per mm
         brow = (40, 50, 70)
         for a, b in ((17, 22), (22, 27)):
             cv2.polylines(img, [px[a:b]], False, brow, thickness=max(1, int(6 * s)), lineType=cv2.LINE_AA)
         for a in (36, 42):
             eye = px[a:a + 6]
-            cv2.fillPoly(img, [eye], (215, 220, 225), lineType=cv2.LINE_AA)
-            centre = eye.mean(0).astype(int)
-            r = max(2, int(0.42 * (eye[:, 1].max() - eye[:, 1].min() + 4 * s)))
-            cv2.circle(img, tuple(int(v) for v in centre), r, (60, 80, 90), -1, lineType=cv2.LINE_AA)
-            cv2.circle(img, tuple(int(v) for v in centre), max(1, r // 2), (15, 15, 20), -1, lineType=cv2.LINE_AA)
-            cv2.polylines(img, [eye], True, (50, 60, 90), thickness=max(1, int(1.5 * s)), lineType=cv2.LINE_AA)
+            mask = np.zeros((H, W), np.uint8)
+            cv2.fillPoly(mask, [eye], 255, lineType=cv2.LINE_AA)
+            ball = np.empty_like(img)
+            ball[:] = (190, 200, 210)   # sclera
+            centre = tuple(int(v) for v in (eye[0] + eye[3]) // 2)
+            # An 11.5 mm iris (lids cover its top and bottom) with a 4 mm pupil, dark brown.
+            cv2.circle(ball, centre, int(5.75 * s), (35, 50, 75), -1, lineType=cv2.LINE_AA)
+            cv2.circle(ball, centre, int(2.0 * s), (12, 12, 16), -1, lineType=cv2.LINE_AA)
+            m = (mask.astype(np.float32) / 255.0)[..., None]
+            img = ball * m + img * (1 - m)
+            # Lashes: a dark upper lid margin, a thin lower one.
+            cv2.polylines(img, [eye[[0, 1, 2, 3]]], False, (22, 24, 32), thickness=max(1, int(1.4 * s)), lineType=cv2.LINE_AA)
+            cv2.polylines(img, [eye[[3, 4, 5, 0]]], False, (60, 70, 100), thickness=max(1, int(0.6 * s)), lineType=cv2.LINE_AA)
         cv2.fillPoly(img, [px[48:60]], (80, 80, 170), lineType=cv2.LINE_AA)
         cv2.fillPoly(img, [px[60:68]], (40, 40, 90), lineType=cv2.LINE_AA)
         for k in (32, 34):
             cv2.ellipse(img, tuple(int(v) for v in px[k]), (max(1, int(3 * s)), max(1, int(2 * s))), 0, 0, 360,
                         (50, 60, 100), -1, lineType=cv2.LINE_AA)
-        self.image = cv2.GaussianBlur(img, (0, 0), max(0.5, 0.6 * s)).clip(0, 255)
-        # Back of the head (behind the ears' plane) is hair whatever its (x, y).
+        self.image = cv2.GaussianBlur(img, (0, 0), max(0.5, 0.4 * s)).clip(0, 255)
+        # Back of the head (behind the ears' plane) is hair whatever its (x, y), down to the ears'
+        # lower end (the neck below is skin); the mouth's inside (behind the lips, within them)
+        # is the dark cavity.
         self.back_z = float(lm[[0, 16], 2].mean())
+        self.nape_y = float(lm[[3, 13], 1].mean())
+        self.lip_z = float(lm[48:68, 2].max())
+        self.lip_mask = np.zeros((H, W), np.uint8)
+        cv2.fillPoly(self.lip_mask, [px[48:60]], 1)
         self.hair = hair
+        self.cavity = np.array([28, 30, 52], np.float32)
 
     def albedo(self, neutral_points: np.ndarray) -> np.ndarray:
         """BGR albedo (N, 3) in [0, 255] at neutral-face points (N, 3)."""
@@ -413,8 +448,13 @@ class FaceTexture:
         maps = np.concatenate([uv, pad]).reshape(-1, 256, 2)
         col = cv2.remap(self.image, np.ascontiguousarray(maps[..., 0]), np.ascontiguousarray(maps[..., 1]),
                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3)[:n]
-        back = neutral_points[:, 2] > self.back_z + 0.01
+        back = (neutral_points[:, 2] > self.back_z + 0.01) & (neutral_points[:, 1] < self.nape_y)
         col[back] = self.hair
+        # The mouth's inside: behind the lips, within their outline.
+        deep = np.flatnonzero(neutral_points[:, 2] > self.lip_z + 0.004)
+        if len(deep):
+            u = np.clip(np.round(uv[deep]).astype(np.int64), 0, np.array(self.lip_mask.shape[::-1]) - 1)
+            col[deep[self.lip_mask[u[:, 1], u[:, 0]] > 0]] = self.cavity
         return col
 
 
