@@ -16,8 +16,10 @@ class LandmarkTrackConfig:
     # this: a correct shape of a head turned 30 degrees scores up to ~0.25 on simulated sessions.
     max_residual: float = 0.25
     # ... and while its centre stays within this many face sizes of the mean face placed at the depth
-    # head centre (good to a few cm, a fifth of a face) ...
-    max_offset: float = 0.35
+    # head centre (good to a few mm) and turned as the body's head: that rotation is off by up to
+    # ~20 degrees when the head turns on its own, which moves the mean face's landmarks (8 cm in front
+    # of the head centre) by up to ~0.4 face sizes in a long-focus view ...
+    max_offset: float = 0.5
     # ... at a size within this factor of that face's: a shape that drifted off the head is lost.
     max_scale: float = 1.4
     # Grey-level standard deviation the landmarks' region must show: a blank wall has ~2, a face > 15.
