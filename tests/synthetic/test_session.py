@@ -174,6 +174,27 @@ def test_shipped_landmark_detector_finds_the_simulated_face(session):
     assert np.median(errs) < 0.10, errs
 
 
+def test_capture_landmark_tracker_follows_the_simulated_face_within_5_percent(session):
+    """Capture's tracker through the whole face video, given a hint as far off as the depth-placed
+    mean face is when the body's head rotation is 20 degrees wrong (0.4 face sizes): no frame lost,
+    mean error <= 5 % inter-ocular (it drifted to 8.7 % when each frame started from the last
+    shape, and dropped the face for the hint box at 0.35 face sizes)."""
+    from hcap.capture.config import LandmarkTrackConfig
+    from hcap.capture.landmarks import head_guided_tracker
+    from hcap.face.landmarks import LandmarkDetector
+
+    out, _, truth, _ = session
+    tracker = head_guided_tracker(LandmarkDetector("default"), LandmarkTrackConfig())
+    errs = []
+    for f, img in enumerate(_frames(out / "face.avi")):
+        gt = truth["landmarks_2d"][f]
+        size = np.ptp(gt, axis=0).max()
+        r = tracker.update(img, hint=gt + np.array([0.3, -0.25]) * size, frame=f)
+        assert not r.lost, (f, r.reason)
+        errs.append(np.linalg.norm(r.points - gt, axis=1).mean() / np.linalg.norm(gt[36] - gt[45]))
+    assert np.mean(errs) <= 0.05, np.round(errs, 3)
+
+
 def test_the_face_camera_frames_the_face_as_a_long_focus_rig_does(session):
     """The face 250-400 px wide in the 640x480 view, wholly inside it, and moving within it as the head moves."""
     _, _, truth, _ = session
