@@ -349,6 +349,13 @@ def _value_noise(shape: tuple[int, int], scale: float, rng: np.random.Generator)
     return cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC).clip(0, 1)
 
 
+# The brows' 6 mm band is painted this far below their landmarks: iBUG annotators put the brow points
+# along the brow's upper part, and the shipped detector read the band centred on them ~2 % of the
+# inter-ocular distance high (demo face video, true-landmark boxes: brows 4.7 -> 3.8 %, all 4.7 -> 4.5 %;
+# 2.5 mm: 3.7 % and 4.6 %, the eyes worse).
+BROW_DROP_MM = 1.5
+
+
 class FaceTexture:
     """A procedural albedo for the face model, painted in its neutral frontal (x, y) coordinates.
 
@@ -360,8 +367,8 @@ class FaceTexture:
     cavity), hair above the forehead and on the back of the head down to the ears, faint skin noise.
     Each change was measured by the shipped landmark detector on the demo's face video (boxes from
     the true landmarks, inter-ocular NME): the earlier texture (camouflage-strength skin blotches,
-    a small grey iris, hair on the neck, a skin-coloured mouth inside) 5.8 %, this one 4.7 %; eyes
-    in blinks 20 % -> 5.4 %.
+    a small grey iris, hair on the neck, a skin-coloured mouth inside) 5.8 %, this one 4.5 %; eyes
+    in blinks 20 % -> 5.2 %.
     """
 
     def __init__(self, face, w_id: np.ndarray, res_px_per_m: float = 2500.0, seed: int = 0):
@@ -404,7 +411,8 @@ class FaceTexture:
         img[hair_rows] = hair * (0.8 + 0.4 * _value_noise((int(hair_rows.sum()) or 1, W), 6, rng))[..., None][: hair_rows.sum()]
         brow = (40, 50, 70)
         for a, b in ((17, 22), (22, 27)):
-            cv2.polylines(img, [px[a:b]], False, brow, thickness=max(1, int(6 * s)), lineType=cv2.LINE_AA)
+            cv2.polylines(img, [px[a:b] + [0, int(round(BROW_DROP_MM * s))]], False, brow, thickness=max(1, int(6 * s)),
+                          lineType=cv2.LINE_AA)
         for a in (36, 42):
             eye = px[a:a + 6]
             mask = np.zeros((H, W), np.uint8)
