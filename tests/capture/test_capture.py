@@ -77,7 +77,7 @@ def test_capture_recovers_the_truth(session, captured):
 
     out, res = captured
     fig = evaluate(session, out)
-    assert fig["sync_error_frames"] < 0.5
+    assert fig["sync_error_frames"] < 0.1
     assert fig["calib_baseline_error_mm"] < 5.0
     assert fig["landmark_frames"] >= 0.5 * fig["frames"]
     # The method's claims: the face camera's head rotation beats the body's own; the depth prior beats
@@ -291,7 +291,8 @@ def test_demo_reproduces_the_method(tmp_path):
     assert saved["body_mpjpe_mm"] == summary["body_mpjpe_mm"]
     assert summary["head_rot_error_deg_merged"] < summary["head_rot_error_deg_body_only"]
     assert summary["face_z_error_mm_depth_prior"] < summary["face_z_error_mm_color_only"]
-    assert summary["sync_error_frames"] < 0.5 and summary["calib_baseline_error_mm"] < 5.0
+    assert summary["sync_error_frames"] < 0.1 and summary["calib_baseline_error_mm"] < 5.0
+    assert summary["landmark_nme"] <= 0.05        # issue 20: landmarks on the long-focus face <= 5 % inter-ocular
     assert wall < 180, f"the demo took {wall:.0f} s (limit 180 s on 2 cores)"
 
 
