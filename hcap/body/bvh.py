@@ -50,6 +50,7 @@ from pathlib import Path
 import numpy as np
 
 from hcap.errors import InputError
+from hcap.io.atomic import write_text_atomic
 from hcap.so3 import euler_to_matrix
 
 ROTATION_CHANNELS = ("Xrotation", "Yrotation", "Zrotation")
@@ -226,8 +227,6 @@ def parse_bvh(text: str, source: str = "<bvh>") -> Bvh:
     n_frames, frame_time, motion = _read_motion(reader, n_ch)
     return Bvh(names, np.asarray(parents, dtype=np.int64), np.asarray(offsets, dtype=np.float64), channels,
                end_sites, frame_time, motion.reshape(n_frames, n_ch), source)
-
-
 
 
 def _read_hierarchy(reader: _Lines):
@@ -412,6 +411,4 @@ def format_bvh(bvh: Bvh) -> str:
 
 def write_bvh(path: str | os.PathLike, bvh: Bvh) -> None:
     """Write a clip atomically."""
-    from hcap.io.atomic import write_text_atomic
-
     write_text_atomic(path, format_bvh(bvh))

@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import torch
 from torch import nn
@@ -193,7 +194,6 @@ class SilhouetteEnergy(nn.Module):
 
     def __init__(self, silhouette: np.ndarray, K: np.ndarray, weight: float = 3.0):
         super().__init__()
-        import cv2
 
         self.weight = float(weight)
         mask = np.asarray(silhouette, dtype=bool)

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from hcap.errors import InputError
+from hcap.io.arrays import read_npy
 
 
 @dataclass
@@ -60,8 +61,6 @@ def mpjpe(pred: np.ndarray, gt: np.ndarray, joint_names: list[str] | None = None
 
 def load_joints(path: str | os.PathLike) -> np.ndarray:
     """Read a joints ``.npy`` (F, J, 3) float array, with errors naming the file."""
-    from hcap.io.arrays import read_npy
-
     p = Path(path)
     a = read_npy(p, "joints (F, J, 3)")
     if a.ndim != 3 or a.shape[-1] != 3 or not np.issubdtype(a.dtype, np.floating):

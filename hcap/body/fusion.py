@@ -40,14 +40,20 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
+import torch.nn.functional as F
+import trimesh
+from skimage.measure import marching_cubes
 from torch import nn
+from tqdm import tqdm
 
-from hcap.body.depth import DepthConfig, FloorPlane
-from hcap.camera import Camera
+from hcap.body.depth import DepthConfig, FloorPlane, backproject_depth, depth_to_metres, fit_floor_plane, segment_person
+from hcap.body.lbs import axis_angle_to_matrix
+from hcap.camera import Camera, write_json
 from hcap.errors import InputError
-from hcap.io.frames import read_raw_depth
+from hcap.io.frames import IMAGE_SUFFIXES, read_raw_depth
 
 from hcap.body.tsdf import RaycastMaps, TSDFVolume, _rays_norm, integrate_tsdf, raycast_tsdf
+from hcap.io.atomic import atomic_path
 
 log = logging.getLogger(__name__)
 
@@ -137,8 +143,6 @@ def se3_exp(xi: torch.Tensor) -> torch.Tensor:
         >>> se3_exp(torch.zeros(6)).tolist()[0]
         [1.0, 0.0, 0.0, 0.0]
     """
-    from hcap.body.lbs import axis_angle_to_matrix
-
     return torch.cat([axis_angle_to_matrix(xi[:3]), xi[3:, None]], -1)
 
 
@@ -322,9 +326,6 @@ def extract_mesh(volume: TSDFVolume, keep: str = "largest"):
     Returns:
         a ``trimesh.Trimesh`` in the body frame (metres), or None when the volume holds no surface.
     """
-    import trimesh
-    from skimage.measure import marching_cubes
-
     f = np.pad(tsdf_to_field(volume), 1, constant_values=1.0)
     if not (f.min() < 0 < f.max()):
         return None
@@ -355,8 +356,6 @@ def list_depth_files(depth_dir: str | os.PathLike, pattern: str = "*") -> list[P
     Raises:
         InputError: the folder is missing or holds no matching images.
     """
-    from hcap.io.frames import IMAGE_SUFFIXES
-
     d = Path(depth_dir)
     if not d.is_dir():
         raise InputError(d, "depth folder not found")
@@ -364,8 +363,6 @@ def list_depth_files(depth_dir: str | os.PathLike, pattern: str = "*") -> list[P
     if not files:
         raise InputError(d, f"no depth images matching {pattern!r} ({', '.join(IMAGE_SUFFIXES)})")
     return files
-
-
 
 
 def _subject_mask(depth: torch.Tensor, points_c: torch.Tensor, pose: np.ndarray, volume: TSDFVolume,
@@ -399,8 +396,6 @@ def _motion(a: np.ndarray, b: np.ndarray, centre: np.ndarray) -> tuple[float, fl
 
 def _first_frame(raw: np.ndarray, camera: Camera, config: ScanConfig, source) -> tuple[np.ndarray, FloorPlane | None, np.ndarray]:
     """Frame 0: the subject's mask, the floor and the subject's camera-space points."""
-    from hcap.body.depth import backproject_depth, depth_to_metres, fit_floor_plane, segment_person
-
     dc = config.depth
     if config.subject == "person":
         seg = segment_person(raw, camera, dc, source=source)
@@ -447,10 +442,6 @@ def scan_frames(frames, camera: Camera, config: ScanConfig | None = None, progre
         TrackingLostError: tracking failed at a frame; its ``partial`` attribute is the
             :class:`ScanResult` of the frames fused before it.
     """
-    from tqdm import tqdm
-
-    from hcap.body.depth import depth_to_metres
-
     cfg = config or ScanConfig()
     frames = list(frames)
     if len(frames) < cfg.min_frames:
@@ -519,8 +510,6 @@ def _raycast_hints(depth: torch.Tensor, subject: torch.Tensor, ds: int, truncati
     """The next raycast's pixel mask (this frame's subject, downsampled by ``ds`` and dilated by
     ``dilate_px`` so newly seen parts are cast too) and start depths (3 truncations before the
     nearest reading of each block)."""
-    import torch.nn.functional as F
-
     H, W = depth.shape
     h, w = H // ds, W // ds
     m = subject[: h * ds, : w * ds].float()[None, None]
@@ -549,9 +538,6 @@ def partial_paths(out: str | os.PathLike) -> tuple[Path, Path]:
 
 def write_scan(result: ScanResult, out: str | os.PathLike, extra: dict | None = None) -> dict:
     """Write the mesh (PLY, atomically) and a JSON beside it (``X.json``: poses, volume, counts)."""
-    from hcap.camera import write_json
-    from hcap.io.atomic import atomic_path
-
     out = Path(out)
     if result.mesh is None or len(result.mesh.faces) == 0:
         raise InputError(out, "the fused volume holds no surface (nothing of the subject was seen)")

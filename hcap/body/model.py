@@ -35,6 +35,8 @@ from torch import nn
 
 from hcap.body.lbs import axis_angle_to_matrix, forward_kinematics, linear_blend_skinning, split_pose
 from hcap.errors import InputError
+from hcap.io.arrays import read_npz
+from hcap.io.atomic import save_npz_atomic
 
 BODY_FORMAT = "hcap.body"
 BODY_VERSION = 1
@@ -141,7 +143,6 @@ class SkinnedBody(nn.Module):
     def load(cls, which: str | os.PathLike = "default") -> "SkinnedBody":
         """Load ``"default"`` (the shipped MakeHuman body) or a body ``.npz`` path."""
         path = default_body_path() if str(which) == "default" else Path(which)
-        from hcap.io.arrays import read_npz
 
         arrays = validate_body_arrays(read_npz(path, "a body file"), path)
         return cls(**{k: arrays[k] for k in REQUIRED_KEYS}, source=path)
@@ -159,8 +160,6 @@ class SkinnedBody(nn.Module):
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the body file atomically."""
-        from hcap.io.atomic import save_npz_atomic
-
         save_npz_atomic(path, **self.to_arrays())
 
     # -- sizes and helpers --------------------------------------------------------------------

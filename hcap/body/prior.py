@@ -28,8 +28,14 @@ from typing import Sequence
 import numpy as np
 import torch
 from torch import nn
+from tqdm import tqdm
 
+from hcap.body.bvh import read_bvh
+from hcap.body.model import SkinnedBody
+from hcap.body.retarget import retarget_to_body
 from hcap.errors import InputError
+from hcap.io.arrays import read_npz
+from hcap.io.atomic import save_npz_atomic
 
 log = logging.getLogger(__name__)
 
@@ -235,16 +241,12 @@ class PosePrior(nn.Module):
 
 
 def read_prior_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    from hcap.io.arrays import read_npz
-
     return read_npz(path, "a pose prior", required=("mean", "precision", "joint_names", "first_joint"))
 
 
 def save_prior(path: str | os.PathLike, prior: GaussianPosePrior, joint_names: Sequence[str], first_joint: int = 1,
                **extra: np.ndarray) -> None:
     """Write a fitted prior as ``.npz`` (mean, covariance, precision, joint names, shrinkage, extras)."""
-    from hcap.io.atomic import save_npz_atomic
-
     save_npz_atomic(path, format=np.array(PRIOR_FORMAT), mean=prior.mean_, covariance=prior.covariance_,
                     precision=prior.precision_, joint_names=np.array(list(joint_names)), first_joint=np.array(first_joint),
                     shrinkage=np.array(prior.shrinkage_), num_samples=np.array(prior.num_samples_), **extra)
@@ -255,9 +257,6 @@ def clip_angles(bvh_path: str | os.PathLike, body, fps: float = 30.0, joint_map:
     """Joint-angle vectors (F, 3·(J − first_joint)) of a BVH clip retargeted onto ``body``, at ``fps``,
     and which of those dimensions the clip observes (D,): False for body joints the map leaves out or
     that never move in the clip."""
-    from hcap.body.bvh import read_bvh
-    from hcap.body.retarget import retarget_to_body
-
     bvh = read_bvh(bvh_path)
     step = max(1, int(round(bvh.fps / fps)))
     r = retarget_to_body(bvh.frames(0, None, step), body, joint_map)
@@ -284,8 +283,6 @@ def training_angles(paths: Sequence[str | os.PathLike], body, fps: float = 30.0,
     """Per clip, the joint-angle vectors (F, 3K) retargeted onto ``body`` (a SkinnedBody) at ``fps``
     and which of them the clip observes (F, 3K) bool, glitch frames (:func:`glitch_frames`) left out:
     what a prior is fitted on."""
-    from tqdm import tqdm
-
     out = []
     for p in tqdm(list(paths), desc="retarget", unit="clip", disable=None):
         X, obs = clip_angles(p, body, fps)
@@ -305,8 +302,6 @@ def fit_prior_from_bvh(paths: Sequence[str | os.PathLike], body="default", fps: 
 
     Frames with a joint turned more than ``max_angle_deg`` (:func:`glitch_frames`) are left out.
     """
-    from hcap.body.model import SkinnedBody
-
     body = SkinnedBody.load(body) if isinstance(body, (str, os.PathLike)) else body
     if not paths:
         raise InputError("BVH_PATHS", "no clips given")

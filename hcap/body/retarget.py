@@ -26,6 +26,7 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from hcap.body.bvh import Bvh
 from hcap.errors import InputError
@@ -227,7 +228,6 @@ def retarget_bvh(bvh: Bvh, rest_joints: np.ndarray, parents: np.ndarray, names: 
     R_loc = Rg_t.copy()
     for j in range(1, J):
         R_loc[:, j] = np.swapaxes(Rg_t[:, parents[j]], -1, -2) @ Rg_t[:, j]
-    import torch
 
 
     aa = matrix_to_axis_angle(torch.from_numpy(R_loc)).numpy()
@@ -261,8 +261,6 @@ def pose_to_bvh(rest_joints: np.ndarray, parents: np.ndarray, names: list[str], 
     place in all of them (as the CMU files do).  Reading it back with the identity joint map gives the
     same joint positions.
     """
-    import torch
-
 
     rest_joints = np.asarray(rest_joints, dtype=np.float64)
     q = np.asarray(q, dtype=np.float64)

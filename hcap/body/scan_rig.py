@@ -29,11 +29,17 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+import scipy.sparse as sp
 import torch
+import trimesh
+from scipy.spatial import cKDTree
 from torch import nn
 
 from hcap.body.lbs import axis_angle_to_matrix, forward_kinematics, linear_blend_skinning, skinning_transforms, split_pose
+from hcap.body.model import SkinnedBody
+from hcap.body.skinning import heat_weights, read_mesh
 from hcap.errors import InputError
+from hcap.io.atomic import save_npz_atomic
 from hcap.optim.lm import Damping, Linearization, clamped_diagonal_solve_step, lm_iteration
 
 log = logging.getLogger(__name__)
@@ -302,10 +308,6 @@ def fit_body_to_scan(scan_vertices: np.ndarray, scan_normals: np.ndarray, body=N
     Raises:
         InputError: a scan too small or not body-shaped to fit.
     """
-    from scipy.spatial import cKDTree
-
-    from hcap.body.model import SkinnedBody
-
     cfg = config or RigConfig()
     body = SkinnedBody.load("default") if body is None else body
     P = np.asarray(scan_vertices, dtype=np.float64)
@@ -366,8 +368,6 @@ def fit_body_to_scan(scan_vertices: np.ndarray, scan_normals: np.ndarray, body=N
 def _s2m_associate(energy: ScanFitEnergy, P_s: np.ndarray, V: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Scan subsample -> closest point on the model surface (the nearest of the projections onto the
     4 faces with the nearest centroids); sets the scan -> model block and returns its residuals."""
-    from scipy.spatial import cKDTree
-
     cfg = energy.cfg
     tri = V[faces]
     cent = tri.mean(1)
@@ -406,16 +406,12 @@ def transfer_weights(scan_vertices: np.ndarray, scan_faces: np.ndarray, model_ve
         >>> transfer_weights(np.array([[0.1, 0, 0]]), np.zeros((0, 3), int), mv, mw, 1, 0).tolist()
         [[1.0, 0.0]]
     """
-    from scipy.spatial import cKDTree
-
     k = min(neighbours, len(model_vertices))
     d, i = cKDTree(model_vertices).query(scan_vertices, k=k)
     d, i = d.reshape(len(scan_vertices), k), i.reshape(len(scan_vertices), k)
     w = 1.0 / np.maximum(d, 1e-4) ** 2
     W = (model_weights[i] * w[..., None]).sum(1) / w.sum(1, keepdims=True)
     if smooth_iterations and len(scan_faces):
-        import scipy.sparse as sp
-
         f = np.asarray(scan_faces)
         n = len(scan_vertices)
         rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
@@ -447,10 +443,6 @@ class RiggedScan(NamedTuple):
 def rig_scan(mesh_vertices: np.ndarray, mesh_faces: np.ndarray, body=None, config: RigConfig | None = None,
              source: str | os.PathLike = "<scan>") -> RiggedScan:
     """Fit the template to a scan mesh and build the scan's :class:`hcap.body.SkinnedBody` (module doc, step 3)."""
-    import trimesh
-
-    from hcap.body.model import SkinnedBody
-
     cfg = config or RigConfig()
     body = SkinnedBody.load("default") if body is None else body
     mesh = trimesh.Trimesh(np.asarray(mesh_vertices, np.float64), np.asarray(mesh_faces), process=False)
@@ -458,8 +450,6 @@ def rig_scan(mesh_vertices: np.ndarray, mesh_faces: np.ndarray, body=None, confi
         raise InputError(source, f"the scan has {len(mesh.faces)} faces; too few to fit a body to")
     fit = fit_body_to_scan(mesh.vertices, mesh.vertex_normals, body, cfg, source=source)
     if cfg.weights == "heat":
-        from hcap.body.skinning import heat_weights
-
         # Heat diffusion needs the bones in the scan's pose: the fitted posed joints.
         W = heat_weights(mesh.vertices, mesh.faces, fit.joints, body.parents.numpy()).astype(np.float32)
     else:
@@ -489,8 +479,6 @@ def rig_scan(mesh_vertices: np.ndarray, mesh_faces: np.ndarray, body=None, confi
 def save_rigged(path: str | os.PathLike, rigged: RiggedScan) -> None:
     """Write the body file (atomically) with the fit beside the body arrays: ``scan_pose`` (the pose
     that gives back the scan), ``scan_joints`` (J, 3, the scan's frame), ``length_scale``, ``girth_scale``."""
-    from hcap.io.atomic import save_npz_atomic
-
     arrays = rigged.body.to_arrays()
     save_npz_atomic(path, **arrays, scan_pose=rigged.fit.q.astype(np.float32),
                     scan_joints=rigged.fit.joints.astype(np.float32),
@@ -500,10 +488,7 @@ def save_rigged(path: str | os.PathLike, rigged: RiggedScan) -> None:
 def read_scan_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     """Vertices and faces of a scan mesh file (PLY/OBJ/STL/...), with clear errors
     (:func:`hcap.body.skinning.read_mesh`, the one mesh reader)."""
-    from hcap.body.skinning import read_mesh
-
     return read_mesh(path)
-
 
 
 def reshaped_body(body, length: dict[str, float] | None = None, girth: dict[str, float] | None = None):
@@ -516,8 +501,6 @@ def reshaped_body(body, length: dict[str, float] | None = None, girth: dict[str,
         >>> round(float(tall.rest_vertices[:, 1].max() - SkinnedBody.load("default").rest_vertices[:, 1].max()), 2)
         0.04
     """
-    from hcap.body.model import SkinnedBody
-
     J = body.num_joints
     ln = torch.ones(J, dtype=torch.float64)
     gi = torch.ones(J, dtype=torch.float64)

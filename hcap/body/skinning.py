@@ -32,7 +32,13 @@ import os
 from pathlib import Path
 
 import numpy as np
+import trimesh
+from scipy import sparse
+from scipy.sparse import diags
+from scipy.sparse.linalg import splu
 
+from hcap.body.model import SkinnedBody
+from hcap.camera import read_json
 from hcap.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -105,8 +111,6 @@ def cotangent_laplacian(vertices: np.ndarray, faces: np.ndarray):
 
     Negative cotangents (obtuse triangles) are clamped at zero so the diffusion stays monotone.
     """
-    from scipy import sparse
-
     V = len(vertices)
     i, j, k = faces[:, 0], faces[:, 1], faces[:, 2]
     rows, cols, vals = [], [], []
@@ -135,9 +139,6 @@ def heat_weights(vertices: np.ndarray, faces: np.ndarray, rest_joints: np.ndarra
         heat: the conductance constant ``c`` (Baran and Popović use 1).
         top_k: weights kept per vertex. min_weight: smaller weights dropped before renormalising.
     """
-    from scipy.sparse import diags
-    from scipy.sparse.linalg import splu
-
     V = np.asarray(vertices, dtype=np.float64)
     F = np.asarray(faces, dtype=np.int64)
     J = len(parents)
@@ -178,8 +179,6 @@ def read_skeleton(path: str | os.PathLike, scale: float = 1.0) -> dict:
 
     Joints are reordered so each parent comes before its children (keeping the file's order otherwise).
     """
-    from hcap.camera import read_json
-
     d = read_json(path)
     joints = d.get("joints")
     if not isinstance(joints, list) or not joints:
@@ -255,8 +254,6 @@ def skeleton_json(names, parents, rest_joints, limits_lo=None, limits_hi=None) -
 
 def read_mesh(path: str | os.PathLike, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Vertices (V, 3) and triangles (F, 3) of a mesh file (anything trimesh reads; scenes are merged)."""
-    import trimesh
-
     p = Path(path)
     if not p.is_file():
         raise InputError(p, "mesh file not found")
@@ -278,8 +275,6 @@ def import_body(mesh_path: str | os.PathLike, skeleton_path: str | os.PathLike, 
 
     Returns the body and a report dict (vertex, face and joint counts; joints outside the mesh's box).
     """
-    from hcap.body.model import SkinnedBody
-
     if not scale > 0:
         raise InputError("--scale", f"must be positive, got {scale}")
     verts, faces = read_mesh(mesh_path, scale)

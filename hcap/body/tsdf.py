@@ -11,6 +11,8 @@ import numpy as np
 import torch
 
 from hcap.camera import Camera
+from hcap.io.arrays import read_npz
+from hcap.io.atomic import save_npz_atomic
 
 log = logging.getLogger(__name__)
 
@@ -59,16 +61,12 @@ class TSDFVolume:
 
     def save(self, path: str | os.PathLike, **extra: np.ndarray) -> None:
         """Write the volume (and extra arrays such as the poses) to an .npz atomically."""
-        from hcap.io.atomic import save_npz_atomic
-
         save_npz_atomic(path, tsdf=self.tsdf.numpy(), weight=self.weight.numpy(), behind=self.behind.numpy(),
                         origin=self.origin, voxel_m=np.array(self.voxel_m), truncation_m=np.array(self.truncation_m),
                         **extra)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "TSDFVolume":
-        from hcap.io.arrays import read_npz
-
         z = read_npz(path, "a TSDF volume", required=("tsdf", "weight", "behind", "origin", "voxel_m", "truncation_m"))
         return cls(torch.from_numpy(z["tsdf"]), torch.from_numpy(z["weight"]), torch.from_numpy(z["behind"]),
                    z["origin"], float(z["voxel_m"]), float(z["truncation_m"]))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 
+import cv2
 import numpy as np
 
 
@@ -35,8 +36,6 @@ def _depth_components(depth_m, mask, jump_rel, bridge_px, bridge_jump_rel):
     exclusive; row 0 unused): the box of the label's interior pixels grown by the two steps in which
     the border pixels join, so it holds every pixel of the label; and (n + 1,) the number of each
     label's pixels inside ``mask`` (the measured ones; 0 for label 0)."""
-    import cv2
-
     depth_m = np.asarray(depth_m, np.float32)
     measured = mask
     if bridge_px > 1:
@@ -105,8 +104,6 @@ def _depth_components(depth_m, mask, jump_rel, bridge_px, bridge_jump_rel):
 
 def _same_surface(d0, d1, t0, t1) -> np.ndarray:
     """``|d1 - d0| < max(t0, t1)`` of float32 image views (OpenCV when the views are not empty)."""
-    import cv2
-
     if d0.size == 0:
         return np.zeros(d0.shape, bool)
     return cv2.absdiff(d1, d0) < cv2.max(t0, t1)
@@ -116,8 +113,6 @@ def _bridge_holes(depth_m: np.ndarray, mask: np.ndarray, k: int, jump_rel: float
     """Fill the pixels without a reading whose k x k neighbourhood holds readings of one surface only
     (max - min below ``jump_rel`` of the depth, counting every reading, also those outside ``mask``)
     and whose nearest reading is in ``mask``; they take that nearest depth."""
-    import cv2
-
     kernel = np.ones((k, k), np.uint8)
     d_all = np.asarray(depth_m, np.float32)
     big = np.float32(1e6)
@@ -175,8 +170,6 @@ def attach_fragments(labels: np.ndarray, person: int, depth_m: np.ndarray, reach
         >>> attach_fragments(lab, 1, d, 3).astype(int).tolist()
         [[1, 1, 1, 1, 1, 1, 0, 0, 1, 0, 0, 0]]
     """
-    import cv2
-
     mask = labels == person
     if reach_px < 1:
         return mask

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import math
 
+import cv2
 import numpy as np
 
 from hcap.camera import Rig
@@ -29,8 +30,6 @@ def depth_normals(points_img: np.ndarray, mask: np.ndarray, step: int = 2, smoot
         >>> (depth_normals(P, np.ones((9, 9), bool))[4, 4].astype(float).round(3) + 0.0).tolist()
         [0.0, 0.0, -1.0]
     """
-    import cv2
-
     P = np.asarray(points_img, dtype=np.float32)
     m = mask.astype(np.float32)
     if smooth > 1:
@@ -72,8 +71,6 @@ def silhouette_contour(mask: np.ndarray) -> np.ndarray:
         >>> silhouette_contour(m).tolist()
         [[1, 1], [1, 3], [3, 3], [3, 1]]
     """
-    import cv2
-
     rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
     if len(rows) == 0:
         return np.zeros((0, 2), np.int32)
@@ -103,8 +100,6 @@ def head_center(points: np.ndarray, pixels: np.ndarray, up: np.ndarray, image_si
         >>> head_center(pts, px, np.array([0.0, -1.0, 0.0]), (20, 40), depth_offset_m=0.0).round(3).tolist()
         [0.01, -0.775, 2.0]
     """
-    import cv2
-
     P = np.asarray(points, dtype=np.float64)
     heights = P @ up
     top = _percentiles(heights, (99.5,))[0] if len(P) > 200 else heights.max()

@@ -9,7 +9,9 @@ import os
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
+import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from hcap.camera import Camera
 from hcap.errors import InputError
@@ -249,7 +251,6 @@ def fit_floor_plane(points: np.ndarray, inlier_m: float = 0.04, max_tilt_deg: fl
     # Hypotheses from local triplets (a point and two of its 32 nearest neighbours): three points
     # drawn from one neighbourhood lie on one surface far more often than three drawn anywhere, so a
     # floor holding 10% of the scene is hit in ~10% of the hypotheses instead of 0.1%.
-    from scipy.spatial import cKDTree
 
     k = min(32, len(score_pts))
     seeds = rng.integers(0, len(score_pts), size=iters)
@@ -314,8 +315,6 @@ def join_previous(labels: np.ndarray, mask: np.ndarray, depth_m: np.ndarray, pre
         >>> join_previous(lab, lab == 1, d, prev, np.full((1, 12), 2.0), 1, min_pixels=1).astype(int).tolist()
         [[1, 1, 1, 1, 0, 1, 0, 1, 0, 0, 0, 0]]
     """
-    import cv2
-
     rows, cols = np.flatnonzero(previous_mask.any(axis=1)), np.flatnonzero(previous_mask.any(axis=0))
     if not len(rows):
         return mask
@@ -583,8 +582,6 @@ def _part_area(labels, measured, depth, lab, box, fxfy) -> float:
 def overlay_image(seg: PersonSegment, camera: Camera) -> np.ndarray:
     """A BGR uint8 picture of the segmentation for eyeballing: depth in grey, person in colour,
     the contour in green, the head centre as a red dot."""
-    import cv2
-
     d = seg.depth_m
     vis = np.zeros(d.shape + (3,), np.uint8)
     if np.any(d > 0):

@@ -4,7 +4,13 @@
 from __future__ import annotations
 
 import logging
+import multiprocessing
+import multiprocessing.connection
 import os
+import pickle
+import queue
+import threading
+import time
 from typing import Iterator, NamedTuple
 
 import numpy as np
@@ -14,6 +20,7 @@ from hcap.errors import InputError
 
 from hcap.body.depth.segment import (DepthConfig, FloorPlane, NoPersonError, PersonSegment, PreviousPerson,
                                      depth_to_metres, segment_person)
+from hcap.io.frames import read_raw_depth
 
 log = logging.getLogger(__name__)
 
@@ -35,8 +42,6 @@ def previous_person(file: str | os.PathLike, camera: Camera, config: DepthConfig
     Raises:
         InputError: the file cannot be read as depth, or the mask is not of its size.
     """
-    from hcap.io.frames import read_raw_depth
-
     mask = np.asarray(mask)
     if mask.size == 0:
         return None
@@ -67,10 +72,6 @@ def segment_take(files, camera: Camera, config: DepthConfig | None = None, floor
     A frame without a person comes out with ``segment`` None (a tracker skips it); any other bad
     frame raises :class:`~hcap.errors.InputError` naming its file.
     """
-    import time
-
-    from hcap.io.frames import read_raw_depth
-
     for k in range(len(files)) if frames is None else frames:
         t0 = time.perf_counter()
         try:
@@ -89,8 +90,6 @@ def _segment_take_worker(jobs, out) -> None:
     """:class:`SegmentWorker`'s process: its take from ``jobs`` (the arguments of :func:`segment_take`),
     the frames into the queue ``out``, then its error if any.  It ends with its parent, however the
     parent ends (SIGKILL too: :func:`_exit_with_parent`)."""
-    import pickle
-
     _exit_with_parent()
     try:
         for frame in segment_take(*jobs.get()):
@@ -108,10 +107,6 @@ def _exit_with_parent() -> None:
     sentinel (a pipe the parent holds open, which closes with it however it ends, SIGKILL too) and
     exits at once.  Without it a killed ``hcap capture`` left its worker (~100 MB) blocked on a full
     queue for good, and with it the multiprocessing resource tracker, whose pipe the worker holds."""
-    import multiprocessing
-    import multiprocessing.connection
-    import threading
-
     parent = multiprocessing.parent_process()
     if parent is None or getattr(parent, "sentinel", None) is None:
         return
@@ -149,8 +144,6 @@ class SegmentWorker:
     def __init__(self, files=None, camera: Camera | None = None, config: DepthConfig | None = None,
                  floor: FloorPlane | None = None, previous: PersonSegment | PreviousPerson | None = None, frames=None,
                  ahead: int = 2):
-        import multiprocessing
-
         ctx = multiprocessing.get_context("spawn")
         self._jobs = ctx.Queue(maxsize=1)
         self._queue = ctx.Queue(maxsize=max(1, int(ahead)))
@@ -180,8 +173,6 @@ class SegmentWorker:
         return self
 
     def __next__(self) -> TakeFrame:
-        import queue
-
         if not self._submitted:
             raise RuntimeError("SegmentWorker: submit() a take before reading its frames")
         if self._left <= 0 or getattr(self, "_process", None) is None:

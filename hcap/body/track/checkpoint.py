@@ -9,6 +9,8 @@ import dataclasses
 import hashlib
 import json
 import logging
+import os
+from pathlib import Path
 
 import numpy as np
 
@@ -46,8 +48,6 @@ def take_fingerprint(files, camera: Camera, config: TrackConfig, body_name: str,
 
 def _asset_path(name: str):
     """The file behind a body or prior argument (None: none, or it cannot be read: loading it says so)."""
-    from pathlib import Path
-
     if name == "none":
         return None
     if name == "default":   # (the shipped assets are in the code's version)
@@ -160,8 +160,6 @@ _HASHES: dict = {}
 def _cached_hash(path) -> str:
     """A frame's content hash, computed once while its size and modification time stay the same (a
     checkpoint every few frames hashes only the new ones)."""
-    import os
-
     st = os.stat(path)
     key = (os.fspath(path), st.st_size, st.st_mtime_ns, st.st_ino)
     if key not in _HASHES:

@@ -11,6 +11,7 @@ from dataclasses import replace
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from hcap.body.depth import PersonSegment
 from hcap.body.depth.components import _median
@@ -316,8 +317,6 @@ class FrameEnergy:
     def frame_data(self, seg: PersonSegment, rng: np.random.Generator | None = None) -> "FrameData":
         """What every iteration of a frame's fit reads: sampled points, a KD-tree of all points, the
         silhouette term.  The points are drawn with ``rng``, by default the tracker's own generator."""
-        from scipy.spatial import cKDTree
-
         cfg = self.config
         pts_np = self._sample_points(seg, rng).astype(np.float32)
         all_pts = seg.points.astype(np.float32)
@@ -327,8 +326,6 @@ class FrameEnergy:
     def _matches(self, q: torch.Tensor, frame: "FrameData", gate: float, tangent_weight: float | None = None):
         """Correspondences at pose ``q`` (D,): (d2m, m2d, silhouette vertex subset, its linearisation);
         the data->model pairs carry ``tangent_weight`` (default: the config's ``data_tangent_weight``)."""
-        from scipy.spatial import cKDTree
-
         cfg = self.config
         seg = frame.seg
         vidx = self._vidx

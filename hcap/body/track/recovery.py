@@ -10,6 +10,7 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from hcap.body.depth import PersonSegment
 from hcap.body.energies import CM_PER_M, PosePriorEnergy
@@ -143,8 +144,6 @@ class LimbRecovery:
     def unexplained_points(self, frame: FrameData, q: np.ndarray) -> np.ndarray:
         """(N,) bool: which of the frame's sampled depth points lie farther than ``reseed_distance_m``
         from the model's mesh posed at ``q`` (D,) — a lost limb leaves its points unexplained."""
-        from scipy.spatial import cKDTree
-
         with torch.no_grad():   # the whole mesh: the subset's ~4 cm spacing would blur the 8 cm test
             v = self.posed_subset(torch.from_numpy(np.asarray(q, np.float32)), self._design_all).numpy()
         # An unbalanced tree builds in half the time and the bound prunes the search (same answer).
@@ -207,8 +206,6 @@ class LimbRecovery:
         it); the silhouette's distance transform at the projected limb vertices; the joint limits.
         Robust costs and normalisations follow the energy's terms (means of squared cm).
         """
-        from scipy.spatial import cKDTree
-
         cfg, w = self.config, self.config.weights
         qt = torch.from_numpy(np.asarray(q, np.float32))
         angles = limb.angles if angles is None else angles

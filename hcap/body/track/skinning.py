@@ -5,6 +5,7 @@ vertices' derivatives by the product rule over the kinematic tree (tested agains
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import torch
@@ -96,8 +97,6 @@ def _is_plain(q: torch.Tensor) -> bool:
 def sparse_design(skin_weights: torch.Tensor, rest_vertices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`skinning_design_matrix` (V, 4J) dense and as a sparse CSR tensor (what
     :meth:`SkinningJacobian.posed` takes for other vertices than its subset)."""
-    import warnings
-
     dense = skinning_design_matrix(skin_weights, rest_vertices)
     with warnings.catch_warnings():   # "sparse CSR support is in beta": only its product with a dense matrix is used
         warnings.simplefilter("ignore", UserWarning)
