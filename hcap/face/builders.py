@@ -28,6 +28,7 @@ import torch
 from hcap.errors import InputError
 from hcap.face.model import N_LANDMARKS, BilinearFaceModel
 from hcap.face.tucker import hosvd
+from hcap.io.arrays import read_npz
 
 log = logging.getLogger(__name__)
 
@@ -275,8 +276,6 @@ def read_ict(path: str | os.PathLike) -> LinearFaceModel:
     """ICT-FaceKit from its compact npz or from its original folder (``FaceXModel/*.obj`` + ``vertex_indices.json``)."""
     p = Path(path)
     if p.is_file():
-        from hcap.io.arrays import read_npz
-
         d = read_npz(p, "an ICT-FaceKit npz", required=("neutral", "id_deltas", "expr_deltas", "expr_names",
                                                           "triangles", "landmarks_multipie68"))
         try:

@@ -20,10 +20,13 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
+import logging
 import os
 import threading
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 # Haar parameters.  scale_factor 1.1 and min_neighbors 5 are OpenCV's documented defaults for the
@@ -177,8 +180,6 @@ def _cascade(name: str):
 
 
 def _load_cascade(name: str):
-    import cv2
-
     path = Path(cv2.data.haarcascades) / name
     clf = cv2.CascadeClassifier(os.fspath(path))
     if clf.empty():  # pragma: no cover - the cascade ships inside opencv-python
@@ -222,8 +223,6 @@ class HaarFaceDetector:
 
     def detect_scored(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Boxes (K, 4) largest first and their scores (K,): the number of neighbouring raw detections merged."""
-        import cv2
-
         if gray.ndim != 2 or gray.dtype != np.uint8:
             raise ValueError(f"expected a (H, W) uint8 image, got {gray.shape} {gray.dtype}")
         # Histogram equalisation as in OpenCV's face-detection sample: the cascade was trained on
@@ -243,8 +242,6 @@ class HaarFaceDetector:
 
 def dlib_available() -> bool:
     """Whether dlib (the ``dlib-bin`` wheel) can be imported."""
-    import importlib.util
-
     return importlib.util.find_spec("dlib") is not None
 
 
@@ -260,7 +257,7 @@ class DlibHogFaceDetector:
     def __init__(self, conv: BoxConvention | None = None, retry_upsample: bool = True,
                  max_upsample_pixels: int = 4 * 1280 * 720, min_size: float | None = None,
                  retry_below_px: float = RETRY_BELOW_PX):
-        import dlib  # noqa: F401  - fail early when dlib is missing
+        import dlib  # noqa: F401  - optional at run time (Haar fallback, dlib_available); fail early when missing
 
         self.conv = conv or HOG_CONVENTION
         self.retry_upsample = retry_upsample
@@ -302,7 +299,7 @@ class DlibHogFaceDetector:
 
 def _hog():
     if not hasattr(_local, "hog"):
-        import dlib
+        import dlib  # optional at run time: without it the landmark model falls back to Haar
 
         _local.hog = dlib.get_frontal_face_detector()
     return _local.hog
@@ -338,8 +335,6 @@ def make_face_detector(conv: BoxConvention, fallback: BoxConvention | None = Non
     A ``dlib-hog`` convention without dlib installed runs the fallback alone (boxes converted to
     the primary convention; less accurate: a warning says so); without a fallback that is an error.
     """
-    import logging
-
     if conv.kind == "opencv-haar":
         primary = HaarFaceDetector(conv)
     elif conv.kind == "dlib-hog":

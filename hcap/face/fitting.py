@@ -39,11 +39,14 @@ Example:
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable, Sequence
 
+import cv2
 import numpy as np
 import torch
 from torch import Tensor, nn
@@ -52,6 +55,7 @@ from hcap.camera import Camera
 from hcap.errors import InputError
 from hcap.face.expressions import BlendshapeBasis, BlendshapeSolver, ExpressionConfig, fit_blendshapes, observable_channels
 from hcap.face.model import N_LANDMARKS, BilinearFaceModel
+from hcap.io.arrays import read_npy
 from hcap.optim.lm import Linearization, levenberg_marquardt
 from hcap.so3 import rodrigues, rodrigues_fast, rotation_to_axis_angle
 
@@ -495,9 +499,6 @@ def _result(model: BilinearFaceModel, energy: FaceFitEnergy, w_id: Tensor, s: _F
 def read_landmarks(path) -> np.ndarray:
     """68 landmarks (68, 2), 0-based pixels, from a 300-W ``.pts`` (1-based, converted), ``.npy`` or ``.json``
     (a list of 68 [x, y] or ``{"landmarks": [...]}``, 0-based)."""
-    import json
-    from pathlib import Path
-
     p = Path(path)
     if not p.is_file():
         raise InputError(p, "landmark file not found")
@@ -508,8 +509,6 @@ def read_landmarks(path) -> np.ndarray:
             body = text[text.index("{") + 1: text.index("}")] if "{" in text else text
             pts = np.array([[float(v) for v in line.split()] for line in body.splitlines() if line.strip()]) - 1.0
         elif suffix == ".npy":
-            from hcap.io.arrays import read_npy
-
             pts = read_npy(p, "68 landmarks (68, 2)")
         elif suffix == ".json":
             d = json.loads(p.read_text())
@@ -530,9 +529,6 @@ def crop_camera(image_path, focal_factor: float = 3.0) -> Camera:
     300-W crops are 2.2x the face, so f = 3x the crop side (a 19° field of view, a ~105 mm-equivalent
     portrait lens) puts an adult face at about 1 m: a plausible long-focus view.
     """
-    import cv2
-    from pathlib import Path
-
     p = Path(image_path)
     img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED) if p.is_file() else None
     if img is None:

@@ -24,10 +24,13 @@ import os
 from pathlib import Path
 from typing import Sequence
 
+import cv2
 import numpy as np
+import onnx
+import onnxruntime as ort
 
 from hcap.errors import InputError
-from hcap.face.face_detect import BoxConvention, box_from_landmarks, make_face_detector
+from hcap.face.face_detect import BoxConvention, box_from_landmarks, dlib_available, make_face_detector
 
 log = logging.getLogger(__name__)
 
@@ -104,8 +107,6 @@ def to_gray_u8(image, source: str = "image") -> np.ndarray:
     Arrays may be (H, W), (H, W, 1), (H, W, 3) BGR or (H, W, 4) BGRA (OpenCV order), uint8,
     uint16 (scaled by 1/257), or float in [0, 1].  Anything else is an :class:`InputError`.
     """
-    import cv2
-
     if isinstance(image, (str, os.PathLike)):
         path = Path(image)
         if not path.is_file():
@@ -173,8 +174,6 @@ class Faces:
 
 def read_model_metadata(path: str | os.PathLike) -> dict:
     """The ``hcap_lbf`` metadata of an exported cascade (mean shape, box convention, figures)."""
-    import onnx
-
     p = Path(path)
     try:
         m = onnx.load(os.fspath(p), load_external_data=False)
@@ -229,8 +228,6 @@ class LandmarkDetector:
 
     def __init__(self, model: str | os.PathLike = "default", threads: int = 1, detector=None, flip_average: bool = False,
                  small_face_px: float = SMALL_FIT_PX, haar_fallback: bool = False):
-        import onnxruntime as ort
-
         path = DEFAULT_MODEL if str(model) == "default" else Path(model)
         if not Path(path).is_file():
             raise InputError(path, "landmark model not found" + (
@@ -259,7 +256,6 @@ class LandmarkDetector:
         # The Haar fallback runs only when asked (or when dlib is missing): it boxes textures of
         # object scenes as faces (2 of the 3 Kinect object frames in shared; HOG with its
         # upsampling pass finds none), and HOG's upsampling pass finds the small faces it used to.
-        from hcap.face.face_detect import dlib_available
 
         fb = self.fallback_convention if (haar_fallback or not dlib_available()) else None
         self.detector = detector if detector is not None else make_face_detector(self.convention, fb)
@@ -350,8 +346,6 @@ class LandmarkDetector:
         points read the same pixel, and an upscaled crop gives them interpolated values instead.
         Pixel centres map as ``p' = (p - origin + 0.5) s - 0.5``.
         """
-        import cv2
-
         x, y, w, h = (float(v) for v in box)
         hh, ww = gray.shape
         x0, y0 = max(0, int(np.floor(x - w))), max(0, int(np.floor(y - h)))
@@ -440,15 +434,12 @@ def shape_residual(points: np.ndarray, mean_shape: np.ndarray) -> np.ndarray:
 
 def pad_stack(grays: Sequence[np.ndarray]) -> np.ndarray:
     """Stack (H_i, W_i) uint8 images into (N, H, W), padding right/bottom by edge replication."""
-    import cv2
-
     h = max(g.shape[0] for g in grays)
     w = max(g.shape[1] for g in grays)
     out = np.empty((len(grays), h, w), np.uint8)
     for k, g in enumerate(grays):
         out[k] = g if g.shape == (h, w) else cv2.copyMakeBorder(g, 0, h - g.shape[0], 0, w - g.shape[1], cv2.BORDER_REPLICATE)
     return out
-
 
 
 # --------------------------------------------------------------------------- the output format

@@ -31,6 +31,8 @@ import torch
 from torch import Tensor, nn
 
 from hcap.errors import InputError
+from hcap.io import save_npz_atomic
+from hcap.io.arrays import read_npz
 
 log = logging.getLogger(__name__)
 
@@ -166,8 +168,6 @@ class BilinearFaceModel(nn.Module):
 
     def save(self, path: str | os.PathLike) -> None:
         """Save as npz (no pickle); reload with :meth:`load`."""
-        from hcap.io import save_npz_atomic
-
         arrays = {
             "format": np.array(MODEL_FORMAT), "version": np.array(FORMAT_VERSION), "name": np.array(self.name),
             "core": self.core.numpy(), "id_mean": self.id_mean.numpy(), "id_cov": self.id_cov.numpy(),
@@ -198,8 +198,6 @@ class BilinearFaceModel(nn.Module):
 
     @classmethod
     def load_npz(cls, path: str | os.PathLike) -> "BilinearFaceModel":
-        from hcap.io.arrays import read_npz
-
         p = Path(path)
         tensors = ("core", "id_mean", "id_cov", "exp_mean", "exp_cov", "triangles", "landmark_ids")
         d = read_npz(p, "an hcap face model", required=("format", "version") + tensors)

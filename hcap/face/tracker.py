@@ -20,7 +20,7 @@ from torch import Tensor
 
 from hcap.camera import Camera
 from hcap.errors import InputError
-from hcap.face.expressions import BlendshapeBasis, BlendshapeSolver, huber_weights
+from hcap.face.expressions import BlendshapeBasis, BlendshapeSolver, ExpressionEnergy, huber_weights
 from hcap.face.fitting import (FaceFit, FaceFitEnergy, FitConfig, _check_prior, _FrameState, _prepare, _result,
                                _retract_pose, _solved_channels, autograd_linearization, fit_frames, initial_translation,
                                project, solve_expression, solve_pose)
@@ -262,7 +262,6 @@ class HeldIdentityProblem:
                        blendshapes=bs, rmse_px=rmse, landmarks_3d=out[3 + n:].reshape(N_LANDMARKS, 3), source=source)
 
 
-
 class FaceTracker:
     """Tracks a face through a sequence: identity from a few keyframes, then held; each frame warm-starts.
 
@@ -376,8 +375,6 @@ class FaceTracker:
     def _track_frame_blendshapes_autograd(self, lm: Tensor, tg: Tensor | None, source: str) -> FaceFit:
         """The blendshape tracker with autograd Jacobians: the reference of :meth:`_track_frame_analytic`
         (same rounds: Huber weights at the current point, the (R, T) block by LM, one box-QP step of b)."""
-        from hcap.face.expressions import ExpressionEnergy
-
         cfg, e, solver = self.config, self._energy, self._blendshapes
         basis = solver.basis
         energy_b = ExpressionEnergy(basis, e.K, cfg.expression, e.rw)

@@ -34,10 +34,12 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import cv2
 import numpy as np
 
 from hcap.errors import InputError
 from hcap.face.face_detect import BoxConvention, box_from_landmarks, box_relative_to_landmarks
+from hcap.face.landmarks import MIN_BOX_PX, to_gray_u8
 
 
 @dataclasses.dataclass
@@ -224,8 +226,6 @@ class LandmarkTracker:
 
     def check(self, pts: np.ndarray | None, gray: np.ndarray, hint_pts: np.ndarray | None = None) -> tuple[str, float]:
         """(reason, residual): ``""`` when ``pts`` is a face worth keeping, else why not."""
-        from hcap.face.landmarks import MIN_BOX_PX
-
         if pts is None or not np.all(np.isfinite(pts)):
             return "no face found", float("nan")
         res = float(self.detector.shape_residual(np.asarray(pts)[None])[0])
@@ -270,8 +270,6 @@ class LandmarkTracker:
         crop = gray[y0:y1, x0:x1]
         scale = min(1.0, self.roi_face_px / max(float(roi[2]), 1.0)) if self.roi_face_px > 0 else 1.0
         if scale < 1.0:
-            import cv2
-
             crop = cv2.resize(crop, (max(24, round(crop.shape[1] * scale)), max(24, round(crop.shape[0] * scale))),
                               interpolation=cv2.INTER_AREA)
             scale = crop.shape[1] / (x1 - x0)
@@ -303,8 +301,6 @@ class LandmarkTracker:
         ``frame % redetect_every == 0`` (capture's schedule), without it every ``redetect_every``
         frames since the last detection.
         """
-        from hcap.face.landmarks import to_gray_u8
-
         gray = to_gray_u8(image)
         hint_pts, hint_box = self._hint(hint)
         if frame is not None:
