@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from hcap.errors import InputError
@@ -109,7 +110,6 @@ class Camera:
         px = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
         if self.dist.size == 0 or not np.any(self.dist):
             return px.copy()
-        import cv2
 
         out = cv2.undistortPoints(px.reshape(-1, 1, 2), self.K, self.dist, P=self.K)
         return out.reshape(-1, 2)

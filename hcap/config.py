@@ -13,8 +13,14 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import inspect
+import io
+import math
 import os
+import tokenize
 import tomllib
+import types
+import typing
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -78,10 +84,6 @@ _TYPE_NAMES = {bool: "true or false", int: "a whole number", float: "a number", 
 
 def _check_type(value: Any, hint: Any) -> str | None:
     """Why ``value`` (from TOML) is not of type ``hint`` (None: it is, or the hint is not checked)."""
-    import math
-    import types
-    import typing
-
     origin = typing.get_origin(hint)
     if origin in (typing.Union, types.UnionType):
         args = typing.get_args(hint)
@@ -114,8 +116,6 @@ def _short(value: Any, limit: int = 40) -> str:
 
 
 def _build(cls: type[T], data: dict[str, Any], source: str, prefix: str = "") -> T:
-    import typing
-
     fields = {f.name: f for f in dataclasses.fields(cls)}
     try:
         hints = typing.get_type_hints(cls)
@@ -157,10 +157,6 @@ def to_dict(cfg: Any) -> dict[str, Any]:
 def _field_comments(cls: type) -> dict[str, list[str]]:
     """Each field's comment in the class's source: the ``#`` lines just above it, else its trailing
     comment."""
-    import inspect
-    import io
-    import tokenize
-
     src = inspect.getsource(cls)
     lines = src.splitlines()
     out: dict[str, list[str]] = {}

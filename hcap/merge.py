@@ -35,6 +35,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation, Slerp
+
+from hcap.body.lbs import axis_angle_to_matrix, forward_kinematics, matrix_to_axis_angle, pose_in_camera, split_pose
 
 log = logging.getLogger(__name__)
 
@@ -44,8 +47,6 @@ FACE_TO_HEAD = np.diag([1.0, -1.0, -1.0])
 
 def _as_matrices(rot: np.ndarray, name: str) -> np.ndarray:
     """(F, 3) axis-angle or (F, 3, 3) matrices -> (F, 3, 3) float64."""
-    from hcap.body.lbs import axis_angle_to_matrix
-
     r = np.asarray(rot, dtype=np.float64)
     if r.ndim == 2 and r.shape[1] == 3:
         return axis_angle_to_matrix(torch.from_numpy(r)).numpy()
@@ -76,8 +77,6 @@ def head_global_from_face(face_rotation: np.ndarray, depth_from_color: np.ndarra
 
 def global_rotations(body, q: np.ndarray) -> np.ndarray:
     """Global joint rotations (F, J, 3, 3) of pose vectors ``q`` (F, 3 + 3J) of ``body``."""
-    from hcap.body.lbs import axis_angle_to_matrix, forward_kinematics, split_pose
-
     qt = torch.as_tensor(np.asarray(q, dtype=np.float64))
     t, aa = split_pose(qt, body.num_joints)
     with torch.no_grad():
@@ -113,8 +112,6 @@ def merge_head_rotation(body, q: np.ndarray, face_rotation: np.ndarray, depth_fr
         :class:`MergeResult`.  Only the head's local rotation changes (and with it the global
         rotations of any joints below the head); no translation is touched.
     """
-    from hcap.body.lbs import matrix_to_axis_angle
-
     q = np.asarray(q, dtype=np.float64)
     F = len(q)
     if q.ndim != 2 or q.shape[1] != body.pose_dim:
@@ -188,8 +185,6 @@ def fill_rotations(rotations: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray
         >>> out[1].round(6).tolist(), filled.tolist()
         ([0.0, 0.0, 0.5], [False, True, False])
     """
-    from scipy.spatial.transform import Rotation, Slerp
-
     r = np.asarray(rotations, dtype=np.float64)
     as_aa = r.ndim == 2
     R = Rotation.from_rotvec(r) if as_aa else Rotation.from_matrix(r)
@@ -254,8 +249,6 @@ def world_from_camera(up: np.ndarray, height_hint_m: float | None = None, floor=
 
 def world_poses(body, q_camera: np.ndarray, world_from_cam: np.ndarray) -> np.ndarray:
     """Poses (F, D) re-expressed from depth-camera space in the world frame (only the root changes)."""
-    from hcap.body.lbs import pose_in_camera
-
     return pose_in_camera(q_camera, body.rest_joints[0].double().numpy(), world_from_cam)
 
 
@@ -265,10 +258,6 @@ def face_in_head(body, q: np.ndarray, face_rotation: np.ndarray, face_translatio
     :data:`FACE_TO_HEAD`, at the median over the ``valid`` frames of where the fitted face (colour
     camera, axis-angle ``face_rotation`` (F, 3) and ``face_translation`` (F, 3)) sits in the head of
     the body poses ``q`` (F, D) (depth-camera space)."""
-    from scipy.spatial.transform import Rotation
-
-    from hcap.body.lbs import axis_angle_to_matrix, forward_kinematics, split_pose
-
     with torch.no_grad():
         tq, aa = split_pose(torch.from_numpy(q), body.num_joints)
         Gh = forward_kinematics(axis_angle_to_matrix(aa), body.rest_joints.double(), body.parents,

@@ -36,12 +36,15 @@ Relative paths are relative to the folder of ``session.toml``.  Any path can be 
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from hcap.config import read_toml
 from hcap.errors import InputError
+from hcap.io.frames import IMAGE_SUFFIXES
 
 SESSION_FORMAT = "hcap.session"
 SESSION_VERSION = 1
@@ -104,8 +107,6 @@ class Session:
 
 def _paths(value: Any, root: Path, source: Path, key: str) -> list[Path]:
     """A folder of images, one file, or a list of files -> sorted list of paths."""
-    from hcap.io.frames import IMAGE_SUFFIXES
-
     if isinstance(value, str) and value.strip():
         p = (root / value).resolve()
         if p.is_dir():
@@ -139,8 +140,6 @@ def load_session(path: str | os.PathLike, **overrides: Any) -> Session:
     Raises:
         InputError: a missing or malformed file, an unknown key, or a missing recording.
     """
-    from hcap.config import read_toml
-
     p = Path(path)
     toml = p / "session.toml" if p.is_dir() else p
     if not toml.is_file():
@@ -227,8 +226,6 @@ def _short(v: Any, limit: int = 40) -> str:
 def _value(table: dict, key: str, name: str, source: Path, kind: type, default: Any, positive: bool = False) -> Any:
     """``table[key]`` checked to be of ``kind`` (str, int or float: an int is taken as a float;
     ``positive``: > 0, and a float must be finite), else ``default``; InputError naming the key."""
-    import math
-
     if key not in table:
         return default
     v = table[key]

@@ -25,6 +25,7 @@ import math
 
 import numpy as np
 import torch
+import torch.autograd.forward_ad as fwAD
 from scipy.spatial.transform import Rotation
 from torch import Tensor
 
@@ -170,8 +171,6 @@ def rotation_derivatives(axis_angles: torch.Tensor) -> torch.Tensor:
         >>> d[0, :, :, 2].tolist()
         [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
     """
-    import torch.autograd.forward_ad as fwAD
-
     J = axis_angles.shape[0]
     x = axis_angles.detach()[None].expand(3, J, 3).contiguous()
     tangent = torch.eye(3, dtype=x.dtype)[:, None, :].expand(3, J, 3).contiguous()

@@ -36,6 +36,8 @@ from typing import Any
 
 import numpy as np
 
+import hcap
+
 _CHUNK = 1 << 20
 
 
@@ -67,8 +69,6 @@ def code_version(exclude: tuple[str, ...] = ()) -> str:
     """hcap's version and a hash of its Python sources and shipped assets (models, priors): a checkpoint
     from other code or other default models is not resumed.  ``exclude``: top-level subpackages of
     hcap left out (code that cannot change the outputs in question)."""
-    import hcap
-
     root = Path(hcap.__file__).parent
     h = hashlib.blake2b(digest_size=8)
     for p in sorted([*root.rglob("*.py"), *(q for q in (root / "assets").rglob("*") if q.is_file())]):

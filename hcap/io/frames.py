@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
+import cv2
 import numpy as np
 
 from hcap.errors import InputError
@@ -125,8 +126,6 @@ class VideoFile(FrameSource):
     """A video decoded by OpenCV (BGR uint8 frames)."""
 
     def __init__(self, path: str | os.PathLike, fps: float | None = None, timestamps: np.ndarray | None = None, gray: bool = False):
-        import cv2
-
         self.path = Path(path)
         if not self.path.is_file():
             raise InputError(self.path, "video file not found")
@@ -146,8 +145,6 @@ class VideoFile(FrameSource):
         return self._count
 
     def __iter__(self) -> Iterator[Frame]:
-        import cv2
-
         cap = cv2.VideoCapture(str(self.path))
         i = 0
         try:
@@ -181,8 +178,6 @@ class ImageFolder(FrameSource):
         timestamps: np.ndarray | None = None,
         flags: int | None = None,
     ):
-        import cv2
-
         if isinstance(path, (list, tuple)):
             self.files = [Path(p) for p in path]
             self.path = self.files[0].parent if self.files else Path(".")
@@ -202,8 +197,6 @@ class ImageFolder(FrameSource):
         return len(self.files)
 
     def read(self, index: int) -> np.ndarray:
-        import cv2
-
         f = self.files[index]
         img = cv2.imread(str(f), self.flags)
         if img is None:
@@ -221,8 +214,6 @@ def read_raw_depth(path: str | os.PathLike, index: int | None = None) -> np.ndar
     Raises InputError naming the file (and the frame ``index``, if given) when it cannot be decoded
     or has several channels (a colour image among the depth files).
     """
-    import cv2
-
     what = "depth image" if index is None else f"depth frame {index}"
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
@@ -242,8 +233,6 @@ class DepthFolder(ImageFolder):
     """
 
     def __init__(self, path, scale_m: float = 0.001, fps: float | None = None, timestamps=None):
-        import cv2
-
         super().__init__(path, fps=fps, timestamps=timestamps, flags=cv2.IMREAD_UNCHANGED)
         if not scale_m > 0:
             raise InputError(str(self.path), f"depth scale must be positive, got {scale_m}")
@@ -273,8 +262,6 @@ def open_frames(path: str | os.PathLike, fps: float | None = None, timestamps: s
         timestamps: optional CSV of per-frame times in seconds (see :func:`read_timestamps_csv`).
         gray: deliver single-channel frames.
     """
-    import cv2
-
     p = Path(path)
     ts = read_timestamps_csv(timestamps) if timestamps else None
     with _naming_timestamps(timestamps):

@@ -34,6 +34,7 @@ from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 
 from hcap.errors import InputError
+from hcap.io.run_dir import MANIFEST_NAME, RunLock
 
 PathLike = str | os.PathLike
 
@@ -204,8 +205,6 @@ class OutputGuard:
 
 def _only_manifest(path: Path) -> bool:
     """A kept state folder with no progress in it: empty, or only its manifest."""
-    from hcap.io.run_dir import MANIFEST_NAME
-
     return path.is_dir() and set(os.listdir(path)) <= {MANIFEST_NAME}
 
 
@@ -225,8 +224,6 @@ def writing_outputs(files: Mapping[str, PathLike | None] | None = None,
         >>> sorted(p.name for p in out.iterdir())
         ['joints.npy']
     """
-    from hcap.io.run_dir import RunLock
-
     check_outputs(files, dirs)
     paths = [Path(p) for g in (files or {}, dirs or {}) for p in g.values() if p is not None]
     run_lock = None

@@ -35,6 +35,8 @@ from pathlib import Path
 from typing import Any
 
 from hcap.errors import InputError
+from hcap.io.atomic import write_text_atomic
+from hcap.io.fingerprint import fingerprint_mismatch
 
 log = logging.getLogger("hcap.io.run_dir")
 
@@ -147,8 +149,6 @@ class StateDir:
         mismatch, a damaged manifest) the folder is emptied (with a warning saying why when there was
         something to resume) and the new manifest is written.
         """
-        from hcap.io.fingerprint import fingerprint_mismatch
-
         compare = compare or fingerprint_mismatch
         why = None
         if resume and self.path.is_dir():
@@ -169,8 +169,6 @@ class StateDir:
         return False
 
     def write_manifest(self, fingerprint: dict[str, Any]) -> None:
-        from hcap.io.atomic import write_text_atomic
-
         self.path.mkdir(parents=True, exist_ok=True)
         write_text_atomic(self.manifest_path, json.dumps({"format": MANIFEST_FORMAT, "version": 1,
                                                           "fingerprint": fingerprint}, sort_keys=True) + "\n")

@@ -16,6 +16,8 @@ from hcap.io import save_npz_atomic
 from hcap.io.atomic import write_text_atomic
 from hcap.io.video import AtomicVideoWriter
 from hcap.outputs import face_morphs, write_capture_bvh, write_expressions_csv, write_glb, write_report
+from hcap.outputs.render import shade_mesh
+from hcap.outputs.report import OVERLAY_LABELS
 
 
 def write_frames_csv(path: Path, times, face_frame, face_lost, body_lost, lm_lost) -> None:
@@ -47,8 +49,6 @@ def write_overlays(out: Path, body, face_model, params: dict, face_src, depth_sr
     """``face_overlay.webm`` (the fitted face model shaded over the face video, landmarks green) and
     ``depth_overlay.webm`` (the body model shaded over the depth, the head centre red); VP8 WebM,
     which browsers play.  Returns (label -> file name, label -> middle-frame still)."""
-    from hcap.outputs.render import shade_mesh
-
     F = len(params["times_s"])
     stills = {}
     faces = FaceFrames(face_src)  # a reader from the start
@@ -93,7 +93,6 @@ def write_overlays(out: Path, body, face_model, params: dict, face_src, depth_sr
         if k == F // 2:
             stills["body model on depth (middle frame)"] = img.copy()
     vid_d.close()
-    from hcap.outputs.report import OVERLAY_LABELS
 
     return {OVERLAY_LABELS[n]: n for n in ("face_overlay.webm", "depth_overlay.webm")}, stills
 

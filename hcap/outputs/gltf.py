@@ -27,8 +27,10 @@ from __future__ import annotations
 import os
 
 import numpy as np
+import pygltflib as g
 
-from hcap.outputs.avatar import Avatar, FaceMorphs, build_avatar
+from hcap.io.atomic import atomic_path
+from hcap.outputs.avatar import Avatar, FaceMorphs, build_avatar, vertex_normals
 from hcap.so3 import axis_angle_to_quaternion, quaternion_to_matrix
 
 MAX_INFLUENCES = 4
@@ -75,8 +77,6 @@ class _Buffer:
 
     def add(self, array: np.ndarray, component: int, kind: str, target: int | None = None,
             minmax: bool = False) -> int:
-        import pygltflib as g
-
         arr = np.ascontiguousarray(array)
         while len(self.data) % 4:
             self.data.append(0)
@@ -95,8 +95,6 @@ class _Buffer:
 
     def add_sparse_vec3(self, deltas: np.ndarray, eps: float) -> int:
         """A VEC3 float accessor of ``deltas`` (V, 3) stored sparse: zeros but for rows above ``eps``."""
-        import pygltflib as g
-
         rows = np.flatnonzero(np.abs(deltas).max(1) > eps).astype(np.uint32)
         if len(rows) == 0:
             rows = np.array([0], np.uint32)  # a sparse accessor needs at least one entry
@@ -123,8 +121,6 @@ class _Buffer:
 def _mesh_and_skin(body, face: FaceMorphs | None):
     """(vertices, triangles, normals, skin weights, face_start, deltas, names) of the avatar; the body
     alone (with its normals) when there is no face."""
-    from hcap.outputs.avatar import vertex_normals
-
     if face is None:
         V = body.rest_vertices.double().numpy()
         T = body.faces.numpy().astype(np.int64)
@@ -142,10 +138,6 @@ def write_glb(path: str | os.PathLike, body, q_world: np.ndarray, fps: float, fa
         fps: frame rate of the take (keys at k / fps; the scene's ``extras["fps"]``).
         face: optional :class:`FaceMorphs` (its mesh replaces the body's head, its weights animate).
     """
-    import pygltflib as g
-
-    from hcap.io.atomic import atomic_path
-
     q = np.asarray(q_world, dtype=np.float64)
     J = body.num_joints
     F = len(q)
@@ -228,8 +220,6 @@ def write_glb(path: str | os.PathLike, body, q_world: np.ndarray, fps: float, fa
 
 # -- reading back (for checks) -----------------------------------------------------------------
 def _accessor(gltf, blob: bytes, index: int) -> np.ndarray:
-    import pygltflib as g
-
     acc = gltf.accessors[index]
     view = gltf.bufferViews[acc.bufferView]
     dtype = {g.FLOAT: np.float32, g.UNSIGNED_SHORT: np.uint16, g.UNSIGNED_INT: np.uint32, g.UNSIGNED_BYTE: np.uint8}[acc.componentType]
@@ -242,8 +232,6 @@ def _accessor(gltf, blob: bytes, index: int) -> np.ndarray:
 def posed_vertices_from_glb(path: str | os.PathLike, frame: int) -> np.ndarray:
     """Skin the body mesh of a glb written by :func:`write_glb` at key ``frame``, by glTF's rules
     (node TRS from the animation, joint matrix = global(joint) · inverseBind, v' = Σ w_i J_i v)."""
-    import pygltflib as g
-
     gltf = g.GLTF2().load(str(path))
     blob = gltf.binary_blob()
     nodes = gltf.nodes

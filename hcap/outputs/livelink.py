@@ -28,11 +28,17 @@ second, the frame count and the start time).
 
 from __future__ import annotations
 
+import csv
 import io
+import json
 import os
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
+
+from hcap.errors import InputError
+from hcap.io.atomic import write_text_atomic
 
 #: The 52 blendshape columns, in Live Link Face's order.
 LIVE_LINK_BLENDSHAPES = (
@@ -90,8 +96,6 @@ def head_yaw_pitch_roll(face_rotation: np.ndarray) -> np.ndarray:
     """(F, 3) yaw, pitch, roll in radians of face rotations (F, 3, 3) (face model -> camera, hcap's
     camera convention), as ARKit reports a head relative to the camera: yaw about the head's up
     axis, pitch about its right axis, roll about its forward axis (Y-X-Z order)."""
-    from scipy.spatial.transform import Rotation
-
     C = np.diag([1.0, -1.0, -1.0])  # camera convention <-> ARKit's Y up, Z towards the viewer
     R = C @ np.asarray(face_rotation, dtype=np.float64) @ C
     return Rotation.from_matrix(R).as_euler("YXZ")
@@ -109,10 +113,6 @@ def write_expressions_csv(path: str | os.PathLike, times_s: np.ndarray, blendsha
         fps: the take's frame rate (written to ``expressions.json`` beside the CSV; the timecode
             itself counts 60ths of a second as the app's does).
     """
-    import json
-
-    from hcap.io.atomic import write_text_atomic
-
     F = len(times_s)
     bs = np.clip(np.asarray(blendshapes, dtype=np.float64).reshape(F, -1), 0.0, 1.0)
     col = {arkit_to_live_link(n): i for i, n in enumerate(names)}
@@ -135,10 +135,6 @@ def write_expressions_csv(path: str | os.PathLike, times_s: np.ndarray, blendsha
 
 def read_expressions_csv(path: str | os.PathLike) -> tuple[list[str], np.ndarray, list[str]]:
     """Read a Live Link Face CSV: (timecodes, values (F, 61) after BlendShapeCount, column names)."""
-    import csv
-
-    from hcap.errors import InputError
-
     with open(path, newline="") as fh:
         rows = list(csv.reader(fh))
     if not rows or rows[0][:2] != ["Timecode", "BlendShapeCount"]:

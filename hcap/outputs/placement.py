@@ -21,6 +21,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from hcap.body.lbs import matrix_to_axis_angle
+from hcap.body.retarget import rotation_aligning
+from hcap.merge import global_rotations
+
 FOOT_JOINTS = (("LeftFoot", "LeftToeBase"), ("RightFoot", "RightToeBase"))
 
 
@@ -82,8 +86,6 @@ def _leg_ik(G: np.ndarray, P: np.ndarray, hip: int, knee: int, ankle: int, targe
     """Two-bone IK in place on one frame's global rotations G (J, 3, 3) and positions P (J, 3): the
     ankle moves to ``target`` (as near as the leg reaches), the knee stays in its plane, the foot keeps
     its global rotation.  Returns how far short of the target the ankle stays (metres)."""
-    from hcap.body.retarget import rotation_aligning
-
     H, K, A = P[hip], P[knee], P[ankle]
     l1, l2 = np.linalg.norm(K - H), np.linalg.norm(A - K)
     to = target - H
@@ -117,9 +119,6 @@ def keep_feet_above_floor(body, q_world: np.ndarray, floor_y: float = 0.0, max_t
     to 15 degrees, 55.6 up to 30 and 60.3 up to 60 (a foot turned far is a foot turned wrong); lifting
     the whole body instead gave 83.7 mm (the root was right, the legs were not).
     """
-    from hcap.body.lbs import matrix_to_axis_angle
-    from hcap.merge import global_rotations
-
     q = np.array(q_world, dtype=np.float64, copy=True)
     F = len(q)
     V, Jp = _posed(body, q)

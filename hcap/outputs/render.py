@@ -10,6 +10,7 @@ an overlay that shows where the model is, not a renderer.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 
@@ -26,8 +27,6 @@ def shade_mesh(img: np.ndarray, points_cam: np.ndarray, triangles: np.ndarray, c
         edges: also draw the triangle edges (darker), for a wireframe look.
         levels: grey levels of the shading.
     """
-    import cv2
-
     P = np.asarray(points_cam, dtype=np.float64)
     T = np.asarray(triangles)
     T = T[np.all(P[T][:, :, 2] > 1e-3, axis=1)]

@@ -19,6 +19,13 @@ import os
 from pathlib import Path
 
 import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+
+from hcap.body.model import SkinnedBody
+from hcap.io.arrays import read_npz
+from hcap.io.atomic import write_text_atomic
+from hcap.outputs.viewer import import_map, viewer_block
 
 #: summary.json key -> (label, unit, scale, format)
 FIGURES = {
@@ -40,7 +47,7 @@ OVERLAY_LABELS = {"face_overlay.webm": "face: the fitted model (red, shaded) and
 
 
 def _figure():
-    import matplotlib
+    import matplotlib  # pyplot after choosing Agg, here: importing hcap never sets the backend
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -148,8 +155,6 @@ def head_angles_deg(head_global: np.ndarray) -> np.ndarray:
         >>> head_angles_deg(np.diag([1.0, -1.0, -1.0])[None]).round(6).tolist()
         [[0.0, 0.0, 0.0]]
     """
-    from scipy.spatial.transform import Rotation
-
     C = np.diag([1.0, -1.0, -1.0])  # depth camera (y down, z forward) -> y up, z towards the viewer
     return np.degrees(np.unwrap(Rotation.from_matrix(C @ head_global).as_euler("YXZ"), axis=0)) + 0.0
 
@@ -241,8 +246,6 @@ def timing_plot(stage_seconds: dict) -> str:
 def truth_from_simulation(truth_npz: str | os.PathLike, body, world_from_camera: np.ndarray) -> dict:
     """The truth of a simulated session (``truth.npz`` of :mod:`hcap.synthetic`) as the report plots it:
     ``blendshapes`` (F, E), ``head_global_depth`` (F, 3, 3), ``joints_world`` (F, J, 3)."""
-    from hcap.io.arrays import read_npz
-
     t = read_npz(truth_npz, "a simulated session's ground truth")
     J = t["joints_depth"]
     Jw = J @ world_from_camera[:3, :3].T + world_from_camera[:3, 3]
@@ -251,15 +254,11 @@ def truth_from_simulation(truth_npz: str | os.PathLike, body, world_from_camera:
 
 
 def _joints_world(body, q_world) -> np.ndarray:
-    import torch
-
     with torch.no_grad():
         return body(torch.from_numpy(np.asarray(q_world)).float()).joints.double().numpy()
 
 
 def _curves(p: dict, truth: dict | None, parts: list) -> None:
-    from hcap.body.model import SkinnedBody
-
     t = p["times_s"] - p["times_s"][0]
     F = len(t)
     tr = truth or {}
@@ -292,10 +291,6 @@ def write_report(out: str | os.PathLike, title: str | None = None, videos: dict 
         videos: label -> overlay video file name in ``out`` (default: the ``*_overlay.webm`` found).
         truth: optional truth arrays (:func:`truth_from_simulation`) drawn dashed beside the estimates.
     """
-    from hcap.io.arrays import read_npz
-    from hcap.io.atomic import write_text_atomic
-    from hcap.outputs.viewer import import_map, viewer_block
-
     out = Path(out)
     p = read_npz(out / "params.npz", "a capture's parameters")
     summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").is_file() else {}

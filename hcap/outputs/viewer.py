@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import base64
 import html
+import json
 from pathlib import Path
 
 ASSET_DIR = Path(__file__).resolve().parent.parent / "assets" / "viewer"
@@ -61,8 +62,6 @@ try {
 def import_map() -> str:
     """The ``<script type="importmap">`` of the shipped three.js modules as ``data:`` URLs (put it in the
     page's head, before any module script)."""
-    import json
-
     imports = {}
     for name, file in MODULES.items():
         data = base64.b64encode((ASSET_DIR / file).read_bytes()).decode("ascii")
