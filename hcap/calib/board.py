@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
+import cv2
 import numpy as np
 
 from hcap.errors import InputError
@@ -139,8 +140,6 @@ def resolve_image_paths(items: Sequence[str | os.PathLike], source: str) -> list
 
 def read_gray(path: str | os.PathLike) -> np.ndarray:
     """Read an image as 8-bit grey; 16-bit images (infrared streams) are stretched to 8 bits."""
-    import cv2
-
     p = Path(path)
     if not p.is_file():
         raise InputError(p, "file not found")
@@ -152,8 +151,6 @@ def read_gray(path: str | os.PathLike) -> np.ndarray:
 
 def to_gray8(img: np.ndarray, source: str | os.PathLike = "<image>") -> np.ndarray:
     """An image (H, W), (H, W, 3) or (H, W, 4), uint8/uint16/float, as (H, W) uint8."""
-    import cv2
-
     a = np.asarray(img)
     if a.ndim == 3 and a.shape[2] in (3, 4):
         a = cv2.cvtColor(a, cv2.COLOR_BGR2GRAY if a.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
@@ -236,8 +233,6 @@ def detect_corners(
         >>> detect_corners(img, Chessboard(7, 7, 0.03))[1]
         'not found'
     """
-    import cv2
-
     cfg = config or DetectionConfig()
     gray = to_gray8(image)
     h, w = gray.shape
@@ -305,7 +300,6 @@ def continues_beyond(corners: np.ndarray, gray: np.ndarray, board: Chessboard) -
         # lines: (L, 3, 2) the last three corners of L grid lines, outermost last.  A homography
         # fitted to these corners alone (local perspective; lens distortion is nearly constant over
         # them) gives the points s squares past the outermost corner of each line.
-        import cv2
 
         L = lines.shape[0]
         src = np.stack(np.meshgrid(np.arange(3.0), np.arange(L), indexing="xy"), -1).reshape(-1, 2)

@@ -20,7 +20,7 @@ def save_report(result: CalibrationResult, path: str | os.PathLike, color_image:
     Outlier views are marked in red.
     """
     try:
-        import matplotlib
+        import matplotlib  # pyplot after choosing Agg, here: importing hcap never sets the backend
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt

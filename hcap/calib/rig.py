@@ -19,7 +19,9 @@ import os
 from dataclasses import asdict, dataclass, field
 from typing import Any, Sequence
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
 from hcap.calib.board import LARGER_BOARD, Chessboard, DetectionConfig, detect_corners, read_gray, to_gray8
 from hcap.calib.zhang import (
@@ -164,8 +166,6 @@ def detect_all(
     grays: Sequence[np.ndarray], board: Chessboard, config: DetectionConfig, desc: str = "corners"
 ) -> list[tuple[np.ndarray | None, str | None]]:
     """``(corners (N, 2), None)`` or ``(None, reason)`` for each grey image, with a progress bar on a terminal."""
-    from tqdm import tqdm
-
     return [detect_corners(g, board, config) for g in tqdm(grays, desc=desc, unit="img", disable=None, leave=False)]
 
 
@@ -288,8 +288,6 @@ def _calibrate_views(
     cfg: CalibrationConfig,
     dropped: list[str],
 ) -> CalibrationResult:
-    import cv2
-
     cc = [v[2] for v in views]
     dc = [v[3] for v in views]
     flags = camera_flags(cfg.camera_flags)

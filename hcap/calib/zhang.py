@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass
 from typing import Sequence
 
+import cv2
 import numpy as np
 
 from hcap.calib.board import Chessboard
@@ -34,8 +35,6 @@ def camera_flags(names: Sequence[str]) -> int:
         >>> camera_flags([])
         0
     """
-    import cv2
-
     out = 0
     for n in names:
         key = str(n).upper().removeprefix("CALIB_")
@@ -96,8 +95,6 @@ def _as_cv_points(corners: Sequence[np.ndarray], board: Chessboard) -> list[np.n
 
 
 def _pose(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
-    import cv2
-
     M = np.eye(4)
     M[:3, :3] = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))[0]
     M[:3, 3] = np.asarray(tvec, dtype=np.float64).reshape(3)
@@ -120,8 +117,6 @@ def calibrate_camera(
         >>> round(cal.camera.fx, 3), cal.camera.rms_px < 1e-3, cal.board_to_camera.shape
         (500.0, True, (4, 4, 4))
     """
-    import cv2
-
     pts = _as_cv_points(corners, board)
     if len(pts) < 3:
         raise ValueError(f"Zhang's method needs at least 3 views, got {len(pts)}")
@@ -149,8 +144,6 @@ def pose_views(corners: Sequence[np.ndarray], board: Chessboard, camera: Camera)
         >>> bool(np.allclose(res.board_to_camera[0], P, atol=1e-6))
         True
     """
-    import cv2
-
     pts = _as_cv_points(corners, board)
     obj = board.object_points()
     dist = camera.dist if camera.dist.size else None
@@ -194,8 +187,6 @@ def stereo_calibrate(
         >>> round(st.baseline_m, 5), round(st.rotation_deg, 3)
         (0.05, 2.0)
     """
-    import cv2
-
     pc = _as_cv_points(color_corners, board)
     pd = _as_cv_points(depth_corners, board)
     if len(pc) != len(pd):

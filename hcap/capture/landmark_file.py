@@ -20,6 +20,7 @@ from typing import NamedTuple
 import numpy as np
 
 from hcap.errors import InputError
+from hcap.io.atomic import write_text_atomic
 
 N_POINTS = 68
 
@@ -67,8 +68,6 @@ def read_landmark_track(path, n_frames: int) -> np.ndarray:
 
 def write_landmark_track(path, landmarks: np.ndarray, source: str = "") -> None:
     """Write (F, 68, 2) landmarks (NaN rows: none) as a points JSON :func:`read_landmark_track` reads."""
-    from hcap.io.atomic import write_text_atomic
-
     images = []
     for k, pts in enumerate(np.asarray(landmarks, dtype=np.float64)):
         faces = [] if not np.all(np.isfinite(pts)) else [{"points": np.round(pts, 3).tolist()}]

@@ -33,6 +33,7 @@ from hcap.face.landmarks import LandmarkDetector
 from hcap.face.model import BilinearFaceModel
 from hcap.face.sources import load_face_model
 from hcap.io.atomic import write_text_atomic
+from hcap.io.fingerprint import run_fingerprint
 from hcap.io.frames import FaceFrames
 from hcap.merge import (face_in_head, fill_rotations, fill_vectors, merge_head_rotation, world_from_camera,
                         world_poses)
@@ -113,8 +114,6 @@ def run_signature(sess, n: int, cfg: CaptureConfig, rig, f_idx: np.ndarray) -> s
 def input_fingerprint(sess, depth_files) -> dict:
     """The contents of a session's inputs other than its depth frames (each frame's state holds its
     depth image's hash): a resumed run must read the same bytes (hcap.io.fingerprint)."""
-    from hcap.io.fingerprint import run_fingerprint
-
     inputs = {"face_video": sess.face_video, "kinect_color": sess.kinect_color, "rig": sess.rig,
               "face_timestamps": sess.face_timestamps, "kinect_timestamps": sess.kinect_timestamps,
               "depth_intrinsics": sess.depth_intrinsics}

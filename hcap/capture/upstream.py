@@ -10,6 +10,7 @@ from hcap.camera import Camera, Rig
 from hcap.capture.streams import KnownClock
 from hcap.capture.timing import StageTimer
 from hcap.sync import synchronize
+from hcap.sync.plot import plot_sync
 
 log = logging.getLogger(__name__)
 
@@ -24,8 +25,6 @@ def sync_stage(session, face_src, kinect_color_src, out: Path, timer: StageTimer
         res = synchronize(face_src, kinect_color_src)
     res.save(out / "sync.json")
     try:
-        from hcap.sync.plot import plot_sync
-
         plot_sync(res, out / "sync.png")
     except ImportError:  # matplotlib is optional
         log.warning("matplotlib not installed: no sync plot")

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from hcap.errors import InputError
+from hcap.io import open_frames, write_text_atomic
 from hcap.sync.brightness import BrightnessConfig, BrightnessTrace, measure_stream
 from hcap.sync.events import EventConfig, EventDetection, FlashEvent, find_events
 from hcap.sync.exposure import estimate_exposures
@@ -144,8 +145,6 @@ class SyncResult:
         return json.dumps(self.to_dict(), indent=2)
 
     def save(self, path: str | os.PathLike) -> None:
-        from hcap.io import write_text_atomic
-
         write_text_atomic(path, self.to_json() + "\n")
 
 
@@ -224,8 +223,6 @@ def event_times(events: list[FlashEvent], config: MatchConfig | None = None) -> 
 
 
 def _open(source):
-    from hcap.io import open_frames
-
     if isinstance(source, (str, os.PathLike)):
         return open_frames(Path(source))
     return source

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from hcap.errors import InputError
 
@@ -187,8 +188,6 @@ def measure_stream(source, config: BrightnessConfig | None = None, keep_rise_fra
     are kept for sub-frame timing (:func:`hcap.sync.synchronize` passes half the detection
     threshold, so every frame the detector accepts later was kept).
     """
-    from tqdm import tqdm
-
     cfg = config or BrightnessConfig()
     path = str(getattr(source, "path", "<frames>"))
     fps = source.measured_fps() if hasattr(source, "measured_fps") else getattr(source, "fps", None)

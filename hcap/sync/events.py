@@ -20,6 +20,7 @@ injected white card), the ratio of clipped excesses, or of bright counts, stands
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import asdict, dataclass, field
 from typing import NamedTuple
@@ -117,8 +118,6 @@ class FlashEvent:
 
     def retimed(self, exposure_s: float) -> "FlashEvent":
         """The same event timed with another exposure time."""
-        import dataclasses
-
         e = self.edges
         return dataclasses.replace(self, onset_s=e.onset_a + e.onset_b * exposure_s, end_s=e.end_a + e.end_b * exposure_s,
                                    exposure_s=float(exposure_s))

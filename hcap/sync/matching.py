@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+from scipy.stats import f as f_dist
 
 
 class MatchError(ValueError):
@@ -199,8 +200,6 @@ def rate_is_significant(res_fitted: np.ndarray, res_rate1: np.ndarray, alpha: fl
     >>> rate_is_significant(np.zeros(4), np.array([-3e-3, -1e-3, 1e-3, 3e-3]), 0.01)
     True
     """
-    from scipy.stats import f as f_dist
-
     n = len(res_fitted)
     ss2, ss1 = float(res_fitted @ res_fitted), float(res_rate1 @ res_rate1)
     if n < 3 or ss1 <= ss2:

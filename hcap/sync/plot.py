@@ -6,6 +6,8 @@ import os
 
 import numpy as np
 
+from hcap.io import atomic_path
+
 
 def plot_sync(result, path: str | os.PathLike) -> None:
     """Write a PNG of ``result`` (a :class:`hcap.sync.SyncResult` from :func:`hcap.sync.synchronize`).
@@ -15,12 +17,10 @@ def plot_sync(result, path: str | os.PathLike) -> None:
     both curves around the flashes on A's clock, B mapped by the fitted clock map, which is
     where a good sync shows the flashes on top of each other.
     """
-    import matplotlib
+    import matplotlib  # pyplot after choosing Agg, here: importing hcap never sets the backend
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from hcap.io import atomic_path
 
     if len(result.traces) != 2:
         raise ValueError("result has no traces (was it made by synchronize()?)")
