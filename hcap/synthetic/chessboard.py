@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
+from scipy.interpolate import RectBivariateSpline
 
 from hcap.calib.board import Chessboard
 from hcap.camera import Camera
@@ -62,8 +64,6 @@ def render_chessboard(
     if x1 > x0 and y1 > y0:
         img[y0:y1, x0:x1] = _render_region(camera, board, M, ss, margin_squares, dark, light, background, x0, y0, x1, y1)
     if blur_sigma_px > 0:
-        import cv2
-
         img = cv2.GaussianBlur(img, (0, 0), blur_sigma_px)
     if noise_std > 0:
         gen = rng if rng is not None else np.random.default_rng(0)
@@ -73,8 +73,6 @@ def render_chessboard(
 
 def _paper_bbox(camera: Camera, board: Chessboard, M: np.ndarray, margin_squares: float) -> tuple[int, int, int, int]:
     """Pixel bounding box ``(x0, y0, x1, y1)`` (end exclusive) of the printed sheet, clipped to the image."""
-    import cv2
-
     w, h = camera.size
     lo_u, hi_u = -1 - margin_squares, board.cols + margin_squares
     lo_v, hi_v = -1 - margin_squares, board.rows + margin_squares
@@ -177,9 +175,6 @@ class _RayMap:
         self.camera = camera
         self.splines = None
         if camera.dist.size and np.any(camera.dist):
-            import cv2
-            from scipy.interpolate import RectBivariateSpline
-
             step = 4.0
             xc = np.arange(x0 - 2 * step, x1 + 3 * step, step)
             yc = np.arange(y0 - 2 * step, y1 + 3 * step, step)
@@ -213,8 +208,6 @@ def project_corners(camera: Camera, board: Chessboard, board_to_camera: np.ndarr
         >>> project_corners(cam, board, board_facing_pose(board, 0.5))[4].round(6).tolist()
         [80.0, 60.0]
     """
-    import cv2
-
     M = np.asarray(board_to_camera, dtype=np.float64)
     rvec = cv2.Rodrigues(M[:3, :3])[0]
     pts, _ = cv2.projectPoints(board.object_points(), rvec, M[:3, 3], camera.K, camera.dist if camera.dist.size else None)

@@ -35,8 +35,17 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
 
+from hcap.body.model import SkinnedBody
+from hcap.capture import CaptureConfig, capture
+from hcap.capture.landmark_file import write_landmark_track
+from hcap.face.model import BilinearFaceModel
 from hcap.io.arrays import read_npz
+from hcap.io.atomic import write_text_atomic
+from hcap.merge import rotation_error_deg
+from hcap.outputs.report import truth_from_simulation, write_report
+from hcap.synthetic.session import SimConfig, simulate
 
 log = logging.getLogger(__name__)
 
@@ -89,11 +98,6 @@ def _face_vertices(model, w_id, w_exp, R, T) -> np.ndarray:
 
 def evaluate(session_dir: str | os.PathLike, capture_dir: str | os.PathLike, face_model=None) -> dict:
     """Compare a capture of a simulated session with its ``truth.npz``; returns the figures."""
-    from scipy.spatial.transform import Rotation
-
-    from hcap.face.model import BilinearFaceModel
-    from hcap.merge import rotation_error_deg
-
     sdir, cdir = Path(session_dir), Path(capture_dir)
     t = read_npz(sdir / "truth.npz", "a simulated session's ground truth")
     p = read_npz(cdir / "params.npz", "a capture's parameters")
@@ -159,7 +163,6 @@ def evaluate(session_dir: str | os.PathLike, capture_dir: str | os.PathLike, fac
     out["head_rot_error_deg_merged"] = float(err_merged.mean())
     out["head_rot_error_deg_merged_median"] = float(np.median(err_merged))
     out["head_rot_error_deg_body_only"] = float(rotation_error_deg(p["head_global_depth_body"], G_t).mean())
-    from hcap.body.model import SkinnedBody
 
     body = SkinnedBody.load("default")
     with torch.no_grad():
@@ -193,8 +196,6 @@ def write_truth_landmarks(session_dir: str | os.PathLike, path: str | os.PathLik
                           seed: int = 0) -> Path:
     """The session's true 2D landmarks plus Gaussian noise of ``noise_px`` as a points JSON that
     ``hcap capture --landmarks`` reads (frames where the face is not wholly in view have none)."""
-    from hcap.capture.landmark_file import write_landmark_track
-
     t = read_npz(Path(session_dir) / "truth.npz", "a simulated session's ground truth")
     lm = t["landmarks_2d"] + np.random.default_rng(seed).normal(0.0, noise_px, t["landmarks_2d"].shape)
     lm[~t["face_visible"]] = np.nan
@@ -209,11 +210,6 @@ def run_demo(out: str | os.PathLike = "hcap_demo", seconds: float = 3.0, motion:
     ``landmarks``: "detector" (capture's own) or "truth" (the true 2D landmarks with 1 px noise, through
     ``--landmarks``: the same figures without the detector's error, so the solver's share is told apart).
     """
-    from hcap.capture import CaptureConfig, capture
-    from hcap.face.model import BilinearFaceModel
-    from hcap.io.atomic import write_text_atomic
-    from hcap.synthetic.session import SimConfig, simulate
-
     if landmarks not in ("detector", "truth"):
         raise ValueError(f"landmarks must be 'detector' or 'truth', got {landmarks!r}")
     t0 = time.perf_counter()
@@ -228,8 +224,6 @@ def run_demo(out: str | os.PathLike = "hcap_demo", seconds: float = 3.0, motion:
     figures = evaluate(out / "session", out / "capture", model)
     figures["landmarks"] = landmarks
     # The report again, with the truth drawn beside the estimates.
-    from hcap.body.model import SkinnedBody
-    from hcap.outputs.report import truth_from_simulation, write_report
 
     world = read_npz(out / "capture" / "params.npz", "a capture's parameters")["world_from_camera"]
     write_report(out / "capture", truth=truth_from_simulation(out / "session" / "truth.npz", SkinnedBody.load("default"), world))

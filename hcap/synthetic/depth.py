@@ -28,11 +28,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
 
+import cv2
 import numpy as np
 import torch
+from tqdm import tqdm
 
-from hcap.body.lbs import pose_in_camera
+from hcap.body.bvh import read_bvh
+from hcap.body.lbs import joint_positions, pose_in_camera
+from hcap.body.model import SkinnedBody
+from hcap.body.retarget import retarget_to_body
 from hcap.camera import Camera
+from hcap.errors import InputError
+from hcap.io.atomic import atomic_path, save_npz_atomic
 
 log = logging.getLogger(__name__)
 
@@ -179,8 +186,6 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0,
     M[:3, :3] = np.stack([xc, yc, zc])
     M[:3, 3] = -M[:3, :3] @ np.asarray(eye, float)
     return M
-
-
 
 
 def _room_depth(camera: Camera, camera_from_model: np.ndarray, room: Room, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -338,8 +343,6 @@ class SynthConfig:
 
 def _heading_rotation(q: np.ndarray, body) -> np.ndarray:
     """Rotation about Y (3x3) turning the first frame's facing direction to +Z."""
-    from hcap.body.lbs import joint_positions
-
     P = joint_positions(torch.from_numpy(q[:1]), body.rest_joints.double(), body.parents)[0].numpy()
     left = P[body.joint_index("LeftUpLeg")] - P[body.joint_index("RightUpLeg")]
     fwd = np.cross(left, [0.0, 1.0, 0.0])  # left x up = forward for a Y-up body with +X its left
@@ -393,16 +396,6 @@ def rotate_motion(q: np.ndarray, rest_root: np.ndarray, R: np.ndarray) -> np.nda
 def synthesize(bvh_path: str | os.PathLike, out_dir: str | os.PathLike, frames: int | None = None,
                config: SynthConfig = SynthConfig(), body=None, joint_map: dict[str, str] | None = None) -> dict:
     """Render a BVH clip on the body into ``out_dir`` (see the module doc); returns a summary dict."""
-    import cv2
-    from tqdm import tqdm
-
-    from hcap.body.bvh import read_bvh
-    from hcap.body.lbs import joint_positions
-    from hcap.body.model import SkinnedBody
-    from hcap.body.retarget import retarget_to_body
-    from hcap.errors import InputError
-    from hcap.io.atomic import atomic_path, save_npz_atomic
-
     body = SkinnedBody.load("default") if body is None else body
     bvh = read_bvh(bvh_path)
     if bvh.num_frames == 0:

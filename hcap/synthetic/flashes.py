@@ -27,7 +27,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
+import cv2
 import numpy as np
+from scipy.ndimage import gaussian_filter
 
 from hcap.io.frames import Frame, FrameSource
 
@@ -84,8 +86,6 @@ class RenderedCamera(FrameSource):
                  exposure_fraction: float = 1.0, noise_std: float = 2.0, auto_exposure: bool = True,
                  motion: bool = True, missed: tuple[int, ...] = (), seed: int = 0, name: str | None = None,
                  jitter_s: float = 0.0, texture: float = 0.6):
-        from scipy.ndimage import gaussian_filter
-
         if n_frames is None:
             if duration_s is None:
                 raise ValueError("give duration_s or n_frames")
@@ -199,8 +199,6 @@ def true_clock_map(a: RenderedCamera, b: RenderedCamera) -> tuple[float, float]:
 
 def write_image_folder(camera: RenderedCamera, folder: str | os.PathLike) -> Path:
     """Write the camera's frames as ``frame_000000.png`` ... into ``folder`` (for CLI tests)."""
-    import cv2
-
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     for fr in camera:

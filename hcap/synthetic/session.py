@@ -36,12 +36,23 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
+from tqdm import tqdm
 
+from hcap.body.bvh import read_bvh
+from hcap.body.lbs import axis_angle_to_matrix, forward_kinematics, joint_positions, split_pose
+from hcap.body.model import SkinnedBody
+from hcap.body.retarget import retarget_to_body
 from hcap.camera import Camera, Rig, invert_rigid
 from hcap.errors import InputError
+from hcap.face.model import BilinearFaceModel
+from hcap.io.atomic import atomic_path, save_npz_atomic, write_text_atomic
 from hcap.io.video import AtomicVideoWriter
+from hcap.merge import FACE_TO_HEAD
+from hcap.synthetic.depth import Room, SensorModel, look_at, pose_in_camera, render_depth, rotate_motion, stand_on_floor
 
 log = logging.getLogger(__name__)
 
@@ -146,8 +157,6 @@ class World:
     def pose(self, t: np.ndarray) -> np.ndarray:
         """Model-frame poses (T, D) at world times ``t`` (linear in the clip's unwrapped axis-angles),
         with the added head motion."""
-        from scipy.spatial.transform import Rotation
-
         t = np.atleast_1d(np.asarray(t, dtype=np.float64))
         tc = np.clip(t, self.clip_times[0], self.clip_times[-1])
         q = np.stack([np.interp(tc, self.clip_times, self.q_model[:, d]) for d in range(self.q_model.shape[1])], 1)
@@ -165,8 +174,6 @@ class World:
 
     def head_transform(self, q_model: np.ndarray) -> np.ndarray:
         """(T, 4, 4) global transform of the head joint (its local frame -> model frame)."""
-        from hcap.body.lbs import axis_angle_to_matrix, forward_kinematics, split_pose
-
         b = self.body
         qt = torch.from_numpy(np.asarray(q_model, dtype=np.float64))
         t, aa = split_pose(qt, b.num_joints)
@@ -229,8 +236,6 @@ def scale_motion(q: np.ndarray, num_joints: int, scale: float) -> np.ndarray:
         >>> scale_motion(q, 1, 0.5)[:, 3].round(6).tolist()
         [0.1, 0.3]
     """
-    from scipy.spatial.transform import Rotation
-
     out = np.array(q, dtype=np.float64, copy=True)
     t = out[:, :3]
     out[:, :3] = t.mean(0) + scale * (t - t.mean(0))
@@ -244,8 +249,6 @@ def scale_motion(q: np.ndarray, num_joints: int, scale: float) -> np.ndarray:
 
 def _heading_to_camera(body, q: np.ndarray) -> np.ndarray:
     """Rotation about Y turning the first frame to face +Z (towards a camera in front)."""
-    from hcap.body.lbs import joint_positions
-
     P = joint_positions(torch.from_numpy(q[:1]), body.rest_joints.double(), body.parents)[0].numpy()
     left = P[body.joint_index("LeftUpLeg")] - P[body.joint_index("RightUpLeg")]
     fwd = np.cross(left, [0.0, 1.0, 0.0])
@@ -256,13 +259,6 @@ def _heading_to_camera(body, q: np.ndarray) -> np.ndarray:
 
 def build_world(config: SimConfig, motion: str | os.PathLike | None = None, body=None, face=None) -> World:
     """Set up the world of a session: motion, cameras, the face on the head, flashes."""
-    from hcap.body.bvh import read_bvh
-    from hcap.body.model import SkinnedBody
-    from hcap.body.retarget import retarget_to_body
-    from hcap.synthetic.depth import look_at, rotate_motion, stand_on_floor
-    from hcap.face.model import BilinearFaceModel
-    from hcap.merge import FACE_TO_HEAD
-
     c = config
     body = SkinnedBody.load("default") if body is None else body
     face = BilinearFaceModel.load("default") if face is None else face
@@ -279,7 +275,6 @@ def build_world(config: SimConfig, motion: str | os.PathLike | None = None, body
         q = scale_motion(q, body.num_joints, c.motion_scale)
     q = stand_on_floor(q, body)  # the retargeted root height left the demo clip's soles 7.7 cm above the floor
     # Centre the motion over the model origin (on the floor), where the cameras look.
-    from hcap.body.lbs import joint_positions
 
     P = joint_positions(torch.from_numpy(q), body.rest_joints.double(), body.parents).numpy()
     # Keep the root over the origin horizontally (the clip's steps become steps in place): the
@@ -340,8 +335,6 @@ def flash_light(frame_start_s: float, exposure_s: float, flashes_s, duration_s: 
 
 def _value_noise(shape: tuple[int, int], scale: float, rng: np.random.Generator) -> np.ndarray:
     """Smooth noise in [0, 1] of ``shape`` with features about ``scale`` pixels across."""
-    import cv2
-
     h, w = shape
     small = rng.random((max(2, int(h / scale)) + 1, max(2, int(w / scale)) + 1)).astype(np.float32)
     return cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC).clip(0, 1)
@@ -357,8 +350,6 @@ class FaceTexture:
     """
 
     def __init__(self, face, w_id: np.ndarray, res_px_per_m: float = 2500.0, seed: int = 0):
-        import cv2
-
         with torch.no_grad():
             wid = torch.from_numpy(np.asarray(w_id, np.float32))
             neutral = face(wid[None], face.exp_mean[None])[0].double().numpy()
@@ -404,8 +395,6 @@ class FaceTexture:
 
     def albedo(self, neutral_points: np.ndarray) -> np.ndarray:
         """BGR albedo (N, 3) in [0, 255] at neutral-face points (N, 3)."""
-        import cv2
-
         uv = ((neutral_points[:, :2] - self.lo) * self.res).astype(np.float32)
         # remap's maps hold fewer than 2^15 rows: the points as rows of 256 (a large face covers ~10^5 px).
         n = len(uv)
@@ -433,8 +422,6 @@ def _triangle_ids(uv: np.ndarray, z: np.ndarray, tri: np.ndarray, size: tuple[in
     :func:`hcap.synthetic.depth.rasterize_depth` (per-pixel candidates in numpy) takes seconds a
     frame; for one closed head whose triangles are small against its depth relief the draw order
     by mean depth is what a z-buffer gives.  Triangles behind the camera are dropped."""
-    import cv2
-
     W, H = size
     ids = np.full((H, W), -1, np.int32)
     ok = (z[tri] > 0.05).all(1)
@@ -542,16 +529,12 @@ def _flash_map(size: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
     return (np.clip(g - 0.1, 0, None) / 0.9).astype(np.float32)
 
 
-
-
 # -- chessboards -------------------------------------------------------------------------------
 def board_image(camera: Camera, cols: int, rows: int, square_m: float, board_to_camera: np.ndarray,
                 supersample: int = 2) -> np.ndarray:
     """A chessboard (``cols`` x ``rows`` inner corners; corner (i, j) at (i, j)·square on z = 0, the
     square [0, s]² dark) seen by ``camera``: the printed texture warped by its homography
     (``cv2.warpPerspective`` at ``supersample`` x the resolution, then area-averaged), grey uint8."""
-    import cv2
-
     px = 40  # texture pixels per square
     margin = 1  # white squares around the pattern (the detector needs a quiet zone)
     nx, ny = cols + 1 + 2 * margin, rows + 1 + 2 * margin
@@ -579,8 +562,6 @@ def board_image(camera: Camera, cols: int, rows: int, square_m: float, board_to_
 
 def board_poses(world: World, n: int, rng: np.random.Generator) -> list[np.ndarray]:
     """``n`` board-to-colour-camera poses with the whole board inside both cameras' views."""
-    from scipy.spatial.transform import Rotation
-
     c = world.config
     cols, rows = c.board
     sq = c.square_m
@@ -626,12 +607,6 @@ def simulate(out: str | os.PathLike, config: SimConfig | None = None, motion: st
 
     Returns a summary dict (frame counts, paths).
     """
-    import cv2
-    from tqdm import tqdm
-
-    from hcap.synthetic.depth import Room, SensorModel, pose_in_camera, render_depth
-    from hcap.io.atomic import atomic_path, save_npz_atomic, write_text_atomic
-
     cfg = config or SimConfig()
     world = build_world(cfg, motion, body, face)
     out = Path(out)
