@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hcap.io.atomic import write_text_atomic
+
 # Confidence flags: a take is flagged, not failed, when one of these is passed.
 #: Frames interpolated over (face or body lost) above this fraction of the take: a tenth of a take
 #: guessed is more than a quick look at the report would reveal.
@@ -204,8 +206,6 @@ def batch_html(summary: dict) -> str:
 
 def write_batch(out: str | os.PathLike, results, meta: dict) -> dict:
     """Write ``OUT/batch.json`` and ``OUT/batch.html`` atomically; returns the summary."""
-    from hcap.io.atomic import write_text_atomic
-
     summary = batch_summary(results, meta)
     write_text_atomic(Path(out) / "batch.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
     write_text_atomic(Path(out) / "batch.html", batch_html(summary))

@@ -13,12 +13,18 @@ import dataclasses
 import glob
 import logging
 import os
+import signal
 import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from tqdm import tqdm
+
+from hcap.batch.report import write_batch
 from hcap.batch.takes import TakeResult, TakeSpec, code_version, read_marker, run_take
+from hcap.batch_resources import CPUS_PER_TAKE, MAX_RETRIES, MEMORY_PER_TAKE_MB
+from hcap.capture import CaptureConfig
 from hcap.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -28,17 +34,6 @@ RAY_REQUIREMENT = "ray==2.61.0"
 #: Ray's shared-memory object store of a local Ray: the takes pass only their small results through
 #: it (a few kB each), and Ray's default (30 % of the memory) would reserve ~7 GB of a 24 GB machine.
 OBJECT_STORE_MB = 200
-#: CPUs a take declares.  A capture runs its fit on one core (one torch thread: the per-frame problems
-#: are small) and segments the depth frames in a second process beside it, at about a third of the
-#: fit's time a frame; a take that declared two cores would leave the second mostly idle.
-CPUS_PER_TAKE = 1.0
-#: Memory a take declares (MB), for Ray's scheduling: a capture's process peaked at ~0.53 GB and its
-#: depth-segmentation process at ~0.3 GB on 320x240 simulated sessions (TakeResult.peak_rss_mb and
-#: child_peak_rss_mb; docs/batch.md), so 1.5 GB leaves room for longer and larger takes.
-MEMORY_PER_TAKE_MB = 1536
-#: Times a take is started again after its worker was lost (a killed process, a lost node).  A take's
-#: own failure (bad input, a failing stage) is not retried: it would fail the same way.
-MAX_RETRIES = 3
 
 
 @dataclass
@@ -70,7 +65,7 @@ class BatchResult:
 def import_ray():
     """``ray``, or an :class:`InputError` saying how to install it."""
     try:
-        import ray
+        import ray  # optional: the batch extra (pip install 'hcap[batch]')
     except ImportError:
         raise InputError("ray", "not installed: hcap batch runs its takes on Ray; install the batch extra, "
                                 f"pip install -e '.[batch]' (or pip install '{RAY_REQUIREMENT}')") from None
@@ -205,8 +200,6 @@ def _local_ray_processes(ray) -> dict[int, int]:
 def _reap(processes: dict[int, int], wait_s: float = 10.0) -> None:
     """After ``ray.shutdown()``: wait for the local Ray's processes to end, then kill (by pid, the
     same start time: not a reused pid) any still there, so none outlives the batch."""
-    import signal
-
     deadline = time.monotonic() + wait_s
     alive = dict(processes)
     while alive:
@@ -241,8 +234,6 @@ class _Progress:
     run finished, counted live from a capture's per-frame state files)."""
 
     def __init__(self, specs: list[TakeSpec], batch_id: str, enabled: bool):
-        from tqdm import tqdm
-
         self.specs, self.batch_id = specs, batch_id
         self.t0 = time.perf_counter()
         self.frames_done = 0
@@ -287,8 +278,6 @@ def run_batch(specs: list[TakeSpec], out: Path, address: str | None = None, work
               cpus_per_take: float = CPUS_PER_TAKE, memory_per_take_mb: float = MEMORY_PER_TAKE_MB,
               max_retries: int = MAX_RETRIES, resume: bool = True, progress: bool = True) -> BatchResult:
     """Run the takes on Ray and write ``OUT/batch.json`` / ``batch.html``; see :func:`capture_many`."""
-    from hcap.batch.report import write_batch
-
     workers = int(workers) if workers is not None else default_workers(cpus_per_take)
     for name, v in (("--workers", workers), ("--cpus-per-take", cpus_per_take), ("--memory-per-take", memory_per_take_mb)):
         if not v > 0:
@@ -378,8 +367,6 @@ def capture_many(sessions, out: str | os.PathLike, config=None, address: str | N
         InputError: Ray is not installed, a glob matches nothing, two takes share a name, or a
         setting is out of range.
     """
-    from hcap.capture import CaptureConfig
-
     cfg = config or CaptureConfig()
     sources = expand_sources([sessions] if isinstance(sessions, (str, os.PathLike)) else sessions, "capture")
     settings = {**dataclasses.asdict(cfg), "max_frames": max_frames}

@@ -23,14 +23,26 @@ import hashlib
 import json
 import logging
 import os
+import resource
 import socket
 import time
 import traceback
 from dataclasses import dataclass, field
+from importlib import metadata
 from pathlib import Path
 from typing import Any, Literal
 
+import torch
+
+from hcap.batch.report import take_figures
+from hcap.body.fusion import list_depth_files
+from hcap.body.track import track_folder
+from hcap.capture import CaptureConfig, capture
+from hcap.config import load_config
 from hcap.errors import InputError
+from hcap.io.atomic import write_text_atomic
+from hcap.io.fingerprint import code_version as hcap_code_version
+from hcap.session import load_session
 
 log = logging.getLogger(__name__)
 
@@ -140,10 +152,6 @@ def code_version() -> str:
     (:func:`hcap.io.fingerprint.code_version`, its command line, the synthetic-data package and this
     batch package excluded: they do not change a take's outputs) and the versions of the numeric
     libraries under it."""
-    from importlib import metadata
-
-    from hcap.io.fingerprint import code_version as hcap_code_version
-
     h = hashlib.sha256(hcap_code_version(exclude=("batch", "cli", "synthetic")).encode())
     for dist in ("torch", "numpy", "opencv-contrib-python-headless", "onnxruntime", "scipy"):
         try:
@@ -155,8 +163,6 @@ def code_version() -> str:
 
 def _capture_inputs(source: str) -> list[Path]:
     """Every file a capture of the session reads: session.toml and the paths it names."""
-    from hcap.session import load_session
-
     sess = load_session(source)
     toml = Path(source) / "session.toml" if Path(source).is_dir() else Path(source)
     paths = [toml, sess.face_video, sess.depth, *sess.calib_color, *sess.calib_depth]
@@ -166,8 +172,6 @@ def _capture_inputs(source: str) -> list[Path]:
 
 
 def _track_inputs(source: str, settings: dict) -> list[Path]:
-    from hcap.body.fusion import list_depth_files
-
     paths = [*list_depth_files(source, settings.get("pattern", "*")), Path(settings["intrinsics"])]
     for key in ("config_path", "body", "prior"):
         value = settings.get(key)
@@ -207,8 +211,6 @@ def read_marker(out: str | os.PathLike) -> dict | None:
 
 
 def write_marker(out: str | os.PathLike, marker: dict) -> None:
-    from hcap.io.atomic import write_text_atomic
-
     write_text_atomic(Path(out) / MARKER, json.dumps(marker, indent=2, default=float) + "\n")
 
 
@@ -226,8 +228,6 @@ def _one_line(exc: BaseException) -> str:
 def _usage() -> dict:
     """CPU seconds so far and peak resident memory (MB) of this process and of its finished
     children (the largest of them), from getrusage."""
-    import resource
-
     me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     return {"cpu_s": me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime,
             "peak_rss_mb": round(me.ru_maxrss / 1024.0, 1), "child_peak_rss_mb": round(kids.ru_maxrss / 1024.0, 1)}
@@ -240,9 +240,6 @@ def _resources(before: dict) -> dict:
 
 
 def _run_capture(spec: TakeSpec, resume: bool) -> int:
-    from hcap.capture import CaptureConfig, capture
-    from hcap.config import load_config
-
     settings = dict(spec.settings)
     max_frames = settings.pop("max_frames", None)
     # (the settings as dataclasses.asdict gave them: nested tables rebuilt as config.py reads TOML)
@@ -252,11 +249,6 @@ def _run_capture(spec: TakeSpec, resume: bool) -> int:
 
 
 def _run_track(spec: TakeSpec, resume: bool) -> int:
-    import torch
-
-    from hcap.body.track import track_folder
-    from hcap.io.atomic import write_text_atomic
-
     s = spec.settings
     torch.set_num_threads(int(s.get("threads", 1)))
     t0 = time.perf_counter()
@@ -281,8 +273,6 @@ def run_take(spec: TakeSpec | dict, resume: bool = True) -> TakeResult:
     finished it; resume it when one was interrupted).  Never raises for the take's own problems: a
     bad input or a failing stage is a ``failed`` result with its one-line error (the traceback of an
     unexpected error goes to ``OUT/<name>/error.log``).  ``resume=False`` runs it from nothing."""
-    from hcap.batch.report import take_figures
-
     spec = TakeSpec(**spec) if isinstance(spec, dict) else spec
     out = Path(spec.out)
     out.mkdir(parents=True, exist_ok=True)
