@@ -48,6 +48,8 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
+from hcap.io import write_bytes_atomic
+
 OPSET = 18
 ML_OPSET = 3
 DOC_STRINGS = {"lbf": "LBF face-landmark cascade (Ren et al. 2014)",
@@ -328,8 +330,6 @@ def build_graph(model, metadata: dict | None = None) -> onnx.ModelProto:
 
 def export_onnx(model, path: str | os.PathLike, metadata: dict | None = None) -> onnx.ModelProto:
     """Build the graph of ``model`` and write it atomically to ``path``."""
-    from hcap.io import write_bytes_atomic
-
     onnx_model = build_graph(model, metadata)
     write_bytes_atomic(path, onnx_model.SerializeToString())
     return onnx_model

@@ -16,10 +16,12 @@ import dataclasses
 import logging
 from typing import Sequence
 
+import cv2
 import numpy as np
+from tqdm.auto import tqdm
 
-from hcap.face.face_detect import (BoxConvention, box_from_landmarks, box_relative_to_landmarks, convert_box, make_face_detector,
-                                   match_detection)
+from hcap.face.face_detect import (BoxConvention, DlibHogFaceDetector, box_from_landmarks, box_relative_to_landmarks,
+                                   convert_box, make_face_detector, match_detection)
 
 log = logging.getLogger(__name__)
 
@@ -34,15 +36,12 @@ class TrainingBoxes:
 
 
 def _detect_one(path: str, conv: BoxConvention) -> np.ndarray:
-    import cv2
-
     gray = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
     if gray is None:
         return np.zeros((0, 4))
     if conv.kind == "dlib-hog":
         # one search at the convention's upsampling: the faces it misses take the fallback's box
         # (the boxes the detection cache keys by the convention's parameters)
-        from hcap.face.face_detect import DlibHogFaceDetector
 
         return DlibHogFaceDetector(conv, retry_upsample=False).detect(gray)
     return make_face_detector(conv).detect(gray)
@@ -50,8 +49,7 @@ def _detect_one(path: str, conv: BoxConvention) -> np.ndarray:
 
 def detect_all(paths: Sequence[str], conv: BoxConvention, n_jobs: int = 2, progress: bool = True) -> list[np.ndarray]:
     """Detector boxes (K, 4) for each image path (threads: OpenCV and dlib release the GIL)."""
-    from joblib import Parallel, delayed
-    from tqdm.auto import tqdm
+    from joblib import Parallel, delayed  # optional: the train extra (pip install 'hcap[train]')
 
     gen = Parallel(n_jobs=n_jobs, prefer="threads", return_as="generator")(delayed(_detect_one)(str(p), conv) for p in paths)
     return list(tqdm(gen, total=len(paths), desc=f"face detection ({conv.kind})", disable=not progress, leave=False))

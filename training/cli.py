@@ -20,11 +20,20 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
+from export.onnx_cascade import export_onnx
 from hcap.cli._outputs import writes
 from hcap.cli._types import positive_int
+from hcap.config import load_config, to_dict
 from hcap.errors import InputError, user_error_line
+from hcap.face.face_detect import HOG_CONVENTION, BoxConvention, dlib_available
+from hcap.io import write_text_atomic
+from training.boxes import detect_all, match_boxes, with_fallback
+from training.data import read_dataset
+from training.ert import ERTRegressor
+from training.lbf import LBFRegressor
 
 log = logging.getLogger("hcap.train")
 
@@ -121,23 +130,16 @@ class LandmarksConfig:
 
 def make_regressor(cfg: LandmarksConfig, n_jobs: int = 2, progress: bool = True):
     """The unfitted cascade ``cfg.regressor`` names, with its table's parameters."""
-    from hcap.config import to_dict
-
     if cfg.regressor == "lbf":
-        from training.lbf import LBFRegressor
-
         params = to_dict(cfg.lbf)
         params["radii"] = tuple(params["radii"])
         return LBFRegressor(**params, n_jobs=n_jobs, progress=progress)
-    from training.ert import ERTRegressor
 
     return ERTRegressor(**to_dict(cfg.ert), progress=progress)
 
 
 def detector_convention(kind: str):
     """The :class:`hcap.face.face_detect.BoxConvention` (parameters, unmeasured) of detector ``kind``."""
-    from hcap.face.face_detect import HOG_CONVENTION, BoxConvention
-
     if kind == "dlib-hog":
         return HOG_CONVENTION
     if kind == "opencv-haar":
@@ -164,8 +166,6 @@ class TrainingSet:
 
 
 def _cached_detections(paths: list, conv, n_jobs: int, progress: bool, detection_cache) -> list:
-    from training.boxes import detect_all
-
     key = json.dumps({k: v for k, v in conv.to_dict().items() if k not in ("offset", "scale")}, sort_keys=True)
     everything = {}
     if detection_cache and Path(detection_cache).is_file():
@@ -176,8 +176,6 @@ def _cached_detections(paths: list, conv, n_jobs: int, progress: bool, detection
         for path, boxes in zip(todo, detect_all(todo, conv, n_jobs=n_jobs, progress=progress)):
             cache[path] = boxes.tolist()
         if detection_cache:
-            from hcap.io import write_text_atomic
-
             everything[key] = cache
             write_text_atomic(detection_cache, json.dumps(everything))
     return [np.asarray(cache[p], dtype=np.float64).reshape(-1, 4) for p in paths]
@@ -192,12 +190,6 @@ def load_training_set(data_dir, n_jobs: int = 2, limit: int | None = None, progr
     ``boxes``: the detector and its fallback (default :class:`BoxesConfig`); a ``dlib-hog``
     primary without dlib installed is an error here (training must use the runtime's detector).
     """
-    import cv2
-
-    from hcap.face.face_detect import dlib_available
-    from training.boxes import match_boxes, with_fallback
-    from training.data import read_dataset
-
     boxes = boxes or BoxesConfig()
     conv = detector_convention(boxes.detector)
     fb_conv = detector_convention(boxes.fallback) if boxes.fallback else None
@@ -229,8 +221,6 @@ def load_training_set(data_dir, n_jobs: int = 2, limit: int | None = None, progr
 
 @writes(files=("out", "onnx"))
 def train_landmarks(args) -> int:
-    from hcap.config import load_config
-
     cfg = load_config(LandmarksConfig, args.config, regressor=args.regressor)
     if args.seed is not None:
         cfg.lbf.seed = cfg.ert.seed = args.seed
@@ -252,8 +242,6 @@ def train_landmarks(args) -> int:
     model.save(args.out, **meta)
     log.info("saved %s (%d faces, %.0f s total, %.0f s fitting)", args.out, len(ts.images), total, model.fit_seconds_)
     if args.onnx:
-        from export.onnx_cascade import export_onnx
-
         model.metadata_ = meta
         export_onnx(model, args.onnx)
         log.info("exported %s", args.onnx)

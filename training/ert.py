@@ -47,8 +47,11 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+import scipy.sparse as sp
+from tqdm.auto import tqdm
 
 from hcap.errors import InputError
+from hcap.io import save_npz_atomic
 from training.augment import initial_shapes, mirror_faces, rotate
 from training.lbf import (LBFRegressor, PackedImages, denormalise_shapes, normalise_shapes, pool_pixel_coords,
                           pool_pixel_index_f32, similarity_from_mean)
@@ -141,8 +144,6 @@ def fit_tree(values_t: np.ndarray, search: np.ndarray, positions: np.ndarray, de
 
 def leaf_means(leaf_of: np.ndarray, residual: np.ndarray, n_leaves: int) -> np.ndarray:
     """Mean residual (n_leaves, D) of the samples in each leaf (0 for an empty leaf)."""
-    import scipy.sparse as sp
-
     m = len(leaf_of)
     onehot = sp.csr_matrix((np.ones(m, np.float32), (leaf_of, np.arange(m))), shape=(n_leaves, m))
     counts = np.bincount(leaf_of, minlength=n_leaves)
@@ -224,7 +225,7 @@ class ERTRegressor:
 
         ``box_offset_x``: the detector's horizontal box offset (box widths), as for LBF.
         """
-        from threadpoolctl import threadpool_limits
+        from threadpoolctl import threadpool_limits  # optional: scikit-learn's, with the train extra
 
         # one BLAS thread: the products are small (20 x n x K), and OpenBLAS's spinning threads
         # cost ~1000x on a loaded machine (a 20 x 40000 x 32 product: 1.6 s against 1 ms, measured)
@@ -232,8 +233,6 @@ class ERTRegressor:
             return self._fit(images, boxes, shapes, box_offset_x)
 
     def _fit(self, images, boxes, shapes, box_offset_x):
-        from tqdm.auto import tqdm
-
         boxes = np.asarray(boxes, np.float64)
         shapes = np.asarray(shapes, np.float64)
         n, n_points = shapes.shape[:2]
@@ -369,8 +368,6 @@ class ERTRegressor:
 
     def save(self, path: str | os.PathLike, **metadata) -> None:
         """Save as npz (no pickle): arrays per stage, parameters and ``metadata`` as JSON."""
-        from hcap.io import save_npz_atomic
-
         self._fitted()
         params = {k: v for k, v in self.get_params().items() if k != "progress"}
         meta = {"format": "hcap-ert", "version": 1, "regressor": "ert", "params": params,

@@ -41,9 +41,12 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+import scipy.sparse as sp
+from tqdm.auto import tqdm
 
 from hcap.errors import InputError
 from hcap.face.landmarks import FLIP_68  # noqa: F401  (re-exported: the trainer's default permutation)
+from hcap.io import save_npz_atomic
 from training.augment import initial_shapes, mirror_faces, rotate
 
 log = logging.getLogger(__name__)
@@ -194,8 +197,6 @@ def ridge_pcg(leaves: np.ndarray, targets: np.ndarray, n_features: int, alpha: f
     Returns:
         W (n_features, M) float64 and the number of iterations.
     """
-    import scipy.sparse as sp
-
     n, k = leaves.shape
     phi = sp.csr_matrix((np.ones(n * k, np.float32), leaves.reshape(-1).astype(np.int64), np.arange(0, n * k + 1, k)),
                         shape=(n, n_features))
@@ -267,7 +268,7 @@ def _fit_landmark_forest(rng_seed: int, values: np.ndarray, candidates: np.ndarr
                          n_trees: int, depth: int, subsample: float, max_features: float, min_samples_leaf: int,
                          train_rows: np.ndarray):
     """Forest of one landmark: returns (pairs (T, I, 2), thresholds (T, I), leaves (N, T))."""
-    from sklearn.tree import DecisionTreeRegressor
+    from sklearn.tree import DecisionTreeRegressor  # optional: the train extra (pip install 'hcap[train]')
 
     rng = np.random.default_rng(rng_seed)
     x = (values[:, candidates[:, 0]] - values[:, candidates[:, 1]]).astype(np.float32)
@@ -394,8 +395,7 @@ class LBFRegressor:
         mirrored one.  Mirrored samples get their box moved by ``2 * box_offset_x`` widths so
         they see boxes of the detector's kind (the mean shape then fits both).
         """
-        from joblib import Parallel, delayed
-        from tqdm.auto import tqdm
+        from joblib import Parallel, delayed  # optional: the train extra (pip install 'hcap[train]')
 
         boxes = np.asarray(boxes, dtype=np.float64)
         shapes = np.asarray(shapes, dtype=np.float64)
@@ -642,8 +642,6 @@ class LBFRegressor:
     # persistence ----------------------------------------------------------------------------
     def save(self, path: str | os.PathLike, **metadata) -> None:
         """Save as npz (no pickle): arrays per stage plus the parameters and ``metadata`` as JSON."""
-        from hcap.io import save_npz_atomic
-
         self._fitted()
         params = {k: v for k, v in self.get_params().items() if k not in ("n_jobs", "progress")}
         meta = {"format": "hcap-lbf", "version": 1, "params": params, "train_nme_interocular": self.train_nme_, "horizontal_bias_px": getattr(self, "horizontal_bias_px_", None), "ridge_alphas": getattr(self, "alphas_", []),
