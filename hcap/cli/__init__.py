@@ -1,8 +1,11 @@
 """The ``hcap`` command line: one program with subcommands.
 
 Exit status: 0 on success, 2 on usage errors (argparse), 1 on bad input, with one line on stderr
-naming the file and the problem.  Each subcommand lives in its own module under ``hcap.cli`` with a
-``register(subparsers)`` function; heavy imports happen inside the handlers so ``hcap --help`` is fast.
+naming the file and the problem.  Each command group has its parser in :mod:`hcap.cli.commands`
+(a ``register(subparsers)`` importing only argparse, so ``hcap --help`` and usage errors are quick)
+and its handlers in a module of :mod:`hcap.cli` (with their imports at module level); a parser names
+its handler as ``"module:function"``, imported here by name when the command runs
+(docs/decisions/cli-handlers-by-name.md).
 """
 
 from __future__ import annotations
@@ -15,15 +18,16 @@ import sys
 from hcap import __version__
 from hcap.errors import user_error_line
 
-# One module per command group; each registers its parsers and sets ``func`` to its handler.
+# One parser module per command group; each registers its parsers and sets ``handler`` to its
+# handler's "module:function".
 COMMAND_MODULES = [
-    "hcap.cli.sync",
-    "hcap.cli.calibrate",
-    "hcap.cli.face",
-    "hcap.cli.landmarks",
-    "hcap.cli.body",
-    "hcap.cli.capture",
-    "hcap.cli.batch",
+    "hcap.cli.commands.sync",
+    "hcap.cli.commands.calibrate",
+    "hcap.cli.commands.face",
+    "hcap.cli.commands.landmarks",
+    "hcap.cli.commands.body",
+    "hcap.cli.commands.capture",
+    "hcap.cli.commands.batch",
 ]
 
 log = logging.getLogger("hcap")
@@ -44,6 +48,12 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def resolve_handler(handler: str):
+    """The function a parser names as ``"module:function"``, its module imported now."""
+    module, _, name = handler.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
 def setup_logging(verbose: int = 0, quiet: bool = False) -> None:
     level = logging.WARNING if quiet else (logging.DEBUG if verbose > 1 else logging.INFO)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
@@ -54,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     setup_logging(args.verbose, args.quiet)
     try:
-        rc = args.func(args)
+        rc = resolve_handler(args.handler)(args)
     except KeyboardInterrupt:
         print(f"hcap {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import functools
 
+from hcap.io.outputs import writing_outputs
+
 
 def _flag(attr: str) -> str:
     return "--" + attr.replace("_", "-")
@@ -20,8 +22,6 @@ def writes(files: tuple[str, ...] = (), dirs: tuple[str, ...] = (), lock: str | 
     def decorate(handler):
         @functools.wraps(handler)
         def run(args):
-            from hcap.io.outputs import writing_outputs
-
             f = {_flag(a): getattr(args, a, None) for a in files}
             d = {_flag(a): getattr(args, a, None) for a in dirs}
             with writing_outputs(f, d, keep=keep, lock=getattr(args, lock, None) if lock else None):

@@ -3,66 +3,21 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 
+from hcap.calib import CalibrationConfig, calibrate_rig, read_gray, resolve_image_paths
+from hcap.calib.report import save_report
+from hcap.camera import Camera
 from hcap.cli._outputs import writes
-from hcap.cli._types import positive_float
+from hcap.config import load_config
+from hcap.errors import InputError
 
 log = logging.getLogger(__name__)
 
 
-def _board_arg(text: str) -> tuple[int, int]:
-    import re
-
-    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
-    if not m or int(m.group(1)) < 2 or int(m.group(2)) < 2:
-        raise argparse.ArgumentTypeError(f"expected COLSxROWS of inner corners (each >= 2) such as 9x6, got {text!r}")
-    return int(m.group(1)), int(m.group(2))
-
-
-
-
-def register(sub) -> None:
-    p = sub.add_parser(
-        "calibrate",
-        help="calibrate the colour camera, the depth camera and their relative pose from chessboard views",
-        description=(
-            "Zhang's method for each camera (OpenCV), then stereo calibration with the intrinsics fixed. "
-            "Colour and depth views are paired by sorted file name; a pair whose board is not found in "
-            "both images is dropped with a warning. Writes a rig JSON with both cameras, depth_from_color "
-            "(4x4, metres), stereo_rms_px and per-view errors."
-        ),
-        epilog="example: hcap calibrate --color calib/left*.jpg --depth calib/right*.jpg --board 9x6 --square 0.025 --out rig.json --report calib.png",
-    )
-    p.add_argument("--color", nargs="+", required=True, metavar="PATH",
-                   help="colour-camera views: a folder, a glob pattern or image files")
-    p.add_argument("--depth", nargs="+", required=True, metavar="PATH",
-                   help="depth-camera views (its infrared or colour stream): a folder, a glob or files")
-    p.add_argument("--board", type=_board_arg, default=(9, 6), metavar="COLSxROWS",
-                   help="inner corners of the chessboard (default 9x6: a board of 10x7 squares)")
-    p.add_argument("--square", type=positive_float, default=0.025, metavar="METRES", help="square side in metres (default 0.025)")
-    p.add_argument("--out", required=True, metavar="rig.json", help="where to write the rig")
-    p.add_argument("--report", metavar="calib.png", help="also draw per-view errors and detected corners to this PNG")
-    p.add_argument("--depth-intrinsics", metavar="FILE.json",
-                   help="known depth-camera intrinsics (camera JSON); then the depth camera is not calibrated")
-    p.add_argument("--config", metavar="FILE.toml", help="options (see configs/calibrate.toml)")
-    p.add_argument("--subpix-window", type=int, metavar="PX",
-                   help="cornerSubPix half-window (default 11, shrunk on small squares unless --fixed-window)")
-    p.add_argument("--fixed-window", action="store_true",
-                   help="never shrink the sub-pixel window (OpenCV sample's procedure; reproduces its figures)")
-    p.add_argument("--drop-outliers", action="store_true", help="recalibrate once without the views flagged as outliers")
-    p.set_defaults(func=run)
-
-
 @writes(files=("out", "report"))
 def run(args: argparse.Namespace) -> int:
-    import dataclasses
-
-    from hcap.calib import CalibrationConfig, calibrate_rig, read_gray, resolve_image_paths
-    from hcap.camera import Camera
-    from hcap.config import load_config
-    from hcap.errors import InputError
-
     cfg = load_config(CalibrationConfig, args.config, drop_outliers=True if args.drop_outliers else None)
     det = cfg.detection
     if args.subpix_window is not None:
@@ -88,8 +43,6 @@ def run(args: argparse.Namespace) -> int:
     rig.extra["config"] = dataclasses.asdict(cfg)
     rig.save(args.out)
     if args.report:
-        from hcap.calib.report import save_report
-
         first = next(v for v in result.views if v.used)
         save_report(result, args.report, read_gray(first.color), read_gray(first.depth))
     s = result.spread.summary()

@@ -10,7 +10,18 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from hcap.camera import RIG_FORMAT, Camera, Rig, read_json, write_json
 from hcap.cli._outputs import writes
+from hcap.config import load_config, to_dict
+from hcap.errors import InputError
+from hcap.face.fitting import FitConfig, fit, read_landmarks
+from hcap.face.landmarks import read_landmarks_output
+from hcap.face.sources import load_face_model
+from hcap.face.tracker import FaceTracker
 
 log = logging.getLogger(__name__)
 
@@ -19,35 +30,7 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
 FIT_FORMAT = "hcap.face.fit"
 
 
-def register(sub) -> None:
-    p = sub.add_parser("face", help="face model fitting", description="Face model fitting.")
-    fsub = p.add_subparsers(dest="face_command", metavar="SUBCOMMAND")
-    fsub.required = True
-    f = fsub.add_parser(
-        "fit", help="fit the bilinear face model to 68 landmarks per image/frame",
-        description="Fit the bilinear face model to 68 iBUG landmarks (.pts 1-based, .npy/.json 0-based pixels) "
-                    "in the colour camera; writes R (axis-angle), T (metres), w_id, w_exp, blendshape weights "
-                    "and the reprojection RMSE per image or frame.")
-    f.add_argument("--landmarks", required=True, help="a landmark file or a folder of them, or the JSON of "
-                                                      "`hcap landmarks detect` / `track`")
-    f.add_argument("--model", default="default", help="default | ict:PATH | facewarehouse:PATH | model.npz")
-    cam = f.add_mutually_exclusive_group(required=True)
-    cam.add_argument("--camera", help="rig.json (its colour camera) or a camera JSON")
-    cam.add_argument("--focal", type=float, help="focal length in pixels (principal point at the image centre; "
-                                                 "the image beside each landmark file gives the size)")
-    f.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="image size for --focal when no image is beside the landmarks")
-    f.add_argument("--translation-prior", help='JSON: {"T": [x, y, z]} for all, {"T": [[x, y, z], ...]} one per file, '
-                                               'or {"<file stem>": [x, y, z], ...} (metres, colour camera)')
-    f.add_argument("--sequence", action="store_true",
-                   help="the files are frames of one person: identity from keyframes, then tracked with warm start")
-    f.add_argument("--config", help="TOML overriding the fit settings (see configs/face_fit.toml)")
-    f.add_argument("--out", required=True, help="output fit.json")
-    f.set_defaults(func=run_fit)
-
-
 def _landmark_files(path: Path) -> list[Path]:
-    from hcap.errors import InputError
-
     if path.is_file():
         return [path]
     if path.is_dir():
@@ -59,8 +42,6 @@ def _landmark_files(path: Path) -> list[Path]:
 
 
 def _read_camera(path: str):
-    from hcap.camera import RIG_FORMAT, Camera, Rig, read_json
-
     d = read_json(path)
     if d.get("format") == RIG_FORMAT or "color" in d:
         return Rig.from_dict(d, path).color
@@ -68,9 +49,6 @@ def _read_camera(path: str):
 
 
 def _focal_camera(focal: float, lm_file: Path, size):
-    from hcap.camera import Camera
-    from hcap.errors import InputError
-
     if focal <= 0:
         raise InputError("--focal", f"must be positive, got {focal}")
     if size:
@@ -78,8 +56,6 @@ def _focal_camera(focal: float, lm_file: Path, size):
     for suf in IMAGE_SUFFIXES:
         img = lm_file.with_suffix(suf)
         if img.is_file():
-            import cv2
-
             im = cv2.imread(str(img), cv2.IMREAD_UNCHANGED)
             if im is None:
                 raise InputError(img, "cannot read the image (needed for its size)")
@@ -88,11 +64,6 @@ def _focal_camera(focal: float, lm_file: Path, size):
 
 
 def _translation_priors(path: str | None, files: list[Path]):
-    import numpy as np
-
-    from hcap.camera import read_json
-    from hcap.errors import InputError
-
     if path is None:
         return [None] * len(files)
     d = read_json(path)
@@ -112,16 +83,7 @@ def _translation_priors(path: str | None, files: list[Path]):
 
 @writes(files=("out",))
 def run_fit(args) -> int:
-    from tqdm import tqdm
-
-    from hcap.camera import write_json
-    from hcap.config import load_config, to_dict
-    from hcap.face.fitting import FitConfig, fit, read_landmarks
-    from hcap.face.tracker import FaceTracker
-    from hcap.face.sources import load_face_model
-
     cfg = load_config(FitConfig, args.config)
-    from hcap.face.landmarks import read_landmarks_output
 
     files = _landmark_files(Path(args.landmarks))
     # the JSON `hcap landmarks detect` / `track` writes: one face per image or frame, with its size

@@ -16,52 +16,24 @@ import os
 import time
 from pathlib import Path
 
+import cv2
+import numpy as np
+from tqdm.auto import tqdm
+
 from hcap.cli._outputs import writes
-from hcap.cli._types import positive_int
+from hcap.errors import InputError
+from hcap.face.face_detect import match_detection
+from hcap.face.landmarks import LANDMARKS_FORMAT, LandmarkDetector, auc, ced, nme, to_gray_u8
+from hcap.face.tracking import LandmarkTracker
+from hcap.io import atomic_path, write_text_atomic
+from training.data import read_dataset
 
 log = logging.getLogger("hcap.landmarks")
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm"}
 
 
-def register(sub) -> None:
-    p = sub.add_parser("landmarks", help="2D facial landmarks (LBF cascade in onnxruntime)")
-    lsub = p.add_subparsers(dest="landmarks_command", metavar="SUBCOMMAND")
-    lsub.required = True
-
-    d = lsub.add_parser("detect", help="detect faces and their landmarks in images")
-    d.add_argument("images", nargs="+", metavar="IMAGES", help="image files or folders of images")
-    d.add_argument("--out", required=True, help="output JSON with boxes and points per image")
-    d.add_argument("--overlay", default=None, metavar="DIR", help="also write each image with its points drawn")
-    d.add_argument("--model", default="default", help="'default' or an exported .onnx")
-    d.add_argument("--threads", type=positive_int, default=1, help="onnxruntime threads")
-    d.add_argument("--skip-bad", action="store_true", help="warn and skip unreadable images instead of stopping")
-    d.add_argument("--flip-average", action="store_true", help="average with the mirrored face (2x time, lower error)")
-    d.set_defaults(func=_detect)
-
-    t = lsub.add_parser("track", help="track one face's landmarks through a video (the tracker capture uses)")
-    t.add_argument("video", metavar="VIDEO", help="a video file (anything OpenCV decodes)")
-    t.add_argument("--out", required=True, help="output JSON, one entry per frame")
-    t.add_argument("--model", default="default", help="'default' or an exported .onnx")
-    t.add_argument("--frames", type=int, default=0, help="track only the first N frames (0: all)")
-    t.add_argument("--no-smoothing", action="store_true", help="the cascade's raw points (no One Euro smoothing)")
-    t.add_argument("--redetect-every", type=int, default=0, help="also re-detect every N frames (0: only when lost)")
-    t.add_argument("--threads", type=int, default=1, help="onnxruntime threads")
-    t.set_defaults(func=_track)
-
-    e = lsub.add_parser("eval", help="NME / CED / AUC of a model on annotated faces, with the runtime's own boxes")
-    e.add_argument("data_dir", metavar="DATA_DIR", help="folder of images + .pts (or an imglab XML / JSON / CSV list)")
-    e.add_argument("--model", default="default", help="'default' or an exported .onnx")
-    e.add_argument("--out", required=True, help="output eval.json")
-    e.add_argument("--plot", default=None, help="also plot the CED curve (PNG)")
-    e.add_argument("--threads", type=positive_int, default=1, help="onnxruntime threads")
-    e.add_argument("--flip-average", action="store_true", help="average with the mirrored face (2x time, lower error)")
-    e.set_defaults(func=_eval)
-
-
 def _collect_images(items) -> list[Path]:
-    from hcap.errors import InputError
-
     out = []
     for it in items:
         p = Path(it)
@@ -78,13 +50,6 @@ def _collect_images(items) -> list[Path]:
 
 @writes(files=("out",), dirs=("overlay",))
 def _detect(args) -> int:
-    import cv2
-    from tqdm.auto import tqdm
-
-    from hcap.errors import InputError
-    from hcap.face.landmarks import LANDMARKS_FORMAT, LandmarkDetector, to_gray_u8
-    from hcap.io import atomic_path, write_text_atomic
-
     det = LandmarkDetector(args.model, threads=args.threads, flip_average=args.flip_average)
     paths = _collect_images(args.images)
     results = []
@@ -123,10 +88,6 @@ def read_photo(path):
     """The image at ``path`` as decoded for the cascade, refusing what is not a photograph: a
     16-bit single-channel file is a depth map (millimetres), where a face detector only finds
     false faces."""
-    import cv2
-
-    from hcap.errors import InputError
-
     arr = cv2.imread(os.fspath(path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_ANYDEPTH)
     if arr is None:
         raise InputError(path, "cannot decode the image (not an image file, or corrupt)")
@@ -138,21 +99,11 @@ def read_photo(path):
 
 def face_entry(box, points, score) -> dict:
     """One face of the landmarks JSON."""
-    import numpy as np
-
     return {"box": [round(float(v), 2) for v in box], "score": round(float(score), 4),
             "points": np.round(np.asarray(points, float), 3).tolist()}
 
 
 def _track(args) -> int:
-    import cv2
-    from tqdm.auto import tqdm
-
-    from hcap.errors import InputError
-    from hcap.face.landmarks import LANDMARKS_FORMAT, LandmarkDetector
-    from hcap.face.tracking import LandmarkTracker
-    from hcap.io import write_text_atomic
-
     det = LandmarkDetector(args.model, threads=args.threads)
     tracker = LandmarkTracker(det, smoothing=not args.no_smoothing, redetect_every=args.redetect_every)
     cap = cv2.VideoCapture(os.fspath(args.video))
@@ -198,18 +149,9 @@ def evaluate(data_dir, model="default", threads: int = 1, progress: bool = True,
     of the inter-pupil CED.  ``ms_per_face`` is the landmark cascade alone (after detection), one
     onnxruntime call per image.
     """
-    import numpy as np
-    from tqdm.auto import tqdm
-
-    from hcap.face.face_detect import match_detection
-    from hcap.face.landmarks import LandmarkDetector, auc, ced, nme, to_gray_u8
-    from training.data import read_dataset
-
     det = LandmarkDetector(model, threads=threads, flip_average=flip_average)
     anns = read_dataset(data_dir)
     if det.n_points != 68 or len(anns[0].points) != 68:
-        from hcap.errors import InputError
-
         raise InputError(data_dir, "eval needs 68-point annotations and a 68-point model (iBUG eye points)")
     preds, gts, found, cascade_s, detect_s = [], [], [], 0.0, 0.0
     for a in tqdm(anns, desc="eval", disable=not progress, leave=False):
@@ -261,8 +203,6 @@ def evaluate(data_dir, model="default", threads: int = 1, progress: bool = True,
 
 @writes(files=("out", "plot"))
 def _eval(args) -> int:
-    from hcap.io import write_text_atomic
-
     res = evaluate(args.data_dir, args.model, threads=args.threads, progress=not args.quiet, flip_average=args.flip_average)
     write_text_atomic(args.out, json.dumps(res, indent=1))
     if args.plot:
@@ -278,12 +218,10 @@ def _eval(args) -> int:
 
 def plot_ced(res: dict, path) -> None:
     """Plot the inter-pupil CED curve of an :func:`evaluate` result to ``path`` (atomic)."""
-    import matplotlib
+    import matplotlib  # pyplot after choosing Agg, here: importing hcap never sets the backend
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from hcap.io import atomic_path
 
     c = res["ced_interpupil"]
     fig, ax = plt.subplots(figsize=(5, 4))
