@@ -20,13 +20,25 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import platform
 import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
+import torch
+
+from hcap._shared import REPO_ROOT, shared_data_dir
+from hcap.body.energies import PosePriorEnergy
+from hcap.body.evaluate import evaluate_files
+from hcap.body.model import SkinnedBody
+from hcap.body.prior import PosePrior
+from hcap.body.track import BodyTracker, TrackConfig, track_folder
+from hcap.camera import Camera
+from hcap.synthetic.depth import SynthConfig, synthesize
 
 
 def _spin(seconds: float) -> None:
@@ -123,7 +135,7 @@ def _summary(tracker, fits, poses, iters, t_seg, t_fit, t_wall, gt, prefetch) ->
             "mpjpe_mm": float(err.mean())}
 
 
-def main() -> None:
+def _parse_args(argv=None) -> tuple[argparse.Namespace, list[int]]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--clip", default="mocap/cmu_3dsmax/bvh11_131_03.bvh", help="held out from the prior")
@@ -136,33 +148,89 @@ def main() -> None:
     ap.add_argument("--peer-frames", type=int, default=15, help="frames for the slow autograd peer")
     ap.add_argument("--busy", action="store_true",
                     help="also time each thread count once with the other core kept busy by another process")
-    args = ap.parse_args()
-
-    import cv2
-    import torch
-
-    loop_start = python_loop_seconds()
+    args = ap.parse_args(argv)
     threads = [int(t) for t in str(args.threads).split(",")]
     if not threads or min(threads) < 1:
         ap.error(f"--threads: thread counts of at least 1, got {args.threads!r}")
-    torch.set_num_threads(threads[0])
-    from hcap._shared import REPO_ROOT, shared_data_dir
-    from hcap.body.energies import PosePriorEnergy
-    from hcap.body.model import SkinnedBody
-    from hcap.body.prior import PosePrior
-    from hcap.synthetic.depth import SynthConfig, synthesize
-    from hcap.body.track import BodyTracker, TrackConfig
-    from hcap.camera import Camera
+    return args, threads
 
-    from hcap.body.evaluate import evaluate_files
-    from hcap.body.track import track_folder
 
-    def report(name, r):
-        print(f"{name:18s} {r['frames']:3d} frames: segment {r['segment_ms']:.1f} ms + fit {r['fit_ms']:.1f} ms = "
-              f"{r['frame_ms']:.1f} ms/frame -> {r['fps']:.1f} frames/s (median; {r['mean_iterations']:.1f} iterations); "
-              f"mean {r['mean_frame_ms']:.1f} ms -> {r['mean_fps']:.1f} frames/s (re-seeding tried on {r['reseed_tried']} "
-              f"frames, kept on {r['reseeded']}); MPJPE {r['mpjpe_mm']:.1f} mm")
+def report(name, r):
+    print(f"{name:18s} {r['frames']:3d} frames: segment {r['segment_ms']:.1f} ms + fit {r['fit_ms']:.1f} ms = "
+          f"{r['frame_ms']:.1f} ms/frame -> {r['fps']:.1f} frames/s (median; {r['mean_iterations']:.1f} iterations); "
+          f"mean {r['mean_frame_ms']:.1f} ms -> {r['mean_fps']:.1f} frames/s (re-seeding tried on {r['reseed_tried']} "
+          f"frames, kept on {r['reseeded']}); MPJPE {r['mpjpe_mm']:.1f} mm")
 
+
+def _time_forward_variants(threads, rounds, body, prior, camera, raws, gt, files) -> tuple[list, dict]:
+    """The thread counts in turn, round after round (the host's speed drifts; interleaving shares
+    the drift), each run a fresh tracker; per count the run with the median mean frame time.
+    Beside them, the tracker on 2 cores: one torch thread fitting while a second thread
+    segments the next frame's depth ("1+thread"), or while a worker process segments the
+    next frames ("1+process", hcap.body.depth.SegmentWorker: no GIL shared)."""
+    variants = [(t, None) for t in threads] + [(1, "thread"), (1, "process")]
+    runs = {v: [] for v in variants}
+    for _ in range(max(1, rounds)):
+        for t, prefetch in variants:
+            torch.set_num_threads(t)
+            tracker = BodyTracker(body, camera, PosePriorEnergy.from_pose_prior(prior), TrackConfig())
+            runs[t, prefetch].append(dict(run(tracker, raws, camera, TrackConfig().depth, gt, prefetch=prefetch,
+                                              files=files), frames=len(raws), threads=t))
+    return variants, runs
+
+
+def _time_other_core_busy(threads, body, prior, camera, raws, gt, results) -> None:
+    """A second torch thread gains 1.05-1.2x on an idle machine; with the other core taken by
+    another program, torch's threads wait on each other.  One run per count beside a
+    process that spins."""
+    for t in threads:
+        torch.set_num_threads(t)
+        spinner = multiprocessing.get_context("spawn").Process(target=_spin, args=(600.0,), daemon=True)
+        spinner.start()
+        time.sleep(0.5)
+        try:
+            tracker = BodyTracker(body, camera, PosePriorEnergy.from_pose_prior(prior), TrackConfig())
+            results[f"chain_{t}_threads_other_core_busy"] = dict(
+                run(tracker, raws, camera, TrackConfig().depth, gt), frames=len(raws), threads=t, rounds=1)
+        finally:
+            spinner.terminate()
+            spinner.join()
+        report(f"{t} thr., core busy", results[f"chain_{t}_threads_other_core_busy"])
+
+
+def _keep_medians(variants, runs, results) -> None:
+    for t, prefetch in variants:
+        ordered = sorted(runs[t, prefetch], key=lambda r: r["mean_frame_ms"])
+        key = {None: f"chain_{t}_threads", "thread": "chain_1_thread_depth_prefetched",
+               "process": "chain_1_thread_depth_in_a_process"}[prefetch]
+        results[key] = dict(ordered[len(ordered) // 2], rounds=len(ordered),
+                            mean_fps_runs=[r["mean_fps"] for r in runs[t, prefetch]],
+                            fps_runs=[r["fps"] for r in runs[t, prefetch]])
+        report(f"chain, 1+{prefetch}" if prefetch else f"chain, {t} thread{'s' if t > 1 else ''}", results[key])
+
+
+def _time_track_folder(tmp: Path) -> tuple[dict, float, float, float, float]:
+    """What `hcap body track` does offline: reading the frames, all its passes, the refinement, the
+    smoothing and the outputs; the whole run's time over its frames (the first frame's search
+    included, once per pass), on the CLI's default of one torch thread.  The forward rows are
+    the real-time tracker.  Then `hcap body track --realtime`: the forward tracker through the
+    CLI's path (reading the files, the depth worker's start, the outputs), timed from the call to
+    the written outputs.  Returns (offline info, offline seconds, offline MPJPE, realtime seconds,
+    realtime MPJPE)."""
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    info = track_folder(tmp / "depth", tmp / "intrinsics.json", tmp / "out", restart=True)
+    seconds = time.perf_counter() - t0
+    offline_mm = evaluate_files(tmp / "out" / "joints.npy", tmp / "gt_joints.npy").mean_mm
+    t0 = time.perf_counter()
+    track_folder(tmp / "depth", tmp / "intrinsics.json", tmp / "rt", restart=True, realtime=True)
+    rt_seconds = time.perf_counter() - t0
+    rt_mm = evaluate_files(tmp / "rt" / "joints.npy", tmp / "gt_joints.npy").mean_mm
+    return info, seconds, offline_mm, rt_seconds, rt_mm
+
+
+def _time_on_a_render(args, threads) -> tuple[dict, int, tuple]:
+    """Every timed row on one render of the clip: (results, frames, the track_folder figures)."""
     bvh = shared_data_dir() / args.clip
     body = SkinnedBody.load("default")
     prior = PosePrior.load("default")
@@ -173,77 +241,35 @@ def main() -> None:
         camera = Camera.load(tmp / "intrinsics.json")
         raws = [cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in sorted((tmp / "depth").glob("*.png"))]
         gt = np.load(tmp / "gt_joints.npy")
-        # The thread counts in turn, round after round (the host's speed drifts; interleaving shares
-        # the drift), each run a fresh tracker; per count the run with the median mean frame time.
-        # Beside them, the tracker on 2 cores: one torch thread fitting while a second thread
-        # segments the next frame's depth ("1+thread"), or while a worker process segments the
-        # next frames ("1+process", hcap.body.depth.SegmentWorker: no GIL shared).
         files = sorted((tmp / "depth").glob("*.png"))
-        variants = [(t, None) for t in threads] + [(1, "thread"), (1, "process")]
-        runs = {v: [] for v in variants}
-        for _ in range(max(1, args.rounds)):
-            for t, prefetch in variants:
-                torch.set_num_threads(t)
-                tracker = BodyTracker(body, camera, PosePriorEnergy.from_pose_prior(prior), TrackConfig())
-                runs[t, prefetch].append(dict(run(tracker, raws, camera, TrackConfig().depth, gt, prefetch=prefetch,
-                                                  files=files), frames=len(raws), threads=t))
+        variants, runs = _time_forward_variants(threads, args.rounds, body, prior, camera, raws, gt, files)
         if args.busy:
-            # A second torch thread gains 1.05-1.2x on an idle machine; with the other core taken by
-            # another program, torch's threads wait on each other.  One run per count beside a
-            # process that spins.
-            import multiprocessing
-
-            for t in threads:
-                torch.set_num_threads(t)
-                spinner = multiprocessing.get_context("spawn").Process(target=_spin, args=(600.0,), daemon=True)
-                spinner.start()
-                time.sleep(0.5)
-                try:
-                    tracker = BodyTracker(body, camera, PosePriorEnergy.from_pose_prior(prior), TrackConfig())
-                    results[f"chain_{t}_threads_other_core_busy"] = dict(
-                        run(tracker, raws, camera, TrackConfig().depth, gt), frames=len(raws), threads=t, rounds=1)
-                finally:
-                    spinner.terminate()
-                    spinner.join()
-                report(f"{t} thr., core busy", results[f"chain_{t}_threads_other_core_busy"])
-        for t, prefetch in variants:
-            ordered = sorted(runs[t, prefetch], key=lambda r: r["mean_frame_ms"])
-            key = {None: f"chain_{t}_threads", "thread": "chain_1_thread_depth_prefetched",
-                   "process": "chain_1_thread_depth_in_a_process"}[prefetch]
-            results[key] = dict(ordered[len(ordered) // 2], rounds=len(ordered),
-                                mean_fps_runs=[r["mean_fps"] for r in runs[t, prefetch]],
-                                fps_runs=[r["fps"] for r in runs[t, prefetch]])
-            report(f"chain, 1+{prefetch}" if prefetch else f"chain, {t} thread{'s' if t > 1 else ''}", results[key])
+            _time_other_core_busy(threads, body, prior, camera, raws, gt, results)
+        _keep_medians(variants, runs, results)
         torch.set_num_threads(threads[0])
         cfg = TrackConfig(jacobian="autograd")
         tracker = BodyTracker(body, camera, PosePriorEnergy.from_pose_prior(prior), cfg)
         results["autograd"] = dict(run(tracker, raws[:args.peer_frames], camera, cfg.depth, gt), frames=args.peer_frames,
                                    threads=threads[0])
         report(f"autograd, {threads[0]} thr.", results["autograd"])
-        # What `hcap body track` does offline: reading the frames, all its passes, the refinement, the
-        # smoothing and the outputs; the whole run's time over its frames (the first frame's search
-        # included, once per pass), on the CLI's default of one torch thread.  The forward rows above
-        # are the real-time tracker.
-        torch.set_num_threads(1)
-        t0 = time.perf_counter()
-        info = track_folder(tmp / "depth", tmp / "intrinsics.json", tmp / "out", restart=True)
-        seconds = time.perf_counter() - t0
-        offline_mm = evaluate_files(tmp / "out" / "joints.npy", tmp / "gt_joints.npy").mean_mm
-        # `hcap body track --realtime`: the forward tracker through the CLI's path (reading the files,
-        # the depth worker's start, the outputs), timed from the call to the written outputs.
-        t0 = time.perf_counter()
-        track_folder(tmp / "depth", tmp / "intrinsics.json", tmp / "rt", restart=True, realtime=True)
-        rt_seconds = time.perf_counter() - t0
-        rt_mm = evaluate_files(tmp / "rt" / "joints.npy", tmp / "gt_joints.npy").mean_mm
-    results["realtime_track_folder"] = {"seconds": rt_seconds, "frames": len(raws), "mean_fps": len(raws) / rt_seconds,
+        folder = _time_track_folder(tmp)
+    return results, len(raws), folder
+
+
+def main() -> None:
+    args, threads = _parse_args()
+    loop_start = python_loop_seconds()
+    torch.set_num_threads(threads[0])
+    results, n, (info, seconds, offline_mm, rt_seconds, rt_mm) = _time_on_a_render(args, threads)
+    results["realtime_track_folder"] = {"seconds": rt_seconds, "frames": n, "mean_fps": n / rt_seconds,
                                         "mpjpe_mm": rt_mm, "threads": 1}
-    print(f"hcap body track --realtime, 1 thread, {len(raws)} frames: {rt_seconds:.2f} s -> "
-          f"{len(raws) / rt_seconds:.1f} frames/s (the whole call, loading and outputs included); MPJPE {rt_mm:.1f} mm")
-    results["offline_track_folder"] = {"seconds": seconds, "frames": len(raws), "mean_frame_ms": 1000 * seconds / len(raws),
-                                       "mean_fps": len(raws) / seconds, "frames_from_later_passes": info["from_later_passes"],
+    print(f"hcap body track --realtime, 1 thread, {n} frames: {rt_seconds:.2f} s -> "
+          f"{n / rt_seconds:.1f} frames/s (the whole call, loading and outputs included); MPJPE {rt_mm:.1f} mm")
+    results["offline_track_folder"] = {"seconds": seconds, "frames": n, "mean_frame_ms": 1000 * seconds / n,
+                                       "mean_fps": n / seconds, "frames_from_later_passes": info["from_later_passes"],
                                        "mpjpe_mm": offline_mm, "threads": 1}
     r = results["offline_track_folder"]
-    print(f"offline (hcap body track, {TrackConfig().passes} passes + refinement, 1 thread) {len(raws)} frames: "
+    print(f"offline (hcap body track, {TrackConfig().passes} passes + refinement, 1 thread) {n} frames: "
           f"{r['mean_frame_ms']:.1f} ms/frame -> {r['mean_fps']:.1f} frames/s (whole run); frames from the later passes "
           f"{info['from_later_passes']}; MPJPE {offline_mm:.1f} mm")
     chain = results[f"chain_{threads[0]}_threads"]

@@ -42,6 +42,16 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from tqdm.auto import tqdm  # noqa: E402
+
+from export.onnx_cascade import export_onnx  # noqa: E402  - from the repository, after the path above
+from hcap._shared import shared_data_dir  # noqa: E402
+from hcap.cli.landmarks import evaluate  # noqa: E402
+from hcap.config import load_config, to_dict  # noqa: E402
+from hcap.io import atomic_path, write_text_atomic  # noqa: E402
+from training.cli import BoxesConfig, LBFConfig, load_training_set  # noqa: E402
+from training.lbf import FLIP_68, LBFRegressor, normalise_shapes  # noqa: E402
+
 log = logging.getLogger("landmarks_learning_curve")
 
 
@@ -142,17 +152,7 @@ def subset(n_all: int, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     return np.sort(perm[:n]), np.sort(perm[n:])
 
 
-def main() -> int:
-    from tqdm.auto import tqdm
-
-    from export.onnx_cascade import export_onnx
-    from hcap._shared import shared_data_dir
-    from hcap.cli.landmarks import evaluate
-    from hcap.config import load_config, to_dict
-    from hcap.io import write_text_atomic
-    from training.cli import BoxesConfig, LBFConfig, load_training_set
-    from training.lbf import FLIP_68, LBFRegressor, normalise_shapes
-
+def _parse_args() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[125, 250, 500, 1000, 1500, 2012])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1], help="subset seeds")
@@ -169,12 +169,18 @@ def main() -> int:
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "landmarks_learning_curve.json"))
     ap.add_argument("--plot", default=str(ROOT / "benchmarks" / "results" / "landmarks_learning_curve.png"))
     args = ap.parse_args()
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    logging.getLogger("training.lbf").setLevel(logging.WARNING)
-    work = Path(args.work)
-    work.mkdir(parents=True, exist_ok=True)
-    data = shared_data_dir() / "faces68"
+    return args
 
+
+def _load_avg():
+    try:
+        return [float(v) for v in Path("/proc/loadavg").read_text().split()[:3]]
+    except OSError:
+        return None
+
+
+def _training_set(args, work: Path, data: Path):
+    """The recipe (LBF and boxes config), its key, and the boxed training set."""
     cfg = load_config(LBFConfig, args.config, section="lbf")
     box_cfg = load_config(BoxesConfig, args.config, section="boxes")
     params = to_dict(cfg)
@@ -185,19 +191,10 @@ def main() -> int:
     if not cache.exists() and Path(args.detections).is_file():
         write_text_atomic(cache, Path(args.detections).read_text())
     ts = load_training_set(data / "train", n_jobs=args.jobs, detection_cache=cache, boxes=box_cfg)
-    n_all = len(ts.images)
-    log.info("faces68/train: %d faces, %d boxed by a detector", n_all, int(ts.detected.sum()))
+    return params, box_cfg, key, ts
 
-    out = Path(args.out)
-    doc = json.loads(out.read_text()) if out.is_file() else {}
-    if doc.get("config_key") != key:
-        doc = {}
-    doc.update({"config_key": key, "config": args.config, "params": {k: list(v) if isinstance(v, tuple) else v
-                                                                        for k, v in params.items()},
-                "boxes": to_dict(box_cfg), "n_train_all": n_all, "target_nme": args.target,
-                "command": "python benchmarks/landmarks_learning_curve.py " + " ".join(sys.argv[1:])})
-    doc.setdefault("runs", {})
 
+def _plan(args, n_all: int) -> list[tuple[int, int]]:
     plan = []
     for n in sorted(set(min(s, n_all) for s in args.sizes)):
         for s in (args.seeds if n <= args.seeds_upto else args.seeds[:1]):
@@ -206,72 +203,69 @@ def main() -> int:
             plan.append((n, s))
     # Seed order first (a complete chain of one seed before the second), small sizes first.
     plan.sort(key=lambda p: (args.seeds.index(p[1]), p[0]))
-    todo = [p for p in plan if f"N{p[0]}_s{p[1]}" not in doc["runs"]]
-    log.info("%d runs planned, %d already done", len(plan), len(plan) - len(todo))
+    return plan
 
-    def load_avg():
-        try:
-            return [float(v) for v in Path("/proc/loadavg").read_text().split()[:3]]
-        except OSError:
-            return None
 
-    for n, s in tqdm(todo, desc="learning curve"):
-        name = f"N{n}_s{s}"
-        t0 = time.perf_counter()
-        idx, rest = subset(n_all, n, s)
-        images = [ts.images[i] for i in idx]
-        reused = False
-        model = None
-        if n == n_all and Path(args.full_model).is_file():
-            m = LBFRegressor.load(args.full_model)
-            recipe = {k: v for k, v in LBFRegressor(**params).get_params().items() if k not in ("n_jobs", "progress")}
-            same = json.dumps(m.metadata_["params"], sort_keys=True) == json.dumps(recipe, sort_keys=True)
-            # The same boxes chain: the mean shape is the mean of the box-normalised training shapes
-            # (and their mirror images), so it matches only if every box matches.
-            w = np.array([im.shape[1] for im in ts.images], float)
-            mshape = ts.shapes[:, m.flip_permutation or FLIP_68].copy()
-            mshape[..., 0] = (w[:, None] - 1) - mshape[..., 0] + 2 * m.annotation_offset_x
-            mbox = ts.boxes.copy()
-            mbox[:, 0] = w - (ts.boxes[:, 0] + ts.boxes[:, 2]) + 2 * ts.convention.offset[0] * ts.boxes[:, 2]
-            mean = normalise_shapes(np.concatenate([ts.shapes, mshape]), np.concatenate([ts.boxes, mbox])).mean(axis=0)
-            same_boxes = bool(np.allclose(mean, m.mean_shape_, atol=1e-12, rtol=0))
-            log.info("full model %s: parameters %s, boxes chain %s", args.full_model,
-                     "equal" if same else "DIFFERENT", "equal" if same_boxes else "DIFFERENT")
-            if same and same_boxes:
-                model, reused = m, True
-        saved = work / f"{name}.npz"
-        if model is None and saved.is_file():  # trained by an interrupted run: its fit is kept
-            model = LBFRegressor.load(saved)
-            log.info("%s: reusing the fit in %s", name, saved)
-        if model is None:
-            model = LBFRegressor(**params, n_jobs=args.jobs, progress=False)
-            model.fit(images, ts.boxes[idx], ts.shapes[idx], box_offset_x=ts.convention.offset[0])
-            model.save(saved, subset_seed=s, n_train=n, **ts.box_metadata())
-            fit_s = model.fit_seconds_
-        else:  # the fit time of the earlier run (the shipped model's: with --jobs 1 beside other work)
-            fit_s = model.metadata_.get("fit_seconds")
-        model.metadata_ = {**ts.box_metadata(), "training_set": {"name": f"faces68/train subset {name}", "faces": n}}
-        onnx = work / f"{name}.onnx"
-        export_onnx(model, onnx)
-        ev = evaluate(data / "test", onnx, threads=1, progress=False)
-        tr = train_nme(model, images, ts.boxes[idx], ts.shapes[idx])
-        ho = train_nme(model, [ts.images[i] for i in rest], ts.boxes[rest], ts.shapes[rest]) if len(rest) else None
-        run = {"n_train": n, "subset_seed": s, "reused_shipped_model": reused,
-               "fit_seconds": None if fit_s is None else round(float(fit_s), 1),
-               "load_average": load_avg(),
-               "test_nme_interpupil": ev["nme_interpupil"], "test_median_nme_interpupil": ev["median_nme_interpupil"],
-               "test_nme_interocular": ev["nme_interocular"], "test_failure_08": ev["failure_08"],
-               "test_auc_08": ev["auc_08"], "test_detected": ev["detected"], "test_faces": ev["faces"],
-               "train_nme_interpupil": tr, "heldout_train_nme_interpupil": ho, "heldout_train_faces": int(len(rest)),
-               "per_face_nme_interpupil": ev["per_face_nme_interpupil"]}
-        onnx.unlink()
-        log.info("%s: test NME %.2f %% (train %.2f %%, held-out train %s), %.0f s (fit and evaluation), load %s", name,
-                 run["test_nme_interpupil"], tr, "-" if ho is None else f"{ho:.2f} %", time.perf_counter() - t0, run["load_average"])
-        doc["runs"][name] = run
-        write_text_atomic(out, json.dumps(doc, indent=1, allow_nan=False))
+def _one_run(args, n: int, s: int, ts, params: dict, work: Path, data: Path) -> dict:
+    """Train (or reuse) the model on the subset ``N{n}_s{s}`` and evaluate it; the run's record."""
+    name = f"N{n}_s{s}"
+    t0 = time.perf_counter()
+    n_all = len(ts.images)
+    idx, rest = subset(n_all, n, s)
+    images = [ts.images[i] for i in idx]
+    reused = False
+    model = None
+    if n == n_all and Path(args.full_model).is_file():
+        m = LBFRegressor.load(args.full_model)
+        recipe = {k: v for k, v in LBFRegressor(**params).get_params().items() if k not in ("n_jobs", "progress")}
+        same = json.dumps(m.metadata_["params"], sort_keys=True) == json.dumps(recipe, sort_keys=True)
+        # The same boxes chain: the mean shape is the mean of the box-normalised training shapes
+        # (and their mirror images), so it matches only if every box matches.
+        w = np.array([im.shape[1] for im in ts.images], float)
+        mshape = ts.shapes[:, m.flip_permutation or FLIP_68].copy()
+        mshape[..., 0] = (w[:, None] - 1) - mshape[..., 0] + 2 * m.annotation_offset_x
+        mbox = ts.boxes.copy()
+        mbox[:, 0] = w - (ts.boxes[:, 0] + ts.boxes[:, 2]) + 2 * ts.convention.offset[0] * ts.boxes[:, 2]
+        mean = normalise_shapes(np.concatenate([ts.shapes, mshape]), np.concatenate([ts.boxes, mbox])).mean(axis=0)
+        same_boxes = bool(np.allclose(mean, m.mean_shape_, atol=1e-12, rtol=0))
+        log.info("full model %s: parameters %s, boxes chain %s", args.full_model,
+                 "equal" if same else "DIFFERENT", "equal" if same_boxes else "DIFFERENT")
+        if same and same_boxes:
+            model, reused = m, True
+    saved = work / f"{name}.npz"
+    if model is None and saved.is_file():  # trained by an interrupted run: its fit is kept
+        model = LBFRegressor.load(saved)
+        log.info("%s: reusing the fit in %s", name, saved)
+    if model is None:
+        model = LBFRegressor(**params, n_jobs=args.jobs, progress=False)
+        model.fit(images, ts.boxes[idx], ts.shapes[idx], box_offset_x=ts.convention.offset[0])
+        model.save(saved, subset_seed=s, n_train=n, **ts.box_metadata())
+        fit_s = model.fit_seconds_
+    else:  # the fit time of the earlier run (the shipped model's: with --jobs 1 beside other work)
+        fit_s = model.metadata_.get("fit_seconds")
+    model.metadata_ = {**ts.box_metadata(), "training_set": {"name": f"faces68/train subset {name}", "faces": n}}
+    onnx = work / f"{name}.onnx"
+    export_onnx(model, onnx)
+    ev = evaluate(data / "test", onnx, threads=1, progress=False)
+    tr = train_nme(model, images, ts.boxes[idx], ts.shapes[idx])
+    ho = train_nme(model, [ts.images[i] for i in rest], ts.boxes[rest], ts.shapes[rest]) if len(rest) else None
+    run = {"n_train": n, "subset_seed": s, "reused_shipped_model": reused,
+           "fit_seconds": None if fit_s is None else round(float(fit_s), 1),
+           "load_average": _load_avg(),
+           "test_nme_interpupil": ev["nme_interpupil"], "test_median_nme_interpupil": ev["median_nme_interpupil"],
+           "test_nme_interocular": ev["nme_interocular"], "test_failure_08": ev["failure_08"],
+           "test_auc_08": ev["auc_08"], "test_detected": ev["detected"], "test_faces": ev["faces"],
+           "train_nme_interpupil": tr, "heldout_train_nme_interpupil": ho, "heldout_train_faces": int(len(rest)),
+           "per_face_nme_interpupil": ev["per_face_nme_interpupil"]}
+    onnx.unlink()
+    log.info("%s: test NME %.2f %% (train %.2f %%, held-out train %s), %.0f s (fit and evaluation), load %s", name,
+             run["test_nme_interpupil"], tr, "-" if ho is None else f"{ho:.2f} %", time.perf_counter() - t0, run["load_average"])
+    return run
 
-    # Per source database (LFPW is the test set's): the runs' models on their own and on the
-    # left-out training faces (added after the runs; the numpy predictor of the current code).
+
+def _add_by_source(args, doc: dict, ts, n_all: int, work: Path, out: Path) -> None:
+    """Per source database (LFPW is the test set's): the runs' models on their own and on the
+    left-out training faces (added after the runs; the numpy predictor of the current code)."""
     for name, run in doc["runs"].items():
         if "by_source" in run:
             continue
@@ -285,6 +279,9 @@ def main() -> int:
         log.info("%s by source: %s", name, run["by_source"])
         write_text_atomic(out, json.dumps(doc, indent=1, allow_nan=False))
 
+
+def _fit_and_plot(args, doc: dict, plan, out: Path) -> None:
+    """The power-law fits of test NME against N (with their bootstrap), written, and the plot."""
     runs = [doc["runs"][f"N{n}_s{s}"] for n, s in plan if f"N{n}_s{s}" in doc["runs"]]
     if len({r["n_train"] for r in runs}) >= 3:
         n = np.array([r["n_train"] for r in runs], float)
@@ -304,6 +301,38 @@ def main() -> int:
         write_text_atomic(out, json.dumps(doc, indent=1, allow_nan=False))
         if args.plot:
             plot(doc, runs, args.plot)
+
+
+def main() -> int:
+    args = _parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("training.lbf").setLevel(logging.WARNING)
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    data = shared_data_dir() / "faces68"
+
+    params, box_cfg, key, ts = _training_set(args, work, data)
+    n_all = len(ts.images)
+    log.info("faces68/train: %d faces, %d boxed by a detector", n_all, int(ts.detected.sum()))
+
+    out = Path(args.out)
+    doc = json.loads(out.read_text()) if out.is_file() else {}
+    if doc.get("config_key") != key:
+        doc = {}
+    doc.update({"config_key": key, "config": args.config, "params": {k: list(v) if isinstance(v, tuple) else v
+                                                                        for k, v in params.items()},
+                "boxes": to_dict(box_cfg), "n_train_all": n_all, "target_nme": args.target,
+                "command": "python benchmarks/landmarks_learning_curve.py " + " ".join(sys.argv[1:])})
+    doc.setdefault("runs", {})
+
+    plan = _plan(args, n_all)
+    todo = [p for p in plan if f"N{p[0]}_s{p[1]}" not in doc["runs"]]
+    log.info("%d runs planned, %d already done", len(plan), len(plan) - len(todo))
+    for n, s in tqdm(todo, desc="learning curve"):
+        doc["runs"][f"N{n}_s{s}"] = _one_run(args, n, s, ts, params, work, data)
+        write_text_atomic(out, json.dumps(doc, indent=1, allow_nan=False))
+    _add_by_source(args, doc, ts, n_all, work, out)
+    _fit_and_plot(args, doc, plan, out)
     log.info("wrote %s", out)
     return 0
 
@@ -313,8 +342,6 @@ def plot(doc: dict, runs: list[dict], path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from hcap.io import atomic_path
 
     n = np.array([r["n_train"] for r in runs], float)
     fig, ax = plt.subplots(figsize=(6, 4.5))
