@@ -255,7 +255,7 @@ def truth_from_simulation(truth_npz: str | os.PathLike, body, world_from_camera:
 
 def _joints_world(body, q_world) -> np.ndarray:
     with torch.no_grad():
-        return body(torch.from_numpy(np.asarray(q_world)).float()).joints.double().numpy()
+        return body.joints(torch.from_numpy(np.asarray(q_world)).float()).double().numpy()
 
 
 def _curves(p: dict, truth: dict | None, parts: list) -> None:
