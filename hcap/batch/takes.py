@@ -35,7 +35,7 @@ from typing import Any, Literal
 import torch
 
 from hcap.batch.report import take_figures
-from hcap.body.fusion import list_depth_files
+from hcap.io.frames import list_depth_files
 from hcap.body.track import track_folder
 from hcap.capture import CaptureConfig, capture
 from hcap.config import load_config

@@ -50,7 +50,7 @@ from hcap.body.depth import DepthConfig, FloorPlane, backproject_depth, depth_to
 from hcap.body.lbs import axis_angle_to_matrix
 from hcap.camera import Camera, write_json
 from hcap.errors import InputError
-from hcap.io.frames import IMAGE_SUFFIXES, read_raw_depth
+from hcap.io.frames import list_depth_files, read_raw_depth
 
 from hcap.body.tsdf import RaycastMaps, TSDFVolume, _rays_norm, integrate_tsdf, raycast_tsdf
 from hcap.io.atomic import atomic_path
@@ -348,21 +348,6 @@ class ScanResult(NamedTuple):
     poses: np.ndarray  # (F, 4, 4) body_from_camera of every fused frame; poses[0] places the body frame
     floor: FloorPlane | None  # frame 0's floor, camera space
     track: list  # per frame (inlier fraction, RMS residual m) of the ICP, (1, 0) for frame 0
-
-
-def list_depth_files(depth_dir: str | os.PathLike, pattern: str = "*") -> list[Path]:
-    """Depth images in a folder matching ``pattern``, in sorted name order.
-
-    Raises:
-        InputError: the folder is missing or holds no matching images.
-    """
-    d = Path(depth_dir)
-    if not d.is_dir():
-        raise InputError(d, "depth folder not found")
-    files = sorted(p for p in d.glob(pattern) if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
-    if not files:
-        raise InputError(d, f"no depth images matching {pattern!r} ({', '.join(IMAGE_SUFFIXES)})")
-    return files
 
 
 def _subject_mask(depth: torch.Tensor, points_c: torch.Tensor, pose: np.ndarray, volume: TSDFVolume,

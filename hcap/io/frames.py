@@ -318,3 +318,18 @@ class FaceFrames:
             except StopIteration:
                 return None
         return self._frame.image
+
+
+def list_depth_files(depth_dir: str | os.PathLike, pattern: str = "*") -> list[Path]:
+    """Depth images in a folder matching ``pattern``, in sorted name order.
+
+    Raises:
+        InputError: the folder is missing or holds no matching images.
+    """
+    d = Path(depth_dir)
+    if not d.is_dir():
+        raise InputError(d, "depth folder not found")
+    files = sorted(p for p in d.glob(pattern) if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    if not files:
+        raise InputError(d, f"no depth images matching {pattern!r} ({', '.join(IMAGE_SUFFIXES)})")
+    return files

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from scipy.stats import f as f_dist
+from scipy.special import fdtri   # (the F quantile scipy.stats.f.ppf computes, without importing scipy.stats: 32 MB)
 
 
 class MatchError(ValueError):
@@ -207,4 +207,4 @@ def rate_is_significant(res_fitted: np.ndarray, res_rate1: np.ndarray, alpha: fl
     if ss2 <= 1e-18 * max(ss1, 1e-30):   # an exact line: any departure from rate 1 is real
         return True
     F = (ss1 - ss2) / (ss2 / (n - 2))
-    return bool(F > f_dist.ppf(1.0 - alpha, 1, n - 2))
+    return bool(F > fdtri(1, n - 2, 1.0 - alpha))

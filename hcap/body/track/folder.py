@@ -13,7 +13,7 @@ import numpy as np
 from hcap.body.bvh import write_bvh
 from hcap.body.depth import SegmentWorker, previous_person, segment_take
 from hcap.body.energies import PosePriorEnergy
-from hcap.body.fusion import list_depth_files
+from hcap.io.frames import list_depth_files
 from hcap.body.lbs import pose_in_camera
 from hcap.body.model import SkinnedBody
 from hcap.body.prior import PosePrior
