@@ -41,6 +41,7 @@ from hcap.merge import (face_in_head, fill_rotations, fill_vectors, merge_head_r
 from hcap.outputs.capture_files import write_capture_files, write_overlays, write_take_report
 from hcap.outputs.placement import centre_on_origin, keep_feet_above_floor
 from hcap.session import Session, load_session
+from hcap.sync.plot import plot_sync
 
 log = logging.getLogger(__name__)
 
@@ -141,7 +142,7 @@ def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max
     body, face_model = models.body, models.face
     streams = open_streams(sess, max_frames)
     n = streams.n
-    clock, _ = sync_stage(sess, streams.face, streams.kinect_color, out, timer)
+    clock, sync_res = sync_stage(sess, streams.face, streams.kinect_color, out, timer)
     rig, calib_info = rig_stage(sess, out, timer)
     first_depth = streams.depth.read(0)
     rig = fit_rig_to_images(rig, source_size(streams.face), (first_depth.shape[1], first_depth.shape[0]), str(sess.root))
@@ -187,6 +188,8 @@ def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max
     fps_k = float(streams.depth.measured_fps() or 30.0)
     with timer("exports"):
         write_capture_files(out, body, face_model, params, fps_k)
+        if sync_res is not None:
+            plot_sync(sync_res, out / "sync.png")
     videos, stills = {}, {}
     if cfg.overlays:
         with timer("overlays"):

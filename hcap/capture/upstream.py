@@ -10,24 +10,21 @@ from hcap.camera import Camera, Rig
 from hcap.capture.streams import KnownClock
 from hcap.capture.timing import StageTimer
 from hcap.sync import synchronize
-from hcap.sync.plot import plot_sync
 
 log = logging.getLogger(__name__)
 
 
 def sync_stage(session, face_src, kinect_color_src, out: Path, timer: StageTimer):
     """The clock map: from ``session.toml`` when given there, else by the flashes seen in both
-    streams (``OUT/sync.json`` and ``sync.png``).  Returns (clock, SyncResult or None)."""
+    streams (``OUT/sync.json``; its plot ``sync.png`` is drawn with the other outputs, after the
+    passes, so matplotlib is not held in memory beside the depth worker).  Returns (clock,
+    SyncResult or None)."""
     if session.sync_offset_s is not None:
         log.info("sync: known clock map from session.toml (offset %.4f s, rate %.6f)", session.sync_offset_s, session.sync_rate)
         return KnownClock(session.sync_offset_s, session.sync_rate), None
     with timer("sync"):
         res = synchronize(face_src, kinect_color_src)
     res.save(out / "sync.json")
-    try:
-        plot_sync(res, out / "sync.png")
-    except ImportError:  # matplotlib is optional
-        log.warning("matplotlib not installed: no sync plot")
     log.info("sync: t_kinect = %.6f t_face %+.4f s (%d flashes matched)", res.rate, res.offset_s, len(res.matched))
     return res, res
 
