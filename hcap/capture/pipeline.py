@@ -33,6 +33,7 @@ from hcap.face.landmarks import LandmarkDetector
 from hcap.face.model import BilinearFaceModel
 from hcap.face.sources import load_face_model
 from hcap.io.atomic import write_text_atomic
+from hcap.io.fingerprint import run_fingerprint
 from hcap.io.frames import FaceFrames
 from hcap.io.run_dir import holds_run_lock
 from hcap.merge import (face_in_head, fill_rotations, fill_vectors, merge_head_rotation, world_from_camera,
@@ -40,6 +41,7 @@ from hcap.merge import (face_in_head, fill_rotations, fill_vectors, merge_head_r
 from hcap.outputs.capture_files import write_capture_files, write_overlays, write_take_report
 from hcap.outputs.placement import centre_on_origin, keep_feet_above_floor
 from hcap.session import Session, load_session
+from hcap.sync.plot import plot_sync
 
 log = logging.getLogger(__name__)
 
@@ -116,8 +118,6 @@ def run_signature(sess, n: int, cfg: CaptureConfig, rig, f_idx: np.ndarray) -> s
 def input_fingerprint(sess, depth_files) -> dict:
     """The contents of a session's inputs other than its depth frames (each frame's state holds its
     depth image's hash): a resumed run must read the same bytes (hcap.io.fingerprint)."""
-    from hcap.io.fingerprint import run_fingerprint
-
     inputs = {"face_video": sess.face_video, "kinect_color": sess.kinect_color, "rig": sess.rig,
               "face_timestamps": sess.face_timestamps, "kinect_timestamps": sess.kinect_timestamps,
               "depth_intrinsics": sess.depth_intrinsics}
@@ -142,7 +142,7 @@ def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max
     body, face_model = models.body, models.face
     streams = open_streams(sess, max_frames)
     n = streams.n
-    clock, _ = sync_stage(sess, streams.face, streams.kinect_color, out, timer)
+    clock, sync_res = sync_stage(sess, streams.face, streams.kinect_color, out, timer)
     rig, calib_info = rig_stage(sess, out, timer)
     first_depth = streams.depth.read(0)
     rig = fit_rig_to_images(rig, source_size(streams.face), (first_depth.shape[1], first_depth.shape[0]), str(sess.root))
@@ -188,6 +188,8 @@ def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max
     fps_k = float(streams.depth.measured_fps() or 30.0)
     with timer("exports"):
         write_capture_files(out, body, face_model, params, fps_k)
+        if sync_res is not None:
+            plot_sync(sync_res, out / "sync.png")
     videos, stills = {}, {}
     if cfg.overlays:
         with timer("overlays"):

@@ -34,10 +34,12 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import cv2
 import numpy as np
 
 from hcap.errors import InputError
 from hcap.face.face_detect import BoxConvention, box_from_landmarks, box_relative_to_landmarks
+from hcap.face.landmarks import MIN_BOX_PX, to_gray_u8
 
 
 @dataclasses.dataclass
@@ -163,7 +165,11 @@ class LandmarkTracker:
         detect_without_hint: search the whole image when lost and no hint is given (capture: False;
             it always has a hint when it re-detects).
         track_box: ``"detection"`` tracks with the box convention measured on the face at its last
-            detection (capture's behaviour), ``"model"`` with the model's stored convention.
+            detection, ``"model"`` with the model's stored convention (capture's behaviour).
+        track_start: ``"previous"`` starts the cascade from the previous frame's shape,
+            ``"mean"`` from the mean shape in the tracking box, as a detection does (the cascade
+            was trained from mean-shape starts; started from its own output it drifts: on the
+            simulated long-focus face 8.7 % inter-ocular against 5.9 %, in the model's boxes).
         smoothing: One Euro smoothing of the output (:class:`ShapeSmoother`); the cascade still
             starts from the raw shape.  ``hcap landmarks track``: on; capture: off.
         smooth_rigid, smooth_local: (min_cutoff, beta) of the two filters, cycles a frame.
@@ -176,7 +182,10 @@ class LandmarkTracker:
     def __init__(self, detector, max_residual: float = 0.45, min_contrast: float = 0.0, hint_max_offset: float = 0.35,
                  hint_max_scale: float = 1.4, redetect_every: int = 0, roi_search: float = 3.0, roi_face_px: float = 96.0,
                  detect_without_hint: bool = True, track_box: str = "detection", smoothing: bool = True,
-                 smooth_rigid: tuple = (0.08, 0.4), smooth_local: tuple = (0.03, 0.05)):
+                 smooth_rigid: tuple = (0.08, 0.4), smooth_local: tuple = (0.03, 0.05), track_start: str = "previous"):
+        if track_start not in ("previous", "mean"):
+            raise ValueError(f"track_start must be 'previous' or 'mean', not {track_start!r}")
+        self.track_start = track_start
         if track_box not in ("detection", "model"):
             raise ValueError(f"track_box must be 'detection' or 'model', not {track_box!r}")
         self.detector = detector
@@ -224,8 +233,6 @@ class LandmarkTracker:
 
     def check(self, pts: np.ndarray | None, gray: np.ndarray, hint_pts: np.ndarray | None = None) -> tuple[str, float]:
         """(reason, residual): ``""`` when ``pts`` is a face worth keeping, else why not."""
-        from hcap.face.landmarks import MIN_BOX_PX
-
         if pts is None or not np.all(np.isfinite(pts)):
             return "no face found", float("nan")
         res = float(self.detector.shape_residual(np.asarray(pts)[None])[0])
@@ -270,8 +277,6 @@ class LandmarkTracker:
         crop = gray[y0:y1, x0:x1]
         scale = min(1.0, self.roi_face_px / max(float(roi[2]), 1.0)) if self.roi_face_px > 0 else 1.0
         if scale < 1.0:
-            import cv2
-
             crop = cv2.resize(crop, (max(24, round(crop.shape[1] * scale)), max(24, round(crop.shape[0] * scale))),
                               interpolation=cv2.INTER_AREA)
             scale = crop.shape[1] / (x1 - x0)
@@ -303,8 +308,6 @@ class LandmarkTracker:
         ``frame % redetect_every == 0`` (capture's schedule), without it every ``redetect_every``
         frames since the last detection.
         """
-        from hcap.face.landmarks import to_gray_u8
-
         gray = to_gray_u8(image)
         hint_pts, hint_box = self._hint(hint)
         if frame is not None:
@@ -314,7 +317,7 @@ class LandmarkTracker:
         reason, res, box, pts = "no face found", float("nan"), None, None
         if self._points is not None and not periodic:
             box = self.tracking_box(self._points)
-            pts = self._fit(gray, box, self._points)
+            pts = self._fit(gray, box, self._points if self.track_start == "previous" else None)
             reason, res = self.check(pts, gray, hint_pts)
             if not reason:
                 return self._keep(pts, box, res, redetected=False)

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+from scipy.special import fdtri   # (the F quantile scipy.stats.f.ppf computes, without importing scipy.stats: 32 MB)
 
 
 class MatchError(ValueError):
@@ -199,8 +200,6 @@ def rate_is_significant(res_fitted: np.ndarray, res_rate1: np.ndarray, alpha: fl
     >>> rate_is_significant(np.zeros(4), np.array([-3e-3, -1e-3, 1e-3, 3e-3]), 0.01)
     True
     """
-    from scipy.stats import f as f_dist
-
     n = len(res_fitted)
     ss2, ss1 = float(res_fitted @ res_fitted), float(res_rate1 @ res_rate1)
     if n < 3 or ss1 <= ss2:
@@ -208,4 +207,4 @@ def rate_is_significant(res_fitted: np.ndarray, res_rate1: np.ndarray, alpha: fl
     if ss2 <= 1e-18 * max(ss1, 1e-30):   # an exact line: any departure from rate 1 is real
         return True
     F = (ss1 - ss2) / (ss2 / (n - 2))
-    return bool(F > f_dist.ppf(1.0 - alpha, 1, n - 2))
+    return bool(F > fdtri(1, n - 2, 1.0 - alpha))

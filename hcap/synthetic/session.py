@@ -18,8 +18,10 @@ rotation is replaced by yaw and pitch sinusoids so that the head's rotation is s
 camera alone barely sees.  The face camera sees the same head as the default face model
 (:class:`hcap.face.BilinearFaceModel`, the same MakeHuman head), rigidly attached to the body's head
 joint, with ARKit expressions varying over time, shaded (Lambert, a key light from above the
-camera) and textured (skin noise, brows, eyes with irises, lips, nostrils, hair) so that it reads as
-a face to the landmark detector.  Flashes of known world time light both colour streams (each frame
+camera) and textured (skin with a faint blotch and grain, darker eye sockets and lid creases,
+brows, eyes with an 11.5 mm dark iris clipped by the lids and a lash line on the upper lid, which
+closes with the lid in a blink, lips and the dark mouth cavity behind them, nostrils, hair on the
+scalp and the back of the head above a skin neck) so that it reads as a face to the landmark detector.  Flashes of known world time light both colour streams (each frame
 integrates the flash over its exposure, so partially lit frames carry the sub-frame timing).
 
 Clocks: each stream's clock is its frame index over its rate.  The Kinect starts at world time 0;
@@ -36,12 +38,23 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
+from tqdm import tqdm
 
+from hcap.body.bvh import read_bvh
+from hcap.body.lbs import axis_angle_to_matrix, forward_kinematics, joint_positions, split_pose
+from hcap.body.model import SkinnedBody
+from hcap.body.retarget import retarget_to_body
 from hcap.camera import Camera, Rig, invert_rigid
 from hcap.errors import InputError
+from hcap.face.model import BilinearFaceModel
+from hcap.io.atomic import atomic_path, save_npz_atomic, write_text_atomic
 from hcap.io.video import AtomicVideoWriter
+from hcap.merge import FACE_TO_HEAD
+from hcap.synthetic.depth import Room, SensorModel, look_at, pose_in_camera, render_depth, rotate_motion, stand_on_floor
 
 log = logging.getLogger(__name__)
 
@@ -146,8 +159,6 @@ class World:
     def pose(self, t: np.ndarray) -> np.ndarray:
         """Model-frame poses (T, D) at world times ``t`` (linear in the clip's unwrapped axis-angles),
         with the added head motion."""
-        from scipy.spatial.transform import Rotation
-
         t = np.atleast_1d(np.asarray(t, dtype=np.float64))
         tc = np.clip(t, self.clip_times[0], self.clip_times[-1])
         q = np.stack([np.interp(tc, self.clip_times, self.q_model[:, d]) for d in range(self.q_model.shape[1])], 1)
@@ -165,8 +176,6 @@ class World:
 
     def head_transform(self, q_model: np.ndarray) -> np.ndarray:
         """(T, 4, 4) global transform of the head joint (its local frame -> model frame)."""
-        from hcap.body.lbs import axis_angle_to_matrix, forward_kinematics, split_pose
-
         b = self.body
         qt = torch.from_numpy(np.asarray(q_model, dtype=np.float64))
         t, aa = split_pose(qt, b.num_joints)
@@ -229,8 +238,6 @@ def scale_motion(q: np.ndarray, num_joints: int, scale: float) -> np.ndarray:
         >>> scale_motion(q, 1, 0.5)[:, 3].round(6).tolist()
         [0.1, 0.3]
     """
-    from scipy.spatial.transform import Rotation
-
     out = np.array(q, dtype=np.float64, copy=True)
     t = out[:, :3]
     out[:, :3] = t.mean(0) + scale * (t - t.mean(0))
@@ -244,8 +251,6 @@ def scale_motion(q: np.ndarray, num_joints: int, scale: float) -> np.ndarray:
 
 def _heading_to_camera(body, q: np.ndarray) -> np.ndarray:
     """Rotation about Y turning the first frame to face +Z (towards a camera in front)."""
-    from hcap.body.lbs import joint_positions
-
     P = joint_positions(torch.from_numpy(q[:1]), body.rest_joints.double(), body.parents)[0].numpy()
     left = P[body.joint_index("LeftUpLeg")] - P[body.joint_index("RightUpLeg")]
     fwd = np.cross(left, [0.0, 1.0, 0.0])
@@ -256,13 +261,6 @@ def _heading_to_camera(body, q: np.ndarray) -> np.ndarray:
 
 def build_world(config: SimConfig, motion: str | os.PathLike | None = None, body=None, face=None) -> World:
     """Set up the world of a session: motion, cameras, the face on the head, flashes."""
-    from hcap.body.bvh import read_bvh
-    from hcap.body.model import SkinnedBody
-    from hcap.body.retarget import retarget_to_body
-    from hcap.synthetic.depth import look_at, rotate_motion, stand_on_floor
-    from hcap.face.model import BilinearFaceModel
-    from hcap.merge import FACE_TO_HEAD
-
     c = config
     body = SkinnedBody.load("default") if body is None else body
     face = BilinearFaceModel.load("default") if face is None else face
@@ -279,7 +277,6 @@ def build_world(config: SimConfig, motion: str | os.PathLike | None = None, body
         q = scale_motion(q, body.num_joints, c.motion_scale)
     q = stand_on_floor(q, body)  # the retargeted root height left the demo clip's soles 7.7 cm above the floor
     # Centre the motion over the model origin (on the floor), where the cameras look.
-    from hcap.body.lbs import joint_positions
 
     P = joint_positions(torch.from_numpy(q), body.rest_joints.double(), body.parents).numpy()
     # Keep the root over the origin horizontally (the clip's steps become steps in place): the
@@ -340,25 +337,34 @@ def flash_light(frame_start_s: float, exposure_s: float, flashes_s, duration_s: 
 
 def _value_noise(shape: tuple[int, int], scale: float, rng: np.random.Generator) -> np.ndarray:
     """Smooth noise in [0, 1] of ``shape`` with features about ``scale`` pixels across."""
-    import cv2
-
     h, w = shape
     small = rng.random((max(2, int(h / scale)) + 1, max(2, int(w / scale)) + 1)).astype(np.float32)
     return cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC).clip(0, 1)
+
+
+# The brows' 6 mm band is painted this far below their landmarks: iBUG annotators put the brow points
+# along the brow's upper part, and the shipped detector read the band centred on them ~2 % of the
+# inter-ocular distance high (demo face video, true-landmark boxes: brows 4.7 -> 3.8 %, all 4.7 -> 4.5 %;
+# 2.5 mm: 3.7 % and 4.6 %, the eyes worse).
+BROW_DROP_MM = 1.5
 
 
 class FaceTexture:
     """A procedural albedo for the face model, painted in its neutral frontal (x, y) coordinates.
 
     Texture coordinates of a vertex are its neutral-face (x, y) (face-model frame, metres), so the
-    paint moves with expressions.  Regions come from the model's 68 landmarks: brows (17-26), eyes
-    (36-47: sclera, iris, pupil, lids), nose (27-35: nostrils), lips (48-59 outer, 60-67 inner), plus
-    hair above the forehead and on the back of the head, and low-frequency skin noise.
+    paint moves with expressions (a blink carries the upper lid's lashes down to the lower lid).
+    Regions come from the model's 68 landmarks: brows (17-26), eyes (36-47: sclera, iris and pupil
+    inside the lids' outline, lash lines, socket shading and lid crease), nose (27-35: nostrils,
+    shaded sides), lips (48-59 outer, 60-67 inner; vertices behind and within them are the mouth
+    cavity), hair above the forehead and on the back of the head down to the ears, faint skin noise.
+    Each change was measured by the shipped landmark detector on the demo's face video (boxes from
+    the true landmarks, inter-ocular NME): the earlier texture (camouflage-strength skin blotches,
+    a small grey iris, hair on the neck, a skin-coloured mouth inside) 5.8 %, this one 4.5 %; eyes
+    in blinks 20 % -> 5.2 %.
     """
 
     def __init__(self, face, w_id: np.ndarray, res_px_per_m: float = 2500.0, seed: int = 0):
-        import cv2
-
         with torch.no_grad():
             wid = torch.from_numpy(np.asarray(w_id, np.float32))
             neutral = face(wid[None], face.exp_mean[None])[0].double().numpy()
@@ -369,43 +375,69 @@ class FaceTexture:
         W, H = (np.ceil((hi - lo) * res_px_per_m)).astype(int)
         rng = np.random.default_rng(seed)
         to_px = lambda p: ((np.asarray(p)[..., :2] - lo) * res_px_per_m).astype(np.int32)  # noqa: E731
+        s = res_px_per_m / 1000.0  # px per mm
         skin = np.array([105, 140, 200], np.float32)  # BGR, a light skin tone
         img = np.empty((H, W, 3), np.float32)
         img[:] = skin
-        img *= (0.85 + 0.3 * _value_noise((H, W), 25, rng))[..., None]
+        # Skin: a few percent of blotchiness over centimetres and a fine grain (pores), not camouflage.
+        img *= (0.94 + 0.12 * _value_noise((H, W), 10 * s, rng) + 0.05 * (_value_noise((H, W), 0.6 * s, rng) - 0.5))[..., None]
+        px = to_px(lm)
+        # Eye sockets and the sides of the nose are darker (ambient occlusion of the brow ridge and
+        # the orbit), the lid crease above each eye darker still.
+        occl = np.zeros((H, W), np.float32)
+        for a in (36, 42):
+            eye = px[a:a + 6].astype(np.float64)
+            c, half = eye.mean(0), np.ptp(eye[:, 0]) / 2
+            cv2.ellipse(occl, (int(c[0]), int(c[1] - 1.5 * s)), (int(1.35 * half), int(0.9 * half)), 0, 0, 360, 1.0, -1)
+            crease = eye[[0, 1, 2, 3]] + [0, -3.5 * s]
+            cv2.polylines(occl, [np.round(crease).astype(np.int32)], False, 1.6, thickness=max(1, int(1.2 * s)))
+        cv2.polylines(occl, [px[27:31]], False, 0.5, thickness=max(1, int(5 * s)))
+        occl = cv2.GaussianBlur(occl, (0, 0), 2.5 * s)
+        img *= (1.0 - 0.22 * np.clip(occl, 0, 1.6))[..., None]
         # Hair: above the forehead (brows' top minus 4.5 cm; y points down) ...
         brow_y = lm[17:27, 1].min()
         ys = lo[1] + (np.arange(H) + 0.5) / res_px_per_m
         hair_rows = ys < brow_y - 0.045
         hair = np.array([30, 45, 70], np.float32)
         img[hair_rows] = hair * (0.8 + 0.4 * _value_noise((int(hair_rows.sum()) or 1, W), 6, rng))[..., None][: hair_rows.sum()]
-        px = to_px(lm)
-        s = res_px_per_m / 1000.0  # px per mm
         brow = (40, 50, 70)
         for a, b in ((17, 22), (22, 27)):
-            cv2.polylines(img, [px[a:b]], False, brow, thickness=max(1, int(6 * s)), lineType=cv2.LINE_AA)
+            cv2.polylines(img, [px[a:b] + [0, int(round(BROW_DROP_MM * s))]], False, brow, thickness=max(1, int(6 * s)),
+                          lineType=cv2.LINE_AA)
         for a in (36, 42):
             eye = px[a:a + 6]
-            cv2.fillPoly(img, [eye], (215, 220, 225), lineType=cv2.LINE_AA)
-            centre = eye.mean(0).astype(int)
-            r = max(2, int(0.42 * (eye[:, 1].max() - eye[:, 1].min() + 4 * s)))
-            cv2.circle(img, tuple(int(v) for v in centre), r, (60, 80, 90), -1, lineType=cv2.LINE_AA)
-            cv2.circle(img, tuple(int(v) for v in centre), max(1, r // 2), (15, 15, 20), -1, lineType=cv2.LINE_AA)
-            cv2.polylines(img, [eye], True, (50, 60, 90), thickness=max(1, int(1.5 * s)), lineType=cv2.LINE_AA)
+            mask = np.zeros((H, W), np.uint8)
+            cv2.fillPoly(mask, [eye], 255, lineType=cv2.LINE_AA)
+            ball = np.empty_like(img)
+            ball[:] = (190, 200, 210)   # sclera
+            centre = tuple(int(v) for v in (eye[0] + eye[3]) // 2)
+            # An 11.5 mm iris (lids cover its top and bottom) with a 4 mm pupil, dark brown.
+            cv2.circle(ball, centre, int(5.75 * s), (35, 50, 75), -1, lineType=cv2.LINE_AA)
+            cv2.circle(ball, centre, int(2.0 * s), (12, 12, 16), -1, lineType=cv2.LINE_AA)
+            m = (mask.astype(np.float32) / 255.0)[..., None]
+            img = ball * m + img * (1 - m)
+            # Lashes: a dark upper lid margin, a thin lower one.
+            cv2.polylines(img, [eye[[0, 1, 2, 3]]], False, (22, 24, 32), thickness=max(1, int(1.4 * s)), lineType=cv2.LINE_AA)
+            cv2.polylines(img, [eye[[3, 4, 5, 0]]], False, (60, 70, 100), thickness=max(1, int(0.6 * s)), lineType=cv2.LINE_AA)
         cv2.fillPoly(img, [px[48:60]], (80, 80, 170), lineType=cv2.LINE_AA)
         cv2.fillPoly(img, [px[60:68]], (40, 40, 90), lineType=cv2.LINE_AA)
         for k in (32, 34):
             cv2.ellipse(img, tuple(int(v) for v in px[k]), (max(1, int(3 * s)), max(1, int(2 * s))), 0, 0, 360,
                         (50, 60, 100), -1, lineType=cv2.LINE_AA)
-        self.image = cv2.GaussianBlur(img, (0, 0), max(0.5, 0.6 * s)).clip(0, 255)
-        # Back of the head (behind the ears' plane) is hair whatever its (x, y).
+        self.image = cv2.GaussianBlur(img, (0, 0), max(0.5, 0.4 * s)).clip(0, 255)
+        # Back of the head (behind the ears' plane) is hair whatever its (x, y), down to the ears'
+        # lower end (the neck below is skin); the mouth's inside (behind the lips, within them)
+        # is the dark cavity.
         self.back_z = float(lm[[0, 16], 2].mean())
+        self.nape_y = float(lm[[3, 13], 1].mean())
+        self.lip_z = float(lm[48:68, 2].max())
+        self.lip_mask = np.zeros((H, W), np.uint8)
+        cv2.fillPoly(self.lip_mask, [px[48:60]], 1)
         self.hair = hair
+        self.cavity = np.array([28, 30, 52], np.float32)
 
     def albedo(self, neutral_points: np.ndarray) -> np.ndarray:
         """BGR albedo (N, 3) in [0, 255] at neutral-face points (N, 3)."""
-        import cv2
-
         uv = ((neutral_points[:, :2] - self.lo) * self.res).astype(np.float32)
         # remap's maps hold fewer than 2^15 rows: the points as rows of 256 (a large face covers ~10^5 px).
         n = len(uv)
@@ -413,8 +445,13 @@ class FaceTexture:
         maps = np.concatenate([uv, pad]).reshape(-1, 256, 2)
         col = cv2.remap(self.image, np.ascontiguousarray(maps[..., 0]), np.ascontiguousarray(maps[..., 1]),
                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3)[:n]
-        back = neutral_points[:, 2] > self.back_z + 0.01
+        back = (neutral_points[:, 2] > self.back_z + 0.01) & (neutral_points[:, 1] < self.nape_y)
         col[back] = self.hair
+        # The mouth's inside: behind the lips, within their outline.
+        deep = np.flatnonzero(neutral_points[:, 2] > self.lip_z + 0.004)
+        if len(deep):
+            u = np.clip(np.round(uv[deep]).astype(np.int64), 0, np.array(self.lip_mask.shape[::-1]) - 1)
+            col[deep[self.lip_mask[u[:, 1], u[:, 0]] > 0]] = self.cavity
         return col
 
 
@@ -433,8 +470,6 @@ def _triangle_ids(uv: np.ndarray, z: np.ndarray, tri: np.ndarray, size: tuple[in
     :func:`hcap.synthetic.depth.rasterize_depth` (per-pixel candidates in numpy) takes seconds a
     frame; for one closed head whose triangles are small against its depth relief the draw order
     by mean depth is what a z-buffer gives.  Triangles behind the camera are dropped."""
-    import cv2
-
     W, H = size
     ids = np.full((H, W), -1, np.int32)
     ok = (z[tri] > 0.05).all(1)
@@ -542,16 +577,12 @@ def _flash_map(size: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
     return (np.clip(g - 0.1, 0, None) / 0.9).astype(np.float32)
 
 
-
-
 # -- chessboards -------------------------------------------------------------------------------
 def board_image(camera: Camera, cols: int, rows: int, square_m: float, board_to_camera: np.ndarray,
                 supersample: int = 2) -> np.ndarray:
     """A chessboard (``cols`` x ``rows`` inner corners; corner (i, j) at (i, j)·square on z = 0, the
     square [0, s]² dark) seen by ``camera``: the printed texture warped by its homography
     (``cv2.warpPerspective`` at ``supersample`` x the resolution, then area-averaged), grey uint8."""
-    import cv2
-
     px = 40  # texture pixels per square
     margin = 1  # white squares around the pattern (the detector needs a quiet zone)
     nx, ny = cols + 1 + 2 * margin, rows + 1 + 2 * margin
@@ -579,8 +610,6 @@ def board_image(camera: Camera, cols: int, rows: int, square_m: float, board_to_
 
 def board_poses(world: World, n: int, rng: np.random.Generator) -> list[np.ndarray]:
     """``n`` board-to-colour-camera poses with the whole board inside both cameras' views."""
-    from scipy.spatial.transform import Rotation
-
     c = world.config
     cols, rows = c.board
     sq = c.square_m
@@ -626,12 +655,6 @@ def simulate(out: str | os.PathLike, config: SimConfig | None = None, motion: st
 
     Returns a summary dict (frame counts, paths).
     """
-    import cv2
-    from tqdm import tqdm
-
-    from hcap.synthetic.depth import Room, SensorModel, pose_in_camera, render_depth
-    from hcap.io.atomic import atomic_path, save_npz_atomic, write_text_atomic
-
     cfg = config or SimConfig()
     world = build_world(cfg, motion, body, face)
     out = Path(out)

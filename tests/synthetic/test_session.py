@@ -9,8 +9,10 @@ import torch
 
 from hcap.synthetic.session import SimConfig, board_image, flash_light, simulate
 
-# The default long-focus framing (the face ~250-300 px wide) with a short take and a small depth image.
-SMALL = SimConfig(seconds=1.5, offset_s=0.2, depth_size=(160, 120), n_boards=8)
+# The default long-focus framing (the face ~250-300 px wide) with a short take and a small depth image;
+# the head turns faster than the demo's (yaw period 1.2 s), so the flashes light a moving face.
+SMALL = SimConfig(seconds=1.5, offset_s=0.2, depth_size=(160, 120), n_boards=8, head_yaw_period_s=1.2,
+                  flashes_s=(0.25, 1.1))
 
 
 def face_model_or_skip():
@@ -140,6 +142,19 @@ def test_board_image_is_the_calibration_renderer(tmp_path):
     assert np.mean(np.abs(ours - ref)) < 6.0
 
 
+def test_flash_sync_of_the_two_streams_is_within_a_tenth_of_a_frame(session):
+    """hcap sync on the session's two colour streams: each flash's onset within 0.1 frame of the truth
+    (the head turning in the long-focus view moves a fifth of its pixels a frame, during the flashes too)."""
+    from hcap.sync import synchronize
+
+    out, _, truth, _ = session
+    res = synchronize(out / "face.avi", out / "kinect_color.avi")
+    err_face = np.abs(np.asarray(res.events_a_s) - truth["flashes_face_s"]) * SMALL.fps_face
+    err_kinect = np.abs(np.asarray(res.events_b_s) - truth["flashes_kinect_s"]) * SMALL.fps_kinect
+    assert err_face.max() < 0.1 and err_kinect.max() < 0.1, (err_face, err_kinect)
+    assert res.offset_s == pytest.approx(float(truth["sync_offset_s"]), abs=0.1 / SMALL.fps_kinect)
+
+
 def test_shipped_landmark_detector_finds_the_simulated_face(session):
     from hcap.face.landmarks import LandmarkDetector
 
@@ -157,6 +172,27 @@ def test_shipped_landmark_detector_finds_the_simulated_face(session):
         errs.append(np.linalg.norm(pts - gt, axis=1).mean() / iod)
     assert len(errs) >= 5
     assert np.median(errs) < 0.10, errs
+
+
+def test_capture_landmark_tracker_follows_the_simulated_face_within_5_percent(session):
+    """Capture's tracker through the whole face video, given a hint as far off as the depth-placed
+    mean face is when the body's head rotation is 20 degrees wrong (0.4 face sizes): no frame lost,
+    mean error <= 5 % inter-ocular (it drifted to 8.7 % when each frame started from the last
+    shape, and dropped the face for the hint box at 0.35 face sizes)."""
+    from hcap.capture.config import LandmarkTrackConfig
+    from hcap.capture.landmarks import head_guided_tracker
+    from hcap.face.landmarks import LandmarkDetector
+
+    out, _, truth, _ = session
+    tracker = head_guided_tracker(LandmarkDetector("default"), LandmarkTrackConfig())
+    errs = []
+    for f, img in enumerate(_frames(out / "face.avi")):
+        gt = truth["landmarks_2d"][f]
+        size = np.ptp(gt, axis=0).max()
+        r = tracker.update(img, hint=gt + np.array([0.3, -0.25]) * size, frame=f)
+        assert not r.lost, (f, r.reason)
+        errs.append(np.linalg.norm(r.points - gt, axis=1).mean() / np.linalg.norm(gt[36] - gt[45]))
+    assert np.mean(errs) <= 0.05, np.round(errs, 3)
 
 
 def test_the_face_camera_frames_the_face_as_a_long_focus_rig_does(session):
