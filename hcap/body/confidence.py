@@ -22,7 +22,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
+import torch
 
 
 @dataclass
@@ -108,7 +110,6 @@ def planar_share(points: np.ndarray, tolerance_m: float, sample: int = 4000, rou
 def model_silhouette(vertices: np.ndarray, faces: np.ndarray, camera, shape: tuple[int, int]) -> np.ndarray:
     """(H, W) bool: the pixels the mesh (vertices (V, 3) in camera space, faces (F, 3)) covers in
     ``camera``'s image of ``shape`` (H, W).  Faces behind the camera are left out."""
-    import cv2
 
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
@@ -175,7 +176,6 @@ def pose_confidences(tracker, segments, poses: np.ndarray, config: ConfidenceCon
     (``segments``: F :class:`~hcap.body.depth.PersonSegment` or None; None gives None), with the
     tracker's body, camera and unexplained-depth measure (its points drawn with ``seed``: the same
     frames give the same figures)."""
-    import torch
 
     body = tracker.body
     faces = body.faces.numpy() if hasattr(body.faces, "numpy") else np.asarray(body.faces)

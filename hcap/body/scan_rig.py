@@ -504,8 +504,6 @@ def rig_plausibility(scan_vertices: np.ndarray, fit: RigFit, body, config: RigCo
     :class:`~hcap.errors.InputError`: no person's proportions.  Bones not seen keep the scales
     the fit gave them from the rest of the body; they are left out of the scale checks.
     """
-    from scipy.spatial import cKDTree
-
     cfg = config or RigConfig()
     names = list(body.joint_names)
     d, _ = cKDTree(np.asarray(scan_vertices, dtype=np.float64)).query(fit.vertices, k=1)

@@ -45,6 +45,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 import torch
+from scipy.ndimage import maximum_filter
 from tqdm import tqdm
 
 from hcap.body.bvh import read_bvh
@@ -295,8 +296,6 @@ def apply_sensor_model(clean: np.ndarray, normals: np.ndarray, rays: np.ndarray,
         t = rng.random(z.shape)
         z = np.where(fly, near + t * (far - near), z)
     if sensor.speckle_rate > 0:
-        import cv2
-
         seeds = (rng.random(z.shape) < sensor.speckle_rate).astype(np.uint8)
         k = 2 * sensor.speckle_grow_px + 1
         holes = cv2.dilate(seeds, np.ones((k, k), np.uint8)).astype(bool) & (rng.random(z.shape) < 0.8)
@@ -308,8 +307,6 @@ def apply_sensor_model(clean: np.ndarray, normals: np.ndarray, rays: np.ndarray,
 
 def _max_filter3(a: np.ndarray) -> np.ndarray:
     """3x3 maximum of ``a`` (edge pixels see their in-image neighbours)."""
-    from scipy.ndimage import maximum_filter
-
     return maximum_filter(a, size=3, mode="nearest")
 
 

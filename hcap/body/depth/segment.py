@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
+from hcap.body.confidence import check_segment
 from hcap.camera import Camera
 from hcap.errors import InputError
 
@@ -466,8 +467,6 @@ def segment_person(raw: np.ndarray, camera: Camera, config: DepthConfig | None =
     height, width = _extents(points, up, horiz)
     head = head_center(points, pixels, up, camera.size, cfg.head_band_m, cfg.head_depth_offset_m)
     log.debug("person: %d px, %.2f m tall, %.2f m wide, %s %.3f", len(points), height, width, cfg.select, best_key)
-    from hcap.body.confidence import check_segment
-
     problems = check_segment(points, mask).problems
     if problems:
         log.warning("%s: the segment picked as the person (%s) is not one: %s", source, cfg.select, "; ".join(problems))

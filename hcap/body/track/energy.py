@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import zlib
 from dataclasses import replace
 
 import numpy as np
@@ -341,8 +342,6 @@ class FrameEnergy:
         n = len(seg.points)
         if n > self.config.n_points:
             if rng is None:
-                import zlib
-
                 pts = np.ascontiguousarray(seg.points)
                 rng = np.random.default_rng([int(self.config.seed), zlib.crc32(pts.view(np.uint8))])
             return seg.points[np.sort(rng.choice(n, self.config.n_points, replace=False))]

@@ -3,7 +3,9 @@
 
 from __future__ import annotations
 
+import csv
 import dataclasses
+import io
 import json
 import logging
 from pathlib import Path
@@ -12,9 +14,10 @@ import numpy as np
 
 from hcap.body.bvh import write_bvh
 from hcap.body.confidence import ConfidenceConfig, pose_confidences
-from hcap.body.depth import SegmentWorker, previous_person, segment_take
+from hcap.body.depth import NoPersonError, SegmentWorker, previous_person, segment_person, segment_take
 from hcap.body.energies import PosePriorEnergy
-from hcap.io.frames import list_depth_files
+from hcap.io import write_text_atomic
+from hcap.io.frames import list_depth_files, read_raw_depth
 from hcap.body.lbs import pose_in_camera
 from hcap.body.model import SkinnedBody
 from hcap.body.prior import PosePrior
@@ -112,9 +115,6 @@ def _reported_quality(tracker: BodyTracker, files, camera: Camera, cfg: TrackCon
     smoothing): its confidence against the frame's person (:func:`hcap.body.confidence.pose_confidences`),
     the shares behind it, whether it is flagged and why.  A frame whose segment is no person (a
     board, furniture) is flagged with the segment's problems and never counts as tracked."""
-    from hcap.body.depth import NoPersonError, segment_person
-    from hcap.io.frames import read_raw_depth
-
     segs, reasons_seg = [], []
     for k, f in enumerate(files):
         try:
@@ -245,11 +245,6 @@ def _write_outputs(out: Path, tracker: BodyTracker, progress: TakeProgress, Q: n
 
 def _write_frames_csv(path: Path, files, tracked: np.ndarray, quality: dict) -> None:
     """``frames.csv``: a row a frame: its file, tracked, the reported pose's confidence and shares, flagged, why."""
-    import csv
-    import io
-
-    from hcap.io import write_text_atomic
-
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["frame", "file", "tracked", "confidence", "coverage", "overreach", "unexplained", "flagged", "reason"])
