@@ -273,44 +273,55 @@ class LandmarkDetector:
         """Face boxes (K, 4) found by the model's detector, largest first."""
         return self.detector.detect(to_gray_u8(image))
 
-    def run(self, images: np.ndarray, boxes: np.ndarray, image_index: np.ndarray, init: np.ndarray | None = None) -> np.ndarray:
+    def run(self, images: np.ndarray, boxes: np.ndarray, image_index: np.ndarray, init: np.ndarray | None = None,
+            flip_average: bool | None = None) -> np.ndarray:
         """The raw cascade: images (N, H, W) uint8, boxes (B, 4), image_index (B,), init (B, L, 2) -> (B, L, 2).
 
-        Inputs must already be checked (:meth:`fit` does that); an empty batch returns (0, L, 2).
+        ``flip_average``: also run on the mirrored images and average (None: the detector's
+        setting); both runs go through one onnxruntime call.  Inputs must already be checked
+        (:meth:`fit` does that); an empty batch returns (0, L, 2).
         """
         b = len(boxes)
         if b == 0:
             return np.zeros((0, self.n_points, 2), np.float32)
+        flip = self.flip_average if flip_average is None else bool(flip_average)
+        if flip and self.n_points != 68:
+            raise InputError(self.path, "flip averaging needs a 68-point model (the iBUG mirror permutation)")
         start_mean = init is None
         if init is None:
             init = np.broadcast_to(self.mean_shape, (b, self.n_points, 2))
         images = np.ascontiguousarray(images, dtype=np.uint8)
-        if images.size >= 2 ** 31:  # the graph indexes the flat pixels in int32 (export.onnx_cascade)
-            raise InputError("images", f"{images.shape} holds {images.size} pixels: a call takes fewer than 2^31 "
-                                       "(split the batch)")
+        if images.size * (1 + flip) >= 2 ** 31:  # the graph indexes the flat pixels in int32 (export.onnx_cascade)
+            raise InputError("images", f"{images.shape} holds {images.size} pixels: a call takes fewer than "
+                                       f"2^31{' with its mirror' if flip else ''} (split the batch)")
         boxes = np.ascontiguousarray(boxes, dtype=np.float32)
         image_index = np.ascontiguousarray(image_index, dtype=np.int64)
         init = np.ascontiguousarray(init, dtype=np.float32)
-        pts = self._run_chunks(images, boxes, image_index, init)
-        if not self.flip_average:
-            return pts
+        if not flip:
+            return self._run_chunks(images, boxes, image_index, init)
+        m_boxes, m_init = self._mirrored_inputs(images.shape[2], boxes, init, start_mean)
+        both = self._run_chunks(np.concatenate([images, images[:, :, ::-1]]), np.concatenate([boxes, m_boxes]),
+                                np.concatenate([image_index, image_index + len(images)]), np.concatenate([init, m_init]))
+        pts, m_pts = both[:b], both[b:]
+        back = m_pts[:, FLIP_68].copy()
+        back[..., 0] = (images.shape[2] - 1 + 2.0 * self.annotation_offset_x) - back[..., 0]
+        return (pts + back) / 2
+
+    def _mirrored_inputs(self, w_img: int, boxes: np.ndarray, init: np.ndarray, start_mean: bool):
+        """(boxes, init) of the same faces in the image mirrored left-right."""
         # mirrored: x -> W - 1 - x maps pixel centres; a box covering pixels x .. x + w - 1 then
         # covers W - x - w .. W - x - 1; moved by twice the detector's horizontal offset, as the
         # detector would box the mirrored face (as in training, training.lbf.LBFRegressor.fit)
-        w_img = images.shape[2]
         m_boxes = boxes.copy()
         m_boxes[:, 0] = w_img - (boxes[:, 0] + boxes[:, 2]) + 2.0 * self.convention.offset[0] * boxes[:, 2]
-        # points mirror as x -> W - 1 + 2c - x (the annotation convention the model keeps)
-        c2 = 2.0 * self.annotation_offset_x
         if start_mean:  # detection: the mirrored face starts from the mean shape, as any face would
-            m_init = init
-        else:  # tracking: the given start shape, mirrored exactly into the mirrored box
-            m_init = init[:, FLIP_68].astype(np.float64)
-            m_init[..., 0] = (1.0 - 2.0 * self.convention.offset[0]) - (m_init[..., 0] + (1.0 - c2) / boxes[:, None, 2])
-        m_pts = self._run_chunks(np.ascontiguousarray(images[:, :, ::-1]), m_boxes, image_index, m_init)
-        back = m_pts[:, FLIP_68].copy()
-        back[..., 0] = (w_img - 1 + c2) - back[..., 0]
-        return (pts + back) / 2
+            return m_boxes, init
+        # tracking: the given start shape, mirrored exactly into the mirrored box; points mirror as
+        # x -> W - 1 + 2c - x (the annotation convention the model keeps)
+        c2 = 2.0 * self.annotation_offset_x
+        m_init = init[:, FLIP_68].astype(np.float64)
+        m_init[..., 0] = (1.0 - 2.0 * self.convention.offset[0]) - (m_init[..., 0] + (1.0 - c2) / boxes[:, None, 2])
+        return m_boxes, np.ascontiguousarray(m_init, dtype=np.float32)
 
     def _run_chunks(self, images, boxes, image_index, init) -> np.ndarray:
         b = len(boxes)
@@ -324,10 +335,11 @@ class LandmarkDetector:
                                                      "init_shape": init[sl]})[0])
         return out[0] if len(out) == 1 else np.concatenate(out)
 
-    def fit(self, image, boxes, init: np.ndarray | None = None) -> np.ndarray:
+    def fit(self, image, boxes, init: np.ndarray | None = None, flip_average: bool | None = None) -> np.ndarray:
         """Landmarks (B, L, 2) for the faces in ``boxes`` (B, 4) of one image.
 
         ``init`` (B, L, 2): start shapes in pixels (tracking); default: the mean shape in each box.
+        ``flip_average``: average with the mirrored image's run (None: the detector's setting).
         """
         gray = to_gray_u8(image)
         b = check_boxes(boxes, gray.shape)
@@ -338,12 +350,13 @@ class LandmarkDetector:
         if (~small).any():
             big = ~small
             init_n = None if init is None else (init[big] - b[big, None, :2]) / b[big, None, 2:4]
-            out[big] = self.run(gray[None], b[big], np.zeros(int(big.sum()), np.int64), init_n)
+            out[big] = self.run(gray[None], b[big], np.zeros(int(big.sum()), np.int64), init_n, flip_average)
         for k in np.flatnonzero(small):
-            out[k] = self._fit_upscaled(gray, b[k], None if init is None else init[k])
+            out[k] = self._fit_upscaled(gray, b[k], None if init is None else init[k], flip_average)
         return out
 
-    def _fit_upscaled(self, gray: np.ndarray, box: np.ndarray, init: np.ndarray | None) -> np.ndarray:
+    def _fit_upscaled(self, gray: np.ndarray, box: np.ndarray, init: np.ndarray | None,
+                      flip_average: bool | None = None) -> np.ndarray:
         """One face whose box is narrower than ``small_face_px``: fitted on a bilinear upscale of its surroundings.
 
         The cascade reads single pixels; on a face a few dozen pixels wide neighbouring pool
@@ -365,7 +378,7 @@ class LandmarkDetector:
         init_n = None
         if init is not None:
             init_n = ((to_crop(init) - b2[:, :2]) / b2[:, 2:4])[None]
-        pts = self.run(crop[None], b2, np.zeros(1, np.int64), init_n)[0]
+        pts = self.run(crop[None], b2, np.zeros(1, np.int64), init_n, flip_average)[0]
         return ((pts + 0.5) / [sx, sy] - 0.5 + [x0, y0]).astype(np.float32)
 
     def detect(self, image) -> Faces:

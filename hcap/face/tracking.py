@@ -5,9 +5,11 @@ where the face should be (a box ``(x, y, w, h)`` or expected points (K, 2), e.g.
 projected from the depth camera's head centre), and returns a :class:`TrackResult`: points,
 box, score, whether the face is lost and why.
 
-1. **Track**: the cascade starts from the previous frame's shape in the box the detector would give
-   it (the box convention measured at the last detection, else the model's), so small motions
-   converge without running the face detector.
+1. **Track**: the cascade runs in the box the detector would give the previous frame's shape (the
+   box convention measured at the last detection, else the model's), starting from the mean shape
+   placed by the previous shape's similarity (position, scale, roll): the head's motion carries
+   over from frame to frame, the expression does not, so an error of one frame (a mouth read open)
+   is not inherited by the next.  No face detector runs while the face is tracked.
 2. **Check** (:meth:`LandmarkTracker.check`): the shape must be plausible (similarity-aligned
    residual to the mean shape ``<= max_residual``), inside the image, at least ``MIN_BOX_PX`` wide,
    show grey-level contrast ``>= min_contrast``, and, with a hint, lie within ``hint_max_offset``
@@ -19,7 +21,7 @@ box, score, whether the face is lost and why.
 4. **Smooth** (``smoothing``): a One Euro filter (Casiez et al. 2012) on the shape's similarity
    (position, scale, rotation) and, apart, on its non-rigid part in the mean-shape frame: still
    faces stop jittering, fast motion passes with little lag (the cutoff rises with speed).  The
-   next frame still starts from the raw shape (the filter never feeds the cascade).
+   next frame is placed by the raw shape (the filter never feeds the cascade).
 
 Example:
     >>> from hcap.face.landmarks import LandmarkDetector      # doctest: +SKIP
@@ -164,21 +166,33 @@ class LandmarkTracker:
             it always has a hint when it re-detects).
         track_box: ``"detection"`` tracks with the box convention measured on the face at its last
             detection (capture's behaviour), ``"model"`` with the model's stored convention.
-        smoothing: One Euro smoothing of the output (:class:`ShapeSmoother`); the cascade still
-            starts from the raw shape.  ``hcap landmarks track``: on; capture: off.
+        smoothing: One Euro smoothing of the output (:class:`ShapeSmoother`); the cascade is
+            still placed by the raw shape.  ``hcap landmarks track``: on; capture: off.
         smooth_rigid, smooth_local: (min_cutoff, beta) of the two filters, cycles a frame.
-            Measured offline on the raw track of the real talking-face video's first 1200 frames
-            (jitter / median lag behind the raw points, % of the eye distance): local (0.03, 0.6)
-            0.62 / 0.74, (0.03, 0.05) 0.33 / 1.19, (0.05, 0.0) 0.34 / 1.21; raw 1.22.  The
-            default trades jitter for lag at ~1 % of the eye distance.
+            Measured on the real talking-face video's first 1200 frames, its raw track (jitter
+            1.18 %; figures in % of the eye distance, lag of the mouth opening behind MediaPipe
+            Face Mesh's in frames): local (0.03, 0.05) jitter 0.21, mouth lag 0.8, 0.93 behind
+            the raw points (median); (0.05, 0.05) 0.28, 0.7, 0.85; (0.05, 0.2) 0.35, 0.4, 0.78.
+            Each brings the track closer to MediaPipe's points (1.21-1.23 % against the raw
+            track's 1.30 %, inner 51 points, each point's mean offset removed): it removes noise,
+            not motion.
+        track_from: ``"mean"`` (default) starts each tracked frame from the mean shape under the
+            previous shape's similarity; ``"previous"`` from the previous shape itself, which
+            inherits its errors: on that video it drifts to 4.7 % from MediaPipe's points against
+            1.2 %, its mouth opening correlates 0.35 with MediaPipe's against 0.92.
+        flip_average: also run the cascade on the mirrored frame and average (one onnxruntime
+            call, ~2x the cascade's time): raw jitter 1.18 -> 0.85 %, smoothed 0.21 -> 0.15 %.
     """
 
     def __init__(self, detector, max_residual: float = 0.45, min_contrast: float = 0.0, hint_max_offset: float = 0.35,
                  hint_max_scale: float = 1.4, redetect_every: int = 0, roi_search: float = 3.0, roi_face_px: float = 96.0,
                  detect_without_hint: bool = True, track_box: str = "detection", smoothing: bool = True,
-                 smooth_rigid: tuple = (0.08, 0.4), smooth_local: tuple = (0.03, 0.05)):
+                 smooth_rigid: tuple = (0.08, 0.4), smooth_local: tuple = (0.03, 0.05), track_from: str = "mean",
+                 flip_average: bool = False):
         if track_box not in ("detection", "model"):
             raise ValueError(f"track_box must be 'detection' or 'model', not {track_box!r}")
+        if track_from not in ("mean", "previous"):
+            raise ValueError(f"track_from must be 'mean' or 'previous', not {track_from!r}")
         self.detector = detector
         self.max_residual = max_residual
         self.min_contrast = min_contrast
@@ -188,6 +202,7 @@ class LandmarkTracker:
         self.detect_without_hint = detect_without_hint
         self.track_box = track_box
         self.smoothing = smoothing
+        self.track_from, self.flip_average = track_from, bool(flip_average)
         self._smoother = ShapeSmoother(detector.mean_shape, smooth_rigid, smooth_local)
         self.reset()
 
@@ -249,9 +264,17 @@ class LandmarkTracker:
                 return "away from the hint", res
         return "", res
 
-    def _fit(self, gray, box, init):
+    def _fit(self, gray, box, init=None):
+        """The cascade in ``box``: from the mean shape placed in it (``init`` None: a new face), or
+        tracking from ``init`` (L, 2), the previous shape, as ``track_from`` says."""
+        box = np.asarray(box, np.float32)[None]
+        if init is not None:
+            init = np.asarray(init, np.float64)
+            if self.track_from == "mean":   # the mean shape under the previous shape's similarity
+                init = apply_similarity(similarity_to(self._smoother.mean_c, init), self._smoother.mean_c)
+            init = init[None]
         try:
-            return self.detector.fit(gray, np.asarray(box, np.float32)[None], init=None if init is None else init[None])[0]
+            return self.detector.fit(gray, box, init=init, flip_average=self.flip_average)[0]
         except InputError:
             return None   # the box left the image or became too small
 
@@ -329,7 +352,7 @@ class LandmarkTracker:
                 found = found[np.argsort(np.linalg.norm(found[:, :2] + found[:, 2:] / 2 - c, axis=1), kind="stable")]
             candidates = [b.astype(np.float32) for b in found[:3]]
         for k, box in enumerate(candidates):
-            pts = self._fit(gray, box, None)
+            pts = self._fit(gray, box)
             reason, res = self.check(pts, gray, hint_pts)
             if not reason:
                 detected = hint_box is None or k < len(candidates) - 1   # a detector's box, not the hint itself

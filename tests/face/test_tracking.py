@@ -56,6 +56,35 @@ def test_tracker_follows_the_real_video_and_smoothing_lowers_jitter(detector, vi
     assert np.median(lag) < 0.03, np.median(lag)
 
 
+def test_tracking_from_the_mean_shape_stays_with_the_face_as_detection_sees_it(detector, video_frames):
+    """Each frame's cascade starts from the mean shape under the previous shape's similarity: the
+    shape follows what a fresh detection of the frame finds; started from the previous shape, it
+    locks into its own past errors (a mouth left open) and drifts away."""
+    from hcap.face.tracking import LandmarkTracker
+
+    fresh = np.stack([detector.detect(f).points[0] for f in video_frames])
+    iod = np.linalg.norm(fresh[:, 36] - fresh[:, 45], axis=1)
+    off = {}
+    for mode in ("mean", "previous"):
+        tracker = LandmarkTracker(detector, smoothing=False, track_from=mode)
+        raw = np.stack([tracker.update(f).raw_points for f in video_frames])
+        off[mode] = float(np.median(np.linalg.norm(raw - fresh, axis=2).mean(axis=1) / iod))
+    assert off["mean"] < 0.025, off          # measured 0.014 (200 frames)
+    assert off["previous"] > 2 * off["mean"], off
+    with pytest.raises(ValueError, match="track_from"):
+        LandmarkTracker(detector, track_from="last")
+
+
+def test_flip_averaged_tracking_lowers_the_raw_jitter(detector, video_frames):
+    from hcap.face.tracking import LandmarkTracker, landmark_jitter
+
+    jit = {}
+    for flip in (False, True):
+        tracker = LandmarkTracker(detector, smoothing=False, flip_average=flip)
+        jit[flip] = float(np.median(landmark_jitter(np.stack([tracker.update(f).raw_points for f in video_frames]))))
+    assert jit[True] < 0.85 * jit[False], jit
+
+
 def test_tracker_hint_accepts_the_right_place_and_rejects_a_wrong_one(detector, video_frames):
     from hcap.face.tracking import LandmarkTracker
 
