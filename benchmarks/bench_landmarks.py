@@ -15,11 +15,13 @@ all faces, wall and CPU), faces/s batched (hcap: all faces in one call, onnxrunt
 dlib has no batch call: its single loop); training minutes and model MB.
 ``small``: the test images shrunk so the annotated outer eye corners are 32 and 20 px apart, the
 runtime's detector (upsampling pass included) and the default cascade: share found, NME on found.
-``video`` (real/talking_face_video/franck.mp4): hcap's tracker (smoothed, and raw), dlib (HOG
-search + shipped model every frame) and MediaPipe Face Mesh video mode (mediapipe 0.10.14, its
-68-point subset) on the first 1200 frames: jitter (median over consecutive frame pairs of the mean
-point motion after removing the least-squares similarity between the frames, / inter-ocular
-distance), frames tracked, ms a frame; hcap's tracker also over all 4800 frames.
+``video`` (real/talking_face_video/franck.mp4): hcap's tracker (default, raw, flip-averaged, and
+started from the previous shape), dlib (HOG search + shipped model every frame) and MediaPipe Face
+Mesh video mode (mediapipe 0.10.14, its 68-point subset) on the first 1200 frames: jitter (median
+over consecutive frame pairs of the mean point motion after removing the least-squares similarity
+between the frames, / inter-ocular distance), frames tracked, ms a frame, and how each track
+follows MediaPipe's frame by frame (:func:`agreement`: the video has no annotations; this shows lag
+and drift that smoothing would hide); hcap's tracker also over all 4800 frames.
 Writes ``benchmarks/results/bench_landmarks.json`` and ``bench_landmarks_ced.png``.
 """
 
@@ -110,6 +112,30 @@ def bench_hcap_model(path: Path, grays, boxes, gts, repeats: int) -> dict:
                       "batched_faces_per_s_wall": n / wb, "batched_faces_per_s_cpu": n / max(cb, 1e-9)}}
 
 
+# Test-time modes of the shipped cascade (LandmarkDetector options; no training): flip-averaged, and
+# flip-averaged from 5 start shapes with one re-start.
+TEST_TIME_MODES = {
+    "flip-averaged": {"flip_average": True},
+    "flip-averaged, 5 starts, 1 re-start": {"flip_average": True, "n_starts": 5, "restarts": 1},
+}
+
+
+def bench_hcap_mode(path: Path, grays, boxes, gts, repeats: int, options: dict) -> dict:
+    """One test-time mode of a cascade through ``LandmarkDetector.fit``, a face a call."""
+    from hcap.face.landmarks import LandmarkDetector
+
+    det = LandmarkDetector(path, threads=1, **options)
+
+    def single():
+        return np.stack([det.fit(g, b[None])[0] for g, b in zip(grays, boxes)])
+
+    pred = single()
+    w1, c1 = _timed(single, max(1, repeats // 2))
+    n = len(grays)
+    return {"model": str(path), "options": options, "accuracy": accuracy(pred, gts),
+            "speed": {"single_ms_per_face_wall": 1000 * w1 / n, "single_ms_per_face_cpu": 1000 * c1 / n}}
+
+
 def bench_dlib_model(path: Path, grays, boxes, gts, repeats: int, info: dict | None = None) -> dict:
     import dlib
 
@@ -164,6 +190,9 @@ def bench_static(args, test_dir: Path) -> dict:
            "finds nothing, matched to each annotation; the same box for every model", "models": {}}
     for name, path in models.items():
         out["models"][name] = bench_hcap_model(path, grays, boxes, gts, args.repeats)
+    if "hcap LBF" in models:
+        for mode, options in TEST_TIME_MODES.items():
+            out["models"][f"hcap LBF, {mode}"] = bench_hcap_mode(models["hcap LBF"], grays, boxes, gts, args.repeats, options)
     if importlib.util.find_spec("dlib") is not None:
         if DLIB_SHIPPED.is_file():
             out["models"]["dlib shipped"] = bench_dlib_model(DLIB_SHIPPED, grays, boxes, gts, args.repeats)
@@ -306,7 +335,8 @@ def mediapipe_python() -> str | None:
     return p if Path(p).is_file() else None
 
 
-def run_mediapipe(python: str, video: Path, n: int) -> dict:
+def run_mediapipe(python: str, video: Path, n: int) -> tuple[dict, np.ndarray]:
+    """(summary, points (n, 68, 2)) of MediaPipe Face Mesh in video mode, in its own interpreter."""
     import subprocess
     import tempfile
 
@@ -315,7 +345,8 @@ def run_mediapipe(python: str, video: Path, n: int) -> dict:
         subprocess.run([python, "-c", MEDIAPIPE_SCRIPT, os.fspath(video), str(n), os.fspath(out),
                         ",".join(map(str, MEDIAPIPE_68))], check=True, capture_output=True)
         with np.load(out, allow_pickle=False) as z:
-            return _track_summary(z["points"], float(z["seconds"]), {"mediapipe": str(z["version"])})
+            pts = z["points"]
+            return _track_summary(pts, float(z["seconds"]), {"mediapipe": str(z["version"])}), pts
 
 
 def read_video(path: Path, n: int) -> list[np.ndarray]:
@@ -343,6 +374,79 @@ def _track_summary(points: np.ndarray, seconds: float, extra: dict | None = None
             "ms_per_frame": 1000 * seconds / len(points), **(extra or {})}
 
 
+def _to_face_frame(points: np.ndarray, ref: np.ndarray, mean_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``points`` and ``ref`` (L, 2) mapped by the inverse of the similarity taking ``mean_c`` onto ``ref``."""
+    from hcap.face.tracking import similarity_to
+
+    a, b, tx, ty = similarity_to(mean_c, ref)
+    n = a * a + b * b
+
+    def inv(q):
+        d = q - [tx, ty]
+        return np.stack([(a * d[:, 0] + b * d[:, 1]) / n, (-b * d[:, 0] + a * d[:, 1]) / n], axis=1)
+
+    return inv(points), inv(ref)
+
+
+def agreement(points: np.ndarray, ref: np.ndarray, inner: slice = slice(17, 68)) -> dict:
+    """How a track (T, 68, 2) follows a reference track (MediaPipe's 68 subset), frame by frame.
+
+    Both are brought into the reference face's frame (the similarity from the reference's mean
+    shape removed), each point's mean offset over the video is removed (the two markups differ:
+    MediaPipe's vertices are not the iBUG points), and the mean remaining distance of the inner
+    points (brows, nose, eyes, mouth: MediaPipe's jaw vertices are not the 2D contour) is divided
+    by the eye distance: % per frame, mean and median.  Smoothing that lags or a track that drifts
+    shows here; noise that smoothing removes does not.  Also the mouth opening (inner and outer
+    lip gaps / eye distance): its correlation with the reference's and its lag behind it (frames;
+    peak of the cross-correlation of the two signals' frame differences, parabola-refined).
+    """
+    ok = np.all(np.isfinite(points), axis=(1, 2)) & np.all(np.isfinite(ref), axis=(1, 2))
+    mean = ref[ok].mean(axis=0)
+    mean_c = mean - mean.mean(axis=0)
+    pairs = [_to_face_frame(points[t], ref[t], mean_c) for t in np.flatnonzero(ok)]
+    d = np.stack([p - r for p, r in pairs])[:, inner]
+    d -= d.mean(axis=0)
+    e = np.linalg.norm(d, axis=2).mean(axis=1) / float(np.linalg.norm(mean_c[36] - mean_c[45]))
+
+    def mouth(p):
+        return (np.linalg.norm(p[:, 62] - p[:, 66], axis=1) + np.linalg.norm(p[:, 51] - p[:, 57], axis=1)) \
+            / np.linalg.norm(p[:, 36] - p[:, 45], axis=1)
+
+    ma, mb = mouth(points[ok]), mouth(ref[ok])
+    da, db = np.diff(ma), np.diff(mb)
+    lags = np.arange(-6, 7)
+    cc = np.array([np.dot(da[max(0, k):len(da) + min(0, k)], db[max(0, -k):len(db) - max(0, k)]) for k in lags])
+    i = int(np.argmax(cc))
+    lag = float(lags[i])
+    if 0 < i < len(cc) - 1:
+        lag += 0.5 * (cc[i - 1] - cc[i + 1]) / (cc[i - 1] - 2 * cc[i] + cc[i + 1])
+    return {"agreement_mean_interocular_pct": float(100 * e.mean()), "agreement_median_interocular_pct": float(100 * np.median(e)),
+            "mouth_opening_correlation": float(np.corrcoef(ma, mb)[0, 1]), "mouth_lag_frames": lag}
+
+
+def _run_tracker(tracker, frames) -> tuple[np.ndarray, np.ndarray, dict]:
+    """(points, raw points (T, 68, 2), NaN where lost; timing and re-detection counts) of one tracker over frames."""
+    pts, raw = np.full((len(frames), 68, 2), np.nan), np.full((len(frames), 68, 2), np.nan)
+    t0, c0, redetect = time.perf_counter(), time.process_time(), 0
+    for k, img in enumerate(frames):
+        r = tracker.update(img)
+        redetect += r.redetected
+        if not r.lost:
+            pts[k], raw[k] = r.points, r.raw_points
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return pts, raw, {"seconds": seconds, "redetections": int(redetect), "cpu_ms_per_frame": 1000 * cpu / len(frames)}
+
+
+# The tracker's settings compared in the video part: its default, raw, flip-averaged, and the former
+# start from the previous shape (track_from="previous").
+TRACKER_VARIANTS = {
+    "hcap tracker": {},
+    "hcap tracker, raw": {"smoothing": False},
+    "hcap tracker, flip-averaged": {"flip_average": True},
+    "hcap tracker, from the previous shape": {"track_from": "previous"},
+}
+
+
 def bench_video(model: str, video: Path, n_jitter: int = 1200) -> dict:
     from hcap.face.landmarks import LandmarkDetector, to_gray_u8
     from hcap.face.tracking import LandmarkTracker
@@ -352,18 +456,20 @@ def bench_video(model: str, video: Path, n_jitter: int = 1200) -> dict:
     frames = read_video(video, n_jitter)
     det = LandmarkDetector(model, threads=1)
     out = {"video": str(video), "jitter_frames": len(frames)}
-    for name, smooth in (("hcap tracker", True), ("hcap tracker, raw", False)):
-        tracker = LandmarkTracker(det, smoothing=smooth)
-        pts = np.full((len(frames), 68, 2), np.nan)
-        t0, c0, redetect = time.perf_counter(), time.process_time(), 0
-        for k, img in enumerate(frames):
-            r = tracker.update(img)
-            redetect += r.redetected
-            if not r.lost:
-                pts[k] = r.points
-        cpu = time.process_time() - c0
-        out[name] = _track_summary(pts, time.perf_counter() - t0, {"redetections": int(redetect),
-                                                                   "cpu_ms_per_frame": 1000 * cpu / len(frames)})
+    mp_points = None
+    if args_mp_python := mediapipe_python():
+        name = "MediaPipe Face Mesh (video mode, 68 of 468)"
+        out[name], mp_points = run_mediapipe(args_mp_python, video, len(frames))
+    for name, kw in TRACKER_VARIANTS.items():
+        pts, raw, info = _run_tracker(LandmarkTracker(det, **kw), frames)
+        seconds = info.pop("seconds")
+        out[name] = _track_summary(pts, seconds, info)
+        if name == "hcap tracker":   # how far the smoothing moves the points from the cascade's
+            iod = np.linalg.norm(raw[:, 36] - raw[:, 45], axis=1)
+            behind = np.linalg.norm(pts - raw, axis=2).mean(axis=1) / iod
+            out[name]["behind_raw_median_interocular_pct"] = float(100 * np.nanmedian(behind))
+        if mp_points is not None:
+            out[name]["vs_mediapipe"] = agreement(pts, mp_points)
     # the whole video, streamed: the share of frames with a tracked face
     tracker, cap = LandmarkTracker(det), cv2.VideoCapture(os.fspath(video))
     n, tracked, t_track = 0, 0, 0.0
@@ -378,23 +484,23 @@ def bench_video(model: str, video: Path, n_jitter: int = 1200) -> dict:
     cap.release()
     out["hcap tracker"]["all_frames"] = {"frames": n, "tracked": tracked, "tracked_share": tracked / max(n, 1),
                                          "ms_per_frame": 1000 * t_track / max(n, 1)}
-    sub = frames
     if importlib.util.find_spec("dlib") is not None and DLIB_SHIPPED.is_file():
         import dlib
 
         hog, pred = dlib.get_frontal_face_detector(), dlib.shape_predictor(os.fspath(DLIB_SHIPPED))
-        pts = np.full((len(sub), 68, 2), np.nan)
+        pts = np.full((len(frames), 68, 2), np.nan)
         t0 = time.perf_counter()
-        for k, img in enumerate(sub):
+        for k, img in enumerate(frames):
             g = to_gray_u8(img)
             rects = hog(g, 0) or hog(g, 1)
             if rects:
                 r = max(rects, key=lambda q: q.area())
                 sp = pred(g, r)
                 pts[k] = [[sp.part(i).x, sp.part(i).y] for i in range(68)]
-        out["dlib (HOG + shipped model each frame)"] = _track_summary(pts, time.perf_counter() - t0)
-    if args_mp_python := mediapipe_python():
-        out["MediaPipe Face Mesh (video mode, 68 of 468)"] = run_mediapipe(args_mp_python, video, len(sub))
+        name = "dlib (HOG + shipped model each frame)"
+        out[name] = _track_summary(pts, time.perf_counter() - t0)
+        if mp_points is not None:
+            out[name]["vs_mediapipe"] = agreement(pts, mp_points)
     return out
 
 
@@ -426,18 +532,25 @@ def main() -> int:
         train_dlib_peer(xml, Path(args.dlib_trained), json.loads(args.train_dlib))
     out_path = Path(args.out)
     res = json.loads(out_path.read_text()) if out_path.is_file() else {}
+    earlier = {"date": res.get("date"), "models": dict(res.get("static", {}).get("models", {}))}
+    earlier["models"].update(res.get("static", {}).get("not_rerun", {}).get("models", {}))
     res.update({"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "machine": platform.processor() or platform.machine(),
                 "cpus": os.cpu_count(), "load_average": os.getloadavg(), "repeats": args.repeats,
                 "note": "a shared host (2 cores, several jobs): wall clock includes other jobs' time; CPU time is this process's"})
     if "static" in args.parts:
         res["static"] = bench_static(args, test_dir)
+        # models whose files this run did not have (an ERT or dlib-trainer build elsewhere): their last
+        # figures, kept apart with their run's date, never mixed into this run's table
+        missing = {k: v for k, v in earlier["models"].items() if k not in res["static"]["models"]}
+        if missing:
+            res["static"]["not_rerun"] = {"date": earlier.get("date"), "models": missing}
         plot_ced(res["static"], out_path.with_name("bench_landmarks_ced.png"))
         for name, r in res["static"]["models"].items():
             a, sp = r["accuracy"], r["speed"]
             print(f"{name:28s} NME ip {a['nme_interpupil']:.2f} % io {a['nme_interocular']:.2f} % fail@8 "
                   f"{100 * a['failure_08']:.1f} % | single {sp['single_ms_per_face_cpu']:.3f} ms CPU "
-                  f"({sp['single_ms_per_face_wall']:.3f} wall) | batched {sp['batched_faces_per_s_cpu']:.0f} faces/s CPU | "
-                  f"{r['model_mb']} MB | train {r.get('train_minutes', 'n/a')} min")
+                  f"({sp['single_ms_per_face_wall']:.3f} wall) | batched {sp.get('batched_faces_per_s_cpu', float('nan')):.0f} "
+                  f"faces/s CPU | {r.get('model_mb', '-')} MB | train {r.get('train_minutes', 'n/a')} min")
     if "small" in args.parts:
         res["small_faces"] = bench_small(args.model, test_dir)
         for k, v in res["small_faces"].items():
@@ -446,8 +559,11 @@ def main() -> int:
         res["video"] = bench_video(args.model, data / "real" / "talking_face_video" / "franck.mp4")
         for k, v in res["video"].items():
             if isinstance(v, dict):
+                vm = v.get("vs_mediapipe")
                 print(f"video {k}: tracked {100 * v['tracked_share']:.1f} %, jitter {v['jitter_median_interocular_pct']:.3f} %, "
-                      f"{v['ms_per_frame']:.2f} ms/frame wall" + (f", {v['cpu_ms_per_frame']:.2f} CPU" if "cpu_ms_per_frame" in v else ""))
+                      f"{v['ms_per_frame']:.2f} ms/frame wall" + (f", {v['cpu_ms_per_frame']:.2f} CPU" if "cpu_ms_per_frame" in v else "")
+                      + (f" | vs MediaPipe {vm['agreement_mean_interocular_pct']:.2f} %, mouth r {vm['mouth_opening_correlation']:.2f}"
+                         f" lag {vm['mouth_lag_frames']:.2f} frames" if vm else ""))
     res["load_average_end"] = os.getloadavg()
     from hcap.io import write_text_atomic
 

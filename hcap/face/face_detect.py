@@ -80,6 +80,11 @@ SMALL_FACE_PX = 36.0
 # the outer eye corners, boxes ~73 px: NME 8.41 % -> 5.02 % on 100 faces with a 100 px rule).  90 px
 # leaves faces scaled to 96 px (capture's ROI search) to one pass.
 RETRY_BELOW_PX = 90.0
+# SVM score threshold of the upsampled pass (dlib's adjust_threshold; the first pass keeps dlib's 0).
+# Small faces score lower: of the 224 LFPW test faces shrunk to 32 px between the outer eye corners,
+# 8 had no box scoring above 0, 6 of them one above -0.2 (found 96.4 -> 98.7 %).  The highest-scoring
+# box on any depth image or Kinect object frame in the shared data scores -0.42 in this pass.
+RETRY_THRESHOLD = -0.2
 
 HOG_CONVENTION = BoxConvention(detector=DLIB_HOG, scale_factor=0.0, min_neighbors=0, min_size=40)
 
@@ -259,12 +264,13 @@ class DlibHogFaceDetector:
 
     def __init__(self, conv: BoxConvention | None = None, retry_upsample: bool = True,
                  max_upsample_pixels: int = 4 * 1280 * 720, min_size: float | None = None,
-                 retry_below_px: float = RETRY_BELOW_PX):
+                 retry_below_px: float = RETRY_BELOW_PX, retry_threshold: float = RETRY_THRESHOLD):
         import dlib  # noqa: F401  - fail early when dlib is missing
 
         self.conv = conv or HOG_CONVENTION
         self.retry_upsample = retry_upsample
         self.retry_below_px = float(retry_below_px)
+        self.retry_threshold = float(retry_threshold)
         self.max_upsample_pixels = max_upsample_pixels
         # with the upsampling retry, boxes down to SMALL_FACE_PX (20 px between the eyes) are kept
         self.min_size = float(min_size if min_size is not None else (SMALL_FACE_PX if retry_upsample else self.conv.min_size))
@@ -279,7 +285,8 @@ class DlibHogFaceDetector:
         The search runs at ``conv.upsample`` doublings; when it finds nothing and ``retry_upsample``
         is set, once more with one doubling more (dlib's own remedy for small faces: faces from ~40
         px instead of ~80 px, at ~3.5x the cost, paid only on images without a larger face), as long
-        as the doubled image stays within ``max_upsample_pixels``.
+        as the doubled image stays within ``max_upsample_pixels``, keeping boxes that score above
+        ``retry_threshold`` (small faces score lower; ``RETRY_THRESHOLD``).
         """
         if gray.ndim != 2 or gray.dtype != np.uint8:
             raise ValueError(f"expected a (H, W) uint8 image, got {gray.shape} {gray.dtype}")
@@ -288,7 +295,7 @@ class DlibHogFaceDetector:
         rects, scores, _ = _hog().run(img, up, 0.0)
         near_limit = all(r.width() < self.retry_below_px * 2 ** up for r in rects)   # (also: nothing found)
         if near_limit and self.retry_upsample and gray.size * 4 ** (up + 1) <= self.max_upsample_pixels:
-            more, more_scores, _ = _hog().run(img, up + 1, 0.0)
+            more, more_scores, _ = _hog().run(img, up + 1, self.retry_threshold)
             if len(more):
                 rects, scores = more, more_scores
         boxes = np.array([[r.left(), r.top(), r.right() - r.left() + 1, r.bottom() - r.top() + 1] for r in rects],

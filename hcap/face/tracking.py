@@ -40,6 +40,7 @@ import numpy as np
 
 from hcap.errors import InputError
 from hcap.face.face_detect import BoxConvention, box_from_landmarks, box_relative_to_landmarks
+from hcap.face.landmarks import apply_similarity, similarity_to  # noqa: F401  (also this module's names)
 
 
 @dataclasses.dataclass
@@ -95,21 +96,6 @@ class OneEuroFilter:
         a = self._alpha(self.min_cutoff + self.beta * np.abs(self._dx))
         self._x = a * x + (1 - a) * self._x
         return self._x.copy()
-
-
-def similarity_to(mean: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """``[a, b, tx, ty]`` of the least-squares similarity taking ``mean`` (L, 2) onto ``pts`` (L, 2)."""
-    mc, pc = mean - mean.mean(0), pts - pts.mean(0)
-    n = float((mc * mc).sum())
-    a = float((pc * mc).sum() / n)
-    b = float((pc[:, 1] * mc[:, 0] - pc[:, 0] * mc[:, 1]).sum() / n)
-    return np.array([a, b, *pts.mean(0)])
-
-
-def apply_similarity(s: np.ndarray, mean_centred: np.ndarray) -> np.ndarray:
-    a, b, tx, ty = s
-    x, y = mean_centred[:, 0], mean_centred[:, 1]
-    return np.stack([a * x - b * y + tx, b * x + a * y + ty], axis=1)
 
 
 class ShapeSmoother:

@@ -385,7 +385,7 @@ def test_flip_average_is_mirror_symmetric(small_model, tmp_path, shared_data):
     mbox[0, 0] = w - (box[0, 0] + box[0, 2]) + 2 * det.convention.offset[0] * box[0, 2]
     mpts = det.fit(np.ascontiguousarray(gray[:, ::-1]), mbox)[0]
     back = mpts[FLIP_68].copy()
-    back[:, 0] = (w - 1 + 2 * det.annotation_offset_x) - back[:, 0]   # the model's mirror convention
+    back[:, 0] = (w - 1 + 2 * det.annotation_offset(box[0, 2])) - back[:, 0]   # the model's mirror convention
     # equivariant up to the detector's own asymmetry (a shift of the mirrored box by 2 offsets)
     np.testing.assert_allclose(back, pts, atol=1e-3)
     plain = LandmarkDetector(path).fit(gray, box)[0]

@@ -119,7 +119,7 @@ def test_tracker_hint_accepts_the_right_place_and_rejects_a_wrong_one(detector, 
 
 
 def test_small_faces_are_found_with_the_upsampling_pass(detector, shared_data):
-    from hcap.face.face_detect import match_detection
+    from hcap.face.face_detect import RETRY_THRESHOLD, match_detection
     from hcap.face.landmarks import nme
     from training.data import read_dataset
 
@@ -135,9 +135,59 @@ def test_small_faces_are_found_with_the_upsampling_pass(detector, shared_data):
         if k is not None:
             found += 1
             errs.append(nme(faces.points[k][None], pts[None])[0])
-            assert faces.scores[k] > 0          # HOG's SVM margin
+            assert faces.scores[k] > RETRY_THRESHOLD   # HOG's SVM margin, above the upsampled pass's threshold
     assert found >= 0.9 * len(anns), found
     assert np.mean(errs) < 0.10, np.mean(errs)
+
+
+def test_small_faces_gain_from_flip_averaging_at_their_scale(detector, shared_data):
+    """Faces under FLIP_BELOW_PX are fitted flip-averaged, the annotations' offset scaled to the face:
+    lower error than without (and than with the offset in training-scale pixels)."""
+    from hcap.face.face_detect import match_detection
+    from hcap.face.landmarks import LandmarkDetector, nme
+    from training.data import read_dataset
+
+    plain = LandmarkDetector("default", flip_below_px=0)
+    fixed = LandmarkDetector("default", flip_below_px=1e9)
+    # the former mirror: the offset in training-scale pixels whatever the face's size
+    fixed.annotation_offset = lambda w: np.full(np.shape(w), fixed.annotation_offset_x)
+    errs = {"default": [], "plain": [], "fixed": []}
+    for a in read_dataset(shared_data("faces68/test"))[:60]:
+        g = cv2.imread(str(a.image), cv2.IMREAD_GRAYSCALE)
+        s = 32.0 / np.linalg.norm(a.points[36] - a.points[45])
+        small = cv2.resize(g, (round(g.shape[1] * s), round(g.shape[0] * s)), interpolation=cv2.INTER_AREA)
+        pts = (a.points + 0.5) * [small.shape[1] / g.shape[1], small.shape[0] / g.shape[0]] - 0.5
+        boxes = detector.detect_faces(small)
+        k = match_detection(boxes, pts, detector.convention)
+        if k is None:
+            continue
+        box = boxes[k:k + 1]
+        assert box[0, 2] < detector.flip_below_px
+        for name, det in (("default", detector), ("plain", plain), ("fixed", fixed)):
+            errs[name].append(float(nme(det.fit(small, box), pts[None])[0]))
+    m = {k: float(np.mean(v)) for k, v in errs.items()}
+    assert len(errs["default"]) >= 55, len(errs["default"])
+    assert m["default"] < m["plain"] - 0.001 and m["default"] < m["fixed"] - 0.002, m
+
+
+def test_restarted_multi_start_fit_is_more_accurate(shared_data):
+    from hcap.face.face_detect import match_detection
+    from hcap.face.landmarks import LandmarkDetector, nme
+    from training.data import read_dataset
+
+    fast, accurate = LandmarkDetector("default"), LandmarkDetector("default", flip_average=True, n_starts=5, restarts=1)
+    e_fast, e_acc = [], []
+    for a in read_dataset(shared_data("faces68/test"))[:60]:
+        g = cv2.imread(str(a.image), cv2.IMREAD_GRAYSCALE)
+        boxes = fast.detect_faces(g)
+        k = match_detection(boxes, a.points, fast.convention)
+        if k is not None:
+            e_fast.append(float(nme(fast.fit(g, boxes[k:k + 1]), a.points[None])[0]))
+            e_acc.append(float(nme(accurate.fit(g, boxes[k:k + 1]), a.points[None])[0]))
+    assert len(e_fast) >= 55
+    assert np.mean(e_acc) < np.mean(e_fast) - 0.003, (np.mean(e_acc), np.mean(e_fast))
+    with pytest.raises(ValueError, match="n_starts"):
+        LandmarkDetector("default", n_starts=0)
 
 
 def _depth_images(shared_data, every: int):
