@@ -77,11 +77,15 @@ def test_second_cli_run_into_one_out_is_refused(depth_clip, tmp_path, bad):
 @pytest.mark.parametrize("command", ["capture", "simulate", "demo"])
 def test_second_run_refused_for_every_locked_command(command, tmp_path, bad):
     out = tmp_path / "out"
-    with RunLock(out):
+    p = _holder(out)
+    try:
         argv = {"capture": ["capture", tmp_path / "sess", "--out", out], "simulate": ["simulate", "--out", out],
                 "demo": ["demo", "--out", out]}[command]
         line = bad(argv, [out], outputs=[out])
         assert "another hcap run" in line
+    finally:
+        p.kill()
+        p.wait()
 
 
 # -- the state folder -------------------------------------------------------------------------------
@@ -278,3 +282,104 @@ def test_segment_worker_ends_with_a_killed_parent():
     for k in left:
         os.kill(k, signal.SIGKILL)
     assert not left, f"left running after the parent's SIGKILL: {left}"
+
+
+def test_guard_puts_back_what_a_failed_run_replaced(tmp_path):
+    """Outputs of an earlier run, replaced (atomically, as hcap writes) or deleted by a run that then
+    fails, come back byte for byte; what the failed run made is gone, and so is the snapshot."""
+    from hcap.io.atomic import save_npz_atomic, write_text_atomic
+
+    from .conftest import snapshot
+
+    out = tmp_path / "out"
+    (out / "overlays").mkdir(parents=True)
+    write_text_atomic(out / "sync.json", '{"offset": 1}')
+    save_npz_atomic(out / "params.npz", q=np.arange(4.0))
+    write_text_atomic(out / "overlays" / "a.txt", "old")
+    write_text_atomic(tmp_path / "report.html", "<old>")
+    before = snapshot(out), snapshot(tmp_path / "report.html")
+    with pytest.raises(RuntimeError):
+        with OutputGuard([out, tmp_path / "report.html"], keep=(".state",)):
+            write_text_atomic(out / "sync.json", '{"offset": 2}')
+            save_npz_atomic(out / "params.npz", q=np.zeros(9))
+            (out / "overlays" / "a.txt").unlink()
+            write_text_atomic(out / "overlays" / "b.txt", "new")
+            write_text_atomic(tmp_path / "report.html", "<new>")
+            raise RuntimeError("stopped")
+    assert (snapshot(out), snapshot(tmp_path / "report.html")) == before
+    assert not any(p.name.endswith(".hcap-backup") for p in tmp_path.rglob("*"))
+
+
+def test_guard_drops_its_snapshot_on_success_and_a_killed_runs_snapshot(tmp_path):
+    from hcap.io.atomic import write_text_atomic
+
+    out = tmp_path / "out"
+    out.mkdir()
+    write_text_atomic(out / "a.json", "1")
+    (out / ".hcap-backup").mkdir()                      # left by a killed run
+    (out / ".hcap-backup" / "stale.json").write_text("x")
+    with OutputGuard([out]):
+        write_text_atomic(out / "a.json", "2")
+    assert sorted(p.name for p in out.iterdir()) == ["a.json"]
+    assert (out / "a.json").read_text() == "2"
+
+
+@pytest.mark.slow
+def test_failed_capture_leaves_the_earlier_run_as_it_was(tmp_path, bad):
+    """``hcap capture`` rerun into the folder of a finished capture, on a take whose fifth depth frame
+    is damaged and one chessboard pair fewer: the run fails after rewriting rig.json, and every earlier output is
+    back, byte for byte."""
+    from hcap.synthetic.session import SimConfig, simulate
+
+    session = tmp_path / "session"
+    simulate(session, SimConfig(seconds=1.0, offset_s=0.2, color_size=(640, 480), color_focal_px=1800.0,
+                                depth_size=(160, 120), n_boards=6), progress=False)
+    out = tmp_path / "out"
+    from hcap.cli import main
+
+    assert main(["-q", "capture", str(session), "--out", str(out), "--max-frames", "6", "--no-overlays"]) == 0
+    frames = sorted((session / "depth").glob("*.png"))
+    frames[4].write_bytes(frames[4].read_bytes()[:200])
+    from .conftest import snapshot
+
+    def outputs():   # (the resumable state a failed run may keep, clearly named, aside)
+        return {k: v for k, v in snapshot(out).items() if not k.startswith(".state")}
+
+    before = outputs()
+    for cam in ("color", "kinect"):   # (a chessboard pair fewer: the failed run's rig.json differs)
+        sorted((session / "calib" / cam).glob("*.png"))[-1].unlink()
+    bad(["-q", "capture", session, "--out", out, "--max-frames", "6", "--no-overlays", "--no-resume"],
+        [frames[4].name])
+    assert outputs() == before
+    assert {"sync.json", "rig.json", "params.npz", "capture.bvh"} <= set(before)
+
+
+def test_library_calls_hold_the_lock_too(depth_clip, tmp_path):
+    """``track_folder`` and ``capture`` called from Python refuse a folder another process writes into,
+    and leave it as it was; called inside the CLI's own lock (same thread) they share it."""
+    from hcap.body.track import track_folder
+    from hcap.capture import capture
+
+    out = tmp_path / "out"
+    p = _holder(out)
+    try:
+        with pytest.raises(RunLockedError, match=f"process {p.pid}"):
+            track_folder(depth_clip / "depth", depth_clip / "intrinsics.json", out, max_frames=2)
+        with pytest.raises(RunLockedError, match=f"process {p.pid}"):
+            capture(tmp_path / "no_session", out)
+        assert sorted(x.name for x in out.iterdir()) == [LOCK_NAME]
+    finally:
+        p.kill()
+        p.wait()
+    new = tmp_path / "new"
+    with RunLock(new):
+        with RunLock(new) as inner:            # re-entrant in this thread
+            assert inner.held
+        assert (new / LOCK_NAME).exists()      # the inner release keeps the outer lock
+    assert not new.exists()                    # the folder the lock made is gone with it
+
+
+def test_lock_on_a_new_folder_leaves_nothing(tmp_path):
+    with RunLock(tmp_path / "new"):
+        pass
+    assert not (tmp_path / "new").exists()
