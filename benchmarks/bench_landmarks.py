@@ -112,9 +112,11 @@ def bench_hcap_model(path: Path, grays, boxes, gts, repeats: int) -> dict:
                       "batched_faces_per_s_wall": n / wb, "batched_faces_per_s_cpu": n / max(cb, 1e-9)}}
 
 
-# Test-time modes of the shipped cascade (LandmarkDetector options; no training): flip-averaged, and
+# Test-time modes of the shipped cascade (LandmarkDetector options; no training), all through
+# LandmarkDetector.fit a face a call: its defaults (the same path's reference), flip-averaged, and
 # flip-averaged from 5 start shapes with one re-start.
 TEST_TIME_MODES = {
+    "LandmarkDetector.fit defaults": {},
     "flip-averaged": {"flip_average": True},
     "flip-averaged, 5 starts, 1 re-start": {"flip_average": True, "n_starts": 5, "restarts": 1},
 }
