@@ -440,12 +440,12 @@ def _run_tracker(tracker, frames) -> tuple[np.ndarray, np.ndarray, dict]:
 
 
 # The tracker's settings compared in the video part: its default, raw, flip-averaged, and the former
-# start from the previous shape (track_from="previous").
+# start from the previous shape (track_start="previous").
 TRACKER_VARIANTS = {
     "hcap tracker": {},
     "hcap tracker, raw": {"smoothing": False},
     "hcap tracker, flip-averaged": {"flip_average": True},
-    "hcap tracker, from the previous shape": {"track_from": "previous"},
+    "hcap tracker, from the previous shape": {"track_start": "previous"},
 }
 
 

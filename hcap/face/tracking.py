@@ -152,7 +152,7 @@ class LandmarkTracker:
         detect_without_hint: search the whole image when lost and no hint is given (capture: False;
             it always has a hint when it re-detects).
         track_box: ``"detection"`` tracks with the box convention measured on the face at its last
-            detection (capture's behaviour), ``"model"`` with the model's stored convention.
+            detection, ``"model"`` with the model's stored convention (capture's behaviour).
         smoothing: One Euro smoothing of the output (:class:`ShapeSmoother`); the cascade is
             still placed by the raw shape.  ``hcap landmarks track``: on; capture: off.
         smooth_rigid, smooth_local: (min_cutoff, beta) of the two filters, cycles a frame.
@@ -163,10 +163,13 @@ class LandmarkTracker:
             Each brings the track closer to MediaPipe's points (1.21-1.23 % against the raw
             track's 1.30 %, inner 51 points, each point's mean offset removed): it removes noise,
             not motion.
-        track_from: ``"mean"`` (default) starts each tracked frame from the mean shape under the
-            previous shape's similarity; ``"previous"`` from the previous shape itself, which
-            inherits its errors: on that video it drifts to 4.7 % from MediaPipe's points against
-            1.2 %, its mouth opening correlates 0.35 with MediaPipe's against 0.92.
+        track_start: where each tracked frame's cascade starts.  ``"aligned"`` (default): the
+            mean shape under the previous shape's similarity (position, size and roll);
+            ``"mean"``: the mean shape in the tracking box, as a detection does (capture's; the
+            same figures on the talking-face video, upright faces); ``"previous"``: the previous
+            shape itself, which inherits its errors: on that video it drifts to 4.7 % from
+            MediaPipe's points against 1.2 %, its mouth opening correlates 0.35 with MediaPipe's
+            against 0.92 (on the simulated long-focus face 8.7 % inter-ocular against 5.9 %).
         flip_average: also run the cascade on the mirrored frame and average (one onnxruntime
             call, ~2x the cascade's time): raw jitter 1.18 -> 0.85 %, smoothed 0.21 -> 0.15 %.
     """
@@ -174,12 +177,12 @@ class LandmarkTracker:
     def __init__(self, detector, max_residual: float = 0.45, min_contrast: float = 0.0, hint_max_offset: float = 0.35,
                  hint_max_scale: float = 1.4, redetect_every: int = 0, roi_search: float = 3.0, roi_face_px: float = 96.0,
                  detect_without_hint: bool = True, track_box: str = "detection", smoothing: bool = True,
-                 smooth_rigid: tuple = (0.08, 0.4), smooth_local: tuple = (0.03, 0.05), track_from: str = "mean",
+                 smooth_rigid: tuple = (0.08, 0.4), smooth_local: tuple = (0.03, 0.05), track_start: str = "aligned",
                  flip_average: bool = False):
         if track_box not in ("detection", "model"):
             raise ValueError(f"track_box must be 'detection' or 'model', not {track_box!r}")
-        if track_from not in ("mean", "previous"):
-            raise ValueError(f"track_from must be 'mean' or 'previous', not {track_from!r}")
+        if track_start not in ("aligned", "mean", "previous"):
+            raise ValueError(f"track_start must be 'aligned', 'mean' or 'previous', not {track_start!r}")
         self.detector = detector
         self.max_residual = max_residual
         self.min_contrast = min_contrast
@@ -189,7 +192,7 @@ class LandmarkTracker:
         self.detect_without_hint = detect_without_hint
         self.track_box = track_box
         self.smoothing = smoothing
-        self.track_from, self.flip_average = track_from, bool(flip_average)
+        self.track_start, self.flip_average = track_start, bool(flip_average)
         self._smoother = ShapeSmoother(detector.mean_shape, smooth_rigid, smooth_local)
         self.reset()
 
@@ -250,12 +253,15 @@ class LandmarkTracker:
         return "", res
 
     def _fit(self, gray, box, init=None):
-        """The cascade in ``box``: from the mean shape placed in it (``init`` None: a new face), or
-        tracking from ``init`` (L, 2), the previous shape, as ``track_from`` says."""
+        """The cascade in ``box``: from the mean shape placed in it (``init`` None: a new face, or
+        ``track_start="mean"``), or tracking from ``init`` (L, 2), the previous shape, as
+        ``track_start`` says."""
         box = np.asarray(box, np.float32)[None]
+        if init is not None and self.track_start == "mean":
+            init = None
         if init is not None:
             init = np.asarray(init, np.float64)
-            if self.track_from == "mean":   # the mean shape under the previous shape's similarity
+            if self.track_start == "aligned":   # the mean shape under the previous shape's similarity
                 init = apply_similarity(similarity_to(self._smoother.mean_c, init), self._smoother.mean_c)
             init = init[None]
         try:

@@ -65,14 +65,14 @@ def test_tracking_from_the_mean_shape_stays_with_the_face_as_detection_sees_it(d
     fresh = np.stack([detector.detect(f).points[0] for f in video_frames])
     iod = np.linalg.norm(fresh[:, 36] - fresh[:, 45], axis=1)
     off = {}
-    for mode in ("mean", "previous"):
-        tracker = LandmarkTracker(detector, smoothing=False, track_from=mode)
+    for mode in ("aligned", "mean", "previous"):
+        tracker = LandmarkTracker(detector, smoothing=False, track_start=mode)
         raw = np.stack([tracker.update(f).raw_points for f in video_frames])
         off[mode] = float(np.median(np.linalg.norm(raw - fresh, axis=2).mean(axis=1) / iod))
-    assert off["mean"] < 0.025, off          # measured 0.014 (200 frames)
-    assert off["previous"] > 2 * off["mean"], off
-    with pytest.raises(ValueError, match="track_from"):
-        LandmarkTracker(detector, track_from="last")
+    assert off["aligned"] < 0.025 and off["mean"] < 0.025, off          # measured 0.014 (200 frames)
+    assert off["previous"] > 2 * max(off["aligned"], off["mean"]), off
+    with pytest.raises(ValueError, match="track_start"):
+        LandmarkTracker(detector, track_start="last")
 
 
 def test_flip_averaged_tracking_lowers_the_raw_jitter(detector, video_frames):
