@@ -123,3 +123,22 @@ def test_object_scans_are_refused_as_no_person(shared_data, tmp_path):
         cv2.imwrite(str(folder / f"{i:04d}.png"), r)
     with pytest.raises(InputError, match="no person found in any of its 3 frames"):
         track_folder(folder, _camera_json(cam, tmp_path / "k.json"), tmp_path / "out", realtime=True)
+
+
+@pytest.mark.slow
+def test_turntable_full_turn_yaw_follows_the_reference(shared_data, tmp_path):
+    """The issue's target: through the turntable's whole turn (front, back, front) the offline
+    tracker's torso yaw is within 20 degrees of the reference rotation on at least 90 % of frames."""
+    from hcap.body.track import track_folder
+
+    cam = rf.turntable_camera()
+    files = rf.turntable_files(shared_data)
+    out = tmp_path / "track"
+    track_folder(files[0].parent, _camera_json(cam, tmp_path / "k.json"), out, pattern="*_depth.png")
+    J = np.load(out / "joints.npy")
+    names = [str(n) for n in np.load(out / "pose.npz")["joint_names"]]
+    yaw = rf.torso_yaw_deg(J, names)
+    ref = np.array([rf.turntable_reference_yaw_deg(f) for f in files])
+    off = np.abs(rf.wrap_deg(yaw - ref))
+    assert len(J) == len(files)
+    assert np.mean(off < 20.0) >= 0.9, f"within 20 deg on {np.mean(off < 20) * 100:.0f} %; off at {np.flatnonzero(off >= 20).tolist()}"
