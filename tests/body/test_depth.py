@@ -148,13 +148,17 @@ def test_synthetic_room_known_truth():
         segment_person(_room(cam, person=False, noise=0.002), cam)
 
 
-def _split_person(cam: Camera, legs_z: float) -> np.ndarray:
+def _split_person(cam: Camera, legs_z: float, round_m: float = 0.0) -> np.ndarray:
     """A wall at 4.5 m, a torso (0.9 m) at 3 m and legs (1.1 m, with feet joined below) at ``legs_z``,
-    the wall seen between the legs.  At 2.75 m the legs are parted from the torso by a depth jump."""
+    the wall seen between the legs.  At 2.75 m the legs are parted from the torso by a depth jump.
+    ``round_m``: the body's front bulges that much towards the camera at its middle column (a
+    parabola across it, as a body's front is round; without it the body is flat boxes)."""
     w, h = cam.size
     z = np.full((h, w), 4.5)
-    z[20:60, 70:90] = 3.0
-    z[60:110, 72:88] = legs_z
+    u = (np.arange(w) - 79.5) / 10.0
+    bulge = round_m * np.clip(1.0 - u ** 2, 0.0, None)[None, :]
+    z[20:60, 70:90] = 3.0 - bulge[:, 70:90]
+    z[60:110, 72:88] = legs_z - bulge[:, 72:88]
     z[70:105, 78:82] = 4.5
     return np.round(z * 1000).astype(np.uint16)
 
@@ -189,9 +193,9 @@ def test_a_resumed_take_goes_on_from_the_saved_silhouette(tmp_path):
     cam = Camera.from_focal(130.0, (160, 120))
     cfg = DepthConfig(floor=False)
     files = []
-    for k, legs_z in enumerate([2.95, 2.75, 2.75]):
+    for k, legs_z in enumerate([2.95, 2.75, 2.75]):   # (round, so the segment is a body, not a board)
         files.append(tmp_path / f"{k}.png")
-        cv2.imwrite(str(files[-1]), _split_person(cam, legs_z))
+        cv2.imwrite(str(files[-1]), _split_person(cam, legs_z, round_m=0.12))
     whole = [f.segment for f in segment_take(files, cam, cfg)]
     assert all(s.mask[20:60, 70:90].all() for s in whole)          # the torso kept on every frame
     previous = previous_person(files[1], cam, cfg, whole[1].mask, 1)
