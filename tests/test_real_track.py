@@ -31,7 +31,8 @@ def _tracker(body_and_prior, camera, **cfg):
     return BodyTracker(body, camera, prior, TrackConfig(**cfg))
 
 
-@pytest.mark.parametrize("k", range(5))
+# (one person in the default suite, all five with -m slow: each take is a 640x480 fit of ~10-30 s)
+@pytest.mark.parametrize("k", [k if k == 1 else pytest.param(k, marks=pytest.mark.slow) for k in range(5)])
 def test_five_kinect_people_walking_away_are_tracked_facing_away(shared_data, body_and_prior, k):
     raw, _, cam = rf.five_people(shared_data)
     seg = segment_person(rf.one_of_five(raw, k), cam)
@@ -87,6 +88,7 @@ def _camera_json(cam, path):
     return path
 
 
+@pytest.mark.slow
 def test_board_frame_is_held_and_flagged_and_does_not_spoil_the_person(shared_data, tmp_path):
     from hcap.body.track import track_folder
 

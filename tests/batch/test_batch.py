@@ -126,6 +126,7 @@ def batched(sessions, tmp_path_factory):
     return out, rc
 
 
+@pytest.mark.slow
 def test_batch_outputs_are_sequential_captures_bit_for_bit(batched, sequential):
     out, rc = batched
     assert rc == 0
@@ -134,6 +135,7 @@ def test_batch_outputs_are_sequential_captures_bit_for_bit(batched, sequential):
     assert not _descendants(), "a Ray process outlived the batch"
 
 
+@pytest.mark.slow
 def test_batch_json_and_html_sum_the_takes_up(batched, sequential):
     out, _ = batched
     summary = json.loads((out / "batch.json").read_text())
@@ -157,6 +159,7 @@ def test_batch_json_and_html_sum_the_takes_up(batched, sequential):
         assert f"href='{name}/report.html'" in html
 
 
+@pytest.mark.slow
 def test_rerun_skips_finished_takes_and_a_changed_take_runs_again(batched, sessions):
     out, _ = batched
     before = {n: (out / n / "capture.bvh").stat().st_mtime_ns for n in NAMES}
@@ -199,6 +202,7 @@ def _kill_mid_take(take_out: Path, at_frame: int, killed: dict) -> threading.Thr
     return t
 
 
+@pytest.mark.slow
 def test_a_corrupt_take_is_reported_and_a_killed_worker_is_retried(sessions, sequential, tmp_path):
     """One batch: a take whose face video is corrupt fails with its one-line error and hides neither
     of the others; the worker of another is killed mid-take, the take is retried, resumes, and its

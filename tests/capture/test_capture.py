@@ -144,6 +144,7 @@ def test_lost_face_frames_are_flagged_and_interpolated(session, tmp_path):
     assert len(rows) == n and all(rows[j]["interpolated"] == "1" for j in k)
 
 
+@pytest.mark.slow
 def test_resume_continues_from_the_last_finished_frame(session, captured, tmp_path):
     out = tmp_path / "out"
     first = capture(session, out, CaptureConfig(overlays=False), resume=True, progress=False, max_frames=10)
@@ -185,6 +186,7 @@ def test_a_resumed_capture_gives_the_uninterrupted_result(tmp_path):
             assert np.array_equal(np.asarray(res.params[k]), v, equal_nan=v.dtype.kind == "f"), k
 
 
+@pytest.mark.slow
 def test_depth_prefetch_gives_the_same_fits(session, tmp_path):
     assert CaptureConfig().prefetch_depth
     # the first pass's per-frame fits (realtime: capture reports them), the depth segmented in the

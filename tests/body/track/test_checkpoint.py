@@ -78,6 +78,7 @@ def test_cli_track_resumes_in_a_later_stage(stage, tmp_path, shared_data, caplog
     _same_outputs(out, tmp_path / "whole")
 
 
+@pytest.mark.slow
 def test_cli_track_restarts_from_an_unusable_checkpoint(tmp_path, shared_data, caplog):
     """A truncated or incomplete checkpoint (a run killed mid-write where renames are not atomic, a
     file from another version) is warned about by name and the run starts afresh: never a zipfile
