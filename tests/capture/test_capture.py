@@ -109,6 +109,7 @@ def test_capture_tracks_the_body_offline_by_default_and_live_with_realtime(sessi
     assert not np.allclose(live.params["q_depth_body"], res.params["q_depth_body"], atol=1e-3)
 
 
+@pytest.mark.slow
 def test_lost_face_frames_are_flagged_and_interpolated(session, tmp_path):
     from scipy.spatial.transform import Rotation, Slerp
 
