@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import real_frames as rf
-from hcap.body.confidence import check_segment, planar_share
+from hcap.body.segment_check import check_segment, planar_share
 from hcap.body.depth import DepthConfig, segment_person
 from hcap.errors import InputError
 

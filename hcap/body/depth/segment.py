@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from hcap.body.confidence import check_segment
+from hcap.body.segment_check import check_segment
 from hcap.camera import Camera
 from hcap.errors import InputError
 
@@ -140,7 +140,7 @@ class PersonSegment:
         height_m: extent of the person along ``up``.
         width_m: horizontal extent of the person (perpendicular to ``up``, along the camera's x).
         depth_m: (H, W) float32 depth image in metres (0 = no reading).
-        problems: why the segment is not a person (:func:`hcap.body.confidence.check_segment`: a
+        problems: why the segment is not a person (:func:`hcap.body.segment_check.check_segment`: a
             flat board, cluttered furniture); empty for a plausible person.
     """
 

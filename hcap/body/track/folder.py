@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from hcap.body.bvh import write_bvh
-from hcap.body.confidence import ConfidenceConfig, pose_confidences
+from hcap.body.confidence import pose_confidences
+from hcap.body.segment_check import ConfidenceConfig
 from hcap.body.depth import NoPersonError, SegmentWorker, previous_person, segment_person, segment_take
 from hcap.body.energies import PosePriorEnergy
 from hcap.io import write_text_atomic
