@@ -92,6 +92,19 @@ class TrackConfig:
     damping: float = 1e-3
     # Predict each frame from the last two (constant velocity) rather than repeating the last pose.
     predict_velocity: bool = True
+    # ... except where the person's depth did not move since the frame before (a still person, a
+    # repeated frame): then the fit starts from the last pose and E_smooth holds it there.  On still
+    # input the last two poses differ by the fit's own progress, not by motion, and extrapolating it
+    # crept a person cut by the image edge out of view (one real frame repeated 30 times: 14 mm a
+    # frame; 3 mm held).  Still (:func:`~hcap.body.track.sequence.depth_is_still`): at most
+    # still_changed_share of the blocks (still_block_px square) the person covers changed, by
+    # still_coverage of their area or still_depth_m of their mean depth (at 2.5 m; x depth² beyond).
+    # Block means: the Kinect noise model's quantisation and edge flicker on a still body change 0 of
+    # them at 2.5-4 m; the held-out clip's slowest frame pair changes 4 %.  0 turns it off.
+    still_changed_share: float = 0.02
+    still_block_px: int = 16
+    still_coverage: float = 0.1
+    still_depth_m: float = 0.01
     # Limb re-seeding (BodyTracker.reseed_limbs): a limb lost in a fast move stays lost (the prior
     # holds it, and its points are a few percent of the data term's mean).  It shows in the depth: the
     # share of sampled points farther than reseed_distance_m from the posed mesh is under 1 % while

@@ -28,8 +28,10 @@ class RecentFit(NamedTuple):
 
 class BodySequence:
     """What tracking one take carries from frame to frame: the two tracked poses (``FrameFit.q``) the
-    next fit starts from, and the recent fits (limb re-seeding's retry schedule, :func:`reseed_due`).  The one loop ``hcap body track``, ``hcap capture``,
-    :meth:`BodyTracker.fit` and the benchmark share.  :meth:`state` and :meth:`from_state` carry all
+    next fit starts from, the recent fits (limb re-seeding's retry schedule, :func:`reseed_due`) and
+    the last frame's :func:`depth_signature` (a frame whose depth did not move starts from the last
+    pose, not the constant-velocity guess: :func:`depth_is_still`).  The one loop ``hcap body track``,
+    ``hcap capture``, :meth:`BodyTracker.fit` and the benchmark share.  :meth:`state` and :meth:`from_state` carry all
     of it, with the tracker's point sampling, across an interrupted run.
 
     Args:
@@ -53,6 +55,7 @@ class BodySequence:
         self.q_prev = self.q_prev2 = None
         self.last_estimate = None if last_estimate is None else np.asarray(last_estimate, dtype=np.float64)
         self.recent: list[RecentFit] = []
+        self.signature: np.ndarray | None = None   # the last frame's depth_signature (None: no person)
         if q_start is not None and len(q_start):
             q_start = np.asarray(q_start, dtype=np.float64)
             self.q_prev = q_start[-1]
@@ -68,19 +71,21 @@ class BodySequence:
         D = self.tracker.body.pose_dim
         return np.asarray([q for q in (self.q_prev2, self.q_prev) if q is not None], dtype=np.float64).reshape(-1, D)
 
-    STATE_KEYS = ("history", "last_estimate", "recent", "sampling")
+    STATE_KEYS = ("history", "last_estimate", "recent", "sampling", "depth_signature")
 
     def state(self) -> dict[str, np.ndarray]:
         """What the next frames' fits depend on, as arrays (a checkpoint saves them;
         :meth:`from_state` goes on exactly as this sequence would): ``history`` (K, D) (see
         :attr:`history`), ``last_estimate`` (1 or 0, D), ``recent`` (R, 4) the recent fits'
-        :class:`RecentFit` fields, and ``sampling`` the tracker's :attr:`BodyTracker.sampling_state`
-        (a 0-d string array)."""
+        :class:`RecentFit` fields, ``sampling`` the tracker's :attr:`BodyTracker.sampling_state`
+        (a 0-d string array) and ``depth_signature`` the last frame's :func:`depth_signature`
+        (2, h, w), (0, 0, 0) when it had no person."""
         D = self.tracker.body.pose_dim
         last = np.zeros((0, D)) if self.last_estimate is None else self.last_estimate.reshape(1, D)
         recent = np.array([tuple(r) for r in self.recent], dtype=np.float64).reshape(-1, 4)
+        sig = np.zeros((0, 0, 0), np.float32) if self.signature is None else self.signature
         return {"history": self.history, "last_estimate": last, "recent": recent,
-                "sampling": np.array(self.tracker.sampling_state)}
+                "sampling": np.array(self.tracker.sampling_state), "depth_signature": sig}
 
     @classmethod
     def check_state(cls, state, pose_dim: int) -> str | None:
@@ -96,6 +101,9 @@ class BodySequence:
             return f"last_estimate has shape {list(last.shape)}, expected (0 or 1, {pose_dim})"
         if recent.ndim != 2 or recent.shape[1] != 4 or len(recent) > cls.window:
             return f"recent has shape {list(recent.shape)}, expected (R <= {cls.window}, 4)"
+        sig = np.asarray(state["depth_signature"])
+        if sig.ndim != 3 or (sig.size and sig.shape[0] != 2):
+            return f"depth_signature has shape {list(sig.shape)}, expected (2, h, w) or (0, 0, 0)"
         try:
             _set_generator_state(np.random.default_rng(), state["sampling"])
         except ValueError as exc:
@@ -113,6 +121,8 @@ class BodySequence:
         seq = cls(tracker, np.asarray(state["history"], dtype=np.float64), reseed=reseed,
                   last_estimate=last[0] if len(last) else None)
         seq.recent = [RecentFit(bool(t), float(r), bool(tried), int(limb)) for t, r, tried, limb in state["recent"]]
+        sig = np.asarray(state["depth_signature"], dtype=np.float32)
+        seq.signature = sig if sig.size else None
         tracker.sampling_state = str(state["sampling"])
         return seq
 
@@ -124,11 +134,18 @@ class BodySequence:
                 raise ValueError("no pose to hold: the first frame has no person")
             fit = FrameFit(q=self.q_prev.copy(), energy=float("nan"), iterations=0, icp_rms_m=float("nan"),
                            tracked=False, q_polished=None if self.last_estimate is None else self.last_estimate.copy())
+            self.signature = None
         else:
             cfg = self.tracker.config
             first = self.q_prev is None
             reseed = first or (self.reseed and reseed_due(self.recent, cfg.reseed_retry_every))
-            fit = self.tracker.track_frame(seg, self.q_prev, self.q_prev2, reseed=reseed)
+            signature = depth_signature(seg, cfg.still_block_px) if cfg.still_changed_share > 0 else None
+            # The depth did not move: the last two poses differ by the fit's progress, not by motion.
+            still = (self.signature is not None and signature is not None
+                     and depth_is_still(self.signature, signature, cfg.still_changed_share, cfg.still_coverage,
+                                        cfg.still_depth_m))
+            fit = self.tracker.track_frame(seg, self.q_prev, self.q_prev if still else self.q_prev2, reseed=reseed)
+            self.signature = signature
         self.recent = self.recent[-(self.window - 1):] + [RecentFit.of(fit)]
         self.q_prev2, self.q_prev = self.q_prev, fit.q
         if self.q_prev2 is not None and (fit.relocated or fit.reseeded):
@@ -141,6 +158,52 @@ class BodySequence:
             self.q_prev2 = q2
         self.last_estimate = fit.estimate
         return fit
+
+
+def depth_signature(seg: PersonSegment, block_px: int = 16) -> np.ndarray:
+    """(2, h, w) float32: the share of each ``block_px`` square of the image the person covers, and
+    the mean depth (metres) of the person's readings in it (0 where none): what
+    :func:`depth_is_still` compares (block means, so that a sensor's per-pixel noise averages out)."""
+    b = int(block_px)
+    if b < 1:
+        raise ValueError(f"block_px must be at least 1, got {block_px}")
+    H, W = seg.mask.shape
+    h, w = -(-H // b), -(-W // b)
+    mask = np.zeros((h * b, w * b), np.float32)
+    mask[:H, :W] = seg.mask
+    depth = np.zeros_like(mask)
+    depth[:H, :W] = np.where(seg.mask, seg.depth_m, 0.0)
+    read = (depth > 0).astype(np.float32)
+    blocks = lambda a: a.reshape(h, b, w, b).sum(axis=(1, 3))   # noqa: E731
+    n_read = blocks(read)
+    mean_depth = np.divide(blocks(depth), n_read, out=np.zeros((h, w), np.float32), where=n_read > 0)
+    return np.stack([blocks(mask) / (b * b), mean_depth]).astype(np.float32)
+
+
+def depth_is_still(before: np.ndarray, after: np.ndarray, changed_share: float, coverage: float,
+                   depth_m: float) -> bool:
+    """Whether the person's depth did not move between two frames' :func:`depth_signature`: at most
+    ``changed_share`` of the blocks either covers (by more than ``coverage``) changed, by more than
+    ``coverage`` of their area or, where both are at least half covered (the mean of fewer readings
+    is the sensor's noise), by more than ``depth_m`` of their mean depth at 2.5 m, growing with the
+    square of the depth beyond (a Kinect's quantisation step does).
+
+    Example:
+        >>> a = np.zeros((2, 4, 4), np.float32); a[0, 1:3, 1:3] = 1; a[1, 1:3, 1:3] = 2.0
+        >>> b = a.copy(); b[1, 1, 1] = 2.005
+        >>> depth_is_still(a, b, 0.02, 0.1, 0.01), depth_is_still(a, np.roll(a, 1, axis=2), 0.02, 0.1, 0.01)
+        (True, False)
+    """
+    if before.shape != after.shape:
+        return False
+    (cov_a, z_a), (cov_b, z_b) = before, after
+    occupied = (cov_a > coverage) | (cov_b > coverage)
+    if not occupied.any():
+        return False
+    tolerance = depth_m * np.maximum(1.0, (np.maximum(z_a, z_b) / 2.5) ** 2)
+    full = (cov_a >= 0.5) & (cov_b >= 0.5)
+    changed = (np.abs(cov_a - cov_b) > coverage) | (full & (np.abs(z_a - z_b) > tolerance))
+    return bool((changed & occupied).sum() <= changed_share * occupied.sum())
 
 
 def reseed_due(recent_fits, retry_every: int) -> bool:
