@@ -15,18 +15,20 @@ from hcap.errors import InputError
 
 
 def offline_body(out: Path, files: list, camera: Camera, body, prior, cfg: CaptureConfig,
-                 depth_source: str) -> tuple[np.ndarray, np.ndarray]:
+                 depth_source: str, facing=None) -> tuple[np.ndarray, np.ndarray]:
     """The take's body poses (F, D) in depth-camera space as ``hcap body track`` reports them (its
     passes over the take, the refinement, the choice of pass and the smoothing), and the same before
     the smoothing.  Checkpointed in ``OUT/.state/body_passes.npz``: a stopped run resumes there.
+    ``facing``: a hint per frame (``track_files``: "toward" where the face camera tracked the face);
+    None or all "": bit for bit ``hcap body track``.
 
     Raises:
         InputError: no frame of the take has a person (naming ``depth_source``).
     """
     tracker = BodyTracker(body, camera, prior=prior, config=cfg.body)
-    fingerprint = take_fingerprint(files, camera, cfg.body, cfg.body_model, cfg.pose_prior)
+    fingerprint = take_fingerprint(files, camera, cfg.body, cfg.body_model, cfg.pose_prior, facing)
     try:
-        Q, progress = track_files(tracker, files, Path(out) / ".state" / "body_passes.npz", fingerprint)
+        Q, progress = track_files(tracker, files, Path(out) / ".state" / "body_passes.npz", fingerprint, facing=facing)
     except NoPersonInTake:
         raise InputError(depth_source, "no person found in any depth frame") from None
     return Q, np.asarray(progress.poses)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -102,6 +102,10 @@ def frame_pass(out: Path, body, body_seq, depth_frames, floor, faces: FaceFrames
             if seg is None:
                 log.info("frame %d: %s", k, frame.no_person)
             floor = seg.floor if seg is not None and seg.floor is not None else floor
+            if seg is not None and states and bool(states[-1]["lm_ok"]):
+                # The face camera tracked the face a frame ago: the person faces the rig (a fresh body fit
+                # here, the body found again, faces it; the face of this frame comes after its body fit).
+                seg = replace(seg, facing="toward")
             timer.add("depth: person + head", frame.seconds)
             with timer("body fit"):
                 st = _body_step(body, body_seq, seg)

@@ -183,7 +183,11 @@ def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max
     offline = None
     if not cfg.realtime and any(bool(s["body_ok"]) for s in states):
         with timer("body passes"):
-            offline = offline_body(out, streams.depth.files[:n], rig.depth, body, models.prior, cfg, str(sess.depth))
+            # Where the face camera tracked the face the person faces the rig: the body's fresh fits there
+            # face it (unless cfg.body.facing is set).
+            facing = ["toward" if bool(s["lm_ok"]) else "" for s in states]
+            offline = offline_body(out, streams.depth.files[:n], rig.depth, body, models.prior, cfg, str(sess.depth),
+                                   facing)
     params, face_ok, body_ok = _fit_and_merge(sess, states, models, rig, cfg, head.c_face, timer, t_k, f_idx, offline)
     fps_k = float(streams.depth.measured_fps() or 30.0)
     with timer("exports"):

@@ -142,6 +142,9 @@ class PersonSegment:
         depth_m: (H, W) float32 depth image in metres (0 = no reading).
         problems: why the segment is not a person (:func:`hcap.body.segment_check.check_segment`: a
             flat board, cluttered furniture); empty for a plausible person.
+        facing: which way the person faces as a sensor other than the depth saw it ("toward": capture's
+            face camera sees the face), "" when nothing else knows; the body tracker's fresh fits
+            follow it unless its ``TrackConfig.facing`` is set.
     """
 
     mask: np.ndarray
@@ -156,6 +159,7 @@ class PersonSegment:
     width_m: float
     depth_m: np.ndarray = field(repr=False)
     problems: list = field(default_factory=list)
+    facing: str = ""
 
     @property
     def is_person(self) -> bool:

@@ -29,10 +29,12 @@ log = logging.getLogger("hcap.body.track")
 CAND_KEYS = (*CANDIDATE_KEYS, "score")   # the candidates' arrays (cand_*)
 
 
-def take_fingerprint(files, camera: Camera, config: TrackConfig, body_name: str, prior_name: str) -> str:
+def take_fingerprint(files, camera: Camera, config: TrackConfig, body_name: str, prior_name: str,
+                     facing=None) -> str:
     """What a checkpoint must have been made from to be resumed: the frames' names (not their times:
     a run stopped by a broken frame resumes once it is replaced), the camera, the settings, the body
-    and the prior."""
+    and the prior; the frames' facing hints (``facing``, see :func:`~hcap.body.track.folder.track_files`)
+    when any is given."""
     h = hashlib.sha256()
     for f in files:
         h.update(f"{f.name};".encode())
@@ -43,6 +45,8 @@ def take_fingerprint(files, camera: Camera, config: TrackConfig, body_name: str,
         path = _asset_path(name)
         if path is not None:
             h.update(hash_file(path).encode())
+    if facing is not None and any(facing):
+        h.update(("facing:" + ",".join(map(str, facing))).encode())
     return h.hexdigest()[:16]
 
 

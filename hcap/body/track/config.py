@@ -144,7 +144,9 @@ class TrackConfig:
     # there on the facing follows the motion (each frame starts from the last).  Depth alone tells
     # front from back by the shape (a knee bends one way, the face and chest against the back): on
     # the five real Kinect people, all walking away, the wrong facing leaves 0.4-3 % of the depth
-    # unexplained, the right one 0-1.8 %; a weak signal (docs/decisions/facing-from-depth.md).
+    # unexplained, the right one 0-1.8 %; a weak signal (docs/decisions/facing-from-depth.md).  With
+    # "auto", a frame whose segment carries a facing another sensor saw (PersonSegment.facing:
+    # capture's face camera sees the face, "toward") is fitted in that facing only.
     facing: str = "auto"
     facing_unexplained_margin: float = 0.003
 

@@ -141,18 +141,23 @@ def _reported_quality(tracker: BodyTracker, files, camera: Camera, cfg: TrackCon
 
 
 def track_files(tracker: BodyTracker, files: list, checkpoint_path: Path, fingerprint: str, restart: bool = False,
-                realtime: bool = False, checkpoint_every: int = 25) -> tuple[np.ndarray, TakeProgress]:
+                realtime: bool = False, checkpoint_every: int = 25, facing=None) -> tuple[np.ndarray, TakeProgress]:
     """Track the depth ``files`` by :func:`~hcap.body.track.offline.run_passes` (``realtime``: the one
     forward pass, its frames segmented ahead in a worker process), checkpointed to ``checkpoint_path``
-    and resumed from it when its ``fingerprint`` (:func:`take_fingerprint`) matches (unless
-    ``restart``).  Returns the poses reported (F, D) and the take's :class:`TakeProgress`.  Raises
-    :class:`~hcap.body.track.offline.NoPersonInTake`."""
+    and resumed from it when its ``fingerprint`` (:func:`take_fingerprint`, with the same ``facing``)
+    matches (unless ``restart``).  ``facing``: a facing hint per file ("toward", "away", "" unknown;
+    capture's face camera seeing the face says "toward"), set on each frame's segment
+    (``PersonSegment.facing``): where a pass starts afresh on it, the tracker fits that facing only
+    (:meth:`BodyTracker.facings`).  Returns the poses reported (F, D) and the take's
+    :class:`TakeProgress`.  Raises :class:`~hcap.body.track.offline.NoPersonInTake`."""
     camera, depth_cfg = tracker.camera, tracker.config.depth
     resumed = (resume(checkpoint_path, fingerprint, tracker, len(files), camera.size[::-1], files)
                if checkpoint_path.is_file() and not restart else None)
     progress, previous_mask = resumed if resumed is not None else (TakeProgress.start(tracker, len(files)), None)
+    if facing is not None and len(facing) != len(files):
+        raise ValueError(f"facing has {len(facing)} hints for {len(files)} files")
 
-    def take(order, done: int):
+    def _take(order, done: int):
         # The frames order[done:] as segment_take cuts them (the floor found once, each frame from the
         # previous one's segment, None without a person); a resumed stage goes on from the silhouette
         # its checkpoint saved of the frame before them.
@@ -163,11 +168,37 @@ def track_files(tracker: BodyTracker, files: list, checkpoint_path: Path, finger
             return SegmentWorker(files, camera, depth_cfg, progress.floor, previous, order[done:])
         return segment_take(files, camera, depth_cfg, progress.floor, previous, order[done:])
 
+    def take(order, done: int):
+        frames = _take(order, done)
+        return frames if facing is None or not any(facing) else _WithFacing(frames, facing)
+
     def checkpoint(progress, last_segment, sequence):
         save_checkpoint(checkpoint_path, fingerprint, progress, last_segment, sequence, files)
 
     Q = run_passes(tracker, take, progress, checkpoint=checkpoint, checkpoint_every=checkpoint_every)
     return Q, progress
+
+
+class _WithFacing:
+    """A take's ``frames`` (:class:`~hcap.body.depth.TakeFrame`) with each segment's ``facing`` set to
+    its frame's hint (``facing``, one per frame of the take); :meth:`close` closes them."""
+
+    def __init__(self, frames, facing):
+        self.frames, self.facing = frames, facing
+        self._it = iter(frames)
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        frame = next(self._it)
+        seg, hint = frame.segment, str(self.facing[frame.index])
+        return frame if seg is None or not hint else frame._replace(segment=dataclasses.replace(seg, facing=hint))
+
+    def close(self):
+        close = getattr(self.frames, "close", None)
+        if close is not None:
+            close()
 
 
 def _check_arguments(max_frames, scale_m, passes, realtime: bool, fps) -> None:

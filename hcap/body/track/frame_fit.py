@@ -147,12 +147,11 @@ class BodyTracker(LimbRecovery, FrameEnergy):
 
     def fresh_fit(self, seg: PersonSegment, frame: FrameData, reseed_rounds: int = 0) -> FrameFit:
         """A fit from the rest pose (a take's first frame, a body found again): from each facing
-        ``TrackConfig.facing`` allows, each with up to ``reseed_rounds`` rounds of limb re-seeding;
-        with "auto" the fit leaving less of the depth unexplained (by more than
-        ``facing_unexplained_margin``, else the lower energy) is kept, its ``facing_margin`` the
-        other's unexplained share minus its own."""
+        allowed (:meth:`facings`), each with up to ``reseed_rounds`` rounds of limb re-seeding; with
+        both the fit leaving less of the depth unexplained (by more than ``facing_unexplained_margin``,
+        else the lower energy) is kept, its ``facing_margin`` the other's unexplained share minus its own."""
         cfg = self.config
-        facings = ("toward", "away") if cfg.facing == "auto" else (cfg.facing,)
+        facings = self.facings(seg)
         fits = []
         for facing in facings:
             fit = self.fit_frame(seg, q_init=self.initial_pose(seg, facing), frame=frame)
@@ -177,6 +176,18 @@ class BodyTracker(LimbRecovery, FrameEnergy):
         log.info("facing %s (unexplained depth %.1f %% against %.1f %% facing %s)", best.facing,
                  100 * best.unexplained, 100 * other.unexplained, other.facing)
         return best
+
+    def facings(self, seg: PersonSegment) -> tuple[str, ...]:
+        """The facings a fresh fit of ``seg`` tries: ``TrackConfig.facing`` when set; with "auto" the
+        segment's own ``facing`` when another sensor saw it (capture's face camera: "toward"), else
+        both.  Depth alone tells front from back by a weak signal (docs/decisions/facing-from-depth.md);
+        a face seen decides it."""
+        if self.config.facing != "auto":
+            return (self.config.facing,)
+        hint = getattr(seg, "facing", "")
+        if hint not in ("", "toward", "away"):
+            raise ValueError(f"a segment's facing must be 'toward', 'away' or '', got {hint!r}")
+        return (hint,) if hint else ("toward", "away")
 
     def track_frame(self, seg: PersonSegment, q_prev: np.ndarray | None = None, q_prev2: np.ndarray | None = None,
                     reseed: bool = True) -> FrameFit:
