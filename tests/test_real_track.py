@@ -69,10 +69,35 @@ def test_turntable_upper_body_front_and_back_and_legs_out_of_view(shared_data, b
         assert conf.confidence > 0.8 and not conf.flagged, conf
 
 
-@pytest.mark.slow
-def test_same_real_frame_repeated_gives_the_same_pose(shared_data, body_and_prior):
-    raw, _, cam = rf.five_people(shared_data)
-    seg = segment_person(rf.one_of_five(raw, 3), cam)
+def _real_frame(shared_data, name):
+    """One real frame by name (five-people person k "five<k>", RealSense person "rs0", Skeltrack "sk<k>",
+    turntable "tt<k>"): its person segment and camera."""
+    kind = name.rstrip("0123456789")
+    k = int(name[len(kind):])
+    if kind == "five":
+        raw, _, cam = rf.five_people(shared_data)
+        return segment_person(rf.one_of_five(raw, k), cam), cam
+    if kind == "rs":
+        (raw, _), cam = rf.realsense(shared_data)
+        return segment_person(raw, cam), cam
+    if kind == "sk":
+        raws, cam = rf.skeltrack(shared_data)
+        return segment_person(raws[k], cam), cam
+    cam = rf.turntable_camera()
+    return segment_person(cv2.imread(str(rf.turntable_files(shared_data)[k]), cv2.IMREAD_UNCHANGED), cam), cam
+
+
+# The issue's still-input target on 11 real frames: every one of the five Kinect people, the RealSense
+# person, three Skeltrack arm poses, the turntable's front and back.  Three failed while the fit started
+# from the constant-velocity guess on still depth (five-people #4 at the image edge 14.3 mm, Skeltrack
+# #0 6.3, turntable #0 8.4); those two cheapest run in the default suite (~5 s), all with -m slow.
+STILL_FRAMES = ("five0", "five1", "five2", "five3", "five4", "rs0", "sk0", "sk4", "sk8", "tt0", "tt50")
+
+
+@pytest.mark.parametrize("name", [n if n in ("five4", "tt0") else pytest.param(n, marks=pytest.mark.slow)
+                                  for n in STILL_FRAMES])
+def test_same_real_frame_repeated_gives_the_same_pose(shared_data, body_and_prior, name):
+    seg, cam = _real_frame(shared_data, name)
     tr = _tracker(body_and_prior, cam)
     seq = BodySequence(tr)
     J = tr.joints(np.array([seq.step(seg).estimate for _ in range(30)]))

@@ -98,3 +98,48 @@ def test_reseed_schedule_retries_later():
     assert not reseed_due([fit(0.03, tried=True), fit()], 3)            # ... two frames ago
     assert reseed_due([fit(0.03, tried=True), fit(), fit()], 3)         # ... three: due again
     assert reseed_due([fit(), fit(0.03, tried=True, kept=1)], 3)        # a try that brought a limb back
+
+
+def test_still_depth_is_told_from_motion_through_the_sensor_noise(body):
+    """depth_is_still on the Kinect noise model: the same body rendered again with fresh noise is
+    still at 2.5-4 m; the body stepped 5 cm sideways is not."""
+    from hcap.body.track.sequence import depth_is_still, depth_signature
+    from hcap.synthetic.depth import KINECT_V1_FOCAL_640, Room, SensorModel, look_at, render_depth
+
+    cfg = TrackConfig()
+    cam = Camera.from_focal(KINECT_V1_FOCAL_640, (640, 480)).scaled((320, 240))
+    q = body.zero_pose().numpy().reshape(-1)
+    stepped = q.copy()
+    stepped[0] += 0.05
+    rng = np.random.default_rng(3)
+    for dist in (2.5, 4.0):
+        M = look_at(np.array([0.0, 1.0, dist]), np.array([0.0, 0.9, 0.0]))
+
+        def sig(pose):
+            r = render_depth(body, pose, cam, M, Room(floor_y=0.0, wall_z=-1.0), SensorModel.kinect_v1(), rng)
+            seg = segment_person(np.round(r.depth_m * 1000).astype(np.uint16), cam)
+            return depth_signature(seg, cfg.still_block_px)
+
+        a, b, c = sig(q), sig(q), sig(stepped)
+        args = (cfg.still_changed_share, cfg.still_coverage, cfg.still_depth_m)
+        assert depth_is_still(a, b, *args), dist
+        assert not depth_is_still(a, c, *args), dist
+
+
+def test_a_repeated_frame_starts_from_the_last_pose(body, prior, clip):
+    """On a frame repeated, the sequence fits from the last pose with E_smooth held there (no
+    velocity); on a frame the body moved in (the clip's body creeps ~1.3 mm a frame: frame 11 is
+    ~14 mm on) from the constant-velocity guess again."""
+    from hcap.body.track import BodySequence
+
+    cam = Camera.load(clip / "intrinsics.json")
+    segs = [segment_person(cv2.imread(str(clip / "depth" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED), cam) for i in (0, 11)]
+    tr = BodyTracker(body, cam, PosePriorEnergy.from_pose_prior(prior), TrackConfig(first_iterations=12))
+    seq = BodySequence(tr, reseed=False)
+    q0 = seq.step(segs[0]).q
+    q1 = seq.step(segs[0]).q
+    q2 = seq.step(segs[0]).q
+    assert np.array_equal(q2, tr.track_frame(segs[0], q1, q1, reseed=False).q)
+    assert not np.array_equal(q2, tr.track_frame(segs[0], q1, q0, reseed=False).q)
+    q3 = seq.step(segs[1]).q
+    assert np.array_equal(q3, tr.track_frame(segs[1], q2, q1, reseed=False).q)
