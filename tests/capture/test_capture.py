@@ -321,7 +321,7 @@ def test_resume_stops_at_a_corrupt_or_incomplete_state_naming_it(tmp_path, caplo
     # a body of 2 pose entries: its sequence's state (hcap.body.tracking.BodySequence.state) and no silhouette
     good.update(body_history=np.zeros((2, 2)), body_last_estimate=np.zeros((1, 2)), body_recent=np.zeros((3, 4)),
                 body_sampling=np.array(json.dumps(np.random.default_rng(0).bit_generator.state)),
-                previous_mask=np.zeros((0, 0), bool))
+                body_depth_signature=np.zeros((0, 0, 0), np.float32), previous_mask=np.zeros((0, 0), bool))
     for k in range(3):
         np.savez(state_path(tmp_path, k), **good)
 
