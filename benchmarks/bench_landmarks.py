@@ -3,6 +3,7 @@
     python benchmarks/bench_landmarks.py [--parts static small video] [--repeats 5]
         [--ert build/landmarks68/landmarks68_ert.onnx] [--lbf build/landmarks68/landmarks68_lbf.onnx]
         [--dlib-trained build/landmarks68/dlib_peer/dlib_trained_68.dat] [--train-dlib]
+        [--baseline OLD.onnx] [--model default]
 
 ``static`` (faces68/test, 224 LFPW test faces): every face gets ONE box, the runtime's detector
 chain (dlib HOG, no upsampling; the Haar cascade converted where HOG finds nothing) matched to the
@@ -12,7 +13,9 @@ shipped ``shape_predictor_68_face_landmarks.dat`` (Debian ``libdlib-data``) and 
 mirrors hcap trains on), options in the JSON.  NME inter-pupil / inter-ocular (%), failure rate at
 8 % and 10 %, AUC@0.08, CED curves (PNG); ms a face single (median of ``--repeats`` passes over
 all faces, wall and CPU), faces/s batched (hcap: all faces in one call, onnxruntime 1 thread;
-dlib has no batch call: its single loop); training minutes and model MB.
+dlib has no batch call: its single loop); training minutes and model MB.  ``--baseline`` adds
+another cascade file (e.g. the previously shipped one) to this part, so a new model is compared
+with the old one in the same run.
 ``small``: the test images shrunk so the annotated outer eye corners are 32 and 20 px apart, the
 runtime's detector (upsampling pass included) and the default cascade: share found, NME on found.
 ``video`` (real/talking_face_video/franck.mp4): hcap's tracker (default, raw, flip-averaged, and
@@ -113,11 +116,12 @@ def bench_hcap_model(path: Path, grays, boxes, gts, repeats: int) -> dict:
 
 
 # Test-time modes of the shipped cascade (LandmarkDetector options; no training), all through
-# LandmarkDetector.fit a face a call: its defaults (the same path's reference), flip-averaged, and
-# flip-averaged from 5 start shapes with one re-start.
+# LandmarkDetector.fit a face a call: its defaults (the same path's reference), flip-averaged, 5 start
+# shapes averaged (no mirror), and flip-averaged from 5 start shapes with one re-start.
 TEST_TIME_MODES = {
     "LandmarkDetector.fit defaults": {},
     "flip-averaged": {"flip_average": True},
+    "5 starts": {"n_starts": 5},
     "flip-averaged, 5 starts, 1 re-start": {"flip_average": True, "n_starts": 5, "restarts": 1},
 }
 
@@ -186,6 +190,8 @@ def plot_ced(static: dict, path: Path) -> None:
 
 def bench_static(args, test_dir: Path) -> dict:
     models = {"hcap ERT": Path(args.ert), "hcap LBF": Path(args.lbf)}
+    if args.baseline:   # an earlier cascade (e.g. the previously shipped file) beside it, in the same run
+        models["hcap LBF, baseline"] = Path(args.baseline)
     models = {k: v for k, v in models.items() if v.is_file()}
     grays, boxes, gts, n_all = test_faces(test_dir, str(next(iter(models.values()))))
     out = {"faces": n_all, "faces_boxed": len(grays), "boxes": "dlib HOG (no upsampling), Haar converted where HOG "
@@ -511,6 +517,9 @@ def main() -> int:
     ap.add_argument("--parts", nargs="+", default=["static", "small", "video"], choices=["static", "small", "video"])
     ap.add_argument("--ert", default=str(BUILD / "landmarks68_ert.onnx"))
     ap.add_argument("--lbf", default=str(BUILD / "landmarks68_lbf.onnx"))
+    ap.add_argument("--baseline", default=None, metavar="ONNX",
+                    help="also run this cascade (raw, one face a call and batched) in the static part, e.g. the "
+                         "previously shipped model")
     ap.add_argument("--model", default="default", help="the model of the small-face and video parts")
     ap.add_argument("--dlib-trained", default=str(BUILD / "dlib_peer" / "dlib_trained_68.dat"))
     ap.add_argument("--train-dlib", default=None, metavar="JSON",
