@@ -3,7 +3,7 @@
     python benchmarks/bench_landmarks.py [--parts static small video] [--repeats 5]
         [--ert build/landmarks68/landmarks68_ert.onnx] [--lbf build/landmarks68/landmarks68_lbf.onnx]
         [--dlib-trained build/landmarks68/dlib_peer/dlib_trained_68.dat] [--train-dlib]
-        [--baseline OLD.onnx] [--model default]
+        [--also NAME=OTHER.onnx ...] [--model default]
 
 ``static`` (faces68/test, 224 LFPW test faces): every face gets ONE box, the runtime's detector
 chain (dlib HOG, no upsampling; the Haar cascade converted where HOG finds nothing) matched to the
@@ -13,9 +13,9 @@ shipped ``shape_predictor_68_face_landmarks.dat`` (Debian ``libdlib-data``) and 
 mirrors hcap trains on), options in the JSON.  NME inter-pupil / inter-ocular (%), failure rate at
 8 % and 10 %, AUC@0.08, CED curves (PNG); ms a face single (median of ``--repeats`` passes over
 all faces, wall and CPU), faces/s batched (hcap: all faces in one call, onnxruntime 1 thread;
-dlib has no batch call: its single loop); training minutes and model MB.  ``--baseline`` adds
-another cascade file (e.g. the previously shipped one) to this part, so a new model is compared
-with the old one in the same run.
+dlib has no batch call: its single loop); training minutes and model MB.  ``--also`` adds other
+cascade files (e.g. the previously shipped one, a candidate) to this part, so a new model is
+compared with the old one in the same run.
 ``small``: the test images shrunk so the annotated outer eye corners are 32 and 20 px apart, the
 runtime's detector (upsampling pass included) and the default cascade: share found, NME on found.
 ``video`` (real/talking_face_video/franck.mp4): hcap's tracker (default, raw, flip-averaged, and
@@ -190,8 +190,9 @@ def plot_ced(static: dict, path: Path) -> None:
 
 def bench_static(args, test_dir: Path) -> dict:
     models = {"hcap ERT": Path(args.ert), "hcap LBF": Path(args.lbf)}
-    if args.baseline:   # an earlier cascade (e.g. the previously shipped file) beside it, in the same run
-        models["hcap LBF, baseline"] = Path(args.baseline)
+    for spec in args.also or ():   # other cascade files (the previous shipped one, a candidate), same run
+        name, _, path = spec.rpartition("=")
+        models[f"hcap {name or Path(path).stem}"] = Path(path)
     models = {k: v for k, v in models.items() if v.is_file()}
     grays, boxes, gts, n_all = test_faces(test_dir, str(next(iter(models.values()))))
     out = {"faces": n_all, "faces_boxed": len(grays), "boxes": "dlib HOG (no upsampling), Haar converted where HOG "
@@ -517,9 +518,9 @@ def main() -> int:
     ap.add_argument("--parts", nargs="+", default=["static", "small", "video"], choices=["static", "small", "video"])
     ap.add_argument("--ert", default=str(BUILD / "landmarks68_ert.onnx"))
     ap.add_argument("--lbf", default=str(BUILD / "landmarks68_lbf.onnx"))
-    ap.add_argument("--baseline", default=None, metavar="ONNX",
-                    help="also run this cascade (raw, one face a call and batched) in the static part, e.g. the "
-                         "previously shipped model")
+    ap.add_argument("--also", nargs="+", default=None, metavar="NAME=ONNX",
+                    help="also run these cascades (raw, one face a call and batched) in the static part, e.g. the "
+                         "previously shipped model or a candidate, listed as 'hcap NAME'")
     ap.add_argument("--model", default="default", help="the model of the small-face and video parts")
     ap.add_argument("--dlib-trained", default=str(BUILD / "dlib_peer" / "dlib_trained_68.dat"))
     ap.add_argument("--train-dlib", default=None, metavar="JSON",
@@ -543,9 +544,15 @@ def main() -> int:
         train_dlib_peer(xml, Path(args.dlib_trained), json.loads(args.train_dlib))
     out_path = Path(args.out)
     res = json.loads(out_path.read_text()) if out_path.is_file() else {}
-    earlier = {"date": res.get("date"), "models": dict(res.get("static", {}).get("models", {}))}
-    earlier["models"].update(res.get("static", {}).get("not_rerun", {}).get("models", {}))
-    res.update({"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "machine": platform.processor() or platform.machine(),
+    kept = res.get("static", {}).get("not_rerun", {})   # models an earlier run already kept, with their run's date
+    earlier = {"models": {name: (r, res.get("date")) for name, r in res.get("static", {}).get("models", {}).items()}}
+    earlier["models"].update({name: (r, kept.get("date")) for name, r in kept.get("models", {}).items()})
+    # the run each part's figures come from (a run of some parts keeps the others' figures and dates)
+    keys = {"static": "static", "small": "small_faces", "video": "video"}
+    part_dates = res.get("part_dates") or {p: res.get("date") for p, k in keys.items() if k in res}
+    now = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    part_dates.update({p: now for p in args.parts})
+    res.update({"date": now, "part_dates": part_dates, "machine": platform.processor() or platform.machine(),
                 "cpus": os.cpu_count(), "load_average": os.getloadavg(), "repeats": args.repeats,
                 "note": "a shared host (2 cores, several jobs): wall clock includes other jobs' time; CPU time is this process's"})
     if "static" in args.parts:
@@ -554,8 +561,9 @@ def main() -> int:
         # figures, kept apart with their run's date, never mixed into this run's table
         missing = {k: v for k, v in earlier["models"].items() if k not in res["static"]["models"]}
         if missing:
-            res["static"]["not_rerun"] = {"date": earlier.get("date"), "models": missing}
-        plot_ced(res["static"], out_path.with_name("bench_landmarks_ced.png"))
+            dates = sorted({d for _, d in missing.values() if d})
+            res["static"]["not_rerun"] = {"date": " / ".join(dates), "models": {k: r for k, (r, _) in missing.items()}}
+        plot_ced(res["static"], out_path.with_name(out_path.stem + "_ced.png"))
         for name, r in res["static"]["models"].items():
             a, sp = r["accuracy"], r["speed"]
             print(f"{name:28s} NME ip {a['nme_interpupil']:.2f} % io {a['nme_interocular']:.2f} % fail@8 "
