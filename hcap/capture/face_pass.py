@@ -18,6 +18,8 @@ def fit_faces(model, cam: Camera, landmarks: np.ndarray, lm_ok: np.ndarray, T_g:
 
     The identity is learnt from keyframes, then each frame with landmarks is tracked warm-started from
     the previous one; ``use_prior``: with the depth head centre's translation prior (else colour only).
+    Then, unless ``cfg.realtime``, the offline stage (:meth:`FaceTracker.smooth`) refines the tracked
+    frames together, their expressions tied to the frames before and after.
     """
     F = len(landmarks)
     ok_idx = np.flatnonzero(lm_ok)
@@ -34,6 +36,7 @@ def fit_faces(model, cam: Camera, landmarks: np.ndarray, lm_ok: np.ndarray, T_g:
         tracker = FaceTracker(model, cam, cfg.face_fit)
         tracker.fit([landmarks[k] for k in ok_idx], [prior_of(k, R_guess[k]) for k in ok_idx])
         R_prev = None
+        tracked: list[tuple] = []        # (frame, fit, prior) of the frames with a usable fit
         for k in range(F):
             blank = dict(R=np.zeros(3), T=np.full(3, np.nan), w_id=tracker.w_id_.double().numpy(),
                          w_exp=model.exp_mean.double().numpy(), rmse_px=float("nan"), ok=False)
@@ -60,5 +63,14 @@ def fit_faces(model, cam: Camera, landmarks: np.ndarray, lm_ok: np.ndarray, T_g:
             if not ok:
                 tracker.reset()
             R_prev = Rotation.from_rotvec(fit.rotation).as_matrix() if ok else None
+            if ok:
+                tracked.append((k, fit, prior_of(k, R0)))
             out.append(dict(R=fit.rotation, T=fit.translation, w_id=fit.w_id, w_exp=fit.w_exp, rmse_px=fit.rmse_px, ok=ok))
+    if not cfg.realtime and len(tracked) > 1:
+        with timer(stage + " (offline)"):
+            ks = np.array([k for k, _, _ in tracked])
+            smoothed = tracker.smooth([landmarks[k] for k in ks], [tg for _, _, tg in tracked],
+                                      [f for _, f, _ in tracked], np.diff(ks) == 1)
+            for k, fit in zip(ks, smoothed):
+                out[k].update(R=fit.rotation, T=fit.translation, w_id=fit.w_id, w_exp=fit.w_exp, rmse_px=fit.rmse_px)
     return out, np.array([o["ok"] for o in out])

@@ -45,6 +45,7 @@ from typing import Sequence
 
 import numpy as np
 import torch
+from scipy.linalg import solveh_banded
 from torch import Tensor, nn
 
 N_POINTS = 68
@@ -92,17 +93,24 @@ class ExpressionConfig:
     # round's weights, 2 gave the figures of 8 on hcap demo (r, MAE, jitter to 0.001) at ~12 % less
     # time a tracked frame; 1 as well, with occasional steps short of the optimum.
     qp_iterations: int = 2
+    # The offline stage (a whole take, FaceTracker.smooth; capture's default, --realtime skips it):
+    # λ_o ‖b_t − b_{t−1}‖² over every consecutive pair of tracked frames, the past and the future
+    # alike, so it smooths without the causal term's lag.  0: off (the tracked weights as they are).
+    offline_smooth: float = 3.0
+    # Rounds of the offline stage: each re-weights the points (Huber), moves every frame's (R, T) by
+    # one LM step with its weights held, then solves the take's weights in one box QP.
+    offline_rounds: int = 2
     # Channels solved in addition to / removed from the observable set (ARKit names).
     include: tuple[str, ...] = ()
     exclude: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
-        if min(self.lambda_smooth, self.lambda_sparse, self.lambda_l2) < 0:
+        if min(self.lambda_smooth, self.lambda_sparse, self.lambda_l2, self.offline_smooth) < 0:
             raise ValueError("the expression solver's λ weights must be non-negative")
         if not self.huber_px > 0:
             raise ValueError(f"huber_px must be positive, got {self.huber_px}")
-        if self.qp_iterations < 1:
-            raise ValueError("qp_iterations must be at least 1")
+        if self.qp_iterations < 1 or self.offline_rounds < 1:
+            raise ValueError("qp_iterations and offline_rounds must be at least 1")
         self.include, self.exclude = tuple(self.include), tuple(self.exclude)
 
 
@@ -258,6 +266,93 @@ def solve_box_qp(H: Tensor, q: Tensor, x0: Tensor, lo: float = 0.0, hi: float = 
     return torch.from_numpy(x)
 
 
+def _chain_matvec(H: np.ndarray, link: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """A x of the take's Hessian: blockdiag(H_t) + the chain Laplacian of ``link`` (pair weights) ⊗ I."""
+    y = np.einsum("tij,tj->ti", H, x)
+    d = link[:, None] * (x[1:] - x[:-1])                     # (F - 1, k)
+    y[:-1] -= d
+    y[1:] += d
+    return y
+
+
+def _chain_banded(H: np.ndarray, link: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """The take's Hessian restricted to the ``free`` (F, k) variables (the others' rows and columns
+    replaced by the identity) in the upper banded storage of :func:`scipy.linalg.solveh_banded`.
+
+    Frame-major order (variable t·k + i): a frame's block is dense, its neighbours couple each
+    channel to itself k places on, so the bandwidth is k."""
+    F, k = free.shape
+    ab = np.zeros((k + 1, F * k))
+    for d in range(k):                                       # the blocks' d-th superdiagonals
+        ab[k - d].reshape(F, k)[:, d:] = np.diagonal(H, offset=d, axis1=1, axis2=2)
+    deg = np.zeros(F)
+    deg[:-1] += link
+    deg[1:] += link
+    ab[k] += np.repeat(deg, k)
+    ab[0, k:] = -np.repeat(link, k)
+    f = free.reshape(-1)
+    for r in range(k + 1):                                   # ab[r, j] is A[j + r - k, j]
+        rows = np.arange(F * k) + r - k
+        ok = rows >= 0
+        keep = np.zeros(F * k, bool)
+        keep[ok] = f[rows[ok]] & f[ok]
+        ab[r, ~keep] = 0.0
+    ab[k, ~f] = 1.0
+    return ab
+
+
+def solve_box_qp_chain(H: np.ndarray, q: np.ndarray, x0: np.ndarray, link: np.ndarray, lo: float = 0.0,
+                       hi: float = 1.0, iterations: int = 12) -> np.ndarray:
+    """argmin Σ_t (½ x_tᵀH_t x_t + q_tᵀx_t) + ½ Σ_t link_t ‖x_{t+1} − x_t‖²,  lo ≤ x ≤ hi: the box QP of
+    a whole take's frames (H (F, k, k) symmetric positive definite, q (F, k), x0 (F, k) the start,
+    link (F − 1,) ≥ 0 each consecutive pair's weight, 0 where the take breaks).
+
+    :func:`solve_box_qp`'s projected Newton over all F·k variables at once: the Newton step on the
+    free set is one banded Cholesky solve (bandwidth k: O(F k³), linear in the take's length), so the
+    temporal term ties every frame to its past *and* its future (no lag) and the optimum is exact,
+    not a sweep's approximation.  float64 numpy.
+
+    Example:
+        >>> H = np.tile(np.eye(1), (3, 1, 1)); q = -np.array([[0.0], [3.0], [0.0]])   # a spike at t = 1
+        >>> solve_box_qp_chain(H, q, np.zeros((3, 1)), np.array([1.0, 1.0])).round(3).ravel().tolist()
+        [0.25, 0.5, 0.25]
+    """
+    H, q = np.asarray(H, np.float64), np.asarray(q, np.float64)
+    link = np.asarray(link, np.float64)
+    if H.ndim != 3 or H.shape[1:] != (q.shape[1],) * 2 or q.shape != np.shape(x0) or link.shape != (len(q) - 1,):
+        raise ValueError(f"need H (F, k, k), q and x0 (F, k), link (F - 1,); got {H.shape}, {q.shape}, "
+                         f"{np.shape(x0)}, {link.shape}")
+    x = np.clip(np.asarray(x0, np.float64), lo, hi)
+    grad = _chain_matvec(H, link, x) + q
+    f = float(np.sum(x * (0.5 * (grad + q))))
+    for _ in range(iterations):
+        at_lo, at_hi = x <= lo, x >= hi
+        free = ~((at_lo & (grad > 0)) | (at_hi & (grad < 0)))
+        if not free.any():
+            break
+        try:
+            step = solveh_banded(_chain_banded(H, link, free), np.where(free, -grad, 0.0).reshape(-1),
+                                 check_finite=False).reshape(x.shape)
+        except np.linalg.LinAlgError:
+            break
+        alpha, accepted = 1.0, False
+        for _try in range(8):
+            xn = np.clip(x + alpha * step, lo, hi)
+            gn = _chain_matvec(H, link, xn) + q
+            fn = float(np.sum(xn * (0.5 * (gn + q))))
+            if fn <= f + 1e-12 * (1.0 + abs(f)):
+                accepted = True
+                break
+            alpha *= 0.5
+        if not accepted:
+            break
+        converged = f - fn <= 1e-10 * (1.0 + abs(f))
+        x, grad, f = xn, gn, fn
+        if converged:
+            break
+    return x
+
+
 # -- the solver ------------------------------------------------------------------------------------
 class BlendshapeSolver:
     """One Gauss–Newton step of :class:`ExpressionEnergy` in closed form, solved as a box QP.
@@ -285,6 +380,14 @@ class BlendshapeSolver:
         fi = (f2w * iz).unsqueeze(-1)
         J = (fi * torch.addcmul(RD[:2], xy.unsqueeze(-1), RD[2:3], value=-1.0)).view(2 * N_POINTS, -1)
         return J, RD
+
+    def quadratic(self, b: Tensor, J: Tensor, r: Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """(H (k, k), q (k,)) float64 of one frame's linearised energy at b without its temporal term,
+        ½ xᵀHx + qᵀx (+ const): the frame's share of the take's QP (:func:`solve_box_qp_chain`)."""
+        Jn, rn, bn = J.double().numpy(), r.double().numpy(), b.double().numpy()
+        JtJ = Jn.T @ Jn
+        H = JtJ + self.config.lambda_l2 * np.eye(self.basis.k)
+        return H, Jn.T @ rn - JtJ @ bn + 0.5 * self.config.lambda_sparse
 
     def step(self, b: Tensor, J: Tensor, r: Tensor, b_prev: Tensor | None) -> Tensor:
         """The weights minimising the linearised energy at b (k,) with reprojection Jacobian J and residual r."""

@@ -105,6 +105,9 @@ class FitConfig:
     damping: float = 1e-3
     # Keyframes for the identity in FaceTracker.fit (evenly spread over the sequence).
     n_keyframes: int = 5
+    # The offline stage (FaceTracker.smooth) re-fits the identity over all the take's tracked frames
+    # (their poses and expressions held) before refining them, this many times (0: the keyframes' identity).
+    offline_identity_rounds: int = 1
     # "analytic" (closed-form Jacobians, fast) or "autograd" (torch.func.jacfwd, the reference).
     jacobian: str = "analytic"
     # Tracked frames' expressions: "blendshapes" (hcap.face.expressions: weights in [0, 1], sparse,
@@ -123,8 +126,9 @@ class FitConfig:
             raise ValueError(f"expressions must be 'blendshapes' or 'gaussian', got {self.expressions!r}")
         if min(self.lambda_translation, self.lambda_id, self.lambda_exp, self.translation_prior_lateral) < 0:
             raise ValueError("the λ weights must be non-negative")
-        if min(self.rounds, self.cold_start_rounds, self.iterations, self.tracking_iterations) < 1:
-            raise ValueError("rounds and iterations must be at least 1")
+        if min(self.rounds, self.cold_start_rounds, self.iterations, self.tracking_iterations) < 1 \
+                or self.offline_identity_rounds < 0:
+            raise ValueError("rounds and iterations must be at least 1 (offline_identity_rounds at least 0)")
 
 
 @dataclass

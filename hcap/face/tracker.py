@@ -20,10 +20,11 @@ from torch import Tensor
 
 from hcap.camera import Camera
 from hcap.errors import InputError
-from hcap.face.expressions import BlendshapeBasis, BlendshapeSolver, ExpressionEnergy, huber_weights
+from hcap.face.expressions import (BlendshapeBasis, BlendshapeSolver, ExpressionEnergy, huber_weights,
+                                   solve_box_qp_chain)
 from hcap.face.fitting import (FaceFit, FaceFitEnergy, FitConfig, _check_prior, _FrameState, _prepare, _result,
                                _retract_pose, _solved_channels, autograd_linearization, fit_frames, initial_translation,
-                               project, solve_expression, solve_pose)
+                               project, solve_expression, solve_identity, solve_pose)
 from hcap.face.model import N_LANDMARKS, BilinearFaceModel
 from hcap.optim.lm import Linearization, levenberg_marquardt
 from hcap.so3 import GENERATORS as _GEN
@@ -237,7 +238,11 @@ class HeldIdentityProblem:
         """One Gauss–Newton step of the blendshape weights (a box QP) from x; the points move by R·D·Δb."""
         solver = self.expressions
         J, RD = solver.jacobian(x.R, x.iz, x.xy, frame[3])
-        b = solver.step(x.b, J, x.r, b_prev)
+        return self.with_weights(x, RD, solver.step(x.b, J, x.r, b_prev), frame)
+
+    def with_weights(self, x: HeldIdentityPoint, RD: Tensor, b: Tensor, frame) -> HeldIdentityPoint:
+        """x with the blendshape weights b (k,) instead of x.b, R·D (3, 68, k) the rotated basis."""
+        solver = self.expressions
         y = HeldIdentityPoint()
         y.R, y.T, y.c_t, y.Pd, y.c_exp = x.R, x.T, x.c_t, x.Pd, x.c_exp
         y.b = b
@@ -409,6 +414,70 @@ class FaceTracker:
             fit = _result(self.model, e, self.w_id_, s, source, self._exp_basis)
             fit.blendshapes = dict(zip(basis.names, basis.full(b).tolist()))
             return fit
+
+    def smooth(self, landmarks: Sequence, translation_priors: Sequence | None, fits: Sequence[FaceFit],
+               linked: Sequence[bool] | None = None) -> list[FaceFit]:
+        """The offline stage: the tracked ``fits`` of a take's frames refined together, their blendshape
+        weights tied to the frames before *and* after (``expression.offline_smooth``), so the temporal
+        term has no lag.
+
+        ``config.expression.offline_rounds`` rounds of: Huber weights at each frame's point, one LM
+        step of its (R, T) with the weights held, then one box QP over the whole take
+        (:func:`hcap.face.expressions.solve_box_qp_chain`, each frame's Gauss–Newton quadratic plus the
+        chain term).  ``linked`` (len(fits) − 1,): whether frame i + 1 follows frame i (False where the
+        take breaks, e.g. lost frames; default all True).  Without the blendshape solver, or with
+        ``offline_smooth`` 0, the fits are returned as they are.
+        """
+        n = len(fits)
+        xc = self.config.expression
+        if self._blendshapes is None or xc.offline_smooth == 0 or n < 2:
+            return list(fits)
+        pri = [None] * n if translation_priors is None else list(translation_priors)
+        link = np.ones(n - 1) if linked is None else np.asarray(linked, np.float64).reshape(-1)
+        if len(landmarks) != n or len(pri) != n or link.shape != (n - 1,):
+            raise ValueError(f"{n} fits need {n} landmarks and priors and {n - 1} links")
+        solver = self._blendshapes
+        idx = solver.basis.index.numpy()
+        lms = [_prepare(lm, self.camera, f"frame {i}") for i, lm in enumerate(landmarks)]
+        tgs = [None if tg is None else _check_prior(tg, f"frame {i}") for i, tg in enumerate(pri)]
+        poses = [(rodrigues_fast(torch.as_tensor(f.rotation, dtype=torch.float32)),
+                  torch.as_tensor(f.translation, dtype=torch.float32),
+                  torch.tensor([f.blendshapes[solver.basis.names[j]] for j in idx], dtype=torch.float32)) for f in fits]
+        with torch.inference_mode():
+            for _ in range(max(1, self.config.offline_identity_rounds)):
+                if self.config.offline_identity_rounds:
+                    basis = self._blendshapes.basis
+                    w = solve_identity(self._energy, [(R, T, basis.w_exp(b), lm) for (R, T, b), lm in zip(poses, lms)],
+                                       self.w_id_, self.config.iterations)
+                    self.hold_identity(w)
+                prob = self._problem
+                frames = [prob.frame(lm, tg) for lm, tg in zip(lms, tgs)]
+                xs = [prob.blendshape_point(R, T, b, fr) for (R, T, b), fr in zip(poses, frames)]
+                for _ in range(xc.offline_rounds):
+                    xs = self._smooth_round(xs, frames, link * xc.offline_smooth)
+                poses = [(x.R, x.T, x.b) for x in xs]
+            return [prob.result(prob._residual(x, fr), self._w_id_np.copy(), f.source)
+                    for x, fr, f in zip(xs, frames, fits)]
+
+    def _smooth_round(self, xs: list[HeldIdentityPoint], frames: list, link: np.ndarray) -> list[HeldIdentityPoint]:
+        """One round of :meth:`smooth` over the take's points ``xs`` (each frame's, in order)."""
+        prob, solver, cfg = self._problem, self._blendshapes, self.config
+        H, q, RDs, fws = [], [], [], []
+        for i, (x, fr) in enumerate(zip(xs, frames)):
+            fw = prob.reweighted(fr, x)
+            pose = prob.pose_block(fw)
+            x = levenberg_marquardt(pose[0], pose[1], prob._residual(x, fw), pose[2], cfg.tracking_iterations,
+                                    cfg.damping)[0]
+            J, RD = solver.jacobian(x.R, x.iz, x.xy, fw[3])
+            Ht, qt = solver.quadratic(x.b, J, x.r)
+            H.append(Ht)
+            q.append(qt)
+            RDs.append(RD)
+            fws.append(fw)
+            xs[i] = x
+        B0 = np.stack([x.b.double().numpy() for x in xs])
+        B = torch.from_numpy(solve_box_qp_chain(np.stack(H), np.stack(q), B0, link)).float()
+        return [prob.with_weights(x, RD, b, fw) for x, RD, b, fw in zip(xs, RDs, B, fws)]
 
     def track(self, landmarks: Sequence, translation_priors: Sequence | None = None) -> list[FaceFit]:
         """Fit every frame in order (call :meth:`fit` first, or it is called on this sequence)."""
