@@ -96,7 +96,7 @@ class ExpressionConfig:
     # The offline stage (a whole take, FaceTracker.smooth; capture's default, --realtime skips it):
     # λ_o ‖b_t − b_{t−1}‖² over every consecutive pair of tracked frames, the past and the future
     # alike, so it smooths without the causal term's lag.  0: off (the tracked weights as they are).
-    offline_smooth: float = 3.0
+    offline_smooth: float = 30.0
     # Rounds of the offline stage: each re-weights the points (Huber), moves every frame's (R, T) by
     # one LM step with its weights held, then solves the take's weights in one box QP.
     offline_rounds: int = 2

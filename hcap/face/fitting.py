@@ -107,7 +107,7 @@ class FitConfig:
     n_keyframes: int = 5
     # The offline stage (FaceTracker.smooth) re-fits the identity over all the take's tracked frames
     # (their poses and expressions held) before refining them, this many times (0: the keyframes' identity).
-    offline_identity_rounds: int = 1
+    offline_identity_rounds: int = 2
     # "analytic" (closed-form Jacobians, fast) or "autograd" (torch.func.jacfwd, the reference).
     jacobian: str = "analytic"
     # Tracked frames' expressions: "blendshapes" (hcap.face.expressions: weights in [0, 1], sparse,

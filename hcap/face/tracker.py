@@ -479,10 +479,13 @@ class FaceTracker:
         B = torch.from_numpy(solve_box_qp_chain(np.stack(H), np.stack(q), B0, link)).float()
         return [prob.with_weights(x, RD, b, fw) for x, RD, b, fw in zip(xs, RDs, B, fws)]
 
-    def track(self, landmarks: Sequence, translation_priors: Sequence | None = None) -> list[FaceFit]:
-        """Fit every frame in order (call :meth:`fit` first, or it is called on this sequence)."""
+    def track(self, landmarks: Sequence, translation_priors: Sequence | None = None,
+              offline: bool = False) -> list[FaceFit]:
+        """Fit every frame in order (call :meth:`fit` first, or it is called on this sequence);
+        ``offline``: then refine them together (:meth:`smooth`)."""
         if not hasattr(self, "w_id_"):
             self.fit(landmarks, translation_priors)
         self.reset()
         pri = [None] * len(landmarks) if translation_priors is None else list(translation_priors)
-        return [self.track_frame(lm, tg, f"frame {i}") for i, (lm, tg) in enumerate(zip(landmarks, pri))]
+        fits = [self.track_frame(lm, tg, f"frame {i}") for i, (lm, tg) in enumerate(zip(landmarks, pri))]
+        return self.smooth(landmarks, pri, fits) if offline else fits
