@@ -8,7 +8,8 @@ One core (torch.set_num_threads(1)).  The default tracker solves blendshape weig
 Peers in the same run, quoted as ratios: the same tracking loop
 through the generic block solvers (solve_pose / solve_expression with closed-form Jacobians: what
 FaceTracker ran before its HeldIdentityProblem fast path) and the tracker with autograd Jacobians
-(torch.func.jacfwd).  Per-frame times are medians over the frames, then the median over repeats;
+(torch.func.jacfwd).  The offline stage (FaceTracker.smooth, a separate pass over the tracked
+take) is timed per frame beside them.  Per-frame times are medians over the frames, then the median over repeats;
 the machine's 1-minute load is recorded with each figure (the machine is shared).
 
     python benchmarks/bench_face_fit.py [--model default] [--frames 200] [--repeats 5]
@@ -143,6 +144,19 @@ def main() -> int:
     results["tracking_frame_ms_best_repeat"] = best * 1e3
     results["tracking_rmse_px_median"] = statistics.median(f.rmse_px for f in fits)
     results["tracking_3d_error_mm_median"] = statistics.median(err)
+
+    # The offline stage (FaceTracker.smooth: capture's default after tracking, skipped by --realtime)
+    # over the same tracked frames: its cost per frame, beside the tracking's.
+    tracker = FaceTracker(model, cam, cfg).fit(lms, priors)
+    tracked = tracker.track(lms, priors)
+    off = []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        smoothed = FaceTracker(model, cam, cfg).hold_identity(tracker.w_id_).smooth(lms, priors, tracked)
+        off.append((time.perf_counter() - t0) / len(lms))
+    results["offline_stage_frame_ms"] = statistics.median(off) * 1e3
+    results["offline_stage_3d_error_mm_median"] = statistics.median(
+        np.linalg.norm(f.landmarks_3d - P, axis=1).mean() * 1e3 for f, P in zip(smoothed[1:], truth[1:]))
 
     # Side by side: the method's expression block (w_exp under the Gaussian prior, unbounded), which
     # the blendshape solver replaced as the default; same frames, same identity learning, same run.

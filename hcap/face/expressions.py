@@ -45,7 +45,6 @@ from typing import Sequence
 
 import numpy as np
 import torch
-from scipy.linalg import solveh_banded
 from torch import Tensor, nn
 
 N_POINTS = 68
@@ -275,30 +274,29 @@ def _chain_matvec(H: np.ndarray, link: np.ndarray, x: np.ndarray) -> np.ndarray:
     return y
 
 
-def _chain_banded(H: np.ndarray, link: np.ndarray, free: np.ndarray) -> np.ndarray:
-    """The take's Hessian restricted to the ``free`` (F, k) variables (the others' rows and columns
-    replaced by the identity) in the upper banded storage of :func:`scipy.linalg.solveh_banded`.
-
-    Frame-major order (variable t·k + i): a frame's block is dense, its neighbours couple each
-    channel to itself k places on, so the bandwidth is k."""
+def _chain_newton_step(H: np.ndarray, link: np.ndarray, free: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """The Newton step −A_ff⁻¹ g_f of the take's Hessian restricted to the ``free`` (F, k) variables (0
+    at the others): block-tridiagonal elimination (the blocks H_t, the couplings −link_t·I between
+    consecutive frames), forward then back, O(F k³) and a few small numpy ops a frame."""
     F, k = free.shape
-    ab = np.zeros((k + 1, F * k))
-    for d in range(k):                                       # the blocks' d-th superdiagonals
-        ab[k - d].reshape(F, k)[:, d:] = np.diagonal(H, offset=d, axis1=1, axis2=2)
+    fr = free.astype(np.float64)
     deg = np.zeros(F)
     deg[:-1] += link
     deg[1:] += link
-    ab[k] += np.repeat(deg, k)
-    ab[0, k:] = -np.repeat(link, k)
-    f = free.reshape(-1)
-    for r in range(k + 1):                                   # ab[r, j] is A[j + r - k, j]
-        rows = np.arange(F * k) + r - k
-        ok = rows >= 0
-        keep = np.zeros(F * k, bool)
-        keep[ok] = f[rows[ok]] & f[ok]
-        ab[r, ~keep] = 0.0
-    ab[k, ~f] = 1.0
-    return ab
+    A = H * (fr[:, :, None] * fr[:, None, :])
+    A[:, np.arange(k), np.arange(k)] += np.where(free, deg[:, None], 1.0)
+    c = -link[:, None] * fr[:-1] * fr[1:]                    # (F − 1, k) couplings of the free pairs
+    y = np.where(free, -g, 0.0)
+    Sinv = np.empty_like(A)
+    Sinv[0] = np.linalg.inv(A[0])
+    for t in range(1, F):                                    # S_t = A_t − C Sₜ₋₁⁻¹ C, C = diag(c)
+        Sinv[t] = np.linalg.inv(A[t] - Sinv[t - 1] * np.outer(c[t - 1], c[t - 1]))
+        y[t] -= c[t - 1] * (Sinv[t - 1] @ y[t - 1])
+    x = np.empty_like(y)
+    x[-1] = Sinv[-1] @ y[-1]
+    for t in range(F - 2, -1, -1):
+        x[t] = Sinv[t] @ (y[t] - c[t] * x[t + 1])
+    return x
 
 
 def solve_box_qp_chain(H: np.ndarray, q: np.ndarray, x0: np.ndarray, link: np.ndarray, lo: float = 0.0,
@@ -308,7 +306,7 @@ def solve_box_qp_chain(H: np.ndarray, q: np.ndarray, x0: np.ndarray, link: np.nd
     link (F − 1,) ≥ 0 each consecutive pair's weight, 0 where the take breaks).
 
     :func:`solve_box_qp`'s projected Newton over all F·k variables at once: the Newton step on the
-    free set is one banded Cholesky solve (bandwidth k: O(F k³), linear in the take's length), so the
+    free set is one block-tridiagonal solve (O(F k³), linear in the take's length), so the
     temporal term ties every frame to its past *and* its future (no lag) and the optimum is exact,
     not a sweep's approximation.  float64 numpy.
 
@@ -331,8 +329,7 @@ def solve_box_qp_chain(H: np.ndarray, q: np.ndarray, x0: np.ndarray, link: np.nd
         if not free.any():
             break
         try:
-            step = solveh_banded(_chain_banded(H, link, free), np.where(free, -grad, 0.0).reshape(-1),
-                                 check_finite=False).reshape(x.shape)
+            step = _chain_newton_step(H, link, free, grad)
         except np.linalg.LinAlgError:
             break
         alpha, accepted = 1.0, False
