@@ -59,7 +59,8 @@ class CaptureConfig:
     face_fit: FitConfig = field(default_factory=FitConfig)
     # The body: false tracks it offline after the first pass, as hcap body track does (its passes
     # over the take, the refinement and the choice of pass: the accurate mode); true keeps the live
-    # forward tracker's poses of the first pass (~5x faster, twice the joint error).
+    # forward tracker's poses of the first pass (~5x faster, twice the joint error).  The face likewise:
+    # false refines the tracked take offline (FaceTracker.smooth), true keeps the causal fits.
     realtime: bool = False
     # The body tracker's weights, depth preprocessing and solver ([body] in TOML:
     # hcap.body.track.TrackConfig).

@@ -16,7 +16,9 @@ The energy of one frame (an ``nn.Module``, :class:`ExpressionEnergy`) over the *
 * sparse: λ_1 Σ b is the L1 norm on the box (b ≥ 0): a channel the landmarks do not ask for stays
   exactly 0 instead of taking up noise;
 * smooth: λ_s ‖b − b_prev‖² ties a tracked frame to the previous one (the face's E_smooth, as the
-  body has one);
+  body has one); on a whole take (the offline stage, :meth:`hcap.face.tracker.FaceTracker.smooth`)
+  λ_o Σ_t ‖b_t − b_{t−1}‖² ties every frame to the frames before *and* after, all frames' weights
+  solved as one box QP (:func:`solve_box_qp_chain`): smoothing without the causal term's lag;
 * robust: the point weights ω_k are Huber's IRLS weights of the current point distances (1 within
   ``huber_px``, ``huber_px / d`` beyond), recomputed every round, so one bad landmark pulls linearly,
   not quadratically;
@@ -95,6 +97,9 @@ class ExpressionConfig:
     # The offline stage (a whole take, FaceTracker.smooth; capture's default, --realtime skips it):
     # λ_o ‖b_t − b_{t−1}‖² over every consecutive pair of tracked frames, the past and the future
     # alike, so it smooths without the causal term's lag.  0: off (the tracked weights as they are).
+    # On hcap demo, true landmarks + 1 px / the detector's: 10 / 30 / 100 give a jitter of 0.97 / 0.75 /
+    # 0.56 / 1.95 / 1.28 / 0.83x the truth's; from 100 the blinks (the fastest channel, ~4 frames)
+    # flatten (r 0.99 / 0.98 / 0.94 with true landmarks), at 30 the mean r is the highest (0.904).
     offline_smooth: float = 30.0
     # Rounds of the offline stage: each re-weights the points (Huber), moves every frame's (R, T) by
     # one LM step with its weights held, then solves the take's weights in one box QP.

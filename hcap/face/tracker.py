@@ -7,6 +7,10 @@ or the method's Gaussian w_exp block.  :class:`HeldIdentityProblem` runs those b
 with few tensor ops (the identity-contracted landmark basis precomputed once, each accepted step's
 residual reused as the next block's linearisation point); ``jacobian="autograd"`` runs the same
 rounds with autograd Jacobians, the reference the tests compare it with frame by frame.
+
+:meth:`FaceTracker.smooth` is the offline stage over a tracked take (capture's default): the
+identity re-fitted over all its frames, then the frames' blendshape weights solved together with a
+temporal term to the frames before and after (no lag), alternating with each frame's (R, T).
 """
 
 from __future__ import annotations

@@ -33,7 +33,8 @@ def register(sub) -> None:
                         "removed then, and kept only by a run that stopped, to resume from")
     p.add_argument("--realtime", action="store_true",
                    help="the live body tracker's poses (one forward pass, ~5x faster) instead of the offline "
-                        "tracker's passes over the take (the default, as hcap body track)")
+                        "tracker's passes over the take (the default, as hcap body track), and the face's causal "
+                        "fits without the offline stage over the take")
     p.set_defaults(handler="hcap.cli.capture:run_capture")
 
     s = sub.add_parser(
