@@ -429,7 +429,9 @@ class FaceTracker:
         step of its (R, T) with the weights held, then one box QP over the whole take
         (:func:`hcap.face.expressions.solve_box_qp_chain`, each frame's Gauss–Newton quadratic plus the
         chain term).  ``linked`` (len(fits) − 1,): whether frame i + 1 follows frame i (False where the
-        take breaks, e.g. lost frames; default all True).  Without the blendshape solver, or with
+        take breaks, e.g. lost frames; default all True).  Before that the identity is re-fitted over
+        all the frames (``config.offline_identity_rounds`` times, each followed by those rounds), and
+        the tracker then holds it (``w_id_``).  Without the blendshape solver, or with
         ``offline_smooth`` 0, the fits are returned as they are.
         """
         n = len(fits)
