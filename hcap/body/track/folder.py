@@ -27,6 +27,7 @@ from hcap.body.track.checkpoint import resume, save_checkpoint, take_fingerprint
 from hcap.body.track.config import TrackConfig
 from hcap.body.track.frame_fit import BodyTracker
 from hcap.body.track.offline import NoPersonInTake, TakeProgress, run_passes
+from hcap.body.track.parallel import FileTake, PassWorkers, default_workers
 from hcap.camera import Camera
 from hcap.config import load_config
 from hcap.errors import InputError
@@ -41,7 +42,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                  scale_m: float | None = None, select: str | None = None, fps: float = 30.0,
                  max_frames: int | None = None, restart: bool = False, checkpoint_every: int = 25,
                  passes: int | None = None, realtime: bool = False, pattern: str = "*",
-                 facing: str | None = None) -> dict:
+                 facing: str | None = None, workers: int | None = None) -> dict:
     """Track a folder of uint16 depth frames; write ``joints.npy``, ``pose.npz``, ``motion.bvh`` to ``out_dir``.
 
     Offline: ``TrackConfig.passes`` passes over the frames (forward, backward, forward with another
@@ -51,6 +52,8 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     (``output_smoothing_frames``), by :func:`~hcap.body.track.offline.run_passes` (as
     :meth:`BodyTracker.fit`); ``passes`` overrides the config's; ``pattern`` picks the depth files of
     the folder (a glob, default all images: a folder that also holds the colour images needs one).
+    ``workers``: processes the passes run on (default :func:`~hcap.body.track.parallel.default_workers`;
+    the same poses on any number, :class:`~hcap.body.track.parallel.PassWorkers`).
 
     ``realtime``: the live tracker instead, what ``hcap capture`` runs and the frame-rate target is
     measured on: one forward pass, no refinement and no smoothing over time, so each frame's pose
@@ -82,7 +85,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     ckpt = out / "track_checkpoint.npz"
     try:
         Q, progress = track_files(tracker, files, ckpt, fp, restart=restart, realtime=realtime,
-                                  checkpoint_every=checkpoint_every)
+                                  checkpoint_every=checkpoint_every, workers=workers)
     except NoPersonInTake as exc:
         raise InputError(depth_dir, f"no person found in any of its {exc.n_frames} frames"
                                     + (f" (the first: {exc.first_missing})" if exc.first_missing is not None else "")
@@ -141,9 +144,11 @@ def _reported_quality(tracker: BodyTracker, files, camera: Camera, cfg: TrackCon
 
 
 def track_files(tracker: BodyTracker, files: list, checkpoint_path: Path, fingerprint: str, restart: bool = False,
-                realtime: bool = False, checkpoint_every: int = 25) -> tuple[np.ndarray, TakeProgress]:
+                realtime: bool = False, checkpoint_every: int = 25,
+                workers: int | None = None) -> tuple[np.ndarray, TakeProgress]:
     """Track the depth ``files`` by :func:`~hcap.body.track.offline.run_passes` (``realtime``: the one
-    forward pass, its frames segmented ahead in a worker process), checkpointed to ``checkpoint_path``
+    forward pass, its frames segmented ahead in a worker process; else the passes on ``workers``
+    processes, default :func:`~hcap.body.track.parallel.default_workers`), checkpointed to ``checkpoint_path``
     and resumed from it when its ``fingerprint`` (:func:`take_fingerprint`) matches (unless
     ``restart``).  Returns the poses reported (F, D) and the take's :class:`TakeProgress`.  Raises
     :class:`~hcap.body.track.offline.NoPersonInTake`."""
@@ -166,7 +171,9 @@ def track_files(tracker: BodyTracker, files: list, checkpoint_path: Path, finger
     def checkpoint(progress, last_segment, sequence):
         save_checkpoint(checkpoint_path, fingerprint, progress, last_segment, sequence, files)
 
-    Q = run_passes(tracker, take, progress, checkpoint=checkpoint, checkpoint_every=checkpoint_every)
+    n_workers = default_workers(len(files), tracker.config.passes) if workers is None else int(workers)
+    runner = PassWorkers(FileTake(tuple(files), camera, depth_cfg), n_workers) if n_workers > 1 else None
+    Q = run_passes(tracker, take, progress, checkpoint=checkpoint, checkpoint_every=checkpoint_every, runner=runner)
     return Q, progress
 
 

@@ -246,7 +246,8 @@ def in_memory_take(segments: list) -> Take:
 
 
 def run_passes(tracker, take: Take, progress: TakeProgress, whole_take: bool = True,
-               checkpoint: Checkpoint | None = None, checkpoint_every: int = 25) -> np.ndarray:
+               checkpoint: Checkpoint | None = None, checkpoint_every: int = 25,
+               runner: "Callable | None" = None) -> np.ndarray:
     """Track a take and return its reported poses (F, D), smoothed over time: the first pass, and on a
     ``whole_take`` the later passes (``TrackConfig.passes``), the refinement (``refine_iterations``;
     with ``refine_every_pass`` of every pass's pose and the pass each frame reports chosen over the
@@ -257,17 +258,15 @@ def run_passes(tracker, take: Take, progress: TakeProgress, whole_take: bool = T
     :func:`~hcap.body.depth.segment_take` cuts them; ``progress`` is where the passes stand (a new
     :meth:`TakeProgress.start` or a resumed checkpoint), updated in place; ``checkpoint`` is called
     every ``checkpoint_every`` frames and at each stage's end.  Raises :class:`NoPersonInTake`.
-    Without any frame the poses are (0, D).
+    Without any frame the poses are (0, D).  ``runner`` runs the passes and the refinement instead of
+    :func:`serial_passes` (its arguments, its result; :class:`~hcap.body.track.parallel.PassWorkers`:
+    on more than one core, the same poses).
     """
     save = checkpoint or (lambda *args: None)
-    _first_pass(progress, take, save, checkpoint_every)
+    lead = (runner or serial_passes)(tracker, progress, take, save, checkpoint_every, whole_take)
     D = tracker.body.pose_dim
-    if not progress.poses:
+    if lead is None:
         return np.zeros((0, D))
-    lead = _first_with_person(progress.records["tracked"])
-    if whole_take:
-        _later_passes(tracker, progress, take, save, checkpoint_every)
-        _refine(tracker, progress, take, lead, save, checkpoint_every)
     for i in range(lead):   # the pose the first frame with a person reports
         progress.poses[i] = progress.poses[lead].copy()
     if progress.fits is not None:
@@ -276,6 +275,21 @@ def run_passes(tracker, take: Take, progress: TakeProgress, whole_take: bool = T
             fits[i] = replace(fits[i], q=fits[lead].q.copy(), q_polished=fits[lead].estimate.copy())
     Q_frames = np.asarray(progress.poses)
     return smooth_poses(Q_frames, tracker.config.output_smoothing_frames) if whole_take else Q_frames.copy()
+
+
+def serial_passes(tracker, progress: TakeProgress, take: Take, save: Checkpoint, checkpoint_every: int,
+                  whole_take: bool) -> int | None:
+    """The first pass, and on a ``whole_take`` the later passes and the refinement, one after the other
+    in this process (what :func:`run_passes` runs by default); returns the first frame with a person
+    after the first pass (None: the take has no frames)."""
+    _first_pass(progress, take, save, checkpoint_every)
+    if not progress.poses:
+        return None
+    lead = _first_with_person(progress.records["tracked"])
+    if whole_take:
+        _later_passes(tracker, progress, take, save, checkpoint_every)
+        _refine(tracker, progress, take, lead, save, checkpoint_every)
+    return lead
 
 
 def _first_pass(progress: TakeProgress, take: Take, save: Checkpoint, checkpoint_every: int) -> None:
@@ -400,13 +414,19 @@ def _refine(tracker, progress: TakeProgress, take: Take, lead: int, save: Checkp
         if progress.stage_done % checkpoint_every == 0:
             save(progress, seg, None)
     if every_pass:
-        # The pass each frame reports, chosen over the whole take: its refined pose and its record.
-        choice = tracker.choose_passes(cand_q, cand["score"])
-        for i in np.flatnonzero(choice >= 0):
-            p = int(choice[i])
-            poses[i] = cand_q[p, i].copy()
-            for key in CANDIDATE_KEYS:
-                rec[key][i] = float(cand[key][p, i])
-            rec["pass"][i] = float(p)
-            if fits is not None:
-                fits[i] = replace(progress.cand_fits[p][i], q_polished=poses[i])
+        report_chosen_passes(tracker, progress)
+
+
+def report_chosen_passes(tracker, progress: TakeProgress) -> None:
+    """The pass each frame reports, chosen over the whole take (:meth:`BodyTracker.choose_passes` on
+    the refined candidates): its refined pose and its record, into ``progress``."""
+    rec, cand, cand_q, poses, fits = progress.records, progress.cand, progress.cand_q, progress.poses, progress.fits
+    choice = tracker.choose_passes(cand_q, cand["score"])
+    for i in np.flatnonzero(choice >= 0):
+        p = int(choice[i])
+        poses[i] = cand_q[p, i].copy()
+        for key in CANDIDATE_KEYS:
+            rec[key][i] = float(cand[key][p, i])
+        rec["pass"][i] = float(p)
+        if fits is not None:
+            fits[i] = replace(progress.cand_fits[p][i], q_polished=poses[i])
