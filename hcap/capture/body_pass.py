@@ -9,16 +9,20 @@ import numpy as np
 from hcap.body.track import BodyTracker, track_files
 from hcap.body.track.checkpoint import take_fingerprint
 from hcap.body.track.offline import NoPersonInTake
+from hcap.body.track.parallel import PassWorkers
 from hcap.camera import Camera
 from hcap.capture.config import CaptureConfig
 from hcap.errors import InputError
 
 
 def offline_body(out: Path, files: list, camera: Camera, body, prior, cfg: CaptureConfig,
-                 depth_source: str) -> tuple[np.ndarray, np.ndarray]:
+                 depth_source: str, workers: "PassWorkers | int | None" = None,
+                 restart: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """The take's body poses (F, D) in depth-camera space as ``hcap body track`` reports them (its
     passes over the take, the refinement, the choice of pass and the smoothing), and the same before
-    the smoothing.  Checkpointed in ``OUT/.state/body_passes.npz``: a stopped run resumes there.
+    the smoothing.  Checkpointed in ``OUT/.state/body_passes.npz``: a stopped run resumes there
+    (``restart``: the checkpoint is not read, as ``capture(resume=False)`` reads no state).
+    ``workers``: the processes the passes run on (:func:`~hcap.body.track.folder.track_files`'s).
 
     Raises:
         InputError: no frame of the take has a person (naming ``depth_source``).
@@ -26,7 +30,8 @@ def offline_body(out: Path, files: list, camera: Camera, body, prior, cfg: Captu
     tracker = BodyTracker(body, camera, prior=prior, config=cfg.body)
     fingerprint = take_fingerprint(files, camera, cfg.body, cfg.body_model, cfg.pose_prior)
     try:
-        Q, progress = track_files(tracker, files, Path(out) / ".state" / "body_passes.npz", fingerprint)
+        Q, progress = track_files(tracker, files, Path(out) / ".state" / "body_passes.npz", fingerprint,
+                                  restart=restart, workers=workers)
     except NoPersonInTake:
         raise InputError(depth_source, "no person found in any depth frame") from None
     return Q, np.asarray(progress.poses)

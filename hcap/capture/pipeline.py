@@ -18,6 +18,7 @@ from hcap.body.energies import PosePriorEnergy
 from hcap.body.model import SkinnedBody
 from hcap.body.prior import PosePrior
 from hcap.body.track import BodySequence, BodyTracker, smooth_poses
+from hcap.body.track.parallel import PassWorkers, default_workers
 from hcap.capture.body_pass import offline_body
 from hcap.capture.config import CaptureConfig
 from hcap.capture.face_pass import fit_faces
@@ -142,6 +143,8 @@ def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max
     body, face_model = models.body, models.face
     streams = open_streams(sess, max_frames)
     n = streams.n
+    # The offline body passes' worker starts now, its interpreter and imports beside pass 1.
+    pass_workers = PassWorkers(None, 1 if cfg.realtime else default_workers(n, cfg.body.passes)).start()
     clock, sync_res = sync_stage(sess, streams.face, streams.kinect_color, out, timer)
     rig, calib_info = rig_stage(sess, out, timer)
     first_depth = streams.depth.read(0)
@@ -183,7 +186,9 @@ def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max
     offline = None
     if not cfg.realtime and any(bool(s["body_ok"]) for s in states):
         with timer("body passes"):
-            offline = offline_body(out, streams.depth.files[:n], rig.depth, body, models.prior, cfg, str(sess.depth))
+            offline = offline_body(out, streams.depth.files[:n], rig.depth, body, models.prior, cfg, str(sess.depth),
+                                   pass_workers, restart=not resume)
+    pass_workers.close()
     params, face_ok, body_ok = _fit_and_merge(sess, states, models, rig, cfg, head.c_face, timer, t_k, f_idx, offline)
     fps_k = float(streams.depth.measured_fps() or 30.0)
     with timer("exports"):

@@ -88,7 +88,8 @@ def test_capture_recovers_the_truth(session, captured):
 
 def test_capture_tracks_the_body_offline_by_default_and_live_with_realtime(session, captured, tmp_path):
     """By default capture's body is what ``hcap body track`` (the offline passes, refinement, choice of
-    pass and smoothing) makes of the same depth frames, bit for bit; ``realtime`` keeps the live
+    pass and smoothing) makes of the same depth frames, bit for bit (capture's passes on 2 processes
+    where the host has 2 cores, ``hcap body track``'s here on one); ``realtime`` keeps the live
     forward tracker's poses of the first pass (stored in both modes as ``q_depth_body_live``)."""
     from hcap.body.track import track_folder
 
@@ -100,7 +101,7 @@ def test_capture_tracks_the_body_offline_by_default_and_live_with_realtime(sessi
     # the depth camera as capture used it: the calibrated rig rescaled to the depth frames' size
     rig = fit_rig_to_images(Rig.load(out / "rig.json"), SMALL.color_size, SMALL.depth_size, "rig")
     rig.depth.save(tmp_path / "depth_camera.json")
-    track_folder(session / "depth", tmp_path / "depth_camera.json", tmp_path / "track")
+    track_folder(session / "depth", tmp_path / "depth_camera.json", tmp_path / "track", workers=1)
     tracked = np.load(tmp_path / "track" / "pose.npz")
     assert np.array_equal(res.params["q_depth_body"], tracked["q"])
     assert np.array_equal(res.params["q_depth_body_per_frame"], tracked["q_per_frame"])

@@ -145,10 +145,11 @@ def _reported_quality(tracker: BodyTracker, files, camera: Camera, cfg: TrackCon
 
 def track_files(tracker: BodyTracker, files: list, checkpoint_path: Path, fingerprint: str, restart: bool = False,
                 realtime: bool = False, checkpoint_every: int = 25,
-                workers: int | None = None) -> tuple[np.ndarray, TakeProgress]:
+                workers: "int | PassWorkers | None" = None) -> tuple[np.ndarray, TakeProgress]:
     """Track the depth ``files`` by :func:`~hcap.body.track.offline.run_passes` (``realtime``: the one
     forward pass, its frames segmented ahead in a worker process; else the passes on ``workers``
-    processes, default :func:`~hcap.body.track.parallel.default_workers`), checkpointed to ``checkpoint_path``
+    processes, default :func:`~hcap.body.track.parallel.default_workers`, or a started
+    :class:`~hcap.body.track.parallel.PassWorkers`, used up), checkpointed to ``checkpoint_path``
     and resumed from it when its ``fingerprint`` (:func:`take_fingerprint`) matches (unless
     ``restart``).  Returns the poses reported (F, D) and the take's :class:`TakeProgress`.  Raises
     :class:`~hcap.body.track.offline.NoPersonInTake`."""
@@ -171,9 +172,19 @@ def track_files(tracker: BodyTracker, files: list, checkpoint_path: Path, finger
     def checkpoint(progress, last_segment, sequence):
         save_checkpoint(checkpoint_path, fingerprint, progress, last_segment, sequence, files)
 
-    n_workers = default_workers(len(files), tracker.config.passes) if workers is None else int(workers)
-    runner = PassWorkers(FileTake(tuple(files), camera, depth_cfg), n_workers) if n_workers > 1 else None
-    Q = run_passes(tracker, take, progress, checkpoint=checkpoint, checkpoint_every=checkpoint_every, runner=runner)
+    if isinstance(workers, PassWorkers):
+        runner = workers
+    else:
+        n_workers = default_workers(len(files), tracker.config.passes) if workers is None else int(workers)
+        runner = PassWorkers(None, n_workers) if n_workers > 1 else None
+    if runner is not None:
+        runner.source = FileTake(tuple(files), camera, depth_cfg)
+    try:
+        Q = run_passes(tracker, take, progress, checkpoint=checkpoint, checkpoint_every=checkpoint_every,
+                       runner=runner)
+    finally:
+        if runner is not None:
+            runner.close()   # (workers started ahead that this take did not use)
     return Q, progress
 
 

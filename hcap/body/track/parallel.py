@@ -252,10 +252,29 @@ class PassWorkers:
     first frame (a run resumed in the middle of a later pass or of the refinement goes on serially).
     Checkpoints are written as each stage is put together: the first pass as it goes, each later
     pass and the refinement when merged.
+
+    :meth:`start` spawns the workers ahead (their interpreter and imports beside other work; ``source``
+    may be given later); a run uses them up (one take each); :meth:`close` stops them unused.
     """
 
-    def __init__(self, source: FileTake, workers: int):
+    def __init__(self, source: FileTake | None, workers: int):
         self.source, self.workers = source, int(workers)
+        self._pool: _Workers | None = None
+
+    def start(self) -> "PassWorkers":
+        """Spawn the ``workers - 1`` worker processes now (none for 1)."""
+        if self.workers > 1 and self._pool is None:
+            self._pool = _Workers(self.workers - 1)
+        return self
+
+    def close(self) -> None:
+        """Stop workers :meth:`start` spawned and no run used."""
+        if getattr(self, "_pool", None) is not None:
+            self._pool.close()
+            self._pool = None
+
+    def __del__(self):
+        self.close()
 
     def stages(self, tracker, progress: TakeProgress) -> tuple[list, bool] | None:
         """The later passes still to run and whether the refinement is, or None when the run must be serial."""
@@ -291,7 +310,10 @@ class PassWorkers:
                  n, [p + 1 for p in tracks[0]], [[p + 1 for p in t] for t in tracks[1:]],
                  [p + 1 for p in refines[0]], [[p + 1 for p in r] for r in refines[1:]])
         cpu_start = time.process_time()
-        with _Workers(n - 1) as workers:
+        pool, self._pool = self._pool, None
+        with pool if pool is not None and len(pool.processes) >= n - 1 else _Workers(n - 1) as workers:
+            if workers is not pool and pool is not None:
+                pool.close()
             for k in range(1, n):
                 workers.send(k - 1, "setup", type(tracker), tracker.body, tracker.camera, tracker.prior, cfg,
                              self.source, floor, torch.get_num_threads())
