@@ -9,7 +9,9 @@ the body fit from the rest pose), the face fit per frame, the one-time stages, a
 * ``fps_per_frame``: frames / (pass 1's wall time + face fit + merge): the per-frame work, with
   the depth segmentation of the next frames overlapping the body fit of this one (capture's
   ``prefetch_depth``: a worker process), so it is more than 1 / the sum of the stage medians;
-* ``fps_total``: frames over the whole run's wall time (sync, calibration and exports included).
+* ``fps_total``: frames over the whole run's wall time (sync, calibration and exports included);
+* ``cpu_seconds``: the run's CPU time, its worker processes' included (the depth segmentation's and,
+  offline, the body passes' on ``body_pass_workers`` processes: ``hcap.body.track.parallel``).
 
 Peer in the same run: the body tracker alone on the same depth frames (``BodyTracker.fit_frame``;
 the method's figure for its body fit was 3 frames/s), with the ratio of the pipeline to it.
@@ -23,6 +25,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -90,14 +93,15 @@ def main() -> None:
         "peer_body_tracker_fps": body_fps, "ratio_pipeline_to_body_alone": (1.0 / per_frame) / body_fps,
         "method_body_fps": 3.0, "target_fps_realtime_per_frame": 15.0, "target_fps_offline_whole": 5.0,
         "meets_target": bool(1.0 / per_frame >= 15.0 and modes["offline"]["fps_total"] >= 5.0),
-        "torch_threads": 1, "machine": platform.platform(), "load_average": list(os.getloadavg()),
+        "torch_threads": 1, "body_pass_workers": _body_pass_workers(F),
+        "machine": platform.platform(), "load_average": list(os.getloadavg()),
         "note": "with prefetch_depth the depth stage is timed in its worker process, overlapping the body fit",
     }
     for k, v in med.items():
         print(f"{k:>22s}: {v * 1000:8.2f} ms/frame (median)")
     for name, m in modes.items():
         print(f"{name}: {m['fps_per_frame']:.2f} frames/s per frame, {m['fps_total']:.2f} frames/s whole "
-              f"({m['wall_seconds']:.1f} s for {F} frames)")
+              f"({m['wall_seconds']:.1f} s for {F} frames, {m['cpu_seconds']:.1f} s of CPU)")
     print(f"realtime per frame {result['fps_per_frame']:.2f} (target 15), offline whole {modes['offline']['fps_total']:.2f} "
           f"(target 5); body tracker alone {body_fps:.2f} frames/s (ratio {result['ratio_pipeline_to_body_alone']:.2f})")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -108,18 +112,32 @@ def _capture_mode(tmp: Path, name: str, realtime: bool, landmark_model: str) -> 
     """One capture of the session in ``tmp`` in a body mode, and its figures."""
     from hcap.capture import FRAME_STAGES, CaptureConfig, capture
 
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), _cpu_seconds()
     res = capture(tmp / "session", tmp / f"out_{name}", CaptureConfig(overlays=False, landmark_model=landmark_model,
                                                                     realtime=realtime), resume=False, progress=False)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, _cpu_seconds() - cpu0
     p = res.params
     secs = p["frame_seconds"][1:]
     med = {stage: float(np.median(secs[:, i])) for i, stage in enumerate(FRAME_STAGES)}
     F = len(p["times_s"])
     med["face fit"] = res.summary["stage_seconds"].get("face fit", 0.0) / F
     return {"result": res, "median_seconds_per_frame": med, "fps_per_frame": res.summary["fps_per_frame_stages"],
-            "fps_total": F / wall, "wall_seconds": wall,
+            "fps_total": F / wall, "wall_seconds": wall, "cpu_seconds": cpu,
             "stage_seconds": {k: round(v, 3) for k, v in res.summary["stage_seconds"].items()}}
+
+
+def _cpu_seconds() -> float:
+    """CPU time (user + system) of this process and of its finished child processes."""
+    return sum(u.ru_utime + u.ru_stime for u in (resource.getrusage(resource.RUSAGE_SELF),
+                                                  resource.getrusage(resource.RUSAGE_CHILDREN)))
+
+
+def _body_pass_workers(n_frames: int) -> int:
+    """The processes capture's offline body passes ran on for a take of ``n_frames``."""
+    from hcap.body.track import TrackConfig
+    from hcap.body.track.parallel import default_workers
+
+    return default_workers(n_frames, TrackConfig().passes)
 
 
 if __name__ == "__main__":
