@@ -39,10 +39,11 @@ from hcap.body.depth.features import depth_normals, face_translation_prior, head
 from hcap.body.depth.segment import (CAMERA_UP, DepthConfig, FloorPlane, NoPersonError, PersonSegment,
                                      PreviousPerson, backproject_depth, depth_to_metres, fit_floor_plane,
                                      join_previous, overlay_image, segment_person)
-from hcap.body.depth.take import SegmentWorker, TakeFrame, previous_person, saved_silhouette_problem, segment_take
+from hcap.body.depth.take import (FacingHints, SegmentWorker, TakeFrame, previous_person, saved_silhouette_problem,
+                                  segment_take)
 
 __all__ = ["attach_fragments", "depth_components", "depth_normals", "face_translation_prior", "head_center",
            "silhouette_contour", "CAMERA_UP", "DepthConfig", "FloorPlane", "NoPersonError", "PersonSegment",
            "backproject_depth", "depth_to_metres", "fit_floor_plane", "join_previous", "overlay_image",
-           "segment_person", "PreviousPerson", "SegmentWorker", "TakeFrame", "previous_person",
+           "segment_person", "PreviousPerson", "FacingHints", "SegmentWorker", "TakeFrame", "previous_person",
            "saved_silhouette_problem", "segment_take"]

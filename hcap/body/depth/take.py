@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import multiprocessing
 import multiprocessing.connection
@@ -88,6 +89,30 @@ def segment_take(files, camera: Camera, config: DepthConfig | None = None, floor
             seg, why = None, NoPersonError(files[k], "the segment is no person: " + "; ".join(seg.problems))
         previous = seg
         yield TakeFrame(int(k), seg, time.perf_counter() - t0, why)
+
+
+class FacingHints:
+    """A take's frames (an iterator of :class:`TakeFrame`) with each segment's ``facing`` set to its
+    frame's hint (``facing``: one per file of the take, "toward" / "away" / "" none; another sensor's
+    word on the facing, such as capture's face camera seeing the face); :meth:`close` closes the
+    frames (a :class:`SegmentWorker`)."""
+
+    def __init__(self, frames, facing):
+        self.frames, self.facing = frames, facing
+        self._it = iter(frames)
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> TakeFrame:
+        frame = next(self._it)
+        seg, hint = frame.segment, str(self.facing[frame.index])
+        return frame if seg is None or not hint else frame._replace(segment=dataclasses.replace(seg, facing=hint))
+
+    def close(self) -> None:
+        close = getattr(self.frames, "close", None)
+        if close is not None:
+            close()
 
 
 def _segment_take_worker(jobs, out) -> None:

@@ -15,7 +15,7 @@ import numpy as np
 from hcap.body.bvh import write_bvh
 from hcap.body.confidence import pose_confidences
 from hcap.body.segment_check import ConfidenceConfig
-from hcap.body.depth import NoPersonError, SegmentWorker, previous_person, segment_person, segment_take
+from hcap.body.depth import FacingHints, NoPersonError, SegmentWorker, previous_person, segment_person, segment_take
 from hcap.body.energies import PosePriorEnergy
 from hcap.io import write_text_atomic
 from hcap.io.frames import list_depth_files, read_raw_depth
@@ -27,6 +27,7 @@ from hcap.body.track.checkpoint import resume, save_checkpoint, take_fingerprint
 from hcap.body.track.config import TrackConfig
 from hcap.body.track.frame_fit import BodyTracker
 from hcap.body.track.offline import NoPersonInTake, TakeProgress, run_passes
+from hcap.body.track.parallel import FileTake, PassWorkers, default_workers
 from hcap.camera import Camera
 from hcap.config import load_config
 from hcap.errors import InputError
@@ -41,7 +42,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
                  scale_m: float | None = None, select: str | None = None, fps: float = 30.0,
                  max_frames: int | None = None, restart: bool = False, checkpoint_every: int = 25,
                  passes: int | None = None, realtime: bool = False, pattern: str = "*",
-                 facing: str | None = None) -> dict:
+                 facing: str | None = None, workers: int | None = None) -> dict:
     """Track a folder of uint16 depth frames; write ``joints.npy``, ``pose.npz``, ``motion.bvh`` to ``out_dir``.
 
     Offline: ``TrackConfig.passes`` passes over the frames (forward, backward, forward with another
@@ -51,6 +52,8 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     (``output_smoothing_frames``), by :func:`~hcap.body.track.offline.run_passes` (as
     :meth:`BodyTracker.fit`); ``passes`` overrides the config's; ``pattern`` picks the depth files of
     the folder (a glob, default all images: a folder that also holds the colour images needs one).
+    ``workers``: processes the passes run on (default :func:`~hcap.body.track.parallel.default_workers`;
+    the same poses on any number, :class:`~hcap.body.track.parallel.PassWorkers`).
 
     ``realtime``: the live tracker instead, what ``hcap capture`` runs and the frame-rate target is
     measured on: one forward pass, no refinement and no smoothing over time, so each frame's pose
@@ -82,7 +85,7 @@ def track_folder(depth_dir, intrinsics, out_dir, body="default", prior="default"
     ckpt = out / "track_checkpoint.npz"
     try:
         Q, progress = track_files(tracker, files, ckpt, fp, restart=restart, realtime=realtime,
-                                  checkpoint_every=checkpoint_every)
+                                  checkpoint_every=checkpoint_every, workers=workers)
     except NoPersonInTake as exc:
         raise InputError(depth_dir, f"no person found in any of its {exc.n_frames} frames"
                                     + (f" (the first: {exc.first_missing})" if exc.first_missing is not None else "")
@@ -141,15 +144,19 @@ def _reported_quality(tracker: BodyTracker, files, camera: Camera, cfg: TrackCon
 
 
 def track_files(tracker: BodyTracker, files: list, checkpoint_path: Path, fingerprint: str, restart: bool = False,
-                realtime: bool = False, checkpoint_every: int = 25, facing=None) -> tuple[np.ndarray, TakeProgress]:
+                realtime: bool = False, checkpoint_every: int = 25, facing=None,
+                workers: "int | PassWorkers | None" = None) -> tuple[np.ndarray, TakeProgress]:
     """Track the depth ``files`` by :func:`~hcap.body.track.offline.run_passes` (``realtime``: the one
-    forward pass, its frames segmented ahead in a worker process), checkpointed to ``checkpoint_path``
+    forward pass, its frames segmented ahead in a worker process; else the passes on ``workers``
+    processes, default :func:`~hcap.body.track.parallel.default_workers`, or a started
+    :class:`~hcap.body.track.parallel.PassWorkers`, used up), checkpointed to ``checkpoint_path``
     and resumed from it when its ``fingerprint`` (:func:`take_fingerprint`, with the same ``facing``)
     matches (unless ``restart``).  ``facing``: a facing hint per file ("toward", "away", "" unknown;
     capture's face camera seeing the face says "toward"), set on each frame's segment
-    (``PersonSegment.facing``): where a pass starts afresh on it, the tracker fits that facing only
-    (:meth:`BodyTracker.facings`).  Returns the poses reported (F, D) and the take's
-    :class:`TakeProgress`.  Raises :class:`~hcap.body.track.offline.NoPersonInTake`."""
+    (``PersonSegment.facing``, by :class:`~hcap.body.depth.FacingHints`, in every process): where a
+    pass starts afresh on it, the tracker fits that facing only (:meth:`BodyTracker.facings`).
+    Returns the poses reported (F, D) and the take's :class:`TakeProgress`.  Raises
+    :class:`~hcap.body.track.offline.NoPersonInTake`."""
     camera, depth_cfg = tracker.camera, tracker.config.depth
     resumed = (resume(checkpoint_path, fingerprint, tracker, len(files), camera.size[::-1], files)
                if checkpoint_path.is_file() and not restart else None)
@@ -170,35 +177,25 @@ def track_files(tracker: BodyTracker, files: list, checkpoint_path: Path, finger
 
     def take(order, done: int):
         frames = _take(order, done)
-        return frames if facing is None or not any(facing) else _WithFacing(frames, facing)
+        return frames if facing is None or not any(facing) else FacingHints(frames, facing)
 
     def checkpoint(progress, last_segment, sequence):
         save_checkpoint(checkpoint_path, fingerprint, progress, last_segment, sequence, files)
 
-    Q = run_passes(tracker, take, progress, checkpoint=checkpoint, checkpoint_every=checkpoint_every)
+    if isinstance(workers, PassWorkers):
+        runner = workers
+    else:
+        n_workers = default_workers(len(files), tracker.config.passes) if workers is None else int(workers)
+        runner = PassWorkers(None, n_workers) if n_workers > 1 else None
+    if runner is not None:
+        runner.source = FileTake(tuple(files), camera, depth_cfg, tuple(facing) if facing is not None else ())
+    try:
+        Q = run_passes(tracker, take, progress, checkpoint=checkpoint, checkpoint_every=checkpoint_every,
+                       runner=runner)
+    finally:
+        if runner is not None:
+            runner.close()   # (workers started ahead that this take did not use)
     return Q, progress
-
-
-class _WithFacing:
-    """A take's ``frames`` (:class:`~hcap.body.depth.TakeFrame`) with each segment's ``facing`` set to
-    its frame's hint (``facing``, one per frame of the take); :meth:`close` closes them."""
-
-    def __init__(self, frames, facing):
-        self.frames, self.facing = frames, facing
-        self._it = iter(frames)
-
-    def __iter__(self):
-        return self
-
-    def __next__(self):
-        frame = next(self._it)
-        seg, hint = frame.segment, str(self.facing[frame.index])
-        return frame if seg is None or not hint else frame._replace(segment=dataclasses.replace(seg, facing=hint))
-
-    def close(self):
-        close = getattr(self.frames, "close", None)
-        if close is not None:
-            close()
 
 
 def _check_arguments(max_frames, scale_m, passes, realtime: bool, fps) -> None:
