@@ -48,8 +48,9 @@ def main() -> None:
         tmp = Path(tmp)
         cfg = SimConfig(seconds=args.seconds)
         simulate(tmp / "session", cfg, progress=False)
-        modes = {name: _capture_mode(tmp, name, realtime, args.landmark_model)
-                 for name, realtime in (("offline", False), ("realtime", True))}
+        modes = {name: _capture_mode(tmp, name, realtime, args.landmark_model, workers)
+                 for name, realtime, workers in (("offline", False, 1), ("offline, 2 processes", False, 2),
+                                                 ("realtime", True, 1))}
         res = modes["realtime"]["result"]
         p = res.params
         F = len(p["times_s"])
@@ -93,7 +94,7 @@ def main() -> None:
         "peer_body_tracker_fps": body_fps, "ratio_pipeline_to_body_alone": (1.0 / per_frame) / body_fps,
         "method_body_fps": 3.0, "target_fps_realtime_per_frame": 15.0, "target_fps_offline_whole": 5.0,
         "meets_target": bool(1.0 / per_frame >= 15.0 and modes["offline"]["fps_total"] >= 5.0),
-        "torch_threads": 1, "body_pass_workers": _body_pass_workers(F),
+        "torch_threads": 1,
         "machine": platform.platform(), "load_average": list(os.getloadavg()),
         "note": "with prefetch_depth the depth stage is timed in its worker process, overlapping the body fit",
     }
@@ -108,20 +109,23 @@ def main() -> None:
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
 
 
-def _capture_mode(tmp: Path, name: str, realtime: bool, landmark_model: str) -> dict:
-    """One capture of the session in ``tmp`` in a body mode, and its figures."""
+def _capture_mode(tmp: Path, name: str, realtime: bool, landmark_model: str, workers: int) -> dict:
+    """One capture of the session in ``tmp`` in a body mode (its offline passes on ``workers``
+    processes: ``CaptureConfig.body_pass_workers``), and its figures."""
     from hcap.capture import FRAME_STAGES, CaptureConfig, capture
 
     t0, cpu0 = time.perf_counter(), _cpu_seconds()
-    res = capture(tmp / "session", tmp / f"out_{name}", CaptureConfig(overlays=False, landmark_model=landmark_model,
-                                                                    realtime=realtime), resume=False, progress=False)
+    cfg = CaptureConfig(overlays=False, landmark_model=landmark_model, realtime=realtime, body_pass_workers=workers)
+    res = capture(tmp / "session", tmp / f"out_{name.replace(', ', '_').replace(' ', '_')}", cfg, resume=False,
+                  progress=False)
     wall, cpu = time.perf_counter() - t0, _cpu_seconds() - cpu0
     p = res.params
     secs = p["frame_seconds"][1:]
     med = {stage: float(np.median(secs[:, i])) for i, stage in enumerate(FRAME_STAGES)}
     F = len(p["times_s"])
     med["face fit"] = res.summary["stage_seconds"].get("face fit", 0.0) / F
-    return {"result": res, "median_seconds_per_frame": med, "fps_per_frame": res.summary["fps_per_frame_stages"],
+    return {"result": res, "body_pass_workers": workers, "median_seconds_per_frame": med,
+            "fps_per_frame": res.summary["fps_per_frame_stages"],
             "fps_total": F / wall, "wall_seconds": wall, "cpu_seconds": cpu,
             "stage_seconds": {k: round(v, 3) for k, v in res.summary["stage_seconds"].items()}}
 
@@ -130,14 +134,6 @@ def _cpu_seconds() -> float:
     """CPU time (user + system) of this process and of its finished child processes."""
     return sum(u.ru_utime + u.ru_stime for u in (resource.getrusage(resource.RUSAGE_SELF),
                                                   resource.getrusage(resource.RUSAGE_CHILDREN)))
-
-
-def _body_pass_workers(n_frames: int) -> int:
-    """The processes capture's offline body passes ran on for a take of ``n_frames``."""
-    from hcap.body.track import TrackConfig
-    from hcap.body.track.parallel import default_workers
-
-    return default_workers(n_frames, TrackConfig().passes)
 
 
 if __name__ == "__main__":

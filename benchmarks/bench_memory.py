@@ -3,7 +3,9 @@ its depth worker and helpers (sampled together, so the peak of the sum is what t
 
 Renders the demo's session (``hcap simulate`` with the demo's settings, not measured) unless
 ``--session`` names one, then runs ``python -m hcap capture SESSION --out OUT --no-resume`` and
-samples ``VmRSS`` of it and of its child processes from ``/proc`` every ``--interval`` seconds.
+samples ``VmRSS`` of it and of its child processes from ``/proc`` every ``--interval`` seconds, and
+their ``Pss`` (proportional set size: a page the processes share, such as torch's libraries mapped in
+the main process and in its workers, counts once in the sum, where the RSS sum counts it in each).
 The kernel's own peak of the main process (``ru_maxrss`` of the reaped child) is reported beside
 the sampled one.  The issue's target: ≤ 600 MB (10^6 bytes).
 
@@ -38,6 +40,18 @@ def _rss_kib(pid: int) -> int:
     return 0
 
 
+def _pss_kib(pid: int) -> int:
+    """The process's proportional share of its resident pages (a page shared by n processes counts
+    1/n in each: the libraries torch maps in the main process and its workers count once in the sum)."""
+    try:
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+            if line.startswith("Pss:"):
+                return int(line.split()[1])
+    except (OSError, ValueError):
+        pass
+    return 0
+
+
 def _children(pid: int) -> list[int]:
     try:
         text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
@@ -59,14 +73,16 @@ def measure(session: Path, out: Path, interval: float) -> dict:
     before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     proc = subprocess.Popen([sys.executable, "-m", "hcap", "-q", "capture", str(session), "--out", str(out),
                              "--no-resume"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    peak_main = peak_sum = 0
+    peak_main = peak_sum = peak_pss = 0
     n_max = 0
     t0 = time.perf_counter()
     while proc.poll() is None:
         kids = _children(proc.pid)
         main = _rss_kib(proc.pid)
         total = main + sum(_rss_kib(k) for k in kids)
+        pss = sum(_pss_kib(k) for k in [proc.pid, *kids])
         peak_main, peak_sum, n_max = max(peak_main, main), max(peak_sum, total), max(n_max, 1 + len(kids))
+        peak_pss = max(peak_pss, pss)
         time.sleep(interval)
     err = proc.stderr.read()
     if proc.returncode != 0:
@@ -74,6 +90,7 @@ def measure(session: Path, out: Path, interval: float) -> dict:
     kernel_peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     return {"seconds": time.perf_counter() - t0,
             "peak_main_mb": peak_main * 1024 / 1e6, "peak_with_children_mb": peak_sum * 1024 / 1e6,
+            "peak_pss_with_children_mb": peak_pss * 1024 / 1e6,
             "kernel_maxrss_mb": kernel_peak * 1024 / 1e6 if kernel_peak > before else None,
             "processes_at_most": n_max}
 

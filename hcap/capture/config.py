@@ -78,3 +78,7 @@ class CaptureConfig:
     overlays: bool = True
     # onnxruntime threads of the landmark detector.
     threads: int = 1
+    # Processes the offline body passes run on (0: one per core, at most 2; any number gives the same
+    # result bit for bit).  1, because a second one keeps capture within 600 MB: on the demo 2 run the
+    # passes 1.9x faster on 2 cores, but the worker's torch adds 320 MB RSS (110 MB PSS; 865 MB in all).
+    body_pass_workers: int = 1

@@ -144,7 +144,8 @@ def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max
     streams = open_streams(sess, max_frames)
     n = streams.n
     # The offline body passes' worker starts now, its interpreter and imports beside pass 1.
-    pass_workers = PassWorkers(None, 1 if cfg.realtime else default_workers(n, cfg.body.passes)).start()
+    workers = cfg.body_pass_workers or default_workers(n, cfg.body.passes)
+    pass_workers = PassWorkers(None, 1 if cfg.realtime else workers).start()
     clock, sync_res = sync_stage(sess, streams.face, streams.kinect_color, out, timer)
     rig, calib_info = rig_stage(sess, out, timer)
     first_depth = streams.depth.read(0)

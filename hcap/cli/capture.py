@@ -16,7 +16,7 @@ from hcap.synthetic.session import SimConfig, simulate
 
 
 # Bounds of the capture settings a TOML file may set (the dataclass gives the types).
-CAPTURE_RANGES = {"threads": (1, 256), "prior_refits": (0, 100), "face_max_rmse_iod": (0, None),
+CAPTURE_RANGES = {"threads": (1, 256), "body_pass_workers": (0, 64), "prior_refits": (0, 100), "face_max_rmse_iod": (0, None),
                   "body_smoothing_frames": (0, None), "landmarks.redetect_every": (0, None),
                   "landmarks.roi_search": (0, None), "landmarks.roi_face_px": (0, None),
                   "landmarks.max_residual": (0, None), "landmarks.max_offset": (0, None),
