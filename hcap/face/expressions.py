@@ -316,9 +316,13 @@ def solve_box_qp_chain(H: np.ndarray, q: np.ndarray, x0: np.ndarray, link: np.nd
     not a sweep's approximation.  float64 numpy.
 
     Example:
-        >>> H = np.tile(np.eye(1), (3, 1, 1)); q = -np.array([[0.0], [3.0], [0.0]])   # a spike at t = 1
+        >>> H = np.tile(np.eye(1), (3, 1, 1)); q = -np.array([[0.0], [1.5], [0.0]])   # a spike at t = 1
         >>> solve_box_qp_chain(H, q, np.zeros((3, 1)), np.array([1.0, 1.0])).round(3).ravel().tolist()
-        [0.25, 0.5, 0.25]
+        [0.375, 0.75, 0.375]
+        >>> solve_box_qp_chain(H, 2 * q, np.zeros((3, 1)), np.array([1.0, 1.0])).round(3).ravel().tolist()
+        [0.5, 1.0, 0.5]
+
+        (the second spike's frame is held at the box's bound, 1; both checked against scipy's L-BFGS-B)
     """
     H, q = np.asarray(H, np.float64), np.asarray(q, np.float64)
     link = np.asarray(link, np.float64)
