@@ -511,11 +511,19 @@ def rig_plausibility(scan_vertices: np.ndarray, fit: RigFit, body, config: RigCo
     near = d < cfg.seen_distance_m
     not_seen = [n for j, n in enumerate(names) if (owner == j).any() and near[owner == j].mean() < cfg.seen_share]
     legs = [n for n in names if any(k in n for k in ("UpLeg", "Leg", "Foot", "Toe"))]
+    # A thigh or shin the fit shrank below any person's proportions, to lie against the scan, was not
+    # seen either: the scan had no leg of a leg's length there (an upper body cut at the hips).
+    slo, shi = cfg.length_scale_range
+    shrunk = [n for n in legs if any(k in n for k in ("UpLeg", "Leg")) and "Foot" not in n
+              and float(fit.length[names.index(n)]) < slo]
+    not_seen += [n for n in shrunk if n not in not_seen]
     legs_seen = not any(n in not_seen for n in legs)
     warnings = []
     if not legs_seen:
         warnings.append("the legs were not seen (" + ", ".join(n for n in legs if n in not_seen) + "): their length "
-                        "and the height are the template's scaled with the rest, not measured")
+                        "and the height are not measured"
+                        + ("; the fit shrank " + ", ".join(f"{n} to x{float(fit.length[names.index(n)]):.2f}"
+                                                            for n in shrunk) + " against the scan" if shrunk else ""))
     height = float(np.ptp(fit.vertices[:, 1]))
     lo, hi = cfg.height_range_m
     rlo, rhi = cfg.refuse_height_range_m
@@ -524,7 +532,6 @@ def rig_plausibility(scan_vertices: np.ndarray, fit: RigFit, body, config: RigCo
     if not lo <= height <= hi:
         warnings.append(f"height {height:.2f} m is outside the adult range {lo}-{hi} m"
                         + ("" if legs_seen else " (the legs were not seen: the height is a guess)"))
-    slo, shi = cfg.length_scale_range
     odd = [(n, float(x)) for n, x in zip(names, fit.length) if n not in not_seen and not slo <= x <= shi
            and (owner == names.index(n)).any()]
     if odd:
