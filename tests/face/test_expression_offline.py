@@ -5,24 +5,21 @@ lag, bounded, sparse, the hidden channels 0; capture's face pass runs it unless 
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 import pytest
 import torch
 
-from hcap.camera import Camera
 from hcap.capture.config import CaptureConfig
 from hcap.capture.face_pass import fit_faces
 from hcap.capture.timing import StageTimer
 from hcap.face.expressions import UNOBSERVABLE, ExpressionConfig, solve_box_qp, solve_box_qp_chain
-from hcap.face.fitting import FitConfig, rodrigues
+from hcap.face.fitting import FitConfig
 from hcap.face.model import BilinearFaceModel
 from hcap.face.tracker import FaceTracker
 from hcap.synthetic.demo import expression_figures
-from hcap.synthetic.session import SimConfig, build_world
 
-FACE_RIG = Camera.from_focal(5600.0, (640, 480))        # the demo's long-focus framing: a ~280 px face at 2.8 m
+from ._takes import FACE_RIG, simulated_expression_take
 
 
 @pytest.fixture(scope="module")
@@ -80,23 +77,7 @@ def test_chain_qp_has_no_lag():
 def take(default_model):
     """90 frames of the simulated session's expressions on a turning head with 2 px landmark noise
     (a detector's scale), one landmark a frame thrown 40 px off."""
-    m = default_model
-    world = build_world(SimConfig(), face=m)
-    t = np.arange(90) / 30.0
-    truth = world.blendshapes(t)
-    w_exp = world.w_exp(truth)
-    w_id = torch.tensor(world.w_id, dtype=torch.float32)
-    rng = np.random.default_rng(5)
-    lms, priors = [], []
-    for i in range(len(t)):
-        r = torch.tensor([0.15 * np.sin(2 * t[i]), 0.3 * np.sin(2.7 * t[i]), 0.05 * np.sin(t[i])], dtype=torch.float32)
-        T = torch.tensor([0.01, -0.01, 2.8], dtype=torch.float32)
-        P = m.landmarks(w_id, torch.tensor(w_exp[i], dtype=torch.float32))[0] @ rodrigues(r).T + T
-        lm = FACE_RIG.project(P.double().numpy()) + rng.normal(0, 2.0, (68, 2))
-        lm[rng.integers(17, 68)] += rng.normal(0, 1, 2) / math.sqrt(2) * 40
-        lms.append(lm)
-        priors.append(T.double().numpy() + rng.normal(0, 0.002, 3))
-    return w_id, lms, priors, truth
+    return simulated_expression_take(default_model, noise_px=2.0, seed=5)
 
 
 def _weights(m, fits):

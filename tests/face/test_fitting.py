@@ -21,6 +21,8 @@ from hcap.face.fitting import (FaceFitEnergy, FitConfig, crop_camera, fit, pose_
 from hcap.face.tracker import FaceTracker
 from hcap.face.model import BilinearFaceModel
 
+from ._takes import FACE_RIG, simulated_expression_take
+
 ROOT = Path(__file__).resolve().parents[2]
 LONG_FOCUS = Camera.from_focal(3000.0, (1920, 1080))     # a long-focus colour camera, face at ~1.2 m
 
@@ -318,7 +320,6 @@ def test_cli_face_fit_writes_fit_json(shared_data, tmp_path):
 
 
 # -- the blendshape expression solver ------------------------------------------------------------
-FACE_RIG = Camera.from_focal(5600.0, (640, 480))        # the demo's long-focus framing: a ~280 px face at 2.8 m
 
 
 @pytest.fixture(scope="module")
@@ -326,25 +327,7 @@ def expression_take(default_model):
     """90 frames of the simulated session's expressions (hcap.synthetic: jaw, mouth corners, stretch,
     lips, brows, blinks; the other channels 0) on a turning head, 1 px landmark noise, and one landmark
     per frame thrown 40 px off (a detector's outlier)."""
-    from hcap.synthetic.session import SimConfig, build_world
-
-    m = default_model
-    world = build_world(SimConfig(), face=m)
-    t = np.arange(90) / 30.0
-    truth = world.blendshapes(t)
-    w_exp = world.w_exp(truth)
-    w_id = torch.tensor(world.w_id, dtype=torch.float32)
-    rng = np.random.default_rng(3)
-    lms, priors = [], []
-    for i in range(len(t)):
-        r = torch.tensor([0.15 * np.sin(2 * t[i]), 0.3 * np.sin(2.7 * t[i]), 0.05 * np.sin(t[i])], dtype=torch.float32)
-        T = torch.tensor([0.01, -0.01, 2.8], dtype=torch.float32)
-        P = m.landmarks(w_id, torch.tensor(w_exp[i], dtype=torch.float32))[0] @ rodrigues(r).T + T
-        lm = FACE_RIG.project(P.double().numpy()) + rng.normal(0, 1.0, (68, 2))
-        lm[rng.integers(17, 68)] += rng.normal(0, 1, 2) / math.sqrt(2) * 40
-        lms.append(lm)
-        priors.append(T.double().numpy() + rng.normal(0, 0.002, 3))
-    return w_id, lms, priors, truth
+    return simulated_expression_take(default_model, noise_px=1.0, seed=3)
 
 
 def _track_weights(m, take, config):
