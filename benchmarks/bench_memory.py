@@ -30,26 +30,25 @@ from hcap.synthetic.session import SimConfig, simulate
 TARGET_MB = 600.0
 
 
-def _rss_kib(pid: int) -> int:
+def _proc_kib(path: str, key: str) -> int:
+    """The ``key:`` figure (kB) of a /proc file, 0 when the process has ended."""
     try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
+        for line in Path(path).read_text().splitlines():
+            if line.startswith(key + ":"):
                 return int(line.split()[1])
     except (OSError, ValueError):
         pass
     return 0
+
+
+def _rss_kib(pid: int) -> int:
+    return _proc_kib(f"/proc/{pid}/status", "VmRSS")
 
 
 def _pss_kib(pid: int) -> int:
     """The process's proportional share of its resident pages (a page shared by n processes counts
     1/n in each: the libraries torch maps in the main process and its workers count once in the sum)."""
-    try:
-        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
-            if line.startswith("Pss:"):
-                return int(line.split()[1])
-    except (OSError, ValueError):
-        pass
-    return 0
+    return _proc_kib(f"/proc/{pid}/smaps_rollup", "Pss")
 
 
 def _children(pid: int) -> list[int]:

@@ -514,8 +514,7 @@ def rig_plausibility(scan_vertices: np.ndarray, fit: RigFit, body, config: RigCo
     # A thigh or shin the fit shrank below any person's proportions, to lie against the scan, was not
     # seen either: the scan had no leg of a leg's length there (an upper body cut at the hips).
     slo, shi = cfg.length_scale_range
-    shrunk = [n for n in legs if any(k in n for k in ("UpLeg", "Leg")) and "Foot" not in n
-              and float(fit.length[names.index(n)]) < slo]
+    shrunk = [n for n in legs if "Leg" in n and float(fit.length[names.index(n)]) < slo]   # thighs, shins
     not_seen += [n for n in shrunk if n not in not_seen]
     legs_seen = not any(n in not_seen for n in legs)
     warnings = []
