@@ -28,6 +28,7 @@ from hcap.body.track.config import TrackConfig
 from hcap.body.track.frame_fit import BodyTracker
 from hcap.body.track.offline import NoPersonInTake, TakeProgress, run_passes
 from hcap.body.track.parallel import FileTake, PassWorkers, default_workers
+from hcap.body.track.segment_cache import SegmentCache
 from hcap.camera import Camera
 from hcap.config import load_config
 from hcap.errors import InputError
@@ -164,6 +165,8 @@ def track_files(tracker: BodyTracker, files: list, checkpoint_path: Path, finger
     if facing is not None and len(facing) != len(files):
         raise ValueError(f"facing has {len(facing)} hints for {len(files)} files")
 
+    segments = SegmentCache(scale_m=depth_cfg.scale_m)   # (the passes read the take in the same orders again)
+
     def _take(order, done: int):
         # The frames order[done:] as segment_take cuts them (the floor found once, each frame from the
         # previous one's segment, None without a person); a resumed stage goes on from the silhouette
@@ -173,6 +176,9 @@ def track_files(tracker: BodyTracker, files: list, checkpoint_path: Path, finger
             previous = previous_person(files[order[done - 1]], camera, depth_cfg, previous_mask, order[done - 1])
         if realtime and done < len(order):   # (its one stage: the frames segmented ahead, beside the fit)
             return SegmentWorker(files, camera, depth_cfg, progress.floor, previous, order[done:])
+        if done == 0 and progress.floor is not None:   # (a later pass or the refinement: a read kept, or kept now)
+            floor = progress.floor
+            return segments.frames(order, floor, lambda: segment_take(files, camera, depth_cfg, floor, None, order))
         return segment_take(files, camera, depth_cfg, progress.floor, previous, order[done:])
 
     def take(order, done: int):
