@@ -347,11 +347,16 @@ class FrameEnergy:
             return seg.points[np.sort(rng.choice(n, self.config.n_points, replace=False))]
         return seg.points
 
-    def frame_data(self, seg: PersonSegment, rng: np.random.Generator | None = None) -> "FrameData":
+    def frame_data(self, seg: PersonSegment, rng: np.random.Generator | None = None,
+                   like: "FrameData | None" = None) -> "FrameData":
         """What every iteration of a frame's fit reads: sampled points, a KD-tree of all points, the
-        silhouette term.  The points are drawn with ``rng``, by default the tracker's own generator."""
+        silhouette term.  The points are drawn with ``rng``, by default the tracker's own generator;
+        ``like``: the same frame's data drawn otherwise, whose KD-tree and silhouette term (which do not
+        depend on the draw) are reused."""
         cfg = self.config
         pts_np = self._sample_points(seg, rng).astype(np.float32)
+        if like is not None and like.seg is seg:
+            return like._replace(points_np=pts_np, points=torch.from_numpy(pts_np))
         all_pts = seg.points.astype(np.float32)
         sil = SilhouetteEnergy(seg.mask, self.camera.K, cfg.weights.silhouette) if cfg.weights.silhouette > 0 else None
         return FrameData(seg, pts_np, torch.from_numpy(pts_np), all_pts, cKDTree(all_pts), sil)

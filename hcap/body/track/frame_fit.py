@@ -220,7 +220,7 @@ class BodyTracker(LimbRecovery, FrameEnergy):
                                                             frame))
 
     def refine(self, seg: PersonSegment, q: np.ndarray, q_prev: np.ndarray | None = None,
-               q_prev2: np.ndarray | None = None) -> np.ndarray:
+               q_prev2: np.ndarray | None = None, frame: FrameData | None = None) -> np.ndarray:
         """``q`` (D,) moved towards the optimum of the energy with the prior at ``polish_prior_weight``
         (the method's weight when the polish is off): ``refine_iterations`` Gauss-Newton iterations
         from ``q`` with fresh correspondences, with the smoothness term when the (refined) poses of
@@ -230,7 +230,7 @@ class BodyTracker(LimbRecovery, FrameEnergy):
         q = np.asarray(q, dtype=np.float64)
         if self.config.refine_iterations <= 0:
             return q.copy()
-        return self._weak_prior_fit(seg, q, q_prev, q_prev2, self.config.refine_iterations,
+        return self._weak_prior_fit(seg, q, q_prev, q_prev2, self.config.refine_iterations, frame,
                                     tangent_weight=self.config.refine_tangent_weight)
 
     def refine_candidates(self, seg: PersonSegment, candidates, previous, key: int = 0) -> tuple[list, np.ndarray]:
@@ -241,8 +241,10 @@ class BodyTracker(LimbRecovery, FrameEnergy):
         :meth:`choose_pose` draws them, keyed by ``key``) plus the prior at ``polish_prior_weight``; no
         smoothness.  A pass with a limb in a wrong basin can explain the depth best before the
         refinement and worse after it, which choosing first misses (``refine_every_pass``)."""
-        refined = [self.refine(seg, q, *prev) for q, prev in zip(candidates, previous)]
-        frame = self.frame_data(seg, np.random.default_rng([int(self.config.seed), int(key)]))
+        # (one frame_data for all: its points are drawn from the depth itself, the same for each)
+        data = self.frame_data(seg) if self.config.refine_iterations > 0 and len(candidates) else None
+        refined = [self.refine(seg, q, *prev, frame=data) for q, prev in zip(candidates, previous)]
+        frame = self.frame_data(seg, np.random.default_rng([int(self.config.seed), int(key)]), like=data)
         scores = np.array([self.frame_energy(frame, q, prior_weight=self._weak_prior_weight()) for q in refined])
         return refined, scores
 
