@@ -165,7 +165,7 @@ def track_files(tracker: BodyTracker, files: list, checkpoint_path: Path, finger
     if facing is not None and len(facing) != len(files):
         raise ValueError(f"facing has {len(facing)} hints for {len(files)} files")
 
-    segments = SegmentCache(scale_m=depth_cfg.scale_m)   # (the passes read the take in the same orders again)
+    segments = SegmentCache(scale_m=depth_cfg.scale_m)
 
     def _take(order, done: int):
         # The frames order[done:] as segment_take cuts them (the floor found once, each frame from the
@@ -176,7 +176,9 @@ def track_files(tracker: BodyTracker, files: list, checkpoint_path: Path, finger
             previous = previous_person(files[order[done - 1]], camera, depth_cfg, previous_mask, order[done - 1])
         if realtime and done < len(order):   # (its one stage: the frames segmented ahead, beside the fit)
             return SegmentWorker(files, camera, depth_cfg, progress.floor, previous, order[done:])
-        if done == 0 and progress.floor is not None:   # (a later pass or the refinement: a read kept, or kept now)
+        if done == 0 and progress.floor is not None and len(order) and order[0] <= order[-1]:
+            # (a later forward pass or the refinement, which read the take in the same order: kept
+            # once, read again from memory; the backward reads, one fewer, are cut each time)
             floor = progress.floor
             return segments.frames(order, floor, lambda: segment_take(files, camera, depth_cfg, floor, None, order))
         return segment_take(files, camera, depth_cfg, progress.floor, previous, order[done:])

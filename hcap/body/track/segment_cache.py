@@ -32,7 +32,7 @@ class SegmentCache:
         ([0], [0], 1)
     """
 
-    def __init__(self, max_bytes: float = 48e6, scale_m: float = 0.001):
+    def __init__(self, max_bytes: float = 32e6, scale_m: float = 0.001):
         self.max_bytes, self.scale_m = float(max_bytes), float(scale_m)
         self._reads: dict = {}
         self.bytes = 0
@@ -80,10 +80,14 @@ class SegmentCache:
                 np.multiply(raw.astype(np.uint16), np.float32(self.scale_m), dtype=np.float32), depth):
             fields["depth_m"] = ("raw", raw.astype(np.uint16))
         else:
-            fields["depth_m"] = ("metres", depth)
+            fields["depth_m"] = ("metres", depth.copy())
         normals = fields["normals"]
         if normals.dtype == np.float32 and np.isnan(normals).all():
             fields["normals"] = ("nan", normals.shape)
+        else:
+            fields["normals"] = normals.copy()
+        for name in ("points", "pixels", "contour", "head_center", "up"):
+            fields[name] = np.array(fields[name])   # (a copy: the reader of this read may change its own)
         fields["problems"] = list(fields["problems"])
         return frame._replace(segment=None), fields
 
@@ -99,7 +103,7 @@ class SegmentCache:
                         else depth.copy())
         if isinstance(f["normals"], tuple):
             f["normals"] = np.full(f["normals"][1], np.nan, np.float32)
-        for name in ("points", "pixels", "contour", "head_center", "up"):
+        for name in ("points", "pixels", "normals", "contour", "head_center", "up"):
             f[name] = f[name].copy()   # (a fit must not change what the next read gets)
         f["problems"] = list(f["problems"])
         return frame._replace(segment=PersonSegment(**f))
