@@ -87,6 +87,58 @@ def depth_frames_of(depth_src, cam_d: Camera, depth_config, states: list[dict], 
     return (segment_take(*take) if worker is None else worker.submit(*take)), floor
 
 
+def face_landmarks(gray, marks: LandmarkTracker, k: int, expected):
+    """Depth frame ``k``'s landmarks in its face frame ``gray`` (None: none), tracked with the
+    expected landmarks ``expected`` as the hint: (points or None, found, re-detected)."""
+    if gray is None:
+        marks.set_state({**marks.state(), "points": np.full((68, 2), np.nan)})
+        return None, False, False
+    r = marks.update(gray, hint=expected, frame=k)
+    return r.points, not r.lost, r.redetected
+
+
+def decode_face(faces: FaceFrames, face_index: int, timer: StageTimer):
+    """Face frame ``face_index`` (-1: none) as grey uint8, or None."""
+    with timer("decode face"):
+        img = faces.get(face_index) if face_index >= 0 else None
+        return to_gray_u8(img) if img is not None else None
+
+
+class FaceLook:
+    """Whether the face camera sees the face of depth frame ``k``, looked at when called: the
+    segment's ``facing`` (:meth:`~hcap.body.track.BodyTracker.facings` calls it only where a fit starts
+    afresh, so the face is looked at before the body fit on those frames only).  "toward" when the
+    face detector finds a face where the mean face, at the depth head and facing the camera,
+    projects (a landmark file: when it has the frame's landmarks), else "" (the depth decides).  The
+    landmark tracker's shape alone is no proof: fitted in the expected box, it passes its checks on
+    the back of a head.  Once called, ``result`` holds the frame's landmarks ((points, found,
+    re-detected), tracked with that hint) and ``seconds`` the time the look took."""
+
+    def __init__(self, faces: FaceFrames, face_index: int, marks, k: int, head: HeadInColor, tracker, seg,
+                 timer: StageTimer):
+        self._faces, self._face_index, self._marks, self._k = faces, face_index, marks, k
+        self._head, self._tracker, self._seg, self._timer = head, tracker, seg, timer
+        self.result, self.seconds, self.facing = None, 0.0, ""
+
+    def __call__(self) -> str:
+        if self.result is None:
+            t0 = time.perf_counter()
+            q = self._tracker.initial_pose(self._seg, "toward")
+            _, _, expected = self._head.guess(self._tracker.body, q, self._seg.head_center, True)
+            gray = decode_face(self._faces, self._face_index, self._timer)
+            find = getattr(self._marks, "boxes_in_roi", None)
+            seen = False
+            with self._timer("landmarks"):
+                if gray is not None and expected is not None and find is not None:
+                    seen = bool(find(gray, self._marks.detector.box_from_points(expected)))
+                self.result = face_landmarks(gray, self._marks, self._k, expected)
+            if find is None:
+                seen = self.result[1]   # (landmarks from a file: the face was seen where they are given)
+            self.facing = "toward" if seen else ""
+            self.seconds = time.perf_counter() - t0
+        return self.facing
+
+
 def frame_pass(out: Path, body, body_seq, depth_frames, floor, faces: FaceFrames, f_idx: np.ndarray,
                head: HeadInColor, marks: LandmarkTracker, states: list[dict], n: int, timer: StageTimer,
                progress: bool, depth_files=None) -> list[dict]:
@@ -102,24 +154,23 @@ def frame_pass(out: Path, body, body_seq, depth_frames, floor, faces: FaceFrames
             if seg is None:
                 log.info("frame %d: %s", k, frame.no_person)
             floor = seg.floor if seg is not None and seg.floor is not None else floor
-            if seg is not None and states and bool(states[-1]["lm_ok"]):
-                # The face camera tracked the face a frame ago: the person faces the rig (a fresh body fit
-                # here, the body found again, faces it; the face of this frame comes after its body fit).
-                seg = replace(seg, facing="toward")
-            timer.add("depth: person + head", frame.seconds)
-            with timer("body fit"):
-                st = _body_step(body, body_seq, seg)
+            look = None
+            if seg is not None:
+                # Where the body fit starts afresh (the take's first frame, a body found again) the
+                # face camera's view of this frame decides the facing: asked then, before the fit.
+                look = FaceLook(faces, int(f_idx[k]), marks, k, head, body_seq.tracker, seg, timer)
+                seg = replace(seg, facing=look)
+            t_fit = time.perf_counter()
+            st = _body_step(body, body_seq, seg)
+            timer.add("body fit", time.perf_counter() - t_fit - (look.seconds if look is not None else 0.0))
             P_depth = seg.head_center if seg is not None else np.full(3, np.nan)
             T_g, R_guess, expected = head.guess(body, st["q"], P_depth, seg is not None)
-            with timer("decode face"):
-                img = faces.get(int(f_idx[k])) if f_idx[k] >= 0 else None
-            pts, lm_ok, redetected = None, False, False
-            with timer("landmarks"):
-                if img is not None:
-                    r = marks.update(to_gray_u8(img), hint=expected, frame=k)
-                    pts, lm_ok, redetected = r.points, not r.lost, r.redetected
-                else:
-                    marks.set_state({**marks.state(), "points": np.full((68, 2), np.nan)})
+            if look is not None and look.result is not None:
+                pts, lm_ok, redetected = look.result      # (this frame's face, looked at for the fit)
+            else:
+                gray = decode_face(faces, int(f_idx[k]), timer)
+                with timer("landmarks"):
+                    pts, lm_ok, redetected = face_landmarks(gray, marks, k, expected)
             st.update(landmarks=pts if pts is not None else np.full((68, 2), np.nan), lm_ok=np.array(lm_ok),
                       track_conv=marks.state()["track_conv"], redetected=np.array(redetected), P_depth=P_depth, T_g=T_g,
                       R_guess=R_guess, floor=np.r_[floor.normal, floor.offset] if floor is not None else np.full(4, np.nan))

@@ -181,10 +181,12 @@ class BodyTracker(LimbRecovery, FrameEnergy):
         """The facings a fresh fit of ``seg`` tries: ``TrackConfig.facing`` when set; with "auto" the
         segment's own ``facing`` when another sensor saw it (capture's face camera: "toward"), else
         both.  Depth alone tells front from back by a weak signal (docs/decisions/facing-from-depth.md);
-        a face seen decides it."""
+        a face seen decides it.  A ``facing`` that is a callable is asked here, so only where a fit
+        starts afresh (live capture looks at the frame's face then, before the body fit)."""
         if self.config.facing != "auto":
             return (self.config.facing,)
         hint = getattr(seg, "facing", "")
+        hint = hint() if callable(hint) else hint
         if hint not in ("", "toward", "away"):
             raise ValueError(f"a segment's facing must be 'toward', 'away' or '', got {hint!r}")
         return (hint,) if hint else ("toward", "away")
