@@ -105,46 +105,58 @@ def decode_face(faces: FaceFrames, face_index: int, timer: StageTimer):
 
 
 class FaceLook:
-    """Whether the face camera sees the face of depth frame ``k``, looked at when called: the
-    segment's ``facing`` (:meth:`~hcap.body.track.BodyTracker.facings` calls it only where a fit starts
-    afresh, so the face is looked at before the body fit on those frames only).  "toward" when the
-    face detector finds a face where the mean face, at the depth head and facing the camera,
-    projects (a landmark file: when it has the frame's landmarks), else "" (the depth decides).  The
-    landmark tracker's shape alone is no proof: fitted in the expected box, it passes its checks on
-    the back of a head.  Once called, ``result`` holds the frame's landmarks ((points, found,
-    re-detected), tracked with that hint) and ``seconds`` the time the look took."""
+    """Whether the face camera sees the face of depth frame ``k``: the face detector finds a face
+    where the mean face, at the depth head and facing the camera, projects (with a landmark file:
+    the file has the frame's landmarks).  The landmark tracker's shape alone is no proof: fitted in
+    the expected box it passes its checks on the back of a head (the real turntable's, every frame).
+
+    Called, it is the segment's ``facing`` (:meth:`~hcap.body.track.BodyTracker.facings` calls it only
+    where a fit starts afresh, so live capture looks at the face before the body fit on those
+    frames only): "toward" when seen, else "" (the depth decides); ``result`` then holds the frame's
+    landmarks ((points, found, re-detected), tracked with that hint) and ``seconds`` the time taken."""
 
     def __init__(self, faces: FaceFrames, face_index: int, marks, k: int, head: HeadInColor, tracker, seg,
                  timer: StageTimer):
         self._faces, self._face_index, self._marks, self._k = faces, face_index, marks, k
         self._head, self._tracker, self._seg, self._timer = head, tracker, seg, timer
-        self.result, self.seconds, self.facing = None, 0.0, ""
+        self.result, self.seconds, self.facing, self._expected = None, 0.0, "", None
+
+    def expected(self):
+        """The landmarks (68, 2) of the mean face at the depth head, facing the camera (or None)."""
+        if self._expected is None:
+            q = self._tracker.initial_pose(self._seg, "toward")
+            self._expected = self._head.guess(self._tracker.body, q, self._seg.head_center, True)[2]
+        return self._expected
+
+    def sees_face(self, gray, found: bool) -> bool:
+        """Whether the face detector finds a face in the frame's face image ``gray`` (None: none)
+        where the mean face facing the camera lies; ``found`` (the frame's landmarks were found)
+        with a landmark file, which has no detector."""
+        find = getattr(self._marks, "boxes_in_roi", None)
+        if find is None:
+            return bool(found)
+        expected = self.expected()
+        return gray is not None and expected is not None and bool(find(gray, self._marks.detector.box_from_points(expected)))
 
     def __call__(self) -> str:
         if self.result is None:
             t0 = time.perf_counter()
-            q = self._tracker.initial_pose(self._seg, "toward")
-            _, _, expected = self._head.guess(self._tracker.body, q, self._seg.head_center, True)
             gray = decode_face(self._faces, self._face_index, self._timer)
-            find = getattr(self._marks, "boxes_in_roi", None)
-            seen = False
             with self._timer("landmarks"):
-                if gray is not None and expected is not None and find is not None:
-                    seen = bool(find(gray, self._marks.detector.box_from_points(expected)))
-                self.result = face_landmarks(gray, self._marks, self._k, expected)
-            if find is None:
-                seen = self.result[1]   # (landmarks from a file: the face was seen where they are given)
-            self.facing = "toward" if seen else ""
+                self.result = face_landmarks(gray, self._marks, self._k, self.expected())
+                self.facing = "toward" if self.sees_face(gray, self.result[1]) else ""
             self.seconds = time.perf_counter() - t0
         return self.facing
 
 
 def frame_pass(out: Path, body, body_seq, depth_frames, floor, faces: FaceFrames, f_idx: np.ndarray,
                head: HeadInColor, marks: LandmarkTracker, states: list[dict], n: int, timer: StageTimer,
-               progress: bool, depth_files=None) -> list[dict]:
+               progress: bool, depth_files=None, look_every_frame: bool = False) -> list[dict]:
     """Pass 1 from frame ``len(states)`` to ``n``: each frame's state appended to ``states`` and
     written to ``OUT/.state`` as it finishes (with the content hash of its depth image, from
-    ``depth_files``, that a resumed run checks).  Returns ``states``."""
+    ``depth_files``, that a resumed run checks).  Each state's ``face_seen``: the face camera saw
+    the face (:class:`FaceLook`), where a fit started afresh and, with ``look_every_frame`` (for the
+    offline body's hints), on every frame with a person.  Returns ``states``."""
     t0 = time.perf_counter()
     bar = tqdm(range(len(states), n), desc="capture", unit="frame", disable=not progress, initial=len(states), total=n)
     try:
@@ -167,12 +179,16 @@ def frame_pass(out: Path, body, body_seq, depth_frames, floor, faces: FaceFrames
             T_g, R_guess, expected = head.guess(body, st["q"], P_depth, seg is not None)
             if look is not None and look.result is not None:
                 pts, lm_ok, redetected = look.result      # (this frame's face, looked at for the fit)
+                face_seen = look.facing == "toward"
             else:
                 gray = decode_face(faces, int(f_idx[k]), timer)
                 with timer("landmarks"):
                     pts, lm_ok, redetected = face_landmarks(gray, marks, k, expected)
+                    # (the offline body's hint of this frame)
+                    face_seen = look is not None and look_every_frame and look.sees_face(gray, lm_ok)
             st.update(landmarks=pts if pts is not None else np.full((68, 2), np.nan), lm_ok=np.array(lm_ok),
-                      track_conv=marks.state()["track_conv"], redetected=np.array(redetected), P_depth=P_depth, T_g=T_g,
+                      track_conv=marks.state()["track_conv"], redetected=np.array(redetected), face_seen=np.array(face_seen),
+                      P_depth=P_depth, T_g=T_g,
                       R_guess=R_guess, floor=np.r_[floor.normal, floor.offset] if floor is not None else np.full(4, np.nan))
             st["seconds"] = np.array([timer.last.get(name, 0.0) for name in FRAME_STAGES])
             if depth_files is not None:

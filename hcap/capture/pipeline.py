@@ -109,7 +109,7 @@ def run_signature(sess, n: int, cfg: CaptureConfig, rig, f_idx: np.ndarray) -> s
     """What a run's frame states belong to: the inputs' paths, the frames, the settings that change
     pass 1 and the rig (a resumed run must have the same)."""
     d = dataclasses.asdict(cfg)
-    for later_only in ("overlays", "compare_color_only", "realtime"):   # (settings of what comes after pass 1)
+    for later_only in ("overlays", "compare_color_only"):   # (settings of what comes after pass 1)
         d.pop(later_only)
     return json.dumps({"v": STATE_VERSION, "session": str(sess.root), "depth": str(sess.depth), "n": n,
                        "face": str(sess.face_video), "cfg": d, "rig": np.round(rig.depth_from_color, 9).tolist(),
@@ -178,7 +178,7 @@ def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max
     try:
         depth_frames, floor = depth_frames_of(streams.depth, rig.depth, tracker.config.depth, states, n, depth_worker)
         frame_pass(out, body, body_seq, depth_frames, floor, FaceFrames(streams.face), f_idx, head, marks, states, n,
-                   timer, progress, depth_files=streams.depth.files)
+                   timer, progress, depth_files=streams.depth.files, look_every_frame=not cfg.realtime)
     finally:
         if depth_worker is not None:
             depth_worker.close()   # (also when a frame fails: the worker may be waiting to hand over more)
@@ -187,9 +187,9 @@ def _capture(session, out, cfg: CaptureConfig, resume: bool, progress: bool, max
     offline = None
     if not cfg.realtime and any(bool(s["body_ok"]) for s in states):
         with timer("body passes"):
-            # Where the face camera tracked the face the person faces the rig: the body's fresh fits there
+            # Where the face camera saw the face the person faces the rig: the body's fresh fits there
             # face it (unless cfg.body.facing is set).
-            facing = ["toward" if bool(s["lm_ok"]) else "" for s in states]
+            facing = ["toward" if bool(s["face_seen"]) else "" for s in states]
             offline = offline_body(out, streams.depth.files[:n], rig.depth, body, models.prior, cfg, str(sess.depth),
                                    facing, pass_workers, restart=not resume)
     pass_workers.close()

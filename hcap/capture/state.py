@@ -26,12 +26,13 @@ from hcap.io.fingerprint import Field, check_arrays, fingerprint_mismatch, hash_
 log = logging.getLogger(__name__)
 
 # 2: a frame's state holds the tracked body pose q_track beside the reported q; 3: and the body
-# sequence's history; 4: the sequence's whole state and the person's silhouette (an exact resume).
-STATE_VERSION = 4
+# sequence's history; 4: the sequence's whole state and the person's silhouette (an exact resume);
+# 5: whether the face camera saw the face (face_seen, the body's facing hint).
+STATE_VERSION = 5
 # The arrays pass 1 writes into each frame's state (and a resumed run reads back); beside them the
 # body's BodySequence.state, its keys prefixed "body_".
 STATE_KEYS = ("q", "q_track", "previous_mask", "body_ok", "icp_rms_m", "landmarks", "lm_ok", "track_conv", "redetected",
-              "P_depth", "T_g", "R_guess", "floor", "seconds")
+              "face_seen", "P_depth", "T_g", "R_guess", "floor", "seconds")
 
 
 def state_path(out: Path, k: int) -> Path:

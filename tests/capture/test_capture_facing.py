@@ -18,7 +18,7 @@ from hcap.body.model import SkinnedBody
 from hcap.body.prior import PosePrior
 from hcap.body.track import BodySequence, BodyTracker, TrackConfig
 from hcap.camera import Rig
-from hcap.capture import CaptureConfig, capture, fit_rig_to_images
+from hcap.capture import CaptureConfig, capture, fit_rig_to_images, state_path
 from hcap.synthetic.depth import Room, SensorModel, render_depth, rotate_motion
 from hcap.synthetic.session import SimConfig, build_world, simulate
 
@@ -88,6 +88,16 @@ def test_live_capture_obeys_the_face_camera_against_the_depth_and_the_setting_ov
     # The user's setting wins over the face camera.
     away = _live(turned, tmp_path / "away", facing="away").params["q_depth_body_per_frame"]
     assert all(abs(_torso_yaw_deg(body, qk)) > 120 for qk in away)
+
+
+def test_offline_capture_takes_the_facing_from_the_face_detector(sessions, tmp_path):
+    _, turned = sessions
+    body = SkinnedBody.load("default")
+    cfg = CaptureConfig(overlays=False)
+    res = capture(turned, tmp_path / "offline", cfg, resume=False, progress=False, max_frames=FRAMES)
+    seen = [bool(np.load(state_path(tmp_path / "offline", k))["face_seen"]) for k in range(FRAMES)]
+    assert all(seen)                       # pass 1 looked on every frame (the offline body's hints)
+    assert all(abs(_torso_yaw_deg(body, qk)) < 45 for qk in res.params["q_depth_body_per_frame"])
 
 
 def test_a_face_that_agrees_with_the_depth_changes_no_pose_bit_for_bit(sessions, tmp_path):
