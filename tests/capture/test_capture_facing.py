@@ -90,6 +90,7 @@ def test_live_capture_obeys_the_face_camera_against_the_depth_and_the_setting_ov
     assert all(abs(_torso_yaw_deg(body, qk)) > 120 for qk in away)
 
 
+@pytest.mark.slow
 def test_offline_capture_takes_the_facing_from_the_face_detector(sessions, tmp_path):
     _, turned = sessions
     body = SkinnedBody.load("default")
