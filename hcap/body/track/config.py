@@ -65,6 +65,12 @@ class TrackConfig:
     # not observable), and the zero-length hip bones and the second neck bone duplicate their neighbours.
     held_joints: tuple[str, ...] = ("LHipJoint", "RHipJoint", "Neck1", "LeftFingerBase", "LFingers", "LThumb",
                                     "RightFingerBase", "RFingers", "RThumb")
+    # The silhouette term's mask grows by this many pixels into the pixels without a reading: a
+    # Kinect loses the readings beside depth edges (edge dropout, flying pixels cut away), which
+    # erodes the person's silhouette by ~1 px, a third of a forearm's width at 4 m; the silhouette
+    # then pushed a far dancer's forearms behind the torso (docs/decisions/silhouette-holes.md).
+    # A missing reading is no evidence that the body is not there.  0: the segment's mask as it is.
+    silhouette_hole_px: int = 1
     # Correspondences farther apart than this are not the same surface (after the first frame).
     max_match_m: float = 0.25
     # The first frame starts far from the person: far matches, tightened as it converges.

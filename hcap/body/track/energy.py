@@ -10,6 +10,7 @@ import math
 import zlib
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
@@ -76,6 +77,26 @@ def visible_vertices(points: np.ndarray, normals: np.ndarray, camera: Camera, to
         np.minimum.at(zbuf, cells_o[ok_o], O[ok_o, 2])
     cells_p = cells_o if occluders is None else (cells_o[point_rows] if point_rows is not None else cells(P))
     return (P[:, 2] > 1e-3) & facing & (P[:, 2] <= zbuf[cells_p] + tolerance_m)
+
+
+def silhouette_target(mask: np.ndarray, depth_m: np.ndarray, hole_px: int) -> np.ndarray:
+    """(H, W) bool: the person's ``mask`` grown by ``hole_px`` pixels (a square) into the pixels of
+    ``depth_m`` without a reading (0): what E_silhouette pulls the model into.  A depth camera loses
+    readings along the person's outline; those pixels may be the person, those with a reading
+    behind them are not.
+
+    Example:
+        >>> m = np.zeros((1, 6), bool); m[0, 2:4] = True
+        >>> d = np.array([[2.0, 0.0, 2.0, 2.0, 4.0, 0.0]], np.float32)
+        >>> silhouette_target(m, d, 1).astype(int).tolist()
+        [[0, 1, 1, 1, 0, 0]]
+    """
+    mask = np.asarray(mask, dtype=bool)
+    if hole_px <= 0:
+        return mask
+    k = np.ones((2 * int(hole_px) + 1, 2 * int(hole_px) + 1), np.uint8)
+    grown = cv2.dilate(mask.astype(np.uint8), k) > 0
+    return mask | (grown & ~(np.asarray(depth_m) > 0))
 
 
 def _set_generator_state(rng: np.random.Generator, state: str) -> None:
@@ -353,7 +374,8 @@ class FrameEnergy:
         cfg = self.config
         pts_np = self._sample_points(seg, rng).astype(np.float32)
         all_pts = seg.points.astype(np.float32)
-        sil = SilhouetteEnergy(seg.mask, self.camera.K, cfg.weights.silhouette) if cfg.weights.silhouette > 0 else None
+        sil = (SilhouetteEnergy(silhouette_target(seg.mask, seg.depth_m, cfg.silhouette_hole_px), self.camera.K,
+                                cfg.weights.silhouette) if cfg.weights.silhouette > 0 else None)
         return FrameData(seg, pts_np, torch.from_numpy(pts_np), all_pts, cKDTree(all_pts), sil)
 
     def _matches(self, q: torch.Tensor, frame: "FrameData", gate: float, tangent_weight: float | None = None):
