@@ -173,3 +173,32 @@ def test_visibility_of_occluder_rows_equals_visibility_of_those_points(body):
     looked_up = visible_vertices(verts[rows], normals[rows], cam, occluders=verts, point_rows=rows)
     assert 0.2 < plain.mean() < 0.8                              # some hidden, some seen
     assert np.array_equal(plain, looked_up)
+
+
+def test_silhouette_target_covers_a_far_persons_true_silhouette(body, tmp_path, shared_data):
+    """At 4.7 m the Kinect noise model's edge dropout erodes the segment's silhouette by ~1 px, a fifth
+    of the person's pixels and most of a forearm's width; the silhouette term's mask, grown into the
+    pixels without a reading, covers the render's true silhouette again, and takes in no pixel with
+    a reading that the segment left out."""
+    from hcap.body.track.energy import silhouette_target
+    from hcap.synthetic.depth import SynthConfig, synthesize
+
+    out = tmp_path / "far"
+    synthesize(shared_data("mocap/cmu_daz/indian_14.bvh"), out, frames=1,
+               config=SynthConfig(size=(320, 240), start=812, min_distance_m=4.5))
+    cam = Camera.load(out / "intrinsics.json")
+    seg = segment_person(cv2.imread(str(out / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED), cam)
+    truth = cv2.imread(str(out / "mask" / "000000.png"), cv2.IMREAD_UNCHANGED) > 0
+    assert float(np.median(seg.points[:, 2])) > 4.4
+
+    def missed(mask):
+        return float((truth & ~mask).sum() / truth.sum())
+
+    assert missed(seg.mask) > 0.12                                       # the eroded outline
+    target = silhouette_target(seg.mask, seg.depth_m, TrackConfig().silhouette_hole_px)
+    assert missed(target) < 0.06
+    assert not (target & ~seg.mask & (seg.depth_m > 0)).any()            # a reading behind is background
+    assert np.array_equal(silhouette_target(seg.mask, seg.depth_m, 0), seg.mask)
+    # ... and it is the mask the tracker's silhouette term pulls the model into.
+    sil = BodyTracker(body, cam).frame_data(seg).silhouette
+    assert np.array_equal(sil.field[..., 0].numpy() == 0, target)
