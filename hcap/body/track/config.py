@@ -71,6 +71,11 @@ class TrackConfig:
     # then pushed a far dancer's forearms behind the torso (docs/decisions/silhouette-holes.md).
     # A missing reading is no evidence that the body is not there.  0: the segment's mask as it is.
     silhouette_hole_px: int = 1
+    # ... where a pixel spans at least this at the person's (median) depth: a forearm (~8 cm) is then
+    # under 10 px wide and the eroded pixel a fifth of it (320x240 beyond 2.1 m).  On 640x480 real
+    # frames at 1-2 m (2-4 mm a pixel) the erosion is nothing to the data terms, and the grown mask
+    # only loosened the fit (a still frame repeated moved 6-7 mm a frame instead of 3-4).
+    silhouette_hole_min_pixel_m: float = 0.008
     # Correspondences farther apart than this are not the same surface (after the first frame).
     max_match_m: float = 0.25
     # The first frame starts far from the person: far matches, tightened as it converges.

@@ -374,9 +374,19 @@ class FrameEnergy:
         cfg = self.config
         pts_np = self._sample_points(seg, rng).astype(np.float32)
         all_pts = seg.points.astype(np.float32)
-        sil = (SilhouetteEnergy(silhouette_target(seg.mask, seg.depth_m, cfg.silhouette_hole_px), self.camera.K,
+        sil = (SilhouetteEnergy(silhouette_target(seg.mask, seg.depth_m, self._silhouette_hole_px(seg)), self.camera.K,
                                 cfg.weights.silhouette) if cfg.weights.silhouette > 0 else None)
         return FrameData(seg, pts_np, torch.from_numpy(pts_np), all_pts, cKDTree(all_pts), sil)
+
+    def _silhouette_hole_px(self, seg: PersonSegment) -> int:
+        """How far the silhouette term's mask grows into the pixels without a reading on ``seg``:
+        ``silhouette_hole_px`` where a pixel spans at least ``silhouette_hole_min_pixel_m`` at the
+        person's median depth, else 0 (see the config)."""
+        cfg = self.config
+        if cfg.silhouette_hole_px <= 0 or not len(seg.points):
+            return 0
+        pixel_m = float(np.median(seg.points[:, 2])) / float(self.camera.fx)
+        return int(cfg.silhouette_hole_px) if pixel_m >= cfg.silhouette_hole_min_pixel_m else 0
 
     def _matches(self, q: torch.Tensor, frame: "FrameData", gate: float, tangent_weight: float | None = None):
         """Correspondences at pose ``q`` (D,): (d2m, m2d, silhouette vertex subset, its linearisation);
