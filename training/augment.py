@@ -8,6 +8,10 @@ training samples are (face, start shape) pairs.  Two augmentations make them:
 - :func:`initial_shapes`: several start shapes per face: the mean shape, then other faces' shapes
   under a random similarity (box jitter in scale, shift and rotation), as a detector's box noise
   places the mean shape.
+- :func:`rare_shape_repeats` and :func:`donor_shapes`: faces whose expression is rare in the
+  training set (eyes nearly closed, mouth wide open, mouth much wider or narrower than usual) get
+  more start shapes, so the cascade's trees and its regression see those shapes more than the
+  few annotated faces that have them.
 
 Example:
     >>> import numpy as np
@@ -77,3 +81,55 @@ def initial_shapes(gt: np.ndarray, mean_shape: np.ndarray, n_init: int, rng: np.
         donors = np.where(donors == np.arange(m), (donors + 1) % m, donors)
         init[:, k] = jitter_shapes(gt[donors], mean_shape.mean(axis=0), rng, scale, shift, rotation_deg)
     return init
+
+
+def eye_apertures(shapes: np.ndarray) -> np.ndarray:
+    """(N, 2) lid distance / eye width of the 68-point shapes (N, 68, 2): points 36-41 and 42-47.
+
+    >>> eye = np.array([[0.0, 0], [1, -0.1], [2, -0.1], [3, 0], [2, 0.1], [1, 0.1]])
+    >>> p = np.zeros((1, 68, 2)); p[0, 36:42] = eye; p[0, 42:48] = eye + [5, 0]
+    >>> eye_apertures(p).round(3).tolist()
+    [[0.067, 0.067]]
+    """
+    out = []
+    for a in (36, 42):
+        width = np.linalg.norm(shapes[:, a + 3] - shapes[:, a], axis=-1)
+        lids = (np.linalg.norm(shapes[:, a + 1] - shapes[:, a + 5], axis=-1)
+                + np.linalg.norm(shapes[:, a + 2] - shapes[:, a + 4], axis=-1)) / 2
+        out.append(lids / np.maximum(width, 1e-12))
+    return np.stack(out, axis=1)
+
+
+def rare_shape_repeats(shapes: np.ndarray, tail: float, repeats: int) -> np.ndarray:
+    """How many sets of start shapes (N,) each 68-point face (N, 68, 2) gets: ``repeats`` for a rare
+    expression, else 1.
+
+    Rare = in the outer ``tail`` of the set on one of: either eye's aperture (:func:`eye_apertures`,
+    low tail: nearly closed), the mouth's opening (inner lips 62-66 / outer eye corners, high tail),
+    the mouth's width (corners 48-54 / outer eye corners, both tails).  On the 2012 training faces
+    and their mirrors, ``tail`` 0.05 marks 18 % of the faces.
+    """
+    shapes = np.asarray(shapes, np.float64)
+    if shapes.shape[1] != 68 or repeats <= 1 or tail <= 0:
+        return np.ones(len(shapes), np.int64)
+    io = np.maximum(np.linalg.norm(shapes[:, 45] - shapes[:, 36], axis=-1), 1e-12)
+    eyes = eye_apertures(shapes).min(axis=1)
+    opening = np.linalg.norm(shapes[:, 66] - shapes[:, 62], axis=-1) / io
+    width = np.linalg.norm(shapes[:, 54] - shapes[:, 48], axis=-1) / io
+    rare = ((eyes < np.quantile(eyes, tail)) | (opening > np.quantile(opening, 1 - tail))
+            | (width < np.quantile(width, tail)) | (width > np.quantile(width, 1 - tail)))
+    return np.where(rare, int(repeats), 1).astype(np.int64)
+
+
+def donor_shapes(gt: np.ndarray, faces: np.ndarray, mean_shape: np.ndarray, n_init: int, rng: np.random.Generator,
+                 scale: float, shift: float, rotation_deg: float) -> np.ndarray:
+    """Extra start shapes (K, n_init, L, 2) for the faces ``faces`` (K,) of ``gt`` (M, L, 2): all jittered
+    donors (:func:`jitter_shapes`, never the face's own shape), for faces given more starts than
+    :func:`initial_shapes`' set (whose mean-shape start they already have)."""
+    m, k = len(gt), len(faces)
+    out = np.empty((k, n_init) + mean_shape.shape)
+    for j in range(n_init):
+        donors = rng.integers(0, m, size=k)
+        donors = np.where(donors == faces, (donors + 1) % m, donors)
+        out[:, j] = jitter_shapes(gt[donors], mean_shape.mean(axis=0), rng, scale, shift, rotation_deg)
+    return out

@@ -59,6 +59,8 @@ class LBFConfig:
     jitter_scale: float = 0.08
     jitter_shift: float = 0.05
     jitter_rotation_deg: float = 10.0
+    rare_repeats: int = 1
+    rare_tail: float = 0.05
     subsample: float = 0.10
     max_features: float = 0.15
     min_samples_leaf: int = 5

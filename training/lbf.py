@@ -47,7 +47,7 @@ from tqdm.auto import tqdm
 from hcap.errors import InputError
 from hcap.face.landmarks import FLIP_68  # noqa: F401  (re-exported: the trainer's default permutation)
 from hcap.io import save_npz_atomic
-from training.augment import initial_shapes, mirror_faces, rotate
+from training.augment import donor_shapes, initial_shapes, mirror_faces, rare_shape_repeats, rotate
 
 log = logging.getLogger(__name__)
 
@@ -310,6 +310,11 @@ class LBFRegressor:
             ``fit``; the 300-W crops here: +1.06 px, see configs/landmarks.toml).
         jitter_scale, jitter_shift, jitter_rotation_deg: random similarity applied to the extra
             initial shapes, so the cascade learns to recover from detector box noise.
+        rare_repeats, rare_tail: faces whose expression lies in the outer ``rare_tail`` of the
+            training set (:func:`training.augment.rare_shape_repeats`: eyes nearly closed, mouth
+            wide open, mouth stretched or pursed) get ``rare_repeats`` times the start shapes
+            (1: no oversampling).  A cascade fitted to the common shapes does not close an eye
+            that only 54 of 2012 annotated faces show closed.
         subsample: fraction of the training samples each tree sees (forest diversity).
         max_features: fraction of candidate pairs tried at each split.
         min_samples_leaf: smallest leaf while growing the trees.
@@ -328,7 +333,7 @@ class LBFRegressor:
                  n_init: int = 4, flip: bool = True, flip_permutation: Sequence[int] | None = None,
                  annotation_offset_x: float = 0.0,
                  jitter_scale: float = 0.08, jitter_shift: float = 0.05, jitter_rotation_deg: float = 10.0,
-                 subsample: float = 0.25, max_features: float = 0.15, min_samples_leaf: int = 5,
+                 rare_repeats: int = 1, rare_tail: float = 0.05, subsample: float = 0.25, max_features: float = 0.15, min_samples_leaf: int = 5,
                  ridge_alpha: float = 8.0, alpha_grid: Sequence[float] = (), validation_fraction: float = 0.1,
                  n_components: int = 48, cg_iterations: int = 30, seed: int = 0, n_jobs: int = 2, progress: bool = True):
         self.n_stages = n_stages
@@ -344,6 +349,8 @@ class LBFRegressor:
         self.jitter_scale = jitter_scale
         self.jitter_shift = jitter_shift
         self.jitter_rotation_deg = jitter_rotation_deg
+        self.rare_repeats = int(rare_repeats)
+        self.rare_tail = float(rare_tail)
         self.subsample = subsample
         self.max_features = max_features
         self.min_samples_leaf = min_samples_leaf
@@ -358,7 +365,7 @@ class LBFRegressor:
 
     # parameters -----------------------------------------------------------------------------
     _PARAMS = ("n_stages", "n_trees", "tree_depth", "n_pool", "n_candidates", "radii", "n_init", "flip",
-               "flip_permutation", "annotation_offset_x", "jitter_scale", "jitter_shift", "jitter_rotation_deg", "subsample",
+               "flip_permutation", "annotation_offset_x", "jitter_scale", "jitter_shift", "jitter_rotation_deg", "rare_repeats", "rare_tail", "subsample",
                "max_features", "min_samples_leaf", "ridge_alpha", "alpha_grid", "validation_fraction", "n_components", "cg_iterations", "seed", "n_jobs", "progress")
 
     def get_params(self, deep: bool = True) -> dict:
@@ -421,12 +428,19 @@ class LBFRegressor:
         m = len(gt)
         init = initial_shapes(gt, self.mean_shape_, self.n_init, rng, self.jitter_scale, self.jitter_shift,
                               self.jitter_rotation_deg)
-        rep = lambda arr: np.repeat(arr, self.n_init, axis=0)  # noqa: E731
-        s_face, s_flip, s_box, s_gt = rep(face), rep(flip), rep(bx), rep(gt)
+        rows = np.repeat(np.arange(m), self.n_init)           # the face (of gt) of each sample
         cur = init.reshape(m * self.n_init, n_points, 2)
-        n_samples = len(cur)
-        log.info("LBF: %d faces, %d training samples (flip=%s, %d initial shapes each), %d points",
-                 n, n_samples, perm is not None, self.n_init, n_points)
+        # Rare expressions (eyes closed, mouth wide open or stretched) get more start shapes.
+        extra = np.repeat(np.arange(m), rare_shape_repeats(gt_px, self.rare_tail, self.rare_repeats) - 1)
+        if len(extra):
+            more = donor_shapes(gt, extra, self.mean_shape_, self.n_init, rng, self.jitter_scale, self.jitter_shift,
+                                self.jitter_rotation_deg)
+            rows = np.concatenate([rows, np.repeat(extra, self.n_init)])
+            cur = np.concatenate([cur, more.reshape(-1, n_points, 2)])
+        s_face, s_flip, s_box, s_gt = face[rows], flip[rows], bx[rows], gt[rows]
+        n_samples = self.n_samples_ = len(cur)
+        log.info("LBF: %d faces, %d training samples (flip=%s, %d initial shapes each, %d more for %d rare faces), %d points",
+                 n, n_samples, perm is not None, self.n_init, len(extra) * self.n_init, len(np.unique(extra)), n_points)
 
         n_leaves = 2 ** self.tree_depth
         n_feat = n_points * self.n_trees * n_leaves

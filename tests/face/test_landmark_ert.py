@@ -159,3 +159,48 @@ def test_hcap_train_cli_trains_ert(tmp_path, shared_data):
     r = subprocess.run([sys.executable, "-m", "training.cli", "-q", "landmarks", str(folder), "--config", str(bad),
                         "--out", str(out)], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 1 and "regressor" in r.stderr
+
+
+def test_rare_expressions_get_more_start_shapes(shared_data):
+    """The annotated training faces with closed eyes and wide-open mouths are the ones oversampled."""
+    from training.augment import donor_shapes, eye_apertures, rare_shape_repeats
+    from training.data import read_pts
+
+    pts = np.stack([read_pts(p) for p in sorted(shared_data("faces68/train").glob("*.pts"))])
+    rep = rare_shape_repeats(pts, 0.05, 4)
+    assert set(np.unique(rep)) == {1, 4}
+    assert 0.10 < (rep > 1).mean() < 0.25
+    closed = eye_apertures(pts).min(axis=1) < 0.08          # eyes shut (54 of the 2012 faces)
+    assert closed.sum() > 20 and np.all(rep[closed] == 4)
+    io = np.linalg.norm(pts[:, 45] - pts[:, 36], axis=-1)
+    wide_open = np.linalg.norm(pts[:, 66] - pts[:, 62], axis=-1) / io > 0.3
+    assert wide_open.sum() > 10 and np.all(rep[wide_open] == 4)
+    # the typical face (median eye aperture and mouth) is not
+    typical = np.argmin(np.abs(eye_apertures(pts).min(axis=1) - np.median(eye_apertures(pts).min(axis=1))))
+    assert rep[typical] == 1
+    np.testing.assert_array_equal(rare_shape_repeats(pts, 0.05, 1), 1)     # 1: off
+
+    rng = np.random.default_rng(0)
+    gt = rng.uniform(0.2, 0.8, size=(30, 68, 2))
+    faces = np.array([3, 3, 7])
+    more = donor_shapes(gt, faces, gt.mean(axis=0), 4, rng, 0.08, 0.05, 10.0)
+    assert more.shape == (3, 4, 68, 2)
+    assert not np.allclose(more[0], more[1])                # each copy its own donors and jitter
+    for k, f in enumerate(faces):                            # never the face's own shape (re-centred)
+        own = gt[f] - gt[f].mean(axis=0)
+        assert min(np.abs((more[k, j] - more[k, j].mean(axis=0)) - own).max() for j in range(4)) > 1e-3
+
+
+def test_lbf_oversampling_adds_samples_only_for_rare_faces(shared_data):
+    """rare_repeats = 1 is the plain fit (same samples); > 1 adds n_init starts per extra copy of a rare face."""
+    from training.cli import load_training_set
+    from training.lbf import LBFRegressor
+
+    ts = load_training_set(shared_data("faces68") / "train", n_jobs=2, limit=60, progress=False)
+    kw = dict(n_stages=1, n_trees=1, tree_depth=2, n_pool=8, n_candidates=20, radii=(0.3,), n_init=2,
+              n_components=8, n_jobs=1, progress=False)
+    plain = LBFRegressor(**kw).fit(ts.images, ts.boxes, ts.shapes)
+    rare = LBFRegressor(**kw, rare_repeats=3).fit(ts.images, ts.boxes, ts.shapes)
+    assert plain.n_samples_ == 60 * 2 * 2
+    assert plain.n_samples_ < rare.n_samples_ <= plain.n_samples_ * 3
+    assert (rare.n_samples_ - plain.n_samples_) % (2 * 2) == 0
