@@ -313,8 +313,9 @@ class LBFRegressor:
         rare_repeats, rare_tail: faces whose expression lies in the outer ``rare_tail`` of the
             training set (:func:`training.augment.rare_shape_repeats`: eyes nearly closed, mouth
             wide open, mouth stretched or pursed) get ``rare_repeats`` times the start shapes
-            (1: no oversampling).  A cascade fitted to the common shapes does not close an eye
-            that only 54 of 2012 annotated faces show closed.
+            (1: no oversampling, the shipped model's setting).  For sets where such faces are
+            few (54 of the 2012 faces of the shipped model's set have an eye shut); measured in
+            docs/decisions/landmark-rare-expressions.md.
         subsample: fraction of the training samples each tree sees (forest diversity).
         max_features: fraction of candidate pairs tried at each split.
         min_samples_leaf: smallest leaf while growing the trees.
@@ -425,18 +426,7 @@ class LBFRegressor:
             gt_px, bx = np.concatenate([shapes, mshape]), np.concatenate([boxes, mbox])
         gt = normalise_shapes(gt_px, bx)
         self.mean_shape_ = gt.mean(axis=0)
-        m = len(gt)
-        init = initial_shapes(gt, self.mean_shape_, self.n_init, rng, self.jitter_scale, self.jitter_shift,
-                              self.jitter_rotation_deg)
-        rows = np.repeat(np.arange(m), self.n_init)           # the face (of gt) of each sample
-        cur = init.reshape(m * self.n_init, n_points, 2)
-        # Rare expressions (eyes closed, mouth wide open or stretched) get more start shapes.
-        extra = np.repeat(np.arange(m), rare_shape_repeats(gt_px, self.rare_tail, self.rare_repeats) - 1)
-        if len(extra):
-            more = donor_shapes(gt, extra, self.mean_shape_, self.n_init, rng, self.jitter_scale, self.jitter_shift,
-                                self.jitter_rotation_deg)
-            rows = np.concatenate([rows, np.repeat(extra, self.n_init)])
-            cur = np.concatenate([cur, more.reshape(-1, n_points, 2)])
+        rows, cur, extra = self._start_shapes(gt, gt_px, rng)
         s_face, s_flip, s_box, s_gt = face[rows], flip[rows], bx[rows], gt[rows]
         n_samples = self.n_samples_ = len(cur)
         log.info("LBF: %d faces, %d training samples (flip=%s, %d initial shapes each, %d more for %d rare faces), %d points",
@@ -517,6 +507,22 @@ class LBFRegressor:
         self.n_points_ = n_points
         self.fit_seconds_ = time.perf_counter() - t0
         return self
+
+    def _start_shapes(self, gt: np.ndarray, gt_px: np.ndarray, rng: np.random.Generator):
+        """The training samples' faces (S,) (rows of ``gt``), start shapes (S, L, 2), and the faces given
+        extra start shapes (one entry an extra set): ``n_init`` starts a face (training.augment), more
+        for rare expressions (eyes closed, mouth wide open or stretched) with ``rare_repeats`` > 1."""
+        m, n_points = gt.shape[:2]
+        jitter = (self.jitter_scale, self.jitter_shift, self.jitter_rotation_deg)
+        init = initial_shapes(gt, self.mean_shape_, self.n_init, rng, *jitter)
+        rows = np.repeat(np.arange(m), self.n_init)
+        cur = init.reshape(m * self.n_init, n_points, 2)
+        extra = np.repeat(np.arange(m), rare_shape_repeats(gt_px, self.rare_tail, self.rare_repeats) - 1)
+        if len(extra):
+            more = donor_shapes(gt, extra, self.mean_shape_, self.n_init, rng, *jitter)
+            rows = np.concatenate([rows, np.repeat(extra, self.n_init)])
+            cur = np.concatenate([cur, more.reshape(-1, n_points, 2)])
+        return rows, cur, extra
 
     @staticmethod
     def _eye_distance(norm_shapes: np.ndarray) -> np.ndarray:
