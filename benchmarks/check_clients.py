@@ -15,6 +15,7 @@ frame 0, bone / shape-key / key counts, the videos' decoded size and duration.
 from __future__ import annotations
 
 import argparse
+import html
 import http.server
 import json
 import struct
@@ -191,20 +192,31 @@ def three_view(out: Path, npm: Path, fps: float, frames: int) -> dict:
         httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
         threading.Thread(target=httpd.serve_forever, daemon=True).start()
         try:
-            p = subprocess.run(["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                                "--disable-component-update", "--no-first-run", f"--user-data-dir={root / 'profile'}",
-                                "--virtual-time-budget=60000", "--dump-dom",
-                                f"http://127.0.0.1:{httpd.server_address[1]}/check.html"],
-                               capture_output=True, text=True, timeout=600)
+            # Under --virtual-time-budget the page's timers run on virtual time, which can pass a
+            # video's 20 s wait before its real load ends (seen on a loaded host, either video): such a
+            # run is repeated, up to 3 runs, and the runs taken are reported.
+            for attempt in range(1, 4):
+                res = _chromium_page(root, httpd.server_address[1])
+                vids_seen = res.get("videos", {}).values()
+                if "error" not in res and all(v["width"] > 0 or v["error"] for v in vids_seen):
+                    break
         finally:
             httpd.shutdown()
-        dom = p.stdout
-        mark = '<pre id="out">RESULT'
-        if mark not in dom:
-            return {"error": "no result from the page", "stderr": p.stderr[-500:]}
-        import html
+        res["chromium_runs"] = attempt
+        return res
 
-        return json.loads(html.unescape(dom.split(mark, 1)[1].split("</pre>", 1)[0]))
+
+def _chromium_page(root: Path, port: int) -> dict:
+    """The check page's result in headless Chromium (or {"error": ...})."""
+    p = subprocess.run(["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                        "--disable-component-update", "--no-first-run", f"--user-data-dir={root / 'profile'}",
+                        "--virtual-time-budget=60000", "--dump-dom", f"http://127.0.0.1:{port}/check.html"],
+                       capture_output=True, text=True, timeout=600)
+    dom = p.stdout
+    mark = '<pre id="out">RESULT'
+    if mark not in dom:
+        return {"error": "no result from the page", "stderr": p.stderr[-500:]}
+    return json.loads(html.unescape(dom.split(mark, 1)[1].split("</pre>", 1)[0]))
 
 
 def main() -> None:
