@@ -23,24 +23,18 @@ import platform
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from hcap._shared import REPO_ROOT
+from hcap.io.frames import VideoFile
 from training.augment import eye_apertures
 
 
 def read_face_video(session: Path) -> list[np.ndarray]:
+    """The session's face video as capture reads it: grey uint8 frames."""
     from hcap.face.landmarks import to_gray_u8
 
-    cap = cv2.VideoCapture(str(session / "face.avi"))
-    frames = []
-    while True:
-        ok, f = cap.read()
-        if not ok:
-            break
-        frames.append(to_gray_u8(f))
-    return frames
+    return [to_gray_u8(f.image) for f in VideoFile(session / "face.avi")]
 
 
 def track(model: str, frames: list[np.ndarray], truth: np.ndarray, visible: np.ndarray) -> np.ndarray:
